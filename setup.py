@@ -1,0 +1,11 @@
+"""Package discovery that pyproject.toml cannot express on its own.
+
+The library lives in ``src/gaitsam`` while the custom GTSAM factors live in the
+top-level ``factors/`` folder (DESIGN.md layout) and are installed as
+``gaitsam.factors``.  ``find_packages`` cannot see that mapping, so the factor
+package is appended here; everything else is declared in pyproject.toml.
+"""
+
+from setuptools import find_packages, setup
+
+setup(packages=[*find_packages("src"), "gaitsam.factors"])

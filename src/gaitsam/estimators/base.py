@@ -1,0 +1,129 @@
+"""The interface every estimator shares (STYLE.md, "For gaitsam, concretely").
+
+- A small config dataclass per estimator, loadable from TOML
+  (:func:`load_config`), validated on construction with messages that name the
+  field.
+- ``Estimator(config).estimate(session) -> Trajectory``: offline, whole trial.
+- ``estimator.online(session_meta)`` returns an :class:`OnlineEstimator` whose
+  ``push(measurement)`` takes one time-stamped measurement (an IMU sample or a
+  camera frame's marker observations) and returns the current estimate, or None
+  when the measurement produced no new state.
+
+Estimators never see the truth (DESIGN.md): they read a Session's subject,
+calibration and sensor streams only.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+from gaitsam.trajectory import Trajectory
+
+
+class ConfigError(ValueError):
+    """An estimator configuration that cannot be used; the message names the field and the fix."""
+
+
+C = TypeVar("C")
+
+
+def load_config(cls: type[C], path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> C:
+    """Build config dataclass ``cls`` from an optional TOML file plus overrides.
+
+    Unknown keys are refused (a typo must not be silently ignored).  Lists become
+    numpy arrays where the dataclass default is an array.
+    """
+    values: dict[str, Any] = {}
+    source = "config"
+    if path is not None:
+        path = Path(path)
+        source = str(path)
+        try:
+            values.update(tomllib.loads(path.read_text(encoding="utf-8")))
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: config file not found") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    values.update(overrides or {})
+    known = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(f"{source}: unknown field(s) {unknown} for {cls.__name__}; known: {sorted(known)}")
+    try:
+        return cls(**values)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
+    except TypeError as e:
+        raise ConfigError(f"{source}: {e}") from None
+
+
+def check_positive(name: str, value: Any, *, length: int | None = None, allow_zero: bool = False) -> np.ndarray:
+    """Validate a variance-like scalar or vector; return it as a float array."""
+    arr = np.asarray(value, dtype=float)
+    if length is not None and arr.size != length:
+        raise ConfigError(f"{name} must have {length} values, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
+    bad = arr < 0 if allow_zero else arr <= 0
+    if np.any(bad):
+        raise ConfigError(f"{name} must be {'non-negative' if allow_zero else 'positive'}, got {value!r}")
+    return arr
+
+
+@dataclass
+class Estimate:
+    """One online estimate.
+
+    Attributes
+    ----------
+    t : float
+        Time of the estimate (s).
+    q : (18,) array
+    v : (18,) array or None
+    q_std : (18,) array or None
+        Marginal standard deviation of q, when available.
+    latency_s : float
+        Wall time spent in the ``push`` that produced it.
+    smoothed : bool
+        True for a fixed-lag smoothed (delayed) estimate, False for the filtered one.
+    """
+
+    t: float
+    q: np.ndarray
+    v: np.ndarray | None = None
+    q_std: np.ndarray | None = None
+    latency_s: float = 0.0
+    smoothed: bool = False
+
+
+class OnlineEstimator(ABC):
+    """Streaming form: feed measurements in time order, read estimates as they come."""
+
+    @abstractmethod
+    def push(self, measurement: Any) -> Estimate | None:
+        """Take one measurement (an ``ImuSample`` or a ``CameraFrame`` of
+        :mod:`gaitsam.session`) and return the current estimate, if any."""
+
+    @abstractmethod
+    def finish(self) -> Trajectory:
+        """Return everything estimated so far as a `Trajectory` (smoothed where possible)."""
+
+
+class Estimator(ABC):
+    """Offline estimator: one action method, ``estimate``."""
+
+    name: str = ""
+
+    @abstractmethod
+    def estimate(self, session: Any) -> Trajectory:
+        """Estimate the whole trial of ``session`` and return its `Trajectory`."""
+
+    def online(self, session: Any) -> OnlineEstimator:
+        """Streaming estimator for the subject and calibration of ``session``."""
+        raise NotImplementedError(f"{type(self).__name__} has no online form")

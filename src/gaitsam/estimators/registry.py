@@ -1,0 +1,113 @@
+"""Estimators by name: the one table the CLI, the demo and studies use.
+
+Entries are imported lazily so that a missing optional estimator does not break
+the others.  ``config`` is the config dataclass of the estimator, ``preset`` an
+optional named TOML in ``gaitsam/configs``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from gaitsam.estimators.base import ConfigError, Estimator, load_config
+
+
+@dataclass(frozen=True)
+class EstimatorEntry:
+    module: str
+    estimator: str
+    config: str
+    preset: str | None = None
+    description: str = ""
+
+
+ESTIMATORS: dict[str, EstimatorEntry] = {
+    "ekf-ca": EstimatorEntry(
+        "gaitsam.estimators.ekf_ca",
+        "EkfCa",
+        "EkfCaConfig",
+        None,
+        "paper's EKF with the constant-acceleration model (Eq. 3-5, 8)",
+    ),
+    "ekf-fs": EstimatorEntry(
+        "gaitsam.estimators.ekf_fs",
+        "EkfFs",
+        "EkfFsConfig",
+        None,
+        "paper's EKF with the Fourier-series model (Eq. 6-7)",
+    ),
+    "batch": EstimatorEntry(
+        "gaitsam.estimators.smoother",
+        "BatchSmoother",
+        "SmootherConfig",
+        None,
+        "factor-graph batch smoother (Levenberg-Marquardt), offline",
+    ),
+    "fg-ca": EstimatorEntry(
+        "gaitsam.estimators.smoother",
+        "BatchSmoother",
+        "SmootherConfig",
+        "fg-ca",
+        "batch smoother with the motion prior (smoother form of EKF-CA)",
+    ),
+    "fg-fs": EstimatorEntry(
+        "gaitsam.estimators.smoother",
+        "BatchSmoother",
+        "SmootherConfig",
+        "fg-fs",
+        "batch smoother with Fourier periodicity (smoother form of EKF-FS)",
+    ),
+    "isam2": EstimatorEntry(
+        "gaitsam.estimators.incremental",
+        "Isam2Smoother",
+        "SmootherConfig",
+        None,
+        "online incremental smoother (iSAM2)",
+    ),
+    "fixed-lag": EstimatorEntry(
+        "gaitsam.estimators.incremental",
+        "FixedLagSmoother",
+        "SmootherConfig",
+        None,
+        "online fixed-lag smoother (IncrementalFixedLagSmoother)",
+    ),
+}
+
+
+def available_methods() -> list[str]:
+    """Names whose module imports on this installation."""
+    out = []
+    for name, entry in ESTIMATORS.items():
+        try:
+            module = importlib.import_module(entry.module)
+        except ModuleNotFoundError:
+            continue
+        if hasattr(module, entry.estimator):
+            out.append(name)
+    return out
+
+
+def make_estimator(method: str, config: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Estimator:
+    """Build the estimator ``method`` with an optional TOML config and overrides."""
+    if method not in ESTIMATORS:
+        raise ConfigError(f"unknown method {method!r}; choose one of {sorted(ESTIMATORS)}")
+    entry = ESTIMATORS[method]
+    try:
+        module = importlib.import_module(entry.module)
+    except ModuleNotFoundError as e:
+        raise ConfigError(f"method {method!r} is not available in this installation ({e})") from None
+    config_cls = getattr(module, entry.config)
+    cfg = None
+    if entry.preset is not None and config is None:
+        preset = resources.files("gaitsam") / "configs" / f"{entry.preset}.toml"
+        with resources.as_file(preset) as preset_path:
+            cfg = load_config(config_cls, preset_path, overrides)
+    if cfg is None:
+        cfg = load_config(config_cls, config, overrides)
+    estimator = getattr(module, entry.estimator)(cfg)
+    estimator.name = method
+    return estimator

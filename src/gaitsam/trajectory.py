@@ -1,0 +1,150 @@
+"""`Trajectory`: what every estimator returns.
+
+Timestamps, joint coordinates q (18, gaitsam order, SI), and where the estimator
+has them the velocities q̇, accelerations q̈, per-sample covariance of q, and
+diagnostics (innovations, NIS, per-unit tracking residuals...).
+
+On disk a trajectory is one ``trajectory.npz`` (arrays, lossless) plus a JSON
+side-car for the diagnostics that are not arrays; ``.mot`` export for OpenSim
+lives in :mod:`gaitsam.io.opensim`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gaitsam.conventions import COORDINATE_NAMES, N_DOF
+from gaitsam.io.atomic import atomic_write_bytes
+
+
+class TrajectoryError(ValueError):
+    """A trajectory whose arrays do not fit together; the message says which."""
+
+
+@dataclass
+class Trajectory:
+    """Estimated joint kinematics of one trial.
+
+    Attributes
+    ----------
+    t : (N,) array
+        Sample times (s), strictly increasing.
+    q : (N, 18) array
+        Joint coordinates in :data:`gaitsam.conventions.COORDINATE_NAMES` order (rad, m).
+    v, a : (N, 18) arrays or None
+        Joint velocities and accelerations, when the estimator has them.
+    q_cov : (N, 18, 18) array or None
+        Marginal covariance of q per sample, when the estimator has it.
+    method : str
+        Name of the estimator that produced it (``ekf-ca``, ``batch``...).
+    diagnostics : dict
+        Arrays (per-sample innovations, NIS, residuals...) and scalars (timings,
+        iteration counts).  Arrays are stored in the npz, the rest as JSON.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray | None = None
+    a: np.ndarray | None = None
+    q_cov: np.ndarray | None = None
+    method: str = ""
+    diagnostics: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, dtype=float).reshape(-1)
+        self.q = np.asarray(self.q, dtype=float)
+        n = self.t.size
+        if self.q.shape != (n, N_DOF):
+            raise TrajectoryError(f"q has shape {self.q.shape}; expected ({n}, {N_DOF}) for {n} timestamps")
+        for name in ("v", "a"):
+            arr = getattr(self, name)
+            if arr is not None:
+                arr = np.asarray(arr, dtype=float)
+                if arr.shape != (n, N_DOF):
+                    raise TrajectoryError(f"{name} has shape {arr.shape}; expected ({n}, {N_DOF})")
+                setattr(self, name, arr)
+        if self.q_cov is not None:
+            self.q_cov = np.asarray(self.q_cov, dtype=float)
+            if self.q_cov.shape != (n, N_DOF, N_DOF):
+                raise TrajectoryError(f"q_cov has shape {self.q_cov.shape}; expected ({n}, {N_DOF}, {N_DOF})")
+        if n > 1 and not np.all(np.diff(self.t) > 0):
+            raise TrajectoryError("trajectory timestamps must be strictly increasing")
+
+    def __len__(self) -> int:
+        return self.t.size
+
+    @property
+    def coordinate_names(self) -> tuple[str, ...]:
+        return COORDINATE_NAMES
+
+    def q_std(self) -> np.ndarray | None:
+        """Per-sample standard deviation of each coordinate, (N, 18), or None."""
+        if self.q_cov is None:
+            return None
+        return np.sqrt(np.clip(np.diagonal(self.q_cov, axis1=1, axis2=2), 0.0, None))
+
+    def interpolate(self, t: np.ndarray) -> np.ndarray:
+        """q linearly interpolated at times ``t`` (inside the trajectory's span), (M, 18)."""
+        t = np.asarray(t, dtype=float)
+        return np.stack([np.interp(t, self.t, self.q[:, j]) for j in range(N_DOF)], axis=1)
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> Path:
+        """Write ``trajectory.npz`` (arrays and JSON diagnostics inside), atomically."""
+        path = Path(path)
+        arrays: dict[str, np.ndarray] = {"t": self.t, "q": self.q}
+        for name in ("v", "a", "q_cov"):
+            if getattr(self, name) is not None:
+                arrays[name] = getattr(self, name)
+        scalars = {}
+        for key, value in self.diagnostics.items():
+            if isinstance(value, np.ndarray):
+                arrays[f"diag__{key}"] = value
+            else:
+                scalars[key] = value
+        meta = {"method": self.method, "coordinates": list(COORDINATE_NAMES), "diagnostics": scalars}
+        arrays["meta_json"] = np.frombuffer(json.dumps(meta, default=_json_default).encode(), dtype=np.uint8)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        return atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path: str | Path) -> Trajectory:
+        path = Path(path)
+        try:
+            with np.load(path) as f:
+                arrays = {k: f[k] for k in f.files}
+        except FileNotFoundError:
+            raise TrajectoryError(f"{path}: trajectory file not found") from None
+        except (OSError, ValueError) as e:
+            raise TrajectoryError(f"{path}: not a gaitsam trajectory.npz ({e})") from None
+        if "t" not in arrays or "q" not in arrays or "meta_json" not in arrays:
+            raise TrajectoryError(f"{path}: missing arrays t, q or meta_json; was it written by Trajectory.save?")
+        meta = json.loads(arrays.pop("meta_json").tobytes().decode())
+        if list(meta.get("coordinates", [])) != list(COORDINATE_NAMES):
+            raise TrajectoryError(f"{path}: coordinates {meta.get('coordinates')} differ from gaitsam's order")
+        diagnostics = dict(meta.get("diagnostics", {}))
+        for key in [k for k in arrays if k.startswith("diag__")]:
+            diagnostics[key[len("diag__") :]] = arrays.pop(key)
+        return cls(
+            t=arrays["t"],
+            q=arrays["q"],
+            v=arrays.get("v"),
+            a=arrays.get("a"),
+            q_cov=arrays.get("q_cov"),
+            method=str(meta.get("method", "")),
+            diagnostics=diagnostics,
+        )
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"cannot store {type(obj).__name__} in trajectory diagnostics")
