@@ -434,7 +434,7 @@ class LowerLimbModel:
         leg = np.arange(6, N_DOF)
         knees = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"]])
 
-        def residual_and_jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def residual_and_jacobian(q: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
             pin.computeJointJacobians(self.model, self.data, self.to_pin(q))
             pin.updateFramePlacements(self.model, self.data)
             res, jac = [], []
@@ -444,8 +444,8 @@ class LowerLimbModel:
                 J = pin.Jlog6(err) @ pin.getFrameJacobian(self.model, self.data, fid, LOCAL)
                 jac.append(weights[:, None] * self.jacobian_to_gaitsam(J))
             prior = np.zeros((leg.size, N_DOF))
-            prior[np.arange(leg.size), leg] = 1.0 / prior_sigma
-            res.append((q[leg] - THETA_M[leg]) / prior_sigma)
+            prior[np.arange(leg.size), leg] = 1.0 / sigma
+            res.append((q[leg] - THETA_M[leg]) / sigma)
             jac.append(prior)
             # Soft knee limit: penalise extension beyond KNEE_FLEXION_LIMIT_RAD only.
             over = np.maximum(q[knees] - KNEE_FLEXION_LIMIT_RAD, 0.0)
@@ -455,18 +455,21 @@ class LowerLimbModel:
             jac.append(lim)
             return np.concatenate(res), np.vstack(jac)
 
-        cache: dict[str, np.ndarray] = {}
+        def solve(x0: np.ndarray, sigma: float) -> np.ndarray:
+            return least_squares(
+                lambda q: residual_and_jacobian(q, sigma)[0],
+                x0,
+                jac=lambda q: residual_and_jacobian(q, sigma)[1],
+                method="lm",
+                xtol=1e-12,
+                ftol=1e-12,
+            ).x
 
-        def fun(q):
-            r, J = residual_and_jacobian(q)
-            cache["J"] = J
-            return r
-
-        def jac(q):
-            return residual_and_jacobian(q)[1]
-
-        sol = least_squares(fun, np.asarray(q0, dtype=float), jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
-        return sol.x
+        # Two stages: the θ_M pull selects the flexed-knee branch, then a vanishing pull
+        # lets the units' poses be met exactly where the leg can reach them (a leg has
+        # 6 DoF for the 6 constraints of its heel unit).
+        q = solve(np.asarray(q0, dtype=float), prior_sigma)
+        return solve(q, 1e3 * prior_sigma)
 
     # ------------------------------------------------------------------ export
     def describe(self) -> str:

@@ -1,0 +1,36 @@
+"""``gaitsam model``: print the 18-DoF model of a subject and write it as URDF."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from gaitsam.model import LowerLimbModel
+from gaitsam.subject import Subject
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "model",
+        help="print the lower-limb model of a subject and write a URDF",
+        description="Build the paper's 7-segment, 18-DoF model from a subject file, print its joints and "
+        "frames, and write a URDF that standard viewers (RViz, meshcat, MeshLab via urdf tools) can load.",
+    )
+    p.add_argument("--subject", type=Path, help="subject TOML (default: the built-in average adult)")
+    p.add_argument("--urdf", type=Path, help="where to write the URDF (default: <subject name>.urdf)")
+    p.add_argument("--write-default-subject", type=Path, metavar="FILE", help="write the default subject TOML and exit")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.write_default_subject:
+        path = Subject().save(args.write_default_subject)
+        print(f"wrote {path}")
+        return 0
+    subject = Subject.load(args.subject) if args.subject else Subject()
+    model = LowerLimbModel(subject)
+    print(model.describe())
+    urdf = args.urdf or Path(f"{subject.name}.urdf")
+    model.write_urdf(urdf)
+    print(f"wrote {urdf}")
+    return 0
