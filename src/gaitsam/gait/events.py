@@ -1,0 +1,289 @@
+"""Gait events from marker-like trajectories (Zeni, Richards & Higginson 2008).
+
+Zeni's coordinate method: along the direction of progression, the heel is
+farthest in front of the pelvis at heel strike and the toe farthest behind it at
+toe-off.  So heel strikes are maxima of ``(heel − sacrum)·d`` and toe-offs minima
+of ``(toe − sacrum)·d``, with ``d`` the unit direction of progression in the
+horizontal plane.  It works on a treadmill (the paper's protocol, [38]) and
+overground in any walking direction, because ``d`` follows the pelvis.
+
+References
+----------
+.. [1] J. A. Zeni, J. G. Richards, J. S. Higginson, "Two simple methods for
+   determining gait events during treadmill and overground walking using
+   kinematic data", Gait & Posture 27:710–714, 2008.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+from scipy.ndimage import uniform_filter1d
+from scipy.signal import find_peaks
+
+from gaitsam.conventions import FORWARD_AXIS, UP_AXIS
+
+TREADMILL_MAX_PELVIS_SPEED: Final = 0.3
+"""m/s: below this median horizontal pelvis speed the trial is taken as treadmill walking."""
+
+
+class GaitEventError(ValueError):
+    """Trajectories from which no events can be detected; the message says why."""
+
+
+@dataclass
+class RejectedEvent:
+    """An event or stride the detector dropped, with its reason."""
+
+    time: float
+    kind: str
+    reason: str
+
+
+def horizontal_axes(up_axis: int) -> tuple[int, int]:
+    """The two axis indices spanning the horizontal plane when ``up_axis`` is vertical."""
+    return tuple(i for i in range(3) if i != up_axis)  # type: ignore[return-value]
+
+
+def _check_positions(t: np.ndarray, p: np.ndarray, what: str) -> np.ndarray:
+    p = np.asarray(p, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] != t.size:
+        raise GaitEventError(f"{what} positions have shape {p.shape}; expected ({t.size}, 3) in metres")
+    return p
+
+
+def _fill_gaps(t: np.ndarray, p: np.ndarray, what: str) -> np.ndarray:
+    """Linear interpolation over NaN samples (marker dropouts); needs 2 valid samples."""
+    ok = np.all(np.isfinite(p), axis=1)
+    if ok.all():
+        return p
+    if np.count_nonzero(ok) < 2:
+        raise GaitEventError(f"{what} has fewer than 2 valid samples; cannot detect events")
+    return np.column_stack([np.interp(t, t[ok], p[ok, j]) for j in range(3)])
+
+
+def progression_directions(
+    t: np.ndarray,
+    sacrum: np.ndarray,
+    heel: np.ndarray,
+    *,
+    up_axis: int = UP_AXIS,
+    window_s: float = 1.0,
+) -> tuple[np.ndarray, bool]:
+    """Per-sample unit direction of progression (N, 3) and whether the trial is overground.
+
+    Overground (median horizontal pelvis speed above :data:`TREADMILL_MAX_PELVIS_SPEED`)
+    the direction is the pelvis velocity averaged over ``window_s``, so turns are
+    followed.  On a treadmill it is the principal horizontal axis of the heel's motion
+    relative to the pelvis, signed so that the heel moves backwards during stance
+    (the median relative heel velocity points backwards, since stance is longer than
+    swing and slower).
+    """
+    h = list(horizontal_axes(up_axis))
+    dt = np.gradient(t)
+    v_pelvis = np.gradient(sacrum, axis=0) / dt[:, None]
+    v_pelvis[:, up_axis] = 0.0
+    speed = np.linalg.norm(v_pelvis, axis=1)
+    n_win = max(1, round(window_s / np.median(dt)))
+    if np.median(speed) > TREADMILL_MAX_PELVIS_SPEED:
+        v_smooth = uniform_filter1d(v_pelvis, size=n_win, axis=0, mode="nearest")
+        norm = np.linalg.norm(v_smooth, axis=1, keepdims=True)
+        # Where the pelvis stands still (a pause) keep the last valid direction.
+        valid = norm[:, 0] > 0.1 * np.median(speed)
+        if not valid.any():
+            raise GaitEventError("cannot determine the direction of progression: the pelvis does not move")
+        idx = np.maximum.accumulate(np.where(valid, np.arange(t.size), 0))
+        idx[: np.argmax(valid)] = np.argmax(valid)
+        d = v_smooth[idx] / norm[idx]
+        return d, True
+    rel = heel - sacrum
+    rel_h = rel[:, h] - rel[:, h].mean(axis=0)
+    _, _, vt = np.linalg.svd(rel_h, full_matrices=False)
+    axis2 = vt[0]
+    v_rel = np.gradient(rel[:, h], axis=0) / dt[:, None]
+    if np.median(v_rel @ axis2) > 0.0:
+        axis2 = -axis2
+    d = np.zeros(3)
+    d[h] = axis2
+    return np.tile(d, (t.size, 1)), False
+
+
+def _refine_peak(y: np.ndarray, i: int) -> float:
+    """Sub-sample peak position by a parabola through the three samples around ``i``."""
+    if i <= 0 or i >= y.size - 1:
+        return float(i)
+    a, b, c = y[i - 1], y[i], y[i + 1]
+    den = a - 2.0 * b + c
+    return float(i) if den == 0.0 else float(i) + 0.5 * (a - c) / den
+
+
+@dataclass
+class ZeniEventDetector:
+    """Heel strikes and toe-offs of one foot by Zeni's coordinate method [1]_.
+
+    Parameters
+    ----------
+    min_stride_time_s : float
+        Two heel strikes of the same foot closer than this are not both kept (the
+        peak finder's minimum distance); adults walk with strides of 0.8–1.5 s.
+    max_stride_time_s : float
+        A stride longer than this (a pause, a turn, a gap in the data) is rejected.
+    min_prominence_m : float
+        Minimum prominence of a peak of the heel–pelvis distance; smaller wiggles are
+        not events.
+    up_axis : int
+        Index of the vertical axis of the positions (R0: 1, Y up; many C3D labs: 2).
+    progression : (3,) array, optional
+        Fixed direction of progression; by default estimated by
+        :func:`progression_directions`.
+
+    Attributes
+    ----------
+    heel_strikes_, toe_offs_ : (K,) arrays
+        Event times (s), sub-sample refined.
+    heel_strike_indices_, toe_off_indices_ : (K,) int arrays
+        Nearest sample indices.
+    strides_ : list of (float, float)
+        Accepted strides as (heel strike, next heel strike) times.
+    rejected_ : list of RejectedEvent
+        Dropped events and strides with the reason.
+    overground_ : bool
+        Whether the trial was taken as overground walking.
+    directions_ : (N, 3) array
+        Direction of progression per sample.
+
+    References
+    ----------
+    .. [1] Zeni, Richards & Higginson, Gait & Posture 27:710–714, 2008.
+    """
+
+    min_stride_time_s: float = 0.6
+    max_stride_time_s: float = 2.5
+    min_prominence_m: float = 0.05
+    up_axis: int = UP_AXIS
+    progression: np.ndarray | None = None
+    heel_strikes_: np.ndarray = field(init=False, repr=False)
+    toe_offs_: np.ndarray = field(init=False, repr=False)
+
+    def detect(
+        self,
+        t: np.ndarray,
+        heel: np.ndarray,
+        sacrum: np.ndarray,
+        toe: np.ndarray | None = None,
+    ) -> ZeniEventDetector:
+        """Detect the events of one foot.
+
+        Parameters
+        ----------
+        t : (N,) array
+            Times (s), strictly increasing.
+        heel, sacrum : (N, 3) arrays
+            Heel and pelvis reference point positions (m).  NaN samples are
+            interpolated.
+        toe : (N, 3) array, optional
+            Toe position; without it toe-offs come from the heel's most posterior
+            position, which is earlier (nearer heel-off).
+        """
+        t = np.asarray(t, dtype=float).reshape(-1)
+        if t.size < 3 or not np.all(np.diff(t) > 0):
+            raise GaitEventError("times must be at least 3 and strictly increasing")
+        heel = _fill_gaps(t, _check_positions(t, heel, "heel"), "heel")
+        sacrum = _fill_gaps(t, _check_positions(t, sacrum, "sacrum"), "sacrum")
+        foot_front = heel if toe is None else _fill_gaps(t, _check_positions(t, toe, "toe"), "toe")
+        if self.progression is not None:
+            d = np.asarray(self.progression, dtype=float).reshape(3).copy()
+            d[self.up_axis] = 0.0
+            if np.linalg.norm(d) == 0.0:
+                raise GaitEventError("the given progression direction is vertical")
+            self.directions_ = np.tile(d / np.linalg.norm(d), (t.size, 1))
+            self.overground_ = bool(
+                np.median(np.linalg.norm(np.delete(np.diff(sacrum, axis=0), self.up_axis, axis=1), axis=1))
+                / np.median(np.diff(t))
+                > TREADMILL_MAX_PELVIS_SPEED
+            )
+        else:
+            self.directions_, self.overground_ = progression_directions(t, sacrum, heel, up_axis=self.up_axis)
+
+        heel_ap = np.sum((heel - sacrum) * self.directions_, axis=1)
+        toe_ap = np.sum((foot_front - sacrum) * self.directions_, axis=1)
+        fs = 1.0 / np.median(np.diff(t))
+        distance = max(1, int(0.8 * self.min_stride_time_s * fs))
+        hs_idx, _ = find_peaks(heel_ap, distance=distance, prominence=self.min_prominence_m)
+        to_idx, _ = find_peaks(-toe_ap, distance=distance, prominence=self.min_prominence_m)
+        self.heel_ap_ = heel_ap
+        self.toe_ap_ = toe_ap
+        self.heel_strike_indices_ = hs_idx
+        self.toe_off_indices_ = to_idx
+        self.heel_strikes_ = np.interp([_refine_peak(heel_ap, i) for i in hs_idx], np.arange(t.size), t)
+        self.toe_offs_ = np.interp([_refine_peak(-toe_ap, i) for i in to_idx], np.arange(t.size), t)
+        self._pair_strides()
+        return self
+
+    def _pair_strides(self) -> None:
+        self.strides_: list[tuple[float, float]] = []
+        self.rejected_: list[RejectedEvent] = []
+        hs, to = self.heel_strikes_, self.toe_offs_
+        if hs.size < 2:
+            self.rejected_.append(
+                RejectedEvent(float("nan"), "trial", f"only {hs.size} heel strike(s) found; a stride needs 2")
+            )
+        for a, b in itertools.pairwise(hs):
+            duration = b - a
+            if duration < self.min_stride_time_s:
+                self.rejected_.append(RejectedEvent(float(a), "stride", f"stride time {duration:.3f} s too short"))
+                continue
+            if duration > self.max_stride_time_s:
+                self.rejected_.append(
+                    RejectedEvent(float(a), "stride", f"stride time {duration:.3f} s > {self.max_stride_time_s} s")
+                )
+                continue
+            n_to = int(np.count_nonzero((to > a) & (to < b)))
+            if n_to != 1:
+                self.rejected_.append(RejectedEvent(float(a), "stride", f"{n_to} toe-offs between the heel strikes"))
+                continue
+            self.strides_.append((float(a), float(b)))
+
+
+@dataclass
+class GaitEvents:
+    """Events of both feet: times (s) of heel strikes and toe-offs per side ("r", "l")."""
+
+    heel_strikes: dict[str, np.ndarray]
+    toe_offs: dict[str, np.ndarray]
+    strides: dict[str, list[tuple[float, float]]]
+    rejected: dict[str, list[RejectedEvent]]
+    overground: bool
+
+
+def detect_gait_events(
+    t: np.ndarray,
+    heels: dict[str, np.ndarray],
+    sacrum: np.ndarray,
+    toes: dict[str, np.ndarray] | None = None,
+    **detector_options,
+) -> GaitEvents:
+    """Run :class:`ZeniEventDetector` on each foot in ``heels`` (keys "r"/"l")."""
+    toes = toes or {}
+    hs, to, strides, rejected = {}, {}, {}, {}
+    overground = False
+    for side, heel in heels.items():
+        det = ZeniEventDetector(**detector_options).detect(t, heel, sacrum, toes.get(side))
+        hs[side], to[side], strides[side], rejected[side] = (
+            det.heel_strikes_,
+            det.toe_offs_,
+            det.strides_,
+            det.rejected_,
+        )
+        overground = det.overground_
+    return GaitEvents(hs, to, strides, rejected, overground)
+
+
+def forward_axis_vector() -> np.ndarray:
+    """R0's forward axis as a unit vector (treadmill progression in gaitsam's frame)."""
+    d = np.zeros(3)
+    d[FORWARD_AXIS] = 1.0
+    return d

@@ -1,0 +1,148 @@
+"""Gait events, strides and cycle normalisation on synthetic gait with known events."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gaitsam.gait.events import GaitEventError, ZeniEventDetector, detect_gait_events
+from gaitsam.gait.normalise import NormalisationError, normalise_cycle, normalise_strides, resample_cycle
+from gaitsam.gait.strides import (
+    StrideError,
+    estimate_belt_speed,
+    measure_strides,
+    spatiotemporal_summary,
+    strides_to_csv,
+    symmetry_index,
+)
+
+FS = 100.0
+STRIDE_T = 1.1
+STANCE = 0.62
+SPEED = 1.2
+
+
+def _relative_heel(t: np.ndarray, t0: float) -> np.ndarray:
+    """Heel AP position relative to the pelvis: stance slides back at SPEED, swing returns smoothly.
+
+    Heel strikes are at t0 + k·STRIDE_T (the most anterior point), toe-offs at
+    t0 + (k + STANCE)·STRIDE_T (the most posterior point).
+    """
+    phase = np.mod(t - t0, STRIDE_T) / STRIDE_T
+    span = SPEED * STANCE * STRIDE_T
+    front = 0.5 * span
+    x = np.where(
+        phase < STANCE,
+        front - SPEED * phase * STRIDE_T,
+        -front + span * 0.5 * (1.0 - np.cos(np.pi * (phase - STANCE) / (1.0 - STANCE))),
+    )
+    return x
+
+
+def _session(direction_deg: float, overground: bool, duration: float = 8.0):
+    t = np.arange(0.0, duration, 1.0 / FS)
+    d = np.array([np.cos(np.deg2rad(direction_deg)), 0.0, np.sin(np.deg2rad(direction_deg))])
+    lateral = np.cross([0.0, 1.0, 0.0], d)
+    t0 = {"r": 0.303, "l": 0.303 + STRIDE_T / 2}
+    sacrum = np.tile([0.0, 0.95, 0.0], (t.size, 1))
+    if overground:
+        sacrum = sacrum + SPEED * t[:, None] * d
+    heels = {}
+    for side, sign in (("r", 1.0), ("l", -1.0)):
+        rel = _relative_heel(t, t0[side])
+        heels[side] = sacrum + rel[:, None] * d + sign * 0.08 * lateral + np.array([0.0, -0.9, 0.0])
+    truth_hs = {s: np.arange(t0[s], duration, STRIDE_T) for s in t0}
+    truth_to = {s: truth_hs[s] + STANCE * STRIDE_T for s in t0}
+    return t, sacrum, heels, truth_hs, truth_to, d
+
+
+@pytest.mark.parametrize(("direction_deg", "overground"), [(0.0, False), (37.0, True), (-120.0, True)])
+def test_zeni_events_match_truth(direction_deg: float, overground: bool) -> None:
+    t, sacrum, heels, truth_hs, truth_to, d = _session(direction_deg, overground)
+    det = ZeniEventDetector().detect(t, heels["r"], sacrum)
+    assert det.overground_ is overground
+    inner = truth_hs["r"][(truth_hs["r"] > 0.05) & (truth_hs["r"] < t[-1] - 0.05)]
+    assert det.heel_strikes_.size == inner.size
+    assert np.max(np.abs(det.heel_strikes_ - inner)) < 1.0 / FS
+    inner_to = truth_to["r"][(truth_to["r"] > 0.05) & (truth_to["r"] < t[-1] - 0.05)]
+    assert np.max(np.abs(det.toe_offs_ - inner_to)) < 1.0 / FS
+    assert abs(abs(det.directions_[len(t) // 2] @ d) - 1.0) < 1e-3
+
+
+def test_treadmill_belt_speed_and_stride_lengths() -> None:
+    t, sacrum, heels, *_ = _session(0.0, overground=False)
+    # The subject drifts forwards on the belt by 2 cm/s: stride length keeps v·T.
+    drift = np.array([0.02, 0.0, 0.0]) * t[:, None]
+    heels = {s: h + drift for s, h in heels.items()}
+    sacrum = sacrum + drift
+    events = detect_gait_events(t, heels, sacrum)
+    det = ZeniEventDetector().detect(t, heels["r"], sacrum)
+    belt = estimate_belt_speed(t, heels["r"], det.heel_strikes_, det.toe_offs_, det.directions_[0])
+    assert belt == pytest.approx(SPEED - 0.02, abs=1e-3)  # the heel on the belt moves at v_belt − drift
+    strides = measure_strides(t, heels, events, det.directions_, belt_speed=SPEED)
+    assert len(strides) >= 10
+    for s in strides:
+        assert s.stride_length_m == pytest.approx(SPEED * STRIDE_T + 0.02 * STRIDE_T, abs=5e-3)
+        assert s.stride_time_s == pytest.approx(STRIDE_T, abs=0.011)
+        assert s.stance_percent == pytest.approx(100 * STANCE, abs=1.5)
+        assert s.step_width_m == pytest.approx(0.16, abs=1e-3)
+    summary = spatiotemporal_summary(strides, belt_speed=SPEED)
+    assert summary["sides"]["r"]["cadence_steps_per_min"]["mean"] == pytest.approx(120 / STRIDE_T, rel=0.01)
+    assert abs(summary["symmetry_index_percent"]["stride_length_m"]) < 1.0
+    csv_text = strides_to_csv(strides)
+    assert csv_text.splitlines()[0].startswith("side,index,heel_strike_s")
+    assert len(csv_text.splitlines()) == len(strides) + 1
+
+
+def test_overground_stride_length_any_direction() -> None:
+    t, sacrum, heels, *_ = _session(-120.0, overground=True)
+    events = detect_gait_events(t, heels, sacrum)
+    det = ZeniEventDetector().detect(t, heels["r"], sacrum)
+    strides = measure_strides(t, heels, events, det.directions_)
+    lengths = np.array([s.stride_length_m for s in strides])
+    assert np.allclose(lengths, SPEED * STRIDE_T, atol=5e-3)
+    steps = np.array([s.step_length_m for s in strides])
+    # One sample of travel: the sub-sample peak of a heel strike is biased towards the flat swing side.
+    assert np.allclose(steps, SPEED * STRIDE_T / 2, atol=SPEED / FS)
+
+
+def test_treadmill_needs_belt_speed_and_rejects_long_strides() -> None:
+    t, sacrum, heels, *_ = _session(0.0, overground=False)
+    events = detect_gait_events(t, heels, sacrum)
+    with pytest.raises(StrideError, match="belt_speed"):
+        measure_strides(t, heels, events, np.tile([1.0, 0, 0], (t.size, 1)))
+    # A 3-s gap in the data (a pause): the stride across it is rejected with its reason.
+    keep = (t < 3.0) | (t > 6.0)
+    det = ZeniEventDetector(max_stride_time_s=2.0).detect(t[keep], heels["r"][keep], sacrum[keep])
+    assert any("stride time" in r.reason for r in det.rejected_)
+
+
+def test_no_events_in_a_standing_trial() -> None:
+    t = np.arange(0, 3, 0.01)
+    still = np.tile([0.0, 0.05, 0.1], (t.size, 1))
+    det = ZeniEventDetector().detect(t, still, still + [0, 0.9, 0])
+    assert det.heel_strikes_.size == 0 and det.strides_ == []
+    assert "heel strike" in det.rejected_[0].reason
+    with pytest.raises(GaitEventError, match="shape"):
+        ZeniEventDetector().detect(t, still[:, :2], still)
+
+
+def test_symmetry_index() -> None:
+    assert symmetry_index(1.1, 0.9) == pytest.approx(20.0)
+    assert symmetry_index(1.0, 1.0) == 0.0
+
+
+def test_cycle_normalisation() -> None:
+    t = np.arange(0.0, 3.0, 0.01)
+    x = np.sin(2 * np.pi * (t - 0.5) / 1.2)  # one cycle per 1.2 s from t = 0.5
+    cyc = normalise_cycle(t, x, 0.5, 1.7)
+    assert cyc.shape == (101,)
+    assert np.allclose(cyc, np.sin(2 * np.pi * np.linspace(0, 1, 101)), atol=2e-3)
+    both = normalise_strides(t, np.column_stack([x, 2 * x]), [(0.5, 1.7), (1.7, 2.9)], n_points=51)
+    assert both.shape == (2, 51, 2)
+    assert np.allclose(both[1, :, 1], 2 * both[1, :, 0])
+    assert np.allclose(resample_cycle(cyc, 51), cyc[::2], atol=1e-12)
+    with pytest.raises(NormalisationError, match="outside"):
+        normalise_cycle(t, x, 2.5, 3.5)
+    with pytest.raises(NormalisationError, match="no strides"):
+        normalise_strides(t, x, [])
