@@ -1,0 +1,99 @@
+"""The key scheme of gaitsam's factor graph: one place that names every variable.
+
+Variables live at *nodes* ``k = 0, 1, ...`` (camera capture times, or a user grid)
+and at *coefficient nodes* ``j`` (the slowly varying Fourier series).  Keys are
+:func:`gtsam.symbol` values so that printed graphs stay readable:
+
+=============================  ===========  ==========================  ==============
+variable                       key          GTSAM type                  dimension
+=============================  ===========  ==========================  ==============
+joint coordinates q_k          ``q<k>``     Vector                      18
+joint velocities q̇_k           ``v<k>``     Vector                      18
+unit u's IMU pose w_T_imu      ``x<uN+k>``  Pose3                       6
+unit u's IMU world velocity    ``w<uN+k>``  Vector (3), NavState part   3
+unit u's IMU bias              ``b<uN+j>``  imuBias.ConstantBias        6
+unit u's side marker v_T_m     ``m<3u+r>``  Pose3 (bracelet transform)  6
+gait phase and frequency       ``p<k>``     Vector [φ, ω]               2
+Fourier coefficients           ``c<j>``     Vector (18·(1+2 N_H))       162 for N_H=4
+=============================  ===========  ==========================  ==============
+
+``u`` is the unit's index in :data:`gaitsam.conventions.UNIT_NAMES` and ``N`` is
+:data:`UNIT_STRIDE`, so one trial can hold up to ten million nodes per unit.  The
+unit pose is the pose of the unit's **IMU frame** (``<unit>_imu`` in the model),
+so that GTSAM's IMU preintegration applies to it without a body-to-sensor
+transform; marker observations are mapped onto it through ``imu_T_marker``.
+
+The bias index ``j`` is a *bias node*: with ``bias_interval`` camera nodes per bias
+node (configurable, 1 = one bias per node as the online estimator wants), node k
+uses bias node ``k // bias_interval``.
+"""
+
+from __future__ import annotations
+
+import gtsam
+
+from gaitsam.conventions import MARKER_ROLES, UNIT_NAMES
+
+UNIT_STRIDE = 10_000_000
+"""Index offset between units in the per-unit key families."""
+
+
+def unit_index(unit: str) -> int:
+    """Index of ``unit`` in :data:`UNIT_NAMES` (raises a clear KeyError otherwise)."""
+    try:
+        return UNIT_NAMES.index(unit)
+    except ValueError:
+        raise KeyError(f"unknown unit {unit!r}; expected one of {UNIT_NAMES}") from None
+
+
+def Q(k: int) -> int:
+    """Key of the joint coordinates q_k (18-vector)."""
+    return gtsam.symbol("q", k)
+
+
+def V(k: int) -> int:
+    """Key of the joint velocities q̇_k (18-vector)."""
+    return gtsam.symbol("v", k)
+
+
+def X(unit: str, k: int) -> int:
+    """Key of the unit's IMU-frame pose ``w_T_imu`` at node k (Pose3)."""
+    return gtsam.symbol("x", unit_index(unit) * UNIT_STRIDE + k)
+
+
+def W(unit: str, k: int) -> int:
+    """Key of the unit's IMU-origin world velocity at node k (3-vector, NavState velocity)."""
+    return gtsam.symbol("w", unit_index(unit) * UNIT_STRIDE + k)
+
+
+def B(unit: str, j: int) -> int:
+    """Key of the unit's IMU bias at bias node j (``imuBias.ConstantBias``)."""
+    return gtsam.symbol("b", unit_index(unit) * UNIT_STRIDE + j)
+
+
+def M(unit: str, role: str) -> int:
+    """Key of a bracelet transform ``v_T_m`` (marker ``role`` in the unit frame, Pose3)."""
+    if role not in MARKER_ROLES:
+        raise KeyError(f"unknown marker role {role!r}; expected one of {MARKER_ROLES}")
+    return gtsam.symbol("m", 3 * unit_index(unit) + MARKER_ROLES.index(role))
+
+
+def P(k: int) -> int:
+    """Key of the gait phase and frequency ``[φ_k, ω_k]`` (rad, rad/s) at node k."""
+    return gtsam.symbol("p", k)
+
+
+def C(j: int) -> int:
+    """Key of the Fourier coefficients at coefficient node j (``[a0, a1, b1, ..., aH, bH]``, 18 each)."""
+    return gtsam.symbol("c", j)
+
+
+def describe(key: int) -> str:
+    """Readable name of a key, e.g. ``x(heel_r, 12)`` or ``q(12)``."""
+    s = gtsam.Symbol(key)
+    ch, index = chr(s.chr()), s.index()
+    if ch in "xwb":
+        return f"{ch}({UNIT_NAMES[index // UNIT_STRIDE]}, {index % UNIT_STRIDE})"
+    if ch == "m":
+        return f"m({UNIT_NAMES[index // 3]}, {MARKER_ROLES[index % 3]})"
+    return f"{ch}({index})"

@@ -1,0 +1,173 @@
+"""Kinematic link: each unit's NavState tied to the forward kinematics of (q_k, q̇_k).
+
+This is the paper's forward kinematic model (Eq. 1) as a soft constraint.  For each
+unit u at node k the residual is
+
+    e_pose = Log( T_u(q_k)⁻¹ · X_u,k )                   (6, GTSAM [ω; v] order)
+    e_vel  = W_u,k − R_u(q_k) · ν_u(q_k, q̇_k)            (3, world frame)
+
+where ``T_u(q)`` is FK of the unit's IMU frame, ``X_u,k`` its pose variable, ``ν_u``
+the LOCAL linear velocity of the IMU origin and ``W_u,k`` the unit's velocity
+variable (the velocity half of its NavState).  The noise of this factor is the
+soft-tissue motion of the unit on its bone: a few degrees and millimetres.
+
+One factor serves all units of one node, so the one Pinocchio pass
+(``computeForwardKinematicsDerivatives``, 15–19 µs) is shared by the three units.
+
+Jacobians (right perturbations everywhere):
+
+- ``∂e_pose/∂X = Jr⁻¹(e)``; ``∂e_pose/∂q = −Jr⁻¹(e) · Ad(E⁻¹) · J_local`` with
+  ``E = T⁻¹X`` and ``J_local`` the frame's LOCAL Jacobian in [ω; v] rows;
+- ``∂e_vel/∂W = I``; ``∂e_vel/∂q̇ = −R J_lin``;
+  ``∂e_vel/∂q = −R (∂ν/∂q − [ν]× J_ω)`` (ENGINEERING-NOTES: the LOCAL_WORLD_ALIGNED
+  velocity derivative of Pinocchio is not the derivative of the world velocity).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+import pinocchio as pin
+
+from . import keys
+
+_LOCAL = pin.ReferenceFrame.LOCAL
+_PIN_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
+
+
+@dataclass(frozen=True)
+class LinkSigmas:
+    """Soft-tissue noise of the kinematic link of one unit (standard deviations).
+
+    Attributes
+    ----------
+    rotation : float
+        rad, per axis (soft tissue moves a heel unit 1–3° on the bone).
+    position : float
+        m, per axis.
+    velocity : float
+        m/s, per axis.
+    """
+
+    rotation: float = np.deg2rad(2.0)
+    position: float = 0.004
+    velocity: float = 0.05
+
+    def vector(self) -> np.ndarray:
+        return np.concatenate([np.full(3, self.rotation), np.full(3, self.position), np.full(3, self.velocity)])
+
+
+def kinematic_link_error(
+    model,
+    units: Sequence[str],
+    q: np.ndarray,
+    v: np.ndarray,
+    poses: Sequence[gtsam.Pose3],
+    velocities: Sequence[np.ndarray],
+    want_jacobians: bool = False,
+) -> tuple[np.ndarray, list[np.ndarray] | None]:
+    """Residual of the kinematic link of ``units`` at one node, and its Jacobians.
+
+    Parameters
+    ----------
+    model : gaitsam.model.LowerLimbModel
+    units : sequence of str
+        Units linked at this node, in the order of ``poses`` and ``velocities``.
+    q, v : (18,) arrays
+        Joint coordinates and velocities (gaitsam order).
+    poses : sequence of gtsam.Pose3
+        ``w_T_imu`` variables of the units.
+    velocities : sequence of (3,) arrays
+        World velocities of the IMU origins.
+    want_jacobians : bool
+        Also return the Jacobian blocks.
+
+    Returns
+    -------
+    error : (9 · n_units,) array
+        ``[e_pose (6), e_vel (3)]`` per unit.
+    jacobians : list of arrays or None
+        Blocks in key order ``[q, v, X_0, W_0, X_1, W_1, ...]``: ``H_q`` and ``H_v``
+        are (9n × 18); ``H_X`` of unit i is (9n × 6) and ``H_W`` (9n × 3), zero outside
+        the unit's rows.
+    """
+    n = len(units)
+    pm, pd = model.model, model.data
+    qp, vp = model.to_pin(q), model.to_pin(v)
+    pin.computeForwardKinematicsDerivatives(pm, pd, qp, vp, np.zeros_like(qp))
+    pin.updateFramePlacements(pm, pd)
+    error = np.empty(9 * n)
+    if want_jacobians:
+        H_q = np.zeros((9 * n, 18))
+        H_v = np.zeros((9 * n, 18))
+        H_units: list[np.ndarray] = []
+    for i, unit in enumerate(units):
+        fid = model.frame_id(f"{unit}_imu")
+        oMf = pd.oMf[fid]
+        T = gtsam.Pose3(gtsam.Rot3(oMf.rotation), oMf.translation)
+        R = oMf.rotation
+        nu = pin.getFrameVelocity(pm, pd, fid, _LOCAL)
+        r = slice(9 * i, 9 * i + 6)
+        rv = slice(9 * i + 6, 9 * i + 9)
+        if want_jacobians:
+            H_between = np.zeros((6, 6), order="F")
+            E = T.between(poses[i], H_between, None)
+            H_log = np.zeros((6, 6), order="F")
+            error[r] = gtsam.Pose3.Logmap(E, H_log)
+        else:
+            error[r] = gtsam.Pose3.Logmap(T.between(poses[i]))
+        error[rv] = np.asarray(velocities[i]) - R @ nu.linear
+        if want_jacobians:
+            J_local = pin.getFrameJacobian(pm, pd, fid, _LOCAL)  # [v; ω] rows, Pinocchio columns
+            v_dq, v_dv = pin.getFrameVelocityDerivatives(pm, pd, fid, _LOCAL)
+            # T.between(X) = T⁻¹X; its derivative w.r.t. T is −Ad(E⁻¹), and T(q+dq) = T·Exp(J dq).
+            H_q[r] = model.jacobian_to_gaitsam(H_log @ H_between @ J_local[_PIN_TO_GTSAM])
+            dvel_dq = R @ (v_dq[:3] - pin.skew(nu.linear) @ J_local[3:])
+            H_q[rv] = -model.jacobian_to_gaitsam(dvel_dq)
+            H_v[rv] = -model.jacobian_to_gaitsam(R @ v_dv[:3])
+            H_X = np.zeros((9 * n, 6))
+            H_X[r] = H_log
+            H_W = np.zeros((9 * n, 3))
+            H_W[rv] = np.eye(3)
+            H_units += [H_X, H_W]
+    if not want_jacobians:
+        return error, None
+    return error, [H_q, H_v, *H_units]
+
+
+def kinematic_link_keys(units: Sequence[str], k: int) -> list[int]:
+    """Keys of the kinematic link factor at node k: ``[q_k, v_k, X_u,k, W_u,k, ...]``."""
+    out = [keys.Q(k), keys.V(k)]
+    for unit in units:
+        out += [keys.X(unit, k), keys.W(unit, k)]
+    return out
+
+
+def kinematic_link_factor(
+    model, units: Sequence[str], k: int, sigmas: dict[str, LinkSigmas] | LinkSigmas
+) -> gtsam.CustomFactor:
+    """The kinematic link of ``units`` at node k as a ``gtsam.CustomFactor``.
+
+    ``sigmas`` is one :class:`LinkSigmas` for every unit or one per unit name.
+    """
+    units = tuple(units)
+    if isinstance(sigmas, LinkSigmas):
+        sigmas = dict.fromkeys(units, sigmas)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.concatenate([sigmas[u].vector() for u in units]))
+    factor_keys = kinematic_link_keys(units, k)
+
+    def error_function(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
+        q = values.atVector(factor_keys[0])
+        v = values.atVector(factor_keys[1])
+        poses = [values.atPose3(factor_keys[2 + 2 * i]) for i in range(len(units))]
+        vels = [values.atVector(factor_keys[3 + 2 * i]) for i in range(len(units))]
+        error, jac = kinematic_link_error(model, units, q, v, poses, vels, H is not None)
+        if H is not None:
+            for i, block in enumerate(jac):
+                H[i] = block
+        return error
+
+    return gtsam.CustomFactor(noise, factor_keys, error_function)
