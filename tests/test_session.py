@@ -221,6 +221,9 @@ def test_ties_put_imu_samples_before_camera_frames() -> None:
 
 def test_marker_helpers() -> None:
     markers = synthetic_session().markers
+    halves = MarkerObservations.concatenate([markers[: len(markers) // 2], markers[len(markers) // 2 :]])
+    assert_same_markers(halves, markers)
+    assert len(MarkerObservations.concatenate([])) == 0
     heel_l = markers.for_unit("heel_l")
     assert set(heel_l.unit) == {"heel_l"}
     assert heel_l.t.max() < 1.5
@@ -440,3 +443,13 @@ def test_user_built_folder_without_optional_tables(saved: Path, tmp_path: Path) 
     session = Session.load(folder)
     assert session.truth is None and session.belt_speed is None and session.cameras == {}
     assert len(session.imu["sacrum"]) == 200
+
+
+def test_the_documented_session_toml_loads(saved: Path, repo_root: Path) -> None:
+    doc = (repo_root / "docs" / "file-formats.md").read_text()
+    example = doc.split("### `session.toml`")[1].split("```toml")[1].split("```")[0]
+    (saved / "session.toml").write_text(example)
+    session = Session.load(saved)
+    assert session.belt_speed == 1.1 and session.imu_to_camera_offset == 0.012
+    np.testing.assert_allclose(session.cameras["cam_left"][:3, 3], [0.0, 1.2, -3.0])
+    assert session.truth is not None

@@ -235,6 +235,13 @@ class MarkerObservations:
     def empty(cls) -> MarkerObservations:
         return cls(np.zeros(0), np.zeros(0), [], [], [], np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4)))
 
+    @classmethod
+    def concatenate(cls, parts: list[MarkerObservations]) -> MarkerObservations:
+        """All rows of ``parts`` in one table (in the given order; see :meth:`sorted`)."""
+        if not parts:
+            return cls.empty()
+        return cls(**{name: np.concatenate([getattr(p, name) for p in parts]) for name in cls._COLUMNS})
+
     def __len__(self) -> int:
         return self.t.size
 

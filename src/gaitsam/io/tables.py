@@ -75,13 +75,18 @@ class CsvTable:
     rows: list[list[str]]
     lines: np.ndarray
     problems: list[str] = field(default_factory=list)
+    _columns: list[tuple[str, ...]] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.rows)
 
+    def _text(self, name: str) -> tuple[str, ...]:
+        if self._columns is None:
+            self._columns = list(zip(*self.rows)) if self.rows else [() for _ in self.header]
+        return self._columns[self.header.index(name)]
+
     def text_column(self, name: str) -> np.ndarray:
-        j = self.header.index(name)
-        return np.array([r[j] for r in self.rows], dtype=str)
+        return np.array(self._text(name), dtype=str)
 
     def float_column(self, name: str, *, required: bool, problems: list[str]) -> np.ndarray:
         """Column ``name`` as float64.
@@ -89,16 +94,16 @@ class CsvTable:
         Unparseable text is a problem; an empty field or NaN is a problem only when
         ``required`` (otherwise it reads as NaN).  Problems are appended to ``problems``.
         """
-        text = self.text_column(name)
-        empty = text == ""
-        values = np.full(len(text), np.nan)
+        text = self._text(name)
         try:
-            values[~empty] = text[~empty].astype(float)
+            # Python's float() on a list is several times faster than numpy's str→float cast.
+            values = np.fromiter(map(float, [v or "nan" for v in text]), dtype=float, count=len(text))
         except ValueError:
+            values = np.full(len(text), np.nan)
             bad = []
-            for i in np.flatnonzero(~empty):
+            for i, v in enumerate(text):
                 try:
-                    values[i] = float(text[i])
+                    values[i] = float(v or "nan")
                 except ValueError:
                     bad.append(i)
             problems.append(
@@ -142,7 +147,9 @@ def read_csv(path: str | Path) -> CsvTable:
         if not line.strip():
             blank.append(k)
             continue
-        fields = [f.strip() for f in line.split(",")]
+        fields = line.split(",")
+        if " " in line or "\t" in line:  # hand-edited files: tolerate spaces around fields
+            fields = [f.strip() for f in fields]
         if len(fields) != len(header):
             ragged.append(k)
             continue
