@@ -1,0 +1,630 @@
+"""One results folder per (session, method): what `gaitsam run`, studies and the demo write.
+
+A results folder::
+
+    <out>/
+      coordinates.mot     the estimate, OpenSim .mot (inDegrees=yes, OpenSim signs)
+      trajectory.npz      the Trajectory (q, q̇, q̈, covariance, array diagnostics), lossless
+      diagnostics.json    scalar diagnostics, timings, online latency statistics, gait-analysis notes
+      metrics.json        only when the session has a truth: per-DoF RMSD/CC (cm, deg), Table I rows,
+                          stride-length errors and GDI of the truth
+      events.json         heel strikes and toe-offs per side (Zeni et al. 2008) from FK of the estimate
+      strides.csv         one row per stride (when gaitsam.gait.strides is installed)
+      gdi.json            GDI / GPS per side (when gaitsam.gait.gdi / gps are installed)
+      provenance.json     config, package versions, git revision, SHA-256 of every input file
+      COMPLETE            the manifest: SHA-256 of every file above and the input key; written last
+
+The folder is built aside with :func:`gaitsam.io.atomic.atomic_directory` and renamed
+into place, so an interrupted run leaves either the previous complete folder or
+nothing; :func:`verify_results` re-checks the manifest, so a folder whose files were
+altered or truncated afterwards does not count as done either.
+
+The *input key* is the SHA-256 of the session files' checksums, the method name,
+the config file's content and the overrides: a study skips a pair whose folder is
+complete with the same input key, and reruns it when any input changed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import hashlib
+import importlib
+import importlib.metadata
+import json
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gaitsam import __version__
+from gaitsam.conventions import COORDINATE_NAMES
+from gaitsam.io.atomic import atomic_directory, atomic_write_text
+from gaitsam.io.opensim import write_coordinates
+from gaitsam.trajectory import Trajectory
+
+COORDINATES_FILE = "coordinates.mot"
+TRAJECTORY_FILE = "trajectory.npz"
+DIAGNOSTICS_FILE = "diagnostics.json"
+METRICS_FILE = "metrics.json"
+EVENTS_FILE = "events.json"
+STRIDES_FILE = "strides.csv"
+GDI_FILE = "gdi.json"
+PROVENANCE_FILE = "provenance.json"
+MANIFEST_FILE = "COMPLETE"
+
+DEFAULT_SKIP_S = 0.5
+"""Seconds dropped at the start of a trial before comparing with the truth (filter convergence)."""
+
+PROVENANCE_PACKAGES: tuple[str, ...] = (
+    "gaitsam",
+    "numpy",
+    "scipy",
+    "gtsam",
+    "pin",
+    "opencv-python-headless",
+    "matplotlib",
+    "dask",
+    "distributed",
+)
+
+
+class ResultsError(ValueError):
+    """A results folder that is missing, incomplete or altered; the message says which file."""
+
+
+# =========================================================================== checksums
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 hex digest of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def folder_checksums(folder: str | Path) -> dict[str, str]:
+    """SHA-256 of every regular file under ``folder`` (relative POSIX path → digest), sorted.
+
+    Hidden files and folders (a leftover ``.x.partial`` of an interrupted save) are skipped.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ResultsError(f"{folder}: not a folder")
+    out = {}
+    for path in sorted(folder.rglob("*")):
+        rel = path.relative_to(folder)
+        if path.is_file() and not any(part.startswith(".") for part in rel.parts):
+            out[rel.as_posix()] = file_sha256(path)
+    return out
+
+
+def _canonical(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, list | tuple):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def input_key(
+    session_checksums: dict[str, str],
+    method: str,
+    *,
+    config: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    options: dict[str, Any] | None = None,
+) -> str:
+    """SHA-256 naming one (session, method, configuration) pair's inputs.
+
+    The config file enters by its content, not its path, so moving a study folder
+    does not invalidate its results; ``options`` holds run options that change the
+    output (``skip_s``, online mode).
+    """
+    doc = {
+        "session": _canonical(session_checksums),
+        "method": method,
+        "config_sha256": file_sha256(config) if config is not None else None,
+        "overrides": _canonical(overrides or {}),
+        "options": _canonical(options or {}),
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+# =========================================================================== provenance
+def package_versions(names: tuple[str, ...] = PROVENANCE_PACKAGES) -> dict[str, str | None]:
+    """Installed version of each distribution (None when not installed)."""
+    out: dict[str, str | None] = {}
+    for name in names:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def git_revision(path: str | Path | None = None) -> str | None:
+    """``git describe --always --dirty`` of the checkout holding gaitsam, or None outside git."""
+    where = Path(path) if path is not None else Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(where), "describe", "--always", "--dirty", "--abbrev=40"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def estimator_config_dict(estimator: Any) -> dict | None:
+    """The estimator's config dataclass as plain JSON-able data, when it exposes one."""
+    for attr in ("config", "cfg", "config_"):
+        cfg = getattr(estimator, attr, None)
+        if cfg is not None and dataclasses.is_dataclass(cfg):
+            return _canonical(dataclasses.asdict(cfg))
+    return None
+
+
+# =========================================================================== gait analysis
+def analyse_gait(trajectory: Trajectory, subject: Any, *, belt_speed: float | None = None) -> dict:
+    """Gait events (and strides, GDI, GPS where :mod:`gaitsam.gait` provides them) of a trajectory.
+
+    Sacrum, heel and toe positions come from forward kinematics of the estimated
+    angles, as in the paper (Sec. II.E): events follow Zeni et al. 2008.
+
+    Returns
+    -------
+    dict
+        ``events`` (heel strikes, toe-offs, strides per side, or None), ``strides``
+        (list of row dicts or None), ``gdi`` (dict or None) and ``notes`` (why a part
+        is missing).
+    """
+    from gaitsam.gait.events import GaitEventError, detect_gait_events
+    from gaitsam.model import LowerLimbModel
+
+    out: dict[str, Any] = {"events": None, "strides": None, "gdi": None, "notes": []}
+    model = LowerLimbModel(subject)
+    points = {name: model.point_positions_batch(trajectory.q, name) for name in ("sacrum", "heel_r", "heel_l")}
+    toes = {}
+    for side in ("r", "l"):
+        try:
+            toes[side] = model.point_positions_batch(trajectory.q, f"toe_{side}")
+        except (KeyError, ValueError):
+            pass
+    try:
+        events = detect_gait_events(
+            trajectory.t, {"r": points["heel_r"], "l": points["heel_l"]}, points["sacrum"], toes or None
+        )
+    except GaitEventError as e:
+        out["notes"].append(f"no gait events: {e}")
+        return out
+    out["events"] = {
+        "heel_strikes": {s: v.tolist() for s, v in events.heel_strikes.items()},
+        "toe_offs": {s: v.tolist() for s, v in events.toe_offs.items()},
+        "strides": {s: [list(p) for p in v] for s, v in events.strides.items()},
+        "rejected": {s: [dataclasses.asdict(r) for r in v] for s, v in events.rejected.items()},
+        "overground": bool(events.overground),
+    }
+    out["strides"] = _strides(trajectory, events, points, belt_speed, out["notes"])
+    out["gdi"] = _gdi(trajectory, events, out["notes"])
+    return out
+
+
+def _optional(module: str, notes: list[str]) -> Any | None:
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name != module:
+            raise
+        notes.append(f"{module} is not installed in this version; its outputs are absent")
+        return None
+
+
+def _strides(trajectory, events, points, belt_speed, notes) -> list[dict] | None:
+    strides = _optional("gaitsam.gait.strides", notes)
+    if strides is None:
+        return None
+    from gaitsam.gait.events import progression_directions
+
+    heels = {"r": points["heel_r"], "l": points["heel_l"]}
+    directions, _ = progression_directions(trajectory.t, points["sacrum"], points["heel_r"])
+    if not events.overground and belt_speed is None:
+        try:
+            belt_speed = strides.estimate_belt_speed(
+                trajectory.t, heels["r"], events.heel_strikes["r"], events.toe_offs["r"], directions[0]
+            )
+            notes.append(f"belt speed not in the session; estimated {belt_speed:.3f} m/s from the heel in stance")
+        except strides.StrideError as e:
+            notes.append(f"no stride lengths: {e}")
+            return None
+    try:
+        rows = strides.measure_strides(trajectory.t, heels, events, directions, belt_speed=belt_speed)
+    except strides.StrideError as e:
+        notes.append(f"no strides: {e}")
+        return None
+    return [_canonical(dataclasses.asdict(r)) for r in rows]
+
+
+def _gdi(trajectory, events, notes) -> dict | None:
+    gdi = _optional("gaitsam.gait.gdi", notes)
+    if gdi is None:
+        return None
+    fn = getattr(gdi, "trajectory_gdi", None)
+    if fn is None:
+        notes.append("gaitsam.gait.gdi has no trajectory_gdi(); GDI is absent")
+        return None
+    return _canonical(fn(trajectory, events))
+
+
+# =========================================================================== metrics
+def truth_metrics(trajectory: Trajectory, truth: Any, *, skip_s: float = DEFAULT_SKIP_S) -> dict:
+    """Per-DoF RMSD and CC against the session truth (cm, deg), and Table I's rows."""
+    from gaitsam.gait.metrics import joint_errors, paper_table_rows
+
+    errors = joint_errors(trajectory.t, trajectory.q, truth.t, truth.q, skip_s=skip_s)
+    return {"skip_s": skip_s, "joint_errors": errors, "table_i_rows": paper_table_rows(errors)}
+
+
+def stride_errors(estimated: list[dict] | None, reference: list[dict] | None) -> dict | None:
+    """Stride-length RMSD/NRMSD of the estimate's strides matched to the truth's (Table II).
+
+    Strides are matched per side by their heel-strike time (nearest within 0.2 s).
+    """
+    from gaitsam.gait.metrics import stride_length_errors
+
+    if not estimated or not reference:
+        return None
+    out = {}
+    for side in ("r", "l"):
+        est = [r for r in estimated if r.get("side") == side and np.isfinite(r.get("stride_length_m", np.nan))]
+        ref = [r for r in reference if r.get("side") == side and np.isfinite(r.get("stride_length_m", np.nan))]
+        if not est or not ref:
+            continue
+        t_ref = np.array([r["heel_strike_s"] for r in ref])
+        pairs = []
+        for r in est:
+            k = int(np.argmin(np.abs(t_ref - r["heel_strike_s"])))
+            if abs(t_ref[k] - r["heel_strike_s"]) <= 0.2:
+                pairs.append((r["stride_length_m"], ref[k]["stride_length_m"]))
+        if len(pairs) >= 1:
+            e, g = np.array(pairs).T
+            out[side] = stride_length_errors(e, g)
+    return out or None
+
+
+# =========================================================================== writing
+@dataclass
+class RunOptions:
+    """Options of one run that change its output (they enter the input key)."""
+
+    skip_s: float = DEFAULT_SKIP_S
+    online: bool = False
+    gait: bool = True
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def write_results(
+    folder: str | Path,
+    trajectory: Trajectory,
+    session: Any,
+    *,
+    method: str,
+    session_folder: str | Path | None = None,
+    config: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    estimator_config: dict | None = None,
+    options: RunOptions | None = None,
+    diagnostics: dict | None = None,
+) -> Path:
+    """Write one complete results folder atomically and return its path.
+
+    Parameters
+    ----------
+    folder : path
+        The results folder (replaced as a whole when it exists).
+    trajectory : Trajectory
+        The estimate.
+    session : Session
+        The session it was estimated from; its truth (if any) gives ``metrics.json``.
+    method : str
+        Registry name of the estimator.
+    session_folder : path, optional
+        Where the session was read from; its files' SHA-256 go into the provenance
+        and the input key.
+    config, overrides, estimator_config :
+        The config file, overrides and the resolved config dataclass (as a dict).
+    options : RunOptions
+    diagnostics : dict
+        Run-level diagnostics (wall time, online latency statistics) added to the
+        trajectory's own scalar diagnostics.
+    """
+    folder = Path(folder)
+    options = options or RunOptions()
+    checksums = folder_checksums(session_folder) if session_folder is not None else {}
+    key = input_key(checksums, method, config=config, overrides=overrides, options=options.as_dict())
+    gait = (
+        analyse_gait(trajectory, session.subject, belt_speed=session.belt_speed)
+        if options.gait
+        else {"events": None, "strides": None, "gdi": None, "notes": ["gait analysis switched off"]}
+    )
+
+    diag = {k: v for k, v in trajectory.diagnostics.items() if not isinstance(v, np.ndarray)}
+    diag["arrays"] = {k: list(np.shape(v)) for k, v in trajectory.diagnostics.items() if isinstance(v, np.ndarray)}
+    diag["n_samples"] = len(trajectory)
+    diag["t_start"] = float(trajectory.t[0]) if len(trajectory) else None
+    diag["t_end"] = float(trajectory.t[-1]) if len(trajectory) else None
+    diag["has_covariance"] = trajectory.q_cov is not None
+    diag["gait_notes"] = gait["notes"]
+    diag.update(diagnostics or {})
+
+    metrics = None
+    if getattr(session, "truth", None) is not None and len(trajectory) >= 2:
+        metrics = truth_metrics(trajectory, session.truth, skip_s=options.skip_s)
+        if options.gait:
+            truth_traj = Trajectory(t=session.truth.t, q=session.truth.q, method="truth")
+            truth_subject = session.truth.subject if session.truth.subject is not None else session.subject
+            truth_gait = analyse_gait(truth_traj, truth_subject, belt_speed=session.belt_speed)
+            metrics["stride_lengths"] = stride_errors(gait["strides"], truth_gait["strides"])
+            metrics["truth_gdi"] = truth_gait["gdi"]
+            metrics["truth_events"] = truth_gait["events"]
+
+    provenance = {
+        "gaitsam_version": __version__,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "command": sys.argv,
+        "method": method,
+        "config_file": str(config) if config is not None else None,
+        "config_file_text": Path(config).read_text(encoding="utf-8") if config is not None else None,
+        "overrides": _canonical(overrides or {}),
+        "config": estimator_config,
+        "options": options.as_dict(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "packages": package_versions(),
+        "git_revision": git_revision(),
+        "inputs": {
+            "session_folder": str(Path(session_folder).resolve()) if session_folder is not None else None,
+            "session_name": getattr(session, "name", ""),
+            "files_sha256": checksums,
+        },
+        "input_key": key,
+    }
+
+    with atomic_directory(folder) as tmp:
+        write_coordinates(tmp / COORDINATES_FILE, trajectory.t, trajectory.q, name=f"gaitsam {method}")
+        trajectory.save(tmp / TRAJECTORY_FILE)
+        _write_json(tmp / DIAGNOSTICS_FILE, diag)
+        if metrics is not None:
+            _write_json(tmp / METRICS_FILE, metrics)
+        if gait["events"] is not None:
+            _write_json(tmp / EVENTS_FILE, gait["events"])
+        if gait["strides"] is not None:
+            _write_strides(tmp / STRIDES_FILE, gait["strides"])
+        if gait["gdi"] is not None:
+            _write_json(tmp / GDI_FILE, gait["gdi"])
+        _write_json(tmp / PROVENANCE_FILE, provenance)
+        # The manifest last: a folder without it (or with a mismatching one) is not done.
+        manifest = {"input_key": key, "method": method, "files": folder_checksums(tmp)}
+        _write_json(tmp / MANIFEST_FILE, manifest)
+    return folder
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
+
+
+def _write_json(path: Path, doc: Any) -> Path:
+    # NaN is not JSON: write null so that any reader (a browser, jq) can parse it.
+    text = json.dumps(_nan_to_none(doc), indent=2, default=_json_default, allow_nan=False)
+    return atomic_write_text(path, text + "\n")
+
+
+def _nan_to_none(obj: Any) -> Any:
+    if isinstance(obj, float | np.floating):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_nan_to_none(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _nan_to_none(obj.tolist())
+    return obj
+
+
+def _write_strides(path: Path, rows: list[dict]) -> Path:
+    from gaitsam.gait.strides import Stride, strides_to_csv
+
+    return atomic_write_text(path, strides_to_csv([Stride(**r) for r in rows]))
+
+
+# =========================================================================== reading
+def verify_results(folder: str | Path, *, expected_key: str | None = None) -> str | None:
+    """Why ``folder`` is not a complete, intact results folder, or None when it is.
+
+    Checks the manifest exists, lists every file, that every checksum matches and,
+    when ``expected_key`` is given, that the folder was produced from those inputs.
+    """
+    folder = Path(folder)
+    manifest_path = folder / MANIFEST_FILE
+    if not manifest_path.is_file():
+        return f"{folder}: no {MANIFEST_FILE} manifest (never finished)"
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        files = dict(manifest["files"])
+    except (ValueError, KeyError, TypeError) as e:
+        return f"{manifest_path}: unreadable manifest ({e})"
+    if expected_key is not None and manifest.get("input_key") != expected_key:
+        return f"{folder}: produced from other inputs (input key differs); rerun"
+    actual = folder_checksums(folder)
+    actual.pop(MANIFEST_FILE, None)
+    if set(actual) != set(files):
+        return f"{folder}: files {sorted(set(actual) ^ set(files))} differ from the manifest"
+    for name, digest in files.items():
+        if actual[name] != digest:
+            return f"{folder}/{name}: checksum differs from the manifest (file altered or truncated)"
+    return None
+
+
+@dataclass
+class RunResults:
+    """A results folder read back (after its manifest was verified).
+
+    Attributes
+    ----------
+    folder : Path
+    trajectory : Trajectory
+    diagnostics, provenance : dict
+    metrics : dict or None
+        Present when the session had a truth.
+    events, gdi : dict or None
+    strides : list of dict or None
+    """
+
+    folder: Path
+    trajectory: Trajectory
+    diagnostics: dict
+    provenance: dict
+    metrics: dict | None = None
+    events: dict | None = None
+    strides: list[dict] | None = None
+    gdi: dict | None = None
+    manifest: dict = field(default_factory=dict)
+
+    @property
+    def method(self) -> str:
+        return str(self.provenance.get("method", self.trajectory.method))
+
+    @classmethod
+    def load(cls, folder: str | Path, *, verify: bool = True) -> RunResults:
+        folder = Path(folder)
+        if verify:
+            problem = verify_results(folder)
+            if problem is not None:
+                raise ResultsError(problem)
+
+        def read(name: str) -> Any:
+            path = folder / name
+            return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+
+        strides = None
+        if (folder / STRIDES_FILE).is_file():
+            from gaitsam.io.tables import read_csv
+
+            table = read_csv(folder / STRIDES_FILE)
+            strides = [dict(zip(table.header, row)) for row in table.rows]
+            for row in strides:
+                for k, v in row.items():
+                    try:
+                        row[k] = float(v)
+                    except ValueError:
+                        pass
+        return cls(
+            folder=folder,
+            trajectory=Trajectory.load(folder / TRAJECTORY_FILE),
+            diagnostics=read(DIAGNOSTICS_FILE) or {},
+            provenance=read(PROVENANCE_FILE) or {},
+            metrics=read(METRICS_FILE),
+            events=read(EVENTS_FILE),
+            strides=strides,
+            gdi=read(GDI_FILE),
+            manifest=read(MANIFEST_FILE) or {},
+        )
+
+
+# =========================================================================== one pair
+def pair_input_key(
+    session_folder: str | Path,
+    method: str,
+    *,
+    config: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    options: RunOptions | None = None,
+) -> str:
+    """The input key :func:`run_session` would record, computed without running."""
+    options = options or RunOptions()
+    return input_key(
+        folder_checksums(session_folder), method, config=config, overrides=overrides, options=options.as_dict()
+    )
+
+
+def run_session(
+    session_folder: str | Path,
+    method: str,
+    out: str | Path,
+    *,
+    config: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    options: RunOptions | None = None,
+) -> Path:
+    """Load a session folder, estimate it with ``method`` offline and write ``out``.
+
+    This is ``gaitsam run`` without the command line, and what every study pair does.
+    """
+    from gaitsam.estimators.registry import make_estimator
+    from gaitsam.session import Session
+
+    session = Session.load(session_folder)
+    estimator = make_estimator(method, config, overrides)
+    wall = time.perf_counter()
+    cpu = time.process_time()
+    trajectory = estimator.estimate(session)
+    timings = {
+        "wall_time_s": time.perf_counter() - wall,
+        "cpu_time_s": time.process_time() - cpu,
+    }
+    span = float(trajectory.t[-1] - trajectory.t[0]) if len(trajectory) > 1 else 0.0
+    timings["real_time_factor"] = span / timings["wall_time_s"] if timings["wall_time_s"] > 0 else None
+    if not trajectory.method:
+        trajectory.method = method
+    return write_results(
+        out,
+        trajectory,
+        session,
+        method=method,
+        session_folder=session_folder,
+        config=config,
+        overrides=overrides,
+        estimator_config=estimator_config_dict(estimator),
+        options=options,
+        diagnostics={"timings": timings},
+    )
+
+
+__all__ = [
+    "COORDINATE_NAMES",
+    "MANIFEST_FILE",
+    "ResultsError",
+    "RunOptions",
+    "RunResults",
+    "analyse_gait",
+    "file_sha256",
+    "folder_checksums",
+    "input_key",
+    "pair_input_key",
+    "run_session",
+    "truth_metrics",
+    "verify_results",
+    "write_results",
+]

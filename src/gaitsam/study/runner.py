@@ -1,0 +1,382 @@
+"""Run every (session, method) pair of a study on Dask distributed, resumably.
+
+Layout of a study's output folder::
+
+    <output>/
+      sessions/<name>/            simulated sessions of a [sweep] (saved atomically)
+      results/<session>/<label>/  one results folder per pair (gaitsam.results), COMPLETE last
+      results/<session>/<label>.error.json   a failed pair: its error and traceback
+      ledger/<session>__<label>.jsonl        every attempt of the pair: start, done or failed
+      tables/                     Tables I–III as CSV, Markdown and LaTeX (gaitsam.study.tables)
+
+Resuming: a pair is skipped when its results folder is complete, its manifest
+checksums verify and its input key (session files, method, config content,
+overrides, options) is the one this run would produce; any other pair runs.
+Stopping: at most as many pairs are in flight as the cluster has worker threads,
+so when the run is stopped (Ctrl-C, or the ``on_pair_done`` hook raising) no new
+pair is submitted, the running ones finish and are recorded, and the exception
+propagates.  A process killed outright leaves only hidden ``.partial`` folders,
+which are not complete and rerun next time.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import inspect
+import json
+import os
+import socket
+import time
+import traceback
+from collections.abc import Callable
+from contextlib import suppress
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gaitsam.io.atomic import atomic_write_text
+from gaitsam.study.spec import StudyError, StudySpec, SweepSpec, safe_name
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One (session, method) pair of a study, as plain data sent to a worker."""
+
+    session: str
+    session_folder: str
+    label: str
+    method: str
+    config: str | None
+    overrides: dict
+    options: dict
+    out: str
+    ledger: str
+    error_file: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.session}/{self.label}"
+
+
+@dataclass
+class StudyOutcome:
+    """What one :func:`run_study` call did.
+
+    Attributes
+    ----------
+    pairs : list of Pair
+        Every pair of the study.
+    skipped, done, failed : list of str
+        Pair keys (``session/label``) skipped as already complete, run now, failed now.
+    errors : dict
+        Pair key → error message of the failed pairs.
+    tables : dict
+        Table name → written files (empty when the tables were not written).
+    """
+
+    pairs: list[Pair]
+    skipped: list[str] = field(default_factory=list)
+    done: list[str] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
+    errors: dict[str, str] = field(default_factory=dict)
+    tables: dict[str, list[Path]] = field(default_factory=dict)
+    wall_time_s: float = 0.0
+
+
+# =========================================================================== sessions
+def simulate_sweep_session(sweep: SweepSpec, preset: str, subject: str, seed: int, folder: str) -> str:
+    """Simulate one sweep session into ``folder`` (atomically) unless it is already there."""
+    from gaitsam.session import Session, SessionError
+
+    path = Path(folder)
+    if (path / "session.toml").is_file():
+        with suppress(SessionError):
+            Session.load(path)
+            return folder
+    from gaitsam import sim
+
+    kwargs: dict[str, Any] = {"duration": sweep.duration, "seed": seed}
+    if subject != "default":
+        if "subject" not in inspect.signature(sim.simulate_session).parameters:
+            raise StudyError("[sweep] subjects: this simulator has no subject option; use subjects = ['default']")
+        from gaitsam.subject import Subject
+
+        kwargs["subject"] = Subject.load(subject)
+    session = sim.simulate_session(preset, **kwargs)
+    session.metadata["name"] = path.name
+    session.save(path)
+    return folder
+
+
+def plan_sessions(spec: StudySpec) -> list[tuple[str, Path, tuple | None]]:
+    """(name, folder, sweep entry or None) of every session of the study."""
+    out: list[tuple[str, Path, tuple | None]] = [(f.name, f, None) for f in spec.sessions]
+    if spec.sweep is not None:
+        for preset, subject, seed, name in spec.sweep.session_names():
+            out.append((name, spec.output / "sessions" / name, (preset, subject, seed)))
+    names = [n for n, _, _ in out]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise StudyError(f"{spec.path}: session names {dup} occur twice (listed and simulated); rename one")
+    return out
+
+
+def plan_pairs(spec: StudySpec, sessions: list[tuple[str, Path, tuple | None]]) -> list[Pair]:
+    """Every (session, method) pair, sessions outer, methods inner."""
+    from gaitsam.results import RunOptions
+
+    options = asdict(RunOptions(skip_s=spec.skip_s, gait=bool({"strides", "gdi"} & set(spec.metrics))))
+    pairs = []
+    for name, folder, _ in sessions:
+        for m in spec.methods:
+            out = spec.output / "results" / name / m.label
+            pairs.append(
+                Pair(
+                    session=name,
+                    session_folder=str(folder),
+                    label=m.label,
+                    method=m.name,
+                    config=str(m.config) if m.config is not None else None,
+                    overrides=dict(m.overrides),
+                    options=options,
+                    out=str(out),
+                    ledger=str(spec.output / "ledger" / f"{safe_name(name)}__{m.label}.jsonl"),
+                    error_file=str(out.with_name(f"{m.label}.error.json")),
+                )
+            )
+    return pairs
+
+
+# =========================================================================== one pair
+def _ledger(pair: Pair, event: str, **extra: Any) -> None:
+    path = Path(pair.ledger)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    entry = {
+        "event": event,
+        "pair": pair.key,
+        "time": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        **extra,
+    }
+    # One pair has one writer at a time (the driver never submits a pair twice at once),
+    # so an append of one line is enough; readers skip a torn last line.
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(entry) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_ledger(path: str | Path) -> list[dict]:
+    """The events of one pair's ledger (a torn last line from a kill is ignored)."""
+    out = []
+    path = Path(path)
+    if not path.is_file():
+        return out
+    for line in path.read_text(encoding="utf-8").splitlines():
+        with suppress(ValueError):
+            out.append(json.loads(line))
+    return out
+
+
+def run_pair(pair: Pair, _session_ready: Any = None) -> dict:
+    """Run one pair on a worker: estimate, write its results folder, record the attempt.
+
+    Never raises for a failing estimator: the error is returned and written to
+    ``<label>.error.json`` so that one bad pair does not stop the study.
+    """
+    from gaitsam.results import RunOptions, run_session
+
+    _ledger(pair, "start")
+    start = time.perf_counter()
+    try:
+        run_session(
+            pair.session_folder,
+            pair.method,
+            pair.out,
+            config=pair.config,
+            overrides=pair.overrides,
+            options=RunOptions(**pair.options),
+        )
+    except Exception as e:  # a failing pair is recorded, not fatal (issue 9)
+        message = f"{type(e).__name__}: {e}"
+        atomic_write_text(
+            pair.error_file,
+            json.dumps(
+                {"pair": pair.key, "method": pair.method, "error": message, "traceback": traceback.format_exc()},
+                indent=2,
+            )
+            + "\n",
+        )
+        _ledger(pair, "failed", error=message, wall_time_s=time.perf_counter() - start)
+        return {"pair": pair.key, "status": "failed", "error": message}
+    with suppress(FileNotFoundError):
+        os.unlink(pair.error_file)
+    wall = time.perf_counter() - start
+    _ledger(pair, "done", wall_time_s=wall)
+    return {"pair": pair.key, "status": "done", "wall_time_s": wall}
+
+
+def pair_is_complete(pair: Pair) -> bool:
+    """True when the pair's results folder is complete, intact and from the same inputs."""
+    from gaitsam.results import RunOptions, pair_input_key, verify_results
+
+    if not Path(pair.session_folder, "session.toml").is_file() or not Path(pair.out).is_dir():
+        return False
+    key = pair_input_key(
+        pair.session_folder,
+        pair.method,
+        config=pair.config,
+        overrides=pair.overrides,
+        options=RunOptions(**pair.options),
+    )
+    return verify_results(pair.out, expected_key=key) is None
+
+
+# =========================================================================== the engine
+def connect(scheduler: str | None = None, *, n_workers: int | None = None, processes: bool = True) -> Any:
+    """A Dask ``Client``: to ``scheduler`` (``tcp://HOST:PORT``) or to a new ``LocalCluster``.
+
+    The local cluster runs one single-threaded worker per core (each pair is
+    single-threaded work: BLAS is pinned to one thread per worker, see
+    ENGINEERING-NOTES).
+    """
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="20s")
+        except OSError as e:
+            raise StudyError(f"--scheduler {scheduler}: cannot connect ({e}); is `dask scheduler` running?") from None
+    n = n_workers or max(1, os.cpu_count() or 1)
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    kwargs: dict[str, Any] = {"env": env} if processes else {}
+    # ":0": a free port, so that several studies (or tests) can run side by side.
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=processes, dashboard_address=":0", **kwargs)
+    return Client(cluster)
+
+
+def run_study(
+    spec: StudySpec,
+    *,
+    client: Any = None,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    processes: bool = True,
+    on_pair_done: Callable[[dict, StudyOutcome], None] | None = None,
+    write_tables: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> StudyOutcome:
+    """Run (or resume) a study and write its tables.
+
+    Parameters
+    ----------
+    spec : StudySpec
+    client : distributed.Client, optional
+        An existing client; otherwise one is made with :func:`connect` and closed at the end.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of an existing Dask scheduler (dask-jobqueue, SLURM...).
+    n_workers, processes :
+        For the default ``LocalCluster``.
+    on_pair_done : callable, optional
+        Called in the driver with each finished pair's result and the outcome so far;
+        if it raises, the study stops cleanly (running pairs finish, nothing new starts)
+        and the exception propagates.  The CLI's progress display and the tests' kill
+        switch use it.
+    write_tables : bool
+        Write Tables I–III over all complete pairs at the end.
+    progress : callable, optional
+        Receives one-line status messages.
+    """
+    from distributed import as_completed
+
+    say = progress or (lambda message: None)
+    start = time.perf_counter()
+    sessions = plan_sessions(spec)
+    pairs = plan_pairs(spec, sessions)
+    outcome = StudyOutcome(pairs=pairs)
+    own_client = client is None
+    if own_client:
+        client = connect(scheduler, n_workers=n_workers, processes=processes)
+    try:
+        # Simulated sessions first (each once, skipped when already saved).
+        ready: dict[str, Any] = {}
+        for name, folder, entry in sessions:
+            if entry is not None and not (folder / "session.toml").is_file():
+                preset, subject, seed = entry
+                ready[name] = client.submit(
+                    simulate_sweep_session, spec.sweep, preset, subject, seed, str(folder), key=f"simulate-{name}"
+                )
+        if ready:
+            say(f"simulating {len(ready)} session(s)")
+            for name, fut in ready.items():
+                try:
+                    fut.result()
+                except Exception as e:
+                    raise StudyError(f"simulating session {name} failed: {type(e).__name__}: {e}") from e
+
+        todo = []
+        for pair in pairs:
+            if pair_is_complete(pair):
+                outcome.skipped.append(pair.key)
+            else:
+                todo.append(pair)
+        say(f"{len(pairs)} pairs: {len(outcome.skipped)} already complete, {len(todo)} to run")
+
+        slots = max(1, sum(client.nthreads().values()))
+        queue = list(todo)
+        running = as_completed()
+        in_flight = 0
+
+        def submit_next() -> None:
+            nonlocal in_flight
+            pair = queue.pop(0)
+            running.add(client.submit(run_pair, pair, key=f"pair-{safe_name(pair.key)}-{time.time_ns()}", pure=False))
+            in_flight += 1
+
+        while queue and in_flight < slots:
+            submit_next()
+        stop: BaseException | None = None
+        while in_flight:
+            try:
+                future = next(running)
+            except StopIteration:
+                break
+            except KeyboardInterrupt as e:  # Ctrl-C: let the running pairs finish
+                stop = e
+                queue.clear()
+                say("stopping: waiting for the running pairs to finish (Ctrl-C again to abandon them)")
+                continue
+            in_flight -= 1
+            try:
+                result = future.result()
+            except Exception as e:  # the worker itself died: record and go on
+                result = {"pair": "?", "status": "failed", "error": f"{type(e).__name__}: {e}"}
+            if result["status"] == "done":
+                outcome.done.append(result["pair"])
+            else:
+                outcome.failed.append(result["pair"])
+                outcome.errors[result["pair"]] = result["error"]
+            say(f"{result['status']}: {result['pair']}" + (f" ({result['error']})" if "error" in result else ""))
+            if on_pair_done is not None and stop is None:
+                try:
+                    on_pair_done(result, outcome)
+                except BaseException as e:
+                    stop = e
+                    queue.clear()
+            if queue and stop is None:
+                submit_next()
+        if stop is not None:
+            raise stop
+    finally:
+        if own_client:
+            cluster = getattr(client, "cluster", None)
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    if write_tables:
+        from gaitsam.study.tables import write_study_tables
+
+        outcome.tables = write_study_tables(spec, pairs)
+    outcome.wall_time_s = time.perf_counter() - start
+    return outcome

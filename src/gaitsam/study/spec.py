@@ -1,0 +1,244 @@
+"""The study TOML: which sessions, which methods with which configs, which metrics.
+
+A study file::
+
+    [study]
+    name = "ekf-vs-smoother"
+    output = "ekf-vs-smoother.out"   # relative to this file; `gaitsam compare --out` overrides
+    skip_s = 0.5                     # seconds dropped before comparing with the truth
+    metrics = ["joints", "strides", "gdi"]
+
+    sessions = ["../data/sample/walk", "trials/s02"]   # session folders, relative to this file
+
+    [sweep]                          # and/or a simulator sweep: subjects × seeds × presets
+    presets = ["treadmill-normal"]
+    seeds = [1, 2, 3]
+    subjects = ["default"]           # optional: subject TOML files (relative) or "default"
+    duration = 10.0                  # s per simulated session
+
+    [[methods]]
+    name = "ekf-ca"                  # estimator registry name
+    label = "EKF-CA"                 # column name in the tables (default: name); unique
+    config = "configs/ekf-ca.toml"   # optional, relative to this file
+    overrides = { joseph = true }    # optional
+
+    [[methods]]
+    name = "batch"
+
+``sessions`` must be a top-level key (TOML puts keys after a table header inside
+that table).  Every problem is a :class:`StudyError` naming the file, the field
+and the fix.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+METRICS = ("joints", "strides", "gdi")
+"""Table I needs ``joints``; Table II ``strides`` and/or ``gdi``."""
+
+_SAFE_NAME = re.compile(r"[^A-Za-z0-9._+-]+")
+
+
+class StudyError(ValueError):
+    """A study file that cannot be used; the message names the file, the field and the fix."""
+
+
+def safe_name(text: str) -> str:
+    """A folder-safe version of a session or method label."""
+    name = _SAFE_NAME.sub("_", text).strip("._")
+    return name or "unnamed"
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One column of the comparison: an estimator with its config."""
+
+    name: str
+    label: str
+    config: Path | None = None
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A simulator sweep: one session per (preset, subject, seed)."""
+
+    presets: tuple[str, ...]
+    seeds: tuple[int, ...]
+    subjects: tuple[str, ...] = ("default",)
+    duration: float = 10.0
+
+    def session_names(self) -> list[tuple[str, str, int, str]]:
+        """(preset, subject, seed, session name) of every simulated session, in sweep order."""
+        out = []
+        for preset in self.presets:
+            for subject in self.subjects:
+                for seed in self.seeds:
+                    subject_tag = "" if subject == "default" else f"_{safe_name(Path(subject).stem)}"
+                    out.append((preset, subject, seed, safe_name(f"{preset}{subject_tag}_s{seed}")))
+        return out
+
+
+@dataclass
+class StudySpec:
+    """A parsed study file.
+
+    Attributes
+    ----------
+    name : str
+    path : Path or None
+        The TOML file (None for a study built in code).
+    output : Path
+        Where sessions (of a sweep), results, the ledger and the tables go.
+    sessions : list of Path
+        Session folders.
+    sweep : SweepSpec or None
+    methods : list of MethodSpec
+    metrics : tuple of str
+    skip_s : float
+    """
+
+    name: str
+    output: Path
+    methods: list[MethodSpec]
+    sessions: list[Path] = field(default_factory=list)
+    sweep: SweepSpec | None = None
+    metrics: tuple[str, ...] = METRICS
+    skip_s: float = 0.5
+    path: Path | None = None
+
+
+def _fail(path: Path, message: str) -> StudyError:
+    return StudyError(f"{path}: {message}")
+
+
+def load_study(path: str | Path, *, output: str | Path | None = None) -> StudySpec:
+    """Read and validate a study TOML (see the module docstring for the format)."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise StudyError(f"{path}: study file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise StudyError(f"{path}: not valid TOML ({e})") from None
+    base = path.resolve().parent
+    known = {"study", "sessions", "sweep", "methods"}
+    unknown = sorted(set(doc) - known)
+    if unknown:
+        raise _fail(path, f"unknown top-level key(s) {unknown}; a study has {sorted(known)}")
+
+    study = doc.get("study", {})
+    if not isinstance(study, dict):
+        raise _fail(path, "[study] must be a table")
+    for key in study:
+        if key not in ("name", "output", "skip_s", "metrics", "description"):
+            hint = " (put `sessions = [...]` before the first [table])" if key == "sessions" else ""
+            raise _fail(path, f"[study] {key}: unknown field{hint}; known: name, output, skip_s, metrics, description")
+    name = str(study.get("name", path.stem))
+    out = Path(output) if output is not None else base / str(study.get("output", f"{path.stem}.out"))
+    skip_s = study.get("skip_s", 0.5)
+    if not isinstance(skip_s, int | float) or skip_s < 0:
+        raise _fail(path, f"[study] skip_s = {skip_s!r}: give seconds ≥ 0")
+    metrics = study.get("metrics", list(METRICS))
+    if not isinstance(metrics, list) or not metrics or any(m not in METRICS for m in metrics):
+        raise _fail(path, f"[study] metrics = {metrics!r}: choose from {list(METRICS)}")
+
+    sessions_raw = doc.get("sessions", [])
+    if not isinstance(sessions_raw, list) or any(not isinstance(s, str) for s in sessions_raw):
+        raise _fail(path, "sessions must be a list of session folder paths, e.g. sessions = ['trials/s01']")
+    sessions = []
+    for i, s in enumerate(sessions_raw):
+        folder = (base / s).resolve() if not Path(s).is_absolute() else Path(s)
+        if not (folder / "session.toml").is_file():
+            raise _fail(path, f"sessions[{i}] = {s!r}: {folder} is not a session folder (no session.toml)")
+        sessions.append(folder)
+    names = [f.name for f in sessions]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise _fail(path, f"sessions: several folders are named {dup}; session folder names must be unique")
+
+    sweep = None
+    if "sweep" in doc:
+        sweep = _parse_sweep(path, base, doc["sweep"])
+    if not sessions and sweep is None:
+        raise _fail(path, "no sessions: give sessions = [...] or a [sweep] table")
+
+    methods_raw = doc.get("methods")
+    if not isinstance(methods_raw, list) or not methods_raw:
+        raise _fail(path, "no methods: add at least one [[methods]] table with name = '<estimator>'")
+    methods = [_parse_method(path, base, i, m) for i, m in enumerate(methods_raw)]
+    labels = [m.label for m in methods]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise _fail(path, f"[[methods]]: labels {dup} are used twice; give each entry a distinct label")
+    return StudySpec(
+        name=name,
+        output=out,
+        methods=methods,
+        sessions=sessions,
+        sweep=sweep,
+        metrics=tuple(metrics),
+        skip_s=float(skip_s),
+        path=path,
+    )
+
+
+def _parse_sweep(path: Path, base: Path, sweep: Any) -> SweepSpec:
+    if not isinstance(sweep, dict):
+        raise _fail(path, "[sweep] must be a table")
+    for key in sweep:
+        if key not in ("presets", "seeds", "subjects", "duration"):
+            raise _fail(path, f"[sweep] {key}: unknown field; known: presets, seeds, subjects, duration")
+    presets = sweep.get("presets")
+    if not isinstance(presets, list) or not presets or any(not isinstance(p, str) for p in presets):
+        raise _fail(path, "[sweep] presets must be a non-empty list of simulator preset names")
+    seeds = sweep.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or any(not isinstance(s, int) for s in seeds):
+        raise _fail(path, f"[sweep] seeds = {seeds!r}: give a list of integers, e.g. seeds = [1, 2, 3]")
+    subjects = sweep.get("subjects", ["default"])
+    if not isinstance(subjects, list) or not subjects or any(not isinstance(s, str) for s in subjects):
+        raise _fail(path, "[sweep] subjects must be a list of subject TOML paths or 'default'")
+    resolved = []
+    for i, s in enumerate(subjects):
+        if s == "default":
+            resolved.append(s)
+            continue
+        p = (base / s).resolve()
+        if not p.is_file():
+            raise _fail(path, f"[sweep] subjects[{i}] = {s!r}: {p} not found; give a subject TOML or 'default'")
+        resolved.append(str(p))
+    duration = sweep.get("duration", 10.0)
+    if not isinstance(duration, int | float) or duration <= 0:
+        raise _fail(path, f"[sweep] duration = {duration!r}: give seconds > 0")
+    return SweepSpec(tuple(presets), tuple(seeds), tuple(resolved), float(duration))
+
+
+def _parse_method(path: Path, base: Path, i: int, m: Any) -> MethodSpec:
+    where = f"[[methods]] #{i + 1}"
+    if not isinstance(m, dict) or "name" not in m:
+        raise _fail(path, f"{where}: needs name = '<estimator>' (e.g. 'ekf-ca', 'batch')")
+    for key in m:
+        if key not in ("name", "label", "config", "overrides"):
+            raise _fail(path, f"{where}: unknown field {key!r}; known: name, label, config, overrides")
+    from gaitsam.estimators.registry import ESTIMATORS
+
+    name = str(m["name"])
+    if name not in ESTIMATORS:
+        raise _fail(path, f"{where}: name = {name!r} is not an estimator; choose one of {sorted(ESTIMATORS)}")
+    config = None
+    if "config" in m:
+        config = (base / str(m["config"])).resolve()
+        if not config.is_file():
+            raise _fail(path, f"{where}: config = {m['config']!r}: {config} not found")
+    overrides = m.get("overrides", {})
+    if not isinstance(overrides, dict):
+        raise _fail(path, f"{where}: overrides must be a table, e.g. overrides = {{ n_harmonics = 4 }}")
+    label = str(m.get("label", name))
+    if safe_name(label) != label:
+        raise _fail(path, f"{where}: label {label!r} must use only letters, digits and . _ + -")
+    return MethodSpec(name=name, label=label, config=config, overrides=dict(overrides))

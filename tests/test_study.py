@@ -1,0 +1,159 @@
+"""Studies on a Dask LocalCluster: tables with known answers, kill-and-resume, failing pairs.
+
+The estimator is the ``truth-offset`` test double of ``test_results`` (truth plus a
+known angular offset per session), so Table I's values are exact: method A is off
+by 1° on session 0 and 2° on session 1 (RMSD 1.5 ± 0.71°), method B by 3° on both.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gaitsam.study import StudyError, connect, load_study, read_ledger, run_study
+from test_results import TruthOffset, make_session, offset_method  # noqa: F401  (fixture)
+
+
+class Killed(Exception):
+    """Stands for the study process being stopped halfway."""
+
+
+STUDY = """
+sessions = ["sessions/walk01", "sessions/walk02"]
+
+[study]
+name = "offsets"
+output = "out"
+skip_s = 0.0
+metrics = ["joints", "strides"]
+
+[[methods]]
+name = "truth-offset"
+label = "A"
+overrides = {{ offset_deg = 1.0, per_session_deg = 1.0{fail} }}
+
+[[methods]]
+name = "truth-offset"
+label = "B"
+overrides = {{ offset_deg = 3.0 }}
+"""
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("study")
+    for i, name in enumerate(("walk01", "walk02")):
+        s = make_session(name, duration=3.0, phase=0.3 * i)
+        s.metadata["index"] = i
+        s.save(root / "sessions" / name)
+    return root
+
+
+@pytest.fixture(scope="module")
+def client():
+    c = connect(n_workers=2, processes=False)
+    yield c
+    cluster = c.cluster
+    c.close()
+    cluster.close()
+
+
+def write_study(root: Path, tmp_path: Path, fail: str = "") -> Path:
+    """The study file in ``tmp_path`` pointing at the shared session folders."""
+    for name in ("walk01", "walk02"):
+        link = tmp_path / "sessions" / name
+        link.parent.mkdir(parents=True, exist_ok=True)
+        if not link.exists():
+            link.symlink_to(root / "sessions" / name)
+    path = tmp_path / "study.toml"
+    path.write_text(STUDY.format(fail=f', fail_on = "{fail}"' if fail else ""), encoding="utf-8")
+    return path
+
+
+@pytest.mark.usefixtures("offset_method")
+def test_study_kill_and_resume_loses_no_pair_and_runs_none_twice(sessions, tmp_path, client):
+    spec = load_study(write_study(sessions, tmp_path))
+    assert [m.label for m in spec.methods] == ["A", "B"]
+
+    def kill_after_two(result, outcome):
+        if len(outcome.done) == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run_study(spec, client=client, on_pair_done=kill_after_two)
+    first = len(TruthOffset.runs)
+    assert 2 <= first < 4  # stopped halfway: the pairs in flight finished, nothing else started
+
+    outcome = run_study(spec, client=client)
+    assert len(outcome.skipped) == first
+    assert len(outcome.done) == 4 - first and not outcome.failed
+    assert sorted(outcome.skipped + outcome.done) == sorted(p.key for p in outcome.pairs)
+    # Every pair ran exactly once over both runs: estimator calls and the ledgers agree.
+    assert sorted(TruthOffset.runs) == sorted((s, "truth-offset") for s in ("walk01", "walk02") for _ in "AB")
+    for pair in outcome.pairs:
+        events = [e["event"] for e in read_ledger(pair.ledger)]
+        assert events == ["start", "done"], pair.key
+
+    # A third run has nothing to do.
+    again = run_study(spec, client=client)
+    assert len(again.skipped) == 4 and not again.done
+    assert len(TruthOffset.runs) == 4
+
+    table = (spec.output / "tables" / "table_i.md").read_text()
+    hip = next(line for line in table.splitlines() if line.startswith("| Hip Flex./Ext."))
+    cells = [c.strip() for c in hip.strip("|").split("|")]
+    assert cells[2] == "1.50 ± 0.71"  # A: 1° and 2°
+    assert cells[3] == "1.00 ± 0.00"  # CC of an offset copy
+    assert cells[4] == "3.00 ± 0.00"  # B: 3° and 3°
+    assert "Translation Y" in table and "Mean (angle)" in table
+    csv = (spec.output / "tables" / "table_i.csv").read_text().splitlines()
+    assert csv[0].startswith("row,group,unit,method,n_sessions,rmsd_mean")
+    row = next(line for line in csv if line.startswith("Hip Flex./Ext.,angle,deg,A,"))
+    assert float(row.split(",")[5]) == pytest.approx(1.5, abs=1e-9)
+    assert float(row.split(",")[6]) == pytest.approx(np.std([1.0, 2.0], ddof=1), abs=1e-9)
+    tex = (spec.output / "tables" / "table_iii.tex").read_text()
+    assert r"\begin{tabular}" in tex and "A vs B" in tex
+    # Table II: both methods add only an angular offset to a treadmill walk, strides are measured.
+    t2 = (spec.output / "tables" / "table_ii.md").read_text()
+    assert re.search(r"\| A \| \d+\.\d\d \|", t2)
+
+
+@pytest.mark.usefixtures("offset_method")
+def test_failing_pair_is_recorded_and_does_not_stop_the_study(sessions, tmp_path, client):
+    spec = load_study(write_study(sessions, tmp_path, fail="walk02"))
+    outcome = run_study(spec, client=client)
+    assert outcome.failed == ["walk02/A"]
+    assert "deliberate failure on walk02" in outcome.errors["walk02/A"]
+    assert sorted(outcome.done) == ["walk01/A", "walk01/B", "walk02/B"]
+    err = spec.output / "results" / "walk02" / "A.error.json"
+    assert "deliberate failure" in err.read_text()
+    assert not (spec.output / "results" / "walk02" / "A").exists()
+    runs = (spec.output / "tables" / "runs.md").read_text()
+    assert "walk02/A: failed" in runs
+    # Fixing A's config changes A's input key: both A pairs rerun, the B pairs are skipped,
+    # and the error record goes away.
+    spec_ok = load_study(write_study(sessions, tmp_path))
+    outcome = run_study(spec_ok, client=client)
+    assert sorted(outcome.done) == ["walk01/A", "walk02/A"]
+    assert sorted(outcome.skipped) == ["walk01/B", "walk02/B"]
+    assert not err.exists()
+
+
+@pytest.mark.usefixtures("offset_method")
+def test_study_file_errors_name_the_field(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text('[study]\nname = "x"\nsessions = ["a"]\n[[methods]]\nname = "batch"\n')
+    with pytest.raises(StudyError, match=r"\[study\] sessions: unknown field \(put `sessions"):
+        load_study(path)
+    path.write_text('sessions = ["nowhere"]\n[[methods]]\nname = "batch"\n')
+    with pytest.raises(StudyError, match=r"sessions\[0\] = 'nowhere'.*not a session folder"):
+        load_study(path)
+    path.write_text('[sweep]\npresets = ["treadmill"]\n[[methods]]\nname = "kalman"\n')
+    with pytest.raises(StudyError, match=r"name = 'kalman' is not an estimator"):
+        load_study(path)
+    path.write_text('[sweep]\npresets = ["treadmill"]\nseeds = ["one"]\n[[methods]]\nname = "batch"\n')
+    with pytest.raises(StudyError, match=r"seeds = \['one'\]: give a list of integers"):
+        load_study(path)
