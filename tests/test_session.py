@@ -453,3 +453,75 @@ def test_the_documented_session_toml_loads(saved: Path, repo_root: Path) -> None
     assert session.belt_speed == 1.1 and session.imu_to_camera_offset == 0.012
     np.testing.assert_allclose(session.cameras["cam_left"][:3, 3], [0.0, 1.2, -3.0])
     assert session.truth is not None
+
+
+def test_marker_frame_consistency_checks(saved: Path) -> None:
+    path = saved / "markers.csv"
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    rows = [line.split(",") for line in lines[1:]]
+    col = {name: header.index(name) for name in header}
+    # Line 3 belongs to frame 0 of cam_left but gets another time.
+    rows[1][col["t"]] = "0.001"
+    # The first cam_left row of frame 2 claims frame 1's capture index (a later row of an earlier frame).
+    k = next(i for i, r in enumerate(rows) if r[col["frame"]] == "2" and r[col["camera"]] == "cam_left")
+    rows[k][col["frame"]] = "1"
+    path.write_text("\n".join([lines[0]] + [",".join(r) for r in rows]) + "\n")
+    msg = load_error(saved)
+    assert f"markers.csv: lines 3, {k + 2}: camera 'cam_left': these rows have another t" in msg
+    assert f"markers.csv: line {k + 2}: camera 'cam_left' sees marker 0 twice in frame 1" in msg
+
+
+def test_markers_going_back_in_time_and_bad_quaternion(saved: Path) -> None:
+    edit_line(saved / "markers.csv", 300, "t", "0.0")
+    edit_line(saved / "markers.csv", 12, "qw", "0.5")
+    msg = load_error(saved)
+    assert "markers.csv: line 300: t goes back in time" in msg
+    assert "markers.csv: line 12: quaternion (qw, qx, qy, qz) has norm" in msg
+
+
+def test_undeclared_camera_and_wrong_marker_id(saved: Path) -> None:
+    edit_line(saved / "markers.csv", 5, "camera", "cam_top")
+    edit_line(saved / "markers.csv", 6, "marker_id", "42")
+    msg = load_error(saved)
+    assert "markers.csv: line 5: camera 'cam_top' is not declared in session.toml [cameras]" in msg
+    assert "markers.csv: line 6: marker_id 42 does not match the subject's id" in msg
+
+
+def test_free_acceleration_without_gravity_is_rejected(saved: Path) -> None:
+    path = saved / "imu_heel_r.csv"
+    lines = path.read_text().splitlines()
+    for k in range(1, len(lines)):
+        f = lines[k].split(",")
+        lines[k] = ",".join([f[0], "0.01", "0.02", "-0.01", *f[4:]])
+    path.write_text("\n".join(lines) + "\n")
+    assert "gravity seems removed" in load_error(saved)
+
+
+def test_declared_units_other_than_si_are_rejected(saved: Path) -> None:
+    path = saved / "session.toml"
+    path.write_text(path.read_text().replace('gyro_units = "rad/s"', 'gyro_units = "deg/s"'))
+    assert "[streams] gyro_units = 'deg/s'; gaitsam sessions store rad/s" in load_error(saved)
+
+
+def test_save_refuses_bad_truth_and_unsorted_markers_are_sorted(tmp_path: Path) -> None:
+    session = synthetic_session()
+    session.truth.q = session.truth.q[:, :17]
+    with pytest.raises(SessionError, match="truth q has shape"):
+        session.save(tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
+    session = synthetic_session(with_truth=False)
+    session.markers = session.markers[::-1]  # any in-memory order is fine: the file is sorted
+    loaded = Session.load(session.save(tmp_path / "ok"))
+    assert np.all(np.diff(loaded.markers.t) >= 0)
+    assert_same_markers(loaded.markers, synthetic_session().markers.sorted())
+
+
+def test_bad_session_toml(saved: Path) -> None:
+    path = saved / "session.toml"
+    path.write_text("[session\nname = 1\n")
+    assert "session.toml: not valid TOML" in load_error(saved)
+    path.write_text('[units]\nnames = "sacrum"\n')
+    assert "[units] names must be a list" in load_error(saved)
+    path.unlink()
+    assert "session.toml: not found" in load_error(saved)

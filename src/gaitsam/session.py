@@ -39,6 +39,7 @@ from gaitsam.conventions import (
     GRAVITY_MAGNITUDE,
     GYRO_UNITS,
     MARKER_ROLES,
+    N_DOF,
     UNIT_NAMES,
     pose_from_position_quat,
     pose_to_position_quat,
@@ -415,7 +416,18 @@ class Session:
         for unit, stream in self.imu.items():
             lines = np.arange(2, len(stream) + 2)
             _check_imu(f"imu_{unit}.csv", stream, lines, problems)
-        _check_markers(MARKERS_FILE, self.markers, np.arange(2, len(self.markers) + 2), self, problems)
+        # Line numbers are those of the file save() would write (rows sorted by time).
+        _check_markers(MARKERS_FILE, self.markers.sorted(), np.arange(2, len(self.markers) + 2), self, problems)
+        if self.truth is not None:
+            t = np.asarray(self.truth.t, dtype=float)
+            q = np.asarray(self.truth.q, dtype=float)
+            if t.ndim != 1 or q.shape != (t.size, N_DOF):
+                problems.append(
+                    f"{TRUTH_COORDINATES_FILE}: truth q has shape {q.shape}; it needs ({t.size}, {N_DOF}) for "
+                    f"{t.size} times, gaitsam coordinate order"
+                )
+            elif not (np.isfinite(q).all() and np.isfinite(t).all() and np.all(np.diff(t) > 0)):
+                problems.append(f"{TRUTH_COORDINATES_FILE}: truth t must increase and t, q be finite")
         return problems
 
     # ------------------------------------------------------------------ summary
@@ -504,12 +516,12 @@ def _check_times(file: str, t: np.ndarray, lines: np.ndarray, problems: list[str
         if duplicated.size:
             problems.append(
                 f"{file}: {describe_rows(lines[duplicated])}: duplicated {what} (same as the previous row, "
-                f"e.g. {t[duplicated[0]]!r}); remove the repeated row"
+                f"e.g. {float(t[duplicated[0]])!r}); remove the repeated row"
             )
         if backwards.size:
             problems.append(
-                f"{file}: {describe_rows(lines[backwards])}: {what} goes back in time (e.g. {t[backwards[0]]!r} "
-                f"after {t[backwards[0] - 1]!r}); sort the rows by time"
+                f"{file}: {describe_rows(lines[backwards])}: {what} goes back in time (e.g. {float(t[backwards[0]])!r} "
+                f"after {float(t[backwards[0] - 1])!r}); sort the rows by time"
             )
 
 
@@ -611,8 +623,8 @@ def _check_markers(
         backwards = np.flatnonzero(np.diff(obs.t) < 0) + 1
         if backwards.size:
             problems.append(
-                f"{file}: {describe_rows(lines[backwards])}: t goes back in time (e.g. {obs.t[backwards[0]]!r} after "
-                f"{obs.t[backwards[0] - 1]!r}); sort the rows by t"
+                f"{file}: {describe_rows(lines[backwards])}: t goes back in time (e.g. {float(obs.t[backwards[0]])!r} "
+                f"after {float(obs.t[backwards[0] - 1])!r}); sort the rows by t"
             )
         # Per camera: one time per frame, frames and times increasing together, no marker twice.
         for camera in (str(c) for c in np.unique(obs.camera)):
@@ -623,8 +635,9 @@ def _check_markers(
             mixed = order[1:][same_frame & (t[1:] != t[:-1])]
             if mixed.size:
                 problems.append(
-                    f"{file}: {describe_rows(lines[np.sort(mixed)])}: camera {camera!r} frame {obs.frame[mixed[0]]} "
-                    "has rows with different t; all rows of one frame share its time"
+                    f"{file}: {describe_rows(lines[np.sort(mixed)])}: camera {camera!r}: these rows have another t than "
+                    f"the other rows of their frame (e.g. frame {obs.frame[mixed[0]]}); all rows of one frame share "
+                    "its time"
                 )
             frame_t = t[np.r_[True, ~same_frame]]
             frame_rows = order[np.r_[True, ~same_frame]]
@@ -735,9 +748,12 @@ def _load(folder: Path) -> Session:
     sess = meta.get("session", {})
     units_table = meta.get("units", {})
     streams = meta.get("streams", {})
-    units = list(units_table.get("names", []))
-    if not isinstance(sess, dict) or not isinstance(streams, dict) or not isinstance(units_table, dict):
+    if not all(isinstance(x, dict) for x in (sess, units_table, streams)):
         raise SessionError(f"{toml_path}: [session], [units] and [streams] must be tables")
+    names = units_table.get("names", [])
+    if not isinstance(names, list) or not all(isinstance(u, str) for u in names):
+        raise SessionError(f"{toml_path}: [units] names must be a list of unit names, e.g. {list(UNIT_NAMES)}")
+    units = list(names)
     for key, expected in (("acc_units", ACC_UNITS), ("gyro_units", GYRO_UNITS)):
         declared = streams.get(key, expected)
         if declared != expected:
@@ -853,7 +869,7 @@ def _write(session: Session, folder: Path, *, default_name: str) -> None:
     _write_markers(folder / MARKERS_FILE, session.markers.sorted())
     session.subject.save(folder / SUBJECT_FILE)
 
-    metadata = {k: v for k, v in session.metadata.items() if v is not None}
+    metadata = {k: _toml_value(v) for k, v in session.metadata.items() if v is not None}
     metadata.setdefault("name", default_name)
     metadata.setdefault("description", "")
     metadata.setdefault("created", _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat())
@@ -886,6 +902,17 @@ def _write(session: Session, folder: Path, *, default_name: str) -> None:
             doc["truth"]["subject"] = TRUTH_SUBJECT_FILE
     # session.toml last: a folder without it never looks like a session.
     (folder / SESSION_FILE).write_text(tomli_w.dumps(doc), encoding="utf-8")
+
+
+def _toml_value(value):
+    """numpy scalars and arrays as plain Python values TOML can hold."""
+    if isinstance(value, np.generic | np.ndarray):
+        return value.tolist()
+    if isinstance(value, dict):
+        return {k: _toml_value(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple):
+        return [_toml_value(v) for v in value]
+    return value
 
 
 def _write_markers(path: Path, obs: MarkerObservations) -> None:
