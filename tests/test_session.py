@@ -8,9 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gaitsam import session as session_module
 from gaitsam.conventions import MARKER_ROLES, UNIT_NAMES, matrix_to_quat
+from gaitsam.io.tables import CsvTable, format_floats
 from gaitsam.session import (
     CameraFrame,
     ImuSample,
@@ -525,3 +528,17 @@ def test_bad_session_toml(saved: Path) -> None:
     assert "[units] names must be a list" in load_error(saved)
     path.unlink()
     assert "session.toml: not found" in load_error(saved)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=1, max_size=30))
+def test_csv_float_text_reads_back_bit_identical(values: list[float]) -> None:
+    # The session CSVs print floats with Python's shortest round-trip repr.
+    x = np.array(values)
+    text = format_floats(x)
+    table = CsvTable(Path("x.csv"), ["v"], [[s] for s in text], np.arange(2, len(text) + 2))
+    problems: list[str] = []
+    back = table.float_column("v", required=True, problems=problems)
+    assert problems == []
+    np.testing.assert_array_equal(back, x)
+    assert (np.signbit(back) == np.signbit(x)).all()
