@@ -593,13 +593,12 @@ def _check_markers(
                 f"declared in session.toml [cameras] ({list(session.cameras)})"
             )
     if session is not None:
-        wrong_id = []
-        for i in range(len(obs)):
-            placement = session.subject.units.get(str(obs.unit[i]))
-            expected = placement.marker_ids.get(str(obs.role[i])) if placement is not None else None
-            if expected is not None and expected != obs.marker_id[i]:
-                wrong_id.append(i)
-        if wrong_id:
+        wrong = np.zeros(len(obs), dtype=bool)
+        for unit_name, placement in session.subject.units.items():
+            for role, expected in placement.marker_ids.items():
+                wrong |= (obs.unit == unit_name) & (obs.role == role) & (obs.marker_id != expected)
+        wrong_id = np.flatnonzero(wrong)
+        if wrong_id.size:
             i = wrong_id[0]
             problems.append(
                 f"{file}: {describe_rows(lines[wrong_id])}: marker_id {obs.marker_id[i]} does not match the "
