@@ -305,3 +305,72 @@ def test_cli_subject_from_landmarks_and_static_session(tmp_path):
     s = Subject.load(out)
     assert s.femur_length_r == pytest.approx(rec.subject.femur_length_r, abs=1e-6)
     assert "calibration" in tomllib.loads(out.read_text())
+
+
+def _observations(poses_by_role: dict[str, np.ndarray], t: np.ndarray, unit: str, subject: Subject):
+    from gaitsam.conventions import pose_to_position_quat
+    from gaitsam.session import MarkerObservations
+
+    cols = {k: [] for k in ("t", "frame", "camera", "unit", "role", "marker_id", "position", "quaternion")}
+    for k, tk in enumerate(t):
+        for role, poses in poses_by_role.items():
+            p, q = pose_to_position_quat(poses[k])
+            cols["t"].append(tk)
+            cols["frame"].append(k)
+            cols["camera"].append("cam0")
+            cols["unit"].append(unit)
+            cols["role"].append(role)
+            cols["marker_id"].append(subject.units[unit].marker_ids[role])
+            cols["position"].append(p)
+            cols["quaternion"].append(q)
+    return MarkerObservations(**{k: np.array(v) for k, v in cols.items()})
+
+
+def test_cli_unit_calibration_end_to_end(tmp_path):
+    from gaitsam.cli import main
+    from gaitsam.session import ImuStream, MarkerObservations, Session
+
+    subject = Subject()
+    unit = "heel_r"
+    dyn = unit_dynamic_recording(seed=4, time_offset_s=0.031)
+    w_T_v = np.repeat(np.eye(4)[None], dyn.t_camera.size, axis=0)
+    w_T_v[:, :3, :3] = dyn.w_R_v
+    w_T_v[:, :3, 3] = [0.2, 0.3, 0.1]
+    imu = {
+        u: ImuStream(dyn.t_imu, np.tile([0.0, 9.81, 0.0], (dyn.t_imu.size, 1)), dyn.gyro if u == unit else 0 * dyn.gyro)
+        for u in subject.units
+    }
+    Session(imu=imu, markers=_observations({"central": w_T_v}, dyn.t_camera, unit, subject), subject=subject).save(
+        tmp_path / "dynamic"
+    )
+    left, right = default_bracelet(side_angle_deg=35.0, side_offset=0.033)
+    c, l, r = bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=50, seed=1)
+    t_static = np.arange(50) / 60.0
+    static_markers = _observations({"central": c, "left": l, "right": r}, t_static, unit, subject)
+    imu_static = {u: ImuStream(t_static, np.tile([0.0, 9.81, 0.0], (50, 1)), np.zeros((50, 3))) for u in subject.units}
+    assert isinstance(static_markers, MarkerObservations)
+    Session(imu=imu_static, markers=static_markers, subject=subject).save(tmp_path / "static")
+    out = tmp_path / "unit.toml"
+    code = main(
+        [
+            "calibrate",
+            "unit",
+            "--unit",
+            unit,
+            "--dynamic",
+            str(tmp_path / "dynamic"),
+            "--static",
+            str(tmp_path / "static"),
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    doc = tomllib.loads(out.read_text())
+    assert doc["imu_to_camera_offset_s"] == pytest.approx(0.031, abs=0.002)
+    from gaitsam.conventions import pose_from_position_quat
+
+    T_imu = pose_from_position_quat(doc["unit_T_imu"]["position"], doc["unit_T_imu"]["quaternion"])
+    assert rotation_error_deg(T_imu[:3, :3], dyn.v_R_imu) < 0.5
+    T_left = pose_from_position_quat(doc["unit_T_left"]["position"], doc["unit_T_left"]["quaternion"])
+    assert 1000 * np.linalg.norm(T_left[:3, 3] - left[:3, 3]) < 1.0
