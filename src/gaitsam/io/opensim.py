@@ -173,9 +173,9 @@ def write_mot(
     time: np.ndarray,
     columns: Sequence[str],
     data: np.ndarray,
-    *,
     in_degrees: bool = True,
     name: str = "gaitsam",
+    *,
     digits: int = 12,
 ) -> Path:
     """Write an OpenSim ``.mot``/``.sto`` file atomically.
