@@ -13,7 +13,7 @@ lacks one:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +44,9 @@ class MarkerTrial:
         Events stored in the file, e.g. ``("l", "Foot Strike", 0.57)``.
     source : str
         The file it came from.
+    angles : dict name → (N, 3)
+        Model outputs stored as points whose label ends in ``Angles`` (Plug-in-Gait
+        ``LPelvisAngles``...), in degrees, unscaled.
     """
 
     t: np.ndarray
@@ -51,6 +54,7 @@ class MarkerTrial:
     up_axis: int
     events: list[tuple[str, str, float]]
     source: str
+    angles: dict[str, np.ndarray] = field(default_factory=dict)
 
     def stored_events(self, side: str, label: str) -> np.ndarray:
         """Times of the stored events of ``side`` ("r"/"l") with ``label`` ("Foot Strike", "Foot Off")."""
@@ -86,8 +90,12 @@ def read_c3d_markers(path: str | Path) -> MarkerTrial:
     first = int(c3d["header"]["points"]["first_frame"])
     t = (first + np.arange(n_frames)) / rate
     markers: dict[str, np.ndarray] = {}
+    angles: dict[str, np.ndarray] = {}
     for i, label in enumerate(labels):
         name = label.split(":")[-1].strip()
+        if name.endswith("Angles"):
+            angles[name] = points[:3, i, :].T.copy()
+            continue
         xyz = points[:3, i, :].T * scale
         if residuals is not None:
             xyz[np.asarray(residuals[i]) < 0] = np.nan  # C3D: a negative residual marks an invalid sample
@@ -104,7 +112,7 @@ def read_c3d_markers(path: str | Path) -> MarkerTrial:
             side = {"left": "l", "right": "r"}.get(contexts[k].strip().lower(), contexts[k].strip().lower())
             # TIMES holds (minutes, seconds) per event.
             events.append((side, ev_labels[k].strip(), float(60.0 * times[0, k] + times[1, k])))
-    trial = MarkerTrial(t=t, markers=markers, up_axis=2, events=events, source=str(path))
+    trial = MarkerTrial(t=t, markers=markers, up_axis=2, events=events, source=str(path), angles=angles)
     trial.up_axis = vertical_axis(trial)
     return trial
 
