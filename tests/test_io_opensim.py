@@ -122,3 +122,16 @@ def test_space_separated_files_are_read(tmp_path: Path) -> None:
     table = read_mot(path)
     assert table.columns == ["a", "b"] and not table.in_degrees
     np.testing.assert_array_equal(table.data, [[1, 2], [3, 4]])
+
+
+def test_opensim4_state_columns_are_matched(tmp_path: Path) -> None:
+    columns = [
+        "/jointset/knee_r/knee_angle_r/value",
+        "/jointset/knee_r/knee_angle_r/speed",
+        "/jointset/ground_pelvis/pelvis_ty/value",
+    ]
+    write_mot(tmp_path / "states.sto", [0.0, 0.1], columns, [[-0.5, 1.0, 0.9], [-0.6, 1.2, 0.95]], in_degrees=False)
+    _, q, missing = read_coordinates(tmp_path / "states.sto")
+    assert len(missing) == 16
+    np.testing.assert_array_equal(q[:, COORDINATE_NAMES.index("knee_angle_r")], [-0.5, -0.6])
+    np.testing.assert_array_equal(q[:, COORDINATE_NAMES.index("pelvis_ty")], [0.9, 0.95])

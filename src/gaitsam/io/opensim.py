@@ -230,7 +230,8 @@ def read_coordinates(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str
         Coordinates in gaitsam order (:data:`~gaitsam.conventions.COORDINATE_NAMES`),
         SI (rad, m), OpenSim signs.  Angular columns are converted from degrees when
         the file says ``inDegrees=yes``; pelvis translations stay in metres.
-        A coordinate absent from the file is NaN.
+        A coordinate absent from the file is NaN.  OpenSim 4 state columns
+        (``/jointset/<joint>/<coordinate>/value``) are recognised; speeds are not read.
     missing : list of str
         The coordinates absent from the file.
 
@@ -240,19 +241,31 @@ def read_coordinates(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str
     table = read_mot(path)
     q = np.full((table.time.size, N_DOF), np.nan)
     missing: list[str] = []
+    used: set[str] = set()
     for i, coordinate in enumerate(COORDINATE_NAMES):
-        if coordinate not in table.columns:
+        column = _coordinate_column(table.columns, coordinate)
+        if column is None:
             missing.append(coordinate)
             continue
-        q[:, i] = table.column(coordinate)
+        q[:, i] = table.column(column)
+        used.add(column)
     if table.in_degrees:
         q = coordinates_from_degrees(q)
-    ignored = [c for c in table.columns if c not in COORDINATE_NAMES]
+    ignored = [c for c in table.columns if c not in used]
     if ignored:
         logger.info("%s: ignored columns not in the 18-DoF model: %s", path, ", ".join(ignored))
     if missing:
         logger.info("%s: coordinates absent from the file (NaN): %s", path, ", ".join(missing))
     return table.time.copy(), q, missing
+
+
+def _coordinate_column(columns: list[str], coordinate: str) -> str | None:
+    """The column holding ``coordinate``: its plain name (``.mot``) or, in OpenSim 4 state
+    files, a path ending in ``/<coordinate>/value`` (e.g. ``/jointset/hip_r/hip_flexion_r/value``)."""
+    if coordinate in columns:
+        return coordinate
+    matches = [c for c in columns if c.endswith(f"/{coordinate}/value")]
+    return matches[0] if len(matches) == 1 else None
 
 
 def write_coordinates(path: str | Path, t: np.ndarray, q: np.ndarray, *, name: str = "Coordinates") -> Path:
