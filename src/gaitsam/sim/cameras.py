@@ -1,0 +1,270 @@
+"""Cameras and marker observations: what a real ArUco pipeline would report.
+
+Each camera (default: two 1080p USB cameras at 60 Hz behind the treadmill, as in
+the paper) captures frames at its own times.  For each frame and marker:
+
+1. the marker is *seen* only if it faces the camera: the angle between its normal
+   (marker +Z) and the ray to the camera is below ``max_view_angle_deg`` (beyond it
+   ArUco fails to decode the bits; this is what loses the heel markers just after
+   toe-off, when the plantar-flexed heel faces the floor behind it, paper Sec. IV),
+   all four corners are inside the image and its side spans ``min_side_px`` pixels;
+   a seen marker is still missed at random with ``miss_probability``;
+2. its four corners are projected and disturbed by Gaussian pixel noise whose
+   standard deviation grows with obliquity, ``σ = σ_0 (1 + k (1/cos θ − 1))``
+   (foreshortened edges localise worse);
+3. the pose comes from ``cv2.solvePnPGeneric(SOLVEPNP_IPPE_SQUARE)`` on those
+   corners, which gives both planar solutions (Collins & Bartoli 2014): the best is
+   reported and the other is the ``alt_*`` pose.  Depth noise then grows with the
+   squared distance and orientation noise with the viewing geometry, as in real
+   ArUco data, and the flip happens by itself when noise makes the mirrored pose fit
+   better; ``flip_probability`` adds flips on top (main and alt swapped);
+4. the pose is expressed in R0 through the *calibrated* camera extrinsics, which
+   differ from the truth by ``extrinsic_position_std`` / ``extrinsic_rotation_std_deg``.
+
+Frame timestamps are on the camera clock: true capture time + clock offset +
+Gaussian jitter; frames are dropped at random with ``drop_probability``.
+With zero noise the reported pose is the exact truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from gaitsam.conventions import DEG2RAD, pose_matrix
+from gaitsam.vision.camera import Camera
+from gaitsam.vision.detect import marker_object_points
+
+
+@dataclass
+class CameraConfig:
+    """One camera.
+
+    Attributes
+    ----------
+    name : str
+    position : list of 3 floats
+        Optical centre in R0 (m).
+    look_at : list of 3 floats
+        A point on the optical axis (m).
+    image_size : list of 2 ints
+        Width, height (px).
+    focal_px : float
+        Focal length (px); 1400 px is a 1080p USB webcam with a 69° horizontal field.
+    rate_hz : float
+    start_time : float
+        True time of the first capture (s).
+    """
+
+    name: str = "camera"
+    position: list[float] = field(default_factory=lambda: [-2.0, 0.7, 0.3])
+    look_at: list[float] = field(default_factory=lambda: [0.0, 0.5, 0.0])
+    image_size: list[int] = field(default_factory=lambda: [1920, 1080])
+    focal_px: float = 1400.0
+    rate_hz: float = 60.0
+    start_time: float = 0.0
+
+    def w_T_camera(self) -> np.ndarray:
+        """Camera pose in R0 (OpenCV camera frame: X right, Y down, Z along the optical axis)."""
+        c = np.asarray(self.position, dtype=float)
+        z = np.asarray(self.look_at, dtype=float) - c
+        z /= np.linalg.norm(z)
+        x = np.cross(z, [0.0, 1.0, 0.0])
+        if np.linalg.norm(x) < 1e-6:
+            raise ValueError(f"camera {self.name}: look_at is straight up or down from position")
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        return pose_matrix(np.column_stack([x, y, z]), c)
+
+    def camera(self, w_T_camera: np.ndarray | None = None) -> Camera:
+        w, h = self.image_size
+        K = np.array([[self.focal_px, 0.0, (w - 1) / 2.0], [0.0, self.focal_px, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+        return Camera(
+            camera_matrix=K,
+            image_size=(w, h),
+            name=self.name,
+            w_T_camera=self.w_T_camera() if w_T_camera is None else w_T_camera,
+        )
+
+
+def default_cameras() -> list[CameraConfig]:
+    """Two cameras 2 m behind the treadmill, either side of the walker, 0.7 m high."""
+    return [
+        CameraConfig(name="cam0", position=[-2.0, 0.7, -0.35], look_at=[0.0, 0.45, 0.0]),
+        CameraConfig(name="cam1", position=[-2.0, 0.7, 0.35], look_at=[0.0, 0.45, 0.0], start_time=0.004),
+    ]
+
+
+@dataclass
+class MarkerObservationConfig:
+    """Detection and pose errors of the ArUco markers.
+
+    Attributes
+    ----------
+    corner_noise_px : float
+        Corner localisation noise of a face-on marker (px, per coordinate).
+    obliquity_noise_gain : float
+        ``k`` in ``σ = σ_0 (1 + k (1/cos θ − 1))``.
+    max_view_angle_deg : float
+        Beyond this angle between marker normal and camera ray the marker is lost.
+    min_side_px : float
+        Smallest detectable marker side (px).
+    image_margin_px : float
+        Corners closer than this to the image border are not detected.
+    miss_probability : float
+        Random missed detection of a visible marker.
+    flip_probability : float
+        Extra IPPE flips: the mirrored pose reported as the main solution.
+    extrinsic_position_std, extrinsic_rotation_std_deg : float
+        Error of the calibrated camera poses used to express marker poses in R0.
+    timestamp_jitter_std : float
+        Frame timestamp noise (s).
+    drop_probability : float
+        Dropped frames (the whole frame of one camera).
+    """
+
+    corner_noise_px: float = 0.0
+    obliquity_noise_gain: float = 0.0
+    max_view_angle_deg: float = 90.0
+    min_side_px: float = 0.0
+    image_margin_px: float = 0.0
+    miss_probability: float = 0.0
+    flip_probability: float = 0.0
+    extrinsic_position_std: float = 0.0
+    extrinsic_rotation_std_deg: float = 0.0
+    timestamp_jitter_std: float = 0.0
+    drop_probability: float = 0.0
+
+
+@dataclass
+class CameraCapture:
+    """The true and recorded times of one camera's frames."""
+
+    frame: np.ndarray  # capture indices kept (dropped frames removed)
+    t_true: np.ndarray
+    t_recorded: np.ndarray
+
+
+def capture_times(
+    config: CameraConfig, obs: MarkerObservationConfig, duration: float, clock_offset: float, rng: np.random.Generator
+) -> CameraCapture:
+    """True capture times in ``[0, duration)``, recorded (camera-clock) times and kept frames."""
+    period = 1.0 / config.rate_hz
+    frame = np.arange(int(np.floor((duration - config.start_time) / period)) + 1)
+    t_true = config.start_time + frame * period
+    keep = t_true < duration
+    jitter = np.clip(rng.normal(0.0, obs.timestamp_jitter_std, frame.size), -0.4 * period, 0.4 * period)
+    dropped = rng.random(frame.size) < obs.drop_probability
+    keep &= ~dropped
+    return CameraCapture(frame=frame[keep], t_true=t_true[keep], t_recorded=(t_true + clock_offset + jitter)[keep])
+
+
+def perturbed_extrinsics(w_T_camera: np.ndarray, obs: MarkerObservationConfig, rng: np.random.Generator) -> np.ndarray:
+    """The camera pose calibration would report (a right perturbation of the truth)."""
+    d = np.eye(4)
+    d[:3, :3] = Rotation.from_rotvec(rng.normal(0.0, obs.extrinsic_rotation_std_deg * DEG2RAD, 3)).as_matrix()
+    d[:3, 3] = rng.normal(0.0, obs.extrinsic_position_std, 3)
+    return w_T_camera @ d
+
+
+@dataclass
+class MarkerRows:
+    """Observations of one marker by one camera (rows of ``markers.csv``), pre-session."""
+
+    index: np.ndarray  # which capture of the camera
+    w_T_marker: np.ndarray
+    reproj_error: np.ndarray
+    w_T_alt: np.ndarray
+    alt_reproj_error: np.ndarray
+    corners: np.ndarray
+    flipped: np.ndarray  # bool: the main pose is the mirrored one
+    view_angle: np.ndarray  # rad, for every capture (seen or not)
+    visible: np.ndarray  # bool, for every capture: geometry allowed detection
+
+
+def _project(K: np.ndarray, c_points: np.ndarray) -> np.ndarray:
+    uvw = c_points @ K.T
+    return uvw[..., :2] / uvw[..., 2:3]
+
+
+def observe_marker(
+    camera: Camera,
+    w_T_camera_true: np.ndarray,
+    w_T_camera_est: np.ndarray,
+    w_T_marker: np.ndarray,
+    marker_size: float,
+    obs: MarkerObservationConfig,
+    rng: np.random.Generator,
+) -> MarkerRows:
+    """Simulate detection and pose estimation of one marker along ``w_T_marker`` (N, 4, 4)."""
+    n = w_T_marker.shape[0]
+    K = camera.camera_matrix
+    c_T_w = np.linalg.inv(w_T_camera_true)
+    c_T_m = c_T_w @ w_T_marker
+    obj = marker_object_points(marker_size)
+    corners_c = np.einsum("nij,kj->nki", c_T_m[:, :3, :3], obj) + c_T_m[:, None, :3, 3]
+    in_front = np.all(corners_c[..., 2] > 0.05, axis=1)
+    corners = _project(K, np.where(in_front[:, None, None], corners_c, 1.0))
+    # Viewing angle: marker normal against the ray from the marker to the camera.
+    normal_c = c_T_m[:, :3, 2]
+    to_camera = -c_T_m[:, :3, 3]
+    cos_view = np.einsum("ni,ni->n", normal_c, to_camera) / np.linalg.norm(to_camera, axis=1)
+    view_angle = np.arccos(np.clip(cos_view, -1.0, 1.0))
+    w, h = camera.image_size
+    m = obs.image_margin_px
+    inside = np.all((corners[..., 0] >= m) & (corners[..., 0] <= w - 1 - m), axis=1) & np.all(
+        (corners[..., 1] >= m) & (corners[..., 1] <= h - 1 - m), axis=1
+    )
+    side = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=2).min(axis=1)
+    visible = in_front & inside & (view_angle < obs.max_view_angle_deg * DEG2RAD) & (side >= obs.min_side_px)
+    detected = visible & (rng.random(n) >= obs.miss_probability)
+    idx = np.flatnonzero(detected)
+    sigma = obs.corner_noise_px * (1.0 + obs.obliquity_noise_gain * (1.0 / np.maximum(cos_view, 1e-3) - 1.0))
+    noisy = corners[idx] + rng.normal(size=(idx.size, 4, 2)) * sigma[idx, None, None]
+    flip_extra = rng.random(idx.size) < obs.flip_probability
+    exact = obs.corner_noise_px == 0.0
+    main = np.empty((idx.size, 4, 4))
+    alt = np.full((idx.size, 4, 4), np.nan)
+    err = np.zeros(idx.size)
+    alt_err = np.full(idx.size, np.nan)
+    flipped = np.zeros(idx.size, dtype=bool)
+    for j, k in enumerate(idx):
+        ok, rvecs, tvecs, errors = cv2.solvePnPGeneric(
+            obj, noisy[j].reshape(4, 1, 2), K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+        )
+        sols = [pose_matrix(cv2.Rodrigues(r)[0], tv.ravel()) for r, tv in zip(rvecs, tvecs)] if ok else []
+        errs = [float(e) for e in np.asarray(errors).ravel()] if ok else []
+        if exact:
+            # Zero noise: report the exact pose; the IPPE solution farther from it is the alternative.
+            truth = c_T_m[k]
+            main[j], err[j] = truth, 0.0
+            if len(sols) == 2:
+                far = int(np.argmax([np.linalg.norm(S[:3, :3] - truth[:3, :3]) for S in sols]))
+                alt[j], alt_err[j] = sols[far], errs[far]
+        else:
+            main[j], err[j] = sols[0], errs[0]
+            if len(sols) > 1:
+                alt[j], alt_err[j] = sols[1], errs[1]
+            # The chosen solution is mirrored when its normal is closer to the other's truth.
+            if len(sols) > 1:
+                d_main = np.linalg.norm(sols[0][:3, 2] - c_T_m[k, :3, 2])
+                d_alt = np.linalg.norm(sols[1][:3, 2] - c_T_m[k, :3, 2])
+                flipped[j] = d_main > d_alt
+        if flip_extra[j] and np.isfinite(alt[j]).all():
+            main[j], alt[j] = alt[j].copy(), main[j].copy()
+            err[j], alt_err[j] = alt_err[j], err[j]
+            flipped[j] = not flipped[j]
+    return MarkerRows(
+        index=idx,
+        w_T_marker=w_T_camera_est @ main,
+        reproj_error=err,
+        w_T_alt=np.einsum("ij,njk->nik", w_T_camera_est, alt),
+        alt_reproj_error=alt_err,
+        corners=noisy,
+        flipped=flipped,
+        view_angle=view_angle,
+        visible=visible,
+    )

@@ -1,0 +1,312 @@
+"""Assemble a simulated :class:`~gaitsam.session.Session` with its truth.
+
+The stages, each in its own module: true motion (:mod:`.motion`), true and
+calibrated subject (:mod:`.anthropometry`), soft-tissue artefact (:mod:`.sta`),
+true sensor kinematics (:mod:`.sensors`), IMU errors (:mod:`.imu`), cameras and
+marker observations (:mod:`.cameras`).
+
+Every random stage draws from its own generator ``default_rng([seed, stage])``:
+switching one noise source off leaves every other draw unchanged, and a seed
+always gives the same session.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gaitsam.conventions import COORDINATE_INDEX, UNIT_NAMES, pose_to_position_quat
+from gaitsam.model import LowerLimbModel
+from gaitsam.session import ImuStream, MarkerObservations, Session, SessionTruth
+from gaitsam.sim.anthropometry import calibrated_subject, sample_subject
+from gaitsam.sim.cameras import capture_times, observe_marker, perturbed_extrinsics
+from gaitsam.sim.config import SimConfig, load_preset
+from gaitsam.sim.imu import simulate_sensor
+from gaitsam.sim.motion import GaitCycleTemplate, TreadmillGait, load_template, nominal_cycle
+from gaitsam.sim.sensors import marker_poses, unit_poses, unit_truth
+from gaitsam.sim.sta import build_artefacts
+
+logger = logging.getLogger(__name__)
+
+# One random stream per stage (the second entry of the seed sequence).
+_STREAM = {
+    "subject": 1,
+    "calibration": 2,
+    "motion": 3,
+    "sta": 4,
+    "imu": 5,
+    "cameras": 6,
+    "markers": 7,
+    "clock": 8,
+}
+
+FOOT_POINTS = ("heel_r", "heel_l", "toe_r", "toe_l")
+STANCE_HEIGHT = 0.01
+"""A heel within this height (m) of its lowest point is taken as on the belt."""
+
+
+def _rng(seed: int, stage: str, *extra: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), _STREAM[stage], *extra])
+
+
+@dataclass
+class TreadmillSetup:
+    """How a template was placed on the treadmill for one subject."""
+
+    template: GaitCycleTemplate
+    pelvis_height: float
+    belt_speed: float
+    stance_heel_velocity_std: float
+
+
+def place_on_treadmill(template: GaitCycleTemplate, model: LowerLimbModel) -> TreadmillSetup:
+    """Align the phase to right heel strike, put the feet on the floor, derive the belt speed.
+
+    - Phase 0 is the right heel strike of Zeni et al. 2008 (Gait Posture 27:710): the
+      right heel most forward relative to the sacrum.
+    - ``pelvis_ty`` is set so that the lowest foot point of the cycle touches y = 0.
+    - The belt speed is minus the mean forward velocity of the heels while on the belt,
+      so the stance foot moves backwards at belt speed.
+    """
+    t, q, v = nominal_cycle(template)
+    heel = model.point_positions_batch(q, "heel_r")
+    sacrum = model.point_positions_batch(q, "sacrum")
+    k = int(np.argmax(heel[:, 0] - sacrum[:, 0]))
+    aligned = template.shifted(2 * np.pi * t[k] / template.stride_time)
+    t, q, v = nominal_cycle(aligned)
+    ty = COORDINATE_INDEX["pelvis_ty"]
+    q[:, ty] = 0.0
+    lowest = min(model.point_positions_batch(q, p)[:, 1].min() for p in FOOT_POINTS)
+    height = -float(lowest)
+    q[:, ty] = height
+    velocities = []
+    for side in ("r", "l"):
+        y = model.point_positions_batch(q, f"heel_{side}")[:, 1]
+        on_belt = y < y.min() + STANCE_HEIGHT
+        frame = model.point_frame(f"heel_{side}")
+        for k in np.flatnonzero(on_belt):
+            velocities.append(model.frame_velocity(q[k], v[k], frame)[0][0])
+    velocities = np.asarray(velocities)
+    return TreadmillSetup(
+        template=aligned,
+        pelvis_height=height,
+        belt_speed=float(-velocities.mean()),
+        stance_heel_velocity_std=float(velocities.std()),
+    )
+
+
+def simulate_session(
+    preset: str | Path | SimConfig = "paper2021",
+    *,
+    duration: float = 60.0,
+    seed: int = 1,
+    name: str | None = None,
+) -> Session:
+    """Simulate one treadmill trial: see :mod:`gaitsam.sim` for what it contains."""
+    config = load_preset(preset)
+    if not duration > 0:
+        raise ValueError(f"duration = {duration!r} s must be > 0")
+    return Simulator(config, seed=seed).simulate(duration, name=name)
+
+
+class Simulator:
+    """Builds sessions from one :class:`SimConfig` and seed.
+
+    Attributes (after :meth:`simulate`)
+    -----------------------------------
+    true_subject_, subject_ : Subject
+    gait_ : TreadmillGait
+    setup_ : TreadmillSetup
+    """
+
+    def __init__(self, config: SimConfig, *, seed: int = 1) -> None:
+        self.config = config
+        self.seed = int(seed)
+
+    def simulate(self, duration: float, *, name: str | None = None) -> Session:
+        cfg, seed = self.config, self.seed
+        mc = cfg.motion
+        template = load_template(
+            mc.source, stride_time=mc.stride_time if mc.stride_time > 0 else None, left_phase=mc.left_phase
+        )
+        true_subject = sample_subject(cfg.anthropometry, _rng(seed, "subject"), name=f"sim_{cfg.name}_{seed}")
+        subject = calibrated_subject(true_subject, cfg.calibration, _rng(seed, "calibration"))
+        model = LowerLimbModel(true_subject)
+        setup = place_on_treadmill(template, model)
+        rng_motion = _rng(seed, "motion")
+        gait = TreadmillGait(
+            setup.template,
+            cfg.variability,
+            rng_motion,
+            stride_time=mc.stride_time if mc.stride_time > 0 else None,
+            pelvis_height=setup.pelvis_height,
+            start_phase=float(rng_motion.uniform(0.0, 2 * np.pi)),
+        )
+        self.true_subject_, self.subject_, self.gait_, self.setup_ = true_subject, subject, gait, setup
+
+        # ---------------------------------------------------------------- truth at IMU times
+        rate = cfg.imu.rate_hz
+        t_imu = np.arange(int(np.floor(duration * rate))) / rate
+        Q, V, A = gait.evaluate(t_imu)
+        artefacts = build_artefacts(cfg.sta, _rng(seed, "sta"), Q)
+        sensors: dict[str, np.ndarray] = {"v": V, "a": A}
+        imu: dict[str, ImuStream] = {}
+        for u, unit in enumerate(UNIT_NAMES):
+            art = None if artefacts is None else artefacts[unit]
+            truth = unit_truth(model, unit, t_imu, Q, V, A, art)
+            acc = simulate_sensor(truth.specific_force, rate, cfg.imu.accelerometer, _rng(seed, "imu", u, 0))
+            gyro = simulate_sensor(truth.gyro, rate, cfg.imu.gyroscope, _rng(seed, "imu", u, 1))
+            imu[unit] = ImuStream(t=t_imu, acc=acc.calibrated, gyro=gyro.calibrated)
+            sensors[f"{unit}__w_T_unit"] = truth.w_T_unit
+            sensors[f"{unit}__w_T_imu"] = truth.w_T_imu
+            sensors[f"{unit}__w_v_imu"] = truth.w_v_imu
+            sensors[f"{unit}__gyro"] = truth.gyro
+            sensors[f"{unit}__acc"] = truth.specific_force
+            for label, out in (("acc", acc), ("gyro", gyro)):
+                sensors[f"{unit}__{label}_raw"] = out.raw
+                sensors[f"{unit}__{label}_white_noise"] = out.white_noise
+                sensors[f"{unit}__{label}_bias_walk"] = out.bias_walk
+                sensors[f"{unit}__{label}_saturated"] = out.saturated
+                sensors[f"{unit}__{label}_M"] = out.true_intrinsics.M
+                sensors[f"{unit}__{label}_b"] = out.true_intrinsics.b
+                sensors[f"{unit}__{label}_M_calibrated"] = out.estimated_intrinsics.M
+                sensors[f"{unit}__{label}_b_calibrated"] = out.estimated_intrinsics.b
+
+        # ---------------------------------------------------------------- cameras
+        clock = cfg.clock
+        rng_clock = _rng(seed, "clock")
+        offset = clock.imu_to_camera_offset
+        reported_offset = offset + rng_clock.normal(0.0, clock.offset_calibration_std) if clock.report_offset else None
+        rows: list[dict] = []
+        cameras: dict[str, np.ndarray] = {}
+        for c, cam_cfg in enumerate(cfg.cameras):
+            rng_cam = _rng(seed, "cameras", c)
+            w_T_cam = cam_cfg.w_T_camera()
+            w_T_cam_est = perturbed_extrinsics(w_T_cam, cfg.markers, rng_cam)
+            camera = cam_cfg.camera(w_T_cam)
+            cameras[cam_cfg.name] = w_T_cam_est
+            capture = capture_times(cam_cfg, cfg.markers, duration, offset, rng_cam)
+            sensors[f"camera__{cam_cfg.name}__w_T_camera"] = w_T_cam
+            sensors[f"camera__{cam_cfg.name}__camera_matrix"] = camera.camera_matrix
+            sensors[f"camera__{cam_cfg.name}__image_size"] = np.asarray(camera.image_size)
+            sensors[f"camera__{cam_cfg.name}__frame"] = capture.frame
+            sensors[f"camera__{cam_cfg.name}__t_true"] = capture.t_true
+            Qc, Vc, Ac = gait.evaluate(capture.t_true)
+            for u, unit in enumerate(UNIT_NAMES):
+                art = None if artefacts is None else artefacts[unit]
+                w_T_unit = unit_poses(model, unit, capture.t_true, Qc, art, Vc, Ac)
+                placement = true_subject.units[unit]
+                for r, (role, w_T_marker) in enumerate(marker_poses(model, unit, w_T_unit).items()):
+                    got = observe_marker(
+                        camera,
+                        w_T_cam,
+                        w_T_cam_est,
+                        w_T_marker,
+                        placement.marker_size,
+                        cfg.markers,
+                        _rng(seed, "markers", c, u, r),
+                    )
+                    rows.append(
+                        {
+                            "camera": cam_cfg.name,
+                            "unit": unit,
+                            "role": role,
+                            "marker_id": placement.marker_ids[role],
+                            "t": capture.t_recorded[got.index],
+                            "frame": capture.frame[got.index],
+                            "t_true": capture.t_true[got.index],
+                            "obs": got,
+                            "w_T_true": w_T_marker[got.index],
+                        }
+                    )
+        markers, marker_truth = _assemble_markers(rows)
+        sensors.update(marker_truth)
+        sensors["belt_speed"] = np.asarray(setup.belt_speed)
+        sensors["imu_to_camera_offset"] = np.asarray(offset)
+        sensors["right_heel_strikes"] = gait.heel_strike_times(duration)
+        sensors["phase"] = gait.phase(t_imu)[0]
+
+        metadata = {
+            "name": name or f"sim_{cfg.name}_seed{seed}",
+            "description": f"simulated treadmill walking, preset {cfg.name}, seed {seed}, {duration:g} s",
+            "simulated": True,
+            "preset": cfg.name,
+            "seed": seed,
+            "duration": float(duration),
+            "motion_source": setup.template.source,
+            "motion_unmapped": list(setup.template.unmapped),
+            "motion_filled": list(setup.template.filled),
+            "stride_time": float(gait.stride_time),
+        }
+        return Session(
+            imu=imu,
+            markers=markers,
+            subject=subject,
+            truth=SessionTruth(t=t_imu, q=Q, subject=true_subject, sensors=sensors),
+            metadata=metadata,
+            belt_speed=setup.belt_speed,
+            cameras=cameras,
+            imu_to_camera_offset=reported_offset,
+        )
+
+
+def _assemble_markers(rows: list[dict]) -> tuple[MarkerObservations, dict[str, np.ndarray]]:
+    """Stack the per-marker rows, sort them as ``markers.csv`` is, and keep their truth."""
+    if not rows or sum(len(r["t"]) for r in rows) == 0:
+        return MarkerObservations.empty(), {}
+
+    def cat(key):
+        return np.concatenate([r[key] for r in rows])
+
+    def rep(key):
+        return np.concatenate([np.full(len(r["t"]), r[key]) for r in rows])
+
+    W = np.concatenate([r["obs"].w_T_marker for r in rows])
+    W_alt = np.concatenate([r["obs"].w_T_alt for r in rows])
+    p, q = pose_to_position_quat(W)
+    has_alt = np.isfinite(W_alt).all(axis=(1, 2))
+    p_alt = np.full((W.shape[0], 3), np.nan)
+    q_alt = np.full((W.shape[0], 4), np.nan)
+    if has_alt.any():
+        p_alt[has_alt], q_alt[has_alt] = pose_to_position_quat(W_alt[has_alt])
+    obs = MarkerObservations(
+        t=cat("t"),
+        frame=cat("frame"),
+        camera=rep("camera"),
+        unit=rep("unit"),
+        role=rep("role"),
+        marker_id=rep("marker_id"),
+        position=p,
+        quaternion=q,
+        reproj_error=np.concatenate([r["obs"].reproj_error for r in rows]),
+        alt_position=p_alt,
+        alt_quaternion=q_alt,
+        alt_reproj_error=np.concatenate([r["obs"].alt_reproj_error for r in rows]),
+        corners=np.concatenate([r["obs"].corners for r in rows]),
+    )
+    truth = {
+        "markers__t_true": cat("t_true"),
+        "markers__w_T_true": np.concatenate([r["w_T_true"] for r in rows]),
+        "markers__flipped": np.concatenate([r["obs"].flipped for r in rows]),
+    }
+    # The same order as MarkerObservations.sorted(), applied to the truth columns too.
+    order = _sort_order(obs)
+    return obs.select(order), {k: v[order] for k, v in truth.items()}
+
+
+def _sort_order(obs: MarkerObservations) -> np.ndarray:
+    probe = MarkerObservations(
+        t=obs.t,
+        frame=np.arange(len(obs)),  # carries the row index through the sort
+        camera=obs.camera,
+        unit=obs.unit,
+        role=obs.role,
+        marker_id=obs.marker_id,
+        position=obs.position,
+        quaternion=obs.quaternion,
+    )
+    # sorted() orders by (t, camera, unit, role, marker_id); frame never enters the key.
+    return probe.sorted().frame
