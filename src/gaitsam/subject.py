@@ -174,6 +174,10 @@ class Subject:
     mass: float = 72.0
 
     def __post_init__(self) -> None:
+        self._coerce()
+        self.validate()
+
+    def _coerce(self) -> None:
         for attr in (
             "hip_centre_r",
             "hip_centre_l",
@@ -183,7 +187,6 @@ class Subject:
             "toe_point_l",
         ):
             setattr(self, attr, np.asarray(getattr(self, attr), dtype=float).reshape(3))
-        self.validate()
 
     # ------------------------------------------------------------------ checks
     def validate(self, source: str = "subject") -> None:
@@ -328,7 +331,7 @@ class Subject:
         for k, v in kwargs.items():
             setattr(subject, k, np.asarray(v, dtype=float) if isinstance(v, list) else float(v))
         subject.units = units
-        subject.__post_init__()
+        subject._coerce()
         subject.validate(source)
         return subject
 
