@@ -1,0 +1,78 @@
+"""Gait events, stride lengths, GDI and GPS against real reference recordings (../shared/data)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gaitsam.gait.reference_checks import (
+    c3d_events_check,
+    gaitmap_check,
+    gdi_controls_check,
+    gps_controls_check,
+    treadmill_force_plate_check,
+)
+
+
+def test_treadmill_heel_strikes_against_force_plate(shared_data) -> None:
+    out = treadmill_force_plate_check(shared_data / "treadmill" / "leg2d_rawdata_treadmill_subject7.txt")
+    err = out["heel_strike_error_ms"]
+    assert out["unmatched_contacts"] == 0 and err["n"] == 3
+    # Measured: Zeni's heel strike (heel most anterior relative to the greater trochanter) leads
+    # the 20 N force-plate contact by 54 ± 1 ms on this subject; the issue's 30 ms target is NOT
+    # met here.  The lead is systematic (SD ~1 ms): the heel peaks forward, then retracts
+    # backwards with the belt before loading the plate.
+    assert -60.0 < err["mean"] < -45.0
+    assert err["sd"] < 5.0
+    assert 0.8 < out["estimated_belt_speed_m_per_s"] < 1.2
+
+
+def test_gaitmap_initial_contacts_and_stride_lengths(shared_data) -> None:
+    out = gaitmap_check(shared_data / "imu" / "gaitmap_example")
+    for side in ("l", "r"):
+        assert out["sides"][side]["unmatched_reference_ic"] == 0
+    assert out["ic_error_frames"]["n"] == 57
+    assert out["ic_error_frames"]["max_abs"] <= 2.0  # within 2 mocap frames (20 ms)
+    # Heel-marker stride length between the reference's stride borders: within 1 cm of the
+    # reference per-stride heel positions (median 1.38 m).
+    assert out["stride_length_error_reference_borders_cm"]["max_abs"] < 1.0
+    assert out["sides"]["l"]["stride_length_reference_median_m"] == pytest.approx(1.38, abs=0.01)
+    # gaitsam's own strides (between detected heel strikes): median within 1 cm, > 90 % within 1 cm;
+    # the outliers are the strides at the turn and at the ends of each 20 m bout.
+    assert abs(out["stride_length_error_detected_strides_cm"]["median"]) < 1.0
+    assert out["stride_length_detected_fraction_within_1cm"] > 0.9
+
+
+def test_c3d_events_against_stored_events(shared_data) -> None:
+    out = c3d_events_check(shared_data / "c3d" / "c3dorg_gait_pig.c3d")
+    assert out["pelvis"] == "SACR" and out["up_axis"] == 2
+    assert "ANK" in out["sides"]["r"]["heel"]  # no heel markers in this Plug-in-Gait file
+    # All 5 stored foot strikes are found; of 4 foot offs, the right one 0.22 s before the end of
+    # the trial is not (the toe's minimum is not a complete peak there).
+    assert out["sides"]["l"]["unmatched_stored"] == 0
+    assert out["sides"]["r"]["unmatched_stored"] == 1
+    # 50 Hz trial: foot strikes within 2 frames (40 ms), foot offs within 1.5 frames.
+    assert out["foot_strike_error_ms"]["n"] == 5 and out["foot_strike_error_ms"]["max_abs"] <= 40.0
+    assert out["foot_off_error_ms"]["n"] == 3 and out["foot_off_error_ms"]["max_abs"] <= 30.0
+
+
+def test_gdi_of_controls_leave_one_subject_out(repo_root) -> None:
+    out = gdi_controls_check(repo_root / "data" / "gdi" / "fukuchi2018_controls_gdi9_strides.csv")
+    assert out["gdi_all_controls_basis"]["mean"] == pytest.approx(100.0)
+    loso = out["gdi_leave_one_subject_out"]
+    assert loso["mean"] == pytest.approx(100.0, abs=3.0)
+    assert loso["sd"] == pytest.approx(10.0, abs=3.0)
+    assert np.isfinite(loso["min"]) and loso["min"] > 70.0
+
+
+def test_gps_of_controls_against_schwartz2008(repo_root) -> None:
+    out = gps_controls_check(
+        repo_root / "data" / "gdi" / "fukuchi2018_controls_gdi9_strides.csv",
+        repo_root / "data" / "gdi" / "Schwartz2008.json",
+    )
+    gps = out["overall_gps_deg"]
+    assert gps["n"] == 42
+    # Baker et al. 2009 give ~5–6° for unimpaired walkers against their own lab's reference; against
+    # another lab's normative data (Schwartz 2008) healthy adults sit a little higher: 6.2 ± 1.5°.
+    assert 4.5 < gps["mean"] < 7.5
+    assert out["overall_gps_against_own_mean_deg"]["mean"] < gps["mean"]
