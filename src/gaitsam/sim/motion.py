@@ -230,7 +230,7 @@ def template_from_mot(path: str | Path, *, harmonics: int = MOT_HARMONICS) -> Ga
     return GaitCycleTemplate(
         coefficients=coefficients,
         stride_time=1.0 / f0,
-        source=f"{path.name} (overground speed {speed:.2f} m/s removed)",
+        source=f"{path.name} (mean forward progression {speed:+.3f} m/s removed)",
         filled=list(missing),
     )
 
@@ -284,7 +284,7 @@ def _fit_cycle_curve(percent: np.ndarray, values: np.ndarray, harmonics: int, sh
         values = values - closing * (x - x[0]) / (x[-1] - x[0])
         x, values = x[:-1], values[:-1]
     phi = 2.0 * np.pi * (x + shift)
-    return _fit_fourier(phi, values, harmonics)[0]
+    return _fit_fourier(phi, values[:, None], harmonics)[0]
 
 
 def template_from_cycle_table(

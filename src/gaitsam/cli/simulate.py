@@ -1,0 +1,83 @@
+"""``gaitsam simulate``: write a simulated treadmill session with its truth.
+
+Examples::
+
+    gaitsam simulate --preset paper2021 --duration 60 --seed 1 --out sessions/sim01
+    gaitsam simulate --preset my_lab.toml --motion my_walk_ik.mot --out sessions/mine
+    gaitsam simulate --print-preset hard > my_lab.toml     # a preset to copy and edit
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+from pathlib import Path
+
+from gaitsam.cli import CliError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="simulate a VIMU treadmill session with known truth",
+        description=(
+            "Simulate treadmill walking driven by real gait data and write a gaitsam session folder: "
+            "IMU streams, marker observations, the calibrated subject, and truth/ (true coordinates, "
+            "true subject and sensor truth).  Deterministic for a seed."
+        ),
+    )
+    p.add_argument("--preset", default="paper2021", help="ideal, paper2021, hard, or a preset TOML (default paper2021)")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds of walking (default 60)")
+    p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.add_argument("--out", type=Path, help="session folder to write (replaced if it exists)")
+    p.add_argument(
+        "--motion",
+        help="drive the simulation with this motion: an OpenSim .mot in the 18 gaitsam coordinates, "
+        "a cycle-averaged angle table (Fukuchi layout), or gait2392 / fukuchi",
+    )
+    p.add_argument("--stride-time", type=float, help="mean stride time (s); default: the motion's own")
+    p.add_argument("--name", help="session name (default sim_<preset>_seed<seed>)")
+    p.add_argument("--print-preset", metavar="PRESET", help="print a preset's TOML (to copy and edit) and exit")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from gaitsam.sim import PRESETS, load_preset
+    from gaitsam.sim.config import preset_path
+    from gaitsam.sim.simulate import Simulator
+
+    if args.print_preset:
+        if args.print_preset not in PRESETS:
+            raise CliError(f"unknown preset {args.print_preset!r}; presets are {', '.join(PRESETS)}")
+        print(preset_path(args.print_preset).read_text(encoding="utf-8"), end="")
+        return 0
+    if args.out is None:
+        raise CliError("give --out DIR, the session folder to write")
+    if not args.duration > 0:
+        raise CliError(f"--duration {args.duration} must be > 0 seconds")
+    config = load_preset(args.preset)
+    motion = config.motion
+    if args.motion:
+        motion = dataclasses.replace(motion, source=args.motion)
+    if args.stride_time is not None:
+        if not args.stride_time > 0:
+            raise CliError(f"--stride-time {args.stride_time} must be > 0 seconds")
+        motion = dataclasses.replace(motion, stride_time=args.stride_time)
+    config = dataclasses.replace(config, motion=motion)
+    logging.basicConfig(level=logging.WARNING, format="gaitsam simulate: %(message)s")
+    session = Simulator(config, seed=args.seed).simulate(args.duration, name=args.name)
+    session.save(args.out)
+    meta = session.metadata
+    print(f"wrote {args.out}: {args.duration:g} s of {meta['preset']} walking, seed {args.seed}")
+    print(
+        f"  motion: {meta['motion_source']}, stride time {meta['stride_time']:.3f} s, belt {session.belt_speed:.3f} m/s"
+    )
+    if meta["motion_unmapped"]:
+        print(f"  not mapped to the 18-DoF model: {', '.join(meta['motion_unmapped'])}")
+    if meta["motion_filled"]:
+        print(f"  absent from the motion (filled from Gait2392 or held at zero): {', '.join(meta['motion_filled'])}")
+    print(
+        f"  {len(session.markers)} marker observations from {len(session.cameras)} cameras; truth in {args.out / 'truth'}"
+    )
+    return 0
