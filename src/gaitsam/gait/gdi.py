@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Final
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from gaitsam.gait.normalise import GDI_POINTS, resample_cycle
 from gaitsam.gait.stride_table import StrideKinematics
@@ -164,8 +165,16 @@ def build_gdi_basis(
             f"{len(controls)} control strides are too few for {n_features} gait features; "
             f"give at least {min_controls} (Schwartz & Rozumalski used 166 controls)"
         )
-    G = gait_matrix(controls)
-    _, s, vt = np.linalg.svd(G, full_matrices=False)
+    return basis_from_gait_matrix(gait_matrix(controls), n_features=n_features, source=source)
+
+
+def basis_from_gait_matrix(G: np.ndarray, *, n_features: int = N_FEATURES, source: str = "") -> GdiBasis:
+    """:func:`build_gdi_basis` on an already validated control gait matrix (rows = strides)."""
+    if G.shape[0] <= n_features:
+        raise GdiError(f"{G.shape[0]} control strides are too few for {n_features} gait features")
+    # One BLAS thread: on 2 busy cores OpenBLAS's threads made this 82×459 SVD 40× slower.
+    with threadpool_limits(1):
+        _, s, vt = np.linalg.svd(G, full_matrices=False)
     features = vt[:n_features]
     c = G @ features.T
     control_mean = c.mean(axis=0)
@@ -179,7 +188,7 @@ def build_gdi_basis(
         ln_distance_mean=float(ln_d.mean()),
         ln_distance_sd=sd,
         variance_explained=float(np.sum(s[:n_features] ** 2) / np.sum(s**2)),
-        n_controls=len(controls),
+        n_controls=int(G.shape[0]),
         source=source,
     )
 
@@ -208,10 +217,12 @@ def leave_one_subject_out_gdi(
     unique = list(dict.fromkeys(subjects))
     if len(unique) < 2:
         raise GdiError("leave-one-subject-out needs strides from at least 2 subjects")
+    G = gait_matrix(strides)  # validated once, reused by every fold
     out = np.empty(len(strides))
     for subject in unique:
-        test = np.nonzero(labels == subject)[0]
-        train = np.nonzero(labels != subject)[0]
-        basis = build_gdi_basis([strides[i] for i in train], n_features=n_features)
-        out[test] = basis.score([strides[i] for i in test])
+        test = labels == subject
+        if np.count_nonzero(~test) < n_features + 5:
+            raise GdiError(f"leaving out {subject} leaves too few control strides for {n_features} features")
+        basis = basis_from_gait_matrix(G[~test], n_features=n_features)
+        out[test] = 100.0 - 10.0 * (basis.ln_distance(G[test]) - basis.ln_distance_mean) / basis.ln_distance_sd
     return out
