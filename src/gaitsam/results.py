@@ -180,7 +180,9 @@ def estimator_config_dict(estimator: Any) -> dict | None:
 
 
 # =========================================================================== gait analysis
-def analyse_gait(trajectory: Trajectory, subject: Any, *, belt_speed: float | None = None) -> dict:
+def analyse_gait(
+    trajectory: Trajectory, subject: Any, *, belt_speed: float | None = None, session_name: str = ""
+) -> dict:
     """Gait events (and strides, GDI, GPS where :mod:`gaitsam.gait` provides them) of a trajectory.
 
     Sacrum, heel and toe positions come from forward kinematics of the estimated
@@ -220,7 +222,7 @@ def analyse_gait(trajectory: Trajectory, subject: Any, *, belt_speed: float | No
         "overground": bool(events.overground),
     }
     out["strides"] = _strides(trajectory, events, points, belt_speed, out["notes"])
-    out["gdi"] = _gdi(trajectory, events, out["notes"])
+    out["gdi"] = _gdi(trajectory, events, points, toes, session_name, out["notes"])
     return out
 
 
@@ -259,15 +261,94 @@ def _strides(trajectory, events, points, belt_speed, notes) -> list[dict] | None
     return [_canonical(dataclasses.asdict(r)) for r in rows]
 
 
-def _gdi(trajectory, events, notes) -> dict | None:
-    gdi = _optional("gaitsam.gait.gdi", notes)
-    if gdi is None:
+_GDI_BASIS_CACHE: dict[str, Any] = {}
+
+
+def _gdi_basis(gdi_mod: Any) -> Any:
+    """The shipped GDI basis; when only the controls table ships, built from it once."""
+    if "basis" not in _GDI_BASIS_CACHE:
+        try:
+            basis = gdi_mod.GdiBasis.load()
+        except FileNotFoundError:
+            from gaitsam.gait.stride_table import read_stride_table
+
+            controls = Path(gdi_mod.DEFAULT_BASIS_PATH).with_name("fukuchi2018_controls_gdi9_strides.csv")
+            basis = gdi_mod.build_gdi_basis(read_stride_table(controls), source=f"{controls.name} (Fukuchi 2018)")
+        _GDI_BASIS_CACHE["basis"] = basis
+    return _GDI_BASIS_CACHE["basis"]
+
+
+def stride_kinematics(trajectory: Trajectory, events: Any, points: dict, toes: dict, session: str) -> list:
+    """The 9 GDI/GPS variables of every accepted stride, cycle-normalised (101 points, deg)."""
+    from gaitsam.gait.events import progression_directions
+    from gaitsam.gait.normalise import normalise_cycle
+    from gaitsam.gait.stride_table import StrideKinematics
+    from gaitsam.gait.variables import foot_progression_angle, gait_variables_from_coordinates
+
+    directions, _ = progression_directions(trajectory.t, points["sacrum"], points["heel_r"])
+    out = []
+    for side in ("r", "l"):
+        if side not in toes:
+            continue
+        fpa = foot_progression_angle(points[f"heel_{side}"], toes[side], directions, side)
+        for k, (a, b) in enumerate(events.strides.get(side, [])):
+            q_cycle = normalise_cycle(trajectory.t, trajectory.q, a, b)
+            fpa_cycle = normalise_cycle(trajectory.t, fpa, a, b)
+            variables = gait_variables_from_coordinates(q_cycle, side, fpa_cycle)
+            out.append(StrideKinematics(session=session, side=side, stride=str(k), variables=variables))
+    return out
+
+
+def _gdi(trajectory, events, points, toes, session_name, notes) -> dict | None:
+    gdi_mod = _optional("gaitsam.gait.gdi", notes)
+    gps_mod = _optional("gaitsam.gait.gps", notes)
+    if gdi_mod is None:
         return None
-    fn = getattr(gdi, "trajectory_gdi", None)
-    if fn is None:
-        notes.append("gaitsam.gait.gdi has no trajectory_gdi(); GDI is absent")
+    if not toes:
+        notes.append("no toe landmarks in the model: foot progression, GDI and GPS are absent")
         return None
-    return _canonical(fn(trajectory, events))
+    strides = stride_kinematics(trajectory, events, points, toes, session_name)
+    if not strides:
+        notes.append("no accepted strides: GDI and GPS are absent")
+        return None
+    try:
+        basis = _gdi_basis(gdi_mod)
+    except (FileNotFoundError, ValueError) as e:
+        notes.append(f"no GDI basis: {e}")
+        return None
+    scores = np.asarray(gdi_mod.gait_deviation_index(strides, basis), dtype=float)
+    out: dict[str, Any] = {"basis": basis.source, "n_controls": basis.n_controls}
+    for side in ("r", "l"):
+        sel = np.array([s.side == side for s in strides])
+        if sel.any():
+            x = scores[sel]
+            out[side] = {
+                "gdi": float(x.mean()),
+                "sd": float(x.std(ddof=1)) if x.size > 1 else None,
+                "n_strides": int(x.size),
+                "per_stride": x.tolist(),
+            }
+    if gps_mod is not None:
+        try:
+            normative = gps_mod.load_schwartz2008()
+        except (FileNotFoundError, ValueError) as e:
+            notes.append(f"no GPS: {e}")
+        else:
+            rows = gps_mod.score_strides(strides, normative)
+            gps = {"normative": normative.name}
+            for side in ("r", "l"):
+                sel = [r["gps"] for r in rows if r["side"] == side]
+                if sel:
+                    gps[side] = float(np.mean(sel))
+            overall = gps_mod.session_overall_gps(rows)
+            gps["overall"] = overall.get(session_name)
+            gps["gvs"] = {
+                side: {v: float(np.mean([r["gvs"][v] for r in rows if r["side"] == side])) for v in rows[0]["gvs"]}
+                for side in ("r", "l")
+                if any(r["side"] == side for r in rows)
+            }
+            out["gps"] = gps
+    return out
 
 
 # =========================================================================== metrics
@@ -359,7 +440,7 @@ def write_results(
     checksums = folder_checksums(session_folder) if session_folder is not None else {}
     key = input_key(checksums, method, config=config, overrides=overrides, options=options.as_dict())
     gait = (
-        analyse_gait(trajectory, session.subject, belt_speed=session.belt_speed)
+        analyse_gait(trajectory, session.subject, belt_speed=session.belt_speed, session_name=session.name)
         if options.gait
         else {"events": None, "strides": None, "gdi": None, "notes": ["gait analysis switched off"]}
     )
@@ -379,7 +460,9 @@ def write_results(
         if options.gait:
             truth_traj = Trajectory(t=session.truth.t, q=session.truth.q, method="truth")
             truth_subject = session.truth.subject if session.truth.subject is not None else session.subject
-            truth_gait = analyse_gait(truth_traj, truth_subject, belt_speed=session.belt_speed)
+            truth_gait = analyse_gait(
+                truth_traj, truth_subject, belt_speed=session.belt_speed, session_name=session.name
+            )
             metrics["stride_lengths"] = stride_errors(gait["strides"], truth_gait["strides"])
             metrics["truth_gdi"] = truth_gait["gdi"]
             metrics["truth_events"] = truth_gait["events"]

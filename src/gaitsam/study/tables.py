@@ -125,6 +125,23 @@ class PairRecord:
     wall_time_s: float | None
 
 
+def record_from_results(session: str, label: str, res: Any) -> PairRecord:
+    """The numbers of one pair from its :class:`gaitsam.results.RunResults`."""
+    m = res.metrics or {}
+    timings = res.diagnostics.get("timings", {}) or res.diagnostics.get("online", {})
+    return PairRecord(
+        session=session,
+        label=label,
+        method=res.method,
+        rows=m.get("table_i_rows"),
+        joint_errors=m.get("joint_errors"),
+        stride_lengths=m.get("stride_lengths"),
+        gdi=res.gdi,
+        truth_gdi=m.get("truth_gdi"),
+        wall_time_s=timings.get("wall_time_s"),
+    )
+
+
 def collect(pairs: list, *, verify: bool = True) -> tuple[list[PairRecord], list[str]]:
     """Read every complete pair's results; returns the records and notes on missing pairs."""
     from gaitsam.results import ResultsError, RunResults
@@ -138,21 +155,7 @@ def collect(pairs: list, *, verify: bool = True) -> tuple[list[PairRecord], list
             reason = "failed (see its .error.json)" if err.is_file() else f"not complete ({e})"
             notes.append(f"{pair.key}: {reason}")
             continue
-        m = res.metrics or {}
-        timings = res.diagnostics.get("timings", {}) or res.diagnostics.get("online", {})
-        records.append(
-            PairRecord(
-                session=pair.session,
-                label=pair.label,
-                method=pair.method,
-                rows=m.get("table_i_rows"),
-                joint_errors=m.get("joint_errors"),
-                stride_lengths=m.get("stride_lengths"),
-                gdi=res.gdi,
-                truth_gdi=m.get("truth_gdi"),
-                wall_time_s=timings.get("wall_time_s"),
-            )
-        )
+        records.append(record_from_results(pair.session, pair.label, res))
     return records, notes
 
 
