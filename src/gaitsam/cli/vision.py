@@ -74,10 +74,12 @@ def _camera_calibrate(args: argparse.Namespace) -> int:
 
 def _world_frame(args: argparse.Namespace) -> int:
     from gaitsam.vision.camera import Camera
-    from gaitsam.vision.world import WorldFrameEstimator
+    from gaitsam.vision.world import W_T_FLOOR_DEFAULT, WorldFrameEstimator
 
     camera = Camera.load(args.camera)
-    estimator = WorldFrameEstimator(args.floor_id, args.floor_size, args.dictionary)
+    w_T_floor = W_T_FLOOR_DEFAULT.copy()
+    w_T_floor[:3, 3] = args.floor_position
+    estimator = WorldFrameEstimator(args.floor_id, args.floor_size, args.dictionary, w_T_floor=w_T_floor)
     images = (image for _, image in _views(args.inputs, args.every, args.max_views))
     estimator.estimate(camera, images)
     out = args.out or args.camera
@@ -189,6 +191,14 @@ def register(subparsers) -> None:
     p.add_argument("--camera", required=True, help="camera YAML (from camera-calibrate)")
     p.add_argument("--floor-id", type=int, required=True, help="ArUco id of the floor marker")
     p.add_argument("--floor-size", type=float, required=True, help="printed side of the floor marker (m)")
+    p.add_argument(
+        "--floor-position",
+        nargs=3,
+        type=float,
+        default=[0.0, 0.0, 0.0],
+        metavar=("X", "Y", "Z"),
+        help="the floor marker centre's position in R0 (m); default: it is the origin",
+    )
     p.add_argument("--dictionary", default="DICT_4X4_50", help="dictionary name or custom dictionary YAML")
     p.add_argument("--out", help="camera YAML to write (default: update --camera)")
     p.add_argument("--every", type=int, default=10, help="use every N-th video frame")

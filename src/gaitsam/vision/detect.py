@@ -147,15 +147,19 @@ def refine_corners_edges(
     c = np.asarray(corners, dtype=float).reshape(4, 2).copy()
     for _ in range(iterations):
         centre = c.mean(axis=0)
-        side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-        half = float(np.clip(profile_bits * side / bits, 1.0, 8.0))
-        offsets = np.linspace(-half, half, int(np.ceil(8 * half)) + 1)
+        lengths = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)  # edge i joins corner i to i + 1
+        side = float(np.mean(lengths))
         points, directions = [], []
         for i in range(4):
             a, b = c[i], c[(i + 1) % 4]
-            length = np.linalg.norm(b - a)
+            length = lengths[i]
             if length < 4.0:
                 return np.asarray(corners, dtype=np.float32).reshape(4, 2)
+            # Across edge i the border is one bit of the two adjacent edges' length: a
+            # foreshortened marker has thinner borders in one direction than the other.
+            bit = 0.5 * (lengths[i - 1] + lengths[(i + 1) % 4]) / bits
+            half = float(np.clip(profile_bits * bit, 1.0, 8.0))
+            offsets = np.linspace(-half, half, int(np.ceil(8 * half)) + 1)
             d = (b - a) / length
             normal = np.array([d[1], -d[0]])
             if normal @ (0.5 * (a + b) - centre) < 0:

@@ -9,7 +9,7 @@ blurred by a Gaussian point-spread function (``blur_sigma``, 0.5 px) and anti-al
 down, which keeps the corner positions unbiased to a few hundredths of a pixel.
 
 Markers facing away from the camera, behind it or outside the image are not drawn;
-nearer markers are drawn last, so they occlude farther ones (painter's algorithm).
+a depth buffer makes nearer surfaces (a marker and its white margin) hide farther ones.
 
 Example
 -------
@@ -166,6 +166,8 @@ def render_markers(
         raise VisionError(f"image_size {image_size} differs from the camera's calibrated size {camera.image_size}")
     width, height = image_size
     canvas = _background(background, image_size)
+    depth = np.full(canvas.shape, np.inf, dtype=np.float32)
+    K_inv = np.linalg.inv(camera.camera_matrix)
     c_T_w = camera_T_world(camera)
     sizes = marker_sizes or {}
     visible = []
@@ -207,8 +209,18 @@ def render_markers(
         if s > 1:
             patch = cv2.resize(patch, (x1c - x0c, y1c - y0c), interpolation=cv2.INTER_AREA)
             mask = cv2.resize(mask, (x1c - x0c, y1c - y0c), interpolation=cv2.INTER_AREA)
+        # Z-buffer: the depth of the marker plane along each pixel's ray (pinhole, ignoring
+        # distortion inside the patch), so that markers that touch or interpenetrate, like a
+        # bracelet's side markers behind the central one's margin, occlude correctly.
+        us, vs = np.meshgrid(np.arange(x0c, x1c, dtype=float), np.arange(y0c, y1c, dtype=float))
+        rays = K_inv @ np.stack([us.ravel(), vs.ravel(), np.ones(us.size)])
+        normal, origin = c_T_marker[:3, 2], c_T_marker[:3, 3]
+        z = ((normal @ origin) / (normal @ rays)).reshape(us.shape).astype(np.float32)
+        zroi = depth[y0c:y1c, x0c:x1c]
+        nearer = (z < zroi).astype(np.float32)
         roi = canvas[y0c:y1c, x0c:x1c]
-        canvas[y0c:y1c, x0c:x1c] = roi * (1.0 - mask) + patch
+        canvas[y0c:y1c, x0c:x1c] = roi * (1.0 - mask * nearer) + patch * nearer
+        depth[y0c:y1c, x0c:x1c] = np.where((nearer > 0) & (mask > 0.5), z, zroi)
     if blur_sigma > 0.0:
         canvas = cv2.GaussianBlur(canvas, (0, 0), blur_sigma)
     if noise_std > 0.0:

@@ -89,15 +89,22 @@ class PivotCalibration:
         tip, pivot, residuals = _solve_pivot(chosen)
         if w_T_wand_alt is not None:
             alt = np.asarray(w_T_wand_alt, dtype=float).reshape(T.shape)
-            for iteration in range(5):
+            # A robust start: flipped frames are outliers of the first solve, so re-solve on the
+            # better-fitting 70 % a few times before letting each frame pick its solution.
+            keep = np.ones(T.shape[0], dtype=bool)
+            for _ in range(3):
+                tip, pivot, _ = _solve_pivot(T[keep])
+                r = np.linalg.norm(wand_tip_positions(T, tip) - pivot, axis=1)
+                keep = r <= np.quantile(r, 0.7)
+            for _ in range(10):
                 r_best = np.linalg.norm(wand_tip_positions(T, tip) - pivot, axis=1)
                 r_alt = np.linalg.norm(wand_tip_positions(alt, tip) - pivot, axis=1)
                 new_used = r_alt < r_best
-                if np.array_equal(new_used, used_alt) and iteration > 0:
+                chosen = np.where(new_used[:, None, None], alt, T)
+                tip, pivot, residuals = _solve_pivot(chosen)
+                if np.array_equal(new_used, used_alt):
                     break
                 used_alt = new_used
-                chosen = np.where(used_alt[:, None, None], alt, T)
-                tip, pivot, residuals = _solve_pivot(chosen)
         self.tip_ = tip
         self.pivot_ = pivot
         self.residuals_ = residuals
