@@ -1,0 +1,279 @@
+"""EKF-FS: the paper's EKF with a Fourier-series state model (Eq. 6–7).
+
+Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C "case 2" and Sec. II.D.
+Each joint follows ``θ_i(t) = a_i0 + Σ_n a_in cos(nωt) + b_in sin(nωt)`` (Eq. 6),
+with t the time since the first sample (the paper's k·T_s).  The state is
+``x = [a_0 (18), a_1..a_NH (N_H×18), b_1..b_NH (N_H×18), ω, b_a (9)]``, so
+``N_x = (1 + 2N_H)·18 + 1 + 9`` (172 for N_H = 4), and F = I (Eq. 7): the
+coefficients are random walks that converge to pseudo-constant values on a
+treadmill.  The series' analytic θ̇ and θ̈ feed the IMU predictions; the
+measurement Jacobian is the model's analytic one chained through the series
+(including the ω column, which grows with t).
+
+A-priori tuning (Sec. II.D): Q = 0.01·I, R = 0.1 for every measurement row,
+R_θ = [1 1 1 10 1 10] for c1 and 1e-3 for c2; variances, SI, Q per 1/60 s step.
+
+ω_0: the paper does not say how ω is initialised.  By default it is estimated
+from the first seconds of the heel gyroscopes (the stride is their fundamental
+period), falling back on ``stride_frequency_hz``; the online form uses
+``stride_frequency_hz`` (it has no look-ahead).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gaitsam.conventions import N_DOF, ROTATION_INDICES
+from gaitsam.estimators.base import ConfigError, check_positive
+from gaitsam.estimators.ekf_common import (
+    N_BIAS,
+    EkfCommonConfig,
+    EkfEstimator,
+    EkfRun,
+    ProcessModel,
+    Rows,
+    RowVariances,
+    leg_variances,
+    wrap_angle,
+)
+
+STRIDE_PERIOD_RANGE_S = (0.6, 2.0)
+"""Plausible stride periods (s) when estimating ω_0 from the heel gyroscopes."""
+
+
+@dataclass
+class EkfFsConfig(EkfCommonConfig):
+    """EKF-FS settings; defaults are the paper's a-priori tuning (Sec. II.D).
+
+    Attributes
+    ----------
+    n_harmonics : int
+        N_H, harmonics per joint (paper: 4, from Fig. 5).
+    q : float
+        Process noise variance of every state element per step (paper: 0.01).
+    r : float
+        Variance of every measurement row p, q, a, Ω (paper: 0.1).
+    r_theta : list of 6 floats
+        c1 variances per leg joint (paper: [1 1 1 10 1 10]).
+    stride_frequency_hz : float
+        ω_0 / 2π when it is not estimated from the data (0.9 Hz: a typical treadmill stride).
+    omega_from_imu : bool
+        Estimate ω_0 from the first ``omega_window_s`` seconds of the heel gyroscopes.
+    omega_window_s : float
+        Length of that window.
+    """
+
+    n_harmonics: int = 4
+    q: float = 0.01
+    r: float = 0.1
+    r_theta: np.ndarray = field(default_factory=lambda: np.array([1.0, 1.0, 1.0, 10.0, 1.0, 10.0]))
+    stride_frequency_hz: float = 0.9
+    omega_from_imu: bool = True
+    omega_window_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        self._check_common()
+        if not isinstance(self.n_harmonics, int) or isinstance(self.n_harmonics, bool) or self.n_harmonics < 1:
+            raise ConfigError(f"n_harmonics must be an integer ≥ 1, got {self.n_harmonics!r}")
+        self.q = float(check_positive("q", self.q))
+        self.r = float(check_positive("r", self.r))
+        self.r_theta = check_positive("r_theta", self.r_theta, length=6)
+        self.stride_frequency_hz = float(check_positive("stride_frequency_hz", self.stride_frequency_hz))
+        self.omega_window_s = float(check_positive("omega_window_s", self.omega_window_s))
+        if not isinstance(self.omega_from_imu, bool):
+            raise ConfigError(f"omega_from_imu must be true or false, got {self.omega_from_imu!r}")
+
+
+def fourier_basis(omega: float, t: float, n_harmonics: int) -> np.ndarray:
+    """Basis values and derivatives at t, shape (6, 1 + 2N_H).
+
+    Rows: φ, dφ/dt, d²φ/dt², ∂φ/∂ω, ∂(dφ/dt)/∂ω, ∂(d²φ/dt²)/∂ω; columns: 1,
+    cos(nωt) for n = 1..N_H, then sin(nωt) (Eq. 6).
+    """
+    n = np.arange(1, n_harmonics + 1, dtype=float)
+    w = n * omega
+    c, s = np.cos(w * t), np.sin(w * t)
+    out = np.zeros((6, 1 + 2 * n_harmonics))
+    C, S = slice(1, 1 + n_harmonics), slice(1 + n_harmonics, None)
+    out[0, 0] = 1.0
+    out[0, C], out[0, S] = c, s
+    out[1, C], out[1, S] = -w * s, w * c
+    out[2, C], out[2, S] = -(w**2) * c, -(w**2) * s
+    out[3, C], out[3, S] = -n * t * s, n * t * c
+    out[4, C] = -n * s - w * n * t * c
+    out[4, S] = n * c - w * n * t * s
+    out[5, C] = -2.0 * n * w * c + w**2 * n * t * s
+    out[5, S] = -2.0 * n * w * s - w**2 * n * t * c
+    return out
+
+
+class FourierSeries(ProcessModel):
+    """Eq. 6–7: Fourier coefficients per joint, a common pulsation ω, and b_a; F = I."""
+
+    def __init__(self, config: EkfFsConfig, omega0: float) -> None:
+        self.cfg = config
+        self.n_h = config.n_harmonics
+        self.k = 1 + 2 * self.n_h
+        self.n_coef = self.k * N_DOF
+        self.i_omega = self.n_coef
+        self.n = self.n_coef + 1 + N_BIAS
+        self.omega0 = omega0
+        self.t0 = 0.0
+        self._q_rate = config.q / config.reference_step_s
+
+    def _tau(self, t: float) -> float:
+        return t - self.t0
+
+    def initial_state(self, q0: np.ndarray, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        self.t0 = t0
+        x = np.zeros(self.n)
+        x[:N_DOF] = q0  # a_0 from inverse geometry, a_n = b_n = 0
+        x[self.i_omega] = self.omega0
+        return x, self.cfg.p0 * np.eye(self.n)
+
+    def predict(self, x: np.ndarray, P: np.ndarray, dt: float) -> None:
+        if dt > 0.0:
+            P[np.diag_indices_from(P)] += self._q_rate * dt  # F = I (Eq. 7)
+
+    def coefficients(self, x: np.ndarray) -> np.ndarray:
+        """(1 + 2N_H, 18): row 0 a_0, rows 1..N_H a_n, then b_n."""
+        return x[: self.n_coef].reshape(self.k, N_DOF)
+
+    def joint_state(self, x: np.ndarray, t: float):
+        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
+        C = self.coefficients(x)
+        q, v, a = B[:3] @ C
+        return q, v, a, x[self.i_omega + 1 :].copy()
+
+    def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
+        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
+        C = self.coefficients(x)
+        m = len(rows)
+        H = np.zeros((m, self.n))
+        blocks = rows.H_q[:, None, :] * B[0][None, :, None]
+        dq_dw = B[3] @ C
+        col_w = rows.H_q @ dq_dw
+        if rows.H_v is not None:
+            blocks += rows.H_v[:, None, :] * B[1][None, :, None]
+            col_w += rows.H_v @ (B[4] @ C)
+        if rows.H_a is not None:
+            blocks += rows.H_a[:, None, :] * B[2][None, :, None]
+            col_w += rows.H_a @ (B[5] @ C)
+        H[:, : self.n_coef] = blocks.reshape(m, self.n_coef)
+        H[:, self.i_omega] = col_w
+        if rows.H_b is not None:
+            H[:, self.i_omega + 1 :] = rows.H_b
+        return H
+
+    def theta_jacobian(self, x: np.ndarray, t: float) -> np.ndarray:
+        """∂θ/∂x (18×n)."""
+        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
+        J = np.zeros((N_DOF, self.n))
+        J[:, : self.n_coef] = np.kron(B[0][None, :], np.eye(N_DOF))
+        J[:, self.i_omega] = B[3] @ self.coefficients(x)
+        return J
+
+    def normalise(self, x: np.ndarray) -> None:
+        x[ROTATION_INDICES] = wrap_angle(x[ROTATION_INDICES])  # θ (CA) or a_0 (FS) of the angles
+
+    def q_covariance(self, x: np.ndarray, P: np.ndarray, t: float) -> np.ndarray:
+        J = self.theta_jacobian(x, t)
+        return J @ P @ J.T
+
+
+def stride_pulsation_from_gyros(session, window_s: float) -> float | None:
+    """ω (rad/s) from the autocorrelation of the heel gyroscopes over the first seconds.
+
+    The stride is the fundamental period of a heel's angular velocity; the first
+    autocorrelation peak within :data:`STRIDE_PERIOD_RANGE_S` gives it.  None when
+    there is not enough data or no clear peak.
+    """
+    scores, rate = None, None
+    for unit in ("heel_r", "heel_l"):
+        stream = session.imu.get(unit)
+        if stream is None or len(stream) < 10:
+            continue
+        t = stream.t - stream.t[0]
+        keep = t <= window_s
+        g = stream.gyro[keep] - stream.gyro[keep].mean(axis=0)
+        dt = float(np.median(np.diff(stream.t)))
+        if g.shape[0] * dt < 2 * STRIDE_PERIOD_RANGE_S[0]:
+            continue
+        ac = sum(np.correlate(g[:, j], g[:, j], mode="full")[g.shape[0] - 1 :] for j in range(3))
+        ac = ac / np.arange(g.shape[0], 0, -1)  # unbiased
+        scores = ac if scores is None else scores[: ac.size] + ac[: scores.size]
+        rate = dt
+    if scores is None:
+        return None
+    lo, hi = int(STRIDE_PERIOD_RANGE_S[0] / rate), min(int(STRIDE_PERIOD_RANGE_S[1] / rate), scores.size - 2)
+    if hi <= lo + 2:
+        return None
+    seg = scores[lo:hi]
+    k = int(np.argmax(seg))
+    if seg[k] <= 0.0 or k in (0, seg.size - 1):
+        return None
+    # Parabolic refinement of the peak.
+    y0, y1, y2 = seg[k - 1], seg[k], seg[k + 1]
+    denom = y0 - 2 * y1 + y2
+    shift = 0.5 * (y0 - y2) / denom if denom != 0 else 0.0
+    period = (lo + k + shift) * rate
+    return 2.0 * np.pi / period
+
+
+class EkfFs(EkfEstimator):
+    """The paper's EKF-FS (Eq. 6–8) with its a-priori tuning.
+
+    Notes
+    -----
+    Mallat et al., "Sparse Visual-Inertial Measurement Units Placement for Gait
+    Kinematics Assessment", IEEE TNSRE 29:1300–1311, 2021.
+
+    Attributes
+    ----------
+    omega0_ : float
+        The initial pulsation used by the last :meth:`estimate` (rad/s).
+    omega0_source_ : str
+        ``"imu"`` or ``"config"``.
+    """
+
+    name = "ekf-fs"
+
+    def __init__(self, config: EkfFsConfig | None = None) -> None:
+        self.config = config if config is not None else EkfFsConfig()
+        self.omega0_ = 2.0 * np.pi * self.config.stride_frequency_hz
+        self.omega0_source_ = "config"
+
+    def prepare(self, session) -> None:
+        self.omega0_, self.omega0_source_ = 2.0 * np.pi * self.config.stride_frequency_hz, "config"
+        if self.config.omega_from_imu:
+            w = stride_pulsation_from_gyros(session, self.config.omega_window_s)
+            if w is not None:
+                self.omega0_, self.omega0_source_ = float(w), "imu"
+
+    def online(self, session):
+        """Streaming form; ω_0 comes from ``stride_frequency_hz`` (no look-ahead)."""
+        from gaitsam.estimators.ekf_common import OnlineEkf
+
+        self.omega0_, self.omega0_source_ = 2.0 * np.pi * self.config.stride_frequency_hz, "config"
+        return OnlineEkf(self, session.subject)
+
+    def make_process_model(self) -> FourierSeries:
+        return FourierSeries(self.config, self.omega0_)
+
+    def row_variances(self) -> RowVariances:
+        c = self.config
+        return RowVariances(
+            p=c.r, q=c.r, acc=c.r, gyro=c.r, theta_legs=leg_variances(c.r_theta), c2=c.r_c2, occluded=c.r_occluded
+        )
+
+    def extra_diagnostics(self, run: EkfRun) -> dict:
+        proc: FourierSeries = run.process
+        return {
+            "omega0": float(self.omega0_),
+            "omega0_source": self.omega0_source_,
+            "omega_final": float(run.x[proc.i_omega]),
+            "fourier_coefficients": proc.coefficients(run.x).copy(),
+            "n_harmonics": int(proc.n_h),
+        }
