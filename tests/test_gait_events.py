@@ -102,8 +102,9 @@ def test_overground_stride_length_any_direction() -> None:
     lengths = np.array([s.stride_length_m for s in strides])
     assert np.allclose(lengths, SPEED * STRIDE_T, atol=5e-3)
     steps = np.array([s.step_length_m for s in strides])
-    # One sample of travel: the sub-sample peak of a heel strike is biased towards the flat swing side.
-    assert np.allclose(steps, SPEED * STRIDE_T / 2, atol=SPEED / FS)
+    # Placement to placement: half a stride; NaN only for the first stride (no earlier contralateral strike).
+    assert np.count_nonzero(np.isnan(steps)) == 1
+    assert np.allclose(steps[np.isfinite(steps)], SPEED * STRIDE_T / 2, atol=5e-3)
 
 
 def test_treadmill_needs_belt_speed_and_rejects_long_strides() -> None:

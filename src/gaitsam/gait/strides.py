@@ -13,11 +13,20 @@ paper's ref. [39])::
 
 with ``d`` the direction of progression: the second term corrects for the
 subject drifting forwards or backwards on the belt during the stride.
-Supakkul's step approach is also reported (``stride_length_steps``): at the heel
-strike of foot A the other foot B is on the belt, so the lab distance
-``(heel_A − heel_B) · d`` is the step length in the belt's frame, and a stride is
-the sum of its two steps.  Step width is the distance between the heels
-perpendicular to ``d`` in the horizontal plane, at the leading foot's strike.
+Supakkul's step approach, which needs no belt speed, is also reported
+(``stride_length_steps_m``, treadmill only): the heel-to-heel distance
+``(heel_A − heel_B) · d`` at each heel strike, summed over the two steps of the
+stride.  It is shorter than the stride by the forward travel of the trailing heel
+after heel-off (it has risen and rolled over the toes by the other foot's strike):
+about 5–6 cm on simulated and Gait2392 gait, so use it for its insensitivity to
+belt-speed errors, not as an unbiased length.
+
+Step length (``step_length_m``) is the distance between consecutive foot
+placements: from the other heel where it struck last to this heel where it
+strikes now, along ``d``; on a treadmill both positions are taken in the belt's
+frame (``+ v_belt · Δt``), so two consecutive steps add up to the stride.  Step
+width is the distance between the two heels perpendicular to ``d`` in the
+horizontal plane, at this foot's strike.
 
 Belt speed is given, or estimated from the heel velocity during mid-stance
 (20–80 % of each stance phase, when the heel rides on the belt).
@@ -184,8 +193,12 @@ def measure_strides(
                 mid = other_hs[(other_hs > a) & (other_hs < b)]
                 lateral = np.cross(up, d)
                 sep_a = _at(t, heel, a) - _at(t, other_heel, a)
-                step_length = float(sep_a @ d)
                 step_width = float(abs(sep_a @ lateral))
+                before = other_hs[other_hs < a]
+                if before.size and a - before[-1] < T:
+                    placed = _at(t, other_heel, before[-1])
+                    belt_travel = 0.0 if events.overground else belt_speed * (a - before[-1])
+                    step_length = float((_at(t, heel, a) - placed) @ d + belt_travel)
                 if mid.size == 1 and not events.overground:
                     # Supakkul's stride = the other foot's step (ending at its strike) + this foot's step
                     # (ending at the next strike); the step approach is a treadmill method.
