@@ -98,3 +98,14 @@ def test_gait_unknown_input(tmp_path, capsys) -> None:
     bad.write_text("nothing")
     assert main(["gait", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "unknown input type" in capsys.readouterr().err
+
+
+def test_gait_rejects_degrees_in_a_trajectory(tmp_path, capsys) -> None:
+    from gaitsam.trajectory import Trajectory
+
+    t = np.arange(0.0, 3.0, 0.01)
+    q = np.zeros((t.size, 18))
+    q[:, 9] = -60.0 * np.sin(2 * np.pi * t) ** 2  # knee in degrees by mistake
+    path = Trajectory(t=t, q=q).save(tmp_path / "deg.npz")
+    assert main(["gait", str(path), "--out", str(tmp_path / "o")]) == 2
+    assert "looks like degrees" in capsys.readouterr().err

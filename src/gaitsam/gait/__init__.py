@@ -11,5 +11,9 @@ One stage of the data flow per module:
 - :mod:`~gaitsam.gait.gps`: Gait Profile Score / Gait Variable Scores (Baker et al. 2009);
 - :mod:`~gaitsam.gait.metrics`: RMSD, CC, NRMSD, per-DoF joint errors;
 - :mod:`~gaitsam.gait.statistics`: paired t-test, Pearson χ² normality, Wilcoxon;
-- :mod:`~gaitsam.gait.tables`: the paper's Tables I–III as data and text.
+- :mod:`~gaitsam.gait.tables`: the paper's Tables I–III as data and text;
+- :mod:`~gaitsam.gait.stride_table`: tables of cycle-normalised strides (FGDI layout);
+- :mod:`~gaitsam.gait.markers`: heel/toe/pelvis markers and stored events from C3D;
+- :mod:`~gaitsam.gait.analysis`: one trial through the whole chain (``gaitsam gait``);
+- :mod:`~gaitsam.gait.reference_checks`: the checks against real recordings.
 """

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaitsam.conventions import UP_AXIS
+from gaitsam.conventions import ROTATION_INDICES, UP_AXIS
 from gaitsam.gait.events import GaitEvents, ZeniEventDetector
 from gaitsam.gait.gdi import GdiBasis
 from gaitsam.gait.gps import NormativeData, load_schwartz2008, score_strides, session_overall_gps
@@ -156,6 +156,12 @@ def analyse_coordinates(
     q = np.asarray(q, dtype=float)
     if not np.all(np.isfinite(q)):
         raise ValueError("joint coordinates contain NaN; gait analysis needs all 18 coordinates at every sample")
+    peak = float(np.max(np.abs(q[:, ROTATION_INDICES])))
+    if peak > 2.0 * np.pi:
+        raise ValueError(
+            f"joint angles reach {peak:.1f}, which looks like degrees; trajectories hold radians "
+            "(convert with gaitsam.conventions.coordinates_from_degrees)"
+        )
     notes: list[str] = []
     heels = {s: model.point_positions_batch(q, f"heel_{s}") for s in SIDES}
     toes = {s: model.point_positions_batch(q, f"toe_{s}") for s in SIDES}
