@@ -350,6 +350,21 @@ def template_from_cycle_table(
     return template
 
 
+_TEMPLATE_CACHE: dict[tuple, GaitCycleTemplate] = {}
+
+
+def _cached_mot_template(path: Path) -> GaitCycleTemplate:
+    """:func:`template_from_mot`, fitted once per file version (the fit takes ~0.3 s)."""
+    path = path.resolve()
+    key = (str(path), path.stat().st_mtime_ns)
+    if key not in _TEMPLATE_CACHE:
+        _TEMPLATE_CACHE[key] = template_from_mot(path)
+    cached = _TEMPLATE_CACHE[key]
+    return replace(
+        cached, coefficients=cached.coefficients.copy(), unmapped=list(cached.unmapped), filled=list(cached.filled)
+    )
+
+
 def load_template(
     source: str,
     *,
@@ -363,14 +378,14 @@ def load_template(
     (default 1.1 s, typical of comfortable treadmill walking).
     """
     if source == "gait2392":
-        return template_from_mot(find_motion_file(GAIT2392_FILE))
+        return _cached_mot_template(find_motion_file(GAIT2392_FILE))
     if source == "fukuchi":
         source = DEFAULT_FUKUCHI_FILE
     path = find_motion_file(source)
     if path.suffix.lower() in (".mot", ".sto"):
-        return template_from_mot(path)
+        return _cached_mot_template(path)
     try:
-        translations = template_from_mot(find_motion_file(GAIT2392_FILE))
+        translations = _cached_mot_template(find_motion_file(GAIT2392_FILE))
     except MotionError:
         logger.warning("Gait2392 trial not found: pelvis translations held at zero for %s", path)
         translations = None
