@@ -147,3 +147,14 @@ def test_cycle_normalisation() -> None:
         normalise_cycle(t, x, 2.5, 3.5)
     with pytest.raises(NormalisationError, match="no strides"):
         normalise_strides(t, x, [])
+
+
+def test_events_inside_marker_gaps_are_rejected() -> None:
+    t, sacrum, heels, truth_hs, *_ = _session(0.0, overground=False)
+    heel = heels["r"].copy()
+    k = truth_hs["r"][3]
+    heel[(t > k - 0.1) & (t < k + 0.1)] = np.nan  # the marker is lost around the 4th strike
+    det = ZeniEventDetector().detect(t, heel, sacrum)
+    assert not np.any(np.abs(det.heel_strikes_ - k) < 0.05)
+    assert any(r.kind == "heel strike" and "marker gap" in r.reason for r in det.rejected_)
+    assert np.min(np.abs(det.heel_strikes_ - truth_hs["r"][2])) < 1.0 / FS  # the others are kept

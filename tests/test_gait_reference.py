@@ -47,8 +47,8 @@ def test_c3d_events_against_stored_events(shared_data) -> None:
     out = c3d_events_check(shared_data / "c3d" / "c3dorg_gait_pig.c3d")
     assert out["pelvis"] == "SACR" and out["up_axis"] == 2
     assert "ANK" in out["sides"]["r"]["heel"]  # no heel markers in this Plug-in-Gait file
-    # All 5 stored foot strikes are found; of 4 foot offs, the right one 0.22 s before the end of
-    # the trial is not (the toe's minimum is not a complete peak there).
+    # All 5 stored foot strikes are found; of 4 foot offs, the right one at 2.60 s is not: RTOE is
+    # missing from 2.52 s to the end of the trial.
     assert out["sides"]["l"]["unmatched_stored"] == 0
     assert out["sides"]["r"]["unmatched_stored"] == 1
     # 50 Hz trial: foot strikes within 2 frames (40 ms), foot offs within 1.5 frames.

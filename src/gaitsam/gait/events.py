@@ -191,9 +191,19 @@ class ZeniEventDetector:
         t = np.asarray(t, dtype=float).reshape(-1)
         if t.size < 3 or not np.all(np.diff(t) > 0):
             raise GaitEventError("times must be at least 3 and strictly increasing")
-        heel = _fill_gaps(t, _check_positions(t, heel, "heel"), "heel")
-        sacrum = _fill_gaps(t, _check_positions(t, sacrum, "sacrum"), "sacrum")
-        foot_front = heel if toe is None else _fill_gaps(t, _check_positions(t, toe, "toe"), "toe")
+        heel = _check_positions(t, heel, "heel")
+        sacrum = _check_positions(t, sacrum, "sacrum")
+        toe = None if toe is None else _check_positions(t, toe, "toe")
+        # Samples where a marker was missing: gaps are bridged to keep the signals continuous,
+        # but an event found inside a gap would be an artefact of the bridge, so it is dropped.
+        gap_hs = ~(np.all(np.isfinite(heel), axis=1) & np.all(np.isfinite(sacrum), axis=1))
+        gap_to = gap_hs if toe is None else ~(np.all(np.isfinite(toe), axis=1) & np.all(np.isfinite(sacrum), axis=1))
+        # A bridged peak lands on the gap's edge: a peak next to a gap is not trusted either.
+        gap_hs = np.convolve(gap_hs, np.ones(5), mode="same") > 0
+        gap_to = np.convolve(gap_to, np.ones(5), mode="same") > 0
+        heel = _fill_gaps(t, heel, "heel")
+        sacrum = _fill_gaps(t, sacrum, "sacrum")
+        foot_front = heel if toe is None else _fill_gaps(t, toe, "toe")
         if self.progression is not None:
             d = np.asarray(self.progression, dtype=float).reshape(3).copy()
             d[self.up_axis] = 0.0
@@ -214,6 +224,14 @@ class ZeniEventDetector:
         distance = max(1, int(0.8 * self.min_stride_time_s * fs))
         hs_idx, _ = find_peaks(heel_ap, distance=distance, prominence=self.min_prominence_m)
         to_idx, _ = find_peaks(-toe_ap, distance=distance, prominence=self.min_prominence_m)
+        self.rejected_ = [
+            RejectedEvent(float(t[i]), kind, "inside or next to a marker gap (bridged by interpolation)")
+            for idx, gap, kind in ((hs_idx, gap_hs, "heel strike"), (to_idx, gap_to, "toe-off"))
+            for i in idx
+            if gap[i]
+        ]
+        hs_idx = hs_idx[~gap_hs[hs_idx]]
+        to_idx = to_idx[~gap_to[to_idx]]
         self.heel_ap_ = heel_ap
         self.toe_ap_ = toe_ap
         self.heel_strike_indices_ = hs_idx
@@ -225,7 +243,6 @@ class ZeniEventDetector:
 
     def _pair_strides(self) -> None:
         self.strides_: list[tuple[float, float]] = []
-        self.rejected_: list[RejectedEvent] = []
         hs, to = self.heel_strikes_, self.toe_offs_
         if hs.size < 2:
             self.rejected_.append(
