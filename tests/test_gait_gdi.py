@@ -94,6 +94,13 @@ def test_basis_round_trip_and_default(tmp_path, controls, basis) -> None:
     path = basis.save(tmp_path / "basis.json")
     loaded = GdiBasis.load(path)
     assert np.allclose(loaded.score(controls[:4]), basis.score(controls[:4]))
+    import json
+
+    doc = json.loads(path.read_text())
+    doc["ln_distance_sd"] = 0.0
+    (tmp_path / "broken.json").write_text(json.dumps(doc))
+    with pytest.raises(GdiError, match="non-positive"):
+        GdiBasis.load(tmp_path / "broken.json")
     default = GdiBasis.load()
     assert "Fukuchi" in default.source and default.n_controls == 84
     assert np.allclose(gait_deviation_index(controls[:4]), basis.score(controls[:4]))

@@ -144,11 +144,25 @@ class GdiBasis:
             raise GdiError(f"{path}: not a gaitsam GDI basis (field 'format' is {doc.get('format')!r})")
         if doc.get("variables") != list(GAIT_VARIABLES) or doc.get("n_points") != GDI_POINTS:
             raise GdiError(f"{path}: basis variables/points differ from {list(GAIT_VARIABLES)} at {GDI_POINTS}")
+        try:
+            features = np.asarray(doc["features"], dtype=float)
+            control_mean = np.asarray(doc["control_mean"], dtype=float)
+            sd = float(doc["ln_distance_sd"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise GdiError(f"{path}: malformed GDI basis ({e})") from e
+        n_vector = len(GAIT_VARIABLES) * GDI_POINTS
+        if features.ndim != 2 or features.shape[1] != n_vector or control_mean.shape != (features.shape[0],):
+            raise GdiError(
+                f"{path}: features {features.shape} / control_mean {control_mean.shape} do not fit "
+                f"(m, {n_vector}) / (m,)"
+            )
+        if not (np.all(np.isfinite(features)) and np.isfinite(sd) and sd > 0.0):
+            raise GdiError(f"{path}: non-finite features or a non-positive ln-distance SD; rebuild the basis")
         return cls(
-            features=np.asarray(doc["features"], dtype=float),
-            control_mean=np.asarray(doc["control_mean"], dtype=float),
+            features=features,
+            control_mean=control_mean,
             ln_distance_mean=float(doc["ln_distance_mean"]),
-            ln_distance_sd=float(doc["ln_distance_sd"]),
+            ln_distance_sd=sd,
             variance_explained=float(doc["variance_explained"]),
             n_controls=int(doc["n_controls"]),
             source=str(doc.get("source", "")),
