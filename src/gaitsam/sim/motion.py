@@ -468,9 +468,10 @@ class TreadmillGait:
         self._g.coefficients[:, 0] = 0.0
         var = variability
         stride_band = (0.25 * self.f0, 1.0 * self.f0)
-        # A stride-scale cadence process of std σ gives a stride-time CV of about 0.8 σ
-        # (averaging over one stride removes part of it); scale so the CV hits the target.
-        self._cadence_fast = SmoothNoise.sample(rng, var.stride_time_cv / 0.8, band_hz=stride_band)
+        # A stride-scale cadence process of std σ gives a stride-time CV of about 0.55 σ
+        # (averaging over one stride removes part of it; measured over 6 × 300 s walks);
+        # scale so that the CV hits the target.
+        self._cadence_fast = SmoothNoise.sample(rng, var.stride_time_cv / 0.55, band_hz=stride_band)
         self._cadence_slow = SmoothNoise.sample(rng, var.cadence_drift, band_hz=(0.005, 0.05))
         offset_std = np.where(
             np.isin(np.arange(N_DOF), ROTATION_INDICES), var.offset_std_deg * DEG2RAD, var.translation_offset_std
@@ -507,13 +508,14 @@ class TreadmillGait:
 
     def heel_strike_times(self, t_end: float, t_start: float = 0.0) -> np.ndarray:
         """Times where the phase crosses a multiple of 2π: the template's right heel strike."""
-        t = np.arange(t_start, t_end, 0.001)
+        step = 0.002
+        t = np.arange(t_start, t_end, step)
         phi, _, _ = self.phase(t)
         k = np.floor(phi / (2 * np.pi))
         idx = np.flatnonzero(np.diff(k) > 0)
-        # Linear interpolation inside the 1 ms step is far below any gait-event accuracy.
+        # Linear interpolation inside a 2 ms step: the phase is smooth, the error is ~1 µs.
         frac = ((k[idx + 1]) * 2 * np.pi - phi[idx]) / (phi[idx + 1] - phi[idx])
-        return t[idx] + frac * 0.001
+        return t[idx] + frac * step
 
 
 def nominal_cycle(template: GaitCycleTemplate, samples: int = 200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
