@@ -171,3 +171,23 @@ def test_detect_cli_writes_a_marker_stream_matching_the_truth(recording, tmp_pat
         np.testing.assert_allclose(central.t * FPS, np.round(central.t * FPS), atol=1e-6)
     cam2 = markers.select((markers.camera == "cam2") & (markers.role == "central"))
     assert not np.any(np.isclose(cam2.t, 30 / FPS))  # the dropped frame has no row, nothing is invented
+
+
+def test_roi_tracking_finds_the_same_markers_as_full_search(recording, capsys):
+    """Searching only around the previous frame's markers loses nothing on this recording."""
+    from gaitsam.vision import BraceletMap
+    from gaitsam.vision.fusion import detect_video
+
+    folder, _, _, truth_cameras = recording
+    camera = Camera.load(folder / "cam1.yaml")
+    camera.w_T_camera = truth_cameras["cam1"]
+    bracelets = BraceletMap.load(folder / "bracelets.toml")
+    full, _ = detect_video(folder / "cam1.avi", camera, bracelets, roi_tracking=False)
+    tracked, report = detect_video(folder / "cam1.avi", camera, bracelets, roi_tracking=True)
+    assert report.frames_read == N_FRAMES
+    for (i_full, t_full, d_full), (i_tr, t_tr, d_tr) in zip(full, tracked, strict=True):
+        assert (i_full, t_full) == (i_tr, t_tr)
+        assert sorted(d.marker_id for d in d_full) == sorted(d.marker_id for d in d_tr)
+        by_id = {d.marker_id: d for d in d_full}
+        for d in d_tr:
+            assert np.abs(d.corners - by_id[d.marker_id].corners).max() < 0.05

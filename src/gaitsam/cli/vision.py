@@ -122,6 +122,8 @@ def _detect(args: argparse.Namespace) -> int:
         time_offsets=offsets,
         progress=progress,
         downscale=args.downscale,
+        roi_tracking=args.roi_tracking,
+        workers=args.workers,
     )
     for report in reports:
         rate = report.frames_read / report.seconds if report.seconds > 0 else float("inf")
@@ -217,5 +219,12 @@ def register(subparsers) -> None:
     p.add_argument("--timestamps", nargs="+", help="sidecar timestamp CSVs (frame,t), in video order")
     p.add_argument("--time-offsets", nargs="+", type=float, help="per-camera clock offsets (s), in video order")
     p.add_argument("--downscale", type=float, default=1.0, help="detect on images shrunk by this factor (faster)")
+    p.add_argument(
+        "--roi-tracking",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="search only around the previous frame's markers, with a full search every 10 frames (default on)",
+    )
+    p.add_argument("--workers", type=int, default=2, help="videos processed at the same time (default 2)")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar")
     p.set_defaults(func=_detect)

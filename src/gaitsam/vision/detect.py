@@ -109,6 +109,24 @@ def _line_intersection(p1: np.ndarray, d1: np.ndarray, p2: np.ndarray, d2: np.nd
     return p1 + s[0] * d1
 
 
+PREVIOUS = np.array([3, 0, 1, 2])
+NEXT = np.array([1, 2, 3, 0])
+
+
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of ``image`` at (x, y), pixel centres at integers, edges clamped."""
+    h, w = image.shape
+    x = np.clip(x, 0.0, w - 1.000001)
+    y = np.clip(y, 0.0, h - 1.000001)
+    x0 = np.floor(x).astype(np.intp)
+    y0 = np.floor(y).astype(np.intp)
+    fx = x - x0
+    fy = y - y0
+    top = image[y0, x0] * (1.0 - fx) + image[y0, x0 + 1] * fx
+    bottom = image[y0 + 1, x0] * (1.0 - fx) + image[y0 + 1, x0 + 1] * fx
+    return top * (1.0 - fy) + bottom * fy
+
+
 def refine_corners_edges(
     gray: np.ndarray,
     corners: np.ndarray,
@@ -117,16 +135,21 @@ def refine_corners_edges(
     samples: int = 16,
     iterations: int = 3,
     profile_bits: float = 0.55,
+    profile_points: int = 21,
 ) -> np.ndarray:
     """Sub-pixel corners as intersections of the marker's four fitted edge lines.
 
     OpenCV's ``cornerSubPix`` assumes a saddle (chessboard) corner and is biased by up
     to half a pixel on an ArUco marker's convex L-shaped corners, which at 25 px per side
     costs centimetres of depth.  Here, along each side, intensity profiles across the
-    black-border/white-margin edge give sub-pixel edge points at the half-contrast
-    crossing; a total-least-squares line is fitted to each side and adjacent lines are
-    intersected (the line-fitting idea of ArUco's contour refinement, Garrido-Jurado et
-    al. 2014, at sub-pixel rather than pixel resolution).
+    black-border/white-margin edge give sub-pixel edge points; a total-least-squares line
+    is fitted to each side and adjacent lines are intersected (the line-fitting idea of
+    ArUco's contour refinement, Garrido-Jurado et al. 2014, at sub-pixel resolution).
+
+    The edge point of a profile ``u(s)`` normalised from the black (0) to the white (1)
+    level over ``[-h, h]`` is ``e = h − ∫ u ds``: exact for a step at ``e`` however it is
+    blurred symmetrically, and, unlike the half-level crossing of the interpolated profile,
+    free of the up-to-0.08 px bias that pixel sampling gives a sharp edge.
 
     Parameters
     ----------
@@ -134,71 +157,92 @@ def refine_corners_edges(
     corners : (4, 2) array
         Initial corners in ArUco order.
     bits : int
-        Bits per marker side including the black border (``markerSize + 2``); bounds the
-        profile length to stay inside the black border.
+        Bits per marker side including the black border (``markerSize + 2``); the profiles
+        reach ``profile_bits`` of a bit to either side, so they stay inside the black
+        border and the white margin.
 
     Returns
     -------
     (4, 2) float32 array; the input corners where the refinement is not well posed.
     """
-    from scipy.ndimage import map_coordinates
-
-    image = gray.astype(np.float32, copy=False)
-    c = np.asarray(corners, dtype=float).reshape(4, 2).copy()
+    initial = np.asarray(corners, dtype=np.float32).reshape(4, 2)
+    c = initial.astype(float)
+    # Work on a float crop around the marker: never convert the whole frame.
+    h_img, w_img = gray.shape[:2]
+    side = float(np.mean(np.linalg.norm(c[NEXT] - c, axis=1)))
+    margin = int(np.ceil(side / bits * 2.0 + 4.0))
+    x0 = max(int(np.floor(c[:, 0].min())) - margin, 0)
+    y0 = max(int(np.floor(c[:, 1].min())) - margin, 0)
+    x1 = min(int(np.ceil(c[:, 0].max())) + margin + 1, w_img)
+    y1 = min(int(np.ceil(c[:, 1].max())) + margin + 1, h_img)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return initial
+    image = gray[y0:y1, x0:x1].astype(np.float32)
+    c -= (x0, y0)
+    t_along = np.linspace(0.15, 0.85, samples)
+    k = np.linspace(-1.0, 1.0, profile_points)
     for _ in range(iterations):
-        centre = c.mean(axis=0)
-        lengths = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)  # edge i joins corner i to i + 1
-        side = float(np.mean(lengths))
-        points, directions = [], []
-        for i in range(4):
-            a, b = c[i], c[(i + 1) % 4]
-            length = lengths[i]
-            if length < 4.0:
-                return np.asarray(corners, dtype=np.float32).reshape(4, 2)
-            # Across edge i the border is one bit of the two adjacent edges' length: a
-            # foreshortened marker has thinner borders in one direction than the other.
-            bit = 0.5 * (lengths[i - 1] + lengths[(i + 1) % 4]) / bits
-            half = float(np.clip(profile_bits * bit, 1.0, 8.0))
-            offsets = np.linspace(-half, half, int(np.ceil(8 * half)) + 1)
-            d = (b - a) / length
-            normal = np.array([d[1], -d[0]])
-            if normal @ (0.5 * (a + b) - centre) < 0:
-                normal = -normal  # outwards: from the black border to the white margin
-            along = a + np.linspace(0.15, 0.85, samples)[:, None] * (b - a)
-            xy = along[:, None, :] + offsets[None, :, None] * normal
-            v = map_coordinates(image, [xy[..., 1], xy[..., 0]], order=1, mode="nearest")
-            lo = v[:, :2].mean(axis=1)
-            hi = v[:, -2:].mean(axis=1)
-            # Edge position by the area under the normalised profile: for a step at e,
-            # ∫_{-h}^{h} u ds = h − e.  Unlike the half-level crossing of the interpolated
-            # profile, this is unbiased for area-sampled pixels at any sub-pixel phase.
-            contrast = hi - lo
-            ok = contrast > 10.0
-            u = np.clip((v[ok] - lo[ok, None]) / contrast[ok, None], 0.0, 1.0)
-            e = offsets[-1] - np.trapezoid(u, offsets, axis=1)
-            edge_points = list(along[ok] + e[:, None] * normal)
-            if len(edge_points) < 4:
-                return np.asarray(corners, dtype=np.float32).reshape(4, 2)
-            pts = np.asarray(edge_points)
-            mean = pts.mean(axis=0)
-            _, _, vt = np.linalg.svd(pts - mean)
-            direction = vt[0]
-            residual = (pts - mean) @ vt[1]
-            keep = np.abs(residual) <= max(3.0 * np.median(np.abs(residual)) * 1.4826, 0.05)
-            if keep.sum() >= 4 and not keep.all():
-                mean = pts[keep].mean(axis=0)
-                _, _, vt = np.linalg.svd(pts[keep] - mean)
-                direction = vt[0]
-            points.append(mean)
-            directions.append(direction)
-        new = np.empty_like(c)
-        for i in range(4):
-            x = _line_intersection(points[i - 1], directions[i - 1], points[i], directions[i])
-            if x is None or np.linalg.norm(x - c[i]) > 0.25 * side:
-                return np.asarray(corners, dtype=np.float32).reshape(4, 2)
-            new[i] = x
+        a = c
+        b = c[NEXT]  # edge i joins corner i to corner i + 1
+        lengths = np.linalg.norm(b - a, axis=1)
+        if lengths.min() < 4.0:
+            return initial
+        d = (b - a) / lengths[:, None]
+        normal = np.stack([d[:, 1], -d[:, 0]], axis=1)
+        outward = np.sum(normal * (0.5 * (a + b) - c.mean(axis=0)), axis=1) < 0
+        normal[outward] *= -1.0  # outwards: from the black border to the white margin
+        # Across edge i the border is one bit of the adjacent edges' length: a foreshortened
+        # marker has thinner borders in one direction than in the other.
+        bit = 0.5 * (lengths[PREVIOUS] + lengths[NEXT]) / bits
+        half = np.clip(profile_bits * bit, 1.0, 8.0)  # (4,)
+        offsets = half[:, None] * k[None, :]  # (4, K)
+        along = a[:, None, :] + t_along[None, :, None] * (b - a)[:, None, :]  # (4, S, 2)
+        xy = along[:, :, None, :] + offsets[:, None, :, None] * normal[:, None, None, :]  # (4, S, K, 2)
+        v = _bilinear(image, xy[..., 0], xy[..., 1])  # (4, S, K)
+        lo = v[..., :2].mean(axis=-1)
+        hi = v[..., -2:].mean(axis=-1)
+        contrast = hi - lo
+        ok = contrast > 10.0  # (4, S)
+        u = np.clip((v - lo[..., None]) / np.where(ok, contrast, 1.0)[..., None], 0.0, 1.0)
+        e = half[:, None] - np.trapezoid(u, dx=(2.0 * half / (profile_points - 1))[:, None, None], axis=-1)
+        pts = along + e[..., None] * normal[:, None, :]  # (4, S, 2)
+        weight = ok.astype(float)
+        if np.any(weight.sum(axis=1) < 4):
+            return initial
+        point, direction = _fit_lines(pts, weight)
+        # Drop edge points far off their line (a data bit's edge, a specular spot) and refit.
+        residual = np.abs(
+            np.sum((pts - point[:, None, :]) * np.stack([-direction[:, 1], direction[:, 0]], 1)[:, None, :], axis=-1)
+        )
+        scale = np.nanmedian(np.where(weight > 0, residual, np.nan), axis=1) * 1.4826
+        weight = weight * (residual <= np.maximum(3.0 * scale, 0.05)[:, None])
+        if np.all(weight.sum(axis=1) >= 4):
+            point, direction = _fit_lines(pts, weight)
+        # Corner i is where edge i − 1 meets edge i: p_{i−1} + s d_{i−1} = p_i + r d_i.
+        A = np.stack([direction[PREVIOUS], -direction], axis=2)  # (4, 2, 2)
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        if np.any(np.abs(det) < 1e-9):
+            return initial
+        rhs = point - point[PREVIOUS]
+        s_prev = (rhs[:, 0] * A[:, 1, 1] - rhs[:, 1] * A[:, 0, 1]) / det
+        new = point[PREVIOUS] + s_prev[:, None] * direction[PREVIOUS]
+        step = np.linalg.norm(new - c, axis=1)
+        if step.max() > 0.25 * side:
+            return initial
         c = new
-    return c.astype(np.float32)
+        if step.max() < 0.005:
+            break
+    return (c + (x0, y0)).astype(np.float32)
+
+
+def _fit_lines(points: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted total-least-squares lines through ``points (L, S, 2)``: (point, unit direction) per line."""
+    w = weight / weight.sum(axis=1, keepdims=True)
+    mean = np.sum(points * w[..., None], axis=1)
+    centred = points - mean[:, None, :]
+    cov = np.einsum("ls,lsi,lsj->lij", w, centred, centred)
+    _, vectors = np.linalg.eigh(cov)
+    return mean, vectors[:, :, 1]
 
 
 def marker_poses(
@@ -242,6 +286,12 @@ class MarkerDetector:
     downscale : float
         Detect on an image shrunk by this factor, then refine the corners at full
         resolution (``cornerSubPix``): 1080p detection is several times faster at 2.
+    roi_tracking : bool
+        For video: search only boxes around each marker's position predicted from the
+        previous frames (``roi_margin`` marker sides around it), with a whole-image search
+        every ``full_every`` frames and after any tracked marker is lost.  ArUco detection
+        on a 1080p frame costs ~15 ms; on the boxes, ~1 ms.
+    full_every, roi_margin : int, float
     parameters : cv2.aruco.DetectorParameters, optional
         Overrides the defaults entirely.
 
@@ -263,6 +313,9 @@ class MarkerDetector:
         ids: set[int] | None = None,
         corner_refinement: str = "edges",
         downscale: float = 1.0,
+        roi_tracking: bool = False,
+        full_every: int = 10,
+        roi_margin: float = 2.0,
         parameters: cv2.aruco.DetectorParameters | None = None,
     ) -> None:
         self.camera = camera
@@ -278,13 +331,16 @@ class MarkerDetector:
             # With downscaling the refinement happens at full resolution below.
             parameters = default_detector_parameters("none" if self.downscale > 1.0 else corner_refinement)
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, parameters)
+        self.roi_tracking = bool(roi_tracking)
+        self.full_every = int(full_every)
+        self.roi_margin = float(roi_margin)
+        self.reset()
 
     def size_of(self, marker_id: int) -> float:
         return float(self.marker_sizes.get(int(marker_id), self.marker_size))
 
-    def detect_corners(self, image: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
-        """Raw ArUco detection: list of (4, 2) corner arrays and their ids."""
-        gray = to_gray(image)
+    def _detect_raw(self, gray: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """ArUco detection on the whole image (downscaled if asked), unrefined full-resolution corners."""
         if self.downscale > 1.0:
             small = cv2.resize(
                 gray,
@@ -297,22 +353,97 @@ class MarkerDetector:
         self.rejected_count_ = len(rejected)
         if ids is None or len(ids) == 0:
             return [], np.zeros(0, dtype=int)
-        ids = ids.ravel().astype(int)
         out = [np.asarray(c, dtype=np.float32).reshape(4, 2) for c in corners]
         if self.downscale > 1.0:
             # Back to full-resolution pixel coordinates (pixel-centre convention).
-            s = self.downscale
-            out = [(c + 0.5) * s - 0.5 for c in out]
+            out = [(c + 0.5) * self.downscale - 0.5 for c in out]
+        return out, ids.ravel().astype(int)
+
+    def _regions_of_interest(self, shape: tuple[int, int]) -> list[tuple[int, int, int, int]]:
+        """Boxes around each marker's predicted position (constant velocity), merged where they overlap."""
+        h, w = shape
+        boxes = []
+        for marker_id, corners in self._previous.items():
+            before = self._before.get(marker_id)
+            predicted = corners + (corners - before) if before is not None else corners
+            side = float(np.max(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
+            margin = max(self.roi_margin * side, 24.0)
+            both = np.vstack([corners, predicted])
+            x0, y0 = np.floor(both.min(axis=0) - margin).astype(int)
+            x1, y1 = np.ceil(both.max(axis=0) + margin).astype(int)
+            boxes.append([max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)])
+        merged = True
+        while merged and len(boxes) > 1:
+            merged = False
+            for i in range(len(boxes)):
+                for j in range(i + 1, len(boxes)):
+                    a, b = boxes[i], boxes[j]
+                    if a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]:
+                        boxes[i] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                        del boxes[j]
+                        merged = True
+                        break
+                if merged:
+                    break
+        return [tuple(b) for b in boxes if b[2] - b[0] > 8 and b[3] - b[1] > 8]
+
+    def _detect_tracked(self, gray: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        corners_out: list[np.ndarray] = []
+        ids_out: list[int] = []
+        self.rejected_count_ = 0
+        for x0, y0, x1, y1 in self._regions_of_interest(gray.shape[:2]):
+            corners, ids, rejected = self._detector.detectMarkers(gray[y0:y1, x0:x1])
+            self.rejected_count_ += len(rejected)
+            if ids is None:
+                continue
+            for c, marker_id in zip(corners, ids.ravel(), strict=True):
+                corners_out.append(np.asarray(c, dtype=np.float32).reshape(4, 2) + (x0, y0))
+                ids_out.append(int(marker_id))
+        return corners_out, np.asarray(ids_out, dtype=int)
+
+    def reset(self) -> None:
+        """Forget the tracked markers: the next :meth:`detect` searches the whole image."""
+        self._previous: dict[int, np.ndarray] = {}
+        self._before: dict[int, np.ndarray] = {}
+        self._since_full = 0
+        self._full_next = True
+
+    def detect_corners(self, image: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """ArUco detection: list of refined (4, 2) corner arrays and their ids.
+
+        With ``roi_tracking`` only boxes around the markers of the previous frame are searched,
+        except every ``full_every`` frames and right after a tracked marker was lost, when the
+        whole image is (new markers are found then).
+        """
+        gray = to_gray(image)
+        if self.roi_tracking and not self._full_next and self._previous and self._since_full < self.full_every:
+            corners, ids = self._detect_tracked(gray)
+            self._since_full += 1
+            self.full_search_ = False
+        else:
+            corners, ids = self._detect_raw(gray)
+            self._since_full = 0
+            self.full_search_ = True
+        if self.ids is not None:
+            keep = [k for k, marker_id in enumerate(ids) if marker_id in self.ids]
+            corners = [corners[k] for k in keep]
+            ids = ids[keep] if len(ids) else ids
         if self.corner_refinement == "edges":
             bits = self.dictionary.markerSize + 2
-            out = [refine_corners_edges(gray, c, bits) for c in out]
+            corners = [refine_corners_edges(gray, c, bits) for c in corners]
         elif self.downscale > 1.0 and self.corner_refinement != "none":
             criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.01)
-            for c in out:
+            for c in corners:
                 side = float(np.min(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
                 win = int(max(2, min(round(self.downscale * 3), side / 4)))
                 cv2.cornerSubPix(gray, c.reshape(-1, 1, 2), (win, win), (-1, -1), criteria)
-        return out, ids
+        if self.roi_tracking:
+            found = {int(i): c for c, i in zip(corners, ids, strict=True)}
+            # A tracked marker lost (occluded, or moved out of its box): search everywhere next time.
+            self._full_next = bool(set(self._previous) - set(found)) and not self.full_search_
+            self._before = {i: self._previous[i] for i in found if i in self._previous}
+            self._previous = found
+        return corners, ids
 
     def detect(self, image: np.ndarray) -> MarkerDetector:
         """Detect markers and estimate both IPPE poses of each; results in ``detections_``."""

@@ -20,7 +20,6 @@ errors and corners in pixels.
 from __future__ import annotations
 
 import time
-import warnings
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +31,6 @@ from gaitsam.io.atomic import atomic_write_text
 from gaitsam.vision.camera import Camera
 from gaitsam.vision.detect import BraceletMap, MarkerDetection
 from gaitsam.vision.dictionary import VisionError
-from gaitsam.vision.video import VideoWarning
 
 MARKER_STREAM_COLUMNS: tuple[str, ...] = (
     "t",
@@ -192,6 +190,51 @@ class VideoReport:
     seconds: float
 
 
+def detect_video(
+    video: str | Path,
+    camera: Camera,
+    bracelets: BraceletMap,
+    *,
+    timestamps: str | Path | None = None,
+    progress: bool | None = None,
+    downscale: float = 1.0,
+    roi_tracking: bool = True,
+) -> tuple[list[tuple[int, float, list[MarkerDetection]]], VideoReport]:
+    """Detect the bracelets' markers in every frame of one camera's video.
+
+    Returns the per-frame detections ``(frame index, t, detections)`` and a
+    :class:`VideoReport`.  Runs in a worker thread in :func:`detect_videos`: OpenCV
+    releases the GIL while it decodes and detects.
+    """
+    from gaitsam.vision.video import VideoReader
+
+    sidecar = "auto" if timestamps is None else timestamps
+    reader = VideoReader(video, timestamps=sidecar, progress=progress, gray=True, warn=False)
+    if reader.image_size != camera.image_size:
+        raise VisionError(
+            f"{video}: frames are {reader.image_size[0]}×{reader.image_size[1]} but camera {camera.name!r} "
+            f"was calibrated at {camera.image_size[0]}×{camera.image_size[1]}; use that camera's calibration"
+        )
+    detector = bracelets.detector(camera, downscale=downscale, roi_tracking=roi_tracking)
+    frames = []
+    start = time.perf_counter()
+    for frame in reader:
+        detector.detect(frame.image)
+        frames.append((frame.index, frame.t, detector.detections_))
+    report = VideoReport(
+        camera=camera.name,
+        video=Path(video),
+        frames_read=reader.frames_read_,
+        observations=sum(len(d) for _, _, d in frames),
+        truncated=reader.truncated_,
+        dropped_frames=reader.dropped_frames_,
+        timestamp_source=reader.timestamp_source_,
+        messages=list(reader.messages_),
+        seconds=time.perf_counter() - start,
+    )
+    return frames, report
+
+
 def detect_videos(
     videos: list[str | Path],
     cameras: list[Camera],
@@ -201,6 +244,8 @@ def detect_videos(
     time_offsets: list[float] | None = None,
     progress: bool | None = None,
     downscale: float = 1.0,
+    roi_tracking: bool = True,
+    workers: int = 2,
 ) -> tuple[MarkerStreamFusion, list[VideoReport]]:
     """Detect the bracelets' markers in one video per camera and fuse them into one stream.
 
@@ -216,8 +261,12 @@ def detect_videos(
         tqdm progress bar per video (None: automatic on long videos).
     downscale : float
         Detection downscale factor (see :class:`~gaitsam.vision.detect.MarkerDetector`).
+    roi_tracking : bool
+        Search around the previous frame's markers (see :class:`~gaitsam.vision.detect.MarkerDetector`).
+    workers : int
+        Videos decoded and searched at the same time (one thread each).
     """
-    from gaitsam.vision.video import VideoReader
+    from concurrent.futures import ThreadPoolExecutor
 
     if len(videos) != len(cameras):
         raise VisionError(f"{len(videos)} video(s) but {len(cameras)} camera file(s); give one camera per video")
@@ -226,38 +275,21 @@ def detect_videos(
         raise VisionError(f"camera names must differ, got {names}; set camera_name in the camera YAML files")
     for camera in cameras:
         camera.require_extrinsics()
-    timestamps = timestamps or ["auto"] * len(videos)
+    timestamps = timestamps or [None] * len(videos)
     time_offsets = time_offsets or [0.0] * len(videos)
+    kwargs = {"progress": progress, "downscale": downscale, "roi_tracking": roi_tracking}
+    with ThreadPoolExecutor(max_workers=max(1, min(workers, len(videos)))) as pool:
+        futures = [
+            pool.submit(detect_video, video, camera, bracelets, timestamps=sidecar, **kwargs)
+            for video, camera, sidecar in zip(videos, cameras, timestamps, strict=True)
+        ]
+        results = [f.result() for f in futures]
     fusion = MarkerStreamFusion(bracelets)
     reports = []
-    for video, camera, sidecar, offset in zip(videos, cameras, timestamps, time_offsets, strict=True):
-        reader = VideoReader(video, timestamps="auto" if sidecar is None else sidecar, progress=progress, gray=True)
-        if reader.image_size != camera.image_size:
-            raise VisionError(
-                f"{video}: frames are {reader.image_size[0]}×{reader.image_size[1]} but camera {camera.name!r} "
-                f"was calibrated at {camera.image_size[0]}×{camera.image_size[1]}; use that camera's calibration"
-            )
-        detector = bracelets.detector(camera, downscale=downscale)
-        before = len(fusion.rows_)
-        start = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", VideoWarning)
-            for frame in reader:
-                detector.detect(frame.image)
-                fusion.add(camera, frame.index, frame.t, detector.detections_, time_offset=offset)
-        reports.append(
-            VideoReport(
-                camera=camera.name,
-                video=Path(video),
-                frames_read=reader.frames_read_,
-                observations=len(fusion.rows_) - before,
-                truncated=reader.truncated_,
-                dropped_frames=reader.dropped_frames_,
-                timestamp_source=reader.timestamp_source_,
-                messages=list(reader.messages_),
-                seconds=time.perf_counter() - start,
-            )
-        )
+    for camera, offset, (frames, report) in zip(cameras, time_offsets, results, strict=True):
+        for index, t, detections in frames:
+            fusion.add(camera, index, t, detections, time_offset=offset)
+        reports.append(report)
     return fusion, reports
 
 

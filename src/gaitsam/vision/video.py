@@ -107,6 +107,9 @@ class VideoReader:
         stderr is a terminal.
     gray : bool
         Yield single-channel images (what detection needs; saves a conversion).
+    warn : bool
+        Also issue :class:`VideoWarning` for each message (callers that report
+        :attr:`messages_` themselves turn this off).
 
     Attributes (after iteration)
     ----------------------------
@@ -128,6 +131,7 @@ class VideoReader:
         timestamps: str | Path | None = "auto",
         progress: bool | None = None,
         gray: bool = False,
+        warn: bool = True,
     ) -> None:
         self.path = Path(path)
         if not self.path.is_file():
@@ -150,6 +154,7 @@ class VideoReader:
         self.sidecar_times = None if self.sidecar is None else read_timestamps_csv(self.sidecar)
         self.progress = progress
         self.gray = gray
+        self.warn = warn
 
     def __iter__(self) -> Iterator[Frame]:
         capture = cv2.VideoCapture(str(self.path))
@@ -219,5 +224,6 @@ class VideoReader:
             self.messages_.append(
                 f"{self.path}: {missing} dropped frame(s) in {len(self.dropped_frames_)} gap(s) ({first})"
             )
-        for message in self.messages_:
-            warnings.warn(message, VideoWarning, stacklevel=3)
+        if self.warn:
+            for message in self.messages_:
+                warnings.warn(message, VideoWarning, stacklevel=3)
