@@ -76,3 +76,14 @@ def test_gps_of_controls_against_schwartz2008(repo_root) -> None:
     # another lab's normative data (Schwartz 2008) healthy adults sit a little higher: 6.2 ± 1.5°.
     assert 4.5 < gps["mean"] < 7.5
     assert out["overall_gps_against_own_mean_deg"]["mean"] < gps["mean"]
+
+
+def test_c3d_events_other_vendors(shared_data) -> None:
+    # Motion Analysis (60 Hz, VSAC sacrum, R.TO toes, coded events): strikes within 2 frames.
+    out = c3d_events_check(shared_data / "c3d" / "motionanalysis_walk1.c3d")
+    assert out["pelvis"] == "VSAC"
+    assert out["foot_strike_error_ms"]["n"] == 4 and out["foot_strike_error_ms"]["max_abs"] <= 2 * 1000 / 60
+    # Qualisys (240 Hz, SACRUM, R_HEEL, repeated labels, no stored events): events are still found.
+    q = c3d_events_check(shared_data / "c3d" / "qualisys_walking_hybrid_2.c3d")
+    assert q["pelvis"] == "SACRUM" and q["sides"]["r"]["heel"] == "R_HEEL"
+    assert len(q["sides"]["r"]["detected_heel_strikes_s"]) >= 2

@@ -1,6 +1,6 @@
 """Heel, toe and pelvis trajectories from real marker data (C3D) for event detection.
 
-A small adapter on top of ezc3d: marker positions in metres, the lab's vertical
+A small adapter on top of :func:`gaitsam.io.c3d.read_c3d`: marker positions in metres, the lab's vertical
 axis found from the data, the events stored in the file, and the choice of the
 markers Zeni's method needs, with documented substitutes when a lab's marker set
 lacks one:
@@ -20,7 +20,13 @@ import numpy as np
 
 HEEL_NAMES = ("HEE", "HEEL", "FCC", "CAL")
 HEEL_SUBSTITUTES = ("ANK", "LMAL", "LM")
-TOE_NAMES = ("TOE", "MT2", "TOE2", "MET2")
+TOE_NAMES = ("TOE", "TO", "MT2", "TOE2", "MET2", "MT1", "FM1")
+PELVIS_NAMES = ("SACR", "SACRUM", "VSAC", "SAC")
+
+
+def _normalised(name: str) -> str:
+    """Marker name without separators, upper case: ``R_HEEL`` → ``RHEEL``, ``R.TO`` → ``RTO``."""
+    return "".join(c for c in name.upper() if c.isalnum())
 
 
 class MarkerError(ValueError):
@@ -61,82 +67,55 @@ class MarkerTrial:
         return np.array(sorted(time for s, lab, time in self.events if s == side and lab == label))
 
 
-def _units_scale(units: str) -> float:
-    u = units.strip().lower()
-    if u == "mm":
-        return 1e-3
-    if u == "cm":
-        return 1e-2
-    if u == "m":
-        return 1.0
-    raise MarkerError(f"unknown point units {units!r}; expected mm, cm or m")
-
-
 def read_c3d_markers(path: str | Path) -> MarkerTrial:
-    """Read marker trajectories and stored events from a C3D file with ezc3d."""
-    import ezc3d
+    """Markers (m), Plug-in-Gait angles (deg) and stored events of a C3D file.
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such C3D file")
-    c3d = ezc3d.c3d(str(path))
-    par = c3d["parameters"]
-    labels = [str(s) for s in par["POINT"]["LABELS"]["value"]]
-    rate = float(np.asarray(par["POINT"]["RATE"]["value"]).ravel()[0])
-    scale = _units_scale(str(np.asarray(par["POINT"]["UNITS"]["value"]).ravel()[0]))
-    points = np.asarray(c3d["data"]["points"], dtype=float)  # (4, n_points, n_frames)
-    residuals = c3d["data"]["meta_points"]["residuals"][0] if "meta_points" in c3d["data"] else None
-    n_frames = points.shape[2]
-    first = int(c3d["header"]["points"]["first_frame"])
-    t = (first + np.arange(n_frames)) / rate
+    Reads through :func:`gaitsam.io.c3d.read_c3d` (ezc3d): markers are the points in
+    metres, angles the model outputs in degrees whose label ends in ``Angles``.
+    """
+    from gaitsam.io.c3d import read_c3d
+
+    data = read_c3d(path)
     markers: dict[str, np.ndarray] = {}
     angles: dict[str, np.ndarray] = {}
-    for i, label in enumerate(labels):
+    for i, (label, unit) in enumerate(zip(data.point_labels, data.point_units)):
         name = label.split(":")[-1].strip()
-        if name.endswith("Angles"):
-            angles[name] = points[:3, i, :].T.copy()
-            continue
-        xyz = points[:3, i, :].T * scale
-        if residuals is not None:
-            xyz[np.asarray(residuals[i]) < 0] = np.nan  # C3D: a negative residual marks an invalid sample
-        xyz[np.all(xyz == 0.0, axis=1)] = np.nan  # some writers store occlusions as exact zeros
-        markers[name] = xyz
-    events: list[tuple[str, str, float]] = []
-    if "EVENT" in par and "TIMES" in par["EVENT"]:
-        ev = par["EVENT"]
-        times = np.asarray(ev["TIMES"]["value"], dtype=float)
-        contexts = [str(s) for s in ev["CONTEXTS"]["value"]]
-        ev_labels = [str(s) for s in ev["LABELS"]["value"]]
-        n_used = int(np.asarray(ev.get("USED", {"value": [len(ev_labels)]})["value"]).ravel()[0])
-        for k in range(min(n_used, len(ev_labels))):
-            side = {"left": "l", "right": "r"}.get(contexts[k].strip().lower(), contexts[k].strip().lower())
-            # TIMES holds (minutes, seconds) per event.
-            events.append((side, ev_labels[k].strip(), float(60.0 * times[0, k] + times[1, k])))
-    trial = MarkerTrial(t=t, markers=markers, up_axis=2, events=events, source=str(path), angles=angles)
+        xyz = data.points[:, i, :].copy()
+        if unit == "m":
+            xyz[np.all(xyz == 0.0, axis=1)] = np.nan  # some writers store occlusions as exact zeros
+            # A label can repeat (several bodies in one file): keep the best-tracked trajectory.
+            if name not in markers or np.isnan(markers[name]).sum() > np.isnan(xyz).sum():
+                markers[name] = xyz
+        elif name.endswith("Angles") and unit.lower().startswith("deg"):
+            angles[name] = xyz
+    side_code = {"left": "l", "right": "r"}
+    events = [(side_code.get(e.side, e.side), e.label, e.time) for e in data.events]
+    trial = MarkerTrial(t=data.point_time, markers=markers, up_axis=2, events=events, source=str(path), angles=angles)
     trial.up_axis = vertical_axis(trial)
     return trial
 
 
 def _find(markers: dict[str, np.ndarray], prefix: str, names: tuple[str, ...]) -> str | None:
-    upper = {k.upper(): k for k in markers}
+    normalised = {_normalised(k): k for k in markers}
     for n in names:
-        if prefix + n in upper:
-            return upper[prefix + n]
+        if prefix + n in normalised:
+            return normalised[prefix + n]
     return None
 
 
 def pelvis_marker(trial: MarkerTrial) -> tuple[np.ndarray, str]:
     """The pelvis point for Zeni's method and a description of what it is."""
     m = trial.markers
-    upper = {k.upper(): k for k in m}
-    if "SACR" in upper:
-        return m[upper["SACR"]], "SACR"
-    if "LPSI" in upper and "RPSI" in upper:
-        return np.nanmean([m[upper["LPSI"]], m[upper["RPSI"]]], axis=0), "mean of LPSI, RPSI"
-    names = [n for n in ("LASI", "RASI", "LPSI", "RPSI") if n in upper]
+    sacrum = _find(m, "", PELVIS_NAMES)
+    if sacrum is not None:
+        return m[sacrum], sacrum
+    psis = [_find(m, side, ("PSI", "PSIS")) for side in ("L", "R")]
+    if all(psis):
+        return np.nanmean([m[n] for n in psis], axis=0), f"mean of {psis[0]}, {psis[1]}"
+    names = [n for n in (_find(m, side, (kind,)) for kind in ("ASI", "ASIS") for side in ("L", "R")) if n]
     if len(names) >= 2:
-        return np.nanmean([m[upper[n]] for n in names], axis=0), "mean of " + ", ".join(names)
-    raise MarkerError(f"{trial.source}: no pelvis marker (SACR, LPSI/RPSI or ASIS) for Zeni's method")
+        return np.nanmean([m[n] for n in names], axis=0), "mean of " + ", ".join(names)
+    raise MarkerError(f"{trial.source}: no pelvis marker (SACR/SACRUM, LPSI/RPSI or ASIS) for Zeni's method")
 
 
 def foot_markers(trial: MarkerTrial, side: str) -> tuple[np.ndarray, np.ndarray | None, str]:
