@@ -24,6 +24,12 @@ def test_treadmill_heel_strikes_against_force_plate(shared_data) -> None:
     # backwards with the belt before loading the plate.
     assert -60.0 < err["mean"] < -45.0
     assert err["sd"] < 5.0
+    # Context: the heel reaches its lowest point 60 ms before every 20 N crossing, and Zeni's strikes
+    # fall within 10 ms of that kinematic landing; the force signal lags the markers (a marker/force
+    # delay is a known issue of this lab's pipeline, csu-hmc/GaitAnalysisToolKit issue #4).
+    landing = np.array(out["heel_lowest_before_contact_s"])
+    assert np.max(np.abs(np.array(out["zeni_heel_strikes_s"]) - landing)) < 0.010
+    assert out["force_contact_after_heel_lowest_ms"]["mean"] > 45.0
     assert 0.8 < out["estimated_belt_speed_m_per_s"] < 1.2
 
 

@@ -90,6 +90,11 @@ def treadmill_force_plate_check(path: str | Path, *, threshold_n: float = 20.0) 
     contacts = force_plate_contacts(t, d[:, col["FP2.ForY"]], threshold_n)
     err = _match(det.heel_strikes_, contacts, 0.3)
     belt = estimate_belt_speed(t, heel, det.heel_strikes_, det.toe_offs_, det.directions_[0])
+    # Kinematic landing for context: the heel's lowest point in the 200 ms before each force contact.
+    landing = []
+    for c in contacts:
+        sel = np.flatnonzero((t >= c - 0.2) & (t <= c))
+        landing.append(float(t[sel[np.argmin(heel[sel, 1])]]))
     return {
         "file": path.name,
         "pelvis_substitute": "RGTRO (greater trochanter): the file has no sacrum marker",
@@ -100,6 +105,8 @@ def treadmill_force_plate_check(path: str | Path, *, threshold_n: float = 20.0) 
         "heel_strike_error_ms": _summary(err[np.isfinite(err)], 1000.0),
         "unmatched_contacts": int(np.count_nonzero(~np.isfinite(err))),
         "estimated_belt_speed_m_per_s": belt,
+        "heel_lowest_before_contact_s": landing,
+        "force_contact_after_heel_lowest_ms": _summary(contacts - np.array(landing), 1000.0),
     }
 
 
