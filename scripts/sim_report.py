@@ -43,7 +43,7 @@ from gaitsam.gait.strides import measure_strides
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.model import LowerLimbModel
 from gaitsam.session import Session
-from gaitsam.sim import simulate_session
+from gaitsam.sim import simulate_session, true_marker_poses
 
 RESULTS = Path(__file__).resolve().parent / "results"
 BINS = 10
@@ -160,7 +160,7 @@ def imu_errors(session: Session) -> dict:
 
 def marker_errors(session: Session) -> dict:
     obs = session.markers
-    W_true = session.truth.sensors["markers__w_T_true"]
+    W_true = true_marker_poses(session)
     flipped = session.truth.sensors["markers__flipped"]
     out = {}
     for unit in UNIT_NAMES:

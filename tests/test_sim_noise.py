@@ -10,7 +10,7 @@ import pytest
 
 from gaitsam.conventions import DEG2RAD, UNIT_NAMES
 from gaitsam.model import LowerLimbModel
-from gaitsam.sim import Simulator, load_preset, simulate_session
+from gaitsam.sim import Simulator, load_preset, simulate_session, true_marker_poses
 from gaitsam.sim.anthropometry import AnthropometryConfig, CalibrationErrorConfig, calibrated_subject, sample_subject
 from gaitsam.sim.config import SimConfig
 from gaitsam.sim.sensors import unit_poses
@@ -152,7 +152,7 @@ def test_corner_noise_alone_is_measured_back_and_grows_with_obliquity():
             K = s[f"camera__{cam}__camera_matrix"]
             c_T_w = np.linalg.inv(s[f"camera__{cam}__w_T_camera"])
             rows = obs.camera == cam
-            c_T_m = c_T_w @ s["markers__w_T_true"][rows]
+            c_T_m = c_T_w @ true_marker_poses(session)[rows]
             h = 0.5 * session.subject.units["sacrum"].marker_size
             corners = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
             pc = np.einsum("nij,kj->nki", c_T_m[:, :3, :3], corners) + c_T_m[:, None, :3, 3]
@@ -182,7 +182,7 @@ def test_pose_depth_noise_grows_with_distance():
     depth_error = {}
     for cam in ("near", "far"):
         rows = ok & (obs.camera == cam)
-        depth_error[cam] = np.std(obs.position[rows, 0] - s["markers__w_T_true"][rows, 0, 3])
+        depth_error[cam] = np.std(obs.position[rows, 0] - true_marker_poses(session)[rows, 0, 3])
     # ArUco depth noise ∝ distance² / (focal · size): (3.0 / 1.5)² = 4, up to the viewing angles.
     assert 2.5 < depth_error["far"] / depth_error["near"] < 6.0
 
@@ -194,10 +194,10 @@ def test_extra_flips_alone_swap_the_two_ippe_solutions():
     flipped = s["markers__flipped"]
     assert flipped.mean() == pytest.approx(p, abs=0.01)
     # A flipped row reports the mirrored pose; its alternative is the exact truth.
-    np.testing.assert_allclose(obs.alt_position[flipped], s["markers__w_T_true"][flipped, :3, 3], atol=1e-6)
-    np.testing.assert_allclose(obs.position[~flipped], s["markers__w_T_true"][~flipped, :3, 3], atol=1e-12)
+    np.testing.assert_allclose(obs.alt_position[flipped], true_marker_poses(session)[flipped, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(obs.position[~flipped], true_marker_poses(session)[~flipped, :3, 3], atol=1e-12)
     normal = obs.poses()[:, :3, 2]
-    true_normal = s["markers__w_T_true"][:, :3, 2]
+    true_normal = true_marker_poses(session)[:, :3, 2]
     angle = np.arccos(np.clip(np.sum(normal * true_normal, axis=1), -1, 1))
     assert np.all(angle[flipped] > 1e-4)
 
@@ -208,7 +208,7 @@ def test_view_angle_limit_hides_markers_facing_away():
     obs, s = session.markers, session.truth.sensors
     for cam in obs.camera_names():
         rows = obs.camera == cam
-        W = s["markers__w_T_true"][rows]
+        W = true_marker_poses(session)[rows]
         to_cam = s[f"camera__{cam}__w_T_camera"][:3, 3] - W[:, :3, 3]
         cos_view = np.einsum("ni,ni->n", W[:, :3, 2], to_cam) / np.linalg.norm(to_cam, axis=1)
         assert np.all(cos_view > np.cos(np.deg2rad(limit)))

@@ -39,7 +39,8 @@ What a simulated :class:`~gaitsam.session.Session` holds
   - per camera ``camera__<cam>__w_T_camera`` (true pose), ``__camera_matrix``,
     ``__image_size``, ``__frame``, ``__t_true`` (true capture times of kept frames);
   - per marker row (same order as ``markers``): ``markers__t_true``,
-    ``markers__w_T_true`` (true marker pose at capture), ``markers__flipped``;
+    ``markers__true_position``, ``markers__true_quaternion`` (true marker pose at
+    capture; :func:`true_marker_poses` gives them as 4×4), ``markers__flipped``;
   - ``belt_speed``, ``imu_to_camera_offset`` (true), ``right_heel_strikes`` (true
     times), ``phase`` (gait phase at the IMU times, rad, 0 = right heel strike).
 
@@ -51,7 +52,7 @@ errors), :mod:`.cameras` (detection and pose errors), :mod:`.config` (presets),
 """
 
 from gaitsam.sim.config import PRESETS, SimConfig, SimConfigError, load_config, load_preset
-from gaitsam.sim.simulate import Simulator, simulate_session
+from gaitsam.sim.simulate import Simulator, simulate_session, true_marker_poses
 
 __all__ = [
     "PRESETS",
@@ -61,4 +62,5 @@ __all__ = [
     "load_config",
     "load_preset",
     "simulate_session",
+    "true_marker_poses",
 ]

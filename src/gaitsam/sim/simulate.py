@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaitsam.conventions import COORDINATE_INDEX, UNIT_NAMES, pose_to_position_quat
+from gaitsam.conventions import COORDINATE_INDEX, UNIT_NAMES, pose_from_position_quat, pose_to_position_quat
 from gaitsam.model import LowerLimbModel
 from gaitsam.session import ImuStream, MarkerObservations, Session, SessionTruth
 from gaitsam.sim.anthropometry import calibrated_subject, sample_subject
@@ -253,6 +253,12 @@ class Simulator:
         )
 
 
+def true_marker_poses(session: Session) -> np.ndarray:
+    """The true pose ``w_T_marker`` (N, 4, 4) at capture of every row of ``session.markers``."""
+    s = session.truth.sensors
+    return pose_from_position_quat(s["markers__true_position"], s["markers__true_quaternion"])
+
+
 def _assemble_markers(rows: list[dict]) -> tuple[MarkerObservations, dict[str, np.ndarray]]:
     """Stack the per-marker rows, sort them as ``markers.csv`` is, and keep their truth."""
     if not rows or sum(len(r["t"]) for r in rows) == 0:
@@ -287,9 +293,11 @@ def _assemble_markers(rows: list[dict]) -> tuple[MarkerObservations, dict[str, n
         alt_reproj_error=np.concatenate([r["obs"].alt_reproj_error for r in rows]),
         corners=np.concatenate([r["obs"].corners for r in rows]),
     )
+    true_position, true_quaternion = pose_to_position_quat(np.concatenate([r["w_T_true"] for r in rows]))
     truth = {
         "markers__t_true": cat("t_true"),
-        "markers__w_T_true": np.concatenate([r["w_T_true"] for r in rows]),
+        "markers__true_position": true_position,
+        "markers__true_quaternion": true_quaternion,
         "markers__flipped": np.concatenate([r["obs"].flipped for r in rows]),
     }
     # The same order as MarkerObservations.sorted(), applied to the truth columns too.
