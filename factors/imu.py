@@ -7,12 +7,15 @@ Preintegration for Real-Time Visual-Inertial Odometry", IEEE T-RO 2017) into one
 ``gtsam.ImuFactor``; consecutive bias nodes get a ``BetweenFactorConstantBias``.
 
 Timing: the 100 Hz IMU and the 60 Hz camera nodes do not line up, and either clock
-can jitter or drop samples.  Each IMU sample ``i`` is taken to hold over the interval
-between the mid-points to its neighbours (a centred zero-order hold, which removes
-the half-sample lag of a forward hold), and that interval is cut at node times: the
-sample straddling a node time contributes to both sides with its share of the
-interval.  An interval that contains a gap longer than ``max_gap`` yields no IMU
-factor (the kinematic link still ties the two nodes).
+can jitter or drop samples.  The signal is taken as the piecewise-linear interpolant
+of the samples; a node interval is cut at every sample time inside it, and each
+piece is integrated with the interpolant's value at its midpoint (the midpoint rule,
+second-order accurate, where a plain zero-order hold is first-order and lags by half
+a sample).  So the sample straddling a node time contributes to both sides.  Each
+sample also "covers" the span to the mid-points of its neighbours (half a period
+into a gap or past the ends); an interval that is not covered, i.e. that contains a
+gap longer than ``max_gap``, yields no IMU factor (the kinematic link still ties
+the two nodes).
 """
 
 from __future__ import annotations
@@ -125,12 +128,14 @@ class ImuSegments:
         if t1 <= t0 or not self.covers(t0, t1):
             return None
         pim = gtsam.PreintegratedImuMeasurements(params, bias)
-        i0 = int(np.searchsorted(self.end, t0, side="right"))
-        i1 = int(np.searchsorted(self.start, t1, side="left"))
-        for i in range(i0, i1):
-            dt = min(self.end[i], t1) - max(self.start[i], t0)
+        inside = self.t[(self.t > t0) & (self.t < t1)]
+        cuts = np.concatenate([[t0], inside, [t1]])
+        mid = 0.5 * (cuts[1:] + cuts[:-1])
+        acc = np.column_stack([np.interp(mid, self.t, self.acc[:, j]) for j in range(3)])
+        gyro = np.column_stack([np.interp(mid, self.t, self.gyro[:, j]) for j in range(3)])
+        for a, w, dt in zip(acc, gyro, np.diff(cuts)):
             if dt > 1e-12:
-                pim.integrateMeasurement(self.acc[i], self.gyro[i], dt)
+                pim.integrateMeasurement(a, w, dt)
         return pim
 
 

@@ -139,19 +139,125 @@ def kinematic_link_error(
 
 
 def kinematic_link_keys(units: Sequence[str], k: int) -> list[int]:
-    """Keys of the kinematic link factor at node k: ``[q_k, v_k, X_u,k, W_u,k, ...]``."""
+    """Keys of the all-units kinematic link at node k: ``[q_k, v_k, X_u,k, W_u,k, ...]``."""
     out = [keys.Q(k), keys.V(k)]
     for unit in units:
         out += [keys.X(unit, k), keys.W(unit, k)]
     return out
 
 
+class _NodeKinematics:
+    """FK, Jacobians and velocity derivatives of one node, shared by its units' factors.
+
+    Linearisation visits the factors of a node one after the other, so caching the
+    last (q, q̇) lets the three unit factors share one Pinocchio pass.
+    """
+
+    def __init__(self, model, units: Sequence[str]) -> None:
+        self.model = model
+        self.units = tuple(units)
+        self._key: bytes | None = None
+        self._frames: list | None = None
+
+    def frames(self, q: np.ndarray, v: np.ndarray) -> list:
+        key = q.tobytes() + v.tobytes()
+        if key != self._key:
+            self._frames = _frame_kinematics(self.model, self.units, q, v)
+            self._key = key
+        return self._frames
+
+
+def _frame_kinematics(model, units: Sequence[str], q: np.ndarray, v: np.ndarray) -> list:
+    """Per unit: (T as Pose3, R, ν_lin, ∂T (6×18, [ω; v]), ∂vel/∂q, ∂vel/∂q̇), gaitsam columns."""
+    pm, pd = model.model, model.data
+    qp, vp = model.to_pin(q), model.to_pin(v)
+    pin.computeForwardKinematicsDerivatives(pm, pd, qp, vp, np.zeros_like(qp))
+    pin.updateFramePlacements(pm, pd)
+    out = []
+    for unit in units:
+        fid = model.frame_id(f"{unit}_imu")
+        oMf = pd.oMf[fid]
+        R = oMf.rotation.copy()
+        nu = pin.getFrameVelocity(pm, pd, fid, _LOCAL).linear.copy()
+        J_local = pin.getFrameJacobian(pm, pd, fid, _LOCAL)
+        v_dq, v_dv = pin.getFrameVelocityDerivatives(pm, pd, fid, _LOCAL)
+        dvel_dq = R @ (v_dq[:3] - pin.skew(nu) @ J_local[3:])
+        g = model.jacobian_to_gaitsam
+        out.append(
+            (
+                gtsam.Pose3(gtsam.Rot3(R), oMf.translation.copy()),
+                R @ nu,
+                g(J_local[_PIN_TO_GTSAM]),
+                g(dvel_dq),
+                g(R @ v_dv[:3]),
+            )
+        )
+    return out
+
+
+def unit_link_error(frame, pose: gtsam.Pose3, velocity: np.ndarray, want_jacobians: bool = False):
+    """Residual (9,) of one unit's link from its cached frame kinematics; blocks [q, v, X, W]."""
+    T, vel, J, dvel_dq, dvel_dv = frame
+    e = np.empty(9)
+    if not want_jacobians:
+        e[:6] = gtsam.Pose3.Logmap(T.between(pose))
+        e[6:] = np.asarray(velocity) - vel
+        return e, None
+    H_between = np.zeros((6, 6), order="F")
+    E = T.between(pose, H_between, None)
+    H_log = np.zeros((6, 6), order="F")
+    e[:6] = gtsam.Pose3.Logmap(E, H_log)
+    e[6:] = np.asarray(velocity) - vel
+    H_q = np.empty((9, 18))
+    H_q[:6] = H_log @ H_between @ J
+    H_q[6:] = -dvel_dq
+    H_v = np.zeros((9, 18))
+    H_v[6:] = -dvel_dv
+    H_X = np.zeros((9, 6))
+    H_X[:6] = H_log
+    H_W = np.zeros((9, 3))
+    H_W[6:] = np.eye(3)
+    return e, [H_q, H_v, H_X, H_W]
+
+
+def kinematic_link_factors(
+    model, units: Sequence[str], k: int, sigmas: dict[str, LinkSigmas] | LinkSigmas
+) -> list[gtsam.CustomFactor]:
+    """The kinematic link at node k as one ``CustomFactor`` per unit, keys ``[q_k, v_k, X_u,k, W_u,k]``.
+
+    One factor per unit keeps the elimination fill-in small (the units are joined
+    only through q_k, q̇_k); a shared cache keeps it to one Pinocchio pass per node.
+    ``sigmas`` is one :class:`LinkSigmas` for every unit or one per unit name.
+    """
+    units = tuple(units)
+    if isinstance(sigmas, LinkSigmas):
+        sigmas = dict.fromkeys(units, sigmas)
+    node = _NodeKinematics(model, units)
+    out = []
+    for i, unit in enumerate(units):
+        factor_keys = [keys.Q(k), keys.V(k), keys.X(unit, k), keys.W(unit, k)]
+
+        def error_function(this, values, H, i=i, factor_keys=factor_keys):
+            frame = node.frames(values.atVector(factor_keys[0]), values.atVector(factor_keys[1]))[i]
+            e, jac = unit_link_error(
+                frame, values.atPose3(factor_keys[2]), values.atVector(factor_keys[3]), H is not None
+            )
+            if H is not None:
+                H[0], H[1], H[2], H[3] = jac
+            return e
+
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas[unit].vector())
+        out.append(gtsam.CustomFactor(noise, factor_keys, error_function))
+    return out
+
+
 def kinematic_link_factor(
     model, units: Sequence[str], k: int, sigmas: dict[str, LinkSigmas] | LinkSigmas
 ) -> gtsam.CustomFactor:
-    """The kinematic link of ``units`` at node k as a ``gtsam.CustomFactor``.
+    """The kinematic link of all ``units`` at node k as one ``gtsam.CustomFactor``.
 
-    ``sigmas`` is one :class:`LinkSigmas` for every unit or one per unit name.
+    Same residual as :func:`kinematic_link_factors`, stacked; handy for an online
+    estimator that linearises a node at once.  ``sigmas`` as there.
     """
     units = tuple(units)
     if isinstance(sigmas, LinkSigmas):

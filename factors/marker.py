@@ -168,12 +168,21 @@ def bracelet_prior_factor(
 
 
 def choose_ippe_solution(
-    main: np.ndarray, alternative: np.ndarray | None, predicted: np.ndarray, covariance: np.ndarray
+    main: np.ndarray,
+    alternative: np.ndarray | None,
+    predicted: np.ndarray,
+    covariance: np.ndarray,
+    *,
+    gate: float = 22.5,
+    margin: float = 4.0,
 ) -> tuple[np.ndarray, bool]:
-    """Pick the planar-pose solution (main or IPPE alternative) closer to a prediction.
+    """Pick the planar-pose solution (main or IPPE alternative) that fits a prediction.
 
-    Distance is the Mahalanobis norm of ``Log(z⁻¹ · predicted)`` under ``covariance``.
-    Returns ``(w_T_marker, flipped)`` where ``flipped`` is True when the alternative won.
+    Distances are squared Mahalanobis norms of ``Log(z⁻¹ · predicted)`` under
+    ``covariance``.  The alternative replaces the main solution only when the main
+    one is implausible (beyond ``gate``, χ²₆ at 99.9 %) and the alternative is
+    ``margin`` times closer: a poor prediction must not flip good observations.
+    Returns ``(w_T_marker, flipped)``.
     """
     if alternative is None or not np.all(np.isfinite(alternative)):
         return main, False
@@ -184,6 +193,7 @@ def choose_ippe_solution(
         e = gtsam.Pose3.Logmap(gtsam.Pose3(z).between(P))
         return float(e @ info @ e)
 
-    if distance(alternative) < distance(main):
+    d_main = distance(main)
+    if d_main > gate and margin * distance(alternative) < d_main:
         return alternative, True
     return main, False

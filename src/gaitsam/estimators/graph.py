@@ -1,0 +1,599 @@
+"""Building the factor graph and its initial values for a time window of a Session.
+
+One :class:`GraphBuilder` per session serves the batch smoother (whole windows,
+:meth:`GraphBuilder.build`) and the online estimators (node by node:
+:meth:`GraphBuilder.node_factors`, :meth:`GraphBuilder.transition_factors`,
+:meth:`GraphBuilder.anchor_factors`, :meth:`GraphBuilder.node_values`).
+
+Nodes are the camera captures (the ``frame`` index shared by synchronised cameras),
+at the mean timestamp of the capture; capture indices with no detection at all get
+a node at a time interpolated from their neighbours, so the trajectory has no holes.
+IMU samples are shifted onto the camera clock by ``session.imu_to_camera_offset``
+when it is known and preintegrated between node times (:mod:`gaitsam.factors.imu`).
+
+Initial values come from inverse geometry (paper Sec. II.D, x̂₀) of the unit poses
+that the markers imply, warm-started node to node, with velocities from central
+differences; among several observations of a unit the one closest to the previous
+node's prediction is used, so an ArUco flip does not derail the start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+import pinocchio as pin
+
+from gaitsam.conventions import (
+    C1_VARIANCES_18,
+    COORDINATE_INDEX,
+    N_DOF,
+    THETA_M,
+    TRANSLATION_INDICES,
+    UNIT_NAMES,
+    pose_from_position_quat,
+)
+from gaitsam.factors import fourier, imu, keys, kinematic, marker, priors
+from gaitsam.model import LowerLimbModel
+
+_LOCAL = pin.ReferenceFrame.LOCAL
+_PIN_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
+_KNEES = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"]])
+
+
+@dataclass
+class NodeTable:
+    """The graph's nodes: one per camera capture.
+
+    Attributes
+    ----------
+    t : (N,) array
+        Node times on the camera clock (s).
+    frame : (N,) int array
+        Capture index of each node.
+    rows : list of int arrays
+        Rows of ``session.markers`` observed at each node (possibly empty).
+    """
+
+    t: np.ndarray
+    frame: np.ndarray
+    rows: list[np.ndarray] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return self.t.size
+
+    def index_range(self, t0: float, t1: float) -> tuple[int, int]:
+        """Nodes ``[k0, k1)`` with ``t0 ≤ t < t1``."""
+        return int(np.searchsorted(self.t, t0, side="left")), int(np.searchsorted(self.t, t1, side="left"))
+
+
+def node_table(markers) -> NodeTable:
+    """Nodes at the captures of ``markers`` (a :class:`gaitsam.session.MarkerObservations`)."""
+    if len(markers) == 0:
+        raise ValueError("the session has no marker observations: the smoother needs camera frames for its nodes")
+    frames, inverse = np.unique(markers.frame, return_inverse=True)
+    t_seen = np.bincount(inverse, weights=markers.t) / np.bincount(inverse)
+    all_frames = np.arange(frames[0], frames[-1] + 1)
+    t = np.interp(all_frames, frames, t_seen)
+    if not np.all(np.diff(t) > 0):
+        bad = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise ValueError(
+            f"markers: capture {all_frames[bad + 1]} is not later than capture {all_frames[bad]}; "
+            "frame indices must increase with time"
+        )
+    order = np.argsort(inverse, kind="stable")
+    splits = np.searchsorted(inverse[order], np.arange(frames.size + 1))
+    rows = [np.zeros(0, dtype=np.int64) for _ in all_frames]
+    for i, f in enumerate(frames):
+        rows[f - frames[0]] = order[splits[i] : splits[i + 1]]
+    return NodeTable(t=t, frame=all_frames, rows=rows)
+
+
+def _pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3])
+
+
+def _pose_distance(A: np.ndarray, B: np.ndarray, position_scale: float = 0.05) -> float:
+    """Rotation angle (rad) plus translation in units of ``position_scale`` rad per 5 cm."""
+    dR = A[:3, :3].T @ B[:3, :3]
+    angle = np.arccos(np.clip(0.5 * (np.trace(dR) - 1.0), -1.0, 1.0))
+    return float(angle + np.linalg.norm(A[:3, 3] - B[:3, 3]) / position_scale)
+
+
+@dataclass
+class Window:
+    """One solved-for stretch of the trial: nodes ``[k0, k1)``, graph and initial values."""
+
+    k0: int
+    k1: int
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    fourier_nodes: np.ndarray | None = None
+
+
+class GraphBuilder:
+    """Factors and initial values of gaitsam's smoother for one session.
+
+    Parameters
+    ----------
+    session : gaitsam.session.Session
+        Only its subject, IMU streams, marker observations, camera poses and clock
+        offset are read (never its truth).
+    config : SmootherConfig
+    model : LowerLimbModel, optional
+        Built from ``session.subject`` when omitted.
+
+    Attributes
+    ----------
+    nodes : NodeTable
+    units : tuple of str
+        Units with a subject placement, in :data:`UNIT_NAMES` order.
+    flips_resolved_ : int
+        Observations whose IPPE alternative replaced the main solution.
+    """
+
+    def __init__(self, session, config, model: LowerLimbModel | None = None) -> None:
+        self.session = session
+        self.config = config
+        self.model = model if model is not None else LowerLimbModel(session.subject)
+        self.units = tuple(u for u in UNIT_NAMES if u in session.subject.units)
+        self.nodes = node_table(session.markers)
+        markers = session.markers
+        self._obs_unit = markers.unit
+        self._obs_role = markers.role
+        self._obs_camera = markers.camera
+        self._obs_pose = markers.poses()
+        has_alt = np.all(np.isfinite(markers.alt_position), axis=1) & np.all(
+            np.isfinite(markers.alt_quaternion), axis=1
+        )
+        self._obs_alt = np.full_like(self._obs_pose, np.nan)
+        if np.any(has_alt):
+            self._obs_alt[has_alt] = pose_from_position_quat(
+                markers.alt_position[has_alt], markers.alt_quaternion[has_alt]
+            )
+        self._obs_reproj = markers.reproj_error
+        self._v_T_imu = {u: np.asarray(session.subject.units[u].unit_T_imu, dtype=float) for u in self.units}
+        self._v_T_m = {
+            (u, role): np.asarray(session.subject.units[u].unit_T_marker(role), dtype=float)
+            for u in self.units
+            for role in ("central", "left", "right")
+        }
+        self._imu_T_m = {(u, role): np.linalg.inv(self._v_T_imu[u]) @ T for (u, role), T in self._v_T_m.items()}
+        offset = float(session.imu_to_camera_offset or 0.0)
+        self.imu_units = tuple(u for u in self.units if u in session.imu and len(session.imu[u]) > 1)
+        self._imu = {
+            u: imu.ImuSegments(
+                session.imu[u].t + offset, session.imu[u].acc, session.imu[u].gyro, max_gap=config.imu_max_gap_s
+            )
+            for u in self.imu_units
+        }
+        self.imu_noise = imu.ImuNoise(
+            acc_noise_density=config.acc_noise_density,
+            gyro_noise_density=config.gyro_noise_density,
+            acc_bias_random_walk=config.acc_bias_random_walk,
+            gyro_bias_random_walk=config.gyro_bias_random_walk,
+            integration_sigma=config.integration_sigma,
+        )
+        self.imu_params = imu.preintegration_params(self.imu_noise)
+        self.link_sigmas = kinematic.LinkSigmas(
+            rotation=np.deg2rad(config.link_rotation_sigma_deg),
+            position=config.link_position_sigma_m,
+            velocity=config.link_velocity_sigma_mps,
+        )
+        rel = np.asarray(config.mean_angle_relative_variances, dtype=float)
+        c1 = np.full(N_DOF, np.inf)
+        c1[6:] = np.deg2rad(config.mean_angle_sigma_deg) * np.sqrt(np.concatenate([rel, rel]))
+        self.mean_angle_sigmas = np.where(np.isfinite(C1_VARIANCES_18), c1, np.inf)
+        density = np.full(N_DOF, config.motion_angular_density)
+        density[TRANSLATION_INDICES] = config.motion_translation_density
+        self.motion_density = density
+        self.flips_resolved_ = 0
+
+    # ------------------------------------------------------------------ observations
+    def unit_observations(self, k: int) -> dict[str, list[int]]:
+        """Rows of ``session.markers`` seen at node k, per unit."""
+        out: dict[str, list[int]] = {}
+        for r in self.nodes.rows[k]:
+            u = str(self._obs_unit[r])
+            if u in self.units:
+                out.setdefault(u, []).append(int(r))
+        return out
+
+    def observation_covariance(self, r: int, w_T_marker: np.ndarray) -> np.ndarray:
+        """6×6 marker-frame covariance of observation row ``r`` (quality-scaled)."""
+        cfg = self.config
+        cameras = getattr(self.session, "cameras", {}) or {}
+        w_T_camera = cameras.get(str(self._obs_camera[r]))
+        return marker.marker_sigmas(
+            np.deg2rad(cfg.marker_rotation_sigma_deg),
+            cfg.marker_position_sigma_m,
+            reproj_error=float(self._obs_reproj[r]),
+            reference_reproj_error=cfg.marker_reference_reproj_px,
+            w_T_camera=None if w_T_camera is None else np.asarray(w_T_camera),
+            w_T_marker=w_T_marker,
+            depth_factor=cfg.marker_depth_factor,
+        )
+
+    def imu_pose_candidates(self, r: int) -> list[np.ndarray]:
+        """``w_T_imu`` implied by observation ``r``: main solution, then the IPPE alternative."""
+        key = (str(self._obs_unit[r]), str(self._obs_role[r]))
+        m_T_imu = np.linalg.inv(self._imu_T_m[key])
+        out = [self._obs_pose[r] @ m_T_imu]
+        if np.all(np.isfinite(self._obs_alt[r])):
+            out.append(self._obs_alt[r] @ m_T_imu)
+        return out
+
+    # ------------------------------------------------------------------ initial values
+    def initial_trajectory(self, k0: int, k1: int, q_start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """q and q̇ (n, 18) for nodes ``[k0, k1)`` from warm-started inverse geometry."""
+        n = k1 - k0
+        Q = np.empty((n, N_DOF))
+        seen = np.zeros(n, dtype=bool)
+        q_prev = None if q_start is None else np.asarray(q_start, dtype=float)
+        for i, k in enumerate(range(k0, k1)):
+            obs = self.unit_observations(k)
+            if not obs:
+                Q[i] = q_prev if q_prev is not None else THETA_M
+                continue
+            poses = {u: self._consensus_pose(u, rows, q_prev) for u, rows in obs.items()}
+            if q_prev is None:
+                unit_poses = {u: T @ np.linalg.inv(self._v_T_imu[u]) for u, T in poses.items()}
+                q_prev = self.model.inverse_geometry(unit_poses)
+            q_prev = self.fast_inverse_geometry(poses, q_prev)
+            Q[i] = q_prev
+            seen[i] = True
+        if np.any(seen) and not np.all(seen):
+            # Before the first seen node, hold the first estimate.
+            first = int(np.argmax(seen))
+            Q[:first] = Q[first]
+        t = self.nodes.t[k0:k1]
+        V = np.gradient(Q, t, axis=0) if n > 1 else np.zeros_like(Q)
+        return Q, V
+
+    def _consensus_pose(self, unit: str, rows: list[int], q_prev: np.ndarray | None) -> np.ndarray:
+        """One ``w_T_imu`` for a unit from all its observations at a node, robust to flips.
+
+        With three or more observations, the medoid of their main solutions (a flipped
+        marker disagrees with the others); with fewer, the main solution closest to
+        the previous node's prediction, or its IPPE alternative when that is far
+        closer (the rule of :func:`gaitsam.factors.marker.choose_ippe_solution`).
+        """
+        mains = [self.imu_pose_candidates(r)[0] for r in rows]
+        if len(mains) >= 3 or q_prev is None:
+            cost = [sum(_pose_distance(T, S) for S in mains) for T in mains]
+            return mains[int(np.argmin(cost))]
+        predicted = self.model.frame_pose(q_prev, f"{unit}_imu")
+        best, best_d = mains[0], np.inf
+        for r in rows:
+            main, *alt = self.imu_pose_candidates(r)
+            d = _pose_distance(main, predicted)
+            if alt and d > 0.2 and 4.0 * _pose_distance(alt[0], predicted) < d:
+                main, d = alt[0], _pose_distance(alt[0], predicted)
+            if d < best_d:
+                best, best_d = main, d
+        return best
+
+    def fast_inverse_geometry(self, imu_poses: dict[str, np.ndarray], q0: np.ndarray, iterations: int = 8):
+        """Warm-started Levenberg–Marquardt inverse geometry on the units' IMU-frame poses.
+
+        The cost of :meth:`LowerLimbModel.inverse_geometry` (pose residuals, a weak c1
+        pull, the knee limit), solved in a few damped steps from the previous node's
+        solution: 0.1–0.3 ms instead of 1–2 ms for a cold scipy solve.  The leg
+        chains are ill-conditioned near knee extension, hence the damping and the
+        cost check on every step.
+        """
+        mdl, data = self.model.model, self.model.data
+        w = np.concatenate([np.full(3, 1.0 / np.deg2rad(1.0)), np.full(3, 1.0 / 0.003)])
+        prior_w = 1.0 / np.deg2rad(30.0)
+        knee_limit = np.deg2rad(self.config.knee_limit_deg)
+        fids = {u: self.model.frame_id(f"{u}_imu") for u in imu_poses}
+        Z = {u: _pose3(T) for u, T in imu_poses.items()}
+        prior = np.zeros((12, N_DOF))
+        prior[np.arange(12), np.arange(6, 18)] = prior_w
+
+        def residual(q: np.ndarray, with_jacobian: bool):
+            if with_jacobian:
+                pin.computeJointJacobians(mdl, data, self.model.to_pin(q))
+            else:
+                pin.forwardKinematics(mdl, data, self.model.to_pin(q))
+            pin.updateFramePlacements(mdl, data)
+            rows, jac = [], []
+            for u, fid in fids.items():
+                oMf = data.oMf[fid]
+                T = gtsam.Pose3(gtsam.Rot3(oMf.rotation), oMf.translation)
+                H = np.zeros((6, 6), order="F")
+                e = gtsam.Pose3.Logmap(Z[u].between(T), H)
+                rows.append(w * e)
+                if with_jacobian:
+                    J = self.model.jacobian_to_gaitsam(pin.getFrameJacobian(mdl, data, fid, _LOCAL)[_PIN_TO_GTSAM])
+                    jac.append(w[:, None] * (H @ J))
+            rows.append(prior_w * (q[6:] - THETA_M[6:]))
+            over = q[_KNEES] - knee_limit
+            rows.append(np.maximum(over, 0.0) / np.deg2rad(1.0))
+            if with_jacobian:
+                lim = np.zeros((2, N_DOF))
+                lim[np.arange(2), _KNEES] = np.where(over > 0, 1.0 / np.deg2rad(1.0), 0.0)
+                jac += [prior, lim]
+                return np.concatenate(rows), np.vstack(jac)
+            return np.concatenate(rows), None
+
+        q = np.asarray(q0, dtype=float).copy()
+        r, A = residual(q, True)
+        cost = float(r @ r)
+        lam = 1e-4
+        for _ in range(iterations):
+            g, H = A.T @ r, A.T @ A
+            while True:
+                dq = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(N_DOF)), -g)
+                r_new, _ = residual(q + dq, False)
+                new_cost = float(r_new @ r_new)
+                if new_cost <= cost or lam > 1e6:
+                    break
+                lam *= 10.0
+            if new_cost > cost:
+                break
+            q = q + dq
+            lam = max(lam / 10.0, 1e-8)
+            converged = cost - new_cost < 1e-10 * max(cost, 1.0) or np.max(np.abs(dq)) < 1e-8
+            cost = new_cost
+            if converged:
+                break
+            r, A = residual(q, True)
+        return q
+
+    def node_values(self, k: int, q: np.ndarray, v: np.ndarray) -> gtsam.Values:
+        """Initial values of node k's variables (q, q̇, unit NavStates) from (q, q̇)."""
+        values = gtsam.Values()
+        values.insert(keys.Q(k), np.asarray(q, dtype=float))
+        values.insert(keys.V(k), np.asarray(v, dtype=float))
+        for u in self.units:
+            values.insert(keys.X(u, k), _pose3(self.model.frame_pose(q, f"{u}_imu")))
+            values.insert(keys.W(u, k), self.model.frame_velocity(q, v, f"{u}_imu")[0])
+        return values
+
+    def bias_node(self, k: int) -> int:
+        """Bias node of camera node k."""
+        return k // self.config.bias_interval
+
+    # ------------------------------------------------------------------ factors
+    def marker_factors(
+        self, k: int, predicted_imu_poses: dict[str, np.ndarray] | None = None, *, trusted: bool = False
+    ) -> list:
+        """One robust marker-pose factor per observation at node k.
+
+        ``predicted_imu_poses`` (``unit -> w_T_imu``) drives the choice between the
+        main and the alternative IPPE solution when ``resolve_flips`` is on.  A
+        ``trusted`` prediction (a smoothed estimate) picks whichever solution fits
+        it better; an untrusted one (the initial guess) overrides the main solution
+        only when it is implausible and the alternative far better.
+        """
+        cfg = self.config
+        out = []
+        for u, rows in self.unit_observations(k).items():
+            for r in rows:
+                role = str(self._obs_role[r])
+                z = self._obs_pose[r]
+                cov = self.observation_covariance(r, z)
+                if cfg.resolve_flips and predicted_imu_poses is not None and u in predicted_imu_poses:
+                    predicted_marker = predicted_imu_poses[u] @ self._imu_T_m[(u, role)]
+                    if trusted:
+                        z, flipped = marker.choose_ippe_solution(
+                            z, self._obs_alt[r], predicted_marker, cov, gate=0.0, margin=1.0
+                        )
+                    else:
+                        z, flipped = marker.choose_ippe_solution(z, self._obs_alt[r], predicted_marker, cov)
+                    if flipped:
+                        self.flips_resolved_ += 1
+                        cov = self.observation_covariance(r, z)
+                if cfg.bracelet_variables and role != "central":
+                    out.append(
+                        marker.bracelet_marker_factor(
+                            u,
+                            role,
+                            k,
+                            _pose3(z),
+                            _pose3(self._v_T_imu[u]),
+                            cov,
+                            cfg.marker_kernel,
+                            cfg.marker_kernel_threshold,
+                        )
+                    )
+                else:
+                    out.append(
+                        marker.marker_prior_factor(
+                            u,
+                            k,
+                            _pose3(z),
+                            _pose3(self._imu_T_m[(u, role)]),
+                            cov,
+                            cfg.marker_kernel,
+                            cfg.marker_kernel_threshold,
+                        )
+                    )
+        return out
+
+    def node_factors(
+        self, k: int, predicted_imu_poses: dict[str, np.ndarray] | None = None, *, trusted: bool = False
+    ) -> list:
+        """Factors on node k alone: markers, kinematic link, c1 and the knee limit."""
+        cfg = self.config
+        out = self.marker_factors(k, predicted_imu_poses, trusted=trusted)
+        out.extend(kinematic.kinematic_link_factors(self.model, self.units, k, self.link_sigmas))
+        if cfg.use_mean_angle_prior:
+            out.append(priors.mean_angle_prior(k, self.mean_angle_sigmas))
+        if cfg.use_knee_limit:
+            out.append(
+                priors.knee_limit_factor(k, np.deg2rad(cfg.knee_limit_deg), np.deg2rad(cfg.knee_limit_sigma_deg))
+            )
+        return out
+
+    def transition_factors(self, k: int) -> list:
+        """Factors between nodes k and k+1: motion prior, IMU preintegration, bias walk."""
+        cfg = self.config
+        t0, t1 = float(self.nodes.t[k]), float(self.nodes.t[k + 1])
+        out = []
+        if cfg.use_motion_prior:
+            out.append(priors.motion_prior(k, t1 - t0, self.motion_density))
+        if cfg.use_imu:
+            j0, j1 = self.bias_node(k), self.bias_node(k + 1)
+            for u in self.imu_units:
+                pim = self._imu[u].preintegrate(self.imu_params, gtsam.imuBias.ConstantBias(), t0, t1)
+                if pim is not None:
+                    out.append(imu.imu_factor(u, k, j0, pim))
+                if j1 != j0:
+                    dt = cfg.bias_interval * float(np.median(np.diff(self.nodes.t))) if len(self.nodes) > 1 else t1 - t0
+                    out.append(imu.bias_random_walk_factor(u, j0, dt, self.imu_noise))
+        return out
+
+    def anchor_factors(self, k0: int, q0: np.ndarray | None = None, v0: np.ndarray | None = None) -> list:
+        """Priors that fix the gauge of a window starting at node k0.
+
+        The first bias node of each unit gets the calibration prior; q̇ and the unit
+        velocities a weak prior (the first update is otherwise indeterminate).
+        """
+        cfg = self.config
+        out = []
+        if cfg.use_imu:
+            for u in self.imu_units:
+                out.append(
+                    imu.bias_prior_factor(u, self.bias_node(k0), cfg.acc_bias_prior_sigma, cfg.gyro_bias_prior_sigma)
+                )
+        if v0 is not None:
+            out.append(priors.vector_prior(keys.V(k0), v0, 10.0))
+        return out
+
+    # ------------------------------------------------------------------ Fourier
+    def fourier_layout(self, k0: int, k1: int) -> np.ndarray:
+        """Coefficient node times spanning nodes ``[k0, k1)``."""
+        t0, t1 = float(self.nodes.t[k0]), float(self.nodes.t[k1 - 1])
+        spacing = self.config.fourier_node_spacing_s
+        count = max(1, int(np.ceil((t1 - t0) / spacing)))
+        return t0 + spacing * np.arange(count + 1)
+
+    def fourier_factors(self, k0: int, k1: int, tau: np.ndarray, frequency: float) -> list:
+        """Fourier, phase and coefficient-walk factors for nodes ``[k0, k1)``."""
+        cfg = self.config
+        H = cfg.fourier_harmonics
+        q_sig = np.full(N_DOF, np.deg2rad(cfg.fourier_angle_sigma_deg))
+        q_sig[TRANSLATION_INDICES] = cfg.fourier_translation_sigma_m
+        v_sig = cfg.fourier_velocity_factor * q_sig
+        out = []
+        for k in range(k0, k1):
+            j, w = self.fourier_slot(float(self.nodes.t[k]), tau)
+            out.append(fourier.fourier_factor(k, j, w, H, q_sig, v_sig))
+            if k + 1 < k1:
+                dt = float(self.nodes.t[k + 1] - self.nodes.t[k])
+                out.append(fourier.phase_factor(k, dt, cfg.phase_sigma, cfg.frequency_walk_sigma))
+        for j in range(tau.size - 1):
+            out.append(
+                fourier.coefficient_random_walk(j, float(tau[j + 1] - tau[j]), H, cfg.fourier_coefficient_walk_sigma)
+            )
+        # Gauge: the phase origin is arbitrary (the coefficients absorb a shift); the
+        # frequency gets a weak pull to the initial estimate.
+        out.append(priors.vector_prior(keys.P(k0), np.array([0.0, frequency]), np.array([1e-3, 2.0])))
+        return out
+
+    @staticmethod
+    def fourier_slot(t: float, tau: np.ndarray) -> tuple[int, float]:
+        """Coefficient interval ``j`` and interpolation weight of ``C(j+1)`` at time t."""
+        j = int(np.clip(np.searchsorted(tau, t, side="right") - 1, 0, tau.size - 2))
+        w = float(np.clip((t - tau[j]) / (tau[j + 1] - tau[j]), 0.0, 1.0))
+        return j, w
+
+    # ------------------------------------------------------------------ windows
+    def build(
+        self,
+        k0: int,
+        k1: int,
+        q_init: np.ndarray | None = None,
+        v_init: np.ndarray | None = None,
+        estimate: gtsam.Values | None = None,
+    ) -> Window:
+        """The whole graph and initial values for nodes ``[k0, k1)``.
+
+        With ``estimate`` (a previous solution of the same window), marker flips are
+        resolved against it and it becomes the initial values.
+        """
+        cfg = self.config
+        if k1 - k0 < 2:
+            raise ValueError(f"a window needs at least 2 nodes, got [{k0}, {k1})")
+        if q_init is None or v_init is None:
+            q_init, v_init = self.initial_trajectory(k0, k1)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for i, k in enumerate(range(k0, k1)):
+            values.insert(self.node_values(k, q_init[i], v_init[i]))
+            source = values if estimate is None else estimate
+            predicted = {u: source.atPose3(keys.X(u, k)).matrix() for u in self.units}
+            for f in self.node_factors(k, predicted, trusted=estimate is not None):
+                graph.add(f)
+            if k + 1 < k1:
+                for f in self.transition_factors(k):
+                    graph.add(f)
+        if cfg.use_imu:
+            for j in range(self.bias_node(k0), self.bias_node(k1 - 1) + 1):
+                for u in self.imu_units:
+                    values.insert(keys.B(u, j), gtsam.imuBias.ConstantBias())
+        for f in self.anchor_factors(k0, q_init[0], v_init[0]):
+            graph.add(f)
+        if cfg.bracelet_variables:
+            for u in self.units:
+                for role in ("left", "right"):
+                    values.insert(keys.M(u, role), _pose3(self._v_T_m[(u, role)]))
+                    graph.add(
+                        marker.bracelet_prior_factor(
+                            u,
+                            role,
+                            _pose3(self._v_T_m[(u, role)]),
+                            np.deg2rad(cfg.bracelet_rotation_sigma_deg),
+                            cfg.bracelet_position_sigma_m,
+                        )
+                    )
+        tau = None
+        if cfg.use_fourier:
+            t = self.nodes.t[k0:k1]
+            frequency = gait_frequency(t, q_init)
+            tau = self.fourier_layout(k0, k1)
+            phase = frequency * (t - t[0])
+            for i, k in enumerate(range(k0, k1)):
+                values.insert(keys.P(k), np.array([phase[i], frequency]))
+            H = cfg.fourier_harmonics
+            spacing = cfg.fourier_node_spacing_s
+            for j, tj in enumerate(tau):
+                near = np.abs(t - tj) <= max(spacing, np.pi * 2 / frequency)
+                values.insert(keys.C(j), fourier.fit_coefficients(q_init[near], phase[near], H, ridge=1e-3))
+            for f in self.fourier_factors(k0, k1, tau, frequency):
+                graph.add(f)
+        if estimate is not None:
+            values = gtsam.Values(estimate)
+        return Window(k0=k0, k1=k1, graph=graph, values=values, fourier_nodes=tau)
+
+
+def gait_frequency(t: np.ndarray, q: np.ndarray, band_hz: tuple[float, float] = (0.4, 1.6)) -> float:
+    """Stride frequency (rad/s) from the spectral peak of the hip flexion angles.
+
+    Both hips oscillate once per stride; their summed power spectrum peaks at the
+    stride frequency inside ``band_hz`` (slow walking to running strides).
+    """
+    t = np.asarray(t, dtype=float)
+    if t.size < 16 or t[-1] - t[0] < 2.0 / band_hz[0]:
+        return 2 * np.pi * 0.9
+    grid = np.linspace(t[0], t[-1], t.size)
+    dt = grid[1] - grid[0]
+    power = np.zeros(t.size // 2 + 1)
+    for name in ("hip_flexion_r", "hip_flexion_l"):
+        x = np.interp(grid, t, q[:, COORDINATE_INDEX[name]])
+        x = (x - x.mean()) * np.hanning(x.size)
+        power += np.abs(np.fft.rfft(x, n=t.size)) ** 2
+    freqs = np.fft.rfftfreq(t.size, dt)
+    band = (freqs >= band_hz[0]) & (freqs <= band_hz[1])
+    i = np.flatnonzero(band)[int(np.argmax(power[band]))]
+    # Parabolic interpolation of the peak for sub-bin resolution.
+    if 0 < i < power.size - 1:
+        a, b, c = np.log(power[i - 1] + 1e-30), np.log(power[i] + 1e-30), np.log(power[i + 1] + 1e-30)
+        shift = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) != 0 else 0.0
+        f = freqs[i] + shift * (freqs[1] - freqs[0])
+    else:
+        f = freqs[i]
+    return float(2 * np.pi * f)

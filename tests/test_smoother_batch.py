@@ -1,0 +1,144 @@
+"""Batch factor-graph smoother: configs, noiseless recovery, covariance, windows, vs EKF-FS."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.interpolate import CubicSpline
+
+from gaitsam.conventions import LEFT_LEG_INDICES, ROTATION_INDICES
+from gaitsam.estimators.base import ConfigError, load_config
+from gaitsam.estimators.registry import make_estimator
+from gaitsam.estimators.smoother import BatchSmoother, SmootherConfig
+from gaitsam.session import MarkerObservations
+
+sim = pytest.importorskip("gaitsam.sim.simulate", reason="the simulator is needed for behavioural tests")
+
+# The ideal preset has exact marker poses and IMU signals, so the noise models are
+# set to match: tight markers and kinematic link.  What remains is the zero-order
+# hold of the IMU and the priors, made weak (the motion prior too).
+IDEAL = dict(
+    marker_rotation_sigma_deg=0.05,
+    marker_position_sigma_m=1e-4,
+    marker_depth_factor=1.0,
+    link_rotation_sigma_deg=0.05,
+    link_position_sigma_m=1e-4,
+    link_velocity_sigma_mps=0.002,
+    motion_angular_density=50.0,
+    motion_translation_density=2.0,
+)
+
+
+def truth_at(session, t: np.ndarray) -> np.ndarray:
+    """True q at camera-clock times ``t`` (cubic spline of the 100 Hz truth)."""
+    offset = session.imu_to_camera_offset or 0.0
+    return CubicSpline(session.truth.t + offset, session.truth.q, axis=0)(t)
+
+
+def angle_rmsd_deg(traj, session, skip_s: float = 0.0) -> np.ndarray:
+    keep = traj.t >= traj.t[0] + skip_s
+    err = traj.q[keep] - truth_at(session, traj.t[keep])
+    return np.rad2deg(np.sqrt(np.mean(err[:, ROTATION_INDICES] ** 2, axis=0)))
+
+
+@pytest.fixture(scope="module")
+def ideal_session():
+    return sim.simulate_session("ideal", duration=3.0, seed=4)
+
+
+@pytest.fixture(scope="module")
+def ideal_trajectory(ideal_session):
+    return BatchSmoother(SmootherConfig(**IDEAL)).estimate(ideal_session)
+
+
+def test_config_refuses_bad_values(tmp_path):
+    with pytest.raises(ConfigError, match="marker_kernel"):
+        SmootherConfig(marker_kernel="tukey")
+    with pytest.raises(ConfigError, match="link_position_sigma_m"):
+        SmootherConfig(link_position_sigma_m=-1.0)
+    with pytest.raises(ConfigError, match="use_motion_prior or use_fourier"):
+        SmootherConfig(use_motion_prior=False, use_fourier=False)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("marker_sigma = 3.0\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*marker_sigma"):
+        load_config(SmootherConfig, bad)
+
+
+def test_named_presets_mirror_the_paper_models():
+    ca = make_estimator("fg-ca")
+    fs = make_estimator("fg-fs")
+    assert isinstance(ca, BatchSmoother) and isinstance(fs, BatchSmoother)
+    assert ca.config.use_motion_prior and not ca.config.use_fourier
+    assert fs.config.use_fourier and not fs.config.use_motion_prior
+    assert fs.config.fourier_harmonics == 4  # the paper's N_H
+    assert make_estimator("batch").name == "batch"
+
+
+def test_noiseless_session_is_recovered(ideal_session, ideal_trajectory):
+    rmsd = angle_rmsd_deg(ideal_trajectory, ideal_session)
+    assert rmsd.mean() < 0.1
+    assert rmsd.max() < 0.25
+    offset = ideal_session.imu_to_camera_offset or 0.0
+    err_t = ideal_trajectory.q[:, :6] - truth_at(ideal_session, ideal_trajectory.t)[:, :6]
+    assert np.sqrt(np.mean(err_t[:, 3:] ** 2)) < 1e-3  # pelvis translations under 1 mm
+    assert ideal_trajectory.diagnostics["converged"]
+    assert offset == 0.0
+
+
+def test_marginal_covariances_are_proper(ideal_trajectory):
+    cov = ideal_trajectory.q_cov
+    assert cov.shape == (len(ideal_trajectory), 18, 18)
+    assert np.allclose(cov, np.swapaxes(cov, 1, 2), atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(cov[len(cov) // 2]) > 0)
+    std = ideal_trajectory.q_std()
+    assert np.all(std > 0) and np.all(np.rad2deg(std[:, ROTATION_INDICES]) < 1.0)
+
+
+def without_unit(markers: MarkerObservations, unit: str, t0: float, t1: float) -> MarkerObservations:
+    keep = ~((markers.unit == unit) & (markers.t >= t0) & (markers.t < t1))
+    return markers.select(keep)
+
+
+def test_occlusion_raises_the_uncertainty_of_that_leg(ideal_session):
+    """A heel unit unseen for 0.8 s: its leg's marginal std grows there, and IMU
+    preintegration bridges the gap far better than the marker-only initial guess,
+    which can only hold the leg still.  (The bound reflects 100 Hz sampling of a
+    swinging heel: dead reckoning drifts by about a centimetre over the gap.)"""
+    import copy
+
+    session = copy.copy(ideal_session)
+    session.markers = without_unit(ideal_session.markers, "heel_l", 1.0, 1.8)
+    smoother = BatchSmoother(SmootherConfig(**IDEAL))
+    traj = smoother.estimate(session)
+    std = traj.q_std()
+    inside = (traj.t > 1.3) & (traj.t < 1.5)
+    outside = (traj.t > 2.3) & (traj.t < 2.7)
+    assert np.all(std[inside][:, LEFT_LEG_INDICES].mean(0) > 2.0 * std[outside][:, LEFT_LEG_INDICES].mean(0))
+    gap = (traj.t > 1.0) & (traj.t < 1.8)
+    truth = truth_at(session, traj.t[gap])
+    err = np.rad2deg(np.abs(traj.q[gap] - truth))[:, LEFT_LEG_INDICES]
+    q_init, _ = smoother.builder_.initial_trajectory(0, len(traj))
+    err_init = np.rad2deg(np.abs(q_init[gap] - truth))[:, LEFT_LEG_INDICES]
+    assert err.max() < 10.0
+    assert err.mean() < 0.25 * err_init.mean()
+
+
+def test_overlapping_windows_agree_with_one_window(ideal_session, ideal_trajectory):
+    windowed = BatchSmoother(SmootherConfig(**IDEAL, window_s=1.6, window_overlap_s=0.5)).estimate(ideal_session)
+    assert windowed.diagnostics["windows"] > 1
+    assert np.array_equal(windowed.t, ideal_trajectory.t)
+    diff = np.rad2deg(np.abs(windowed.q - ideal_trajectory.q))[:, ROTATION_INDICES]
+    assert np.sqrt(np.mean(diff**2)) < 0.1
+    assert np.all(np.isfinite(windowed.q_cov))
+
+
+def test_batch_beats_ekf_fs_on_a_short_paper2021_session():
+    ekf_fs = pytest.importorskip("gaitsam.estimators.ekf_fs", reason="EKF-FS is not installed")
+    session = sim.simulate_session("paper2021", duration=4.0, seed=3)
+    batch = BatchSmoother().estimate(session)
+    ekf = ekf_fs.EkfFs(ekf_fs.EkfFsConfig()).estimate(session)
+    batch_rmsd = angle_rmsd_deg(batch, session, skip_s=0.5).mean()
+    keep = (ekf.t >= batch.t[0]) & (ekf.t <= batch.t[-1])
+    ekf_err = ekf.q[keep] - truth_at(session, ekf.t[keep])
+    ekf_rmsd = np.rad2deg(np.sqrt(np.mean(ekf_err[:, ROTATION_INDICES] ** 2, axis=0))).mean()
+    assert batch_rmsd < ekf_rmsd
