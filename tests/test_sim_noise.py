@@ -285,3 +285,13 @@ def test_switching_one_source_off_leaves_the_others_unchanged():
     np.testing.assert_array_equal(a.imu["heel_r"].acc, b.imu["heel_r"].acc)
     np.testing.assert_array_equal(a.markers.position, b.markers.position)
     assert not np.array_equal(a.imu["heel_r"].gyro, b.imu["heel_r"].gyro)
+
+
+def test_raw_stream_can_be_the_sessions_stream():
+    config = with_(IDEAL, "imu.gyroscope", bias_std=0.05, scale_std=0.01)
+    config = dataclasses.replace(config, imu=dataclasses.replace(config.imu, stream="raw"))
+    session = simulate_session(config, duration=1.0, seed=4)
+    s = session.truth.sensors
+    np.testing.assert_array_equal(session.imu["heel_l"].gyro, s["heel_l__gyro_raw"])
+    np.testing.assert_allclose(s["heel_l__gyro_calibrated"], s["heel_l__gyro"], atol=1e-10)
+    assert session.metadata["imu_stream"] == "raw"

@@ -17,7 +17,8 @@ Public API
 What a simulated :class:`~gaitsam.session.Session` holds
 ---------------------------------------------------------
 - ``imu[unit]``: IMU samples at ``imu.rate_hz`` on the IMU clock (the reference
-  clock: true time), intrinsically *calibrated* (the raw stream is in the truth);
+  clock: true time), intrinsically *calibrated* (or raw with ``imu.stream = "raw"``;
+  both streams are in the truth);
 - ``markers``: marker observations per camera on the camera clock (true capture time
   + ``clock.imu_to_camera_offset`` + jitter), poses in R0 through the calibrated
   camera extrinsics, with the IPPE alternative and the noisy corners;
@@ -34,7 +35,7 @@ What a simulated :class:`~gaitsam.session.Session` holds
     ``__gyro``, ``__acc`` (noise-free IMU signals of the artefact-perturbed unit,
     equal to ``LowerLimbModel(truth.subject).imu_measurements(q, v, a, unit)`` when
     the soft-tissue artefact is off), ``__{acc,gyro}_raw``, ``__*_white_noise``,
-    ``__*_bias_walk``, ``__*_saturated``, true and calibrated intrinsics
+    ``__{acc,gyro}_calibrated``, ``__*_bias_walk``, ``__*_saturated``, true and calibrated intrinsics
     ``__*_M``, ``__*_b``, ``__*_M_calibrated``, ``__*_b_calibrated``;
   - per camera ``camera__<cam>__w_T_camera`` (true pose), ``__camera_matrix``,
     ``__image_size``, ``__frame``, ``__t_true`` (true capture times of kept frames);

@@ -164,6 +164,8 @@ def _check(config: SimConfig, source: str) -> SimConfig:
             raise SimConfigError(f"{source}: {key} = {value!r} must be a probability in [0, 1)")
 
     positive("imu.rate_hz", config.imu.rate_hz)
+    if config.imu.stream not in ("calibrated", "raw"):
+        raise SimConfigError(f"{source}: imu.stream = {config.imu.stream!r} must be 'calibrated' or 'raw'")
     positive("anthropometry.height", config.anthropometry.height)
     if config.anthropometry.hjc_method not in ("harrington", "bell"):
         raise SimConfigError(f"{source}: anthropometry.hjc_method must be 'harrington' or 'bell'")

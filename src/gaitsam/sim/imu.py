@@ -75,10 +75,15 @@ class ImuConfig:
     Attributes
     ----------
     rate_hz : float
+    stream : str
+        What the session's IMU files hold: ``"calibrated"`` (intrinsics removed with the
+        calibration's estimate, the default) or ``"raw"`` (sensor output, to test an
+        intrinsic calibration).  Both are always in the truth.
     accelerometer, gyroscope : SensorErrorConfig
     """
 
     rate_hz: float = 100.0
+    stream: str = "calibrated"
     accelerometer: SensorErrorConfig | None = None
     gyroscope: SensorErrorConfig | None = None
 

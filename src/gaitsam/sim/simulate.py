@@ -159,7 +159,10 @@ class Simulator:
             truth = unit_truth(model, unit, t_imu, Q, V, A, art)
             acc = simulate_sensor(truth.specific_force, rate, cfg.imu.accelerometer, _rng(seed, "imu", u, 0))
             gyro = simulate_sensor(truth.gyro, rate, cfg.imu.gyroscope, _rng(seed, "imu", u, 1))
-            imu[unit] = ImuStream(t=t_imu, acc=acc.calibrated, gyro=gyro.calibrated)
+            if cfg.imu.stream == "raw":
+                imu[unit] = ImuStream(t=t_imu, acc=acc.raw, gyro=gyro.raw)
+            else:
+                imu[unit] = ImuStream(t=t_imu, acc=acc.calibrated, gyro=gyro.calibrated)
             sensors[f"{unit}__w_T_unit"] = truth.w_T_unit
             sensors[f"{unit}__w_T_imu"] = truth.w_T_imu
             sensors[f"{unit}__w_v_imu"] = truth.w_v_imu
@@ -167,6 +170,7 @@ class Simulator:
             sensors[f"{unit}__acc"] = truth.specific_force
             for label, out in (("acc", acc), ("gyro", gyro)):
                 sensors[f"{unit}__{label}_raw"] = out.raw
+                sensors[f"{unit}__{label}_calibrated"] = out.calibrated
                 sensors[f"{unit}__{label}_white_noise"] = out.white_noise
                 sensors[f"{unit}__{label}_bias_walk"] = out.bias_walk
                 sensors[f"{unit}__{label}_saturated"] = out.saturated
@@ -240,6 +244,7 @@ class Simulator:
             "motion_unmapped": list(setup.template.unmapped),
             "motion_filled": list(setup.template.filled),
             "stride_time": float(gait.stride_time),
+            "imu_stream": cfg.imu.stream,
         }
         return Session(
             imu=imu,
