@@ -28,7 +28,13 @@ import numpy as np
 
 from gaitsam.cli import CliError
 
-SHOWN_COORDINATES = ("hip_flexion_r", "knee_angle_r", "hip_flexion_l", "knee_angle_l")
+SHOWN_COORDINATES: tuple[tuple[str, str], ...] = (
+    ("hip_flexion_r", "hip flex R"),
+    ("knee_angle_r", "knee flex R"),
+    ("hip_flexion_l", "hip flex L"),
+    ("knee_angle_l", "knee flex L"),
+)
+"""What ``--follow`` prints live, in clinical signs (knee flexion positive)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -91,15 +97,17 @@ def latency_statistics(latencies_s: np.ndarray) -> dict:
     }
 
 
-def follow(session: Any, estimator: Any, *, paced: bool, out=sys.stdout, quiet: bool = False) -> tuple[Any, dict]:
+def follow(session: Any, estimator: Any, *, paced: bool, out=None, quiet: bool = False) -> tuple[Any, dict]:
     """Feed ``session`` to ``estimator.online`` one measurement at a time.
 
     Returns the finished trajectory and the run diagnostics (latencies, lateness).
     """
-    from gaitsam.conventions import COORDINATE_INDEX, coordinates_to_display
+    from gaitsam.conventions import COORDINATE_INDEX, coordinates_to_display, opensim_to_clinical
 
+    out = out or sys.stdout
     online = estimator.online(session)
     latencies: list[float] = []
+    estimate_latencies: list[float] = []
     lateness: list[float] = []
     n_estimates = 0
     t0_session = None
@@ -121,11 +129,12 @@ def follow(session: Any, estimator: Any, *, paced: bool, out=sys.stdout, quiet: 
         latencies.append(time.perf_counter() - start)
         if estimate is not None:
             n_estimates += 1
+            estimate_latencies.append(latencies[-1])
             if not quiet and item.t - t0_session >= next_print:
                 next_print += 1.0
-                shown = coordinates_to_display(np.asarray(estimate.q))
-                parts = [f"{c} {shown[COORDINATE_INDEX[c]]:6.1f}°" for c in SHOWN_COORDINATES]
-                recent = latency_statistics(np.array(latencies[-500:]))
+                shown = coordinates_to_display(opensim_to_clinical(np.asarray(estimate.q)))
+                parts = [f"{label} {shown[COORDINATE_INDEX[c]]:6.1f}°" for c, label in SHOWN_COORDINATES]
+                recent = latency_statistics(np.array(estimate_latencies[-200:]))
                 print(
                     f"t = {estimate.t:7.2f} s  " + "  ".join(parts) + f"  | p95 latency {recent['p95_ms']:.1f} ms",
                     file=out,
@@ -140,6 +149,7 @@ def follow(session: Any, estimator: Any, *, paced: bool, out=sys.stdout, quiet: 
             "measurements": len(latencies),
             "estimates": n_estimates,
             "latency": latency_statistics(np.array(latencies)),
+            "estimate_latency": latency_statistics(np.array(estimate_latencies)),
             "late_measurements": len(lateness),
             "max_lateness_ms": float(max(lateness) * 1e3) if lateness else 0.0,
             "wall_time_s": wall,
@@ -205,12 +215,17 @@ def main(args: argparse.Namespace) -> int:
         options=options,
         diagnostics=diag,
     )
-    lat = diag["online"]["latency"]
+    online = diag["online"]
+    for what, key in (("per measurement", "latency"), ("per estimate", "estimate_latency")):
+        lat = online[key]
+        if lat["n"]:
+            print(
+                f"latency {what} ({lat['n']}): median {lat['median_ms']:.2f} ms, p95 {lat['p95_ms']:.2f} ms, "
+                f"p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms"
+            )
     print(
-        f"per-measurement latency over {lat['n']} measurements: median {lat['median_ms']:.2f} ms, "
-        f"p95 {lat['p95_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms; "
-        f"real-time factor {diag['online']['real_time_factor']:.1f}×"
-        + (f"; {diag['online']['late_measurements']} measurements late" if diag["online"]["paced"] else "")
+        f"real-time factor {online['real_time_factor']:.1f}×"
+        + (f"; {online['late_measurements']} measurements arrived late" if online["paced"] else "")
     )
     if not args.quiet:
         _print_summary(out, diag["online"]["wall_time_s"])

@@ -71,15 +71,16 @@ _VARIABLE_COORDINATE = {
 """The coordinate whose variance gives each grid variable's uncertainty (signs do not matter)."""
 
 
-def save_figure(fig: Figure, folder: str | Path, stem: str) -> dict[str, Path]:
-    """Write ``<stem>.png`` (150 dpi) and ``<stem>.svg`` atomically; returns both paths."""
+def save_figure(fig: Figure, folder: str | Path, stem: str, *, svg: bool = True) -> dict[str, Path]:
+    """Write ``<stem>.png`` (150 dpi) and, unless ``svg`` is False, ``<stem>.svg``, atomically."""
     import io
 
     from gaitsam.io.atomic import atomic_write_bytes
 
     folder = Path(folder)
     out = {}
-    for fmt, kwargs in (("png", {"dpi": 150}), ("svg", {})):
+    formats = (("png", {"dpi": 150}), ("svg", {})) if svg else (("png", {"dpi": 150}),)
+    for fmt, kwargs in formats:
         buf = io.BytesIO()
         fig.savefig(buf, format=fmt, bbox_inches="tight", **kwargs)
         out[fmt] = atomic_write_bytes(folder / f"{stem}.{fmt}", buf.getvalue())
@@ -418,7 +419,7 @@ def kinematics_grid(trajectory: Any, subject: Any, events: dict | None, *, title
             c = d["curves"][var]
             colour = SIDE_COLOURS[side]
             for k in range(c.shape[0]):
-                ax.plot(pct, c[k], color=colour, lw=0.4, alpha=0.35)
+                ax.plot(pct, c[k], color=colour, lw=0.4, alpha=0.35, rasterized=True)
             mean = c.mean(axis=0)
             ax.plot(pct, mean, color=colour, lw=1.6, label=f"{SIDE_NAMES[side]} (n = {d['n']})")
             if d["sigma"] is not None and var in d["sigma"]:

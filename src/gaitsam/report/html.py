@@ -105,17 +105,18 @@ def _summary_table(results: dict[str, Any]) -> str:
     return f"<table><caption>Summary per method</caption><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def _figures_for_session(results: dict[str, Any], session: Any | None, folder: Path, prefix: str = "") -> list[str]:
-    """Draw every figure that the data allow; return the HTML blocks."""
+def _figures_for_session(
+    results: dict[str, Any], session: Any | None, fig_dir: Path, prefix: str = "", *, svg: bool = True
+) -> list[str]:
+    """Draw every figure that the data allow (PNG and SVG into ``fig_dir``); return the HTML blocks."""
     from gaitsam.report import figures as F
 
     parts: list[str] = []
-    fig_dir = folder / "figures"
 
     def emit(fig, stem: str, caption: str) -> None:
         if fig is None:
             return
-        paths = F.save_figure(fig, fig_dir, prefix + stem)
+        paths = F.save_figure(fig, fig_dir, prefix + stem, svg=svg)
         parts.append(_img(paths["png"], caption))
 
     subject = session.subject if session is not None else None
@@ -187,12 +188,18 @@ def _provenance(results: dict[str, Any]) -> str:
     return "<h2>Provenance</h2>" + "".join(blocks)
 
 
+def figures_folder(html: Path) -> Path:
+    """Where the PNG/SVG files of report ``html`` go: ``<stem>_figures/`` beside it."""
+    return html.with_name(f"{html.stem}_figures")
+
+
 def run_report(
     results: dict[str, Any],
     session: Any | None,
     out: str | Path,
     *,
     title: str | None = None,
+    svg: bool = True,
 ) -> Path:
     """Write one session's report comparing its methods; returns the HTML path.
 
@@ -204,7 +211,9 @@ def run_report(
         The session (for the subject, the inputs and the truth); without it the
         clinical grid, Fig. 6 and marker visibility are left out.
     out : path
-        The HTML file; figures go to ``figures/`` beside it.
+        The HTML file; figures go to :func:`figures_folder` beside it.
+    svg : bool
+        Also write each figure as SVG (the HTML embeds the PNGs).
     """
     from gaitsam.study.tables import record_from_results, table_i, table_ii, table_iii
 
@@ -222,7 +231,7 @@ def run_report(
     notes = sorted({n for res in results.values() for n in res.diagnostics.get("gait_notes", [])})
     if notes:
         body.append("".join(f"<p class='note'>gait analysis: {escape(n)}</p>" for n in notes))
-    body += _figures_for_session(results, session, out.parent)
+    body += _figures_for_session(results, session, figures_folder(out), svg=svg)
     body.append(_provenance(results))
     page = _page(title or f"gaitsam report: {name or 'session'}", body)
     return atomic_write_text(out, page)
@@ -263,6 +272,6 @@ def study_html(spec: Any, out: str | Path | None = None) -> Path:
         except SessionError:
             session = None
         body.append(f"<h2>Figures of session {escape(session_name)}</h2>")
-        body += _figures_for_session(results, session, out.parent, prefix=f"{session_name}_")
+        body += _figures_for_session(results, session, figures_folder(out), prefix=f"{session_name}_")
         break
     return atomic_write_text(out, _page(f"gaitsam study: {spec.name}", body))
