@@ -122,8 +122,8 @@ def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     y0 = np.floor(y).astype(np.intp)
     fx = x - x0
     fy = y - y0
-    top = image[y0, x0] * (1.0 - fx) + image[y0, x0 + 1] * fx
-    bottom = image[y0 + 1, x0] * (1.0 - fx) + image[y0 + 1, x0 + 1] * fx
+    top = image[y0, x0].astype(np.float32) * (1.0 - fx) + image[y0, x0 + 1] * fx
+    bottom = image[y0 + 1, x0].astype(np.float32) * (1.0 - fx) + image[y0 + 1, x0 + 1] * fx
     return top * (1.0 - fy) + bottom * fy
 
 
@@ -132,10 +132,10 @@ def refine_corners_edges(
     corners: np.ndarray,
     bits: int,
     *,
-    samples: int = 16,
+    samples: int = 12,
     iterations: int = 3,
     profile_bits: float = 0.55,
-    profile_points: int = 21,
+    profile_points: int = 15,
 ) -> np.ndarray:
     """Sub-pixel corners as intersections of the marker's four fitted edge lines.
 
@@ -165,84 +165,83 @@ def refine_corners_edges(
     -------
     (4, 2) float32 array; the input corners where the refinement is not well posed.
     """
-    initial = np.asarray(corners, dtype=np.float32).reshape(4, 2)
-    c = initial.astype(float)
-    # Work on a float crop around the marker: never convert the whole frame.
-    h_img, w_img = gray.shape[:2]
-    side = float(np.mean(np.linalg.norm(c[NEXT] - c, axis=1)))
-    margin = int(np.ceil(side / bits * 2.0 + 4.0))
-    x0 = max(int(np.floor(c[:, 0].min())) - margin, 0)
-    y0 = max(int(np.floor(c[:, 1].min())) - margin, 0)
-    x1 = min(int(np.ceil(c[:, 0].max())) + margin + 1, w_img)
-    y1 = min(int(np.ceil(c[:, 1].max())) + margin + 1, h_img)
-    if x1 - x0 < 4 or y1 - y0 < 4:
+    single = np.asarray(corners).ndim == 2
+    initial = np.asarray(corners, dtype=np.float32).reshape(-1, 4, 2)
+    if initial.shape[0] == 0:
         return initial
-    image = gray[y0:y1, x0:x1].astype(np.float32)
-    c -= (x0, y0)
+    c = initial.astype(float)
+    m = c.shape[0]
+    valid = np.ones(m, dtype=bool)
+    side = np.mean(np.linalg.norm(c[:, NEXT] - c, axis=2), axis=1)  # (M,)
     t_along = np.linspace(0.15, 0.85, samples)
     k = np.linspace(-1.0, 1.0, profile_points)
+    rows = np.arange(m)[:, None]
     for _ in range(iterations):
         a = c
-        b = c[NEXT]  # edge i joins corner i to corner i + 1
-        lengths = np.linalg.norm(b - a, axis=1)
-        if lengths.min() < 4.0:
-            return initial
-        d = (b - a) / lengths[:, None]
-        normal = np.stack([d[:, 1], -d[:, 0]], axis=1)
-        outward = np.sum(normal * (0.5 * (a + b) - c.mean(axis=0)), axis=1) < 0
-        normal[outward] *= -1.0  # outwards: from the black border to the white margin
+        b = c[:, NEXT]  # edge i joins corner i to corner i + 1
+        lengths = np.linalg.norm(b - a, axis=2)  # (M, 4)
+        valid &= lengths.min(axis=1) >= 4.0
+        d = (b - a) / np.maximum(lengths, 1e-9)[..., None]
+        normal = np.stack([d[..., 1], -d[..., 0]], axis=2)
+        inward = np.sum(normal * (0.5 * (a + b) - c.mean(axis=1, keepdims=True)), axis=2) < 0
+        normal = np.where(inward[..., None], -normal, normal)  # outwards: black border to white margin
         # Across edge i the border is one bit of the adjacent edges' length: a foreshortened
         # marker has thinner borders in one direction than in the other.
-        bit = 0.5 * (lengths[PREVIOUS] + lengths[NEXT]) / bits
-        half = np.clip(profile_bits * bit, 1.0, 8.0)  # (4,)
-        offsets = half[:, None] * k[None, :]  # (4, K)
-        along = a[:, None, :] + t_along[None, :, None] * (b - a)[:, None, :]  # (4, S, 2)
-        xy = along[:, :, None, :] + offsets[:, None, :, None] * normal[:, None, None, :]  # (4, S, K, 2)
-        v = _bilinear(image, xy[..., 0], xy[..., 1])  # (4, S, K)
+        bit = 0.5 * (lengths[:, PREVIOUS] + lengths[:, NEXT]) / bits
+        half = np.clip(profile_bits * bit, 1.0, 8.0)  # (M, 4)
+        offsets = half[..., None] * k  # (M, 4, K)
+        along = a[:, :, None, :] + t_along[None, None, :, None] * (b - a)[:, :, None, :]  # (M, 4, S, 2)
+        xy = along[:, :, :, None, :] + offsets[:, :, None, :, None] * normal[:, :, None, None, :]
+        v = _bilinear(gray, xy[..., 0], xy[..., 1])  # (M, 4, S, K), sampled from the full image
         lo = v[..., :2].mean(axis=-1)
         hi = v[..., -2:].mean(axis=-1)
         contrast = hi - lo
-        ok = contrast > 10.0  # (4, S)
+        ok = contrast > 10.0  # (M, 4, S)
         u = np.clip((v - lo[..., None]) / np.where(ok, contrast, 1.0)[..., None], 0.0, 1.0)
-        e = half[:, None] - np.trapezoid(u, dx=(2.0 * half / (profile_points - 1))[:, None, None], axis=-1)
-        pts = along + e[..., None] * normal[:, None, :]  # (4, S, 2)
+        spacing = 2.0 * half / (profile_points - 1)
+        e = half[..., None] - spacing[..., None] * (u.sum(axis=-1) - 0.5 * (u[..., 0] + u[..., -1]))
+        pts = along + e[..., None] * normal[:, :, None, :]  # (M, 4, S, 2)
         weight = ok.astype(float)
-        if np.any(weight.sum(axis=1) < 4):
-            return initial
+        valid &= np.all(weight.sum(axis=2) >= 4, axis=1)
+        weight[~valid] = 1.0  # keep the arithmetic finite; those markers are returned unrefined
         point, direction = _fit_lines(pts, weight)
         # Drop edge points far off their line (a data bit's edge, a specular spot) and refit.
-        residual = np.abs(
-            np.sum((pts - point[:, None, :]) * np.stack([-direction[:, 1], direction[:, 0]], 1)[:, None, :], axis=-1)
-        )
-        scale = np.nanmedian(np.where(weight > 0, residual, np.nan), axis=1) * 1.4826
-        weight = weight * (residual <= np.maximum(3.0 * scale, 0.05)[:, None])
-        if np.all(weight.sum(axis=1) >= 4):
-            point, direction = _fit_lines(pts, weight)
+        across = np.stack([-direction[..., 1], direction[..., 0]], axis=-1)
+        residual = np.abs(np.sum((pts - point[:, :, None, :]) * across[:, :, None, :], axis=-1))
+        ranked = np.sort(np.where(weight > 0, residual, np.inf), axis=2)
+        middle = (weight.sum(axis=2).astype(int) - 1) // 2
+        scale = np.take_along_axis(ranked, middle[..., None], axis=2)[..., 0] * 1.4826  # median |residual|
+        trimmed = weight * (residual <= np.maximum(3.0 * scale, 0.05)[..., None])
+        refit = np.all(trimmed.sum(axis=2) >= 4, axis=1)
+        if refit.any():
+            p2, d2 = _fit_lines(pts[refit], trimmed[refit])
+            point[refit], direction[refit] = p2, d2
         # Corner i is where edge i − 1 meets edge i: p_{i−1} + s d_{i−1} = p_i + r d_i.
-        A = np.stack([direction[PREVIOUS], -direction], axis=2)  # (4, 2, 2)
-        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-        if np.any(np.abs(det) < 1e-9):
-            return initial
-        rhs = point - point[PREVIOUS]
-        s_prev = (rhs[:, 0] * A[:, 1, 1] - rhs[:, 1] * A[:, 0, 1]) / det
-        new = point[PREVIOUS] + s_prev[:, None] * direction[PREVIOUS]
-        step = np.linalg.norm(new - c, axis=1)
-        if step.max() > 0.25 * side:
-            return initial
-        c = new
-        if step.max() < 0.005:
+        dp, dn = direction[:, PREVIOUS], direction
+        det = -dp[..., 0] * dn[..., 1] + dp[..., 1] * dn[..., 0]
+        valid &= np.all(np.abs(det) > 1e-9, axis=1)
+        det = np.where(np.abs(det) > 1e-9, det, 1.0)
+        rhs = point - point[:, PREVIOUS]
+        s_prev = (-rhs[..., 0] * dn[..., 1] + rhs[..., 1] * dn[..., 0]) / det
+        new = point[:, PREVIOUS] + s_prev[..., None] * dp
+        step = np.linalg.norm(new - c, axis=2).max(axis=1)
+        valid &= step <= 0.25 * side
+        c = np.where(valid[:, None, None], new, c)
+        if np.all(step[valid] < 0.01):
             break
-    return (c + (x0, y0)).astype(np.float32)
+    del rows
+    out = np.where(valid[:, None, None], c, initial).astype(np.float32)
+    return out[0] if single else out
 
 
 def _fit_lines(points: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted total-least-squares lines through ``points (L, S, 2)``: (point, unit direction) per line."""
-    w = weight / weight.sum(axis=1, keepdims=True)
-    mean = np.sum(points * w[..., None], axis=1)
-    centred = points - mean[:, None, :]
-    cov = np.einsum("ls,lsi,lsj->lij", w, centred, centred)
+    """Weighted total-least-squares lines through ``points (..., S, 2)``: (point, unit direction) per line."""
+    w = weight / weight.sum(axis=-1, keepdims=True)
+    mean = np.sum(points * w[..., None], axis=-2)
+    centred = points - mean[..., None, :]
+    cov = np.einsum("...s,...si,...sj->...ij", w, centred, centred)
     _, vectors = np.linalg.eigh(cov)
-    return mean, vectors[:, :, 1]
+    return mean, vectors[..., :, 1]
 
 
 def marker_poses(
@@ -428,9 +427,9 @@ class MarkerDetector:
             keep = [k for k, marker_id in enumerate(ids) if marker_id in self.ids]
             corners = [corners[k] for k in keep]
             ids = ids[keep] if len(ids) else ids
-        if self.corner_refinement == "edges":
-            bits = self.dictionary.markerSize + 2
-            corners = [refine_corners_edges(gray, c, bits) for c in corners]
+        if self.corner_refinement == "edges" and corners:
+            refined = refine_corners_edges(gray, np.stack(corners), self.dictionary.markerSize + 2)
+            corners = list(refined)
         elif self.downscale > 1.0 and self.corner_refinement != "none":
             criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.01)
             for c in corners:

@@ -246,6 +246,7 @@ def detect_videos(
     downscale: float = 1.0,
     roi_tracking: bool = True,
     workers: int = 2,
+    processes: bool = False,
 ) -> tuple[MarkerStreamFusion, list[VideoReport]]:
     """Detect the bracelets' markers in one video per camera and fuse them into one stream.
 
@@ -264,9 +265,13 @@ def detect_videos(
     roi_tracking : bool
         Search around the previous frame's markers (see :class:`~gaitsam.vision.detect.MarkerDetector`).
     workers : int
-        Videos decoded and searched at the same time (one thread each).
+        Videos decoded and searched at the same time.
+    processes : bool
+        One process per video instead of one thread: the corner refinement is numpy code
+        that holds the GIL, so threads share one core for it; processes cost ~1 s to start.
     """
-    from concurrent.futures import ThreadPoolExecutor
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 
     if len(videos) != len(cameras):
         raise VisionError(f"{len(videos)} video(s) but {len(cameras)} camera file(s); give one camera per video")
@@ -278,7 +283,12 @@ def detect_videos(
     timestamps = timestamps or [None] * len(videos)
     time_offsets = time_offsets or [0.0] * len(videos)
     kwargs = {"progress": progress, "downscale": downscale, "roi_tracking": roi_tracking}
-    with ThreadPoolExecutor(max_workers=max(1, min(workers, len(videos)))) as pool:
+    n_workers = max(1, min(workers, len(videos)))
+    if processes:
+        pool = ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"))
+    else:
+        pool = ThreadPoolExecutor(n_workers)
+    with pool:
         futures = [
             pool.submit(detect_video, video, camera, bracelets, timestamps=sidecar, **kwargs)
             for video, camera, sidecar in zip(videos, cameras, timestamps, strict=True)

@@ -167,6 +167,7 @@ def render_markers(
     width, height = image_size
     canvas = _background(background, image_size)
     depth = np.full(canvas.shape, np.inf, dtype=np.float32)
+    drawn = None  # union box of the drawn patches
     K_inv = np.linalg.inv(camera.camera_matrix)
     c_T_w = camera_T_world(camera)
     sizes = marker_sizes or {}
@@ -221,12 +222,22 @@ def render_markers(
         roi = canvas[y0c:y1c, x0c:x1c]
         canvas[y0c:y1c, x0c:x1c] = roi * (1.0 - mask * nearer) + patch * nearer
         depth[y0c:y1c, x0c:x1c] = np.where((nearer > 0) & (mask > 0.5), z, zroi)
-    if blur_sigma > 0.0:
-        canvas = cv2.GaussianBlur(canvas, (0, 0), blur_sigma)
+        if drawn is None:
+            drawn = [x0c, y0c, x1c, y1c]
+        else:
+            drawn = [min(drawn[0], x0c), min(drawn[1], y0c), max(drawn[2], x1c), max(drawn[3], y1c)]
+    if blur_sigma > 0.0 and drawn is not None:
+        # Blur where markers were drawn (the background is taken as already camera-like).
+        m = int(np.ceil(4 * blur_sigma)) + 1
+        x0, y0 = max(drawn[0] - m, 0), max(drawn[1] - m, 0)
+        x1, y1 = min(drawn[2] + m, width), min(drawn[3] + m, height)
+        canvas[y0:y1, x0:x1] = cv2.GaussianBlur(canvas[y0:y1, x0:x1], (0, 0), blur_sigma)
     if noise_std > 0.0:
         rng = rng or np.random.default_rng()
-        canvas += rng.normal(0.0, noise_std, canvas.shape).astype(np.float32)
-    image = np.clip(np.rint(canvas), 0, 255).astype(np.uint8)
+        canvas += rng.standard_normal(canvas.shape, dtype=np.float32) * np.float32(noise_std)
+    canvas += np.float32(0.5)  # round to nearest on the conversion below
+    np.clip(canvas, 0.0, 255.0, out=canvas)
+    image = canvas.astype(np.uint8)
     return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if color else image
 
 
