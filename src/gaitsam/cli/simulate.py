@@ -5,6 +5,7 @@ Examples::
     gaitsam simulate --preset paper2021 --duration 60 --seed 1 --out sessions/sim01
     gaitsam simulate --preset my_lab.toml --motion my_walk_ik.mot --out sessions/mine
     gaitsam simulate --print-preset hard > my_lab.toml     # a preset to copy and edit
+    gaitsam simulate --preset ideal --duration 5 --video --out sessions/vid   # + synthetic videos
 """
 
 from __future__ import annotations
@@ -38,6 +39,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--stride-time", type=float, help="mean stride time (s); default: the motion's own")
     p.add_argument("--name", help="session name (default sim_<preset>_seed<seed>)")
+    p.add_argument(
+        "--video",
+        action="store_true",
+        help="also render one video per camera into OUT/videos (ArUco textures on a plain background, "
+        "about 0.1 s per frame: 2 minutes per camera for 60 s)",
+    )
     p.add_argument("--print-preset", metavar="PRESET", help="print a preset's TOML (to copy and edit) and exit")
     p.set_defaults(func=run)
 
@@ -66,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
         motion = dataclasses.replace(motion, stride_time=args.stride_time)
     config = dataclasses.replace(config, motion=motion)
     logging.basicConfig(level=logging.WARNING, format="gaitsam simulate: %(message)s")
-    session = Simulator(config, seed=args.seed).simulate(args.duration, name=args.name)
+    simulator = Simulator(config, seed=args.seed)
+    session = simulator.simulate(args.duration, name=args.name)
     session.save(args.out)
     meta = session.metadata
     print(f"wrote {args.out}: {args.duration:g} s of {meta['preset']} walking, seed {args.seed}")

@@ -38,7 +38,8 @@ What a simulated :class:`~gaitsam.session.Session` holds
     ``__{acc,gyro}_calibrated``, ``__*_bias_walk``, ``__*_saturated``, true and calibrated intrinsics
     ``__*_M``, ``__*_b``, ``__*_M_calibrated``, ``__*_b_calibrated``;
   - per camera ``camera__<cam>__w_T_camera`` (true pose), ``__camera_matrix``,
-    ``__image_size``, ``__frame``, ``__t_true`` (true capture times of kept frames);
+    ``__image_size``, ``__frame``, ``__t_true`` (true capture times of kept frames),
+    ``__t_recorded`` (their timestamps on the camera clock);
   - per marker row (same order as ``markers``): ``markers__t_true``,
     ``markers__true_position``, ``markers__true_quaternion`` (true marker pose at
     capture; :func:`true_marker_poses` gives them as 4×4), ``markers__flipped``;

@@ -120,6 +120,10 @@ class Simulator:
     true_subject_, subject_ : Subject
     gait_ : TreadmillGait
     setup_ : TreadmillSetup
+    model_ : LowerLimbModel
+        Of the true subject.
+    artefacts_ : dict of UnitArtefact or None
+        The soft-tissue artefact of each unit.
     """
 
     def __init__(self, config: SimConfig, *, seed: int = 1) -> None:
@@ -146,12 +150,14 @@ class Simulator:
             start_phase=float(rng_motion.uniform(0.0, 2 * np.pi)),
         )
         self.true_subject_, self.subject_, self.gait_, self.setup_ = true_subject, subject, gait, setup
+        self.model_ = model
 
         # ---------------------------------------------------------------- truth at IMU times
         rate = cfg.imu.rate_hz
         t_imu = np.arange(int(np.floor(duration * rate))) / rate
         Q, V, A = gait.evaluate(t_imu)
         artefacts = build_artefacts(cfg.sta, _rng(seed, "sta"), Q)
+        self.artefacts_ = artefacts
         sensors: dict[str, np.ndarray] = {"v": V, "a": A}
         imu: dict[str, ImuStream] = {}
         for u, unit in enumerate(UNIT_NAMES):
@@ -198,6 +204,7 @@ class Simulator:
             sensors[f"camera__{cam_cfg.name}__image_size"] = np.asarray(camera.image_size)
             sensors[f"camera__{cam_cfg.name}__frame"] = capture.frame
             sensors[f"camera__{cam_cfg.name}__t_true"] = capture.t_true
+            sensors[f"camera__{cam_cfg.name}__t_recorded"] = capture.t_recorded
             Qc, Vc, Ac = gait.evaluate(capture.t_true)
             for u, unit in enumerate(UNIT_NAMES):
                 art = None if artefacts is None else artefacts[unit]

@@ -1,0 +1,92 @@
+"""Synthetic camera videos of a simulated session, for end-to-end vision tests.
+
+Each camera's kept frames are rendered at their true capture times with
+:func:`gaitsam.vision.render.render_markers` (the ArUco textures warped onto a
+plain background through the true camera) and written as one video per camera
+with a timestamp sidecar holding the recorded (camera-clock) times, as recording
+software does: dropped frames are simply absent.  Beside the videos go the camera
+files (true intrinsics, calibrated extrinsics, as the session uses them) and the
+subject file, which doubles as the bracelet map (``gaitsam.vision.detect.BraceletMap``).
+
+The vision pipeline run on these videos can then be compared with the session's
+marker rows and with the truth (``truth/sensors.npz``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gaitsam.conventions import UNIT_NAMES
+from gaitsam.session import Session
+from gaitsam.sim.sensors import marker_poses, unit_poses
+from gaitsam.sim.simulate import Simulator
+from gaitsam.vision.camera import Camera
+from gaitsam.vision.render import VideoWriter, render_markers
+
+
+def render_videos(
+    simulator: Simulator,
+    session: Session,
+    folder: str | Path,
+    *,
+    dictionary: str = "DICT_4X4_50",
+    fourcc: str = "MJPG",
+    noise_std: float = 2.0,
+    max_frames: int | None = None,
+    seed: int = 0,
+    quiet_zone_bits: int = 0,
+) -> dict[str, Path]:
+    """Render one video per camera of ``session`` (made by ``simulator``) into ``folder``.
+
+    Returns the video path of each camera.  ``max_frames`` limits the frames per camera
+    (for tests); ``noise_std`` is the pixel noise in gray levels.  ``quiet_zone_bits``
+    is the white margin printed around each marker: the default bracelet's side markers
+    sit 3.5 cm from the central one, so a margin would hide the neighbours' borders.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    sensors = session.truth.sensors
+    subject = simulator.true_subject_
+    rng = np.random.default_rng(seed)
+    out: dict[str, Path] = {}
+    for cam_cfg in simulator.config.cameras:
+        name = cam_cfg.name
+        key = f"camera__{name}__"
+        camera = cam_cfg.camera(sensors[key + "w_T_camera"])
+        t_true, t_recorded = sensors[key + "t_true"], sensors[key + "t_recorded"]
+        if max_frames is not None:
+            t_true, t_recorded = t_true[:max_frames], t_recorded[:max_frames]
+        Q, V, A = simulator.gait_.evaluate(t_true)
+        poses: dict[int, np.ndarray] = {}
+        for unit in UNIT_NAMES:
+            art = None if simulator.artefacts_ is None else simulator.artefacts_[unit]
+            w_T_unit = unit_poses(simulator.model_, unit, t_true, Q, art, V, A)
+            ids = subject.units[unit].marker_ids
+            for role, W in marker_poses(simulator.model_, unit, w_T_unit).items():
+                poses[int(ids[role])] = W
+        sizes = {int(i): subject.units[u].marker_size for u in UNIT_NAMES for i in subject.units[u].marker_ids.values()}
+        path = folder / f"{name}.avi"
+        with VideoWriter(path, cam_cfg.rate_hz, camera.image_size, fourcc=fourcc) as video:
+            for k in range(t_true.size):
+                image = render_markers(
+                    camera,
+                    {i: W[k] for i, W in poses.items()},
+                    subject.units["sacrum"].marker_size,
+                    dictionary,
+                    marker_sizes=sizes,
+                    noise_std=noise_std,
+                    rng=rng,
+                    quiet_zone_bits=quiet_zone_bits,
+                )
+                video.write(image, t=float(t_recorded[k]))
+        Camera(
+            camera_matrix=camera.camera_matrix,
+            image_size=camera.image_size,
+            name=name,
+            w_T_camera=session.cameras.get(name),
+        ).save(folder / f"{name}.yml")
+        out[name] = path
+    session.subject.save(folder / "bracelets_subject.toml")
+    return out
