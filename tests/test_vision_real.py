@@ -134,3 +134,26 @@ def test_missing_calibration_is_a_clear_error(tmp_path):
     partial.write_text("%YAML:1.0\nimage_width: 640\n")
     with pytest.raises(VisionError, match="missing field 'camera_matrix'"):
         Camera.load(partial)
+
+
+def test_too_oblique_views_are_rejected_with_the_reason(calibration_images):
+    # The four photos show the board 29–33° off the optical axis.
+    with pytest.raises(VisionError, match="too oblique"):
+        CameraCalibrator(TUTORIAL_BOARD, max_obliquity_deg=30.0).calibrate(read_images(calibration_images))
+    calibrator = CameraCalibrator(TUTORIAL_BOARD, max_obliquity_deg=45.0).calibrate(read_images(calibration_images))
+    assert all(29.0 < a < 34.0 for a in calibrator.obliquity_deg_.values())
+
+
+def test_cli_camera_calibrate_from_a_video_of_the_board(tmp_path, calibration_images, capsys):
+    from gaitsam.vision import VideoWriter
+
+    video = tmp_path / "board.avi"
+    with VideoWriter(video, 30.0, (640, 480), fourcc="FFV1") as writer:  # lossless: the photos unchanged
+        for path in calibration_images:
+            writer.write(cv2.imread(str(path)))
+    out = tmp_path / "cam.yaml"
+    args = ["camera-calibrate", str(video), "--board", "5x7,0.04,0.02,DICT_6X6_250", "--out", str(out)]
+    assert main([*args, "--every", "1"]) == 0
+    assert "board.avi#3" in capsys.readouterr().out
+    camera = Camera.load(out)
+    assert camera.fx == pytest.approx(452.5, rel=0.02) and camera.cy == pytest.approx(277.8, rel=0.02)

@@ -171,3 +171,11 @@ def test_cli_detect_on_a_truncated_video_keeps_what_was_read(tmp_path, capsys):
     n_read = int(captured.out.split(" frames")[0].rsplit(" ", 1)[-1])
     assert 5 < n_read < 30
     assert len(rows) - 1 == n_read  # one row per decoded frame, none for the lost ones
+
+
+def test_progress_bar_on_request(tmp_path, capsys):
+    path = write_video(tmp_path / "cam.avi", 12)
+    frames = list(VideoReader(path, progress=True))
+    assert len(frames) == 12
+    err = capsys.readouterr().err
+    assert "cam.avi" in err and "12/12" in err

@@ -260,9 +260,19 @@ class VideoWriter:
     image_size : (width, height)
     fourcc : str
         ``"MJPG"`` (default: fast to decode), ``"FFV1"`` (lossless) or ``"mp4v"``.
+    quality : int, optional
+        JPEG quality (0–100) of MJPG; default: FFmpeg's, about what USB webcams stream.
     """
 
-    def __init__(self, path: str | Path, fps: float, image_size: tuple[int, int], *, fourcc: str = "MJPG") -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        fps: float,
+        image_size: tuple[int, int],
+        *,
+        fourcc: str = "MJPG",
+        quality: int | None = None,
+    ) -> None:
         self.path = Path(path)
         self.fps = float(fps)
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -270,12 +280,16 @@ class VideoWriter:
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=self.path.suffix, dir=self.path.parent)
         os.close(fd)
         self._tmp = Path(tmp)
-        self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*fourcc), self.fps, self.image_size)
+        code = cv2.VideoWriter_fourcc(*fourcc)
+        if quality is not None and fourcc == "MJPG":
+            # FFmpeg's writer ignores the quality property; OpenCV's own MJPEG writer honours it.
+            self._writer = cv2.VideoWriter(str(self._tmp), cv2.CAP_OPENCV_MJPEG, code, self.fps, self.image_size)
+            self._writer.set(cv2.VIDEOWRITER_PROP_QUALITY, int(quality))
+        else:
+            self._writer = cv2.VideoWriter(str(self._tmp), code, self.fps, self.image_size)
         if not self._writer.isOpened():
             self._tmp.unlink(missing_ok=True)
             raise VisionError(f"{self.path}: cannot open a {fourcc} video writer for this container")
-        if fourcc == "MJPG":
-            self._writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 95)
         self.times: list[float] = []
         self.frame_count = 0
 
