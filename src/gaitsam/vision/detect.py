@@ -194,12 +194,26 @@ def refine_corners_edges(
         xy = along[:, :, :, None, :] + offsets[:, :, None, :, None] * normal[:, :, None, None, :]
         v = _bilinear(gray, xy[..., 0], xy[..., 1])  # (M, 4, S, K), sampled from the full image
         lo = v[..., :2].mean(axis=-1)
-        hi = v[..., -2:].mean(axis=-1)
+        end = v[..., -2:].mean(axis=-1)
+        # A neighbouring marker's black border within the profile (bracelet markers a few
+        # millimetres apart) makes the outer side dip again: then integrate only up to the
+        # brightest sample between the two, and take it as the white level.
+        centre = profile_points // 2
+        peak = centre + np.argmax(v[..., centre:], axis=-1)  # (M, 4, S)
+        top = np.take_along_axis(v, peak[..., None], axis=-1)[..., 0]
+        dips = end < top - 0.25 * (top - lo)
+        last = np.where(dips, peak, profile_points - 1)
+        hi = np.where(dips, top, end)
         contrast = hi - lo
         ok = contrast > 10.0  # (M, 4, S)
         u = np.clip((v - lo[..., None]) / np.where(ok, contrast, 1.0)[..., None], 0.0, 1.0)
+        index = np.arange(profile_points)
+        u = np.where(index <= last[..., None], u, 0.0)
         spacing = 2.0 * half / (profile_points - 1)
-        e = half[..., None] - spacing[..., None] * (u.sum(axis=-1) - 0.5 * (u[..., 0] + u[..., -1]))
+        u_last = np.take_along_axis(u, last[..., None], axis=-1)[..., 0]
+        area = spacing[..., None] * (u.sum(axis=-1) - 0.5 * (u[..., 0] + u_last))
+        s_last = -half[..., None] + spacing[..., None] * last
+        e = s_last - area  # for a step at e: ∫_{-h}^{s_last} u ds = s_last − e
         pts = along + e[..., None] * normal[:, :, None, :]  # (M, 4, S, 2)
         weight = ok.astype(float)
         valid &= np.all(weight.sum(axis=2) >= 4, axis=1)
