@@ -36,7 +36,7 @@ def short_sample(tmp_path_factory) -> Path:
     return folder
 
 
-def test_demo_writes_results_tables_and_report_and_resumes(short_sample, tmp_path, monkeypatch, capsys):
+def test_demo_writes_results_tables_and_report(short_sample, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(demo_cli, "find_sample", lambda: short_sample)
     methods = [m for m in ("ekf-ca",) if m in available_methods()]
     if not methods:
@@ -52,9 +52,6 @@ def test_demo_writes_results_tables_and_report_and_resumes(short_sample, tmp_pat
     assert f"{methods[0]}: clinical kinematics" in html and "data:image/png;base64," in html
     for m in methods:
         assert (out / "results" / "sample_short" / m / "COMPLETE").is_file()
-    # A second demo reuses the complete results.
-    assert main(["demo", "--out", str(out), "--methods", *methods, "--workers", "1"]) == 0
-    assert f"{len(methods)} already complete, 0 to run" in capsys.readouterr().out
 
 
 @pytest.mark.slow
@@ -70,3 +67,6 @@ def test_demo_as_the_user_runs_it(tmp_path, monkeypatch, capsys):
     for m in expected:
         assert re.search(rf"\| {re.escape(m)} \| \d+\.\d\d \|", t2), m
     assert "report:" in capsys.readouterr().out
+    # A second demo reuses the complete results.
+    assert main(["demo"]) == 0
+    assert f"{len(expected)} already complete, 0 to run" in capsys.readouterr().out

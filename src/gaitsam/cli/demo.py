@@ -23,7 +23,7 @@ from pathlib import Path
 DEMO_METHODS: tuple[str, ...] = ("batch", "isam2", "ekf-ca", "ekf-fs")
 SAMPLE_FOLDER = "sample"
 FALLBACK_PRESET = "paper2021"
-FALLBACK_DURATION_S = 20.0
+FALLBACK_DURATION_S = 10.0
 FALLBACK_SEED = 1
 
 

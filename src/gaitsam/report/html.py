@@ -122,7 +122,7 @@ def _figures_for_session(
     subject = session.subject if session is not None else None
     truth = getattr(session, "truth", None)
     if subject is not None:
-        parts.append("<h2>Clinical kinematics over the gait cycle</h2>")
+        parts.append("<h2 id='kinematics'>Clinical kinematics over the gait cycle</h2>")
         for label, res in results.items():
             emit(
                 F.kinematics_grid(res.trajectory, subject, res.events, title=f"Kinematics, {label}"),
@@ -215,7 +215,7 @@ def run_report(
     svg : bool
         Also write each figure as SVG (the HTML embeds the PNGs).
     """
-    from gaitsam.study.tables import record_from_results, table_i, table_ii, table_iii
+    from gaitsam.study.tables import record_from_results, table_i, table_ii
 
     out = Path(out)
     name = session.name if session is not None else ""
@@ -223,11 +223,10 @@ def run_report(
     records = [record_from_results(name, label, res) for label, res in results.items()]
     body = [_summary_table(results)]
     if any(r.rows for r in records):
-        body.append("<h2>Accuracy against the truth</h2>")
-        body.append(table_i(records, labels).to_html())
+        body.append("<h2 id='accuracy'>Accuracy against the truth</h2>")
+        # One session: the paired tests of Table III need at least two sessions (gaitsam compare).
+        body.append(table_i(records, labels, p_values=False).to_html())
         body.append(table_ii(records, labels).to_html())
-        if len(labels) > 1:
-            body.append(table_iii(records, labels).to_html())
     notes = sorted({n for res in results.values() for n in res.diagnostics.get("gait_notes", [])})
     if notes:
         body.append("".join(f"<p class='note'>gait analysis: {escape(n)}</p>" for n in notes))

@@ -184,14 +184,16 @@ def _paired(a: dict, b: dict, row: str, which: int) -> tuple[Any, int]:
         return None, len(ok)
 
 
-def table_i(records: list[PairRecord], labels: list[str]) -> Table:
+def table_i(records: list[PairRecord], labels: list[str], *, p_values: bool = True) -> Table:
+    """Table I; ``p_values=False`` leaves out the p columns (one session: nothing to test)."""
     values = {lab: _row_values(records, lab) for lab in labels}
     template = next((r.rows for r in records if r.rows), None)
     columns = ["DoF", "unit"]
     for lab in labels:
         columns += [f"{lab} RMSD", f"{lab} CC"]
     ref = labels[0]
-    for lab in labels[1:]:
+    compared = labels[1:] if p_values else []
+    for lab in compared:
         columns.append(f"p RMSD {lab} vs {ref}")
     rows, data = [], []
     for trow in template or []:
@@ -217,7 +219,7 @@ def table_i(records: list[PairRecord], labels: list[str]) -> Table:
                     "cc_sd": float(arr_c.std(ddof=1)) if arr_c.size > 1 else None,
                 }
             )
-        for lab in labels[1:]:
+        for lab in compared:
             comp, _ = _paired(values[lab], values[ref], key, 0)
             row.append(_p_text(comp.p_value if comp else None))
         rows.append(row)
@@ -227,7 +229,7 @@ def table_i(records: list[PairRecord], labels: list[str]) -> Table:
         + ", ".join(f"{lab}: n = {n[lab]}" for lab in labels)
         + "); RMSD in cm for translations, deg for angles; leg rows average left and right."
     ]
-    if len(labels) > 1:
+    if compared:
         notes.append(f"p: paired test of each method's per-session RMSD against {ref} (Table III has them all).")
     if template is None:
         notes.append("No complete pair has a truth to compare with: Table I is empty.")

@@ -1,0 +1,54 @@
+"""A simulator sweep with the real EKFs on a process-based LocalCluster (slow: a few real estimates)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from gaitsam.estimators.registry import available_methods
+from gaitsam.study import load_study, run_study
+from gaitsam.study.runner import read_ledger
+
+SWEEP = """
+[study]
+name = "sweep"
+output = "out"
+metrics = ["joints", "strides", "gdi"]
+
+[sweep]
+presets = ["paper2021"]
+seeds = [11, 12]
+duration = 3.0
+
+[[methods]]
+name = "ekf-ca"
+label = "EKF-CA"
+
+[[methods]]
+name = "ekf-fs"
+label = "EKF-FS"
+"""
+
+
+@pytest.mark.slow
+def test_sweep_simulates_once_and_fills_tables(tmp_path):
+    if not {"ekf-ca", "ekf-fs"} <= set(available_methods()):
+        pytest.skip("the EKFs are not installed yet")
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP, encoding="utf-8")
+    spec = load_study(path)
+    outcome = run_study(spec, n_workers=2)
+    assert sorted(outcome.done) == sorted(f"paper2021_s{s}/{m}" for s in (11, 12) for m in ("EKF-CA", "EKF-FS"))
+    for name in ("paper2021_s11", "paper2021_s12"):
+        assert (spec.output / "sessions" / name / "session.toml").is_file()
+    table = (spec.output / "tables" / "table_i.md").read_text()
+    mean = next(line for line in table.splitlines() if line.startswith("| Mean (angle)"))
+    # Two sessions per method: mean ± SD in both RMSD columns, and a p-value of EKF-FS against EKF-CA.
+    assert len(re.findall(r"\d+\.\d\d ± \d+\.\d\d", mean)) == 4
+    assert re.search(r"\| (< 0\.001|\d\.\d{3}) \|$", mean)
+    # Resuming simulates nothing and runs nothing.
+    again = run_study(spec, n_workers=2)
+    assert len(again.skipped) == 4 and not again.done
+    for pair in again.pairs:
+        assert [e["event"] for e in read_ledger(pair.ledger)] == ["start", "done"]
