@@ -93,24 +93,35 @@ class OnlineSettings:
     wildfire_threshold : float
         iSAM2's back-substitution stops where the update falls below this.
     node_merge_tolerance_s : float
-        Camera frames closer in time than this share one node (synchronised cameras).
+        Camera frames closer in time than this share one node, at the first frame's
+        time.  The default merges the paper's two cameras, triggered a few
+        milliseconds apart (4 ms × a 6 rad/s knee swing ≈ 1.4°, under the marker
+        noise), which halves the number of nodes; 0 gives every frame its own node.
     filtered_std : bool
         Compute the marginal standard deviation of the filtered q (costs about a
         millisecond per frame).
+    knee_branch_margin_deg : float or None
+        The predicted knee is kept flexed by at least this much (OpenSim knee_angle ≤
+        −margin) before the Python factors are linearised at it, so that the estimate
+        cannot cross the straight leg onto the hyperextended mirror branch; None turns
+        the guard off.
     """
 
     smoothed_lag_s: float = 0.5
     marginalize_every_s: float = 0.5
     relinearize: bool = False
     wildfire_threshold: float = 0.01
-    node_merge_tolerance_s: float = 0.002
+    node_merge_tolerance_s: float = 0.005
     filtered_std: bool = False
+    knee_branch_margin_deg: float | None = 2.0
 
     def __post_init__(self) -> None:
         check_positive("online.smoothed_lag_s", self.smoothed_lag_s, allow_zero=True)
         check_positive("online.marginalize_every_s", self.marginalize_every_s, allow_zero=True)
         check_positive("online.wildfire_threshold", self.wildfire_threshold, allow_zero=True)
         check_positive("online.node_merge_tolerance_s", self.node_merge_tolerance_s, allow_zero=True)
+        if self.knee_branch_margin_deg is not None:
+            check_positive("online.knee_branch_margin_deg", self.knee_branch_margin_deg, allow_zero=True)
         for name in ("relinearize", "filtered_std"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"online.{name} must be true or false, got {getattr(self, name)!r}")
@@ -167,10 +178,13 @@ class StreamingPreintegrator:
 
     The same centred zero-order hold as :class:`gaitsam.factors.imu.ImuSegments`: each
     sample holds from the mid-point to its predecessor to the mid-point to its
-    successor.  Online the successor is not known yet when a node arrives, so the
-    newest sample holds up to the node time (at most half a period further than the
-    batch rule).  A gap longer than ``max_gap`` between samples, or since the last
-    sample at a node, breaks the interval: that interval yields no IMU factor.
+    successor, and the sample straddling a node time is cut there.  Samples are
+    buffered until a node closes the interval, because on the camera clock an IMU
+    sample can arrive before the camera frame it precedes is due (a positive
+    ``imu_to_camera_offset``).  When the newest sample is older than the node, it
+    holds up to the node time.  A gap longer than ``max_gap`` between samples, or
+    since the last sample at a node, breaks the interval: that interval yields no IMU
+    factor (the kinematic link still ties the nodes).
 
     Parameters
     ----------
@@ -183,51 +197,72 @@ class StreamingPreintegrator:
         self.params = params
         self.max_gap = float(max_gap)
         self.pim = gtsam.PreintegratedImuMeasurements(params)
-        self._sample: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._samples: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
         self._integrated_to: float | None = None  # None: before the first node
-        self._broken = False
         self._period = 0.01
 
     def add_sample(self, t: float, acc: np.ndarray, gyro: np.ndarray) -> None:
-        """Take one sample (t on the camera clock)."""
-        acc = np.asarray(acc, dtype=float)
-        gyro = np.asarray(gyro, dtype=float)
-        if self._sample is not None and self._integrated_to is not None:
-            t_prev, acc_prev, gyro_prev = self._sample
-            gap = t - t_prev
-            if gap > self.max_gap:
-                self._broken = True
-                self._integrated_to = max(self._integrated_to, t - 0.5 * self._period)
-            else:
-                boundary = 0.5 * (t_prev + t)
-                if boundary > self._integrated_to:
-                    self.pim.integrateMeasurement(acc_prev, gyro_prev, boundary - self._integrated_to)
-                    self._integrated_to = boundary
-        if self._sample is not None and 0.0 < t - self._sample[0] <= self.max_gap:
-            self._period = 0.9 * self._period + 0.1 * (t - self._sample[0])
-        self._sample = (float(t), acc, gyro)
+        """Take one sample (t on the camera clock, after the previous sample)."""
+        t = float(t)
+        if self._samples:
+            dt = t - self._samples[-1][0]
+            if dt <= 0.0:
+                return  # a repeated or out-of-order timestamp carries no interval
+            if dt <= self.max_gap:
+                self._period = 0.9 * self._period + 0.1 * dt
+        self._samples.append((t, np.asarray(acc, dtype=float), np.asarray(gyro, dtype=float)))
+
+    def _hold(self, i: int) -> tuple[float, float]:
+        """The interval sample i holds over (end +inf for the newest sample)."""
+        t_i = self._samples[i][0]
+        half = 0.5 * self._period
+        if i == 0:
+            start = -np.inf
+        else:
+            t_prev = self._samples[i - 1][0]
+            start = t_i - half if t_i - t_prev > self.max_gap else 0.5 * (t_prev + t_i)
+        if i == len(self._samples) - 1:
+            end = np.inf
+        else:
+            t_next = self._samples[i + 1][0]
+            end = t_i + half if t_next - t_i > self.max_gap else 0.5 * (t_i + t_next)
+        return start, end
 
     def close_interval(self, t_node: float) -> gtsam.PreintegratedImuMeasurements | None:
-        """Integrate up to the node time and return the interval's measurements.
-
-        Returns None when the interval is not covered (no samples, or a gap).  The
-        caller then resets with :meth:`reset`.
-        """
-        if self._integrated_to is None:
+        """Integrate up to the node time; the interval's measurements, or None when not covered."""
+        if self._integrated_to is None or not self._samples:
             return None
-        if self._sample is None or t_node - self._sample[0] > self.max_gap:
-            self._broken = True
-        elif t_node > self._integrated_to:
-            _, acc, gyro = self._sample
-            self.pim.integrateMeasurement(acc, gyro, t_node - self._integrated_to)
-        covered = not self._broken and self.pim.deltaTij() > 0.0
-        return self.pim if covered else None
+        t0 = self._integrated_to
+        covered_to = t0
+        broken = False
+        used = 0
+        for i in range(len(self._samples)):
+            start, end = self._hold(i)
+            if start >= t_node:
+                break
+            a, b = max(start, t0), min(end, t_node)
+            if a > covered_to + 1e-9:
+                broken = True  # a gap inside the interval
+            if b > a:
+                _, acc, gyro = self._samples[i]
+                self.pim.integrateMeasurement(acc, gyro, b - a)
+                covered_to = max(covered_to, b)
+            if end <= t_node:
+                used = i  # fully used: older samples can go
+        if t_node - self._samples[-1][0] > self.max_gap:
+            broken = True  # the newest sample is too old to hold up to the node
+        # Keep the last fully used sample: it bounds the hold of its successor.
+        for _ in range(used):
+            self._samples.popleft()
+        self._integrated_to = float(t_node)
+        if broken or self.pim.deltaTij() <= 0.0:
+            return None
+        return self.pim
 
     def reset(self, t_node: float, bias: gtsam.imuBias.ConstantBias) -> None:
         """Start the next interval at ``t_node``, integrating with ``bias``."""
         self.pim = gtsam.PreintegratedImuMeasurements(self.params, bias)
         self._integrated_to = float(t_node)
-        self._broken = False
 
 
 # ============================================================================ the graph, node by node
@@ -394,7 +429,7 @@ class OnlineSmootherStream(OnlineEstimator):
         built = time.perf_counter()
         self._update(graph, values, stamp, k, new_node=not merge)
         updated = time.perf_counter()
-        estimate = self._read(k, t, stamp, merged=merge)
+        estimate = self._read(k, self._nodes[k].t, stamp, merged=merge)
         self._release_smoothed(t)
         done = time.perf_counter()
         estimate.latency_s = done - start
@@ -452,6 +487,17 @@ class OnlineSmootherStream(OnlineEstimator):
         # Motion model (white noise on acceleration): constant-velocity prediction.
         q = prev.q + dt * prev.v
         v = prev.v.copy()
+        knee_clamped = None
+        if self.settings.knee_branch_margin_deg is not None:
+            # Pelvis and heel poses admit a hyperextended-knee branch, the mirror image of
+            # the flexed one about the straight leg, where the unit poses are blind to the
+            # knee at first order (ENGINEERING-NOTES).  The Python factors are linearised
+            # once at this prediction, so a prediction that crosses the straight leg drags
+            # the estimate onto the mirror branch: keep the predicted knee flexed.
+            guard = -np.deg2rad(self.settings.knee_branch_margin_deg)
+            knee_clamped = q[priors.KNEE_INDICES] > guard
+            q[priors.KNEE_INDICES[knee_clamped]] = guard
+            v[priors.KNEE_INDICES[knee_clamped]] = np.minimum(v[priors.KNEE_INDICES[knee_clamped]], 0.0)
         if c.use_motion_prior:
             graph.add(priors.motion_prior(k - 1, dt, self._motion_density))
         poses, velocities, biases = {}, {}, {}
@@ -473,7 +519,7 @@ class OnlineSmootherStream(OnlineEstimator):
             if c.use_imu:
                 graph.add(imu_factors.bias_random_walk_factor(u, k - 1, dt, self._imu_noise))
         stamp = self._stamp(t)
-        self._add_node_variables(k, q, v, poses, velocities, biases, graph, values)
+        self._add_node_variables(k, q, v, poses, velocities, biases, graph, values, knee_clamped)
         self._nodes.append(_NodeEstimate(t, q, v, stamp, poses, velocities, biases))
         return k, stamp, poses
 
@@ -485,7 +531,7 @@ class OnlineSmootherStream(OnlineEstimator):
             out[u] = (pose, linear)
         return out
 
-    def _add_node_variables(self, k, q, v, poses, velocities, biases, graph, values) -> None:
+    def _add_node_variables(self, k, q, v, poses, velocities, biases, graph, values, knee_clamped=None) -> None:
         c = self.config
         values.insert(keys.Q(k), q)
         values.insert(keys.V(k), v)
@@ -494,26 +540,42 @@ class OnlineSmootherStream(OnlineEstimator):
             values.insert(keys.W(u, k), np.asarray(velocities[u], dtype=float))
             if c.use_imu:
                 values.insert(keys.B(u, k), biases[u])
-        # Kinematic link, linearised here at the prediction (Python factor kept out of iSAM2).
+        # Kinematic link, linearised here at the prediction (Python factor kept out of
+        # iSAM2), one factor per unit: the units are joined only through q_k and q̇_k,
+        # which keeps the elimination fill-in small.  One Pinocchio pass serves all units.
         error, jac = kinematic.kinematic_link_error(
             self.model, self.units, q, v, [poses[u] for u in self.units], [velocities[u] for u in self.units], True
         )
-        terms = [(keys.Q(k), q, jac[0]), (keys.V(k), v, jac[1])]
+        sigmas = self._link_sigmas.vector()
         for i, u in enumerate(self.units):
-            terms.append((keys.X(u, k), poses[u], jac[2 + 2 * i]))
-            terms.append((keys.W(u, k), np.asarray(velocities[u], dtype=float), jac[3 + 2 * i]))
-        sigmas = np.tile(self._link_sigmas.vector(), len(self.units))
-        graph.add(linearized_factor(terms, error, sigmas))
+            rows = slice(9 * i, 9 * i + 9)
+            terms = [
+                (keys.Q(k), q, jac[0][rows]),
+                (keys.V(k), v, jac[1][rows]),
+                (keys.X(u, k), poses[u], jac[2 + 2 * i][rows]),
+                (keys.W(u, k), np.asarray(velocities[u], dtype=float), jac[3 + 2 * i][rows]),
+            ]
+            graph.add(linearized_factor(terms, error[rows], sigmas))
         if c.use_mean_angle_prior:
             graph.add(priors.mean_angle_prior(k, self._mean_angle_sigmas))
         if c.use_knee_limit:
-            # A hinge linearised once is only meaningful where it is active: add it for a
-            # predicted knee beyond the limit (the hyperextended branch, ENGINEERING-NOTES).
-            e, H = priors.knee_limit_error(q, np.deg2rad(c.knee_limit_deg), True)
+            # A hinge linearised once is only meaningful where it is active: add it, as a
+            # pull towards the limit, for a knee predicted at or beyond the limit.
+            limit = np.deg2rad(c.knee_limit_deg)
+            e, H = priors.knee_limit_error(q, limit, True)
+            H = np.zeros((2, N_DOF))
+            H[np.arange(2), priors.KNEE_INDICES] = 1.0  # the hinge's slope where it is active
             active = e > 0
             if np.any(active):
                 sig = np.full(int(active.sum()), np.deg2rad(c.knee_limit_sigma_deg))
                 graph.add(linearized_factor([(keys.Q(k), q, H[active])], e[active], sig))
+        if knee_clamped is not None and np.any(knee_clamped):
+            # The guard's soft side: hold a knee predicted past the straight leg at the
+            # guard (σ of the knee limit) while the unit poses cannot tell the branches apart.
+            H = np.zeros((2, N_DOF))
+            H[np.arange(2), priors.KNEE_INDICES] = 1.0
+            sig = np.full(int(knee_clamped.sum()), np.deg2rad(c.knee_limit_sigma_deg))
+            graph.add(linearized_factor([(keys.Q(k), q, H[knee_clamped])], np.zeros(sig.size), sig))
 
     # ------------------------------------------------------------------ markers
     def _observations(self, frame):
