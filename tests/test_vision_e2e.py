@@ -191,3 +191,22 @@ def test_roi_tracking_finds_the_same_markers_as_full_search(recording, capsys):
         by_id = {d.marker_id: d for d in d_full}
         for d in d_tr:
             assert np.abs(d.corners - by_id[d.marker_id].corners).max() < 0.05
+
+
+@pytest.mark.slow
+def test_one_process_per_video_gives_the_same_stream(recording):
+    from gaitsam.vision import BraceletMap
+    from gaitsam.vision.fusion import detect_videos
+
+    folder, _, _, truth_cameras = recording
+    cameras = []
+    for name, w_T_camera in truth_cameras.items():
+        camera = Camera.load(folder / f"{name}.yaml")
+        camera.w_T_camera = w_T_camera
+        cameras.append(camera)
+    bracelets = BraceletMap.load(folder / "bracelets.toml")
+    videos = [folder / "cam1.avi", folder / "cam2.avi"]
+    threads, _ = detect_videos(videos, cameras, bracelets, processes=False)
+    processes, reports = detect_videos(videos, cameras, bracelets, processes=True)
+    assert [r.frames_read for r in reports] == [N_FRAMES, N_FRAMES - 1]
+    assert threads.to_csv() == processes.to_csv()

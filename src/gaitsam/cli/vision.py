@@ -124,6 +124,7 @@ def _detect(args: argparse.Namespace) -> int:
         downscale=args.downscale,
         roi_tracking=args.roi_tracking,
         workers=args.workers,
+        processes=args.processes,
     )
     for report in reports:
         rate = report.frames_read / report.seconds if report.seconds > 0 else float("inf")
@@ -226,5 +227,10 @@ def register(subparsers) -> None:
         help="search only around the previous frame's markers, with a full search every 10 frames (default on)",
     )
     p.add_argument("--workers", type=int, default=2, help="videos processed at the same time (default 2)")
+    p.add_argument(
+        "--processes",
+        action="store_true",
+        help="one process per video instead of one thread (faster on long videos; ~1 s start-up)",
+    )
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bar")
     p.set_defaults(func=_detect)
