@@ -21,9 +21,10 @@ table.  It reports:
 - raw marker-derived stride lengths against the true ones (paper: 2.6 cm RMSD).
   Raw unit positions are the central marker, or a side marker carried to the
   central frame through the calibrated bracelet transform, averaged over the
-  cameras on a 60 Hz grid (documented resampling, for this report only).  Events
-  are Zeni's (``gaitsam.gait.events``) on each data set and stride lengths follow
-  Supakkul 2017 with the session's belt speed (``gaitsam.gait.strides``);
+  cameras on a 60 Hz grid (documented resampling, for this report only).  Heel
+  strikes are Zeni's (``gaitsam.gait.events``) on each data set, and stride
+  lengths follow Supakkul 2017's treadmill formula with the session's belt speed
+  (as ``gaitsam.gait.strides``);
 - the stride-time CV of the true motion and the stance-heel velocity against the
   belt speed.
 """
@@ -31,6 +32,7 @@ table.  It reports:
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -39,7 +41,6 @@ import numpy as np
 
 from gaitsam.conventions import MARKER_ROLES, RAD2DEG, UNIT_NAMES, quat_to_matrix
 from gaitsam.gait.events import detect_gait_events, forward_axis_vector
-from gaitsam.gait.strides import measure_strides
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.model import LowerLimbModel
 from gaitsam.session import Session
@@ -47,6 +48,8 @@ from gaitsam.sim import simulate_session, true_marker_poses
 
 RESULTS = Path(__file__).resolve().parent / "results"
 BINS = 10
+MATCH_S = 0.15
+"""Raw and true heel strikes closer than this (s) mark the same stride."""
 AFTER_TOE_OFF = 0.10
 """Fraction of the gait cycle right after toe-off examined for heel-marker loss."""
 
@@ -202,42 +205,47 @@ def raw_unit_positions(session: Session, unit: str, t_grid: np.ndarray) -> np.nd
     return out
 
 
+def _treadmill_strides(t: np.ndarray, heel: np.ndarray, strikes: np.ndarray, belt: float) -> list[tuple]:
+    """(start, end, length) of each stride between consecutive heel strikes, by Supakkul's
+    treadmill formula ``v_belt · T + Δx_heel`` (as :func:`gaitsam.gait.strides.measure_strides`);
+    toe-offs are not needed, so strides whose toe-off fell in a marker gap still count."""
+    out = []
+    x = np.interp  # heel forward position at the event times (R0 X is the belt direction)
+    for a, b in itertools.pairwise(strikes):
+        if 0.6 < b - a < 2.5:
+            out.append((a, b, belt * (b - a) + x(b, t, heel[:, 0]) - x(a, t, heel[:, 0])))
+    return out
+
+
 def stride_lengths(session: Session, events, heels, sacrum) -> dict:
     d = forward_axis_vector()
     truth_t = session.truth.t
     belt = session.belt_speed
-    directions = np.tile(d, (truth_t.size, 1))
-    true_strides = measure_strides(truth_t, heels, events, directions, belt_speed=belt)
     # Raw: heel and sacrum units from markers on a 60 Hz grid.
     t_grid = np.arange(truth_t[0], truth_t[-1], 1.0 / 60.0)
     raw_heels = {s: raw_unit_positions(session, f"heel_{s}", t_grid) for s in ("r", "l")}
     raw_sacrum = raw_unit_positions(session, "sacrum", t_grid)
     raw_events = detect_gait_events(t_grid, raw_heels, raw_sacrum, progression=d)
-    # The session is a treadmill trial (it has a belt speed); the detector's speed test
-    # would misread marker noise on the sacrum as overground progression.
-    raw_events.overground = False
-    filled = {s: _fill(t_grid, h) for s, h in raw_heels.items()}
-    raw_strides = measure_strides(t_grid, filled, raw_events, np.tile(d, (t_grid.size, 1)), belt_speed=belt)
     out = {}
     for side in ("r", "l"):
-        ts = [s for s in true_strides if s.side == side]
-        rs = [s for s in raw_strides if s.side == side]
+        ts = _treadmill_strides(truth_t, heels[side], events.heel_strikes[side], belt)
+        rs = _treadmill_strides(t_grid, _fill(t_grid, raw_heels[side]), raw_events.heel_strikes[side], belt)
         pairs = []
-        for s in ts:
+        for a, b, length in ts:
             if not rs:
                 break
-            near = min(rs, key=lambda r: abs(r.heel_strike_s - s.heel_strike_s))
-            if abs(near.heel_strike_s - s.heel_strike_s) < 0.15:
-                pairs.append((s.stride_length_m, near.stride_length_m))
+            # The same stride: both heel strikes found within MATCH_S in the raw data
+            # (a stride whose raw events were missed or merged is not compared).
+            ra, rb, raw_length = min(rs, key=lambda r: abs(r[0] - a))
+            if abs(ra - a) < MATCH_S and abs(rb - b) < MATCH_S:
+                pairs.append((length, raw_length))
         pairs = np.asarray(pairs)
-        true_len = np.array([s.stride_length_m for s in ts])
+        times = np.array([b - a for a, b, _ in ts])
         entry = {
             "true_strides": len(ts),
             "matched_strides": len(pairs),
-            "true_stride_length_mean_m": float(true_len.mean()) if true_len.size else float("nan"),
-            "true_stride_time_cv": float(np.std([s.stride_time_s for s in ts]) / np.mean([s.stride_time_s for s in ts]))
-            if ts
-            else float("nan"),
+            "true_stride_length_mean_m": float(np.mean([x[2] for x in ts])) if ts else float("nan"),
+            "true_stride_time_cv": float(np.std(times) / np.mean(times)) if ts else float("nan"),
         }
         if len(pairs):
             err = pairs[:, 1] - pairs[:, 0]

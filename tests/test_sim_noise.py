@@ -295,3 +295,33 @@ def test_raw_stream_can_be_the_sessions_stream():
     np.testing.assert_array_equal(session.imu["heel_l"].gyro, s["heel_l__gyro_raw"])
     np.testing.assert_allclose(s["heel_l__gyro_calibrated"], s["heel_l__gyro"], atol=1e-10)
     assert session.metadata["imu_stream"] == "raw"
+
+
+def test_motion_blur_alone_hides_fast_markers_and_adds_corner_noise():
+    config = with_(IDEAL, "markers", exposure_time=0.008, max_blur_px=6.0)
+    session = simulate_session(config, duration=4.0, seed=4)
+    blur = session.truth.sensors["markers__blur_px"]
+    assert blur.max() <= 6.0
+    ideal = simulate_session(IDEAL, duration=4.0, seed=4)
+    # The swinging heels are blurred beyond the limit; the sacrum never is.
+    assert len(session.markers.for_unit("heel_r")) < 0.97 * len(ideal.markers.for_unit("heel_r"))
+    assert len(session.markers.for_unit("sacrum")) == len(ideal.markers.for_unit("sacrum"))
+    noisy = simulate_session(
+        with_(IDEAL, "markers", exposure_time=0.008, corner_noise_px=0.2, blur_noise_gain=0.5), duration=4.0, seed=4
+    )
+    obs, s = noisy.markers, noisy.truth.sensors
+    blur = s["markers__blur_px"]
+    err = np.empty((len(obs), 8))
+    for cam in obs.camera_names():
+        rows = obs.camera == cam
+        K = s[f"camera__{cam}__camera_matrix"]
+        c_T_m = np.linalg.inv(s[f"camera__{cam}__w_T_camera"]) @ true_marker_poses(noisy)[rows]
+        h = 0.018
+        corners = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+        pc = np.einsum("nij,kj->nki", c_T_m[:, :3, :3], corners) + c_T_m[:, None, :3, 3]
+        uv = pc @ K.T
+        err[rows] = (obs.corners[rows] - uv[..., :2] / uv[..., 2:]).reshape(-1, 8)
+    sigma = 0.2 * (1 + 0.5 * blur)
+    assert np.sqrt(np.mean((err / sigma[:, None]) ** 2)) == pytest.approx(1.0, rel=0.05)
+    sharp, blurred = blur < 1.5, blur > 5.0
+    assert np.sqrt(np.mean(err[blurred] ** 2)) > 2.5 * np.sqrt(np.mean(err[sharp] ** 2))

@@ -42,7 +42,8 @@ What a simulated :class:`~gaitsam.session.Session` holds
     ``__t_recorded`` (their timestamps on the camera clock);
   - per marker row (same order as ``markers``): ``markers__t_true``,
     ``markers__true_position``, ``markers__true_quaternion`` (true marker pose at
-    capture; :func:`true_marker_poses` gives them as 4×4), ``markers__flipped``;
+    capture; :func:`true_marker_poses` gives them as 4×4), ``markers__flipped``,
+    ``markers__blur_px`` (corner travel during the exposure);
   - ``belt_speed``, ``imu_to_camera_offset`` (true), ``right_heel_strikes`` (true
     times), ``phase`` (gait phase at the IMU times, rad, 0 = right heel strike).
 

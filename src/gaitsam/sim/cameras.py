@@ -11,7 +11,9 @@ the paper) captures frames at its own times.  For each frame and marker:
    a seen marker is still missed at random with ``miss_probability``;
 2. its four corners are projected and disturbed by Gaussian pixel noise whose
    standard deviation grows with obliquity, ``σ = σ_0 (1 + k (1/cos θ − 1))``
-   (foreshortened edges localise worse);
+   (foreshortened edges localise worse), and with motion blur: a marker whose corners
+   travel ``b`` pixels during the exposure has ``σ (1 + g_b b)`` and is lost beyond
+   ``max_blur_px`` (the swinging heel moves ~3000 px/s in a 1080p image at 2 m);
 3. the pose comes from ``cv2.solvePnPGeneric(SOLVEPNP_IPPE_SQUARE)`` on those
    corners, which gives both planar solutions (Collins & Bartoli 2014): the best is
    reported and the other is the ``alt_*`` pose.  Depth noise then grows with the
@@ -124,6 +126,12 @@ class MarkerObservationConfig:
         Frame timestamp noise (s).
     drop_probability : float
         Dropped frames (the whole frame of one camera).
+    exposure_time : float
+        Exposure (s); 0 means no motion blur.  The frame time is mid-exposure.
+    blur_noise_gain : float
+        Relative corner-noise increase per pixel of blur.
+    max_blur_px : float
+        Markers blurred over more pixels than this are lost (0: no limit).
     """
 
     corner_noise_px: float = 0.0
@@ -137,6 +145,9 @@ class MarkerObservationConfig:
     extrinsic_rotation_std_deg: float = 0.0
     timestamp_jitter_std: float = 0.0
     drop_probability: float = 0.0
+    exposure_time: float = 0.0
+    blur_noise_gain: float = 0.0
+    max_blur_px: float = 0.0
 
 
 @dataclass
@@ -183,6 +194,7 @@ class MarkerRows:
     flipped: np.ndarray  # bool: the main pose is the mirrored one
     view_angle: np.ndarray  # rad, for every capture (seen or not)
     visible: np.ndarray  # bool, for every capture: geometry allowed detection
+    blur_px: np.ndarray  # corner travel during the exposure, for every capture
 
 
 def _project(K: np.ndarray, c_points: np.ndarray) -> np.ndarray:
@@ -198,16 +210,30 @@ def observe_marker(
     marker_size: float,
     obs: MarkerObservationConfig,
     rng: np.random.Generator,
+    exposure_poses: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> MarkerRows:
-    """Simulate detection and pose estimation of one marker along ``w_T_marker`` (N, 4, 4)."""
+    """Simulate detection and pose estimation of one marker along ``w_T_marker`` (N, 4, 4).
+
+    ``exposure_poses`` are the marker poses at the start and end of each exposure
+    (for motion blur); without them there is no blur.
+    """
     n = w_T_marker.shape[0]
     K = camera.camera_matrix
     c_T_w = np.linalg.inv(w_T_camera_true)
-    c_T_m = c_T_w @ w_T_marker
     obj = marker_object_points(marker_size)
-    corners_c = np.einsum("nij,kj->nki", c_T_m[:, :3, :3], obj) + c_T_m[:, None, :3, 3]
-    in_front = np.all(corners_c[..., 2] > 0.05, axis=1)
-    corners = _project(K, np.where(in_front[:, None, None], corners_c, 1.0))
+
+    def image_corners(W: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        c_T = c_T_w @ W
+        pts = np.einsum("nij,kj->nki", c_T[:, :3, :3], obj) + c_T[:, None, :3, 3]
+        front = np.all(pts[..., 2] > 0.05, axis=1)
+        return c_T, _project(K, np.where(front[:, None, None], pts, 1.0)), front
+
+    c_T_m, corners, in_front = image_corners(w_T_marker)
+    blur = np.zeros(n)
+    if exposure_poses is not None:
+        _, start, front_a = image_corners(exposure_poses[0])
+        _, end, front_b = image_corners(exposure_poses[1])
+        blur = np.where(front_a & front_b, np.linalg.norm(end - start, axis=2).max(axis=1), np.inf)
     # Viewing angle: marker normal against the ray from the marker to the camera.
     normal_c = c_T_m[:, :3, 2]
     to_camera = -c_T_m[:, :3, 3]
@@ -220,9 +246,12 @@ def observe_marker(
     )
     side = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=2).min(axis=1)
     visible = in_front & inside & (view_angle < obs.max_view_angle_deg * DEG2RAD) & (side >= obs.min_side_px)
+    if obs.max_blur_px > 0:
+        visible &= blur <= obs.max_blur_px
     detected = visible & (rng.random(n) >= obs.miss_probability)
     idx = np.flatnonzero(detected)
     sigma = obs.corner_noise_px * (1.0 + obs.obliquity_noise_gain * (1.0 / np.maximum(cos_view, 1e-3) - 1.0))
+    sigma = sigma * (1.0 + obs.blur_noise_gain * np.where(np.isfinite(blur), blur, 0.0))
     noisy = corners[idx] + rng.normal(size=(idx.size, 4, 2)) * sigma[idx, None, None]
     flip_extra = rng.random(idx.size) < obs.flip_probability
     exact = obs.corner_noise_px == 0.0
@@ -267,4 +296,5 @@ def observe_marker(
         flipped=flipped,
         view_angle=view_angle,
         visible=visible,
+        blur_px=blur,
     )

@@ -206,11 +206,21 @@ class Simulator:
             sensors[f"camera__{cam_cfg.name}__t_true"] = capture.t_true
             sensors[f"camera__{cam_cfg.name}__t_recorded"] = capture.t_recorded
             Qc, Vc, Ac = gait.evaluate(capture.t_true)
+            half = 0.5 * cfg.markers.exposure_time
             for u, unit in enumerate(UNIT_NAMES):
                 art = None if artefacts is None else artefacts[unit]
                 w_T_unit = unit_poses(model, unit, capture.t_true, Qc, art, Vc, Ac)
                 placement = true_subject.units[unit]
+                exposure = None
+                if half > 0:
+                    # Marker poses at the start and end of the exposure, for motion blur.
+                    ends = []
+                    for t_edge in (capture.t_true - half, capture.t_true + half):
+                        Qe, Ve, Ae = gait.evaluate(t_edge)
+                        ends.append(marker_poses(model, unit, unit_poses(model, unit, t_edge, Qe, art, Ve, Ae)))
                 for r, (role, w_T_marker) in enumerate(marker_poses(model, unit, w_T_unit).items()):
+                    if half > 0:
+                        exposure = (ends[0][role], ends[1][role])
                     got = observe_marker(
                         camera,
                         w_T_cam,
@@ -219,6 +229,7 @@ class Simulator:
                         placement.marker_size,
                         cfg.markers,
                         _rng(seed, "markers", c, u, r),
+                        exposure,
                     )
                     rows.append(
                         {
@@ -231,6 +242,7 @@ class Simulator:
                             "t_true": capture.t_true[got.index],
                             "obs": got,
                             "w_T_true": w_T_marker[got.index],
+                            "blur_px": got.blur_px[got.index],
                         }
                     )
         markers, marker_truth = _assemble_markers(rows)
@@ -311,6 +323,7 @@ def _assemble_markers(rows: list[dict]) -> tuple[MarkerObservations, dict[str, n
         "markers__true_position": true_position,
         "markers__true_quaternion": true_quaternion,
         "markers__flipped": np.concatenate([r["obs"].flipped for r in rows]),
+        "markers__blur_px": cat("blur_px"),
     }
     # The same order as MarkerObservations.sorted(), applied to the truth columns too.
     order = _sort_order(obs)
