@@ -157,3 +157,17 @@ def test_study_file_errors_name_the_field(tmp_path):
     path.write_text('[sweep]\npresets = ["treadmill"]\nseeds = ["one"]\n[[methods]]\nname = "batch"\n')
     with pytest.raises(StudyError, match=r"seeds = \['one'\]: give a list of integers"):
         load_study(path)
+
+
+@pytest.mark.usefixtures("offset_method")
+def test_study_on_an_existing_scheduler_by_address(sessions, tmp_path):
+    from distributed import LocalCluster
+
+    # A scheduler reached over TCP, as `--scheduler tcp://HOST:PORT` does for a SLURM/dask-jobqueue cluster.
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp", dashboard_address=":0") as c:
+        assert c.scheduler_address.startswith("tcp://")
+        spec = load_study(write_study(sessions, tmp_path))
+        outcome = run_study(spec, scheduler=c.scheduler_address)
+        assert sorted(outcome.done) == ["walk01/A", "walk01/B", "walk02/A", "walk02/B"]
+        # The study closed its own client only: the cluster is still there for the next study.
+        assert c.scheduler.status.name == "running"

@@ -52,3 +52,60 @@ def test_sweep_simulates_once_and_fills_tables(tmp_path):
     assert len(again.skipped) == 4 and not again.done
     for pair in again.pairs:
         assert [e["event"] for e in read_ledger(pair.ledger)] == ["start", "done"]
+
+
+STUDY = """
+sessions = ["s1", "s2"]
+
+[study]
+name = "killed"
+output = "out"
+metrics = ["joints"]
+
+[[methods]]
+name = "ekf-ca"
+
+[[methods]]
+name = "ekf-fs"
+"""
+
+
+@pytest.mark.slow
+def test_compare_killed_with_sigkill_resumes_without_losing_or_repeating_a_pair(tmp_path):
+    """`gaitsam compare` killed outright (its whole process group, as a cancelled job is), then rerun."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from gaitsam.sim.simulate import simulate_session
+
+    if not {"ekf-ca", "ekf-fs"} <= set(available_methods()):
+        pytest.skip("the EKFs are not installed yet")
+    for k, name in enumerate(("s1", "s2")):
+        simulate_session("paper2021", duration=3.0, seed=20 + k, name=name).save(tmp_path / name)
+    path = tmp_path / "study.toml"
+    path.write_text(STUDY, encoding="utf-8")
+    gaitsam = str(Path(sys.executable).with_name("gaitsam"))
+    proc = subprocess.Popen(
+        [gaitsam, "compare", str(path), "--workers", "1", "--no-report"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    for line in proc.stdout:
+        if "done:" in line:  # the first pair is complete: kill everything now
+            os.killpg(proc.pid, signal.SIGKILL)
+            break
+    proc.wait(timeout=60)
+    spec = load_study(path)
+    outcome = run_study(spec, n_workers=1)
+    assert outcome.skipped and outcome.done and not outcome.failed  # killed halfway: both kinds
+    assert sorted(outcome.skipped + outcome.done) == sorted(p.key for p in outcome.pairs)
+    for pair in outcome.pairs:
+        events = [e["event"] for e in read_ledger(pair.ledger)]
+        # Each pair completed exactly once; a pair cut by the kill shows one extra "start".
+        assert events.count("done") == 1, (pair.key, events)
+        assert events[-1] == "done"
