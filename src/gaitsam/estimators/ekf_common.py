@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 import scipy.linalg
+import scipy.stats
 from threadpoolctl import threadpool_limits
 
 from gaitsam.conventions import (
@@ -128,6 +129,15 @@ class EkfCommonConfig:
     apply_clock_offset : bool
         Offline, shift IMU times by the session's ``imu_to_camera_offset`` (when known) so
         that both streams share the camera clock.  The online form takes times as pushed.
+    resolve_flips : bool
+        Ours, on by default (the paper is silent on the planar-pose ambiguity): when a marker row carries the second solution of
+        its planar pose problem (IPPE ``alt_*``), use whichever solution's orientation is
+        closer to the prediction (DESIGN.md: an ArUco flip is resolved against the
+        prediction).
+    marker_gate_probability : float or None
+        Extension (not in the paper; None = off): reject a marker measurement (its 7 p/q
+        or c2 rows) whose Mahalanobis distance ``νᵀ S⁻¹ ν`` exceeds the χ²(7) quantile of
+        this probability (e.g. 0.999).
     """
 
     r_c2: float = 1e-3
@@ -143,6 +153,8 @@ class EkfCommonConfig:
     knee_extension_limit_deg: float | None = None
     knee_limit_std_deg: float = 1.0
     apply_clock_offset: bool = True
+    resolve_flips: bool = True
+    marker_gate_probability: float | None = None
 
     def _check_common(self) -> None:
         self.r_c2 = float(check_positive("r_c2", self.r_c2))
@@ -160,6 +172,14 @@ class EkfCommonConfig:
             if not np.isfinite(self.knee_extension_limit_deg):
                 raise ConfigError(f"knee_extension_limit_deg must be finite, got {self.knee_extension_limit_deg!r}")
         self.knee_limit_std_deg = float(check_positive("knee_limit_std_deg", self.knee_limit_std_deg))
+        if self.marker_gate_probability is not None:
+            self.marker_gate_probability = float(self.marker_gate_probability)
+            if not 0.0 < self.marker_gate_probability < 1.0:
+                raise ConfigError(
+                    f"marker_gate_probability must be in (0, 1) (e.g. 0.999) or omitted, got {self.marker_gate_probability}"
+                )
+        if not isinstance(self.resolve_flips, bool):
+            raise ConfigError(f"resolve_flips must be true or false, got {self.resolve_flips!r}")
         if not isinstance(self.apply_clock_offset, bool):
             raise ConfigError(f"apply_clock_offset must be true or false, got {self.apply_clock_offset!r}")
         if not isinstance(self.blas_threads, int) or self.blas_threads < 1:
@@ -314,6 +334,8 @@ class MarkerMeasurement:
     position: np.ndarray
     quaternion: np.ndarray  # (w, x, y, z)
     held: bool = False
+    alt_position: np.ndarray | None = None  # the other solution of the planar pose (IPPE)
+    alt_quaternion: np.ndarray | None = None
 
 
 @dataclass
@@ -332,9 +354,26 @@ class Rows:
     H_b: np.ndarray | None
     kind: np.ndarray
     unit: np.ndarray
+    group: np.ndarray  # marker measurement index of each row (−1: not a marker row)
 
     def __len__(self) -> int:
         return self.innovation.size
+
+    def select(self, keep: np.ndarray) -> Rows:
+        def sub(a):
+            return None if a is None else a[keep]
+
+        return Rows(
+            self.innovation[keep],
+            self.variance[keep],
+            self.H_q[keep],
+            sub(self.H_v),
+            sub(self.H_a),
+            sub(self.H_b),
+            self.kind[keep],
+            self.unit[keep],
+            self.group[keep],
+        )
 
 
 @dataclass
@@ -360,10 +399,12 @@ class _RowBuilder:
         self.Hb: list[tuple[int, np.ndarray]] = []
         self.kind: list[np.ndarray] = []
         self.unit: list[np.ndarray] = []
+        self.group: list[np.ndarray] = []
         self.m = 0
 
-    def add(self, innov, var, Hq, kind, unit_index, Hv=None, Ha=None, Hb=None) -> None:
+    def add(self, innov, var, Hq, kind, unit_index, Hv=None, Ha=None, Hb=None, group=-1) -> None:
         n = innov.size
+        self.group.append(np.full(n, group))
         self.innov.append(innov)
         self.var.append(np.broadcast_to(np.asarray(var, dtype=float), (n,)))
         self.Hq.append(Hq)
@@ -397,6 +438,7 @@ class _RowBuilder:
             H_b=dense(self.Hb, N_BIAS),
             kind=np.concatenate(self.kind) if m else np.zeros(0, dtype=int),
             unit=np.concatenate(self.unit) if m else np.zeros(0, dtype=int),
+            group=np.concatenate(self.group) if m else np.zeros(0, dtype=int),
         )
 
 
@@ -442,20 +484,22 @@ def build_rows(
     rb = _RowBuilder()
     squared = constraint_form == "squared"
     zeros3 = np.zeros((3, N_DOF))
-    for mk in markers:
+    for gi, mk in enumerate(markers):
         k = poses[mk.unit]
         ui = units.index(mk.unit)
         J = k.J_local
+        if mk.alt_quaternion is not None:
+            mk = _closest_solution(mk, k, bracelet)
         if mk.role == "central":
             var_p = variances.occluded if mk.held else variances.p
             var_q = variances.occluded if mk.held else variances.q
             # p = FK(θ): d p_world = R · J_v,local dθ
             Hp = k.R @ J[:3] if jacobians else zeros3
-            rb.add(mk.position - k.p, var_p, Hp, KIND_P, ui)
+            rb.add(mk.position - k.p, var_p, Hp, KIND_P, ui, group=gi)
             # q = f(R): q(θ + dθ) = q ⊗ [1, ½ J_ω dθ]; measured sign aligned to the prediction.
             y_q = align_sign(mk.quaternion, k.quat)
             Hqq = 0.5 * quat_left(k.quat)[:, 1:] @ J[3:] if jacobians else np.zeros((4, N_DOF))
-            rb.add(y_q - k.quat, var_q, Hqq, KIND_Q, ui)
+            rb.add(y_q - k.quat, var_q, Hqq, KIND_Q, ui, group=gi)
         else:
             var = variances.occluded if mk.held else variances.c2
             # c2 (PAPER.md reading): side marker in the predicted central frame.
@@ -474,9 +518,9 @@ def build_rows(
                 Hc = np.zeros((7, N_DOF))
             d = h - ref
             if squared:
-                rb.add(-(d**2), var, 2.0 * d[:, None] * Hc, KIND_C2, ui)
+                rb.add(-(d**2), var, 2.0 * d[:, None] * Hc, KIND_C2, ui, group=gi)
             else:
-                rb.add(-d, var, Hc, KIND_C2, ui)
+                rb.add(-d, var, Hc, KIND_C2, ui, group=gi)
     for unit, acc, gyro in imu:
         pred = imus[unit]
         ui = units.index(unit)
@@ -502,6 +546,17 @@ def build_rows(
                 H[0, j] = 1.0
                 rb.add(np.array([limit - q[j]]), var, H, KIND_KNEE, -1)
     return rb.build()
+
+
+def _closest_solution(mk: MarkerMeasurement, k: UnitKinematics, bracelet: dict) -> MarkerMeasurement:
+    """The marker's pose solution (primary or IPPE alternative) closest in orientation to the prediction."""
+    if mk.role == "central":
+        predicted = k.quat
+    else:
+        predicted = _quat_mul(k.quat, bracelet[mk.unit][mk.role][3:])
+    if abs(float(mk.alt_quaternion @ predicted)) > abs(float(mk.quaternion @ predicted)):
+        return MarkerMeasurement(mk.unit, mk.role, mk.alt_position, mk.alt_quaternion, mk.held)
+    return mk
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -535,13 +590,14 @@ def kalman_update(
     K = scipy.linalg.cho_solve(cho, PHt.T, check_finite=False).T
     Sinv_nu = scipy.linalg.cho_solve(cho, innovation, check_finite=False)
     x += K @ innovation
+    KPHt = K @ PHt.T  # K H P  (n×n from n×m · m×n)
     if joseph:
-        IKH = -K @ H
-        IKH[np.diag_indices_from(IKH)] += 1.0
-        P[:] = IKH @ P @ IKH.T + (K * variance) @ K.T
+        # Eq. 8's Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, expanded to
+        # P − KHP − (KHP)ᵀ + K S Kᵀ: the same matrix for any K, in O(n²m) instead of O(n³).
+        P += (K @ S) @ K.T - KPHt - KPHt.T
     else:
-        P -= K @ PHt.T
-        P[:] = 0.5 * (P + P.T)
+        P -= KPHt
+    P[:] = 0.5 * (P + P.T)
     return UpdateResult(nis=float(innovation @ Sinv_nu), dof=innovation.size, ok=True)
 
 
@@ -603,6 +659,9 @@ class EkfRun:
         self.units = self.predictor.units
         self.process = estimator.make_process_model()
         self.variances = estimator.row_variances()
+        p_gate = self.cfg.marker_gate_probability
+        self.gate = None if p_gate is None else float(scipy.stats.chi2.ppf(p_gate, 7))
+        self.n_gated = 0
         limit = self.cfg.knee_extension_limit_deg
         self.knee_limit = None if limit is None else (np.deg2rad(limit), np.deg2rad(self.cfg.knee_limit_std_deg) ** 2)
         self.bracelet = {
@@ -646,7 +705,11 @@ class EkfRun:
                 unit, role = str(obs.unit[i]), str(obs.role[i])
                 if unit not in self.units or role not in MARKER_ROLES:
                     continue
-                out.append(MarkerMeasurement(unit, role, obs.position[i].copy(), obs.quaternion[i].copy()))
+                m = MarkerMeasurement(unit, role, obs.position[i].copy(), obs.quaternion[i].copy())
+                if self.cfg.resolve_flips and np.all(np.isfinite(obs.alt_quaternion[i])):
+                    m.alt_position = obs.alt_position[i].copy()
+                    m.alt_quaternion = obs.alt_quaternion[i].copy()
+                out.append(m)
         return out
 
     def unit_pose_from_marker(self, m: MarkerMeasurement) -> np.ndarray:
@@ -714,6 +777,8 @@ class EkfRun:
             knee_limit=self.knee_limit,
         )
         nis, dof = float("nan"), 0
+        if len(rows) and self.gate is not None:
+            rows = self._gated(rows)
         if len(rows):
             H = self.process.state_jacobian(rows, self.x, self.t)
             res = kalman_update(self.x, self.P, H, rows.innovation, rows.variance, joseph=cfg.update_form == "joseph")
@@ -728,6 +793,24 @@ class EkfRun:
         self.log.seconds.append(time.perf_counter() - wall)
         if frames:
             self._output()
+
+    def _gated(self, rows: Rows) -> Rows:
+        """Drop marker measurements whose Mahalanobis distance exceeds the χ² gate."""
+        H = self.process.state_jacobian(rows, self.x, self.t)
+        S = H @ self.P @ H.T
+        S[np.diag_indices_from(S)] += rows.variance
+        keep = np.ones(len(rows), dtype=bool)
+        for g in np.unique(rows.group[rows.group >= 0]):
+            idx = np.flatnonzero(rows.group == g)
+            nu = rows.innovation[idx]
+            try:
+                d2 = float(nu @ np.linalg.solve(S[np.ix_(idx, idx)], nu))
+            except np.linalg.LinAlgError:
+                continue
+            if d2 > self.gate:
+                keep[idx] = False
+        self.n_gated += int(np.count_nonzero(~keep))
+        return rows if keep.all() else rows.select(keep)
 
     def _track(self, markers: list[MarkerMeasurement], imu: list) -> None:
         """Posterior tracking residuals (measured − predicted) per unit: paper Fig. 6."""
@@ -782,6 +865,7 @@ class EkfRun:
             "stepping": self.cfg.stepping,
             "occlusion": self.cfg.occlusion,
             "state_dimension": int(self.process.n),
+            "gated_rows": int(self.n_gated),
         }
         for key, rows in self.residuals.items():
             arr = np.asarray(rows, dtype=float)
