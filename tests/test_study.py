@@ -171,3 +171,13 @@ def test_study_on_an_existing_scheduler_by_address(sessions, tmp_path):
         assert sorted(outcome.done) == ["walk01/A", "walk01/B", "walk02/A", "walk02/B"]
         # The study closed its own client only: the cluster is still there for the next study.
         assert c.scheduler.status.name == "running"
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def test_evaluate_on_cluster_keeps_item_order(client):
+    from gaitsam.study import evaluate_on_cluster
+
+    assert evaluate_on_cluster(_square, [3, 1, 2, 10], client=client) == [9, 1, 4, 100]

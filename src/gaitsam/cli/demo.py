@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -132,17 +133,37 @@ def main(args: argparse.Namespace) -> int:
 
         shutil.rmtree(out / "results", ignore_errors=True)
     bar = tqdm(total=len(methods), desc="estimating", unit="method", file=sys.stdout, dynamic_ncols=True)
+    running: list[str] = []
 
     def progress(result, outcome) -> None:
-        bar.set_postfix_str(f"{result['pair'].split('/')[-1]} {result['status']}")
+        method = result["pair"].split("/")[-1]
+        if method in running:
+            running.remove(method)
+        bar.write(f"  {method}: {result['status']}")
         bar.update(1)
+        bar.set_postfix_str("running " + ", ".join(running) if running else "")
 
     def say(message: str) -> None:
-        if message.startswith(("done:", "failed:")):
-            return
-        bar.write("  " + message)
+        if message.startswith("started: "):
+            running.append(message.split("/")[-1])
+            bar.set_postfix_str("running " + ", ".join(running))
+        elif not message.startswith(("done:", "failed:")):
+            bar.write("  " + message)
 
-    outcome = run_study(spec, n_workers=args.workers, on_pair_done=progress, progress=say)
+    # Refresh the bar every second so that the elapsed time moves while methods run.
+    ticking = threading.Event()
+
+    def tick() -> None:
+        while not ticking.wait(1.0):
+            bar.refresh()
+
+    ticker = threading.Thread(target=tick, daemon=True)
+    ticker.start()
+    try:
+        outcome = run_study(spec, n_workers=args.workers, on_pair_done=progress, progress=say)
+    finally:
+        ticking.set()
+        ticker.join()
     bar.update(len(outcome.skipped))
     bar.close()
     for key in outcome.failed:

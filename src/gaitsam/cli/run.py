@@ -45,7 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("session", type=Path, help="session folder (with session.toml)")
-    p.add_argument("--method", "-m", required=True, help="estimator name (see `gaitsam info --methods`)")
+    from gaitsam.estimators.registry import ESTIMATORS
+
+    p.add_argument("--method", "-m", required=True, help=f"estimator: one of {', '.join(ESTIMATORS)}")
     p.add_argument("--config", type=Path, default=None, help="estimator config TOML")
     p.add_argument(
         "--set",

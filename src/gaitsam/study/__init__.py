@@ -5,7 +5,7 @@
 - :mod:`~gaitsam.study.tables`: Tables I–III over all sessions as CSV, Markdown and LaTeX.
 """
 
-from gaitsam.study.runner import Pair, StudyOutcome, connect, read_ledger, run_study
+from gaitsam.study.runner import Pair, StudyOutcome, connect, evaluate_on_cluster, read_ledger, run_study
 from gaitsam.study.spec import MethodSpec, StudyError, StudySpec, SweepSpec, load_study
 from gaitsam.study.tables import Table, study_tables, write_tables
 
@@ -18,6 +18,7 @@ __all__ = [
     "SweepSpec",
     "Table",
     "connect",
+    "evaluate_on_cluster",
     "load_study",
     "read_ledger",
     "run_study",

@@ -234,6 +234,36 @@ def pair_is_complete(pair: Pair) -> bool:
 
 
 # =========================================================================== the engine
+def evaluate_on_cluster(
+    function: Callable[[Any], Any],
+    items: list[Any],
+    *,
+    client: Any = None,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    processes: bool = True,
+) -> list[Any]:
+    """``[function(item) for item in items]`` on the study engine, in item order.
+
+    For batches of independent evaluations other than (session, method) pairs, such
+    as the candidate configurations of an EKF-CA tuning (paper Eq. 9): the same
+    ``LocalCluster`` or ``tcp://`` scheduler as :func:`run_study`.  ``function`` must
+    be importable by the workers (a module-level function).
+    """
+    own = client is None
+    if own:
+        client = connect(scheduler, n_workers=n_workers, processes=processes)
+    try:
+        futures = client.map(function, items, pure=False)
+        return client.gather(futures)
+    finally:
+        if own:
+            cluster = getattr(client, "cluster", None)
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+
 def connect(scheduler: str | None = None, *, n_workers: int | None = None, processes: bool = True) -> Any:
     """A Dask ``Client``: to ``scheduler`` (``tcp://HOST:PORT``) or to a new ``LocalCluster``.
 
@@ -333,6 +363,7 @@ def run_study(
             pair = queue.pop(0)
             running.add(client.submit(run_pair, pair, key=f"pair-{safe_name(pair.key)}-{time.time_ns()}", pure=False))
             in_flight += 1
+            say(f"started: {pair.key}")
 
         while queue and in_flight < slots:
             submit_next()
