@@ -68,7 +68,12 @@ def test_left_leg_is_its_own_data_not_a_mirrored_copy(source):
 
 @pytest.fixture(scope="module")
 def walking():
-    sim = Simulator(load_preset("paper2021"), seed=2)
+    # The motion only matters here: one camera, no motion blur, keeps the fixture quick.
+    config = load_preset("paper2021")
+    config = dataclasses.replace(
+        config, cameras=config.cameras[:1], markers=dataclasses.replace(config.markers, exposure_time=0.0)
+    )
+    sim = Simulator(config, seed=2)
     session = sim.simulate(30.0)
     model = LowerLimbModel(session.truth.subject)
     t, Q = session.truth.t, session.truth.q

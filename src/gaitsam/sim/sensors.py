@@ -127,6 +127,17 @@ def unit_truth(
     return UnitTruth(w_T_unit=w_T_unit, gyro=gyro, specific_force=specific_force, w_T_imu=w_T_imu, w_v_imu=w_v_imu)
 
 
+def segment_poses(model: LowerLimbModel, Q: np.ndarray, segments: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """World poses (N, 4, 4) of several segments with one forward-kinematics pass per sample."""
+    ids = {seg: model.frame_id(seg) for seg in segments}
+    out = {seg: np.empty((Q.shape[0], 4, 4)) for seg in segments}
+    for k, q in enumerate(np.asarray(Q, dtype=float)):
+        pin.framesForwardKinematics(model.model, model.data, model.to_pin(q))
+        for seg, fid in ids.items():
+            out[seg][k] = model.data.oMf[fid].homogeneous
+    return out
+
+
 def unit_poses(
     model: LowerLimbModel,
     unit: str,
@@ -135,10 +146,15 @@ def unit_poses(
     artefact: UnitArtefact | None = None,
     V: np.ndarray | None = None,
     A: np.ndarray | None = None,
+    *,
+    w_T_segment: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``w_T_unit`` (N, 4, 4) with the artefact (which needs q only for its value)."""
+    """``w_T_unit`` (N, 4, 4) with the artefact (which needs q only for its value).
+
+    ``w_T_segment`` may pass the segment poses already computed (:func:`segment_poses`).
+    """
     placement = model.subject.units[unit]
-    T_s = model.frame_poses_batch(Q, placement.segment)
+    T_s = model.frame_poses_batch(Q, placement.segment) if w_T_segment is None else w_T_segment
     n = Q.shape[0]
     D = np.tile(np.eye(4), (n, 1, 1))
     if artefact is not None:

@@ -26,7 +26,7 @@ from gaitsam.sim.cameras import capture_times, observe_marker, perturbed_extrins
 from gaitsam.sim.config import SimConfig, load_preset
 from gaitsam.sim.imu import simulate_sensor
 from gaitsam.sim.motion import GaitCycleTemplate, TreadmillGait, load_template, nominal_cycle
-from gaitsam.sim.sensors import marker_poses, unit_poses, unit_truth
+from gaitsam.sim.sensors import marker_poses, segment_poses, unit_poses, unit_truth
 from gaitsam.sim.sta import build_artefacts
 
 logger = logging.getLogger(__name__)
@@ -205,22 +205,29 @@ class Simulator:
             sensors[f"camera__{cam_cfg.name}__frame"] = capture.frame
             sensors[f"camera__{cam_cfg.name}__t_true"] = capture.t_true
             sensors[f"camera__{cam_cfg.name}__t_recorded"] = capture.t_recorded
-            Qc, Vc, Ac = gait.evaluate(capture.t_true)
             half = 0.5 * cfg.markers.exposure_time
+            segments = tuple(true_subject.units[u].segment for u in UNIT_NAMES)
+            # The frame times, then the start and end of each exposure (for motion blur).
+            epochs = [capture.t_true] + ([capture.t_true - half, capture.t_true + half] if half > 0 else [])
+            motion = []
+            for t_epoch in epochs:
+                Qe, Ve, Ae = gait.evaluate(t_epoch)
+                motion.append((t_epoch, Qe, Ve, Ae, segment_poses(model, Qe, segments)))
             for u, unit in enumerate(UNIT_NAMES):
                 art = None if artefacts is None else artefacts[unit]
-                w_T_unit = unit_poses(model, unit, capture.t_true, Qc, art, Vc, Ac)
                 placement = true_subject.units[unit]
+                poses = [
+                    marker_poses(
+                        model,
+                        unit,
+                        unit_poses(model, unit, te, Qe, art, Ve, Ae, w_T_segment=T_seg[placement.segment]),
+                    )
+                    for te, Qe, Ve, Ae, T_seg in motion
+                ]
                 exposure = None
-                if half > 0:
-                    # Marker poses at the start and end of the exposure, for motion blur.
-                    ends = []
-                    for t_edge in (capture.t_true - half, capture.t_true + half):
-                        Qe, Ve, Ae = gait.evaluate(t_edge)
-                        ends.append(marker_poses(model, unit, unit_poses(model, unit, t_edge, Qe, art, Ve, Ae)))
-                for r, (role, w_T_marker) in enumerate(marker_poses(model, unit, w_T_unit).items()):
+                for r, (role, w_T_marker) in enumerate(poses[0].items()):
                     if half > 0:
-                        exposure = (ends[0][role], ends[1][role])
+                        exposure = (poses[1][role], poses[2][role])
                     got = observe_marker(
                         camera,
                         w_T_cam,
