@@ -94,9 +94,10 @@ class OnlineSettings:
         iSAM2's back-substitution stops where the update falls below this.
     node_merge_tolerance_s : float
         Camera frames closer in time than this share one node, at the first frame's
-        time.  The default merges the paper's two cameras, triggered a few
-        milliseconds apart (4 ms × a 6 rad/s knee swing ≈ 1.4°, under the marker
-        noise), which halves the number of nodes; 0 gives every frame its own node.
+        time (synchronised cameras).  Free-running cameras give every frame its own
+        node: merging the paper's two cameras, 4 ms apart, into one node halved the
+        cost but cost 0.2° of accuracy on paper2021.  At least 1 ms: nodes closer than
+        that make the IMU and motion-prior factors numerically indeterminate.
     filtered_std : bool
         Compute the marginal standard deviation of the filtered q (costs about a
         millisecond per frame).
@@ -111,7 +112,7 @@ class OnlineSettings:
     marginalize_every_s: float = 0.5
     relinearize: bool = False
     wildfire_threshold: float = 0.01
-    node_merge_tolerance_s: float = 0.005
+    node_merge_tolerance_s: float = 0.002
     filtered_std: bool = False
     knee_branch_margin_deg: float | None = 2.0
 
@@ -119,7 +120,10 @@ class OnlineSettings:
         check_positive("online.smoothed_lag_s", self.smoothed_lag_s, allow_zero=True)
         check_positive("online.marginalize_every_s", self.marginalize_every_s, allow_zero=True)
         check_positive("online.wildfire_threshold", self.wildfire_threshold, allow_zero=True)
-        check_positive("online.node_merge_tolerance_s", self.node_merge_tolerance_s, allow_zero=True)
+        if not self.node_merge_tolerance_s >= 0.001:
+            raise ConfigError(
+                f"online.node_merge_tolerance_s must be at least 0.001 s, got {self.node_merge_tolerance_s!r}"
+            )
         if self.knee_branch_margin_deg is not None:
             check_positive("online.knee_branch_margin_deg", self.knee_branch_margin_deg, allow_zero=True)
         for name in ("relinearize", "filtered_std"):
@@ -425,7 +429,7 @@ class OnlineSmootherStream(OnlineEstimator):
             predicted = node.poses
         else:
             k, stamp, predicted = self._next_node(t, graph, values)
-        self._marker_factors(k, frame.camera, observations, predicted, graph)
+        self._marker_factors(k, observations, predicted, graph)
         built = time.perf_counter()
         self._update(graph, values, stamp, k, new_node=not merge)
         updated = time.perf_counter()
@@ -607,7 +611,8 @@ class OnlineSmootherStream(OnlineEstimator):
             out.append((unit, role, z, alt, cov))
         return out
 
-    def _marker_factors(self, k, camera, observations, predicted, graph) -> None:
+    def _marker_factors(self, k, observations, predicted, graph) -> None:
+        """Marker priors on node k (robust built-in ``PriorFactorPose3`` on the unit's IMU pose)."""
         c = self.config
         for unit, role, z, alt, cov in observations:
             imu_T_m = self.imu_T_marker[(unit, role)]
