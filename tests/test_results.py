@@ -233,3 +233,21 @@ def test_input_key_changes_with_inputs(session_folder, offset_method, tmp_path):
     out = run_session(session_folder, offset_method, tmp_path / "res")
     assert verify_results(out, expected_key=k0) is None
     assert "other inputs" in verify_results(out, expected_key=k1)
+
+
+def test_stride_errors_match_both_heel_strikes():
+    from gaitsam.results import stride_errors
+
+    def stride(a, b, length, side="r"):
+        return {"side": side, "heel_strike_s": a, "next_heel_strike_s": b, "stride_length_m": length}
+
+    truth = [stride(1.0, 2.2, 1.30), stride(2.2, 3.4, 1.32), stride(3.4, 4.6, 1.28)]
+    estimate = [
+        stride(1.05, 2.25, 1.33),  # the first stride, 3 cm long
+        stride(2.25, 2.85, 0.65),  # spurious heel strike: half a stride, matches nothing
+        stride(3.38, 4.58, 1.27),  # the third stride, 1 cm short
+    ]
+    errs = stride_errors(estimate, truth)["r"]
+    assert (errs["n_estimated"], errs["n_reference"], errs["n_matched"]) == (3, 3, 2)
+    assert errs["rmsd_cm"] == pytest.approx(np.sqrt((3.0**2 + 1.0**2) / 2))
+    assert errs["nrmsd_percent"] == pytest.approx(errs["rmsd_cm"] / 129.0 * 100.0)

@@ -360,10 +360,16 @@ def truth_metrics(trajectory: Trajectory, truth: Any, *, skip_s: float = DEFAULT
     return {"skip_s": skip_s, "joint_errors": errors, "table_i_rows": paper_table_rows(errors)}
 
 
+STRIDE_MATCH_TOLERANCE_S = 0.2
+"""Two strides are the same stride when both their heel strikes are this close (s)."""
+
+
 def stride_errors(estimated: list[dict] | None, reference: list[dict] | None) -> dict | None:
     """Stride-length RMSD/NRMSD of the estimate's strides matched to the truth's (Table II).
 
-    Strides are matched per side by their heel-strike time (nearest within 0.2 s).
+    A stride of the estimate is matched to the truth's stride of the same side whose
+    two heel strikes are both within :data:`STRIDE_MATCH_TOLERANCE_S`; strides
+    without a match (missed or spurious events) are counted, not compared.
     """
     from gaitsam.gait.metrics import stride_length_errors
 
@@ -375,15 +381,21 @@ def stride_errors(estimated: list[dict] | None, reference: list[dict] | None) ->
         ref = [r for r in reference if r.get("side") == side and np.isfinite(r.get("stride_length_m", np.nan))]
         if not est or not ref:
             continue
-        t_ref = np.array([r["heel_strike_s"] for r in ref])
+        starts = np.array([r["heel_strike_s"] for r in ref])
+        ends = np.array([r["next_heel_strike_s"] for r in ref])
         pairs = []
         for r in est:
-            k = int(np.argmin(np.abs(t_ref - r["heel_strike_s"])))
-            if abs(t_ref[k] - r["heel_strike_s"]) <= 0.2:
+            gap = np.maximum(np.abs(starts - r["heel_strike_s"]), np.abs(ends - r["next_heel_strike_s"]))
+            k = int(np.argmin(gap))
+            if gap[k] <= STRIDE_MATCH_TOLERANCE_S:
                 pairs.append((r["stride_length_m"], ref[k]["stride_length_m"]))
-        if len(pairs) >= 1:
+        entry: dict[str, Any] = {"n_estimated": len(est), "n_reference": len(ref), "n_matched": len(pairs)}
+        if pairs:
             e, g = np.array(pairs).T
-            out[side] = stride_length_errors(e, g)
+            entry.update(stride_length_errors(e, g))
+        else:
+            entry["n_strides"] = 0
+        out[side] = entry
     return out or None
 
 

@@ -296,10 +296,13 @@ def _gdi_values(gdi: dict | None, side: str) -> float | None:
 
 
 def _pooled_strides(records: list[PairRecord], side: str) -> dict | None:
-    n, sq, ref = 0, 0.0, 0.0
+    n, sq, ref, n_ref = 0, 0.0, 0.0, 0
     for r in records:
         s = (r.stride_lengths or {}).get(side)
-        if not s or not s.get("n_strides"):
+        if not s:
+            continue
+        n_ref += s.get("n_reference", 0)
+        if not s.get("n_strides"):
             continue
         k = s["n_strides"]
         n += k
@@ -308,11 +311,25 @@ def _pooled_strides(records: list[PairRecord], side: str) -> dict | None:
     if n == 0:
         return None
     rmsd_cm = math.sqrt(sq / n)
-    return {"n_strides": n, "rmsd_cm": rmsd_cm, "nrmsd_percent": rmsd_cm / (ref / n * 100.0) * 100.0}
+    return {
+        "n_strides": n,
+        "n_reference": n_ref,
+        "rmsd_cm": rmsd_cm,
+        "nrmsd_percent": rmsd_cm / (ref / n * 100.0) * 100.0,
+    }
 
 
 def table_ii(records: list[PairRecord], labels: list[str]) -> Table:
-    columns = ["method", "stride RMSD R (cm)", "NRMSD R (%)", "stride RMSD L (cm)", "NRMSD L (%)", "GDI R", "GDI L"]
+    columns = [
+        "method",
+        "stride RMSD R (cm)",
+        "NRMSD R (%)",
+        "stride RMSD L (cm)",
+        "NRMSD L (%)",
+        "strides matched R / L",
+        "GDI R",
+        "GDI L",
+    ]
     rows, data = [], []
     truth_done = False
     for lab in labels + ["reference"]:
@@ -327,18 +344,23 @@ def table_ii(records: list[PairRecord], labels: list[str]) -> Table:
                     seen.add(r.session)
                     uniq.append(r)
             g = {s: [_gdi_values(r.truth_gdi, s) for r in uniq] for s in ("r", "l")}
-            rows.append(["reference (truth)", "—", "—", "—", "—", _mean_sd(g["r"], 2), _mean_sd(g["l"], 2)])
+            rows.append(["reference (truth)", "—", "—", "—", "—", "—", _mean_sd(g["r"], 2), _mean_sd(g["l"], 2)])
             data.append({"method": "reference", "gdi_r": _nanmean(g["r"]), "gdi_l": _nanmean(g["l"])})
             continue
         recs = [r for r in records if r.label == lab]
         row = [lab]
         entry: dict[str, Any] = {"method": lab}
+        matched = []
         for side in ("r", "l"):
             p = _pooled_strides(recs, side)
             row += [f"{p['rmsd_cm']:.2f}" if p else "—", f"{p['nrmsd_percent']:.2f}" if p else "—"]
             entry[f"stride_rmsd_cm_{side}"] = p["rmsd_cm"] if p else None
             entry[f"stride_nrmsd_percent_{side}"] = p["nrmsd_percent"] if p else None
             entry[f"n_strides_{side}"] = p["n_strides"] if p else 0
+            n_ref = sum(((r.stride_lengths or {}).get(side) or {}).get("n_reference", 0) for r in recs)
+            entry[f"n_reference_strides_{side}"] = n_ref
+            matched.append(f"{p['n_strides'] if p else 0}/{n_ref}")
+        row.append(" / ".join(matched))
         g = {s: [_gdi_values(r.gdi, s) for r in recs] for s in ("r", "l")}
         row += [_mean_sd(g["r"], 2), _mean_sd(g["l"], 2)]
         entry["gdi_r"] = _nanmean(g["r"])
@@ -346,8 +368,9 @@ def table_ii(records: list[PairRecord], labels: list[str]) -> Table:
         rows.append(row)
         data.append(entry)
     notes = [
-        "Stride lengths from FK of the estimated angles (Zeni events, Supakkul treadmill lengths), matched to the "
-        "truth's strides by heel-strike time and pooled over all sessions; NRMSD relative to the mean reference stride."
+        "Stride lengths from FK of the estimated angles (Zeni events, Supakkul treadmill lengths); a stride is compared "
+        "when both its heel strikes are within 0.2 s of a true stride's (matched/true counts shown), pooled over all "
+        "sessions; NRMSD relative to the mean reference stride."
     ]
     if not any(r.gdi for r in records):
         notes.append("GDI: not available (no gdi.json in the results; gaitsam.gait.gdi missing or no strides).")
