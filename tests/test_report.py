@@ -122,3 +122,26 @@ def test_html_report_is_self_contained_with_tables_and_figures(two_runs, session
     assert "kinematics_grid_A.png" in pngs and "fig8_legs.png" in pngs
     # The results folders were only read: their manifests still verify.
     assert all(RunResults.load(r.folder) for r in two_runs.values())
+
+
+def test_tracking_residuals_vanish_for_the_exact_motion(session_folder):
+    from gaitsam.report.figures import tracking_residuals
+    from gaitsam.trajectory import Trajectory
+
+    session = Session.load(session_folder)
+    t = session.imu["sacrum"].t
+    q, v, a = gait_coordinates(t)
+    exact = Trajectory(t=t, q=q, v=v, a=a, method="exact")
+    res = tracking_residuals(exact, session)
+    for unit in ("sacrum", "heel_r", "heel_l"):
+        # The session's IMU signals and marker poses are this motion through the same model.
+        assert res[unit]["acc"] == pytest.approx(0.0, abs=1e-6)
+        assert res[unit]["gyro"] == pytest.approx(0.0, abs=1e-6)
+        # Markers at 60 Hz see q interpolated from the 100 Hz samples: micrometres.
+        assert res[unit]["position"] == pytest.approx(0.0, abs=1e-5)
+    # A 1 cm forward shift of the pelvis moves every marker by 1 cm and leaves the IMUs unchanged.
+    q_shift = q.copy()
+    q_shift[:, COORDINATE_INDEX["pelvis_tx"]] += 0.01
+    res = tracking_residuals(Trajectory(t=t, q=q_shift, v=v, a=a), session)
+    assert res["mean"]["position"] == pytest.approx(0.01, abs=1e-5)
+    assert res["mean"]["acc"] == pytest.approx(0.0, abs=1e-6)

@@ -185,53 +185,105 @@ def legs_vs_reference(
 
 
 # =========================================================================== Fig. 6
+def _derivatives(trajectory: Any) -> tuple[np.ndarray, np.ndarray]:
+    t = trajectory.t
+    v = trajectory.v if trajectory.v is not None else np.gradient(trajectory.q, t, axis=0)
+    a = trajectory.a if trajectory.a is not None else np.gradient(v, t, axis=0)
+    return v, a
+
+
+def _at(t: np.ndarray, t_est: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.interp(t, t_est, x[:, j]) for j in range(x.shape[1])])
+
+
+def tracked_inputs(trajectory: Any, session: Any, unit: str, model: Any, *, window: tuple[float, float] | None = None):
+    """Measured and predicted inputs of one unit inside the trajectory's span (or ``window``).
+
+    Returns ``{"imu_t", "acc", "acc_pred", "gyro", "gyro_pred", "marker_t", "position",
+    "position_pred"}``: the IMU frame signals (m/s², rad/s) and the central marker's
+    position in R0 (m); predictions through the model from q, q̇, q̈ interpolated at the
+    measurement times (q̇, q̈ by finite differences when the estimator has none).
+    """
+    t_est = trajectory.t
+    v, a = _derivatives(trajectory)
+    lo, hi = (t_est[0], t_est[-1]) if window is None else (max(window[0], t_est[0]), min(window[1], t_est[-1]))
+    imu = session.imu[unit]
+    sel = (imu.t >= lo) & (imu.t <= hi)
+    ti = imu.t[sel]
+    qi, vi, ai = _at(ti, t_est, trajectory.q), _at(ti, t_est, v), _at(ti, t_est, a)
+    pred = [model.imu_measurements(qi[k], vi[k], ai[k], unit) for k in range(ti.size)]
+    obs = session.markers.for_unit(unit)
+    obs = obs.select(obs.role == "central")
+    msel = (obs.t >= lo) & (obs.t <= hi)
+    tm = obs.t[msel]
+    pos_pred = [model.marker_pose(q, unit, "central")[:3, 3] for q in _at(tm, t_est, trajectory.q)]
+    return {
+        "imu_t": ti,
+        "acc": imu.acc[sel],
+        "acc_pred": np.array([p[1] for p in pred]).reshape(-1, 3),
+        "gyro": imu.gyro[sel],
+        "gyro_pred": np.array([p[0] for p in pred]).reshape(-1, 3),
+        "marker_t": tm,
+        "position": obs.position[msel],
+        "position_pred": np.array(pos_pred).reshape(-1, 3),
+    }
+
+
+def _rms_norm(measured: np.ndarray, predicted: np.ndarray) -> float:
+    """RMS over samples of the residual vector's norm (the paper's tracking residual, Sec. III)."""
+    if len(predicted) == 0:
+        return float("nan")
+    return float(np.sqrt(np.mean(np.sum((measured - predicted) ** 2, axis=1))))
+
+
+def tracking_residuals(trajectory: Any, session: Any) -> dict:
+    """Per unit: RMS residuals of the accelerometer (m/s²), gyroscope (rad/s) and central
+    marker position (m) over the whole trial, plus their means over units ("mean")."""
+    from gaitsam.model import LowerLimbModel
+
+    model = LowerLimbModel(session.subject)
+    out: dict[str, dict[str, float]] = {}
+    for unit in [u for u in UNIT_NAMES if u in session.imu]:
+        d = tracked_inputs(trajectory, session, unit, model)
+        out[unit] = {
+            "acc": _rms_norm(d["acc"], d["acc_pred"]),
+            "gyro": _rms_norm(d["gyro"], d["gyro_pred"]),
+            "position": _rms_norm(d["position"], d["position_pred"]),
+        }
+    if out:
+        out["mean"] = {k: float(np.nanmean([v[k] for v in out.values()])) for k in ("acc", "gyro", "position")}
+    return out
+
+
 def inputs_vs_tracked(trajectory: Any, session: Any, *, start: float | None = None, length: float = 3.0) -> Figure:
     """Measured inputs against those predicted from the estimate through the model (paper Fig. 6).
 
     Rows are the units; columns the accelerometer (m/s², IMU frame), the gyroscope
-    (rad/s) and the central marker's position in R0 (m).  Measured: thin grey;
-    tracked: coloured (x, y, z).  q̇ and q̈ are the estimate's where it has them,
-    otherwise finite differences of q.
+    (rad/s) and the central marker's position in R0 (m).  Measured: thick grey;
+    tracked: coloured (x, y, z); each title gives the RMS residual in the window.
     """
     from gaitsam.model import LowerLimbModel
 
     model = LowerLimbModel(session.subject)
-    t_est = trajectory.t
-    v = trajectory.v if trajectory.v is not None else np.gradient(trajectory.q, t_est, axis=0)
-    a = trajectory.a if trajectory.a is not None else np.gradient(v, t_est, axis=0)
-    t0 = float(t_est[0]) + 0.5 if start is None else start
+    t0 = float(trajectory.t[0]) + 0.5 if start is None else start
     units = [u for u in UNIT_NAMES if u in session.imu]
     fig, axes = plt.subplots(len(units), 3, figsize=(11, 2.3 * len(units)), sharex=True, squeeze=False)
     axis_colours = ("#d62728", "#2ca02c", "#1f77b4")
-
-    def at(t: np.ndarray, x: np.ndarray) -> np.ndarray:
-        return np.column_stack([np.interp(t, t_est, x[:, j]) for j in range(x.shape[1])])
-
     for row, unit in zip(axes, units):
-        imu = session.imu[unit]
-        sel = _window(imu.t, t0, length) & (imu.t >= t_est[0]) & (imu.t <= t_est[-1])
-        ti = imu.t[sel]
-        qi, vi, ai = at(ti, trajectory.q), at(ti, v), at(ti, a)
-        pred = [model.imu_measurements(qi[k], vi[k], ai[k], unit) for k in range(ti.size)]
-        gyro_p = np.array([p[0] for p in pred]).reshape(-1, 3)
-        acc_p = np.array([p[1] for p in pred]).reshape(-1, 3)
-        obs = session.markers.for_unit(unit)
-        obs = obs.select(obs.role == "central")
-        msel = _window(obs.t, t0, length) & (obs.t >= t_est[0]) & (obs.t <= t_est[-1])
-        tm = obs.t[msel]
-        pos_p = np.array([model.marker_pose(q, unit, "central")[:3, 3] for q in at(tm, trajectory.q)]).reshape(-1, 3)
-        for ax, (meas_t, meas, pt, pr, label) in zip(
+        d = tracked_inputs(trajectory, session, unit, model, window=(t0, t0 + length))
+        for ax, (t, meas, pred, label) in zip(
             row,
             (
-                (ti, imu.acc[sel], ti, acc_p, "accelerometer (m/s²)"),
-                (ti, imu.gyro[sel], ti, gyro_p, "gyroscope (rad/s)"),
-                (tm, obs.position[msel], tm, pos_p, "central marker position (m)"),
+                (d["imu_t"], d["acc"], d["acc_pred"], "accelerometer (m/s²)"),
+                (d["imu_t"], d["gyro"], d["gyro_pred"], "gyroscope (rad/s)"),
+                (d["marker_t"], d["position"], d["position_pred"], "central marker (m)"),
             ),
         ):
             for k in range(3):
-                ax.plot(meas_t, meas[:, k], "-", color="0.6", lw=2.0, label="measured" if k == 0 else None)
-                ax.plot(pt, pr[:, k], "-", color=axis_colours[k], lw=0.9, label="xyz"[k] + " tracked")
-            ax.set_title(f"{unit}: {label}", fontsize=9)
+                ax.plot(t, meas[:, k], "-", color="0.6", lw=2.0, label="measured" if k == 0 else None)
+                if len(pred):
+                    ax.plot(t, pred[:, k], "-", color=axis_colours[k], lw=0.9, label="xyz"[k] + " tracked")
+            ax.set_title(f"{unit}: {label}, RMS residual {_rms_norm(meas, pred):.3g}", fontsize=9)
             ax.tick_params(labelsize=7)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)", fontsize=8)
@@ -521,5 +573,7 @@ __all__ = [
     "pelvis_vs_reference",
     "rmsd_vs_harmonics",
     "save_figure",
+    "tracked_inputs",
+    "tracking_residuals",
     "visibility_over_cycle",
 ]

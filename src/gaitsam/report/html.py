@@ -105,6 +105,23 @@ def _summary_table(results: dict[str, Any]) -> str:
     return f"<table><caption>Summary per method</caption><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def _residuals_table(results: dict[str, Any], session: Any) -> str:
+    from gaitsam.report.figures import tracking_residuals
+
+    cols = ["method", "accelerometer (m/s²)", "gyroscope (rad/s)", "marker position (cm)"]
+    rows = []
+    for label, res in results.items():
+        r = tracking_residuals(res.trajectory, session).get("mean")
+        if r:
+            rows.append([label, f"{r['acc']:.3f}", f"{r['gyro']:.3f}", f"{100 * r['position']:.2f}"])
+    head = "".join(f"<th>{escape(c)}</th>" for c in cols)
+    body = "".join("<tr>" + "".join(f"<td>{escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return (
+        "<table><caption>Tracking residuals: RMS over the trial, mean over the units (paper Sec. III)</caption>"
+        f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    )
+
+
 def _figures_for_session(
     results: dict[str, Any], session: Any | None, fig_dir: Path, prefix: str = "", *, svg: bool = True
 ) -> list[str]:
@@ -136,6 +153,7 @@ def _figures_for_session(
     emit(F.legs_vs_reference(trajectories, truth), "fig8_legs", "Leg joint angles per method (paper Fig. 8).")
     if session is not None:
         parts.append("<h2>Inputs against tracked</h2>")
+        parts.append(_residuals_table(results, session))
         for label, res in results.items():
             emit(
                 F.inputs_vs_tracked(res.trajectory, session),
