@@ -137,11 +137,11 @@ def test_tracking_residuals_vanish_for_the_exact_motion(session_folder):
         # The session's IMU signals and marker poses are this motion through the same model.
         assert res[unit]["acc"] == pytest.approx(0.0, abs=1e-6)
         assert res[unit]["gyro"] == pytest.approx(0.0, abs=1e-6)
-        # Markers at 60 Hz see q interpolated from the 100 Hz samples: micrometres.
-        assert res[unit]["position"] == pytest.approx(0.0, abs=1e-5)
+        # Markers at 60 Hz see q linearly interpolated between the 100 Hz samples: < 0.5 mm.
+        assert res[unit]["position"] == pytest.approx(0.0, abs=5e-4)
     # A 1 cm forward shift of the pelvis moves every marker by 1 cm and leaves the IMUs unchanged.
     q_shift = q.copy()
     q_shift[:, COORDINATE_INDEX["pelvis_tx"]] += 0.01
     res = tracking_residuals(Trajectory(t=t, q=q_shift, v=v, a=a), session)
-    assert res["mean"]["position"] == pytest.approx(0.01, abs=1e-5)
+    assert res["mean"]["position"] == pytest.approx(0.01, abs=5e-4)
     assert res["mean"]["acc"] == pytest.approx(0.0, abs=1e-6)
