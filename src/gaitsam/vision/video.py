@@ -14,7 +14,9 @@ read so far and says so in :attr:`VideoReader.messages_` and with a warning.
 
 from __future__ import annotations
 
+import contextlib
 import sys
+import threading
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -24,6 +26,31 @@ import cv2
 import numpy as np
 
 from gaitsam.vision.dictionary import VisionError
+
+_QUIET_LOCK = threading.Lock()
+_QUIET_STATE = {"depth": 0, "level": None}
+
+
+@contextlib.contextmanager
+def quiet_opencv() -> Iterator[None]:
+    """Silence OpenCV's log below errors while reading luma planes.
+
+    FFmpeg's wrapper warns on every new capture that it hands over the raw Y plane
+    ("unsupported picture format ... treated as 8UC1"), which is exactly what is asked
+    for.  Reference-counted, so concurrent readers in threads restore the level once.
+    """
+    with _QUIET_LOCK:
+        if _QUIET_STATE["depth"] == 0:
+            _QUIET_STATE["level"] = cv2.utils.logging.getLogLevel()
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+        _QUIET_STATE["depth"] += 1
+    try:
+        yield
+    finally:
+        with _QUIET_LOCK:
+            _QUIET_STATE["depth"] -= 1
+            if _QUIET_STATE["depth"] == 0:
+                cv2.utils.logging.setLogLevel(_QUIET_STATE["level"])
 
 
 class VideoWarning(UserWarning):
@@ -158,8 +185,9 @@ class VideoReader:
         self.gray = gray
         self.warn = warn
 
-    def _open(self) -> tuple[cv2.VideoCapture, bool]:
-        """The capture, and whether it yields the decoder's luma plane directly.
+    def _open(self) -> tuple[cv2.VideoCapture, bool, np.ndarray | None]:
+        """The capture, whether it yields the decoder's luma plane directly, and the first
+        frame if it was already read to find out.
 
         For gray output, asking FFmpeg not to convert to BGR hands over the luma (Y) plane
         of YUV codecs such as MJPG and MPEG-4: 1.5 ms less per 1080p frame than decoding to
@@ -169,18 +197,19 @@ class VideoReader:
         if self.gray:
             capture = cv2.VideoCapture(str(self.path))
             if capture.isOpened() and capture.set(cv2.CAP_PROP_CONVERT_RGB, 0):
-                ok, probe = capture.read()
+                try:
+                    with quiet_opencv():
+                        ok, probe = capture.read()
+                except cv2.error:
+                    ok, probe = False, None
                 width, height = self.image_size
                 if ok and probe is not None and probe.ndim == 2 and probe.shape == (height, width):
-                    capture.release()
-                    capture = cv2.VideoCapture(str(self.path))
-                    capture.set(cv2.CAP_PROP_CONVERT_RGB, 0)
-                    return capture, True
+                    return capture, True, probe
             capture.release()
-        return cv2.VideoCapture(str(self.path)), False
+        return cv2.VideoCapture(str(self.path)), False, None
 
     def __iter__(self) -> Iterator[Frame]:
-        capture, self.luma_ = self._open()
+        capture, self.luma_, pending = self._open()
         if not capture.isOpened():
             raise VisionError(f"{self.path}: cannot be opened as a video")
         show = self.progress
@@ -198,10 +227,17 @@ class VideoReader:
         times: list[float] = []
         try:
             while True:
-                try:
-                    ok, image = capture.read()
-                except cv2.error:
-                    ok = False
+                if pending is not None:
+                    ok, image, pending = True, pending, None
+                else:
+                    try:
+                        if self.luma_:
+                            with quiet_opencv():
+                                ok, image = capture.read()
+                        else:
+                            ok, image = capture.read()
+                    except cv2.error:
+                        ok = False
                 if not ok or image is None:
                     break
                 index = self.frames_read_
