@@ -8,8 +8,9 @@ Usage::
 Writes ``scripts/results/sim_report_<name>.json`` (or ``--out``) and prints a short
 table.  It reports:
 
-- marker visibility per unit and role over the gait cycle of that unit's foot
-  (the right heel's cycle for the sacrum), in 10 % bins, and right after toe-off:
+- marker visibility per unit and role (share of camera frames, all cameras pooled)
+  over the gait cycle of that unit's foot (the right heel's cycle for the sacrum),
+  in 10 % bins, and right after toe-off:
   does the heel marker vanish after toe-off, as the paper reports?
 - IMU errors per unit: the empirical white-noise std, the total error of the
   calibrated stream against the true signal, and the *model residual* — measured
@@ -79,7 +80,8 @@ def _cycle_fraction(times: np.ndarray, strikes: np.ndarray) -> np.ndarray:
 
 
 def visibility(session: Session, events) -> dict:
-    """Share of camera frames (any camera) in which each marker is seen, per 10 % of the cycle."""
+    """Share of camera frames in which each marker is seen (all cameras' frames pooled),
+    per 10 % of the cycle; ``any`` is any marker of the unit, by that camera."""
     obs = session.markers
     offset = session.imu_to_camera_offset or 0.0
     sensors = session.truth.sensors
@@ -323,7 +325,7 @@ def summarise(session: Session) -> dict:
 
 def print_summary(report: dict) -> None:
     print(f"session {report['session']}")
-    print("visibility (any camera) per 10 % of the foot's cycle; toe-off at the given %:")
+    print("visibility per camera frame (mean over cameras) per 10 % of the foot's cycle; toe-off at the given %:")
     for unit, entry in report["visibility"].items():
         print(f"  {unit:7s} toe-off {entry['toe_off_percent']:5.1f} %")
         for role in [*MARKER_ROLES, "any"]:

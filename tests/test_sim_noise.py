@@ -325,3 +325,32 @@ def test_motion_blur_alone_hides_fast_markers_and_adds_corner_noise():
     assert np.sqrt(np.mean((err / sigma[:, None]) ** 2)) == pytest.approx(1.0, rel=0.05)
     sharp, blurred = blur < 1.5, blur > 5.0
     assert np.sqrt(np.mean(err[blurred] ** 2)) > 2.5 * np.sqrt(np.mean(err[sharp] ** 2))
+
+
+def test_segment_distance_known_answers():
+    from gaitsam.sim.cameras import segment_distance
+
+    p0 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    p1 = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    q0 = np.array([[0.5, 1.0, -1.0], [2.0, 0.0, 0.0], [0.2, 0.3, 0.0]])
+    q1 = np.array([[0.5, 1.0, 1.0], [3.0, 0.0, 0.0], [0.8, 0.3, 0.0]])
+    dist, s = segment_distance(p0, p1, q0, q1)
+    np.testing.assert_allclose(dist, [1.0, 1.0, 0.3])
+    np.testing.assert_allclose(s[:2], [0.5, 1.0])
+
+
+def test_body_occlusion_alone_hides_each_heel_from_the_opposite_camera():
+    config = with_(IDEAL, "markers", limb_radius=0.05)
+    session = simulate_session(config, duration=4.0, seed=4)
+    ideal = simulate_session(IDEAL, duration=4.0, seed=4)
+
+    def rows(s, cam, unit):
+        return int(np.sum((s.markers.camera == cam) & (s.markers.unit == unit)))
+
+    # cam0 stands left of the walker: the left leg hides the right heel, never the left one.
+    assert rows(session, "cam0", "heel_r") < 0.95 * rows(ideal, "cam0", "heel_r")
+    assert rows(session, "cam0", "heel_l") == rows(ideal, "cam0", "heel_l")
+    assert rows(session, "cam1", "heel_l") < 0.95 * rows(ideal, "cam1", "heel_l")
+    assert rows(session, "cam1", "heel_r") == rows(ideal, "cam1", "heel_r")
+    for cam in ("cam0", "cam1"):
+        assert rows(session, cam, "sacrum") == rows(ideal, cam, "sacrum")

@@ -32,8 +32,10 @@ def test_heel_markers_vanish_after_toe_off(report):
         assert 55 < vis["toe_off_percent"] < 72
         assert vis["central"]["after_toe_off"] < 0.2
         assert vis["central"]["overall"] > 0.75
-        # In early stance every unit is seen by some camera.
-        assert min(vis["any"]["per_10_percent_of_cycle"][:5]) > 0.95
+        # In mid-stance (20–60 %) every camera sees the unit; around heel strike the other
+        # leg hides it from one camera part of the time.
+        assert min(vis["any"]["per_10_percent_of_cycle"][2:6]) > 0.95
+        assert vis["any"]["per_10_percent_of_cycle"][0] < 0.95
     assert report["visibility"]["sacrum"]["any"]["overall"] > 0.99
 
 

@@ -20,7 +20,11 @@ the paper) captures frames at its own times.  For each frame and marker:
    squared distance and orientation noise with the viewing geometry, as in real
    ArUco data, and the flip happens by itself when noise makes the mirrored pose fit
    better; ``flip_probability`` adds flips on top (main and alt swapped);
-4. the pose is expressed in R0 through the *calibrated* camera extrinsics, which
+4. with ``limb_radius > 0`` a marker is hidden when the other leg (thigh or shank, as
+   a cylinder of that radius between its joint centres) crosses its line of sight:
+   from behind the treadmill, the trailing leg hides the leading heel around heel
+   strike from one camera but not the other;
+5. the pose is expressed in R0 through the *calibrated* camera extrinsics, which
    differ from the truth by ``extrinsic_position_std`` / ``extrinsic_rotation_std_deg``.
 
 Frame timestamps are on the camera clock: true capture time + clock offset +
@@ -132,6 +136,9 @@ class MarkerObservationConfig:
         Relative corner-noise increase per pixel of blur.
     max_blur_px : float
         Markers blurred over more pixels than this are lost (0: no limit).
+    limb_radius : float
+        Radius (m) of the thigh and shank cylinders that occlude the other leg's markers;
+        0 disables body occlusion.
     """
 
     corner_noise_px: float = 0.0
@@ -148,6 +155,45 @@ class MarkerObservationConfig:
     exposure_time: float = 0.0
     blur_noise_gain: float = 0.0
     max_blur_px: float = 0.0
+    limb_radius: float = 0.0
+
+
+def segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shortest distance between segments ``[p0, p1]`` and ``[q0, q1]`` (rows of (N, 3)),
+    and the parameter ``s ∈ [0, 1]`` of the closest point on the first segment."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.einsum("ni,ni->n", d1, d1)
+    e = np.einsum("ni,ni->n", d2, d2)
+    f = np.einsum("ni,ni->n", d2, r)
+    c = np.einsum("ni,ni->n", d1, r)
+    b = np.einsum("ni,ni->n", d1, d2)
+    denom = a * e - b * b
+    s = np.where(denom > 1e-12, np.clip((b * f - c * e) / np.where(denom > 1e-12, denom, 1.0), 0.0, 1.0), 0.0)
+    t = (b * s + f) / np.where(e > 1e-12, e, 1.0)
+    # Clamp t and recompute s (Ericson, Real-Time Collision Detection, 5.1.9).
+    t_c = np.clip(t, 0.0, 1.0)
+    s = np.where(t != t_c, np.clip((b * t_c - c) / np.where(a > 1e-12, a, 1.0), 0.0, 1.0), s)
+    closest = (p0 + s[:, None] * d1) - (q0 + t_c[:, None] * d2)
+    return np.linalg.norm(closest, axis=1), s
+
+
+def occluded_by_limbs(
+    camera_position: np.ndarray, marker_position: np.ndarray, limbs: list[tuple[np.ndarray, np.ndarray]], radius: float
+) -> np.ndarray:
+    """True where a limb cylinder (ends (N, 3) each) cuts the ray from the camera to the marker.
+
+    The ray stops 2 cm short of the marker, so the limb the marker sits on never hides it.
+    """
+    n = marker_position.shape[0]
+    cam = np.broadcast_to(camera_position, (n, 3))
+    ray = marker_position - cam
+    length = np.linalg.norm(ray, axis=1, keepdims=True)
+    end = cam + ray * (1.0 - 0.02 / length)
+    hidden = np.zeros(n, dtype=bool)
+    for a, b in limbs:
+        dist, _ = segment_distance(cam, end, a, b)
+        hidden |= dist < radius
+    return hidden
 
 
 @dataclass
@@ -211,11 +257,13 @@ def observe_marker(
     obs: MarkerObservationConfig,
     rng: np.random.Generator,
     exposure_poses: tuple[np.ndarray, np.ndarray] | None = None,
+    occluded: np.ndarray | None = None,
 ) -> MarkerRows:
     """Simulate detection and pose estimation of one marker along ``w_T_marker`` (N, 4, 4).
 
     ``exposure_poses`` are the marker poses at the start and end of each exposure
-    (for motion blur); without them there is no blur.
+    (for motion blur); without them there is no blur.  ``occluded`` (N,) marks the
+    captures where the body hides the marker (:func:`occluded_by_limbs`).
     """
     n = w_T_marker.shape[0]
     K = camera.camera_matrix
@@ -248,6 +296,8 @@ def observe_marker(
     visible = in_front & inside & (view_angle < obs.max_view_angle_deg * DEG2RAD) & (side >= obs.min_side_px)
     if obs.max_blur_px > 0:
         visible &= blur <= obs.max_blur_px
+    if occluded is not None:
+        visible &= ~occluded
     detected = visible & (rng.random(n) >= obs.miss_probability)
     idx = np.flatnonzero(detected)
     sigma = obs.corner_noise_px * (1.0 + obs.obliquity_noise_gain * (1.0 / np.maximum(cos_view, 1e-3) - 1.0))

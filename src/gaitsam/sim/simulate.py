@@ -22,7 +22,7 @@ from gaitsam.conventions import COORDINATE_INDEX, UNIT_NAMES, pose_from_position
 from gaitsam.model import LowerLimbModel
 from gaitsam.session import ImuStream, MarkerObservations, Session, SessionTruth
 from gaitsam.sim.anthropometry import calibrated_subject, sample_subject
-from gaitsam.sim.cameras import capture_times, observe_marker, perturbed_extrinsics
+from gaitsam.sim.cameras import capture_times, observe_marker, occluded_by_limbs, perturbed_extrinsics
 from gaitsam.sim.config import SimConfig, load_preset
 from gaitsam.sim.imu import simulate_sensor
 from gaitsam.sim.motion import GaitCycleTemplate, TreadmillGait, load_template, nominal_cycle
@@ -213,6 +213,13 @@ class Simulator:
             for t_epoch in epochs:
                 Qe, Ve, Ae = gait.evaluate(t_epoch)
                 motion.append((t_epoch, Qe, Ve, Ae, segment_poses(model, Qe, segments)))
+            limb_points = {}
+            if cfg.markers.limb_radius > 0:
+                Qf = motion[0][1]
+                for side in ("r", "l"):
+                    for joint in ("hip", "knee", "ankle"):
+                        point = f"{joint}_centre_{side}"
+                        limb_points[point] = model.point_positions_batch(Qf, point)
             for u, unit in enumerate(UNIT_NAMES):
                 art = None if artefacts is None else artefacts[unit]
                 placement = true_subject.units[unit]
@@ -225,9 +232,15 @@ class Simulator:
                     for te, Qe, Ve, Ae, T_seg in motion
                 ]
                 exposure = None
+                limbs = _occluding_limbs(model, unit, limb_points) if cfg.markers.limb_radius > 0 else []
                 for r, (role, w_T_marker) in enumerate(poses[0].items()):
                     if half > 0:
                         exposure = (poses[1][role], poses[2][role])
+                    occluded = None
+                    if limbs:
+                        occluded = occluded_by_limbs(
+                            w_T_cam[:3, 3], w_T_marker[:, :3, 3], limbs, cfg.markers.limb_radius
+                        )
                     got = observe_marker(
                         camera,
                         w_T_cam,
@@ -237,6 +250,7 @@ class Simulator:
                         cfg.markers,
                         _rng(seed, "markers", c, u, r),
                         exposure,
+                        occluded,
                     )
                     rows.append(
                         {
@@ -282,6 +296,17 @@ class Simulator:
             cameras=cameras,
             imu_to_camera_offset=reported_offset,
         )
+
+
+def _occluding_limbs(model: LowerLimbModel, unit: str, points: dict[str, np.ndarray]) -> list:
+    """Thigh and shank of the leg opposite a heel unit (nothing occludes the sacrum from behind)."""
+    if unit == "sacrum":
+        return []
+    other = "l" if unit.endswith("_r") else "r"
+    return [
+        (points[f"hip_centre_{other}"], points[f"knee_centre_{other}"]),
+        (points[f"knee_centre_{other}"], points[f"ankle_centre_{other}"]),
+    ]
 
 
 def true_marker_poses(session: Session) -> np.ndarray:
