@@ -298,7 +298,9 @@ class MarkerDetector:
         ``"contour"``, ``"apriltag"``, or ``"none"``.
     downscale : float
         Detect on an image shrunk by this factor, then refine the corners at full
-        resolution (``cornerSubPix``): 1080p detection is several times faster at 2.
+        resolution: 1080p detection is ~3× faster at 2, but markers must then span
+        ≥ ~40 px at full resolution to be found (a 3.6 cm marker at 2 m spans ~25 px on a
+        1080p, 70° camera, so :attr:`roi_tracking` is the better speed-up for bracelets).
     roi_tracking : bool
         For video: search only boxes around each marker's position predicted from the
         previous frames (``roi_margin`` marker sides around it), with a whole-image search
