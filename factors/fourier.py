@@ -144,3 +144,45 @@ def coefficient_random_walk(j: int, dt: float, harmonics: int, sigma: float):
     n = coefficient_dimension(harmonics)
     sqrt_info = np.full(n, 1.0 / (sigma * np.sqrt(max(dt, 1e-9))))
     return linear_factor([(keys.C(j), -np.eye(n)), (keys.C(j + 1), np.eye(n))], np.zeros(n), sqrt_info)
+
+
+def series_prior_factor(
+    k: int, q_series: np.ndarray, v_series: np.ndarray, q_sigmas: np.ndarray, v_sigmas: np.ndarray
+) -> gtsam.LinearContainerFactor:
+    """The Fourier factor with the series held fixed: a linear prior on (q_k, q̇_k).
+
+    Used by block-coordinate smoothing, which alternates between the trajectory
+    (this factor) and the series (coefficients and phase, with q fixed), so that the
+    162-dimensional coefficients never enter the trajectory's elimination.
+    """
+    n = N_DOF
+    I, Z = np.eye(n), np.zeros((n, n))
+    sig = np.concatenate([np.broadcast_to(q_sigmas, (n,)), np.broadcast_to(v_sigmas, (n,))])
+    return linear_factor(
+        [(keys.Q(k), np.vstack([I, Z])), (keys.V(k), np.vstack([Z, I]))],
+        np.concatenate([q_series, v_series]),
+        1.0 / sig,
+    )
+
+
+def phase_error(
+    q: np.ndarray, v: np.ndarray, coefficients: np.ndarray, phase_frequency: np.ndarray, harmonics: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fourier_error` with q, q̇ and the (interpolated) coefficients fixed: residual and ∂/∂[φ, ω]."""
+    e, jac = fourier_error(q, v, coefficients, coefficients, phase_frequency, 0.0, harmonics, True)
+    return e, jac[4]
+
+
+def phase_only_factor(
+    k: int, q: np.ndarray, v: np.ndarray, coefficients: np.ndarray, harmonics: int, sigmas: np.ndarray
+) -> gtsam.CustomFactor:
+    """Fourier residual of node k as a function of its phase and frequency only."""
+    q, v, coefficients = np.asarray(q), np.asarray(v), np.asarray(coefficients)
+
+    def error_function(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
+        e, J = phase_error(q, v, coefficients, values.atVector(this.keys()[0]), harmonics)
+        if H is not None:
+            H[0] = J
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sigmas), [keys.P(k)], error_function)

@@ -159,12 +159,29 @@ class _NodeKinematics:
         self._key: bytes | None = None
         self._frames: list | None = None
 
-    def frames(self, q: np.ndarray, v: np.ndarray) -> list:
-        key = q.tobytes() + v.tobytes()
+    def frames(self, q: np.ndarray, v: np.ndarray, with_jacobians: bool = True) -> list:
+        key = q.tobytes() + v.tobytes() + (b"J" if with_jacobians else b"e")
         if key != self._key:
-            self._frames = _frame_kinematics(self.model, self.units, q, v)
+            if with_jacobians:
+                self._frames = _frame_kinematics(self.model, self.units, q, v)
+            else:
+                self._frames = _frame_motion(self.model, self.units, q, v)
             self._key = key
         return self._frames
+
+
+def _frame_motion(model, units: Sequence[str], q: np.ndarray, v: np.ndarray) -> list:
+    """Per unit: (T as Pose3, world velocity), without derivatives (error evaluation only)."""
+    pm, pd = model.model, model.data
+    pin.forwardKinematics(pm, pd, model.to_pin(q), model.to_pin(v))
+    pin.updateFramePlacements(pm, pd)
+    out = []
+    for unit in units:
+        fid = model.frame_id(f"{unit}_imu")
+        oMf = pd.oMf[fid]
+        nu = pin.getFrameVelocity(pm, pd, fid, _LOCAL).linear
+        out.append((gtsam.Pose3(gtsam.Rot3(oMf.rotation), oMf.translation), oMf.rotation @ nu, None, None, None))
+    return out
 
 
 def _frame_kinematics(model, units: Sequence[str], q: np.ndarray, v: np.ndarray) -> list:
@@ -238,7 +255,7 @@ def kinematic_link_factors(
         factor_keys = [keys.Q(k), keys.V(k), keys.X(unit, k), keys.W(unit, k)]
 
         def error_function(this, values, H, i=i, factor_keys=factor_keys):
-            frame = node.frames(values.atVector(factor_keys[0]), values.atVector(factor_keys[1]))[i]
+            frame = node.frames(values.atVector(factor_keys[0]), values.atVector(factor_keys[1]), H is not None)[i]
             e, jac = unit_link_error(
                 frame, values.atPose3(factor_keys[2]), values.atVector(factor_keys[3]), H is not None
             )

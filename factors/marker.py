@@ -88,6 +88,42 @@ def marker_sigmas(
     return cov
 
 
+def marker_covariances(
+    rotation_sigma: float,
+    position_sigma: float,
+    reproj_error: np.ndarray,
+    w_T_marker: np.ndarray,
+    camera_position: np.ndarray | None = None,
+    *,
+    reference_reproj_error: float = 0.5,
+    depth_factor: float = 3.0,
+) -> np.ndarray:
+    """:func:`marker_sigmas` for N observations at once: ``(N, 6, 6)``.
+
+    ``camera_position`` is ``(N, 3)`` (NaN rows where the camera pose is unknown) or None.
+    """
+    w_T_marker = np.asarray(w_T_marker, dtype=float)
+    n = w_T_marker.shape[0]
+    reproj = np.asarray(reproj_error, dtype=float).reshape(n)
+    scale = np.ones(n)
+    if reference_reproj_error > 0:
+        ok = np.isfinite(reproj)
+        scale[ok] = np.maximum(1.0, reproj[ok] / reference_reproj_error)
+    cov = np.zeros((n, 6, 6))
+    cov[:, :3, :3] = np.eye(3) * ((scale * rotation_sigma) ** 2)[:, None, None]
+    lateral = (scale * position_sigma) ** 2
+    world = np.eye(3)[None] * lateral[:, None, None]
+    if camera_position is not None:
+        ray = w_T_marker[:, :3, 3] - np.asarray(camera_position, dtype=float)
+        norm = np.linalg.norm(ray, axis=1, keepdims=True)
+        known = np.all(np.isfinite(ray), axis=1) & (norm[:, 0] > 1e-9)
+        ray = np.where(known[:, None], ray / np.where(norm > 1e-9, norm, 1.0), 0.0)
+        world = world + (depth_factor**2 - 1.0) * lateral[:, None, None] * np.einsum("ni,nj->nij", ray, ray)
+    R = w_T_marker[:, :3, :3]
+    cov[:, 3:, 3:] = np.einsum("nji,njk,nkl->nil", R, world, R)
+    return cov
+
+
 def adjoint_covariance(T: gtsam.Pose3, covariance: np.ndarray) -> np.ndarray:
     """``Ad(T) Σ Ad(T)ᵀ``: a right-perturbation covariance moved through ``· T⁻¹``."""
     Ad = T.AdjointMap()

@@ -194,3 +194,35 @@ def test_phase_factor_integrates_frequency():
     values.insert(keys.C(0), np.zeros(54))
     values.insert(keys.C(1), np.full(54, 0.1 * np.sqrt(2.0)))
     assert walk.error(values) == pytest.approx(0.5 * 54, rel=1e-9)
+
+
+def test_phase_only_factor_jacobian():
+    harmonics = 4
+    c = RNG.normal(size=fourier.coefficient_dimension(harmonics))
+    factor = fourier.phase_only_factor(3, RNG.normal(size=18), RNG.normal(size=18), c, harmonics, np.full(36, 0.1))
+    values = gtsam.Values()
+    values.insert(keys.P(3), np.array([2.1, 5.5]))
+    assert_jacobians_match(factor, values)
+
+
+def test_series_prior_factor_is_the_fixed_series_residual():
+    q_f, v_f = RNG.normal(size=18), RNG.normal(size=18)
+    factor = fourier.series_prior_factor(0, q_f, v_f, np.full(18, 0.1), np.full(18, 1.0))
+    values = gtsam.Values()
+    values.insert(keys.Q(0), q_f + 0.1)
+    values.insert(keys.V(0), v_f)
+    assert factor.error(values) == pytest.approx(0.5 * 18, rel=1e-9)
+
+
+def test_vectorised_marker_covariances_match_the_scalar_form():
+    poses = np.stack([random_pose().matrix() for _ in range(4)])
+    camera = np.array([-3.0, 0.5, 0.2])
+    reproj = np.array([0.1, 0.9, np.nan, 2.0])
+    many = marker.marker_covariances(0.02, 0.002, reproj, poses, np.tile(camera, (4, 1)), depth_factor=5.0)
+    w_T_camera = np.eye(4)
+    w_T_camera[:3, 3] = camera
+    for i in range(4):
+        one = marker.marker_sigmas(
+            0.02, 0.002, reproj_error=reproj[i], w_T_camera=w_T_camera, w_T_marker=poses[i], depth_factor=5.0
+        )
+        assert np.allclose(many[i], one, rtol=1e-12, atol=1e-18)

@@ -153,6 +153,19 @@ class GraphBuilder:
                 markers.alt_position[has_alt], markers.alt_quaternion[has_alt]
             )
         self._obs_reproj = markers.reproj_error
+        cameras = getattr(session, "cameras", {}) or {}
+        camera_position = np.full((len(markers), 3), np.nan)
+        for name, w_T_camera in cameras.items():
+            if w_T_camera is not None:
+                camera_position[markers.camera == name] = np.asarray(w_T_camera)[:3, 3]
+        sigmas = (np.deg2rad(config.marker_rotation_sigma_deg), config.marker_position_sigma_m)
+        options = dict(
+            reference_reproj_error=config.marker_reference_reproj_px, depth_factor=config.marker_depth_factor
+        )
+        self._obs_cov = marker.marker_covariances(*sigmas, self._obs_reproj, self._obs_pose, camera_position, **options)
+        alt_pose = np.where(np.isfinite(self._obs_alt), self._obs_alt, self._obs_pose)
+        alt_reproj = np.where(np.isfinite(markers.alt_reproj_error), markers.alt_reproj_error, self._obs_reproj)
+        self._obs_cov_alt = marker.marker_covariances(*sigmas, alt_reproj, alt_pose, camera_position, **options)
         self._v_T_imu = {u: np.asarray(session.subject.units[u].unit_T_imu, dtype=float) for u in self.units}
         self._v_T_m = {
             (u, role): np.asarray(session.subject.units[u].unit_T_marker(role), dtype=float)
@@ -247,9 +260,7 @@ class GraphBuilder:
             # Before the first seen node, hold the first estimate.
             first = int(np.argmax(seen))
             Q[:first] = Q[first]
-        t = self.nodes.t[k0:k1]
-        V = np.gradient(Q, t, axis=0) if n > 1 else np.zeros_like(Q)
-        return Q, V
+        return smooth_trajectory(self.nodes.t[k0:k1], Q)
 
     def _consensus_pose(self, unit: str, rows: list[int], q_prev: np.ndarray | None) -> np.ndarray:
         """One ``w_T_imu`` for a unit from all its observations at a node, robust to flips.
@@ -345,11 +356,17 @@ class GraphBuilder:
     def node_values(self, k: int, q: np.ndarray, v: np.ndarray) -> gtsam.Values:
         """Initial values of node k's variables (q, q̇, unit NavStates) from (q, q̇)."""
         values = gtsam.Values()
-        values.insert(keys.Q(k), np.asarray(q, dtype=float))
-        values.insert(keys.V(k), np.asarray(v, dtype=float))
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        values.insert(keys.Q(k), q)
+        values.insert(keys.V(k), v)
+        mdl, data = self.model.model, self.model.data
+        pin.forwardKinematics(mdl, data, self.model.to_pin(q), self.model.to_pin(v))
+        pin.updateFramePlacements(mdl, data)
         for u in self.units:
-            values.insert(keys.X(u, k), _pose3(self.model.frame_pose(q, f"{u}_imu")))
-            values.insert(keys.W(u, k), self.model.frame_velocity(q, v, f"{u}_imu")[0])
+            fid = self.model.frame_id(f"{u}_imu")
+            oMf = data.oMf[fid]
+            values.insert(keys.X(u, k), gtsam.Pose3(gtsam.Rot3(oMf.rotation), oMf.translation))
+            values.insert(keys.W(u, k), oMf.rotation @ pin.getFrameVelocity(mdl, data, fid, _LOCAL).linear)
         return values
 
     def bias_node(self, k: int) -> int:
@@ -374,7 +391,7 @@ class GraphBuilder:
             for r in rows:
                 role = str(self._obs_role[r])
                 z = self._obs_pose[r]
-                cov = self.observation_covariance(r, z)
+                cov = self._obs_cov[r]
                 if cfg.resolve_flips and predicted_imu_poses is not None and u in predicted_imu_poses:
                     predicted_marker = predicted_imu_poses[u] @ self._imu_T_m[(u, role)]
                     if trusted:
@@ -385,7 +402,7 @@ class GraphBuilder:
                         z, flipped = marker.choose_ippe_solution(z, self._obs_alt[r], predicted_marker, cov)
                     if flipped:
                         self.flips_resolved_ += 1
-                        cov = self.observation_covariance(r, z)
+                        cov = self._obs_cov_alt[r]
                 if cfg.bracelet_variables and role != "central":
                     out.append(
                         marker.bracelet_marker_factor(
@@ -414,15 +431,24 @@ class GraphBuilder:
         return out
 
     def node_factors(
-        self, k: int, predicted_imu_poses: dict[str, np.ndarray] | None = None, *, trusted: bool = False
+        self,
+        k: int,
+        predicted_imu_poses: dict[str, np.ndarray] | None = None,
+        *,
+        trusted: bool = False,
+        q_guess: np.ndarray | None = None,
     ) -> list:
-        """Factors on node k alone: markers, kinematic link, c1 and the knee limit."""
+        """Factors on node k alone: markers, kinematic link, c1 and the knee limit.
+
+        With ``q_guess``, the knee limit is added only where a knee is within 25° of it.
+        """
         cfg = self.config
         out = self.marker_factors(k, predicted_imu_poses, trusted=trusted)
         out.extend(kinematic.kinematic_link_factors(self.model, self.units, k, self.link_sigmas))
         if cfg.use_mean_angle_prior:
             out.append(priors.mean_angle_prior(k, self.mean_angle_sigmas))
-        if cfg.use_knee_limit:
+        if cfg.use_knee_limit and (q_guess is None or np.max(q_guess[_KNEES]) > np.deg2rad(cfg.knee_limit_deg - 25.0)):
+            # The hinge is inactive (and costs a Python call for nothing) far inside the limit.
             out.append(
                 priors.knee_limit_factor(k, np.deg2rad(cfg.knee_limit_deg), np.deg2rad(cfg.knee_limit_sigma_deg))
             )
@@ -471,13 +497,18 @@ class GraphBuilder:
         count = max(1, int(np.ceil((t1 - t0) / spacing)))
         return t0 + spacing * np.arange(count + 1)
 
+    def fourier_sigmas(self) -> tuple[np.ndarray, np.ndarray]:
+        """Standard deviations of q and q̇ about the Fourier series (18 each, SI)."""
+        cfg = self.config
+        q_sig = np.full(N_DOF, np.deg2rad(cfg.fourier_angle_sigma_deg))
+        q_sig[TRANSLATION_INDICES] = cfg.fourier_translation_sigma_m
+        return q_sig, cfg.fourier_velocity_factor * q_sig
+
     def fourier_factors(self, k0: int, k1: int, tau: np.ndarray, frequency: float) -> list:
         """Fourier, phase and coefficient-walk factors for nodes ``[k0, k1)``."""
         cfg = self.config
         H = cfg.fourier_harmonics
-        q_sig = np.full(N_DOF, np.deg2rad(cfg.fourier_angle_sigma_deg))
-        q_sig[TRANSLATION_INDICES] = cfg.fourier_translation_sigma_m
-        v_sig = cfg.fourier_velocity_factor * q_sig
+        q_sig, v_sig = self.fourier_sigmas()
         out = []
         for k in range(k0, k1):
             j, w = self.fourier_slot(float(self.nodes.t[k]), tau)
@@ -509,11 +540,16 @@ class GraphBuilder:
         q_init: np.ndarray | None = None,
         v_init: np.ndarray | None = None,
         estimate: gtsam.Values | None = None,
+        series: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> Window:
         """The whole graph and initial values for nodes ``[k0, k1)``.
 
         With ``estimate`` (a previous solution of the same window), marker flips are
-        resolved against it and it becomes the initial values.
+        resolved against it and it becomes the initial values.  With ``series``
+        (q and q̇ of a fitted Fourier series at the window's nodes, each (n, 18)) the
+        Fourier family enters as fixed-series priors (block-coordinate smoothing,
+        :class:`gaitsam.estimators.smoother.SeriesFit`); without it, as the joint
+        factors over coefficient and phase variables.
         """
         cfg = self.config
         if k1 - k0 < 2:
@@ -526,7 +562,8 @@ class GraphBuilder:
             values.insert(self.node_values(k, q_init[i], v_init[i]))
             source = values if estimate is None else estimate
             predicted = {u: source.atPose3(keys.X(u, k)).matrix() for u in self.units}
-            for f in self.node_factors(k, predicted, trusted=estimate is not None):
+            q_guess = source.atVector(keys.Q(k))
+            for f in self.node_factors(k, predicted, trusted=estimate is not None, q_guess=q_guess):
                 graph.add(f)
             if k + 1 < k1:
                 for f in self.transition_factors(k):
@@ -551,7 +588,11 @@ class GraphBuilder:
                         )
                     )
         tau = None
-        if cfg.use_fourier:
+        if cfg.use_fourier and series is not None:
+            q_sig, v_sig = self.fourier_sigmas()
+            for i, k in enumerate(range(k0, k1)):
+                graph.add(fourier.series_prior_factor(k, series[0][i], series[1][i], q_sig, v_sig))
+        elif cfg.use_fourier:
             t = self.nodes.t[k0:k1]
             frequency = gait_frequency(t, q_init)
             tau = self.fourier_layout(k0, k1)
@@ -568,6 +609,26 @@ class GraphBuilder:
         if estimate is not None:
             values = gtsam.Values(estimate)
         return Window(k0=k0, k1=k1, graph=graph, values=values, fourier_nodes=tau)
+
+
+def smooth_trajectory(t: np.ndarray, Q: np.ndarray, window_s: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """Savitzky–Golay smoothing (cubic, ~0.15 s) of a frame-wise trajectory, and its derivative.
+
+    Frame-wise inverse geometry jitters by degrees from frame to frame; finite
+    differences of it would give velocities of hundreds of degrees per second and
+    an initial motion-prior error that costs the optimiser many iterations.
+    """
+    from scipy.signal import savgol_filter
+
+    n = t.size
+    if n < 5:
+        V = np.gradient(Q, t, axis=0) if n > 1 else np.zeros_like(Q)
+        return Q, V
+    dt = float(np.median(np.diff(t)))
+    window = min(n - (1 - n % 2), max(5, round(window_s / dt) | 1))
+    Qs = savgol_filter(Q, window, 3, axis=0, mode="interp")
+    Vs = savgol_filter(Q, window, 3, deriv=1, delta=dt, axis=0, mode="interp")
+    return Qs, Vs
 
 
 def gait_frequency(t: np.ndarray, q: np.ndarray, band_hz: tuple[float, float] = (0.4, 1.6)) -> float:

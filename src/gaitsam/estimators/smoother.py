@@ -65,7 +65,10 @@ class SmootherConfig:
     bracelet_rotation_sigma_deg, bracelet_position_sigma_m
         That prior (the paper's c2 = 1e-3 ≈ 0.03 rad / 3 cm is looser).
     link_rotation_sigma_deg, link_position_sigma_m, link_velocity_sigma_mps
-        Kinematic link noise: soft-tissue motion of a unit on its bone.
+        Kinematic link noise: soft-tissue motion of a unit on its bone, and what
+        the calibrated subject's geometry errors leave (segment lengths, joint
+        centres, sensor placement: several mm and degrees on paper2021, so the
+        link is looser than soft tissue alone would need).
     use_imu, acc_noise_density, gyro_noise_density, acc_bias_random_walk,
     gyro_bias_random_walk, integration_sigma, imu_max_gap_s
         IMU preintegration (continuous-time densities, SI).  The defaults are far
@@ -88,6 +91,9 @@ class SmootherConfig:
         Fourier periodicity (paper Eq. 6, N_H = 4): deviations of q from the series,
         the velocity tie (σ_v = factor · σ_q), the coefficient random walk per √s,
         the phase-integration and frequency random-walk noises per √s.
+    fourier_rounds
+        Batch: rounds of block-coordinate descent between the trajectory and the
+        series fit (:class:`SeriesFit`).
     max_iterations, lambda_initial, lambda_max, relative_tolerance
         Levenberg–Marquardt.
     window_s, window_overlap_s
@@ -99,19 +105,19 @@ class SmootherConfig:
     """
 
     marker_rotation_sigma_deg: float = 3.0
-    marker_position_sigma_m: float = 0.0015
+    marker_position_sigma_m: float = 0.003
     marker_reference_reproj_px: float = 0.15
-    marker_depth_factor: float = 8.0
-    marker_kernel: str = "huber"
-    marker_kernel_threshold: float = 1.345
+    marker_depth_factor: float = 4.0
+    marker_kernel: str = "cauchy"
+    marker_kernel_threshold: float = 1.0
     resolve_flips: bool = True
     flip_passes: int = 2
     bracelet_variables: bool = False
     bracelet_rotation_sigma_deg: float = 1.0
     bracelet_position_sigma_m: float = 0.001
-    link_rotation_sigma_deg: float = 2.0
-    link_position_sigma_m: float = 0.005
-    link_velocity_sigma_mps: float = 0.05
+    link_rotation_sigma_deg: float = 5.0
+    link_position_sigma_m: float = 0.01
+    link_velocity_sigma_mps: float = 0.3
     use_imu: bool = True
     acc_noise_density: float = 0.02
     gyro_noise_density: float = 0.005
@@ -123,7 +129,7 @@ class SmootherConfig:
     acc_bias_prior_sigma: float = 0.2
     gyro_bias_prior_sigma: float = 0.02
     use_mean_angle_prior: bool = True
-    mean_angle_sigma_deg: float = 30.0
+    mean_angle_sigma_deg: float = 15.0
     mean_angle_relative_variances: list = field(default_factory=lambda: list(C1_RELATIVE_VARIANCES))
     use_knee_limit: bool = True
     knee_limit_deg: float = 5.0
@@ -140,10 +146,11 @@ class SmootherConfig:
     fourier_coefficient_walk_sigma: float = 0.02
     phase_sigma: float = 0.05
     frequency_walk_sigma: float = 0.1
+    fourier_rounds: int = 3
     max_iterations: int = 30
     lambda_initial: float = 1e-3
     lambda_max: float = 1e6
-    relative_tolerance: float = 1e-5
+    relative_tolerance: float = 1e-4
     window_s: float = 70.0
     window_overlap_s: float = 4.0
     compute_covariance: bool = True
@@ -197,7 +204,14 @@ class SmootherConfig:
         ]
         if self.marker_kernel not in ROBUST_KERNELS:
             raise ConfigError(f"marker_kernel must be one of {ROBUST_KERNELS}, got {self.marker_kernel!r}")
-        for name in ("bias_interval", "fourier_harmonics", "max_iterations", "relinearize_skip", "flip_passes"):
+        for name in (
+            "bias_interval",
+            "fourier_harmonics",
+            "max_iterations",
+            "relinearize_skip",
+            "flip_passes",
+            "fourier_rounds",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
@@ -264,15 +278,20 @@ def levenberg_marquardt(
             t = time.perf_counter()
             delta = damped.optimize(ordering)
             report.solve_s += time.perf_counter() - t
-            candidate = values.retract(delta)
-            new_error = graph.error(candidate)
+            # A rejected step is first shortened (a cheap error evaluation) before λ
+            # grows (a new solve): robust kernels and flips make full steps overshoot.
+            for step in (1.0, 0.5, 0.25):
+                candidate = values.retract(delta if step == 1.0 else delta.scale(step))
+                new_error = graph.error(candidate)
+                if np.isfinite(new_error) and new_error < error:
+                    break
             if np.isfinite(new_error) and new_error < error:
                 decrease = (error - new_error) / max(error, 1e-300)
                 values, error = candidate, new_error
-                lam = max(lam / 10.0, 1e-12)
+                lam = max(lam / 10.0, 1e-12) if step == 1.0 else lam
                 improved = True
                 break
-            lam *= 10.0
+            lam *= 100.0
         if not improved:
             report.converged = True
             break
@@ -285,6 +304,176 @@ def levenberg_marquardt(
     report.final_error = error
     report.lambda_final = lam
     return values, linear, report
+
+
+def q_marginal_covariances(
+    linear: gtsam.GaussianFactorGraph, k0: int, k1: int, block: int = 120, margin: int = 60
+) -> np.ndarray:
+    """Marginal covariance of q_k for nodes ``[k0, k1)`` from a linearised window.
+
+    ``gtsam.Marginals`` on a long chain answers each query by walking the Bayes
+    tree to its root, a cost that grows with the trial; so the covariances are
+    computed on sub-graphs of ``block`` nodes plus ``margin`` nodes each side
+    (factors whose nodes all lie inside).  Information beyond the margin is dropped,
+    which makes the result slightly conservative; correlations along the chain
+    decay within a fraction of a second, so with the default half-second margin the
+    difference is negligible.  Bias variables get a very weak prior so that a cut
+    random walk never leaves one undetermined.
+    """
+    factor_nodes = []
+    for i in range(linear.size()):
+        f = linear.at(i)
+        nodes = [gtsam.Symbol(key).index() for key in f.keys() if chr(gtsam.Symbol(key).chr()) in "qvxwp"]
+        nodes = [n % keys.UNIT_STRIDE for n in nodes]
+        factor_nodes.append((min(nodes), max(nodes)) if nodes else None)
+    out = np.empty((k1 - k0, N_DOF, N_DOF))
+    for a in range(k0, k1, block):
+        b = min(a + block, k1)
+        lo, hi = max(k0, a - margin), min(k1, b + margin)
+        sub = gtsam.GaussianFactorGraph()
+        bias_keys = set()
+        for i, span in enumerate(factor_nodes):
+            if span is not None and span[0] >= lo and span[1] < hi:
+                f = linear.at(i)
+                sub.push_back(f)
+                bias_keys.update(key for key in f.keys() if chr(gtsam.Symbol(key).chr()) == "b")
+        for i, span in enumerate(factor_nodes):
+            # Bias priors and random walks carry no node index: keep those of this block's biases.
+            if span is None and any(key in bias_keys for key in linear.at(i).keys()):
+                sub.push_back(linear.at(i))
+                bias_keys.update(linear.at(i).keys())
+        for key in bias_keys:
+            sub.add(key, np.eye(6) * 1e-2, np.zeros(6), gtsam.noiseModel.Unit.Create(6))
+        marginals = gtsam.Marginals(sub, gtsam.VectorValues())
+        for k in range(a, b):
+            out[k - k0] = marginals.marginalCovariance(keys.Q(k))
+    return out
+
+
+class SeriesFit:
+    """The Fourier series of a window (EKF-FS's state), fitted to a trajectory.
+
+    Coefficients ``C(j)`` at coefficient nodes ``tau`` and per-node phase and
+    frequency ``P(k) = [φ, ω]`` (:mod:`gaitsam.factors.fourier`).  With q and q̇
+    fixed, the coefficients enter linearly and each DoF separately, so they are a
+    small banded least-squares problem solved here in closed form; the phase chain
+    is then refined by Levenberg–Marquardt on a graph of the ``P`` variables alone.
+    Alternating this fit with the trajectory solve (block-coordinate descent)
+    keeps the 162-dimensional coefficients out of the trajectory's elimination,
+    which would otherwise carry them through every clique.
+
+    Parameters
+    ----------
+    builder : GraphBuilder
+    k0, k1 : int
+        The window's nodes.
+    """
+
+    def __init__(self, builder, k0: int, k1: int) -> None:
+        self.builder = builder
+        self.config = builder.config
+        self.k0, self.k1 = k0, k1
+        self.t = builder.nodes.t[k0:k1]
+        self.tau = builder.fourier_layout(k0, k1)
+        self.harmonics = self.config.fourier_harmonics
+        self.q_sigmas, self.v_sigmas = builder.fourier_sigmas()
+        slots = [builder.fourier_slot(float(t), self.tau) for t in self.t]
+        self.slot = np.array([j for j, _ in slots])
+        self.weight = np.array([w for _, w in slots])
+        self.coefficients_: np.ndarray | None = None
+        self.phase_: np.ndarray | None = None
+
+    def initialise(self, q: np.ndarray, v: np.ndarray) -> SeriesFit:
+        """Frequency from the hips' spectrum, phase ``ω (t − t₀)``, then coefficients."""
+        from gaitsam.estimators.graph import gait_frequency
+
+        omega = gait_frequency(self.t, q)
+        self.phase_ = np.column_stack([omega * (self.t - self.t[0]), np.full(self.t.size, omega)])
+        self.fit_coefficients(q, v)
+        return self
+
+    def _design(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of q and q̇ on the stacked coefficients of one DoF (n × nb·(J+1))."""
+        from gaitsam.factors import fourier
+
+        nb = 1 + 2 * self.harmonics
+        m = nb * self.tau.size
+        Aq = np.zeros((self.t.size, m))
+        Av = np.zeros((self.t.size, m))
+        for i, (j, w) in enumerate(zip(self.slot, self.weight)):
+            b0, b1, _ = fourier.basis(self.phase_[i, 0], self.harmonics)
+            omega = self.phase_[i, 1]
+            Aq[i, j * nb : (j + 1) * nb] = (1 - w) * b0
+            Aq[i, (j + 1) * nb : (j + 2) * nb] = w * b0
+            Av[i, j * nb : (j + 1) * nb] = (1 - w) * omega * b1
+            Av[i, (j + 1) * nb : (j + 2) * nb] = w * omega * b1
+        return Aq, Av
+
+    def fit_coefficients(self, q: np.ndarray, v: np.ndarray) -> None:
+        """Closed-form coefficients given the phase (the coefficient walk as a regulariser)."""
+        cfg = self.config
+        nb = 1 + 2 * self.harmonics
+        J = self.tau.size
+        Aq, Av = self._design()
+        f2 = cfg.fourier_velocity_factor**2
+        data = Aq.T @ Aq + Av.T @ Av / f2
+        walk = np.zeros((nb * J, nb * J))
+        for j in range(J - 1):
+            dt = self.tau[j + 1] - self.tau[j]
+            D = np.zeros((nb, nb * J))
+            D[:, j * nb : (j + 1) * nb] = -np.eye(nb)
+            D[:, (j + 1) * nb : (j + 2) * nb] = np.eye(nb)
+            walk += D.T @ D / (cfg.fourier_coefficient_walk_sigma**2 * dt)
+        ridge = 1e-9 * np.eye(nb * J)
+        C = np.empty((J, nb, N_DOF))
+        for sigma in np.unique(self.q_sigmas):
+            dofs = np.flatnonzero(self.q_sigmas == sigma)
+            lhs = data / sigma**2 + walk + ridge
+            rhs = (Aq.T @ q[:, dofs] + Av.T @ v[:, dofs] / f2) / sigma**2
+            C[:, :, dofs] = np.linalg.solve(lhs, rhs).reshape(J, nb, dofs.size)
+        self.coefficients_ = C.reshape(J, nb * N_DOF)
+
+    def coefficients_at(self, i: int) -> np.ndarray:
+        j, w = self.slot[i], self.weight[i]
+        return (1 - w) * self.coefficients_[j] + w * self.coefficients_[j + 1]
+
+    def fit_phase(self, q: np.ndarray, v: np.ndarray) -> None:
+        """Phase and frequency per node by LM on the P chain, coefficients fixed."""
+        from gaitsam.factors import fourier, priors
+
+        cfg = self.config
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        sig = np.concatenate([self.q_sigmas, self.v_sigmas])
+        for i in range(self.t.size):
+            k = self.k0 + i
+            graph.add(fourier.phase_only_factor(k, q[i], v[i], self.coefficients_at(i), self.harmonics, sig))
+            values.insert(keys.P(k), self.phase_[i].copy())
+            if i + 1 < self.t.size:
+                graph.add(fourier.phase_factor(k, self.t[i + 1] - self.t[i], cfg.phase_sigma, cfg.frequency_walk_sigma))
+        graph.add(priors.vector_prior(keys.P(self.k0), self.phase_[0], np.array([1.0, 2.0])))
+        values, _, _ = levenberg_marquardt(graph, values, max_iterations=10)
+        self.phase_ = np.stack([values.atVector(keys.P(self.k0 + i)) for i in range(self.t.size)])
+
+    def update(self, q: np.ndarray, v: np.ndarray) -> SeriesFit:
+        """One block-coordinate round: phase, then coefficients, for a new trajectory."""
+        self.fit_phase(q, v)
+        self.fit_coefficients(q, v)
+        return self
+
+    def series(self) -> tuple[np.ndarray, np.ndarray]:
+        """q and q̇ of the series at the window's nodes, each (n, 18)."""
+        from gaitsam.factors import fourier
+
+        nb = 1 + 2 * self.harmonics
+        q = np.empty((self.t.size, N_DOF))
+        v = np.empty((self.t.size, N_DOF))
+        for i in range(self.t.size):
+            b0, b1, _ = fourier.basis(self.phase_[i, 0], self.harmonics)
+            c = self.coefficients_at(i).reshape(nb, N_DOF)
+            q[i] = b0 @ c
+            v[i] = self.phase_[i, 1] * (b1 @ c)
+        return q, v
 
 
 class BatchSmoother(Estimator):
@@ -331,18 +520,25 @@ class BatchSmoother(Estimator):
         for w, (k0, k1, keep0, keep1) in enumerate(spans):
             t_window = time.perf_counter()
             Q0, V0 = builder.initial_trajectory(k0, k1, q_start)
-            window = builder.build(k0, k1, Q0, V0)
+            fit = SeriesFit(builder, k0, k1).initialise(Q0, V0) if cfg.use_fourier else None
+            window = builder.build(k0, k1, Q0, V0, series=None if fit is None else fit.series())
             t_built = time.perf_counter()
             passes = cfg.flip_passes if cfg.resolve_flips else 1
+            if fit is not None:
+                passes = max(passes, cfg.fourier_rounds)
             iterations = 0
             values = window.values
             for p in range(passes):
                 if p > 0:
-                    window = builder.build(k0, k1, Q0, V0, estimate=values)
+                    if fit is not None:
+                        fit.update(*self._trajectory(values, k0, k1))
+                    series = None if fit is None else fit.series()
+                    window = builder.build(k0, k1, Q0, V0, estimate=values, series=series)
                 values, linear, report = levenberg_marquardt(
                     window.graph,
                     window.values,
-                    max_iterations=cfg.max_iterations,
+                    # Later passes start from a converged solution: a few steps suffice.
+                    max_iterations=cfg.max_iterations if p == 0 else max(3, cfg.max_iterations // 5),
                     lambda_initial=cfg.lambda_initial,
                     lambda_max=cfg.lambda_max,
                     relative_tolerance=cfg.relative_tolerance,
@@ -354,9 +550,7 @@ class BatchSmoother(Estimator):
                 q[k] = values.atVector(keys.Q(k))
                 v[k] = values.atVector(keys.V(k))
             if q_cov is not None:
-                marginals = gtsam.Marginals(linear, values)
-                for k in range(keep0, keep1):
-                    q_cov[k] = marginals.marginalCovariance(keys.Q(k))
+                q_cov[keep0:keep1] = q_marginal_covariances(linear, k0, k1)[keep0 - k0 : keep1 - k0]
             # The next window starts from this one's estimate at its first node.
             if w + 1 < len(spans):
                 q_start = values.atVector(keys.Q(spans[w + 1][0])) if spans[w + 1][0] < k1 else None
@@ -388,6 +582,12 @@ class BatchSmoother(Estimator):
             "flips_resolved": int(builder.flips_resolved_),
         }
         return Trajectory(t=nodes.t.copy(), q=q, v=v, q_cov=q_cov, method=self.name or "batch", diagnostics=diagnostics)
+
+    @staticmethod
+    def _trajectory(values: gtsam.Values, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
+        q = np.stack([values.atVector(keys.Q(k)) for k in range(k0, k1)])
+        v = np.stack([values.atVector(keys.V(k)) for k in range(k0, k1)])
+        return q, v
 
     def _windows(self, t: np.ndarray) -> list[tuple[int, int, int, int]]:
         """Windows ``(k0, k1, keep0, keep1)``: solve ``[k0, k1)``, keep ``[keep0, keep1)``.
