@@ -175,77 +175,95 @@ def refine_corners_edges(
     side = np.mean(np.linalg.norm(c[:, NEXT] - c, axis=2), axis=1)  # (M,)
     t_along = np.linspace(0.15, 0.85, samples)
     k = np.linspace(-1.0, 1.0, profile_points)
-    rows = np.arange(m)[:, None]
+    active = np.ones(m, dtype=bool)
     for _ in range(iterations):
-        a = c
-        b = c[:, NEXT]  # edge i joins corner i to corner i + 1
-        lengths = np.linalg.norm(b - a, axis=2)  # (M, 4)
-        valid &= lengths.min(axis=1) >= 4.0
-        d = (b - a) / np.maximum(lengths, 1e-9)[..., None]
-        normal = np.stack([d[..., 1], -d[..., 0]], axis=2)
-        inward = np.sum(normal * (0.5 * (a + b) - c.mean(axis=1, keepdims=True)), axis=2) < 0
-        normal = np.where(inward[..., None], -normal, normal)  # outwards: black border to white margin
-        # Across edge i the border is one bit of the adjacent edges' length: a foreshortened
-        # marker has thinner borders in one direction than in the other.
-        bit = 0.5 * (lengths[:, PREVIOUS] + lengths[:, NEXT]) / bits
-        half = np.clip(profile_bits * bit, 1.0, 8.0)  # (M, 4)
-        offsets = half[..., None] * k  # (M, 4, K)
-        along = a[:, :, None, :] + t_along[None, None, :, None] * (b - a)[:, :, None, :]  # (M, 4, S, 2)
-        xy = along[:, :, :, None, :] + offsets[:, :, None, :, None] * normal[:, :, None, None, :]
-        v = _bilinear(gray, xy[..., 0], xy[..., 1])  # (M, 4, S, K), sampled from the full image
-        lo = v[..., :2].mean(axis=-1)
-        end = v[..., -2:].mean(axis=-1)
-        # A neighbouring marker's black border within the profile (bracelet markers a few
-        # millimetres apart) makes the outer side dip again: then integrate only up to the
-        # brightest sample between the two, and take it as the white level.
-        centre = profile_points // 2
-        peak = centre + np.argmax(v[..., centre:], axis=-1)  # (M, 4, S)
-        top = np.take_along_axis(v, peak[..., None], axis=-1)[..., 0]
-        dips = end < top - 0.25 * (top - lo)
-        last = np.where(dips, peak, profile_points - 1)
-        hi = np.where(dips, top, end)
-        contrast = hi - lo
-        ok = contrast > 10.0  # (M, 4, S)
-        u = np.clip((v - lo[..., None]) / np.where(ok, contrast, 1.0)[..., None], 0.0, 1.0)
-        index = np.arange(profile_points)
-        u = np.where(index <= last[..., None], u, 0.0)
-        spacing = 2.0 * half / (profile_points - 1)
-        u_last = np.take_along_axis(u, last[..., None], axis=-1)[..., 0]
-        area = spacing[..., None] * (u.sum(axis=-1) - 0.5 * (u[..., 0] + u_last))
-        s_last = -half[..., None] + spacing[..., None] * last
-        e = s_last - area  # for a step at e: ∫_{-h}^{s_last} u ds = s_last − e
-        pts = along + e[..., None] * normal[:, :, None, :]  # (M, 4, S, 2)
-        weight = ok.astype(float)
-        valid &= np.all(weight.sum(axis=2) >= 4, axis=1)
-        weight[~valid] = 1.0  # keep the arithmetic finite; those markers are returned unrefined
-        point, direction = _fit_lines(pts, weight)
-        # Drop edge points far off their line (a data bit's edge, a specular spot) and refit.
-        across = np.stack([-direction[..., 1], direction[..., 0]], axis=-1)
-        residual = np.abs(np.sum((pts - point[:, :, None, :]) * across[:, :, None, :], axis=-1))
-        ranked = np.sort(np.where(weight > 0, residual, np.inf), axis=2)
-        middle = (weight.sum(axis=2).astype(int) - 1) // 2
-        scale = np.take_along_axis(ranked, middle[..., None], axis=2)[..., 0] * 1.4826  # median |residual|
-        trimmed = weight * (residual <= np.maximum(3.0 * scale, 0.05)[..., None])
-        refit = np.all(trimmed.sum(axis=2) >= 4, axis=1)
-        if refit.any():
-            p2, d2 = _fit_lines(pts[refit], trimmed[refit])
-            point[refit], direction[refit] = p2, d2
-        # Corner i is where edge i − 1 meets edge i: p_{i−1} + s d_{i−1} = p_i + r d_i.
-        dp, dn = direction[:, PREVIOUS], direction
-        det = -dp[..., 0] * dn[..., 1] + dp[..., 1] * dn[..., 0]
-        valid &= np.all(np.abs(det) > 1e-9, axis=1)
-        det = np.where(np.abs(det) > 1e-9, det, 1.0)
-        rhs = point - point[:, PREVIOUS]
-        s_prev = (-rhs[..., 0] * dn[..., 1] + rhs[..., 1] * dn[..., 0]) / det
-        new = point[:, PREVIOUS] + s_prev[..., None] * dp
-        step = np.linalg.norm(new - c, axis=2).max(axis=1)
-        valid &= step <= 0.25 * side
-        c = np.where(valid[:, None, None], new, c)
-        if np.all(step[valid] < 0.01):
+        # Only markers still moving take another pass.
+        idx = np.flatnonzero(active & valid)
+        if idx.size == 0:
             break
-    del rows
+        new, ok, step = _refine_pass(gray, c[idx], bits, t_along, k, profile_bits, profile_points)
+        ok &= step <= 0.25 * side[idx]
+        c[idx] = np.where(ok[:, None, None], new, c[idx])
+        valid[idx] &= ok
+        active[idx] = step >= 0.01  # converged markers stop
     out = np.where(valid[:, None, None], c, initial).astype(np.float32)
     return out[0] if single else out
+
+
+def _refine_pass(
+    gray: np.ndarray,
+    c: np.ndarray,
+    bits: int,
+    t_along: np.ndarray,
+    k: np.ndarray,
+    profile_bits: float,
+    profile_points: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One pass of :func:`refine_corners_edges` on markers ``c (M, 4, 2)``: (new corners, valid, step)."""
+    valid = np.ones(c.shape[0], dtype=bool)
+    a = c
+    b = c[:, NEXT]  # edge i joins corner i to corner i + 1
+    lengths = np.linalg.norm(b - a, axis=2)  # (M, 4)
+    valid &= lengths.min(axis=1) >= 4.0
+    d = (b - a) / np.maximum(lengths, 1e-9)[..., None]
+    normal = np.stack([d[..., 1], -d[..., 0]], axis=2)
+    inward = np.sum(normal * (0.5 * (a + b) - c.mean(axis=1, keepdims=True)), axis=2) < 0
+    normal = np.where(inward[..., None], -normal, normal)  # outwards: black border to white margin
+    # Across edge i the border is one bit of the adjacent edges' length: a foreshortened
+    # marker has thinner borders in one direction than in the other.
+    bit = 0.5 * (lengths[:, PREVIOUS] + lengths[:, NEXT]) / bits
+    half = np.clip(profile_bits * bit, 1.0, 8.0)  # (M, 4)
+    offsets = half[..., None] * k  # (M, 4, K)
+    along = a[:, :, None, :] + t_along[None, None, :, None] * (b - a)[:, :, None, :]  # (M, 4, S, 2)
+    xy = along[:, :, :, None, :] + offsets[:, :, None, :, None] * normal[:, :, None, None, :]
+    v = _bilinear(gray, xy[..., 0], xy[..., 1])  # (M, 4, S, K), sampled from the full image
+    lo = v[..., :2].mean(axis=-1)
+    end = v[..., -2:].mean(axis=-1)
+    # A neighbouring marker's black border within the profile (bracelet markers a few
+    # millimetres apart) makes the outer side dip again: then integrate only up to the
+    # brightest sample between the two, and take it as the white level.
+    centre = profile_points // 2
+    peak = centre + np.argmax(v[..., centre:], axis=-1)  # (M, 4, S)
+    top = np.take_along_axis(v, peak[..., None], axis=-1)[..., 0]
+    dips = end < top - 0.25 * (top - lo)
+    last = np.where(dips, peak, profile_points - 1)
+    hi = np.where(dips, top, end)
+    contrast = hi - lo
+    ok = contrast > 10.0  # (M, 4, S)
+    u = np.clip((v - lo[..., None]) / np.where(ok, contrast, 1.0)[..., None], 0.0, 1.0)
+    index = np.arange(profile_points)
+    u = np.where(index <= last[..., None], u, 0.0)
+    spacing = 2.0 * half / (profile_points - 1)
+    u_last = np.take_along_axis(u, last[..., None], axis=-1)[..., 0]
+    area = spacing[..., None] * (u.sum(axis=-1) - 0.5 * (u[..., 0] + u_last))
+    s_last = -half[..., None] + spacing[..., None] * last
+    e = s_last - area  # for a step at e: ∫_{-h}^{s_last} u ds = s_last − e
+    pts = along + e[..., None] * normal[:, :, None, :]  # (M, 4, S, 2)
+    weight = ok.astype(float)
+    valid &= np.all(weight.sum(axis=2) >= 4, axis=1)
+    weight[~valid] = 1.0  # keep the arithmetic finite; those markers are returned unrefined
+    point, direction = _fit_lines(pts, weight)
+    # Drop edge points far off their line (a data bit's edge, a specular spot) and refit.
+    across = np.stack([-direction[..., 1], direction[..., 0]], axis=-1)
+    residual = np.abs(np.sum((pts - point[:, :, None, :]) * across[:, :, None, :], axis=-1))
+    ranked = np.sort(np.where(weight > 0, residual, np.inf), axis=2)
+    middle = (weight.sum(axis=2).astype(int) - 1) // 2
+    scale = np.take_along_axis(ranked, middle[..., None], axis=2)[..., 0] * 1.4826  # median |residual|
+    trimmed = weight * (residual <= np.maximum(3.0 * scale, 0.05)[..., None])
+    refit = np.all(trimmed.sum(axis=2) >= 4, axis=1)
+    if refit.any():
+        p2, d2 = _fit_lines(pts[refit], trimmed[refit])
+        point[refit], direction[refit] = p2, d2
+    # Corner i is where edge i − 1 meets edge i: p_{i−1} + s d_{i−1} = p_i + r d_i.
+    dp, dn = direction[:, PREVIOUS], direction
+    det = -dp[..., 0] * dn[..., 1] + dp[..., 1] * dn[..., 0]
+    valid &= np.all(np.abs(det) > 1e-9, axis=1)
+    det = np.where(np.abs(det) > 1e-9, det, 1.0)
+    rhs = point - point[:, PREVIOUS]
+    s_prev = (-rhs[..., 0] * dn[..., 1] + rhs[..., 1] * dn[..., 0]) / det
+    new = point[:, PREVIOUS] + s_prev[..., None] * dp
+    step = np.linalg.norm(new - c, axis=2).max(axis=1)
+    return new, valid, step
 
 
 def _fit_lines(points: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
