@@ -178,3 +178,18 @@ def test_bad_motion_files_name_the_file_and_line(tmp_path):
 )
 def test_hip_joint_centre_regressions(method, expected_mm):
     np.testing.assert_allclose(hip_joint_centre(0.25, 0.16, method) * 1000, expected_mm, atol=1e-9)
+
+
+def test_true_subject_hip_centres_follow_the_configured_regression():
+    for method in ("harrington", "bell"):
+        config = load_preset("ideal")
+        config = dataclasses.replace(config, anthropometry=dataclasses.replace(config.anthropometry, hjc_method=method))
+        session = simulate_session(config, duration=0.5, seed=1)
+        s = session.truth.sensors
+        expected = hip_joint_centre(
+            float(s["anthropometry__pelvis_width"]), float(s["anthropometry__pelvis_depth"]), method
+        )
+        np.testing.assert_allclose(session.truth.subject.hip_centre_r, expected)
+        np.testing.assert_allclose(session.truth.subject.hip_centre_l, expected * [1, 1, -1])
+        assert session.metadata["hjc_method"] == method
+        assert 0.2 < float(s["anthropometry__pelvis_width"]) < 0.3

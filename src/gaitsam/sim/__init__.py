@@ -44,6 +44,8 @@ What a simulated :class:`~gaitsam.session.Session` holds
     ``markers__true_position``, ``markers__true_quaternion`` (true marker pose at
     capture; :func:`true_marker_poses` gives them as 4×4), ``markers__flipped``,
     ``markers__blur_px`` (corner travel during the exposure);
+  - ``anthropometry__height``, ``__pelvis_width`` (inter-ASIS), ``__pelvis_depth``
+    (ASIS–PSIS) of the true subject (m), the hip centres following ``hjc_method``;
   - ``belt_speed``, ``imu_to_camera_offset`` (true), ``right_heel_strikes`` (true
     times), ``phase`` (gait phase at the IMU times, rad, 0 = right heel strike).
 

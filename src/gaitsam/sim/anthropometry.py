@@ -123,8 +123,17 @@ def _perturb_pose(T: np.ndarray, rng: np.random.Generator, position_std: float, 
     return T @ _pose(_random_rotation(rng, rotation_std_deg), rng.normal(0.0, position_std, 3))
 
 
-def sample_subject(config: AnthropometryConfig, rng: np.random.Generator, name: str = "simulated") -> Subject:
-    """Draw a true subject (skeleton and VIMU placement)."""
+def sample_subject(
+    config: AnthropometryConfig,
+    rng: np.random.Generator,
+    name: str = "simulated",
+    measures: dict[str, float] | None = None,
+) -> Subject:
+    """Draw a true subject (skeleton and VIMU placement).
+
+    ``measures``, when given, receives ``height``, ``pelvis_width`` and ``pelvis_depth``
+    (m), which the :class:`Subject` itself does not hold.
+    """
     H = config.height + (rng.normal(0.0, config.height_std) if config.height_std > 0 else 0.0)
 
     def ratio(mean: float) -> float:
@@ -142,6 +151,8 @@ def sample_subject(config: AnthropometryConfig, rng: np.random.Generator, name: 
     pelvis_width = ratio(config.pelvis_width_ratio) * H
     pelvis_depth = ratio(config.pelvis_depth_ratio) * H
     hjc = hip_joint_centre(pelvis_width, pelvis_depth, config.hjc_method)
+    if measures is not None:
+        measures.update(height=float(H), pelvis_width=float(pelvis_width), pelvis_depth=float(pelvis_depth))
     reference = Subject()
     subject = Subject(
         name=name,

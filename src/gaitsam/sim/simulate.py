@@ -136,7 +136,10 @@ class Simulator:
         template = load_template(
             mc.source, stride_time=mc.stride_time if mc.stride_time > 0 else None, left_phase=mc.left_phase
         )
-        true_subject = sample_subject(cfg.anthropometry, _rng(seed, "subject"), name=f"sim_{cfg.name}_{seed}")
+        measures: dict[str, float] = {}
+        true_subject = sample_subject(
+            cfg.anthropometry, _rng(seed, "subject"), name=f"sim_{cfg.name}_{seed}", measures=measures
+        )
         subject = calibrated_subject(true_subject, cfg.calibration, _rng(seed, "calibration"))
         model = LowerLimbModel(true_subject)
         setup = place_on_treadmill(template, model)
@@ -159,6 +162,7 @@ class Simulator:
         artefacts = build_artefacts(cfg.sta, _rng(seed, "sta"), Q)
         self.artefacts_ = artefacts
         sensors: dict[str, np.ndarray] = {"v": V, "a": A}
+        sensors.update({f"anthropometry__{k}": np.asarray(v) for k, v in measures.items()})
         imu: dict[str, ImuStream] = {}
         for u, unit in enumerate(UNIT_NAMES):
             art = None if artefacts is None else artefacts[unit]
@@ -285,6 +289,7 @@ class Simulator:
             "motion_filled": list(setup.template.filled),
             "stride_time": float(gait.stride_time),
             "imu_stream": cfg.imu.stream,
+            "hjc_method": cfg.anthropometry.hjc_method,
         }
         return Session(
             imu=imu,
