@@ -5,6 +5,8 @@ Behaviour, not speed: latency is measured by ``scripts/bench_online.py``.
 
 from __future__ import annotations
 
+import copy
+
 import gtsam
 import numpy as np
 import pytest
@@ -268,3 +270,47 @@ def test_online_settings_are_validated():
         Isam2Smoother(SmootherConfig(use_motion_prior=False, use_fourier=True))
     with pytest.raises(ConfigError, match="wildfire_threshold"):
         OnlineSettings(wildfire_threshold=-1.0)
+
+
+# --------------------------------------------------------------------------- realistic sessions (slow)
+@pytest.fixture(scope="module")
+def paper_session():
+    return simulate_session("paper2021", duration=8.0, seed=3)
+
+
+@pytest.mark.slow
+def test_smoothing_beats_filtering_on_a_noisy_session(paper_session):
+    stream = FixedLagSmoother().online(paper_session)
+    for item in paper_session.measurement_stream():
+        stream.push(item)
+    traj = stream.finish()
+    filtered = _errors(paper_session, traj.t, traj.diagnostics["q_filtered"])
+    smoothed = _errors(paper_session, traj.t, traj.q)
+    released = stream.smoothed_
+    at_lag = _errors(paper_session, np.array([e.t for e in released]), np.array([e.q for e in released]))
+    assert smoothed["mean_angle_rmsd_deg"] < filtered["mean_angle_rmsd_deg"]
+    assert at_lag["mean_angle_rmsd_deg"] < filtered["mean_angle_rmsd_deg"]
+    assert smoothed["mean_translation_rmsd_cm"] < 1.5
+    assert stream.counts_["imu_gaps"] == 0
+
+
+@pytest.mark.slow
+def test_a_unit_occluded_for_2_s_on_a_noisy_session_costs_a_bounded_error(paper_session):
+    base = FixedLagSmoother().estimate(paper_session)
+    occluded = copy.copy(paper_session)
+    m = paper_session.markers
+    occluded.markers = m.select(~((m.unit == "heel_l") & (m.t >= 3.0) & (m.t < 5.0)))
+    traj = FixedLagSmoother().estimate(occluded)
+    offset = float(paper_session.truth.sensors["imu_to_camera_offset"])
+    keep = (paper_session.truth.t + offset >= 3.0) & (paper_session.truth.t + offset < 5.0)
+    t_ref, q_ref = paper_session.truth.t[keep], paper_session.truth.q[keep]
+
+    def mean_rmsd(tr):
+        return joint_errors(tr.t - offset, tr.q, t_ref, q_ref)["mean_angle_rmsd_deg"]
+
+    assert np.all(np.isfinite(traj.q))
+    # Dead reckoning through a whole swing costs degrees, not tens of degrees (measured: 3.6°).
+    assert mean_rmsd(traj) - mean_rmsd(base) < 5.0
+    # Seen again, the leg comes back to the unoccluded estimate.
+    after = base.t > 6.0
+    np.testing.assert_allclose(np.rad2deg(traj.q[after]), np.rad2deg(base.q[after]), atol=3.0)

@@ -109,7 +109,7 @@ class OnlineSettings:
     """
 
     smoothed_lag_s: float = 0.5
-    marginalize_every_s: float = 0.5
+    marginalize_every_s: float = 1.0
     relinearize: bool = False
     wildfire_threshold: float = 0.01
     node_merge_tolerance_s: float = 0.002
@@ -589,6 +589,10 @@ class OnlineSmootherStream(OnlineEstimator):
         if len(obs) == 0:
             return []
         poses = obs.poses()
+        has_alt = np.all(np.isfinite(obs.alt_position), axis=1) & np.all(np.isfinite(obs.alt_quaternion), axis=1)
+        alternatives = np.full((len(obs), 4, 4), np.nan)
+        if np.any(has_alt):  # one batched conversion per frame (SciPy's per-call cost dominates)
+            alternatives[has_alt] = pose_from_position_quat(obs.alt_position[has_alt], obs.alt_quaternion[has_alt])
         w_T_camera = self.cameras.get(frame.camera)
         out = []
         for i in range(len(obs)):
@@ -596,9 +600,7 @@ class OnlineSmootherStream(OnlineEstimator):
             if unit not in self.units or (unit, role) not in self.imu_T_marker:
                 continue
             z = poses[i]
-            alt = None
-            if np.all(np.isfinite(obs.alt_position[i])) and np.all(np.isfinite(obs.alt_quaternion[i])):
-                alt = pose_from_position_quat(obs.alt_position[i], obs.alt_quaternion[i])
+            alt = alternatives[i] if has_alt[i] else None
             cov = marker.marker_sigmas(
                 self._marker_rotation_sigma,
                 c.marker_position_sigma_m,
