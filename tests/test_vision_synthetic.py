@@ -236,3 +236,20 @@ def test_bracelet_file_and_subject_give_the_same_map(tmp_path):
     bad.write_text('dictionary = "DICT_99"\n[units.sacrum]\ncentral = 0\n')
     with pytest.raises(VisionError, match="unknown ArUco dictionary"):
         BraceletMap.load(bad)
+
+
+def test_lens_distortion_is_accounted_for():
+    """A wide-angle lens (k1 = −0.15): markers near the image corner still come out at their poses,
+    and ignoring the distortion would not (the pose uses the calibrated coefficients)."""
+    base = Camera.from_fov((1920, 1080), 70.0)
+    camera = Camera(base.camera_matrix, [-0.15, 0.04, 0.0, 0.0, 0.0], base.image_size, name="wide")
+    rng = np.random.default_rng(5)
+    p = np.array([1.05, 0.55, 2.0])  # ~8° inside the top-right corner of the view
+    R = marker_facing(p, 20.0, 45.0, 10.0)
+    image = render_markers(camera, {7: pose_matrix(R, p)}, MARKER_SIZE_M, DICT, noise_std=1.5, rng=rng)
+    d = MarkerDetector(camera, DICT, MARKER_SIZE_M).detect(image).detections_[0]
+    assert np.linalg.norm(d.c_T_marker[:3, 3] - p) < 0.005
+    assert angle_deg(d.c_T_marker[:3, :3], R) < 2.0
+    pinhole = Camera(camera.camera_matrix, np.zeros(5), camera.image_size)
+    wrong = MarkerDetector(pinhole, DICT, MARKER_SIZE_M).detect(image).detections_[0]
+    assert np.linalg.norm(wrong.c_T_marker[:3, 3] - p) > 0.05
