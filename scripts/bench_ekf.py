@@ -62,9 +62,9 @@ def run_trial(preset: str, seed: int, duration: float, methods: list[str], confi
         if method not in methods:
             continue
         est = make_estimator(method, configs.get(method), overrides)
-        wall = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         traj = est.estimate(session)
-        wall = time.perf_counter() - wall
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
         d = traj.diagnostics
         errors = joint_errors(traj.t, traj.q, session.truth.t, session.truth.q, skip_s=SKIP_S)
         out["methods"][label] = {
@@ -81,6 +81,8 @@ def run_trial(preset: str, seed: int, duration: float, methods: list[str], confi
             "filter_seconds": d["filter_seconds"],
             "wall_seconds": wall,
             "real_time_factor": duration / wall,
+            "cpu_seconds": cpu,
+            "real_time_factor_cpu": duration / cpu,
             "diverged": bool(d["diverged"]),
             "gated_rows": d.get("gated_rows", 0),
         }
@@ -125,6 +127,8 @@ def summarise(trials: list[dict]) -> dict:
             "step_time_p95_ms": float(np.median([r["step_time_p95_ms"] for r in runs])),
             "real_time_factor": float(np.median([r["real_time_factor"] for r in runs])),
             "wall_seconds_per_trial": float(np.median([r["wall_seconds"] for r in runs])),
+            "cpu_seconds_per_trial": float(np.median([r["cpu_seconds"] for r in runs])),
+            "real_time_factor_cpu": float(np.median([r["real_time_factor_cpu"] for r in runs])),
             "diverged_trials": int(sum(r["diverged"] for r in runs)),
             "paper": PAPER_HEADLINE.get(method),
         }
@@ -167,7 +171,7 @@ def main() -> None:
             "cpus": os.cpu_count(),
             "jobs": args.jobs,
             "load_average_at_end": os.getloadavg(),
-            "note": "shared 2-core machine: other jobs inflate step times; medians are the fairer figure",
+            "note": "shared 2-core machine: other jobs inflate wall times; CPU-time figures are fairer",
         },
         "total_wall_seconds": time.perf_counter() - wall,
         "summary": summarise(trials),
@@ -179,7 +183,8 @@ def main() -> None:
             f"{lab:22s} mean angle RMSD {s['mean_angle_rmsd_deg'][0]:.2f} ± {s['mean_angle_rmsd_deg'][1]:.2f} deg "
             f"(paper {s['paper']['mean_angle_rmsd_deg'] if s['paper'] else '-'}), CC {s['mean_angle_cc']:.2f}, "
             f"translations {s['mean_translation_rmsd_cm']:.2f} cm, knee {s['knee_rmsd_deg']:.1f} deg, "
-            f"step {s['step_time_median_ms']:.2f} ms, {s['real_time_factor']:.1f}x real time"
+            f"step {s['step_time_median_ms']:.2f} ms, {s['real_time_factor']:.1f}x real time "
+            f"({s['real_time_factor_cpu']:.1f}x on CPU time; {s['wall_seconds_per_trial']:.0f} s wall per trial)"
         )
     print(f"wrote {args.out}")
 

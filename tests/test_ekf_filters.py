@@ -131,6 +131,7 @@ def test_filters_converge_to_the_truth_on_ideal_data(ideal_session, cls, config_
     assert np.all(np.diagonal(traj.q_cov, axis1=1, axis2=2) > 0)
     d = traj.diagnostics
     assert d["nis"].shape == d["step_t"].shape and np.isfinite(d["nis"]).mean() > 0.99
+    assert d["innovation_rms_by_kind"].shape == (d["step_t"].size, len(d["innovation_kinds"]))
     for unit in ("sacrum", "heel_r", "heel_l"):
         assert d[f"residual_p_{unit}_rms"] < 0.01  # posterior tracking of the marker positions (m)
         assert d[f"residual_gyro_{unit}"].shape[1] == 4  # t + 3 axes
@@ -282,3 +283,15 @@ def test_fs_estimates_the_stride_pulsation(session4):
     assert traj.diagnostics["omega0_source"] == "imu"
     assert traj.diagnostics["omega0"] == pytest.approx(2 * np.pi * STRIDE_HZ, rel=0.03)
     assert traj.diagnostics["state_dimension"] == (1 + 2 * 4) * 18 + 1 + 9
+
+
+def test_trajectory_with_diagnostics_round_trips(tmp_path):
+    from gaitsam.trajectory import Trajectory
+
+    session = make_session(0.5)
+    traj = EkfCa().estimate(session)
+    back = Trajectory.load(traj.save(tmp_path / "trajectory.npz"))
+    np.testing.assert_array_equal(back.q, traj.q)
+    np.testing.assert_array_equal(back.q_cov, traj.q_cov)
+    np.testing.assert_array_equal(back.diagnostics["nis"], traj.diagnostics["nis"])
+    assert back.diagnostics["stepping"] == "camera" and back.method == "ekf-ca"

@@ -642,6 +642,7 @@ class StepLog:
     dof: list[int] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
     camera: list[bool] = field(default_factory=list)
+    innovation_rms: list[np.ndarray] = field(default_factory=list)  # per row kind, prior, before gating
 
 
 class EkfRun:
@@ -777,6 +778,10 @@ class EkfRun:
             knee_limit=self.knee_limit,
         )
         nis, dof = float("nan"), 0
+        innov = np.full(len(KIND_NAMES), np.nan)
+        for kind in np.unique(rows.kind):
+            innov[kind] = np.sqrt(np.mean(rows.innovation[rows.kind == kind] ** 2))
+        self.log.innovation_rms.append(innov)
         if len(rows) and self.gate is not None:
             rows = self._gated(rows)
         if len(rows):
@@ -857,6 +862,8 @@ class EkfRun:
             "nis_dof": np.asarray(self.log.dof),
             "step_seconds": seconds,
             "step_is_camera": np.asarray(self.log.camera),
+            "innovation_rms_by_kind": np.asarray(self.log.innovation_rms).reshape(-1, len(KIND_NAMES)),
+            "innovation_kinds": list(KIND_NAMES),
             "n_steps": int(seconds.size),
             "step_time_median_ms": float(np.median(seconds) * 1e3) if seconds.size else float("nan"),
             "step_time_p95_ms": float(np.percentile(seconds, 95) * 1e3) if seconds.size else float("nan"),
