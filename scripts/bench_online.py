@@ -34,6 +34,7 @@ import multiprocessing as mp
 import os
 import platform
 import resource
+import subprocess
 import time
 import tomllib
 from pathlib import Path
@@ -190,6 +191,16 @@ def _summary(runs: list[dict]) -> dict:
     return out
 
 
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=RESULTS.parent
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
@@ -214,6 +225,27 @@ def main(argv: list[str] | None = None) -> int:
 
     from gaitsam.io.atomic import atomic_write_text
 
+    def write(complete: bool) -> None:
+        doc = {
+            "benchmark": "online factor-graph smoothers (isam2, fixed-lag) on simulated paper2021 sessions",
+            "created": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
+            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+            "git_commit": _git_commit(),
+            "config": args.config or "SmootherConfig defaults",
+            "overrides": overrides,
+            "duration_s": args.duration,
+            "targets": {"update_p95_ms": 8.0, "update_p99_ms": 16.7, "growth": "none with trial length"},
+            "notes": [
+                "latency_cpu_ms is the pushing thread's CPU time per camera frame; latency_wall_ms also counts "
+                "time waiting for a CPU on a shared machine (see load_average_1min).",
+                "accuracy compares estimates (camera clock) with the truth shifted by the true IMU-to-camera offset.",
+            ],
+            "summary": _summary(runs),
+            "runs": runs,
+        }
+        doc["complete"] = complete
+        atomic_write_text(args.out, json.dumps(doc, indent=2) + "\n")
+
     runs = []
     context = mp.get_context("spawn")
     for seed in args.seeds:
@@ -230,23 +262,8 @@ def main(argv: list[str] | None = None) -> int:
                 f" | load {result['load_average_1min'][1]:.1f}",
                 flush=True,
             )
-    doc = {
-        "benchmark": "online factor-graph smoothers (isam2, fixed-lag) on simulated paper2021 sessions",
-        "created": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
-        "config": args.config or "SmootherConfig defaults",
-        "overrides": overrides,
-        "duration_s": args.duration,
-        "targets": {"update_p95_ms": 8.0, "update_p99_ms": 16.7, "growth": "none with trial length"},
-        "notes": [
-            "latency_cpu_ms is the pushing thread's CPU time per camera frame; latency_wall_ms also counts "
-            "time waiting for a CPU on a shared machine (see load_average_1min).",
-            "accuracy compares estimates (camera clock) with the truth shifted by the true IMU-to-camera offset.",
-        ],
-        "summary": _summary(runs),
-        "runs": runs,
-    }
-    atomic_write_text(args.out, json.dumps(doc, indent=2) + "\n")
+            write(complete=False)  # partial results survive an interrupted run
+    write(complete=True)
     print(f"wrote {args.out}")
     return 0
 
