@@ -243,6 +243,22 @@ def test_streaming_preintegration_refuses_an_interval_with_a_gap():
     np.testing.assert_allclose(still.velocity(), 0.0, atol=1e-12)
 
 
+def test_filtered_standard_deviation_is_reported_and_informed_by_the_data(ideal_session):
+    stream = FixedLagSmoother(SmootherConfig(**IDEAL_CONFIG), OnlineSettings(filtered_std=True)).online(ideal_session)
+    estimates = []
+    for item in ideal_session.measurement_stream():
+        if isinstance(item, CameraFrame) and item.t > 1.0:
+            break
+        estimate = stream.push(item)
+        if estimate is not None:
+            estimates.append(estimate)
+    std = np.array([e.q_std for e in estimates])
+    assert np.all(np.isfinite(std)) and np.all(std > 0)
+    # Well below the first node's prior (10°, 5 cm): the markers and IMU inform every DoF.
+    assert np.all(np.rad2deg(std[-1][[0, 1, 2, *range(6, 18)]]) < 5.0)
+    assert np.all(std[-1][3:6] < 0.02)
+
+
 def test_push_refuses_an_unknown_measurement(ideal_session):
     stream = FixedLagSmoother().online(ideal_session)
     with pytest.raises(TypeError, match="ImuSample or a CameraFrame"):

@@ -7,11 +7,16 @@ graph"), grown one camera node at a time:
   IMU-frame pose ``X(u, k)``, its world velocity ``W(u, k)`` and a bias ``B(u, k)``
   (one bias per node with a random walk: a bias shared by many nodes sits in every
   clique and makes reading an estimate cost time in proportion to the history,
-  ENGINEERING-NOTES);
+  ENGINEERING-NOTES; ``SmootherConfig.bias_interval`` is the batch smoother's);
 - marker observations as GTSAM's built-in robust ``PriorFactorPose3`` on ``X``;
 - IMU preintegration as the built-in ``ImuFactor`` plus a bias random walk;
 - the kinematic link, the mean-angle prior (paper c1), the knee-extension limit and
   the white-noise-on-acceleration motion prior (the smoother's form of EKF-CA).
+  Fourier periodicity and bracelet transforms as variables are batch-only.
+
+Times are on the camera clock: IMU samples are shifted by the session's
+``imu_to_camera_offset``, as the batch smoother does, and buffered until the camera
+frame that closes their interval arrives (:class:`StreamingPreintegrator`).
 
 Two traps of GTSAM's Python wrapper shape this module (ENGINEERING-NOTES):
 
@@ -21,7 +26,9 @@ Two traps of GTSAM's Python wrapper shape this module (ENGINEERING-NOTES):
   new node, and handed to iSAM2 as ``LinearContainerFactor``s of pre-whitened
   ``JacobianFactor``s.  The prediction propagates the last (q, q̇) with the motion
   model and each unit's NavState with its IMU preintegration, so the linearisation
-  point is within one frame of motion of the answer.
+  point is within one frame of motion of the answer.  Near full knee extension that
+  single linearisation can cross onto the hyperextended mirror branch of the leg, so
+  the predicted knee is kept flexed (``OnlineSettings.knee_branch_margin_deg``).
 - ``IncrementalFixedLagSmoother`` marginalises every variable whose timestamp left
   the window at *each* update, and each marginalisation re-eliminates the whole
   window (11 ms per frame with a 1 s lag here).  Variables are therefore stamped in
@@ -99,8 +106,8 @@ class OnlineSettings:
         cost but cost 0.2° of accuracy on paper2021.  At least 1 ms: nodes closer than
         that make the IMU and motion-prior factors numerically indeterminate.
     filtered_std : bool
-        Compute the marginal standard deviation of the filtered q (costs about a
-        millisecond per frame).
+        Compute the marginal standard deviation of the filtered q (one marginal
+        covariance query per frame, on top of the update).
     knee_branch_margin_deg : float or None
         The predicted knee is kept flexed by at least this much (OpenSim knee_angle ≤
         −margin) before the Python factors are linearised at it, so that the estimate
