@@ -133,7 +133,7 @@ def refine_corners_edges(
     bits: int,
     *,
     samples: int = 12,
-    iterations: int = 3,
+    iterations: int = 6,
     profile_bits: float = 0.55,
     profile_points: int = 15,
 ) -> np.ndarray:
@@ -185,7 +185,7 @@ def refine_corners_edges(
         ok &= step <= 0.25 * side[idx]
         c[idx] = np.where(ok[:, None, None], new, c[idx])
         valid[idx] &= ok
-        active[idx] = step >= 0.01  # converged markers stop
+        active[idx] = step >= 0.03  # converged: noise alone moves corners ~0.01 px per pass
     out = np.where(valid[:, None, None], c, initial).astype(np.float32)
     return out[0] if single else out
 
@@ -220,24 +220,27 @@ def _refine_pass(
     lo = v[..., :2].mean(axis=-1)
     end = v[..., -2:].mean(axis=-1)
     # A neighbouring marker's black border within the profile (bracelet markers a few
-    # millimetres apart) makes the outer side dip again: then integrate only up to the
-    # brightest sample between the two, and take it as the white level.
+    # millimetres apart) makes the outer side dip again before it reaches the white level.
     centre = profile_points // 2
     peak = centre + np.argmax(v[..., centre:], axis=-1)  # (M, 4, S)
     top = np.take_along_axis(v, peak[..., None], axis=-1)[..., 0]
     dips = end < top - 0.25 * (top - lo)
-    last = np.where(dips, peak, profile_points - 1)
-    hi = np.where(dips, top, end)
-    contrast = hi - lo
+    contrast = end - lo
     ok = contrast > 10.0  # (M, 4, S)
     u = np.clip((v - lo[..., None]) / np.where(ok, contrast, 1.0)[..., None], 0.0, 1.0)
-    index = np.arange(profile_points)
-    u = np.where(index <= last[..., None], u, 0.0)
     spacing = 2.0 * half / (profile_points - 1)
-    u_last = np.take_along_axis(u, last[..., None], axis=-1)[..., 0]
-    area = spacing[..., None] * (u.sum(axis=-1) - 0.5 * (u[..., 0] + u_last))
-    s_last = -half[..., None] + spacing[..., None] * last
-    e = s_last - area  # for a step at e: ∫_{-h}^{s_last} u ds = s_last − e
+    area = spacing[..., None] * (u.sum(axis=-1) - 0.5 * (u[..., 0] + u[..., -1]))
+    e = half[..., None] - area  # for a step at e: ∫_{-h}^{h} u ds = h − e
+    # The marker's white level: its brightest profile ends (a clean margin).  A profile
+    # ending well below it ran into a neighbour (or its blur) even without a visible dip.
+    lit = contrast.reshape(end.shape[0], -1) > 10.0
+    ranked = np.sort(np.where(lit, end.reshape(end.shape[0], -1), -np.inf), axis=1)  # lit ends last
+    n_lit = lit.sum(axis=1)
+    at_90 = ranked.shape[1] - n_lit + np.floor(0.9 * np.maximum(n_lit - 1, 0)).astype(int)
+    white = np.where(n_lit > 0, ranked[np.arange(end.shape[0]), at_90], end.reshape(end.shape[0], -1).max(axis=1))
+    contaminated = dips | (end < white[:, None, None] - 0.15 * (white[:, None, None] - lo))
+    if contaminated.any():
+        e, ok = _edges_beside_a_neighbour(v, lo, white, ok, contaminated, peak, offsets, e)
     pts = along + e[..., None] * normal[:, :, None, :]  # (M, 4, S, 2)
     weight = ok.astype(float)
     valid &= np.all(weight.sum(axis=2) >= 4, axis=1)
@@ -264,6 +267,49 @@ def _refine_pass(
     new = point[:, PREVIOUS] + s_prev[..., None] * dp
     step = np.linalg.norm(new - c, axis=2).max(axis=1)
     return new, valid, step
+
+
+def _edges_beside_a_neighbour(
+    v: np.ndarray,
+    lo: np.ndarray,
+    white: np.ndarray,
+    ok: np.ndarray,
+    dips: np.ndarray,
+    peak: np.ndarray,
+    offsets: np.ndarray,
+    e: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Edge points on profiles that run into a neighbouring marker before reaching white.
+
+    There the white level is not reached and the area under the profile is cut short, so
+    the edge is taken where the rising flank crosses half-way from this sample's black
+    level to the marker's ``white`` level.  The crossing is biased by a few hundredths of
+    a pixel at most for edges blurred over a pixel, against tenths of a pixel for the area
+    with the wrong white.  Samples with no such crossing are dropped.
+    """
+    im, ie, js = np.nonzero(dips)
+    profile = v[im, ie, js]  # (n, K)
+    level = 0.5 * (lo[im, ie, js] + white[im])
+    n_points = profile.shape[1]
+    index = np.arange(n_points - 1)
+    rising = (profile[:, :-1] < level[:, None]) & (profile[:, 1:] >= level[:, None])
+    rising &= index[None, :] < peak[im, ie, js][:, None]
+    # The crossing nearest the profile's middle (the predicted edge).
+    distance = np.where(rising, np.abs(index - (n_points - 1) / 2.0)[None, :], np.inf)
+    j = np.argmin(distance, axis=1)
+    usable = np.isfinite(level) & np.isfinite(distance[np.arange(j.size), j])
+    v0 = profile[np.arange(j.size), j]
+    v1 = profile[np.arange(j.size), j + 1]
+    fraction = (level - v0) / np.where(v1 > v0, v1 - v0, 1.0)
+    s = offsets[im, ie]  # (n, K)
+    s0 = s[np.arange(j.size), j]
+    s1 = s[np.arange(j.size), j + 1]
+    edge = s0 + np.clip(fraction, 0.0, 1.0) * (s1 - s0)
+    e = e.copy()
+    ok = ok.copy()
+    e[im, ie, js] = np.where(usable, edge, e[im, ie, js])
+    ok[im, ie, js] = usable
+    return e, ok
 
 
 def _fit_lines(points: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
