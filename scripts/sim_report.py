@@ -18,7 +18,9 @@ table.  It reports:
   perfect tracker would be left with: noise, bias, soft-tissue artefact and
   calibration errors), to set against the paper's tracking residuals of
   0.017 m/s² and 0.029 rad/s;
-- marker pose errors against the true marker poses, the flip rate;
+- marker pose errors against the true marker poses (flipped rows excluded), the
+  flip rate (the reported pose is the mirrored IPPE solution) and the rate of flips
+  whose marker normal is more than 10° off;
 - raw marker-derived stride lengths against the true ones (paper: 2.6 cm RMSD).
   Raw unit positions are the central marker, or a side marker carried to the
   central frame through the calibrated bracelet transform, averaged over the
@@ -83,7 +85,6 @@ def visibility(session: Session, events) -> dict:
     """Share of camera frames in which each marker is seen (all cameras' frames pooled),
     per 10 % of the cycle; ``any`` is any marker of the unit, by that camera."""
     obs = session.markers
-    offset = session.imu_to_camera_offset or 0.0
     sensors = session.truth.sensors
     # All captured frames of all cameras, on the IMU clock (their true capture times).
     out: dict = {}
@@ -117,7 +118,6 @@ def visibility(session: Session, events) -> dict:
                 "after_toe_off": float(seen_window.sum() / max(window.sum(), 1)),
             }
         out[unit] = entry
-    del offset
     return out
 
 
@@ -174,8 +174,15 @@ def marker_errors(session: Session) -> dict:
         R = quat_to_matrix(obs.quaternion[rows])
         dR = np.einsum("nji,njk->nik", W_true[rows, :3, :3], R)
         angle = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1))
+        mine = obs.unit == unit
+        normal_error = np.arccos(
+            np.clip(np.sum(obs.poses()[mine][:, :3, 2] * W_true[mine][:, :3, 2], axis=1), -1.0, 1.0)
+        )
         out[unit] = {
             "rows": int(np.sum(obs.unit == unit)),
+            "flip_rate_over_10_deg": float(np.mean(flipped[mine] & (normal_error > np.deg2rad(10.0))))
+            if np.any(mine)
+            else float("nan"),
             "position_error_rms_m": [_rms(dp[:, k]) for k in range(3)],
             "rotation_error_rms_deg": _rms(angle) * RAD2DEG,
             "flip_rate": float(np.mean(flipped[obs.unit == unit])) if np.any(obs.unit == unit) else float("nan"),

@@ -354,3 +354,16 @@ def test_body_occlusion_alone_hides_each_heel_from_the_opposite_camera():
     assert rows(session, "cam1", "heel_r") == rows(ideal, "cam1", "heel_r")
     for cam in ("cam0", "cam1"):
         assert rows(session, cam, "sacrum") == rows(ideal, cam, "sacrum")
+
+
+def test_natural_ippe_flips_and_their_resolution():
+    noisy = with_(IDEAL, "markers", corner_noise_px=0.3)
+    raw = simulate_session(noisy, duration=3.0, seed=4)
+    tracked = simulate_session(with_(noisy, "markers", flip_resolved_probability=1.0), duration=3.0, seed=4)
+    # 3.6 cm markers ~20 px wide: the mirrored solution often fits noisy corners better.
+    assert raw.truth.sensors["markers__flipped"].mean() > 0.1
+    assert not tracked.truth.sensors["markers__flipped"].any()
+    # Resolving swaps the two solutions, the detections stay the same.
+    np.testing.assert_array_equal(raw.markers.corners, tracked.markers.corners)
+    flipped = raw.truth.sensors["markers__flipped"]
+    np.testing.assert_allclose(raw.markers.alt_position[flipped], tracked.markers.position[flipped], atol=1e-12)

@@ -19,7 +19,10 @@ the paper) captures frames at its own times.  For each frame and marker:
    reported and the other is the ``alt_*`` pose.  Depth noise then grows with the
    squared distance and orientation noise with the viewing geometry, as in real
    ArUco data, and the flip happens by itself when noise makes the mirrored pose fit
-   better; ``flip_probability`` adds flips on top (main and alt swapped);
+   better.  A pipeline that tracks markers resolves most of these (it keeps the solution
+   nearer the previous frame's pose): ``flip_resolved_probability`` is the share of
+   natural flips so resolved; ``flip_probability`` adds flips on top (main and alt
+   swapped);
 4. with ``limb_radius > 0`` a marker is hidden when the other leg (thigh or shank, as
    a cylinder of that radius between its joint centres) crosses its line of sight:
    from behind the treadmill, the trailing leg hides the leading heel around heel
@@ -124,6 +127,9 @@ class MarkerObservationConfig:
         Random missed detection of a visible marker.
     flip_probability : float
         Extra IPPE flips: the mirrored pose reported as the main solution.
+    flip_resolved_probability : float
+        Share of the natural IPPE flips (the mirrored solution fitting the noisy corners
+        better) that the detection pipeline resolves, e.g. by temporal tracking.
     extrinsic_position_std, extrinsic_rotation_std_deg : float
         Error of the calibrated camera poses used to express marker poses in R0.
     timestamp_jitter_std : float
@@ -148,6 +154,7 @@ class MarkerObservationConfig:
     image_margin_px: float = 0.0
     miss_probability: float = 0.0
     flip_probability: float = 0.0
+    flip_resolved_probability: float = 0.0
     extrinsic_position_std: float = 0.0
     extrinsic_rotation_std_deg: float = 0.0
     timestamp_jitter_std: float = 0.0
@@ -304,6 +311,7 @@ def observe_marker(
     sigma = sigma * (1.0 + obs.blur_noise_gain * np.where(np.isfinite(blur), blur, 0.0))
     noisy = corners[idx] + rng.normal(size=(idx.size, 4, 2)) * sigma[idx, None, None]
     flip_extra = rng.random(idx.size) < obs.flip_probability
+    resolve = rng.random(idx.size) < obs.flip_resolved_probability
     exact = obs.corner_noise_px == 0.0
     main = np.empty((idx.size, 4, 4))
     alt = np.full((idx.size, 4, 4), np.nan)
@@ -332,6 +340,11 @@ def observe_marker(
                 d_main = np.linalg.norm(sols[0][:3, 2] - c_T_m[k, :3, 2])
                 d_alt = np.linalg.norm(sols[1][:3, 2] - c_T_m[k, :3, 2])
                 flipped[j] = d_main > d_alt
+                if flipped[j] and resolve[j]:
+                    # The pipeline keeps the solution nearer the (tracked) previous pose.
+                    main[j], alt[j] = alt[j].copy(), main[j].copy()
+                    err[j], alt_err[j] = alt_err[j], err[j]
+                    flipped[j] = False
         if flip_extra[j] and np.isfinite(alt[j]).all():
             main[j], alt[j] = alt[j].copy(), main[j].copy()
             err[j], alt_err[j] = alt_err[j], err[j]

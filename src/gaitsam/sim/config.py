@@ -160,8 +160,8 @@ def _check(config: SimConfig, source: str) -> SimConfig:
             raise SimConfigError(f"{source}: {key} = {value!r} must be ≥ 0")
 
     def probability(key: str, value: float) -> None:
-        if not 0.0 <= value < 1.0:
-            raise SimConfigError(f"{source}: {key} = {value!r} must be a probability in [0, 1)")
+        if not 0.0 <= value <= 1.0:
+            raise SimConfigError(f"{source}: {key} = {value!r} must be a probability in [0, 1]")
 
     positive("imu.rate_hz", config.imu.rate_hz)
     if config.imu.stream not in ("calibrated", "raw"):
