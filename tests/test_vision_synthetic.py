@@ -253,3 +253,33 @@ def test_lens_distortion_is_accounted_for():
     pinhole = Camera(camera.camera_matrix, np.zeros(5), camera.image_size)
     wrong = MarkerDetector(pinhole, DICT, MARKER_SIZE_M).detect(image).detections_[0]
     assert np.linalg.norm(wrong.c_T_marker[:3, 3] - p) > 0.05
+
+
+def test_default_bracelet_markers_millimetres_apart_keep_subpixel_corners():
+    """The default bracelet's markers are printed 3 mm apart, so each marker's edge blurs into
+    its neighbour's border (rendered without white margins, as the simulator does); the
+    refinement reads those edges against the marker's own white level."""
+    from gaitsam.subject import Subject
+
+    unit = Subject().units["heel_r"]
+    ids = unit.marker_ids
+    backwards = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    errors: dict[str, list[float]] = {role: [] for role in ids}
+    rng = np.random.default_rng(11)
+    for z_camera in (-0.35, 0.45):
+        camera = Camera.from_fov((1280, 720), 60.0, w_T_camera=look_at([-1.6, 0.55, z_camera], [0.0, 0.25, 0.0]))
+        detector = MarkerDetector(camera, DICT, MARKER_SIZE_M)
+        for yaw in (-12.0, -4.0, 4.0, 12.0):
+            R = Rotation.from_euler("y", yaw, degrees=True).as_matrix() @ backwards
+            w_T_unit = pose_matrix(R, [0.05 * yaw / 12.0, 0.3, 0.05])
+            poses = {ids[role]: w_T_unit @ unit.unit_T_marker(role) for role in ids}
+            image = render_markers(camera, poses, MARKER_SIZE_M, DICT, quiet_zone_bits=0, noise_std=2.0, rng=rng)
+            found = {d.marker_id: d for d in detector.detect(image).detections_}
+            for role, marker_id in ids.items():
+                if marker_id in found:
+                    truth = project_marker_corners(camera, poses[marker_id], MARKER_SIZE_M)
+                    errors[role].append(float(np.abs(found[marker_id].corners - truth).max()))
+    assert len(errors["central"]) == 8
+    assert np.median(errors["central"]) < 0.15 and max(errors["central"]) < 0.25
+    for role in ("left", "right"):
+        assert len(errors[role]) >= 5 and np.median(errors[role]) < 0.25
