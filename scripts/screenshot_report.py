@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -77,6 +78,8 @@ def main() -> int:
     if args.report is None:
         if args.out.exists():
             shutil.rmtree(args.out)  # a fresh demo, so the time includes every estimator
+        # The machine is shared: record its load so that the time can be read fairly.
+        record["load_average_before"] = list(os.getloadavg())
         start = time.perf_counter()
         # The console script beside this interpreter: exactly what a user types.
         gaitsam = Path(sys.executable).with_name("gaitsam")
@@ -87,8 +90,10 @@ def main() -> int:
             check=False,
         )
         record["demo_wall_time_s"] = time.perf_counter() - start
+        record["load_average_after"] = list(os.getloadavg())
+        record["cpu_count"] = os.cpu_count()
         record["demo_exit_code"] = done.returncode
-        record["demo_stdout_tail"] = done.stdout.splitlines()[-12:]
+        record["demo_stdout_tail"] = [line for line in done.stdout.splitlines() if "estimating:" not in line][-14:]
         print(done.stdout)
         if done.returncode != 0:
             print(done.stderr, file=sys.stderr)

@@ -65,7 +65,12 @@ def test_demo_as_the_user_runs_it(tmp_path, monkeypatch, capsys):
     assert all(re.fullmatch(r"\d+\.\d\d", v) for v in cells.values()), cells
     t2 = (out / "tables" / "table_ii.md").read_text()
     for m in expected:
-        assert re.search(rf"\| {re.escape(m)} \| \d+\.\d\d \|", t2), m
+        # Every method has a GDI per side; stride-length errors need strides matched to the truth's
+        # (a method whose events are off shows "—" there, and its matched/true counts say why).
+        row = next(line for line in t2.splitlines() if line.startswith(f"| {m} |"))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert all(re.fullmatch(r"\d+\.\d\d", c) for c in cells[-2:]), row
+        assert re.fullmatch(r"\d+/\d+ / \d+/\d+", cells[5]), row
     assert "report:" in capsys.readouterr().out
     # A second demo reuses the complete results.
     assert main(["demo"]) == 0

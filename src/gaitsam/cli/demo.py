@@ -169,7 +169,8 @@ def main(args: argparse.Namespace) -> int:
     for key in outcome.failed:
         print(f"  FAILED {key}: {outcome.errors[key]}", flush=True)
 
-    print("  writing the report (figures and tables)...", flush=True)
+    estimated = time.perf_counter()
+    print(f"  estimation and gait analysis: {estimated - start:.0f} s; writing the report...", flush=True)
     from gaitsam.report.html import run_report
 
     results = {}
@@ -198,5 +199,5 @@ def main(args: argparse.Namespace) -> int:
     print(f"results: {out / 'results' / folder.name}")
     print(f"tables:  {out / 'tables'} (table_i/ii/iii .csv .md .tex)")
     print(f"report:  {report}")
-    print(f"done in {time.perf_counter() - start:.0f} s")
+    print(f"report written in {time.perf_counter() - estimated:.0f} s; done in {time.perf_counter() - start:.0f} s")
     return 1 if outcome.failed else 0

@@ -217,19 +217,18 @@ def run_pair(pair: Pair, _session_ready: Any = None) -> dict:
     return {"pair": pair.key, "status": "done", "wall_time_s": wall}
 
 
-def pair_is_complete(pair: Pair) -> bool:
-    """True when the pair's results folder is complete, intact and from the same inputs."""
-    from gaitsam.results import RunOptions, pair_input_key, verify_results
+def pair_is_complete(pair: Pair, session_checksums: dict[str, str] | None = None) -> bool:
+    """True when the pair's results folder is complete, intact and from the same inputs.
+
+    ``session_checksums`` (from :func:`gaitsam.results.folder_checksums`) saves hashing
+    the session's files again for every method of the session.
+    """
+    from gaitsam.results import folder_checksums, input_key, verify_results
 
     if not Path(pair.session_folder, "session.toml").is_file() or not Path(pair.out).is_dir():
         return False
-    key = pair_input_key(
-        pair.session_folder,
-        pair.method,
-        config=pair.config,
-        overrides=pair.overrides,
-        options=RunOptions(**pair.options),
-    )
+    checksums = session_checksums if session_checksums is not None else folder_checksums(pair.session_folder)
+    key = input_key(checksums, pair.method, config=pair.config, overrides=pair.overrides, options=pair.options)
     return verify_results(pair.out, expected_key=key) is None
 
 
@@ -345,9 +344,14 @@ def run_study(
                 except Exception as e:
                     raise StudyError(f"simulating session {name} failed: {type(e).__name__}: {e}") from e
 
+        from gaitsam.results import folder_checksums
+
         todo = []
+        checksums: dict[str, dict[str, str]] = {}
         for pair in pairs:
-            if pair_is_complete(pair):
+            if pair.session_folder not in checksums and Path(pair.session_folder).is_dir():
+                checksums[pair.session_folder] = folder_checksums(pair.session_folder)
+            if pair_is_complete(pair, checksums.get(pair.session_folder)):
                 outcome.skipped.append(pair.key)
             else:
                 todo.append(pair)
@@ -373,7 +377,9 @@ def run_study(
                 future = next(running)
             except StopIteration:
                 break
-            except KeyboardInterrupt as e:  # Ctrl-C: let the running pairs finish
+            except KeyboardInterrupt as e:  # Ctrl-C: let the running pairs finish; twice: abandon them
+                if stop is not None:
+                    raise
                 stop = e
                 queue.clear()
                 say("stopping: waiting for the running pairs to finish (Ctrl-C again to abandon them)")
