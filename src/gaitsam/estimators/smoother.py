@@ -60,6 +60,8 @@ class SmootherConfig:
         that fits the prediction: the initial guess in the first pass (overriding the
         main solution only when it is implausible), then the previous pass's smoothed
         estimate (``flip_passes`` ≥ 2 re-solves with the re-chosen observations).
+        With the Cauchy kernel a second pass changed nothing on paper2021 (4.61° vs
+        4.62°, also with 10 % extra flips) and costs 40 %, so the default is one.
     bracelet_variables
         Side-marker transforms as variables with a calibration prior (else fixed).
     bracelet_rotation_sigma_deg, bracelet_position_sigma_m
@@ -111,7 +113,7 @@ class SmootherConfig:
     marker_kernel: str = "cauchy"
     marker_kernel_threshold: float = 1.0
     resolve_flips: bool = True
-    flip_passes: int = 2
+    flip_passes: int = 1
     bracelet_variables: bool = False
     bracelet_rotation_sigma_deg: float = 1.0
     bracelet_position_sigma_m: float = 0.001
@@ -150,7 +152,7 @@ class SmootherConfig:
     max_iterations: int = 30
     lambda_initial: float = 1e-3
     lambda_max: float = 1e6
-    relative_tolerance: float = 1e-4
+    relative_tolerance: float = 1e-3
     window_s: float = 70.0
     window_overlap_s: float = 4.0
     compute_covariance: bool = True
