@@ -117,3 +117,27 @@ def test_compare_cli_runs_a_study_and_resumes(analytic_session, tmp_path, capsys
     assert "0 run, 1 skipped, 0 failed" in capsys.readouterr().out
     manifest = json.loads((tmp_path / "out" / "results" / "walk" / "off1" / "COMPLETE").read_text())
     assert "coordinates.mot" in manifest["files"]
+
+
+def test_follow_stopped_by_ctrl_c_keeps_what_was_estimated(simulated_session, tmp_path, monkeypatch, capsys):
+    if "ekf-ca" not in available_methods():
+        pytest.skip("EKF-CA is not installed yet")
+    from gaitsam.session import Session
+
+    stream = Session.measurement_stream
+
+    def interrupted_stream(self):
+        for item in stream(self):
+            if item.t > 1.0:  # the operator presses Ctrl-C one second into the trial
+                raise KeyboardInterrupt
+            yield item
+
+    monkeypatch.setattr(Session, "measurement_stream", interrupted_stream)
+    out = tmp_path / "stopped"
+    argv = ["run", str(simulated_session), "--method", "ekf-ca", "--follow", "--as-fast-as-possible", "--out", str(out)]
+    assert main(argv) == 0
+    assert "stopped by Ctrl-C" in capsys.readouterr().out
+    res = RunResults.load(out)
+    assert res.diagnostics["online"]["interrupted"] is True
+    assert res.trajectory.t[-1] <= 1.0 + 1e-9
+    assert len(res.trajectory) > 10

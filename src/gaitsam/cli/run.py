@@ -103,6 +103,7 @@ def follow(session: Any, estimator: Any, *, paced: bool, out=None, quiet: bool =
     """Feed ``session`` to ``estimator.online`` one measurement at a time.
 
     Returns the finished trajectory and the run diagnostics (latencies, lateness).
+    Ctrl-C stops the feed; what was estimated until then is finished and returned.
     """
     from gaitsam.conventions import COORDINATE_INDEX, coordinates_to_display, opensim_to_clinical
 
@@ -115,39 +116,46 @@ def follow(session: Any, estimator: Any, *, paced: bool, out=None, quiet: bool =
     t0_session = None
     wall0 = time.perf_counter()
     next_print = 0.0
-    for item in session.measurement_stream():
-        if t0_session is None:
-            t0_session = item.t
-            wall0 = time.perf_counter()
-        if paced:
-            due = wall0 + (item.t - t0_session)
-            wait = due - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-            else:
-                lateness.append(-wait)
-        start = time.perf_counter()
-        estimate = online.push(item)
-        latencies.append(time.perf_counter() - start)
-        if estimate is not None:
-            n_estimates += 1
-            estimate_latencies.append(latencies[-1])
-            if not quiet and item.t - t0_session >= next_print:
-                next_print += 1.0
-                shown = coordinates_to_display(opensim_to_clinical(np.asarray(estimate.q)))
-                parts = [f"{label} {shown[COORDINATE_INDEX[c]]:6.1f}°" for c, label in SHOWN_COORDINATES]
-                recent = latency_statistics(np.array(estimate_latencies[-200:]))
-                print(
-                    f"t = {estimate.t:7.2f} s  " + "  ".join(parts) + f"  | p95 latency {recent['p95_ms']:.1f} ms",
-                    file=out,
-                    flush=True,
-                )
+    interrupted = False
+    try:
+        for item in session.measurement_stream():
+            if t0_session is None:
+                t0_session = item.t
+                wall0 = time.perf_counter()
+            if paced:
+                due = wall0 + (item.t - t0_session)
+                wait = due - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+                else:
+                    lateness.append(-wait)
+            start = time.perf_counter()
+            estimate = online.push(item)
+            latencies.append(time.perf_counter() - start)
+            if estimate is not None:
+                n_estimates += 1
+                estimate_latencies.append(latencies[-1])
+                if not quiet and item.t - t0_session >= next_print:
+                    next_print += 1.0
+                    shown = coordinates_to_display(opensim_to_clinical(np.asarray(estimate.q)))
+                    parts = [f"{label} {shown[COORDINATE_INDEX[c]]:6.1f}°" for c, label in SHOWN_COORDINATES]
+                    recent = latency_statistics(np.array(estimate_latencies[-200:]))
+                    print(
+                        f"t = {estimate.t:7.2f} s  " + "  ".join(parts) + f"  | p95 latency {recent['p95_ms']:.1f} ms",
+                        file=out,
+                        flush=True,
+                    )
+    except KeyboardInterrupt:
+        # Ctrl-C ends the live session: keep and write what was estimated so far.
+        interrupted = True
+        print("stopped by Ctrl-C: finishing with the measurements received so far", file=out, flush=True)
     wall = time.perf_counter() - wall0
     trajectory = online.finish()
     span = float(trajectory.t[-1] - trajectory.t[0]) if len(trajectory) > 1 else 0.0
     diag = {
         "online": {
             "paced": paced,
+            "interrupted": interrupted,
             "measurements": len(latencies),
             "estimates": n_estimates,
             "latency": latency_statistics(np.array(latencies)),
