@@ -251,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", nargs="+", default=list(OFFLINE_METHODS))
     parser.add_argument("--robustness-seeds", type=int, nargs="*", default=None, help="default: all seeds")
     parser.add_argument("--robustness-methods", nargs="*", default=["batch"])
+    parser.add_argument("--online-seeds", type=int, nargs="*", default=None, help="default: all seeds")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_smoother.json")
     args = parser.parse_args(argv)
 
@@ -282,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
                 jobs += [
                     (run_offline, (folder, m, v, seed)) for m in args.robustness_methods for v in ("occlusion", "flips")
                 ]
-            jobs += [(run_online, (folder, m, seed)) for m in online_methods]
+            if args.online_seeds is None or seed in args.online_seeds:
+                jobs += [(run_online, (folder, m, seed)) for m in online_methods]
             for fn, job_args in jobs:
                 # One fresh process per run: its peak RSS is that run's alone.
                 with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
