@@ -71,7 +71,12 @@ def screenshot(browser: str, url: str, png: Path, window: tuple[int, int]) -> No
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--report", type=Path, default=None, help="screenshot this report instead of running the demo")
-    parser.add_argument("--out", type=Path, default=RESULTS / "demo", help="demo output folder")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path(tempfile.gettempdir()) / "gaitsam-screenshot-demo",
+        help="demo output folder (default: a folder in the system temp dir, to keep the checkout clean)",
+    )
     args = parser.parse_args()
 
     record: dict = {"python": sys.version.split()[0], "platform": platform.platform()}
