@@ -131,152 +131,22 @@ class Simulator:
         self.seed = int(seed)
 
     def simulate(self, duration: float, *, name: str | None = None) -> Session:
+        """One session of ``duration`` seconds (see :mod:`gaitsam.sim` for its content)."""
         cfg, seed = self.config, self.seed
-        mc = cfg.motion
-        template = load_template(
-            mc.source, stride_time=mc.stride_time if mc.stride_time > 0 else None, left_phase=mc.left_phase
-        )
-        measures: dict[str, float] = {}
-        true_subject = sample_subject(
-            cfg.anthropometry, _rng(seed, "subject"), name=f"sim_{cfg.name}_{seed}", measures=measures
-        )
-        subject = calibrated_subject(true_subject, cfg.calibration, _rng(seed, "calibration"))
-        model = LowerLimbModel(true_subject)
-        setup = place_on_treadmill(template, model)
-        rng_motion = _rng(seed, "motion")
-        gait = TreadmillGait(
-            setup.template,
-            cfg.variability,
-            rng_motion,
-            stride_time=mc.stride_time if mc.stride_time > 0 else None,
-            pelvis_height=setup.pelvis_height,
-            start_phase=float(rng_motion.uniform(0.0, 2 * np.pi)),
-        )
-        self.true_subject_, self.subject_, self.gait_, self.setup_ = true_subject, subject, gait, setup
-        self.model_ = model
-
-        # ---------------------------------------------------------------- truth at IMU times
+        setup, gait, measures = self._motion_and_subject()
+        # Truth at the IMU times (the IMU clock is the reference clock).
         rate = cfg.imu.rate_hz
         t_imu = np.arange(int(np.floor(duration * rate))) / rate
         Q, V, A = gait.evaluate(t_imu)
-        artefacts = build_artefacts(cfg.sta, _rng(seed, "sta"), Q)
-        self.artefacts_ = artefacts
+        self.artefacts_ = build_artefacts(cfg.sta, _rng(seed, "sta"), Q)
         sensors: dict[str, np.ndarray] = {"v": V, "a": A}
         sensors.update({f"anthropometry__{k}": np.asarray(v) for k, v in measures.items()})
-        imu: dict[str, ImuStream] = {}
-        for u, unit in enumerate(UNIT_NAMES):
-            art = None if artefacts is None else artefacts[unit]
-            truth = unit_truth(model, unit, t_imu, Q, V, A, art)
-            acc = simulate_sensor(truth.specific_force, rate, cfg.imu.accelerometer, _rng(seed, "imu", u, 0))
-            gyro = simulate_sensor(truth.gyro, rate, cfg.imu.gyroscope, _rng(seed, "imu", u, 1))
-            if cfg.imu.stream == "raw":
-                imu[unit] = ImuStream(t=t_imu, acc=acc.raw, gyro=gyro.raw)
-            else:
-                imu[unit] = ImuStream(t=t_imu, acc=acc.calibrated, gyro=gyro.calibrated)
-            sensors[f"{unit}__w_T_unit"] = truth.w_T_unit
-            sensors[f"{unit}__w_T_imu"] = truth.w_T_imu
-            sensors[f"{unit}__w_v_imu"] = truth.w_v_imu
-            sensors[f"{unit}__gyro"] = truth.gyro
-            sensors[f"{unit}__acc"] = truth.specific_force
-            for label, out in (("acc", acc), ("gyro", gyro)):
-                sensors[f"{unit}__{label}_raw"] = out.raw
-                sensors[f"{unit}__{label}_calibrated"] = out.calibrated
-                sensors[f"{unit}__{label}_white_noise"] = out.white_noise
-                sensors[f"{unit}__{label}_bias_walk"] = out.bias_walk
-                sensors[f"{unit}__{label}_saturated"] = out.saturated
-                sensors[f"{unit}__{label}_M"] = out.true_intrinsics.M
-                sensors[f"{unit}__{label}_b"] = out.true_intrinsics.b
-                sensors[f"{unit}__{label}_M_calibrated"] = out.estimated_intrinsics.M
-                sensors[f"{unit}__{label}_b_calibrated"] = out.estimated_intrinsics.b
-
-        # ---------------------------------------------------------------- cameras
-        clock = cfg.clock
-        rng_clock = _rng(seed, "clock")
-        offset = clock.imu_to_camera_offset
-        reported_offset = offset + rng_clock.normal(0.0, clock.offset_calibration_std) if clock.report_offset else None
-        rows: list[dict] = []
-        cameras: dict[str, np.ndarray] = {}
-        for c, cam_cfg in enumerate(cfg.cameras):
-            rng_cam = _rng(seed, "cameras", c)
-            w_T_cam = cam_cfg.w_T_camera()
-            w_T_cam_est = perturbed_extrinsics(w_T_cam, cfg.markers, rng_cam)
-            camera = cam_cfg.camera(w_T_cam)
-            cameras[cam_cfg.name] = w_T_cam_est
-            capture = capture_times(cam_cfg, cfg.markers, duration, offset, rng_cam)
-            sensors[f"camera__{cam_cfg.name}__w_T_camera"] = w_T_cam
-            sensors[f"camera__{cam_cfg.name}__camera_matrix"] = camera.camera_matrix
-            sensors[f"camera__{cam_cfg.name}__image_size"] = np.asarray(camera.image_size)
-            sensors[f"camera__{cam_cfg.name}__frame"] = capture.frame
-            sensors[f"camera__{cam_cfg.name}__t_true"] = capture.t_true
-            sensors[f"camera__{cam_cfg.name}__t_recorded"] = capture.t_recorded
-            half = 0.5 * cfg.markers.exposure_time
-            segments = tuple(true_subject.units[u].segment for u in UNIT_NAMES)
-            # The frame times, then the start and end of each exposure (for motion blur).
-            epochs = [capture.t_true] + ([capture.t_true - half, capture.t_true + half] if half > 0 else [])
-            motion = []
-            for t_epoch in epochs:
-                Qe, Ve, Ae = gait.evaluate(t_epoch)
-                motion.append((t_epoch, Qe, Ve, Ae, segment_poses(model, Qe, segments)))
-            limb_points = {}
-            if cfg.markers.limb_radius > 0:
-                Qf = motion[0][1]
-                for side in ("r", "l"):
-                    for joint in ("hip", "knee", "ankle"):
-                        point = f"{joint}_centre_{side}"
-                        limb_points[point] = model.point_positions_batch(Qf, point)
-            for u, unit in enumerate(UNIT_NAMES):
-                art = None if artefacts is None else artefacts[unit]
-                placement = true_subject.units[unit]
-                poses = [
-                    marker_poses(
-                        model,
-                        unit,
-                        unit_poses(model, unit, te, Qe, art, Ve, Ae, w_T_segment=T_seg[placement.segment]),
-                    )
-                    for te, Qe, Ve, Ae, T_seg in motion
-                ]
-                exposure = None
-                limbs = _occluding_limbs(model, unit, limb_points) if cfg.markers.limb_radius > 0 else []
-                for r, (role, w_T_marker) in enumerate(poses[0].items()):
-                    if half > 0:
-                        exposure = (poses[1][role], poses[2][role])
-                    occluded = None
-                    if limbs:
-                        occluded = occluded_by_limbs(
-                            w_T_cam[:3, 3], w_T_marker[:, :3, 3], limbs, cfg.markers.limb_radius
-                        )
-                    got = observe_marker(
-                        camera,
-                        w_T_cam,
-                        w_T_cam_est,
-                        w_T_marker,
-                        placement.marker_size,
-                        cfg.markers,
-                        _rng(seed, "markers", c, u, r),
-                        exposure,
-                        occluded,
-                    )
-                    rows.append(
-                        {
-                            "camera": cam_cfg.name,
-                            "unit": unit,
-                            "role": role,
-                            "marker_id": placement.marker_ids[role],
-                            "t": capture.t_recorded[got.index],
-                            "frame": capture.frame[got.index],
-                            "t_true": capture.t_true[got.index],
-                            "obs": got,
-                            "w_T_true": w_T_marker[got.index],
-                            "blur_px": got.blur_px[got.index],
-                        }
-                    )
-        markers, marker_truth = _assemble_markers(rows)
-        sensors.update(marker_truth)
+        imu = self._imu_streams(t_imu, Q, V, A, sensors)
+        markers, cameras, reported_offset = self._marker_observations(duration, sensors)
         sensors["belt_speed"] = np.asarray(setup.belt_speed)
-        sensors["imu_to_camera_offset"] = np.asarray(offset)
+        sensors["imu_to_camera_offset"] = np.asarray(cfg.clock.imu_to_camera_offset)
         sensors["right_heel_strikes"] = gait.heel_strike_times(duration)
         sensors["phase"] = gait.phase(t_imu)[0]
-
         metadata = {
             "name": name or f"sim_{cfg.name}_seed{seed}",
             "description": f"simulated treadmill walking, preset {cfg.name}, seed {seed}, {duration:g} s",
@@ -294,13 +164,160 @@ class Simulator:
         return Session(
             imu=imu,
             markers=markers,
-            subject=subject,
-            truth=SessionTruth(t=t_imu, q=Q, subject=true_subject, sensors=sensors),
+            subject=self.subject_,
+            truth=SessionTruth(t=t_imu, q=Q, subject=self.true_subject_, sensors=sensors),
             metadata=metadata,
             belt_speed=setup.belt_speed,
             cameras=cameras,
             imu_to_camera_offset=reported_offset,
         )
+
+    # ------------------------------------------------------------------ stages
+    def _motion_and_subject(self) -> tuple[TreadmillSetup, TreadmillGait, dict[str, float]]:
+        """The true and calibrated subjects, and the treadmill walking of the true one."""
+        cfg, seed = self.config, self.seed
+        mc = cfg.motion
+        stride_time = mc.stride_time if mc.stride_time > 0 else None
+        template = load_template(mc.source, stride_time=stride_time, left_phase=mc.left_phase)
+        measures: dict[str, float] = {}
+        self.true_subject_ = sample_subject(
+            cfg.anthropometry, _rng(seed, "subject"), name=f"sim_{cfg.name}_{seed}", measures=measures
+        )
+        self.subject_ = calibrated_subject(self.true_subject_, cfg.calibration, _rng(seed, "calibration"))
+        self.model_ = LowerLimbModel(self.true_subject_)
+        self.setup_ = place_on_treadmill(template, self.model_)
+        rng_motion = _rng(seed, "motion")
+        self.gait_ = TreadmillGait(
+            self.setup_.template,
+            cfg.variability,
+            rng_motion,
+            stride_time=stride_time,
+            pelvis_height=self.setup_.pelvis_height,
+            start_phase=float(rng_motion.uniform(0.0, 2 * np.pi)),
+        )
+        return self.setup_, self.gait_, measures
+
+    def _imu_streams(
+        self, t: np.ndarray, Q: np.ndarray, V: np.ndarray, A: np.ndarray, sensors: dict[str, np.ndarray]
+    ) -> dict[str, ImuStream]:
+        """Each unit's true kinematics and IMU streams; the truth goes into ``sensors``."""
+        cfg, seed = self.config, self.seed
+        imu: dict[str, ImuStream] = {}
+        for u, unit in enumerate(UNIT_NAMES):
+            art = None if self.artefacts_ is None else self.artefacts_[unit]
+            truth = unit_truth(self.model_, unit, t, Q, V, A, art)
+            acc = simulate_sensor(truth.specific_force, cfg.imu.rate_hz, cfg.imu.accelerometer, _rng(seed, "imu", u, 0))
+            gyro = simulate_sensor(truth.gyro, cfg.imu.rate_hz, cfg.imu.gyroscope, _rng(seed, "imu", u, 1))
+            if cfg.imu.stream == "raw":
+                imu[unit] = ImuStream(t=t, acc=acc.raw, gyro=gyro.raw)
+            else:
+                imu[unit] = ImuStream(t=t, acc=acc.calibrated, gyro=gyro.calibrated)
+            sensors[f"{unit}__w_T_unit"] = truth.w_T_unit
+            sensors[f"{unit}__w_T_imu"] = truth.w_T_imu
+            sensors[f"{unit}__w_v_imu"] = truth.w_v_imu
+            sensors[f"{unit}__gyro"] = truth.gyro
+            sensors[f"{unit}__acc"] = truth.specific_force
+            for label, out in (("acc", acc), ("gyro", gyro)):
+                sensors[f"{unit}__{label}_raw"] = out.raw
+                sensors[f"{unit}__{label}_calibrated"] = out.calibrated
+                sensors[f"{unit}__{label}_white_noise"] = out.white_noise
+                sensors[f"{unit}__{label}_bias_walk"] = out.bias_walk
+                sensors[f"{unit}__{label}_saturated"] = out.saturated
+                sensors[f"{unit}__{label}_M"] = out.true_intrinsics.M
+                sensors[f"{unit}__{label}_b"] = out.true_intrinsics.b
+                sensors[f"{unit}__{label}_M_calibrated"] = out.estimated_intrinsics.M
+                sensors[f"{unit}__{label}_b_calibrated"] = out.estimated_intrinsics.b
+        return imu
+
+    def _marker_observations(
+        self, duration: float, sensors: dict[str, np.ndarray]
+    ) -> tuple[MarkerObservations, dict[str, np.ndarray], float | None]:
+        """Every camera's marker rows, the calibrated camera poses and the reported clock offset."""
+        cfg, seed = self.config, self.seed
+        clock = cfg.clock
+        offset = clock.imu_to_camera_offset
+        rng_clock = _rng(seed, "clock")
+        reported_offset = offset + rng_clock.normal(0.0, clock.offset_calibration_std) if clock.report_offset else None
+        rows: list[dict] = []
+        cameras: dict[str, np.ndarray] = {}
+        for c, cam_cfg in enumerate(cfg.cameras):
+            rng_cam = _rng(seed, "cameras", c)
+            w_T_cam = cam_cfg.w_T_camera()
+            w_T_cam_est = perturbed_extrinsics(w_T_cam, cfg.markers, rng_cam)
+            camera = cam_cfg.camera(w_T_cam)
+            cameras[cam_cfg.name] = w_T_cam_est
+            capture = capture_times(cam_cfg, cfg.markers, duration, offset, rng_cam)
+            key = f"camera__{cam_cfg.name}__"
+            sensors[key + "w_T_camera"] = w_T_cam
+            sensors[key + "camera_matrix"] = camera.camera_matrix
+            sensors[key + "image_size"] = np.asarray(camera.image_size)
+            sensors[key + "frame"] = capture.frame
+            sensors[key + "t_true"] = capture.t_true
+            sensors[key + "t_recorded"] = capture.t_recorded
+            rows += self._camera_rows(c, camera, w_T_cam, w_T_cam_est, capture)
+        markers, marker_truth = _assemble_markers(rows)
+        sensors.update(marker_truth)
+        return markers, cameras, reported_offset
+
+    def _camera_rows(self, c: int, camera, w_T_cam: np.ndarray, w_T_cam_est: np.ndarray, capture) -> list[dict]:
+        """What camera ``c`` reports of every marker over its kept frames."""
+        cfg, seed, model, gait = self.config, self.seed, self.model_, self.gait_
+        half = 0.5 * cfg.markers.exposure_time
+        segments = tuple(self.true_subject_.units[u].segment for u in UNIT_NAMES)
+        # The frame times, then the start and end of each exposure (for motion blur).
+        epochs = [capture.t_true] + ([capture.t_true - half, capture.t_true + half] if half > 0 else [])
+        motion = []
+        for t_epoch in epochs:
+            Qe, Ve, Ae = gait.evaluate(t_epoch)
+            motion.append((t_epoch, Qe, Ve, Ae, segment_poses(model, Qe, segments)))
+        limb_points = {}
+        if cfg.markers.limb_radius > 0:
+            for side in ("r", "l"):
+                for joint in ("hip", "knee", "ankle"):
+                    point = f"{joint}_centre_{side}"
+                    limb_points[point] = model.point_positions_batch(motion[0][1], point)
+        rows = []
+        for u, unit in enumerate(UNIT_NAMES):
+            art = None if self.artefacts_ is None else self.artefacts_[unit]
+            placement = self.true_subject_.units[unit]
+            poses = [
+                marker_poses(
+                    model, unit, unit_poses(model, unit, te, Qe, art, Ve, Ae, w_T_segment=T_seg[placement.segment])
+                )
+                for te, Qe, Ve, Ae, T_seg in motion
+            ]
+            limbs = _occluding_limbs(model, unit, limb_points) if cfg.markers.limb_radius > 0 else []
+            for r, (role, w_T_marker) in enumerate(poses[0].items()):
+                exposure = (poses[1][role], poses[2][role]) if half > 0 else None
+                occluded = None
+                if limbs:
+                    occluded = occluded_by_limbs(w_T_cam[:3, 3], w_T_marker[:, :3, 3], limbs, cfg.markers.limb_radius)
+                got = observe_marker(
+                    camera,
+                    w_T_cam,
+                    w_T_cam_est,
+                    w_T_marker,
+                    placement.marker_size,
+                    cfg.markers,
+                    _rng(seed, "markers", c, u, r),
+                    exposure,
+                    occluded,
+                )
+                rows.append(
+                    {
+                        "camera": camera.name,
+                        "unit": unit,
+                        "role": role,
+                        "marker_id": placement.marker_ids[role],
+                        "t": capture.t_recorded[got.index],
+                        "frame": capture.frame[got.index],
+                        "t_true": capture.t_true[got.index],
+                        "obs": got,
+                        "w_T_true": w_T_marker[got.index],
+                        "blur_px": got.blur_px[got.index],
+                    }
+                )
+        return rows
 
 
 def _occluding_limbs(model: LowerLimbModel, unit: str, points: dict[str, np.ndarray]) -> list:
