@@ -157,3 +157,37 @@ def test_cli_camera_calibrate_from_a_video_of_the_board(tmp_path, calibration_im
     assert "board.avi#3" in capsys.readouterr().out
     camera = Camera.load(out)
     assert camera.fx == pytest.approx(452.5, rel=0.02) and camera.cy == pytest.approx(277.8, rel=0.02)
+
+
+def test_marker_corners_on_real_photos_agree_with_the_charuco_board_model(calibration_images):
+    """Real-photo check of the corner refinement: the ChArUco board's ArUco markers have known
+    positions on the board, whose pose in each photo the chessboard corners give (calibration).
+    gaitsam's edge-line corners sit closer to the model than OpenCV's refinements."""
+    board = TUTORIAL_BOARD.board()
+    views = list(read_images(calibration_images))
+    detector = cv2.aruco.CharucoDetector(board)
+    object_points, image_points = [], []
+    for _, image in views:
+        corners, ids, _, _ = detector.detectBoard(image)
+        obj, img = board.matchImagePoints(corners, ids)
+        object_points.append(obj)
+        image_points.append(img)
+    _, K, dist, rvecs, tvecs = cv2.calibrateCamera(object_points, image_points, (640, 480), None, None)
+    camera = Camera(K, dist.ravel(), (640, 480))
+    board_corners = {int(i): np.asarray(c, dtype=float) for i, c in zip(board.getIds().ravel(), board.getObjPoints())}
+
+    def rms_error(refinement: str) -> float:
+        errors = []
+        for (_, image), rvec, tvec in zip(views, rvecs, tvecs, strict=True):
+            found = MarkerDetector(camera, "DICT_6X6_250", 0.02, corner_refinement=refinement).detect(image)
+            for d in found.detections_:
+                model, _ = cv2.projectPoints(board_corners[d.marker_id], rvec, tvec, K, dist)
+                errors.append(np.linalg.norm(d.corners - model.reshape(4, 2), axis=1))
+        e = np.concatenate(errors)
+        assert e.size >= 250  # 17 markers × 4 corners in each of the 4 photos, nearly all found
+        return float(np.sqrt(np.mean(e**2)))
+
+    ours = rms_error("edges")
+    assert ours < 0.65
+    for refinement in ("subpix", "contour", "none"):
+        assert ours < 0.8 * rms_error(refinement), refinement
