@@ -199,6 +199,7 @@ def detect_video(
     progress: bool | None = None,
     downscale: float = 1.0,
     roi_tracking: bool = True,
+    position: int = 0,
 ) -> tuple[list[tuple[int, float, list[MarkerDetection]]], VideoReport]:
     """Detect the bracelets' markers in every frame of one camera's video.
 
@@ -209,7 +210,7 @@ def detect_video(
     from gaitsam.vision.video import VideoReader
 
     sidecar = "auto" if timestamps is None else timestamps
-    reader = VideoReader(video, timestamps=sidecar, progress=progress, gray=True, warn=False)
+    reader = VideoReader(video, timestamps=sidecar, progress=progress, gray=True, warn=False, position=position)
     if reader.image_size != camera.image_size:
         raise VisionError(
             f"{video}: frames are {reader.image_size[0]}×{reader.image_size[1]} but camera {camera.name!r} "
@@ -290,8 +291,8 @@ def detect_videos(
         pool = ThreadPoolExecutor(n_workers)
     with pool:
         futures = [
-            pool.submit(detect_video, video, camera, bracelets, timestamps=sidecar, **kwargs)
-            for video, camera, sidecar in zip(videos, cameras, timestamps, strict=True)
+            pool.submit(detect_video, video, camera, bracelets, timestamps=sidecar, position=k, **kwargs)
+            for k, (video, camera, sidecar) in enumerate(zip(videos, cameras, timestamps, strict=True))
         ]
         results = [f.result() for f in futures]
     fusion = MarkerStreamFusion(bracelets)

@@ -137,6 +137,8 @@ class VideoReader:
     warn : bool
         Also issue :class:`VideoWarning` for each message (callers that report
         :attr:`messages_` themselves turn this off).
+    position : int
+        Line of the progress bar, so that videos read at the same time keep their own.
 
     Attributes (after iteration)
     ----------------------------
@@ -161,6 +163,7 @@ class VideoReader:
         progress: bool | None = None,
         gray: bool = False,
         warn: bool = True,
+        position: int = 0,
     ) -> None:
         self.path = Path(path)
         if not self.path.is_file():
@@ -184,6 +187,7 @@ class VideoReader:
         self.progress = progress
         self.gray = gray
         self.warn = warn
+        self.position = position
 
     def _open(self) -> tuple[cv2.VideoCapture, bool, np.ndarray | None]:
         """The capture, whether it yields the decoder's luma plane directly, and the first
@@ -219,7 +223,13 @@ class VideoReader:
         if show:
             from tqdm import tqdm
 
-            bar = tqdm(total=self.frame_count or None, desc=self.path.name, unit="frame", file=sys.stderr)
+            bar = tqdm(
+                total=self.frame_count or None,
+                desc=self.path.name,
+                unit="frame",
+                file=sys.stderr,
+                position=self.position,
+            )
         self.frames_read_ = 0
         self.truncated_ = False
         self.messages_: list[str] = []
