@@ -298,11 +298,9 @@ def timing(session: Session) -> dict:
         t_true = session.truth.sensors[f"camera__{cam}__t_true"]
         rows = session.markers.camera == cam
         rec = dict(zip(session.markers.frame[rows].tolist(), session.markers.t[rows].tolist()))
-        jitter = [
-            rec[f] - tt - float(session.truth.sensors["imu_to_camera_offset"])
-            for f, tt in zip(frames, t_true)
-            if f in rec
-        ]
+        offset = float(session.truth.sensors["imu_to_camera_offset"])
+        drift = 1e-6 * float(session.truth.sensors.get("clock_drift_ppm", 0.0))
+        jitter = [rec[f] - tt * (1 + drift) - offset for f, tt in zip(frames, t_true) if f in rec]
         expected = int(frames.max()) + 1 if frames.size else 0
         out[cam] = {
             "dropped_fraction": float(1 - frames.size / max(expected, 1)),
@@ -310,6 +308,7 @@ def timing(session: Session) -> dict:
         }
     out["imu_to_camera_offset_true_s"] = float(session.truth.sensors["imu_to_camera_offset"])
     out["imu_to_camera_offset_reported_s"] = session.imu_to_camera_offset
+    out["clock_drift_ppm"] = float(session.truth.sensors.get("clock_drift_ppm", 0.0))
     return out
 
 

@@ -367,3 +367,13 @@ def test_natural_ippe_flips_and_their_resolution():
     np.testing.assert_array_equal(raw.markers.corners, tracked.markers.corners)
     flipped = raw.truth.sensors["markers__flipped"]
     np.testing.assert_allclose(raw.markers.alt_position[flipped], tracked.markers.position[flipped], atol=1e-12)
+
+
+def test_clock_drift_alone_stretches_the_camera_clock():
+    drift = 200.0
+    session = simulate_session(with_(IDEAL, "clock", drift_ppm=drift), duration=5.0, seed=4)
+    s = session.truth.sensors
+    for cam in session.markers.camera_names():
+        t_true, t_rec = s[f"camera__{cam}__t_true"], s[f"camera__{cam}__t_recorded"]
+        slope = np.polyfit(t_true, t_rec - t_true, 1)[0]
+        assert slope == pytest.approx(drift * 1e-6, rel=1e-6)

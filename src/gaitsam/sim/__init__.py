@@ -20,7 +20,7 @@ What a simulated :class:`~gaitsam.session.Session` holds
   clock: true time), intrinsically *calibrated* (or raw with ``imu.stream = "raw"``;
   both streams are in the truth);
 - ``markers``: marker observations per camera on the camera clock (true capture time
-  + ``clock.imu_to_camera_offset`` + jitter), poses in R0 through the calibrated
+  + ``clock.imu_to_camera_offset`` + drift + jitter), poses in R0 through the calibrated
   camera extrinsics, with the IPPE alternative and the noisy corners;
 - ``subject``: the *calibrated* subject (the truth plus the preset's calibration
   errors; identical to the truth for ``ideal``);
@@ -46,7 +46,7 @@ What a simulated :class:`~gaitsam.session.Session` holds
     ``markers__blur_px`` (corner travel during the exposure);
   - ``anthropometry__height``, ``__pelvis_width`` (inter-ASIS), ``__pelvis_depth``
     (ASIS–PSIS) of the true subject (m), the hip centres following ``hjc_method``;
-  - ``belt_speed``, ``imu_to_camera_offset`` (true), ``right_heel_strikes`` (true
+  - ``belt_speed``, ``imu_to_camera_offset`` (true, at t = 0), ``clock_drift_ppm``, ``right_heel_strikes`` (true
     times), ``phase`` (gait phase at the IMU times, rad, 0 = right heel strike).
 
 Modules, one stage each: :mod:`.motion` (real gait → treadmill walking),

@@ -30,8 +30,9 @@ the paper) captures frames at its own times.  For each frame and marker:
 5. the pose is expressed in R0 through the *calibrated* camera extrinsics, which
    differ from the truth by ``extrinsic_position_std`` / ``extrinsic_rotation_std_deg``.
 
-Frame timestamps are on the camera clock: true capture time + clock offset +
-Gaussian jitter; frames are dropped at random with ``drop_probability``.
+Frame timestamps are on the camera clock: true capture time (scaled by the clock
+drift) + clock offset + Gaussian jitter; frames are dropped at random with
+``drop_probability``.
 With zero noise the reported pose is the exact truth.
 """
 
@@ -213,9 +214,17 @@ class CameraCapture:
 
 
 def capture_times(
-    config: CameraConfig, obs: MarkerObservationConfig, duration: float, clock_offset: float, rng: np.random.Generator
+    config: CameraConfig,
+    obs: MarkerObservationConfig,
+    duration: float,
+    clock_offset: float,
+    rng: np.random.Generator,
+    drift_ppm: float = 0.0,
 ) -> CameraCapture:
-    """True capture times in ``[0, duration)``, recorded (camera-clock) times and kept frames."""
+    """True capture times in ``[0, duration)``, recorded (camera-clock) times and kept frames.
+
+    Camera time = true time · (1 + drift) + offset + jitter.
+    """
     period = 1.0 / config.rate_hz
     frame = np.arange(int(np.floor((duration - config.start_time) / period)) + 1)
     t_true = config.start_time + frame * period
@@ -223,7 +232,8 @@ def capture_times(
     jitter = np.clip(rng.normal(0.0, obs.timestamp_jitter_std, frame.size), -0.4 * period, 0.4 * period)
     dropped = rng.random(frame.size) < obs.drop_probability
     keep &= ~dropped
-    return CameraCapture(frame=frame[keep], t_true=t_true[keep], t_recorded=(t_true + clock_offset + jitter)[keep])
+    recorded = t_true * (1.0 + 1e-6 * drift_ppm) + clock_offset + jitter
+    return CameraCapture(frame=frame[keep], t_true=t_true[keep], t_recorded=recorded[keep])
 
 
 def perturbed_extrinsics(w_T_camera: np.ndarray, obs: MarkerObservationConfig, rng: np.random.Generator) -> np.ndarray:

@@ -57,7 +57,10 @@ class ClockConfig:
     Attributes
     ----------
     imu_to_camera_offset : float
-        True offset (s): camera time = IMU time + offset.
+        True offset (s) at t = 0: camera time = IMU time · (1 + drift) + offset.
+    drift_ppm : float
+        Rate difference of the two crystal clocks (parts per million; typical
+        oscillators differ by 10–100 ppm, i.e. 0.6–6 ms per minute).
     report_offset : bool
         Write the offset into the session, as a time-offset calibration would.
     offset_calibration_std : float
@@ -65,6 +68,7 @@ class ClockConfig:
     """
 
     imu_to_camera_offset: float = 0.0
+    drift_ppm: float = 0.0
     report_offset: bool = True
     offset_calibration_std: float = 0.0
 

@@ -145,6 +145,7 @@ class Simulator:
         markers, cameras, reported_offset = self._marker_observations(duration, sensors)
         sensors["belt_speed"] = np.asarray(setup.belt_speed)
         sensors["imu_to_camera_offset"] = np.asarray(cfg.clock.imu_to_camera_offset)
+        sensors["clock_drift_ppm"] = np.asarray(cfg.clock.drift_ppm)
         sensors["right_heel_strikes"] = gait.heel_strike_times(duration)
         sensors["phase"] = gait.phase(t_imu)[0]
         metadata = {
@@ -246,7 +247,7 @@ class Simulator:
             w_T_cam_est = perturbed_extrinsics(w_T_cam, cfg.markers, rng_cam)
             camera = cam_cfg.camera(w_T_cam)
             cameras[cam_cfg.name] = w_T_cam_est
-            capture = capture_times(cam_cfg, cfg.markers, duration, offset, rng_cam)
+            capture = capture_times(cam_cfg, cfg.markers, duration, offset, rng_cam, clock.drift_ppm)
             key = f"camera__{cam_cfg.name}__"
             sensors[key + "w_T_camera"] = w_T_cam
             sensors[key + "camera_matrix"] = camera.camera_matrix
