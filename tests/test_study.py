@@ -157,6 +157,9 @@ def test_study_file_errors_name_the_field(tmp_path):
     path.write_text('[sweep]\npresets = ["treadmill"]\nseeds = ["one"]\n[[methods]]\nname = "batch"\n')
     with pytest.raises(StudyError, match=r"seeds = \['one'\]: give a list of integers"):
         load_study(path)
+    path.write_text('[sweep]\npresets = ["paper2021"]\nsubjects = ["nobody.toml"]\n[[methods]]\nname = "batch"\n')
+    with pytest.raises(StudyError, match=r"subjects\[0\] = 'nobody.toml'.*not found"):
+        load_study(path)
 
 
 @pytest.mark.usefixtures("offset_method")

@@ -212,6 +212,17 @@ def _parse_sweep(path: Path, base: Path, sweep: Any) -> SweepSpec:
         if not p.is_file():
             raise _fail(path, f"[sweep] subjects[{i}] = {s!r}: {p} not found; give a subject TOML or 'default'")
         resolved.append(str(p))
+    if any(s != "default" for s in resolved):
+        import inspect
+
+        from gaitsam.sim.simulate import simulate_session
+
+        if "subject" not in inspect.signature(simulate_session).parameters:
+            raise _fail(
+                path,
+                "[sweep] subjects: this version's simulator draws each subject from the preset's anthropometry "
+                "(one per seed); use subjects = ['default'] and vary seeds or presets",
+            )
     duration = sweep.get("duration", 10.0)
     if not isinstance(duration, int | float) or duration <= 0:
         raise _fail(path, f"[sweep] duration = {duration!r}: give seconds > 0")
