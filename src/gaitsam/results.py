@@ -43,7 +43,6 @@ from typing import Any
 import numpy as np
 
 from gaitsam import __version__
-from gaitsam.conventions import COORDINATE_NAMES
 from gaitsam.io.atomic import atomic_directory, atomic_write_text
 from gaitsam.io.opensim import write_coordinates
 from gaitsam.trajectory import Trajectory
@@ -708,7 +707,6 @@ def run_session(
 
 
 __all__ = [
-    "COORDINATE_NAMES",
     "MANIFEST_FILE",
     "ResultsError",
     "RunOptions",
