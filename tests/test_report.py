@@ -111,7 +111,15 @@ def test_html_report_is_self_contained_with_tables_and_figures(two_runs, session
     images = re.findall(r"data:image/png;base64,([A-Za-z0-9+/=]+)", html)
     assert len(images) >= 5
     assert all(base64.b64decode(img)[:4] == b"\x89PNG" for img in images)
-    for caption in ("clinical kinematics", "paper Fig. 7", "paper Fig. 8", "paper Fig. 6", "Marker visibility"):
+    for caption in (
+        "clinical kinematics",
+        "paper Fig. 7",
+        "paper Fig. 8",
+        "paper Fig. 6",
+        "Marker visibility",
+        "Spatio-temporal parameters",
+        "Tracking residuals",
+    ):
         assert caption in html
     # Table I of this session: A is the truth (RMSD 0), B is 2° off on every angle.
     row = re.search(r"<tr><td>Hip Flex\./Ext\.</td><td>deg</td><td>([^<]+)</td><td>([^<]+)</td><td>([^<]+)</td>", html)

@@ -631,7 +631,7 @@ class RunResults:
             for row in strides:
                 for k, v in row.items():
                     try:
-                        row[k] = float(v)
+                        row[k] = int(v) if k == "index" else float(v)
                     except ValueError:
                         pass
         return cls(

@@ -105,6 +105,49 @@ def _summary_table(results: dict[str, Any]) -> str:
     return f"<table><caption>Summary per method</caption><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def _spatiotemporal_table(results: dict[str, Any]) -> str:
+    """Spatio-temporal parameters per method and side (mean ± SD over strides), from ``strides.csv``."""
+    from gaitsam.gait.strides import Stride, StrideError, spatiotemporal_summary
+
+    fields = (
+        ("stride_time_s", "stride time (s)", 1.0, 2),
+        ("cadence_steps_per_min", "cadence (steps/min)", 1.0, 1),
+        ("stance_percent", "stance (%)", 1.0, 1),
+        ("stride_length_m", "stride length (m)", 1.0, 3),
+        ("step_width_m", "step width (cm)", 100.0, 1),
+    )
+    cols = ["method", "side", "strides"] + [label for _, label, _, _ in fields]
+    rows = []
+    for label, res in results.items():
+        if not res.strides:
+            continue
+        try:
+            summary = spatiotemporal_summary([Stride(**{**r, "side": str(r["side"])}) for r in res.strides])
+        except (StrideError, TypeError, ValueError):
+            continue
+        for side in ("r", "l"):
+            stats = summary["sides"].get(side)
+            if not stats:
+                continue
+            row = [label, "right" if side == "r" else "left", str(summary["n_strides"][side])]
+            for key, _, scale, digits in fields:
+                m, sd = stats[key]["mean"], stats[key]["sd"]
+                row.append(
+                    "—"
+                    if m is None
+                    else f"{m * scale:.{digits}f}" + ("" if sd is None else f" ± {sd * scale:.{digits}f}")
+                )
+            rows.append(row)
+    if not rows:
+        return ""
+    head = "".join(f"<th>{escape(c)}</th>" for c in cols)
+    body = "".join("<tr>" + "".join(f"<td>{escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return (
+        "<table><caption>Spatio-temporal parameters (mean ± SD over strides)</caption>"
+        f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    )
+
+
 def _residuals_table(results: dict[str, Any], session: Any) -> str:
     from gaitsam.report.figures import tracking_residuals
 
@@ -245,6 +288,7 @@ def run_report(
         # One session: the paired tests of Table III need at least two sessions (gaitsam compare).
         body.append(table_i(records, labels, p_values=False).to_html())
         body.append(table_ii(records, labels).to_html())
+    body.append(_spatiotemporal_table(results))
     notes = sorted({n for res in results.values() for n in res.diagnostics.get("gait_notes", [])})
     if notes:
         body.append("".join(f"<p class='note'>gait analysis: {escape(n)}</p>" for n in notes))
