@@ -54,3 +54,15 @@ def test_user_errors_are_clear(tmp_path, capsys):
     assert "none.mot" in capsys.readouterr().err
     assert main(["simulate", "--duration", "0", "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_a_saved_session_carries_the_configuration_that_rebuilds_it(tmp_path):
+    from gaitsam.sim import SimConfig, simulate_session
+
+    out = tmp_path / "sim"
+    assert main(["simulate", "--preset", "hard", "--duration", "1", "--seed", "7", "--out", str(out)]) == 0
+    saved = Session.load(out)
+    config = SimConfig.from_dict(saved.metadata["sim_config"], "session.toml [session.sim_config]")
+    again = simulate_session(config, duration=1.0, seed=saved.metadata["seed"])
+    np.testing.assert_array_equal(again.markers.position, saved.markers.position)
+    np.testing.assert_array_equal(again.imu["heel_l"].gyro, saved.imu["heel_l"].gyro)

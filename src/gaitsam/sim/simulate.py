@@ -161,6 +161,9 @@ class Simulator:
             "stride_time": float(gait.stride_time),
             "imu_stream": cfg.imu.stream,
             "hjc_method": cfg.anthropometry.hjc_method,
+            # The full configuration: SimConfig.from_dict(metadata["sim_config"]) and the
+            # seed rebuild this session exactly.
+            "sim_config": cfg.to_dict(),
         }
         return Session(
             imu=imu,
