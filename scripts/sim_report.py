@@ -10,7 +10,8 @@ table.  It reports:
 
 - marker visibility per unit and role (share of camera frames, all cameras pooled)
   over the gait cycle of that unit's foot (the right heel's cycle for the sacrum),
-  in 10 % bins, and right after toe-off:
+  in 10 % bins, and right after toe-off; ``any_camera``: some marker of the unit
+  seen by some camera (what a fusing estimator has):
   does the heel marker vanish after toe-off, as the paper reports?
 - IMU errors per unit: the empirical white-noise std, the total error of the
   calibrated stream against the true signal, and the *model residual* — measured
@@ -117,8 +118,38 @@ def visibility(session: Session, events) -> dict:
                 "per_10_percent_of_cycle": [round(float(x), 3) for x in per_bin],
                 "after_toe_off": float(seen_window.sum() / max(window.sum(), 1)),
             }
+        entry["any_camera"] = _any_camera_visibility(session, unit, strikes, to_fraction)
         out[unit] = entry
     return out
+
+
+def _any_camera_visibility(session: Session, unit: str, strikes: np.ndarray, to_fraction: float) -> dict:
+    """Share of the first camera's frames in which *some* camera saw *some* marker of the
+    unit within half a frame period: what an estimator fusing all cameras has."""
+    obs = session.markers
+    sensors = session.truth.sensors
+    cams = obs.camera_names()
+    reference = sensors[f"camera__{cams[0]}__t_true"]
+    half = 0.5 * float(np.median(np.diff(reference)))
+    seen_t = np.sort(sensors["markers__t_true"][obs.unit == unit])
+    if seen_t.size == 0:
+        seen = np.zeros(reference.size, dtype=bool)
+    else:
+        k = np.clip(np.searchsorted(seen_t, reference), 1, seen_t.size - 1)
+        nearest = np.minimum(np.abs(seen_t[k] - reference), np.abs(seen_t[k - 1] - reference))
+        seen = nearest <= half
+    frac = _cycle_fraction(reference, strikes)
+    ok = np.isfinite(frac)
+    total = np.histogram(frac[ok], bins=BINS, range=(0, 1))[0]
+    hit = np.histogram(frac[ok & seen], bins=BINS, range=(0, 1))[0]
+    window = ok & (frac >= to_fraction) & (frac < to_fraction + AFTER_TOE_OFF)
+    return {
+        "overall": float(seen[ok].mean()) if ok.any() else float("nan"),
+        "per_10_percent_of_cycle": [
+            round(float(x), 3) for x in np.where(total > 0, hit / np.maximum(total, 1), np.nan)
+        ],
+        "after_toe_off": float(seen[window].mean()) if window.any() else float("nan"),
+    }
 
 
 def _predictions(model: LowerLimbModel, truth, unit: str) -> tuple[np.ndarray, np.ndarray]:
@@ -334,10 +365,10 @@ def print_summary(report: dict) -> None:
     print("visibility per camera frame (mean over cameras) per 10 % of the foot's cycle; toe-off at the given %:")
     for unit, entry in report["visibility"].items():
         print(f"  {unit:7s} toe-off {entry['toe_off_percent']:5.1f} %")
-        for role in [*MARKER_ROLES, "any"]:
+        for role in [*MARKER_ROLES, "any", "any_camera"]:
             e = entry[role]
             bins = " ".join(f"{x:4.2f}" for x in e["per_10_percent_of_cycle"])
-            print(f"    {role:8s} {e['overall']:5.3f}  after TO {e['after_toe_off']:5.3f}  [{bins}]")
+            print(f"    {role:10s} {e['overall']:5.3f}  after TO {e['after_toe_off']:5.3f}  [{bins}]")
     print("IMU (calibrated stream): white noise std / rigid-model residual / calibrated-model residual")
     for unit in UNIT_NAMES:
         e = report["imu"][unit]
