@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 
+import numpy as np
 import pytest
 
 from gaitsam.conventions import UNIT_NAMES
@@ -37,11 +38,12 @@ def test_heel_markers_vanish_after_toe_off(report):
         assert min(vis["any"]["per_10_percent_of_cycle"][2:6]) > 0.95
         assert vis["any"]["per_10_percent_of_cycle"][0] < 0.95
     assert report["visibility"]["sacrum"]["any"]["overall"] > 0.99
-    # Fusing the cameras and the side markers, the heel unit is still lost more after toe-off.
+    # Fusing the cameras and the side markers, the heel unit is still lost most around
+    # toe-off (60–80 % of the cycle) and always seen in stance.
     for unit in ("heel_r", "heel_l"):
-        fused = report["visibility"][unit]["any_camera"]
-        assert fused["after_toe_off"] < fused["overall"] - 0.1
-        assert min(fused["per_10_percent_of_cycle"][:5]) > 0.98
+        bins = report["visibility"][unit]["any_camera"]["per_10_percent_of_cycle"]
+        assert int(np.argmin(bins)) in (6, 7) and min(bins) < 0.7
+        assert min(bins[:5]) > 0.98
 
 
 def test_imu_noise_is_reported_at_the_configured_level(report):
