@@ -115,6 +115,8 @@ def test_compare_cli_runs_a_study_and_resumes(analytic_session, tmp_path, capsys
     assert "| Hip Flex./Ext. | deg | 1.00 | 1.00 |" in printed
     assert main(["compare", str(study), "--workers", "1", "--threads", "--no-report"]) == 0
     assert "0 run, 1 skipped, 0 failed" in capsys.readouterr().out
+    assert main(["compare", str(study), "--workers", "1", "--threads", "--no-report", "--fresh"]) == 0
+    assert "1 run, 0 skipped, 0 failed" in capsys.readouterr().out
     manifest = json.loads((tmp_path / "out" / "results" / "walk" / "off1" / "COMPLETE").read_text())
     assert "coordinates.mot" in manifest["files"]
 

@@ -30,6 +30,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, help="LocalCluster workers (default: one per core)")
     p.add_argument("--threads", action="store_true", help="LocalCluster with threads instead of processes")
     p.add_argument("--tables-only", action="store_true", help="only rewrite the tables from complete pairs")
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="delete the previous results and rerun every pair (the input key covers the sessions, methods, "
+        "configs and overrides, not the gaitsam code: use this after changing an estimator's code)",
+    )
     p.add_argument("--no-report", action="store_true", help="do not write the study's HTML report")
     p.add_argument("--quiet", "-q", action="store_true")
     p.set_defaults(func=main)
@@ -52,6 +58,12 @@ def main(args: argparse.Namespace) -> int:
         failed = []
     else:
         say(f"output: {spec.output}")
+        if args.fresh:
+            import shutil
+
+            shutil.rmtree(spec.output / "results", ignore_errors=True)
+            shutil.rmtree(spec.output / "ledger", ignore_errors=True)
+            say("--fresh: previous results and ledger removed")
         try:
             outcome = run_study(
                 spec,
