@@ -268,7 +268,10 @@ def test_calibration_errors_are_drawn_at_the_configured_level():
     lengths, centres, angles = [], [], []
     for _ in range(300):
         est = calibrated_subject(truth, errors, rng)
-        lengths.append(est.femur_length_r - truth.femur_length_r)
+        # The femur length error is the vertical hip-centre error plus the knee midpoint error.
+        d_hjc = est.hip_centre_r - truth.hip_centre_r
+        lengths.append(est.femur_length_r - truth.femur_length_r - d_hjc[1])
+        lengths.append(est.tibia_length_l - truth.tibia_length_l)
         centres.append(est.hip_centre_l - truth.hip_centre_l)
         dR = truth.units["heel_r"].segment_T_unit[:3, :3].T @ est.units["heel_r"].segment_T_unit[:3, :3]
         angles.append(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
@@ -276,6 +279,28 @@ def test_calibration_errors_are_drawn_at_the_configured_level():
     assert np.std(lengths) == pytest.approx(0.005, rel=0.15)
     assert np.std(centres) == pytest.approx(0.01, rel=0.15)
     assert np.sqrt(np.mean(np.square(angles)) / 3) == pytest.approx(2.0 * DEG2RAD, rel=0.15)
+
+
+def test_calibrated_pelvis_to_knee_chain_carries_the_midpoint_error_only():
+    """Femur length = |HJC − KJC| (paper Sec. II.B.4): the calibrated knee centre is off
+    by the landmark-midpoint error (3 mm), not by the hip-centre and length errors summed
+    (√(8² + 3²) ≈ 8.5 mm), as long as the knee is measured from the estimated hip centre."""
+    errors = CalibrationErrorConfig(segment_length_std=0.003, joint_centre_std=0.008)
+    rng = np.random.default_rng(3)
+    truth = sample_subject(AnthropometryConfig(), rng)
+    q = np.zeros(18)
+    true_model = LowerLimbModel(truth)
+    knee_true = {s: true_model.point_position(q, f"knee_centre_{s}") for s in ("r", "l")}
+    ankle_true = true_model.point_position(q, "ankle_centre_r")
+    knee_vertical, ankle_vertical = [], []
+    for _ in range(300):
+        model = LowerLimbModel(calibrated_subject(truth, errors, rng))
+        for s in ("r", "l"):
+            knee_vertical.append(model.point_position(q, f"knee_centre_{s}")[1] - knee_true[s][1])
+        ankle_vertical.append(model.point_position(q, "ankle_centre_r")[1] - ankle_true[1])
+    assert np.std(knee_vertical) == pytest.approx(0.003, rel=0.15)
+    # Femur and tibia midpoint errors add up along the leg: √2 · 3 mm.
+    assert np.std(ankle_vertical) == pytest.approx(np.sqrt(2) * 0.003, rel=0.15)
 
 
 def test_switching_one_source_off_leaves_the_others_unchanged():

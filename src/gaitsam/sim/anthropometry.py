@@ -74,9 +74,14 @@ class CalibrationErrorConfig:
     Attributes
     ----------
     segment_length_std : float
-        Femur and tibia lengths (m).
+        Error of a joint centre taken as the midpoint of two palpated landmarks (knee
+        epicondyles, malleoli; about 3 mm, m).  The femur length is |HJC − KJC|, so
+        its error is the vertical hip-centre error plus this one; the tibia length
+        carries this one only.
     joint_centre_std : float
         Hip joint centres per axis (m): Bell's regression is off by about 1–2 cm.
+        Its vertical part moves the calibrated knee with it (the femur is measured
+        from the hip centre), so it does not change the pelvis-to-knee chain.
     landmark_std : float
         Heel and toe points (m).
     unit_position_std, unit_rotation_std_deg : float
@@ -193,9 +198,15 @@ def calibrated_subject(truth: Subject, errors: CalibrationErrorConfig, rng: np.r
     est = copy.deepcopy(truth)
     e = errors
     for side in ("r", "l"):
-        for attr in (f"femur_length_{side}", f"tibia_length_{side}"):
-            setattr(est, attr, float(getattr(truth, attr)) + rng.normal(0.0, e.segment_length_std))
-        setattr(est, f"hip_centre_{side}", truth.hip_centre(side) + rng.normal(0.0, e.joint_centre_std, 3))
+        d_hjc = rng.normal(0.0, e.joint_centre_std, 3)
+        setattr(est, f"hip_centre_{side}", truth.hip_centre(side) + d_hjc)
+        # Femur length = |HJC − KJC| (paper Sec. II.B.4): a hip centre estimated higher
+        # (d_hjc[1] > 0) lengthens the calibrated femur one for one, so the pelvis-to-knee
+        # chain only carries the knee-landmark midpoint error.
+        femur = truth.femur_length(side) + d_hjc[1] + rng.normal(0.0, e.segment_length_std)
+        setattr(est, f"femur_length_{side}", float(femur))
+        tibia = truth.tibia_length(side) + rng.normal(0.0, e.segment_length_std)
+        setattr(est, f"tibia_length_{side}", float(tibia))
         setattr(est, f"heel_point_{side}", truth.heel_point(side) + rng.normal(0.0, e.landmark_std, 3))
         setattr(est, f"toe_point_{side}", truth.toe_point(side) + rng.normal(0.0, e.landmark_std, 3))
     for unit in est.units.values():
