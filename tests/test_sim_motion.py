@@ -22,6 +22,7 @@ from gaitsam.sim.motion import (
     load_template,
     read_cycle_table,
 )
+from gaitsam.sim.simulate import place_on_treadmill
 
 KNEE_R = COORDINATE_INDEX["knee_angle_r"]
 HIP_R = COORDINATE_INDEX["hip_flexion_r"]
@@ -64,6 +65,26 @@ def test_left_leg_is_its_own_data_not_a_mirrored_copy(source):
     left_half_cycle_later = template.evaluate(phi + np.pi)[:, 12:18]
     rms = np.sqrt(np.mean((right - left_half_cycle_later) ** 2, axis=0)) * RAD2DEG
     assert rms.max() > 1.0
+
+
+@pytest.mark.parametrize("left_phase", [0.45, 0.5, 0.55])
+def test_left_heel_strike_sits_at_the_configured_left_phase(left_phase):
+    template = place_on_treadmill(load_template("fukuchi", left_phase=left_phase), LowerLimbModel()).template
+    model = LowerLimbModel()
+    n = 400
+    q = template.evaluate(2 * np.pi * np.arange(n) / n)
+    sacrum = model.point_positions_batch(q, "sacrum")[:, 0]
+    # Zeni et al. 2008: heel strike where the heel is most forward relative to the sacrum.
+    k = {s: int(np.argmax(model.point_positions_batch(q, f"heel_{s}")[:, 0] - sacrum)) for s in ("r", "l")}
+    assert ((k["l"] - k["r"]) % n) / n == pytest.approx(left_phase, abs=0.01)
+
+
+def test_fukuchi_pelvis_translations_are_pasted_at_right_heel_strike():
+    """The Gait2392 translations moved to the table's phase origin: the stance heel then
+    moves at nearly constant speed (0.107 m/s spread when pasted 8.5 % of a cycle late)."""
+    setup = place_on_treadmill(load_template("fukuchi"), LowerLimbModel())
+    assert setup.stance_heel_velocity_std < 0.06
+    assert 1.0 < setup.belt_speed < 1.3
 
 
 @pytest.fixture(scope="module")

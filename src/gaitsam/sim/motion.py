@@ -53,6 +53,7 @@ from gaitsam.conventions import (
     ROTATION_INDICES,
 )
 from gaitsam.io.opensim import MotFileError, read_coordinates
+from gaitsam.model import LowerLimbModel
 from gaitsam.sim.noise import SmoothNoise
 
 logger = logging.getLogger(__name__)
@@ -180,8 +181,8 @@ def template_from_mot(path: str | Path, *, harmonics: int = MOT_HARMONICS) -> Ga
 
     The stride frequency is the one whose Fourier fit (with a linear trend per
     coordinate, then dropped: the overground progression and slow drifts) leaves the
-    least residual in the joint angles.  The phase origin is set later, at right heel
-    strike (:func:`align_to_right_heel_strike`).
+    least residual in the joint angles.  Phase 0 is the trial's first sample; it is
+    moved to right heel strike later, by :func:`right_heel_strike_phase`.
     """
     path = Path(path)
     try:
@@ -300,14 +301,16 @@ def template_from_cycle_table(
     Right-side columns are against the right cycle (0 % = right heel strike), left
     columns against the left cycle, which starts ``left_phase`` of a cycle later.
     Pelvis translations, absent from such tables, come from ``translations``
-    (normally the Gait2392 trial), else stay zero.
+    (normally the Gait2392 trial, phase 0 at its right heel strike), else stay zero.
     """
     path = Path(path)
     percent, columns = read_cycle_table(path)
     c = np.zeros((N_DOF, 1 + 2 * harmonics))
     used: set[str] = set()
     found: set[str] = set()
-    for side, prefix, shift in (("r", "R", 0.0), ("l", "L", -left_phase)):
+    # A left-cycle fraction x sits at right-cycle phase x + left_phase: left heel strike
+    # (x = 0) at left_phase.
+    for side, prefix, shift in (("r", "R", 0.0), ("l", "L", left_phase)):
         for col, joint in _FUKUCHI_LEG.items():
             name = f"{prefix}{col}"
             if name not in columns:
@@ -350,6 +353,21 @@ def template_from_cycle_table(
     return template
 
 
+def right_heel_strike_phase(template: GaitCycleTemplate, model) -> float:
+    """Phase (rad) of the template's right heel strike, for :meth:`GaitCycleTemplate.shifted`.
+
+    Heel strike is Zeni et al. 2008 (Gait Posture 27:710): the right heel most forward
+    relative to the sacrum, on one noise-free cycle through ``model``
+    (a :class:`~gaitsam.model.LowerLimbModel`).  ``template.shifted(phase)`` then has
+    its phase 0 at right heel strike.
+    """
+    t, q, _ = nominal_cycle(template)
+    heel = model.point_positions_batch(q, "heel_r")
+    sacrum = model.point_positions_batch(q, "sacrum")
+    k = int(np.argmax(heel[:, 0] - sacrum[:, 0]))
+    return float(2 * np.pi * t[k] / template.stride_time)
+
+
 _TEMPLATE_CACHE: dict[tuple, GaitCycleTemplate] = {}
 
 
@@ -389,6 +407,10 @@ def load_template(
     except MotionError:
         logger.warning("Gait2392 trial not found: pelvis translations held at zero for %s", path)
         translations = None
+    else:
+        # The table's phase 0 is right heel strike, the trial's is its first sample: align
+        # the trial's translations to its own right heel strike before pasting them.
+        translations = translations.shifted(right_heel_strike_phase(translations, LowerLimbModel()))
     return template_from_cycle_table(
         path,
         stride_time=1.1 if stride_time is None else stride_time,

@@ -25,7 +25,13 @@ from gaitsam.sim.anthropometry import calibrated_subject, sample_subject
 from gaitsam.sim.cameras import capture_times, observe_marker, occluded_by_limbs, perturbed_extrinsics
 from gaitsam.sim.config import SimConfig, load_preset
 from gaitsam.sim.imu import simulate_sensor
-from gaitsam.sim.motion import GaitCycleTemplate, TreadmillGait, load_template, nominal_cycle
+from gaitsam.sim.motion import (
+    GaitCycleTemplate,
+    TreadmillGait,
+    load_template,
+    nominal_cycle,
+    right_heel_strike_phase,
+)
 from gaitsam.sim.sensors import marker_poses, segment_poses, unit_poses, unit_truth
 from gaitsam.sim.sta import build_artefacts
 
@@ -71,12 +77,8 @@ def place_on_treadmill(template: GaitCycleTemplate, model: LowerLimbModel) -> Tr
     - The belt speed is minus the mean forward velocity of the heels while on the belt,
       so the stance foot moves backwards at belt speed.
     """
-    t, q, v = nominal_cycle(template)
-    heel = model.point_positions_batch(q, "heel_r")
-    sacrum = model.point_positions_batch(q, "sacrum")
-    k = int(np.argmax(heel[:, 0] - sacrum[:, 0]))
-    aligned = template.shifted(2 * np.pi * t[k] / template.stride_time)
-    t, q, v = nominal_cycle(aligned)
+    aligned = template.shifted(right_heel_strike_phase(template, model))
+    _, q, v = nominal_cycle(aligned)
     ty = COORDINATE_INDEX["pelvis_ty"]
     q[:, ty] = 0.0
     lowest = min(model.point_positions_batch(q, p)[:, 1].min() for p in FOOT_POINTS)
