@@ -14,7 +14,7 @@ each filter, and compare its joint angles with the simulated truth
 Usage::
 
     .venv/bin/python scripts/bench_ekf.py --seeds 1 2 3 --duration 60
-    .venv/bin/python scripts/bench_ekf.py --ca-config scripts/results/ekf_ca_tuned.toml
+    .venv/bin/python scripts/bench_ekf.py --ca-tuned scripts/results/ekf_ca_tuned.toml
 """
 
 from __future__ import annotations
@@ -36,6 +36,47 @@ from gaitsam.sim import simulate_session
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
+
+def load_sim_config(preset: str, attempts: int = 6):
+    """The preset as a SimConfig, read once (retrying while the file is mid-edit) so that
+    every trial of this run uses the same simulator settings."""
+    from gaitsam.sim.config import SimConfigError, load_preset
+
+    for attempt in range(attempts):
+        try:
+            return load_preset(preset)
+        except SimConfigError:
+            if attempt == attempts - 1:
+                raise
+            time.sleep(20)
+
+
+def provenance(preset: str) -> dict:
+    """Git commit, dirty files of the simulator, and the preset's SHA-1: the numbers depend on them."""
+    import hashlib
+    import subprocess
+
+    from gaitsam.sim.config import preset_path
+
+    repo = Path(__file__).resolve().parents[1]
+
+    def git(*cmd: str) -> str:
+        try:
+            return subprocess.run(["git", *cmd], cwd=repo, capture_output=True, text=True, check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return ""
+
+    try:
+        sha = hashlib.sha1(preset_path(preset).read_bytes()).hexdigest()
+    except (OSError, ValueError):
+        sha = None
+    return {
+        "commit": git("rev-parse", "HEAD"),
+        "uncommitted_sim_files": git("status", "--short", "src/gaitsam/sim", "src/gaitsam/presets").splitlines(),
+        "preset_sha1": sha,
+    }
+
+
 PAPER_HEADLINE = {
     "ekf-ca": {
         "mean_angle_rmsd_deg": 3.5,
@@ -55,13 +96,13 @@ PAPER_HEADLINE = {
 SKIP_S = 1.0
 
 
-def run_trial(preset: str, seed: int, duration: float, methods: list[str], configs: dict, variants: dict) -> dict:
+def run_trial(preset, seed: int, duration: float, methods: list[str], configs: dict, variants: dict) -> dict:
     session = simulate_session(preset, duration=duration, seed=seed)
-    out: dict = {"seed": seed, "preset": preset, "duration_s": duration, "methods": {}}
-    for label, (method, overrides) in variants.items():
+    out: dict = {"seed": seed, "preset": getattr(preset, "name", str(preset)), "duration_s": duration, "methods": {}}
+    for label, (method, overrides, config_path) in variants.items():
         if method not in methods:
             continue
-        est = make_estimator(method, configs.get(method), overrides)
+        est = make_estimator(method, config_path or configs.get(method), overrides)
         wall, cpu = time.perf_counter(), time.process_time()
         traj = est.estimate(session)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
@@ -70,6 +111,7 @@ def run_trial(preset: str, seed: int, duration: float, methods: list[str], confi
         out["methods"][label] = {
             "method": method,
             "overrides": overrides,
+            "config": str(config_path or configs.get(method) or "defaults (paper)"),
             "errors": errors,
             "table_i": paper_table_rows(errors),
             "tracking_residuals_rms": {k[: -len("_rms")]: v for k, v in d.items() if k.endswith("_rms")},
@@ -143,19 +185,23 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["ekf-ca", "ekf-fs"])
     ap.add_argument("--ca-config", type=Path, default=None, help="TOML for EKF-CA (e.g. the tuned one)")
     ap.add_argument("--fs-config", type=Path, default=None, help="TOML for EKF-FS")
+    ap.add_argument("--ca-tuned", type=Path, default=None, help="also run EKF-CA with this (tuned) TOML")
     ap.add_argument("--strict-paper", action="store_true", help="also run without our extensions (no flip resolution)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_ekf.json")
     args = ap.parse_args()
 
     configs = {"ekf-ca": args.ca_config, "ekf-fs": args.fs_config}
-    variants = {m: (m, {}) for m in args.methods}
+    variants = {m: (m, {}, None) for m in args.methods}
     if args.strict_paper:
-        variants.update({f"{m}-strict-paper": (m, {"resolve_flips": False}) for m in args.methods})
+        variants.update({f"{m}-strict-paper": (m, {"resolve_flips": False}, None) for m in args.methods})
+    if args.ca_tuned is not None and "ekf-ca" in args.methods:
+        variants["ekf-ca-tuned"] = ("ekf-ca", {}, args.ca_tuned)
     wall = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        sim_config = load_sim_config(args.preset)
         futures = [
-            pool.submit(run_trial, args.preset, seed, args.duration, args.methods, configs, variants)
+            pool.submit(run_trial, sim_config, seed, args.duration, args.methods, configs, variants)
             for seed in args.seeds
         ]
         trials = [f.result() for f in futures]
@@ -163,6 +209,7 @@ def main() -> None:
         "what": "EKF-CA / EKF-FS (Mallat et al. 2021) on simulated sessions against the simulated truth",
         "preset": args.preset,
         "seeds": args.seeds,
+        "provenance": provenance(args.preset),
         "duration_s": args.duration,
         "skip_s": SKIP_S,
         "configs": {k: str(v) if v else "defaults (paper)" for k, v in configs.items()},

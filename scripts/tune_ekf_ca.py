@@ -36,6 +36,20 @@ from gaitsam.sim import simulate_session
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def load_sim_config(preset: str, attempts: int = 6):
+    """The preset as a SimConfig, read once (retrying while the file is mid-edit) so that
+    every trial of this run uses the same simulator settings."""
+    from gaitsam.sim.config import SimConfigError, load_preset
+
+    for attempt in range(attempts):
+        try:
+            return load_preset(preset)
+        except SimConfigError:
+            if attempt == attempts - 1:
+                raise
+            time.sleep(20)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="paper2021")
@@ -52,8 +66,9 @@ def main() -> None:
     args = ap.parse_args()
 
     trials = []
+    sim_config = load_sim_config(args.preset)
     for seed in args.seeds:
-        s = simulate_session(args.preset, duration=args.duration, seed=seed)
+        s = simulate_session(sim_config, duration=args.duration, seed=seed)
         trials.append((s, s.truth.t, s.truth.q))
     settings = TuningSettings(
         start=V_OPT.copy(),

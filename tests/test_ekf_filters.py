@@ -137,7 +137,6 @@ def test_filters_converge_to_the_truth_on_ideal_data(ideal_session, cls, config_
         assert d[f"residual_gyro_{unit}"].shape[1] == 4  # t + 3 axes
 
 
-@pytest.mark.slow
 def test_paper_defaults_run_and_stay_bounded(session4):
     """The paper's own tunings run on this data; the EKF-FS stays within a few degrees."""
     fs = make_estimator("ekf-fs").estimate(session4)
@@ -152,7 +151,7 @@ def test_paper_defaults_run_and_stay_bounded(session4):
     [
         (EkfCa, EkfCaConfig, OCCLUSION_CA, "hold"),
         (EkfCa, EkfCaConfig, OCCLUSION_CA, "drop"),
-        pytest.param(EkfFs, EkfFsConfig, OCCLUSION_FS, "hold", marks=pytest.mark.slow),
+        (EkfFs, EkfFsConfig, OCCLUSION_FS, "hold"),
         pytest.param(EkfFs, EkfFsConfig, OCCLUSION_FS, "drop", marks=pytest.mark.slow),
     ],
 )

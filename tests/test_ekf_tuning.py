@@ -19,7 +19,6 @@ def trial():
     return session, session.truth.t, session.truth.q
 
 
-@pytest.mark.slow
 def test_search_improves_on_a_poor_start_within_bounds(trial):
     start = V_OPT.copy()
     lower, upper = V_OPT * 1e-4, V_OPT * 10.0

@@ -28,7 +28,8 @@ samples at 100 Hz and camera frames at 60 Hz keep their own clocks (DESIGN.md).
 
 ``stepping = "camera"``: the paper's own scheme (Sec. III.A: the C++ reader
 sampled all VIMU data synchronously at 60 Hz): one step per camera time, with the
-latest IMU sample of each unit held.  It drops 40 % of the IMU samples and is
+latest IMU sample of each unit (each sample used once, so a second camera a few
+ms later does not count it again).  It drops 40 % of the IMU samples and is
 offered to reproduce the paper and for speed.
 
 The paper's Q is a per-step covariance at its 60 Hz step T_s.  With irregular
@@ -942,7 +943,10 @@ class EkfEstimator(Estimator):
                         run._latest_imu[s.unit] = s
                     if not frames:
                         continue
+                    # Each held sample is used once: two cameras a few ms apart must not
+                    # count the same IMU sample twice.
                     imu = list(run._latest_imu.values())
+                    run._latest_imu.clear()
                 if not run.initialised:
                     if not frames or not run.initialise(t, frames):
                         continue
@@ -1006,6 +1010,7 @@ class OnlineEkf(OnlineEstimator):
                 run._latest_imu[measurement.unit] = measurement
                 return None
             imu = list(run._latest_imu.values())
+            run._latest_imu.clear()
         if not run.initialised:
             if not is_frame or not run.initialise(float(measurement.t), frames):
                 return None
