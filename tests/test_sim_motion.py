@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
-from gaitsam.conventions import COORDINATE_INDEX, RAD2DEG
+from gaitsam.conventions import COORDINATE_INDEX, GAIT2392_PELVIS_TO_ISB_TILT_DEG, RAD2DEG
 from gaitsam.gait.events import detect_gait_events, forward_axis_vector
 from gaitsam.io.opensim import write_coordinates
 from gaitsam.model import LowerLimbModel
@@ -21,6 +21,7 @@ from gaitsam.sim.motion import (
     find_motion_file,
     load_template,
     read_cycle_table,
+    retilt_pelvis,
 )
 from gaitsam.sim.simulate import place_on_treadmill
 
@@ -79,6 +80,33 @@ def test_left_heel_strike_sits_at_the_configured_left_phase(left_phase):
     assert ((k["l"] - k["r"]) % n) / n == pytest.approx(left_phase, abs=0.01)
 
 
+def test_pelvis_retilt_keeps_the_hips_and_knees_in_place():
+    from gaitsam.io.opensim import read_coordinates
+
+    _, q, _ = read_coordinates(find_motion_file("opensim_gait2392_subject01_walk1_ik.mot"))
+    q = q[::10]
+    q2 = retilt_pelvis(q, GAIT2392_PELVIS_TO_ISB_TILT_DEG)
+    model = LowerLimbModel()
+    for point in ("hip_centre_r", "hip_centre_l", "knee_centre_r", "knee_centre_l", "heel_l"):
+        moved = model.point_positions_batch(q2, point) - model.point_positions_batch(q, point)
+        assert np.abs(moved).max() < 1e-9, point
+    # The pelvis itself turned: its X axis tilts 2.45° further forward-down.
+    x_old = np.array([model.segment_pose(qk, "pelvis")[:3, 0] for qk in q])
+    x_new = np.array([model.segment_pose(qk, "pelvis")[:3, 0] for qk in q2])
+    angle = np.arccos(np.clip(np.sum(x_old * x_new, axis=1), -1, 1)) * RAD2DEG
+    np.testing.assert_allclose(angle, GAIT2392_PELVIS_TO_ISB_TILT_DEG, atol=1e-6)
+    assert np.all(x_new[:, 1] < x_old[:, 1])  # anterior: the front of the pelvis goes down
+
+
+def test_gait2392_source_is_retilted_by_the_convention_offset_by_default():
+    assert load_preset("paper2021").motion.pelvis_tilt_offset_deg == GAIT2392_PELVIS_TO_ISB_TILT_DEG
+    plain = load_template("gait2392")
+    retilted = load_template("gait2392", pelvis_tilt_offset_deg=GAIT2392_PELVIS_TO_ISB_TILT_DEG)
+    tilt, hip = COORDINATE_INDEX["pelvis_tilt"], COORDINATE_INDEX["hip_flexion_r"]
+    assert (plain.mean[tilt] - retilted.mean[tilt]) * RAD2DEG == pytest.approx(2.45, abs=0.1)
+    assert (retilted.mean[hip] - plain.mean[hip]) * RAD2DEG == pytest.approx(2.45, abs=1e-6)
+
+
 def test_fukuchi_pelvis_translations_are_pasted_at_right_heel_strike():
     """The Gait2392 translations moved to the table's phase origin: the stance heel then
     moves at nearly constant speed (0.107 m/s spread when pasted 8.5 % of a cycle late)."""
@@ -122,8 +150,12 @@ def test_stance_heel_moves_backwards_at_belt_speed(walking):
 
 def test_feet_touch_the_floor_and_the_pelvis_stays_on_the_belt(walking):
     _, session, _, heels, toes, _ = walking
-    lowest = min(min(h[:, 1].min(), t[:, 1].min()) for h, t in zip(heels.values(), toes.values()))
-    assert abs(lowest) < 0.02
+    lowest = np.min([np.minimum(h[:, 1], t[:, 1]) for h, t in zip(heels.values(), toes.values())], axis=0)
+    per_second = lowest[: lowest.size // 100 * 100].reshape(-1, 100).min(axis=1)
+    assert abs(np.median(per_second)) < 0.015
+    # Stride-to-stride variability (and, for a cycle table, the pelvis height of the
+    # Gait2392 trial under another subject's legs) moves the feet a little off the floor.
+    assert abs(lowest.min()) < 0.03
     tx = session.truth.q[:, COORDINATE_INDEX["pelvis_tx"]]
     windows = tx[: tx.size // 3000 * 3000].reshape(-1, 1000).mean(axis=1)
     assert np.abs(windows).max() < 0.06  # no progression: the belt carries the subject

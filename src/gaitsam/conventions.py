@@ -235,6 +235,15 @@ def clinical_pelvis(q: np.ndarray, side: str) -> np.ndarray:
     return np.stack([tilt, obliquity, -rotation], axis=-1)
 
 
+GAIT2392_PELVIS_TO_ISB_TILT_DEG: Final = 2.45
+"""Anterior tilt (deg) from the OpenSim Gait2392 pelvis X axis to the ISB / Plug-in-Gait
+pelvis (the line from the mid-PSIS (sacral marker) to the mid-ASIS): 2.45° in the
+registered ASIS and sacral markers of the scaled Gait2392 ``subject01`` model of the
+OpenSim gait example (the model of ``opensim_gait2392_subject01_walk1_ik.mot``), so
+PiG tilt = −pelvis_tilt + 2.45°.  Only this part of a
+Gait2392 trial's posterior tilt is convention; the rest is the subject's posture."""
+
+
 # --------------------------------------------------------------------------- mean angles (c1)
 THETA_M_PAPER_DEG: Final = np.array([13.0, 8.0, 11.0, 16.0, 1.0, 6.0])
 """θ_M as printed in the paper (Sec. II.C), per leg: hip flexion, hip abduction, hip

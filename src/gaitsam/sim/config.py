@@ -15,6 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gaitsam.conventions import GAIT2392_PELVIS_TO_ISB_TILT_DEG
 from gaitsam.sim.anthropometry import AnthropometryConfig, CalibrationErrorConfig
 from gaitsam.sim.cameras import CameraConfig, MarkerObservationConfig, default_cameras
 from gaitsam.sim.imu import ImuConfig, SensorErrorConfig
@@ -43,11 +44,17 @@ class MotionConfig:
         Mean stride time (s); 0 keeps the source's (a cycle table has none: 1.1 s).
     left_phase : float
         Where the left cycle starts in the right one (cycle tables only; 0.5 = half).
+    pelvis_tilt_offset_deg : float
+        Anterior pelvis re-tilt of a ``.mot`` source (deg; femurs kept in place, see
+        :func:`gaitsam.sim.motion.retilt_pelvis`).  2.45° is the Gait2392-to-ISB pelvis
+        convention (:data:`gaitsam.conventions.GAIT2392_PELVIS_TO_ISB_TILT_DEG`); more
+        is a change of the subject's posture.  Cycle tables ignore it.
     """
 
     source: str = "gait2392"
     stride_time: float = 0.0
     left_phase: float = 0.5
+    pelvis_tilt_offset_deg: float = GAIT2392_PELVIS_TO_ISB_TILT_DEG
 
 
 @dataclass

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from gaitsam.conventions import (
     CLINICAL_SIGN,
@@ -55,6 +56,7 @@ from gaitsam.conventions import (
 from gaitsam.io.opensim import MotFileError, read_coordinates
 from gaitsam.model import LowerLimbModel
 from gaitsam.sim.noise import SmoothNoise
+from gaitsam.subject import Subject
 
 logger = logging.getLogger(__name__)
 
@@ -176,8 +178,45 @@ def _fit_fourier(phi: np.ndarray, values: np.ndarray, harmonics: int) -> np.ndar
 
 
 # ============================================================================ sources
-def template_from_mot(path: str | Path, *, harmonics: int = MOT_HARMONICS) -> GaitCycleTemplate:
+def retilt_pelvis(q: np.ndarray, anterior_deg: float, hip_mid: np.ndarray | None = None) -> np.ndarray:
+    """Tilt the pelvis anteriorly by ``anterior_deg`` keeping the femurs fixed in the world.
+
+    ``w_R_pelvis`` becomes ``w_R_pelvis · Rz(−δ)``; the hip flexions gain δ, exact since
+    the hip's first rotation is about the pelvis Z axis (Rz(δ) · Rz(f) = Rz(f + δ)); the
+    pelvis origin moves so that the mid-hip point ``hip_mid`` (pelvis frame, m; the
+    default subject's, i.e. Gait2392's) stays where it was, hence both hip centres and
+    everything below them.
+
+    Parameters
+    ----------
+    q : (N, 18) array
+        Coordinates (gaitsam order, SI, OpenSim signs); not modified.
+    anterior_deg : float
+        Anterior tilt added (deg), e.g. :data:`GAIT2392_PELVIS_TO_ISB_TILT_DEG`.
+    """
+    q = np.array(q, dtype=float, copy=True)
+    if hip_mid is None:
+        hip_mid = Subject().hip_centre("r") * np.array([1.0, 1.0, 0.0])
+    d = anterior_deg * DEG2RAD
+    angles = [COORDINATE_INDEX[n] for n in ("pelvis_tilt", "pelvis_list", "pelvis_rotation")]
+    translations = [COORDINATE_INDEX[n] for n in ("pelvis_tx", "pelvis_ty", "pelvis_tz")]
+    # The pelvis joint rotates about Z (tilt), X (list), Y (rotation), in this order.
+    R = Rotation.from_euler("ZXY", q[:, angles]).as_matrix()
+    R_new = R @ Rotation.from_euler("Z", -d).as_matrix()
+    q[:, angles] = Rotation.from_matrix(R_new).as_euler("ZXY")
+    q[:, translations] += (R - R_new) @ hip_mid
+    q[:, [COORDINATE_INDEX["hip_flexion_r"], COORDINATE_INDEX["hip_flexion_l"]]] += d
+    return q
+
+
+def template_from_mot(
+    path: str | Path, *, harmonics: int = MOT_HARMONICS, pelvis_tilt_offset_deg: float = 0.0
+) -> GaitCycleTemplate:
     """Fit a cycle template to a recorded trial in our 18 coordinates (OpenSim ``.mot``).
+
+    ``pelvis_tilt_offset_deg`` re-tilts the pelvis anteriorly before the fit
+    (:func:`retilt_pelvis`): :data:`~gaitsam.conventions.GAIT2392_PELVIS_TO_ISB_TILT_DEG`
+    turns the Gait2392 pelvis into the ISB / Plug-in-Gait one the gait scores expect.
 
     The stride frequency is the one whose Fourier fit (with a linear trend per
     coordinate, then dropped: the overground progression and slow drifts) leaves the
@@ -198,6 +237,8 @@ def template_from_mot(path: str | Path, *, harmonics: int = MOT_HARMONICS) -> Ga
     duration = t[-1] - t[0]
     if duration < 1.0:
         raise MotionError(f"{path}: {duration:.2f} s of data; a trial needs at least one full gait cycle")
+    if pelvis_tilt_offset_deg:
+        q = retilt_pelvis(q, pelvis_tilt_offset_deg)
     tc = t - t[0]
     angles = q[:, ROTATION_INDICES]
 
@@ -228,10 +269,11 @@ def template_from_mot(path: str | Path, *, harmonics: int = MOT_HARMONICS) -> Ga
     coefficients[COORDINATE_INDEX["pelvis_rotation"], 0] = 0.0
     speed = float(coef[-1, COORDINATE_INDEX["pelvis_tx"]])
     logger.info("%s: stride time %.3f s, overground speed %.2f m/s removed", path, 1.0 / f0, speed)
+    retilted = f", pelvis re-tilted {pelvis_tilt_offset_deg:+.2f}° anterior" if pelvis_tilt_offset_deg else ""
     return GaitCycleTemplate(
         coefficients=coefficients,
         stride_time=1.0 / f0,
-        source=f"{path.name} (mean forward progression {speed:+.3f} m/s removed)",
+        source=f"{path.name} (mean forward progression {speed:+.3f} m/s removed{retilted})",
         filled=list(missing),
     )
 
@@ -371,12 +413,12 @@ def right_heel_strike_phase(template: GaitCycleTemplate, model) -> float:
 _TEMPLATE_CACHE: dict[tuple, GaitCycleTemplate] = {}
 
 
-def _cached_mot_template(path: Path) -> GaitCycleTemplate:
-    """:func:`template_from_mot`, fitted once per file version (the fit takes ~0.3 s)."""
+def _cached_mot_template(path: Path, pelvis_tilt_offset_deg: float = 0.0) -> GaitCycleTemplate:
+    """:func:`template_from_mot`, fitted once per file version and tilt (the fit takes ~0.3 s)."""
     path = path.resolve()
-    key = (str(path), path.stat().st_mtime_ns)
+    key = (str(path), path.stat().st_mtime_ns, float(pelvis_tilt_offset_deg))
     if key not in _TEMPLATE_CACHE:
-        _TEMPLATE_CACHE[key] = template_from_mot(path)
+        _TEMPLATE_CACHE[key] = template_from_mot(path, pelvis_tilt_offset_deg=pelvis_tilt_offset_deg)
     cached = _TEMPLATE_CACHE[key]
     return replace(
         cached, coefficients=cached.coefficients.copy(), unmapped=list(cached.unmapped), filled=list(cached.filled)
@@ -388,20 +430,24 @@ def load_template(
     *,
     stride_time: float | None = None,
     left_phase: float = 0.5,
+    pelvis_tilt_offset_deg: float = 0.0,
 ) -> GaitCycleTemplate:
     """A template from ``"gait2392"``, ``"fukuchi"`` (default file), a Fukuchi file name,
     or a user's ``.mot`` / cycle table path.
 
-    A ``.mot`` gives its own stride time; a cycle table uses ``stride_time``
-    (default 1.1 s, typical of comfortable treadmill walking).
+    A ``.mot`` gives its own stride time, and its pelvis is re-tilted anteriorly by
+    ``pelvis_tilt_offset_deg`` (:func:`retilt_pelvis`; OpenSim Gait2392 coordinates,
+    whose pelvis is 2.45° from the ISB one); a cycle table uses ``stride_time``
+    (default 1.1 s, typical of comfortable treadmill walking) and clinical pelvis
+    angles as they are.
     """
     if source == "gait2392":
-        return _cached_mot_template(find_motion_file(GAIT2392_FILE))
+        return _cached_mot_template(find_motion_file(GAIT2392_FILE), pelvis_tilt_offset_deg)
     if source == "fukuchi":
         source = DEFAULT_FUKUCHI_FILE
     path = find_motion_file(source)
     if path.suffix.lower() in (".mot", ".sto"):
-        return _cached_mot_template(path)
+        return _cached_mot_template(path, pelvis_tilt_offset_deg)
     try:
         translations = _cached_mot_template(find_motion_file(GAIT2392_FILE))
     except MotionError:

@@ -184,7 +184,12 @@ class Simulator:
         cfg, seed = self.config, self.seed
         mc = cfg.motion
         stride_time = mc.stride_time if mc.stride_time > 0 else None
-        template = load_template(mc.source, stride_time=stride_time, left_phase=mc.left_phase)
+        template = load_template(
+            mc.source,
+            stride_time=stride_time,
+            left_phase=mc.left_phase,
+            pelvis_tilt_offset_deg=mc.pelvis_tilt_offset_deg,
+        )
         measures: dict[str, float] = {}
         self.true_subject_ = sample_subject(
             cfg.anthropometry, _rng(seed, "subject"), name=f"sim_{cfg.name}_{seed}", measures=measures
