@@ -75,7 +75,7 @@ _FACING_BACKWARDS = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]
 
 
 def default_bracelet(
-    *, side_offset: float = 0.035, side_angle_deg: float = 40.0, side_depth: float = 0.012
+    *, side_offset: float = 0.045, side_angle_deg: float = 40.0, side_depth: float = 0.012
 ) -> tuple[np.ndarray, np.ndarray]:
     """Side-marker poses in the central marker frame of a 3D-printed bracelet.
 
@@ -83,6 +83,9 @@ def default_bracelet(
     set back by ``side_depth`` and turned outwards by ``side_angle_deg`` about the
     marker's Y axis, so that at least one marker faces a camera over a wider range of
     heading (paper Fig. 3).  Returns ``(unit_T_left, unit_T_right)``.
+
+    With 3.6 cm markers, 4.5 cm puts the edges about 13 mm apart (3.5 cm left 3 mm, so
+    a printed white margin of one marker covered its neighbour's black border).
     """
     unit_T_left = _pose(_rot("y", -side_angle_deg), [-side_offset, 0.0, -side_depth])
     unit_T_right = _pose(_rot("y", side_angle_deg), [side_offset, 0.0, -side_depth])

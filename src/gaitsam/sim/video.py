@@ -43,7 +43,8 @@ def render_videos(
     Returns the video path of each camera.  ``max_frames`` limits the frames per camera
     (for tests); ``noise_std`` is the pixel noise in gray levels.  ``quiet_zone_bits``
     is the white margin printed around each marker: the default bracelet's side markers
-    sit 3.5 cm from the central one, so a margin would hide the neighbours' borders.
+    sit 4.5 cm from the central one (edges ~13 mm apart), room for a one-bit (6 mm)
+    margin; closer bracelets would have a margin hide the neighbours' borders.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
