@@ -30,7 +30,10 @@ table.  It reports:
   lengths follow Supakkul 2017's treadmill formula with the session's belt speed
   (as ``gaitsam.gait.strides``);
 - the stride-time CV of the true motion and the stance-heel velocity against the
-  belt speed.
+  belt speed;
+- the Gait Deviation Index of the true kinematics (``gaitsam.gait`` with the shipped
+  basis, Fukuchi 2018 controls: a healthy simulated walker should score near 100),
+  per side over the session's strides.
 """
 
 from __future__ import annotations
@@ -343,6 +346,25 @@ def timing(session: Session) -> dict:
     return out
 
 
+def truth_gdi(session: Session) -> dict:
+    """GDI of the true kinematics per side (mean, min, max over the strides)."""
+    from gaitsam.gait.analysis import analyse_coordinates
+
+    model = LowerLimbModel(session.truth.subject)
+    result = analyse_coordinates(
+        session.truth.t, session.truth.q, model=model, session=session.name, belt_speed=session.belt_speed
+    )
+    out: dict = {"notes": list(result.notes)}
+    for side in ("r", "l"):
+        g = np.array([v for k, v in result.gdi.items() if k[1] == side])
+        out[side] = (
+            {"mean": float(g.mean()), "min": float(g.min()), "max": float(g.max()), "strides": int(g.size)}
+            if g.size
+            else {"mean": float("nan"), "strides": 0}
+        )
+    return out
+
+
 def summarise(session: Session) -> dict:
     """Every figure of the report for one simulated session."""
     if session.truth is None:
@@ -357,6 +379,7 @@ def summarise(session: Session) -> dict:
         "strides": stride_lengths(session, events, heels, sacrum),
         "stance_heel_velocity": stance_heel_speed(session, events, heels),
         "timing": timing(session),
+        "truth_gdi": truth_gdi(session),
     }
 
 
@@ -385,6 +408,8 @@ def print_summary(report: dict) -> None:
             f"{100 * e['true_stride_time_cv']:.2f} %, raw-marker RMSD {100 * e.get('raw_marker_rmsd_m', np.nan):.2f} cm "
             f"({e['matched_strides']} strides)"
         )
+    g = report["truth_gdi"]
+    print(f"  GDI of the true kinematics: right {g['r']['mean']:.1f}, left {g['l']['mean']:.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:

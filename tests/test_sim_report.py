@@ -32,10 +32,12 @@ def test_heel_markers_vanish_after_toe_off(report):
         vis = report["visibility"][unit]
         assert 55 < vis["toe_off_percent"] < 72
         assert vis["central"]["after_toe_off"] < 0.2
-        assert vis["central"]["overall"] > 0.75
-        # In mid-stance (20–60 %) every camera sees the unit; around heel strike the other
-        # leg hides it from one camera part of the time.
-        assert min(vis["any"]["per_10_percent_of_cycle"][2:6]) > 0.95
+        assert vis["central"]["overall"] > 0.7  # 72–80 % for the Fukuchi WBDS01 walker
+        # In mid-stance (20–50 %) every camera sees the unit, and nearly so at heel rise
+        # (50–60 %, the heel turning towards the floor); around heel strike the other leg
+        # hides it from one camera part of the time.
+        assert min(vis["any"]["per_10_percent_of_cycle"][2:5]) > 0.95
+        assert vis["any"]["per_10_percent_of_cycle"][5] > 0.9
         assert vis["any"]["per_10_percent_of_cycle"][0] < 0.95
     assert report["visibility"]["sacrum"]["any"]["overall"] > 0.99
     # Fusing the cameras and the side markers, the heel unit is still lost most around
@@ -68,3 +70,13 @@ def test_raw_marker_stride_length_error_is_of_the_papers_order(report):
     heel = report["stance_heel_velocity"]
     for side in ("r", "l"):
         assert heel[side]["mean_m_s"] == pytest.approx(heel["minus_belt_speed_m_s"], rel=0.06)
+
+
+def test_true_kinematics_of_the_paper2021_walker_score_a_healthy_gdi(report):
+    """The shipped GDI basis (Fukuchi 2018 controls) rates the simulated truth as healthy:
+    the paper2021 preset is driven by a Fukuchi control (WBDS01 T05, ~92 right / ~98 left);
+    the posterior-tilted Gait2392 trial scores ~85."""
+    gdi = report["truth_gdi"]
+    for side in ("r", "l"):
+        assert gdi[side]["strides"] >= 8
+        assert gdi[side]["mean"] > 90.0
