@@ -778,9 +778,11 @@ class Isam2Smoother(Estimator):
     Notes
     -----
     Kaess et al., "iSAM2: Incremental smoothing and mapping using the Bayes tree",
-    IJRR 2012.  The per-frame cost of a full-history iSAM2 creeps up with the trial
-    (back-substitution and relinearisation reach further back);
-    :class:`FixedLagSmoother` bounds it.
+    IJRR 2012.  The per-frame cost of a full-history iSAM2 grows with the trial: on
+    60 s paper2021 sessions its CPU p95 per frame rose from about 7 ms in the first
+    10 s to 27 ms in the last, and the process peaked at 4.4 GB
+    (``scripts/results/bench_online.json``).  :class:`FixedLagSmoother` bounds both;
+    use this one for short trials or when the full smoothed history is wanted.
     """
 
     name = "isam2"
@@ -814,7 +816,9 @@ class FixedLagSmoother(Isam2Smoother):
 
     Keeps ``SmootherConfig.lag_s`` (rounded up to whole blocks of
     ``OnlineSettings.marginalize_every_s``) of history and marginalises the rest, so
-    the per-frame cost does not grow with the trial.
+    the per-frame cost does not grow with the trial (CPU p95 4.4 ms in every 10 s
+    block of a 60 s paper2021 session on an idle 2-core machine,
+    ``scripts/results/bench_online.json``).
     """
 
     name = "fixed-lag"
