@@ -69,6 +69,23 @@ def test_zeni_events_match_truth(direction_deg: float, overground: bool) -> None
     assert abs(abs(det.directions_[len(t) // 2] @ d) - 1.0) < 1e-3
 
 
+def test_landing_search_moves_heel_strikes_to_the_first_heel_height_minimum() -> None:
+    t, sacrum, heels, truth_hs, _, _ = _session(0.0, overground=False)
+    t0 = truth_hs["r"][0]
+    # The heel's lowest point comes 40 ms after its most anterior one (Zeni's strike).
+    heel = heels["r"].copy()
+    heel[:, 1] += 0.01 * (1.0 - np.cos(2 * np.pi * (t - t0 - 0.04) / STRIDE_T))
+    inner = truth_hs["r"][(truth_hs["r"] > 0.3) & (truth_hs["r"] < t[-1] - 0.3)]
+    zeni = ZeniEventDetector().detect(t, heel, sacrum)
+    refined = ZeniEventDetector(landing_search_s=0.08).detect(t, heel, sacrum)
+    short = ZeniEventDetector(landing_search_s=0.03).detect(t, heel, sacrum)
+    assert np.max(np.abs(zeni.heel_strikes_ - inner)) < 1.0 / FS
+    assert np.max(np.abs(refined.heel_strikes_ - (inner + 0.04))) < 1e-3
+    # No minimum within the search window: Zeni's time is kept.
+    np.testing.assert_array_equal(short.heel_strikes_, zeni.heel_strikes_)
+    assert len(refined.strides_) == len(zeni.strides_)
+
+
 def test_treadmill_belt_speed_and_stride_lengths() -> None:
     t, sacrum, heels, *_ = _session(0.0, overground=False)
     # The subject drifts forwards on the belt by 2 cm/s: stride length keeps v·T.

@@ -136,6 +136,17 @@ class ZeniEventDetector:
         not events.
     up_axis : int
         Index of the vertical axis of the positions (R0: 1, Y up; many C3D labs: 2).
+    landing_search_s : float
+        When > 0, each heel strike is moved to the first minimum of the heel height
+        within this time after Zeni's strike, if there is one (kept otherwise); 0, the
+        default, keeps Zeni's time.  Measured on forward kinematics of the simulator
+        (Gait2392 and Fukuchi WBDS01 motions): Zeni's strike comes 25–60 ms (2–5 % of
+        the cycle, median over strides) before the heel is within 5 mm of the floor,
+        but the heel height's first minimum (the heel settling, near foot-flat) comes
+        85–105 ms (7–9 % of the cycle) after it, so this refinement dates foot-flat
+        rather than initial contact and is no fix for Zeni's early strike; on marker data
+        (``leg2d`` treadmill subject 7) the heel is lowest within 10 ms of Zeni's
+        strike and a 0.08 s search changes nothing.
     progression : (3,) array, optional
         Fixed direction of progression; by default estimated by
         :func:`progression_directions`.
@@ -164,6 +175,7 @@ class ZeniEventDetector:
     max_stride_time_s: float = 2.5
     min_prominence_m: float = 0.05
     up_axis: int = UP_AXIS
+    landing_search_s: float = 0.0
     progression: np.ndarray | None = None
     heel_strikes_: np.ndarray = field(init=False, repr=False)
     toe_offs_: np.ndarray = field(init=False, repr=False)
@@ -236,10 +248,22 @@ class ZeniEventDetector:
         self.toe_ap_ = toe_ap
         self.heel_strike_indices_ = hs_idx
         self.toe_off_indices_ = to_idx
-        self.heel_strikes_ = np.interp([_refine_peak(heel_ap, i) for i in hs_idx], np.arange(t.size), t)
+        hs_pos = [_refine_peak(heel_ap, i) for i in hs_idx]
+        if self.landing_search_s > 0:
+            hs_pos = [self._landing(heel[:, self.up_axis], t, i, p) for i, p in zip(hs_idx, hs_pos)]
+        self.heel_strikes_ = np.interp(hs_pos, np.arange(t.size), t)
         self.toe_offs_ = np.interp([_refine_peak(-toe_ap, i) for i in to_idx], np.arange(t.size), t)
         self._pair_strides()
         return self
+
+    def _landing(self, height: np.ndarray, t: np.ndarray, i: int, zeni: float) -> float:
+        """Sub-sample index of the first heel-height minimum within ``landing_search_s``
+        after sample ``i`` (Zeni's strike), or ``zeni`` when the heel has no minimum there."""
+        last = int(np.searchsorted(t, t[i] + self.landing_search_s, side="right"))
+        for k in range(i + 1, min(last, height.size - 1)):
+            if height[k] <= height[k - 1] and height[k] < height[k + 1]:
+                return max(zeni, _refine_peak(-height, k))
+        return zeni
 
     def _pair_strides(self) -> None:
         self.strides_: list[tuple[float, float]] = []
