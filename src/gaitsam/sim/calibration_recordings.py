@@ -240,22 +240,6 @@ def bracelet_static_poses(
     return np.array(central), np.array(left), np.array(right)
 
 
-LANDMARK_NAMES = (
-    "mid_psis",
-    "asis_r",
-    "asis_l",
-    "lateral_epicondyle_r",
-    "medial_epicondyle_r",
-    "lateral_epicondyle_l",
-    "medial_epicondyle_l",
-    "lateral_malleolus_r",
-    "medial_malleolus_r",
-    "lateral_malleolus_l",
-    "medial_malleolus_l",
-)
-"""The paper's 11 wand-pointed landmarks (Sec. II.B.2)."""
-
-
 @dataclass
 class LandmarkRecording:
     landmarks: dict[str, np.ndarray]

@@ -28,42 +28,13 @@ import numpy as np
 
 from gaitsam.conventions import matrix_to_quat
 from gaitsam.io.atomic import atomic_write_text
+from gaitsam.session import MARKER_COLUMNS
 from gaitsam.vision.camera import Camera
 from gaitsam.vision.detect import BraceletMap, MarkerDetection
 from gaitsam.vision.dictionary import VisionError
 
-MARKER_STREAM_COLUMNS: tuple[str, ...] = (
-    "t",
-    "frame",
-    "camera",
-    "unit",
-    "role",
-    "marker_id",
-    "px",
-    "py",
-    "pz",
-    "qw",
-    "qx",
-    "qy",
-    "qz",
-    "reproj_error",
-    "alt_px",
-    "alt_py",
-    "alt_pz",
-    "alt_qw",
-    "alt_qx",
-    "alt_qy",
-    "alt_qz",
-    "alt_reproj_error",
-    "c0x",
-    "c0y",
-    "c1x",
-    "c1y",
-    "c2x",
-    "c2y",
-    "c3x",
-    "c3y",
-)
+# One source of truth for the marker stream layout: the session module.
+MARKER_STREAM_COLUMNS: tuple[str, ...] = MARKER_COLUMNS
 TEXT_COLUMNS = ("camera", "unit", "role")
 INTEGER_COLUMNS = ("frame", "marker_id")
 
