@@ -816,8 +816,8 @@ class FixedLagSmoother(Isam2Smoother):
 
     Keeps ``SmootherConfig.lag_s`` (rounded up to whole blocks of
     ``OnlineSettings.marginalize_every_s``) of history and marginalises the rest, so
-    the per-frame cost does not grow with the trial (CPU p95 4.4 ms in every 10 s
-    block of a 60 s paper2021 session on an idle 2-core machine,
+    the per-frame cost does not grow with the trial (CPU p95 about 5 ms in every 10 s
+    block of 60 s paper2021 sessions on this 2-core machine,
     ``scripts/results/bench_online.json``).
     """
 
