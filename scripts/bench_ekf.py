@@ -112,6 +112,7 @@ def run_trial(preset, seed: int, duration: float, methods: list[str], configs: d
             "method": method,
             "overrides": overrides,
             "config": str(config_path or configs.get(method) or "defaults (paper)"),
+            "tuning_vector": est.config.vector().tolist() if hasattr(est.config, "vector") else None,
             "errors": errors,
             "table_i": paper_table_rows(errors),
             "tracking_residuals_rms": {k[: -len("_rms")]: v for k, v in d.items() if k.endswith("_rms")},
