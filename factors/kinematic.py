@@ -294,3 +294,91 @@ def kinematic_link_factor(
         return error
 
     return gtsam.CustomFactor(noise, factor_keys, error_function)
+
+
+class KinematicLinkBatch:
+    """The kinematic links of a whole window, linearised outside GTSAM.
+
+    Same residual, Jacobians and noise as :func:`kinematic_link_factors`, but
+    evaluated node by node with one reused ``pin.Data`` and handed to GTSAM as
+    ``JacobianFactor``s: no ``CustomFactor`` call overhead, no cache keyed on the
+    state bytes.  The diagonal noise lets each unit's link split exactly into a pose
+    part on ``(q_k, X_u,k)`` and a velocity part on ``(q_k, q̇_k, W_u,k)``, both within
+    the three-key Python ``JacobianFactor`` constructor (ENGINEERING-NOTES).
+
+    Parameters
+    ----------
+    model : gaitsam.model.LowerLimbModel
+    units : sequence of str
+    nodes : sequence of int
+        Nodes k with a link.
+    sigmas : LinkSigmas or dict of LinkSigmas
+    """
+
+    def __init__(self, model, units: Sequence[str], nodes: Sequence[int], sigmas) -> None:
+        self.model = model
+        self.units = tuple(units)
+        self.nodes = [int(k) for k in nodes]
+        if isinstance(sigmas, LinkSigmas):
+            sigmas = dict.fromkeys(self.units, sigmas)
+        self._inv_sigma = {u: 1.0 / sigmas[u].vector() for u in self.units}
+        self._fids = [model.frame_id(f"{u}_imu") for u in self.units]
+        self._keys = [(keys.Q(k), keys.V(k), [(keys.X(u, k), keys.W(u, k)) for u in self.units]) for k in self.nodes]
+        self._pin_from_gaitsam = model._pin_from_gaitsam
+        self._gaitsam_from_pin = model._gaitsam_from_pin
+        self._zero = np.zeros(len(self._pin_from_gaitsam))
+        self._pose_noise = gtsam.noiseModel.Unit.Create(6)
+        self._vel_noise = gtsam.noiseModel.Unit.Create(3)
+
+    def __len__(self) -> int:
+        return len(self.nodes) * len(self.units)
+
+    def error(self, values: gtsam.Values) -> float:
+        """``½ Σ ‖whitened residual‖²`` over every link (GTSAM's factor error)."""
+        pm, pd = self.model.model, self.model.data
+        perm = self._pin_from_gaitsam
+        total = 0.0
+        for kq, kv, unit_keys in self._keys:
+            pin.forwardKinematics(pm, pd, values.atVector(kq)[perm], values.atVector(kv)[perm])
+            for fid, u, (kx, kw) in zip(self._fids, self.units, unit_keys):
+                oMf = pin.updateFramePlacement(pm, pd, fid)
+                R = oMf.rotation
+                T = gtsam.Pose3(gtsam.Rot3(R), oMf.translation)
+                e_pose = gtsam.Pose3.Logmap(T.between(values.atPose3(kx)))
+                e_vel = values.atVector(kw) - R @ pin.getFrameVelocity(pm, pd, fid, _LOCAL).linear
+                w = self._inv_sigma[u]
+                total += float(np.sum((w[:6] * e_pose) ** 2) + np.sum((w[6:] * e_vel) ** 2))
+        return 0.5 * total
+
+    def linearize(self, values: gtsam.Values, out: gtsam.GaussianFactorGraph) -> None:
+        """Append the whitened linearisation of every link at ``values`` to ``out``."""
+        pm, pd = self.model.model, self.model.data
+        perm, back = self._pin_from_gaitsam, self._gaitsam_from_pin
+        zero = self._zero
+        eye3 = np.eye(3)
+        for kq, kv, unit_keys in self._keys:
+            pin.computeForwardKinematicsDerivatives(pm, pd, values.atVector(kq)[perm], values.atVector(kv)[perm], zero)
+            for fid, u, (kx, kw) in zip(self._fids, self.units, unit_keys):
+                oMf = pin.updateFramePlacement(pm, pd, fid)
+                R = oMf.rotation
+                nu = pin.getFrameVelocity(pm, pd, fid, _LOCAL).linear
+                J_local = pin.getFrameJacobian(pm, pd, fid, _LOCAL)
+                v_dq, v_dv = pin.getFrameVelocityDerivatives(pm, pd, fid, _LOCAL)
+                T = gtsam.Pose3(gtsam.Rot3(R), oMf.translation)
+                H_between = np.zeros((6, 6), order="F")
+                E = T.between(values.atPose3(kx), H_between, None)
+                H_log = np.zeros((6, 6), order="F")
+                e_pose = gtsam.Pose3.Logmap(E, H_log)
+                e_vel = values.atVector(kw) - R @ nu
+                w = self._inv_sigma[u]
+                wp, wv = w[:6, None], w[6:, None]
+                # Rows of unit_link_error: pose [q, X], velocity [q, q̇, W]; b = −e.
+                Hq_pose = (H_log @ H_between @ J_local[_PIN_TO_GTSAM])[:, back]
+                Hq_vel = -(R @ (v_dq[:3] - pin.skew(nu) @ J_local[3:]))[:, back]
+                Hv_vel = -(R @ v_dv[:3])[:, back]
+                out.push_back(gtsam.JacobianFactor(kq, wp * Hq_pose, kx, wp * H_log, -w[:6] * e_pose, self._pose_noise))
+                out.push_back(
+                    gtsam.JacobianFactor(
+                        kq, wv * Hq_vel, kv, wv * Hv_vel, kw, wv * eye3, -w[6:] * e_vel, self._vel_noise
+                    )
+                )

@@ -226,3 +226,33 @@ def test_vectorised_marker_covariances_match_the_scalar_form():
             0.02, 0.002, reproj_error=reproj[i], w_T_camera=w_T_camera, w_T_marker=poses[i], depth_factor=5.0
         )
         assert np.allclose(many[i], one, rtol=1e-12, atol=1e-18)
+
+
+def test_batched_kinematic_link_equals_the_custom_factors(model):
+    """KinematicLinkBatch (linearised outside GTSAM) gives the CustomFactors' error and Gaussian factors."""
+    nodes = [2, 3]
+    values = gtsam.Values()
+    graph = gtsam.NonlinearFactorGraph()
+    sigmas = kinematic.LinkSigmas(rotation=0.05, position=0.01, velocity=0.3)
+    for k in nodes:
+        q = THETA_M + RNG.normal(0.0, 0.3, 18)
+        values.insert(keys.Q(k), q)
+        values.insert(keys.V(k), RNG.normal(0.0, 1.5, 18))
+        for u in UNIT_NAMES:
+            values.insert(keys.X(u, k), gtsam.Pose3(model.frame_pose(q, f"{u}_imu")).compose(random_pose(0.1)))
+            values.insert(keys.W(u, k), RNG.normal(0.0, 1.0, 3))
+        for f in kinematic.kinematic_link_factors(model, UNIT_NAMES, k, sigmas):
+            graph.add(f)
+    batch = kinematic.KinematicLinkBatch(model, UNIT_NAMES, nodes, sigmas)
+    assert batch.error(values) == pytest.approx(graph.error(values), rel=1e-10)
+    linear = gtsam.GaussianFactorGraph()
+    batch.linearize(values, linear)
+    reference = graph.linearize(values)
+    ordering = gtsam.Ordering()
+    for key in values.keys():
+        ordering.push_back(key)
+    A, b = linear.jacobian(ordering)
+    A_ref, b_ref = reference.jacobian(ordering)
+    # Same normal equations (the row split differs).
+    assert np.allclose(A.T @ A, A_ref.T @ A_ref, atol=1e-8 * np.abs(A_ref.T @ A_ref).max())
+    assert np.allclose(A.T @ b, A_ref.T @ b_ref, atol=1e-8 * np.abs(A_ref.T @ b_ref).max())

@@ -101,6 +101,13 @@ def _pose_distance(A: np.ndarray, B: np.ndarray, position_scale: float = 0.05) -
     return float(angle + np.linalg.norm(A[:3, 3] - B[:3, 3]) / position_scale)
 
 
+def _pose_distances(T: np.ndarray) -> np.ndarray:
+    """:func:`_pose_distance` between every pair of the poses ``T`` (n, 4, 4): (n, n)."""
+    trace = np.einsum("aji,bji->ab", T[:, :3, :3], T[:, :3, :3])
+    angle = np.arccos(np.clip(0.5 * (trace - 1.0), -1.0, 1.0))
+    return angle + np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=2) / 0.05
+
+
 @dataclass
 class Window:
     """One solved-for stretch of the trial: nodes ``[k0, k1)``, graph and initial values."""
@@ -110,6 +117,8 @@ class Window:
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
     fourier_nodes: np.ndarray | None = None
+    links: kinematic.KinematicLinkBatch | None = None
+    """The kinematic links when they are not in ``graph`` (``build(..., batched_links=True)``)."""
 
 
 class GraphBuilder:
@@ -173,6 +182,14 @@ class GraphBuilder:
             for role in ("central", "left", "right")
         }
         self._imu_T_m = {(u, role): np.linalg.inv(self._v_T_imu[u]) @ T for (u, role), T in self._v_T_m.items()}
+        # w_T_imu implied by every observation (main and IPPE alternative), computed once.
+        self._obs_imu = np.full_like(self._obs_pose, np.nan)
+        self._obs_imu_alt = np.full_like(self._obs_pose, np.nan)
+        for (u, role), imu_T_m in self._imu_T_m.items():
+            rows = (self._obs_unit == u) & (self._obs_role == role)
+            m_T_imu = np.linalg.inv(imu_T_m)
+            self._obs_imu[rows] = self._obs_pose[rows] @ m_T_imu
+            self._obs_imu_alt[rows] = self._obs_alt[rows] @ m_T_imu
         offset = float(session.imu_to_camera_offset or 0.0)
         self.imu_units = tuple(u for u in self.units if u in session.imu and len(session.imu[u]) > 1)
         self._imu = {
@@ -230,11 +247,9 @@ class GraphBuilder:
 
     def imu_pose_candidates(self, r: int) -> list[np.ndarray]:
         """``w_T_imu`` implied by observation ``r``: main solution, then the IPPE alternative."""
-        key = (str(self._obs_unit[r]), str(self._obs_role[r]))
-        m_T_imu = np.linalg.inv(self._imu_T_m[key])
-        out = [self._obs_pose[r] @ m_T_imu]
+        out = [self._obs_imu[r]]
         if np.all(np.isfinite(self._obs_alt[r])):
-            out.append(self._obs_alt[r] @ m_T_imu)
+            out.append(self._obs_imu_alt[r])
         return out
 
     # ------------------------------------------------------------------ initial values
@@ -270,10 +285,9 @@ class GraphBuilder:
         the previous node's prediction, or its IPPE alternative when that is far
         closer (the rule of :func:`gaitsam.factors.marker.choose_ippe_solution`).
         """
-        mains = [self.imu_pose_candidates(r)[0] for r in rows]
-        if len(mains) >= 3 or q_prev is None:
-            cost = [sum(_pose_distance(T, S) for S in mains) for T in mains]
-            return mains[int(np.argmin(cost))]
+        mains = self._obs_imu[rows]
+        if len(rows) >= 3 or q_prev is None:
+            return mains[int(np.argmin(_pose_distances(mains).sum(axis=1)))]
         predicted = self.model.frame_pose(q_prev, f"{unit}_imu")
         best, best_d = mains[0], np.inf
         for r in rows:
@@ -437,14 +451,18 @@ class GraphBuilder:
         *,
         trusted: bool = False,
         q_guess: np.ndarray | None = None,
+        include_link: bool = True,
     ) -> list:
         """Factors on node k alone: markers, kinematic link, c1 and the knee limit.
 
         With ``q_guess``, the knee limit is added only where a knee is within 25° of it.
+        ``include_link=False`` leaves the kinematic link out (the batch smoother
+        linearises it itself, :class:`gaitsam.factors.kinematic.KinematicLinkBatch`).
         """
         cfg = self.config
         out = self.marker_factors(k, predicted_imu_poses, trusted=trusted)
-        out.extend(kinematic.kinematic_link_factors(self.model, self.units, k, self.link_sigmas))
+        if include_link:
+            out.extend(kinematic.kinematic_link_factors(self.model, self.units, k, self.link_sigmas))
         if cfg.use_mean_angle_prior:
             out.append(priors.mean_angle_prior(k, self.mean_angle_sigmas))
         if cfg.use_knee_limit and (q_guess is None or np.max(q_guess[_KNEES]) > np.deg2rad(cfg.knee_limit_deg - 25.0)):
@@ -541,8 +559,14 @@ class GraphBuilder:
         v_init: np.ndarray | None = None,
         estimate: gtsam.Values | None = None,
         series: tuple[np.ndarray, np.ndarray] | None = None,
+        batched_links: bool = False,
     ) -> Window:
         """The whole graph and initial values for nodes ``[k0, k1)``.
+
+        With ``batched_links`` the kinematic links are not ``CustomFactor``s in the
+        graph but one :class:`gaitsam.factors.kinematic.KinematicLinkBatch` in
+        ``Window.links``, which the caller must add to every error and linearisation
+        (:func:`gaitsam.estimators.smoother.levenberg_marquardt` does).
 
         With ``estimate`` (a previous solution of the same window), marker flips are
         resolved against it and it becomes the initial values.  With ``series``
@@ -563,7 +587,10 @@ class GraphBuilder:
             source = values if estimate is None else estimate
             predicted = {u: source.atPose3(keys.X(u, k)).matrix() for u in self.units}
             q_guess = source.atVector(keys.Q(k))
-            for f in self.node_factors(k, predicted, trusted=estimate is not None, q_guess=q_guess):
+            node = self.node_factors(
+                k, predicted, trusted=estimate is not None, q_guess=q_guess, include_link=not batched_links
+            )
+            for f in node:
                 graph.add(f)
             if k + 1 < k1:
                 for f in self.transition_factors(k):
@@ -608,7 +635,10 @@ class GraphBuilder:
                 graph.add(f)
         if estimate is not None:
             values = gtsam.Values(estimate)
-        return Window(k0=k0, k1=k1, graph=graph, values=values, fourier_nodes=tau)
+        links = None
+        if batched_links:
+            links = kinematic.KinematicLinkBatch(self.model, self.units, range(k0, k1), self.link_sigmas)
+        return Window(k0=k0, k1=k1, graph=graph, values=values, fourier_nodes=tau, links=links)
 
 
 def smooth_trajectory(t: np.ndarray, Q: np.ndarray, window_s: float = 0.15) -> tuple[np.ndarray, np.ndarray]:

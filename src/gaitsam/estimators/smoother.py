@@ -238,6 +238,8 @@ class LevenbergMarquardtReport:
     converged: bool = False
     linearize_s: float = 0.0
     solve_s: float = 0.0
+    linearize_cpu_s: float = 0.0
+    solve_cpu_s: float = 0.0
 
 
 def levenberg_marquardt(
@@ -248,43 +250,71 @@ def levenberg_marquardt(
     lambda_initial: float = 1e-3,
     lambda_max: float = 1e6,
     relative_tolerance: float = 1e-5,
+    links=None,
 ) -> tuple[gtsam.Values, gtsam.GaussianFactorGraph, LevenbergMarquardtReport]:
     """Levenberg–Marquardt on a Python-owned ``Values`` (ENGINEERING-NOTES).
 
     Each iteration linearises once; trial steps solve the linearised graph plus
     ``√λ·I`` damping rows on every variable, accepted when the nonlinear error
     drops (λ ÷ 10) and retried with λ × 10 otherwise.  The COLAMD ordering is
-    computed once.
+    computed once, and the damping rows once per value of λ.
+
+    ``links`` (a :class:`gaitsam.factors.kinematic.KinematicLinkBatch`, optional)
+    holds factors kept outside ``graph`` and linearised in Python: its error is added
+    to the graph's and its Jacobian factors to every linearisation.
 
     Returns the solution, the undamped linearisation at it (for marginals) and a
     report.
     """
     report = LevenbergMarquardtReport()
-    error = graph.error(values)
+
+    def total_error(x: gtsam.Values) -> float:
+        e = graph.error(x)
+        return e + links.error(x) if links is not None else e
+
+    def linearize(x: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        t, c = time.perf_counter(), time.process_time()
+        out = graph.linearize(x)
+        if links is not None:
+            links.linearize(x, out)
+        report.linearize_s += time.perf_counter() - t
+        report.linearize_cpu_s += time.process_time() - c
+        return out
+
+    error = total_error(values)
     report.initial_error = error
-    ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     zero = values.zeroVectors()
     key_dims = [(key, zero.at(key).size) for key in values.keys()]
+    damping_rows: dict[float, gtsam.GaussianFactorGraph] = {}
+
+    def damping(lam: float) -> gtsam.GaussianFactorGraph:
+        if lam not in damping_rows:
+            rows = gtsam.GaussianFactorGraph()
+            s = np.sqrt(lam)
+            for key, dim in key_dims:
+                rows.add(key, s * np.eye(dim), np.zeros(dim), gtsam.noiseModel.Unit.Create(dim))
+            damping_rows[lam] = rows
+        return damping_rows[lam]
+
     lam = lambda_initial
-    t = time.perf_counter()
-    linear = graph.linearize(values)
-    report.linearize_s += time.perf_counter() - t
+    linear = linearize(values)
+    ordering = gtsam.Ordering.ColamdGaussianFactorGraph(linear)
     for iteration in range(max_iterations):
         report.iterations = iteration + 1
         improved = False
         while lam <= lambda_max:
-            damped = linear.clone()
-            s = np.sqrt(lam)
-            for key, dim in key_dims:
-                damped.add(key, s * np.eye(dim), np.zeros(dim), gtsam.noiseModel.Unit.Create(dim))
-            t = time.perf_counter()
+            damped = gtsam.GaussianFactorGraph()
+            damped.push_back(linear)
+            damped.push_back(damping(lam))
+            t, c = time.perf_counter(), time.process_time()
             delta = damped.optimize(ordering)
             report.solve_s += time.perf_counter() - t
+            report.solve_cpu_s += time.process_time() - c
             # A rejected step is first shortened (a cheap error evaluation) before λ
             # grows (a new solve): robust kernels and flips make full steps overshoot.
             for step in (1.0, 0.5, 0.25):
                 candidate = values.retract(delta if step == 1.0 else delta.scale(step))
-                new_error = graph.error(candidate)
+                new_error = total_error(candidate)
                 if np.isfinite(new_error) and new_error < error:
                     break
             if np.isfinite(new_error) and new_error < error:
@@ -297,9 +327,7 @@ def levenberg_marquardt(
         if not improved:
             report.converged = True
             break
-        t = time.perf_counter()
-        linear = graph.linearize(values)
-        report.linearize_s += time.perf_counter() - t
+        linear = linearize(values)
         if decrease < relative_tolerance:
             report.converged = True
             break
@@ -508,7 +536,7 @@ class BatchSmoother(Estimator):
         from gaitsam.estimators.graph import GraphBuilder
 
         cfg = self.config
-        t_start = time.perf_counter()
+        t_start, c_start = time.perf_counter(), time.process_time()
         builder = GraphBuilder(session, cfg)
         self.builder_ = builder
         nodes = builder.nodes
@@ -520,11 +548,11 @@ class BatchSmoother(Estimator):
         self.windows_ = []
         q_start = None
         for w, (k0, k1, keep0, keep1) in enumerate(spans):
-            t_window = time.perf_counter()
+            t_window, c_window = time.perf_counter(), time.process_time()
             Q0, V0 = builder.initial_trajectory(k0, k1, q_start)
             fit = SeriesFit(builder, k0, k1).initialise(Q0, V0) if cfg.use_fourier else None
-            window = builder.build(k0, k1, Q0, V0, series=None if fit is None else fit.series())
-            t_built = time.perf_counter()
+            window = builder.build(k0, k1, Q0, V0, series=None if fit is None else fit.series(), batched_links=True)
+            t_built, c_built = time.perf_counter(), time.process_time()
             passes = cfg.flip_passes if cfg.resolve_flips else 1
             if fit is not None:
                 passes = max(passes, cfg.fourier_rounds)
@@ -535,10 +563,11 @@ class BatchSmoother(Estimator):
                     if fit is not None:
                         fit.update(*self._trajectory(values, k0, k1))
                     series = None if fit is None else fit.series()
-                    window = builder.build(k0, k1, Q0, V0, estimate=values, series=series)
+                    window = builder.build(k0, k1, Q0, V0, estimate=values, series=series, batched_links=True)
                 values, linear, report = levenberg_marquardt(
                     window.graph,
                     window.values,
+                    links=window.links,
                     # Later passes start from a converged solution: a few steps suffice.
                     max_iterations=cfg.max_iterations if p == 0 else max(3, cfg.max_iterations // 5),
                     lambda_initial=cfg.lambda_initial,
@@ -547,7 +576,7 @@ class BatchSmoother(Estimator):
                 )
                 iterations += report.iterations
             report.iterations = iterations
-            t_solved = time.perf_counter()
+            t_solved, c_solved = time.perf_counter(), time.process_time()
             for k in range(keep0, keep1):
                 q[k] = values.atVector(keys.Q(k))
                 v[k] = values.atVector(keys.V(k))
@@ -569,13 +598,21 @@ class BatchSmoother(Estimator):
                     "linearize_s": report.linearize_s,
                     "sparse_solve_s": report.solve_s,
                     "covariance_s": time.perf_counter() - t_solved,
-                    "factors": int(window.graph.size()),
+                    # CPU seconds of this process (the machine is shared; wall time is noisy).
+                    "build_cpu_s": c_built - c_window,
+                    "solve_cpu_s": c_solved - c_built,
+                    "linearize_cpu_s": report.linearize_cpu_s,
+                    "sparse_solve_cpu_s": report.solve_cpu_s,
+                    "covariance_cpu_s": time.process_time() - c_solved,
+                    "factors": int(window.graph.size()) + (len(window.links) if window.links is not None else 0),
                     "variables": int(window.values.size()),
                 }
             )
         wall = time.perf_counter() - t_start
+        cpu = time.process_time() - c_start
         diagnostics = {
             "wall_time_s": wall,
+            "cpu_time_s": cpu,
             "frames_per_s": n / wall if wall > 0 else float("nan"),
             "windows": len(spans),
             "iterations": int(sum(w["iterations"] for w in self.windows_)),
