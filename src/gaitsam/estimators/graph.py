@@ -28,6 +28,7 @@ import pinocchio as pin
 from gaitsam.conventions import (
     C1_VARIANCES_18,
     COORDINATE_INDEX,
+    GRAVITY,
     N_DOF,
     THETA_M,
     TRANSLATION_INDICES,
@@ -383,6 +384,51 @@ class GraphBuilder:
             values.insert(keys.W(u, k), oMf.rotation @ pin.getFrameVelocity(mdl, data, fid, _LOCAL).linear)
         return values
 
+    def _unit_of_key(self, key: int) -> str:
+        return UNIT_NAMES[gtsam.Symbol(key).index() // keys.UNIT_STRIDE]
+
+    def _imu_consistent_velocities(self, values: gtsam.Values, k0: int, k1: int, pims: dict) -> None:
+        """Initial unit velocities that agree with both the kinematics and the IMU.
+
+        The velocities of FK(q̂, q̂̇) from the smoothed inverse geometry miss the
+        swing's peaks by tenths of a m/s, while preintegration pins velocity
+        increments to mm/s: at the initial guess the IMU factors held over 99 % of
+        the cost, and Levenberg–Marquardt spent its first iterations reconciling them.
+        So per unit and axis the velocities ``W_k`` solve the linear least-squares
+        problem ``Σ |W_k − W_k^FK|²/σ_link² + Σ |W_k+1 − W_k − (R_k Δv_k + g Δt_k)|²/σ_Δv,k²``
+        (the velocity rows of the IMU factor at zero bias, rotations from FK), a
+        tridiagonal system.
+        """
+        from scipy.linalg import solveh_banded
+
+        n = k1 - k0
+        gravity = np.asarray(GRAVITY, dtype=float)
+        for u in self.imu_units:
+            W_fk = np.stack([values.atVector(keys.W(u, k)) for k in range(k0, k1)])
+            d = np.zeros((n - 1, 3))
+            weight = np.zeros(n - 1)
+            for i in range(n - 1):
+                pim = pims.get((u, k0 + i))
+                if pim is None:
+                    continue
+                R = values.atPose3(keys.X(u, k0 + i)).rotation().matrix()
+                d[i] = R @ pim.deltaVij() + gravity * pim.deltaTij()
+                weight[i] = 3.0 / max(float(np.trace(pim.preintMeasCov()[6:9, 6:9])), 1e-12)
+            w_link = 1.0 / self.link_sigmas.velocity**2
+            # Banded (upper form) normal matrix of the chain: diagonal and super-diagonal.
+            diag = np.full(n, w_link)
+            diag[:-1] += weight
+            diag[1:] += weight
+            banded = np.zeros((2, n))
+            banded[0, 1:] = -weight
+            banded[1] = diag
+            rhs = w_link * W_fk
+            rhs[:-1] -= weight[:, None] * d
+            rhs[1:] += weight[:, None] * d
+            W = solveh_banded(banded, rhs)
+            for i, k in enumerate(range(k0, k1)):
+                values.update(keys.W(u, k), W[i])
+
     def bias_node(self, k: int) -> int:
         """Bias node of camera node k."""
         return k // self.config.bias_interval
@@ -582,6 +628,7 @@ class GraphBuilder:
             q_init, v_init = self.initial_trajectory(k0, k1)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
+        pims: dict[tuple[str, int], gtsam.PreintegratedImuMeasurements] = {}
         for i, k in enumerate(range(k0, k1)):
             values.insert(self.node_values(k, q_init[i], v_init[i]))
             source = values if estimate is None else estimate
@@ -595,6 +642,10 @@ class GraphBuilder:
             if k + 1 < k1:
                 for f in self.transition_factors(k):
                     graph.add(f)
+                    if isinstance(f, gtsam.ImuFactor):
+                        pims[(self._unit_of_key(f.keys()[0]), k)] = f.preintegratedMeasurements()
+        if cfg.use_imu and estimate is None:
+            self._imu_consistent_velocities(values, k0, k1, pims)
         if cfg.use_imu:
             for j in range(self.bias_node(k0), self.bias_node(k1 - 1) + 1):
                 for u in self.imu_units:
