@@ -6,7 +6,8 @@ the same sessions, side by side:
 - accuracy: per-DoF RMSD (deg / cm) and the mean over the 15 angles and the
   3 pelvis translations (:func:`gaitsam.gait.metrics.joint_errors`, first second
   skipped for filter convergence);
-- throughput: wall time, frames per second, real-time factor;
+- throughput: wall time and CPU time (the machine is shared: CPU time is the
+  steadier figure), frames per second, real-time factor;
 - peak memory: each (seed, method) runs in its own process, whose peak RSS is
   reported;
 - robustness (batch, and the EKFs for reference): a complete occlusion of one unit
@@ -30,6 +31,7 @@ import copy
 import datetime as dt
 import json
 import multiprocessing as mp
+import os
 import platform
 import resource
 import sys
@@ -106,13 +108,17 @@ def run_offline(folder: str, method: str, variant: str, seed: int) -> dict:
         info["flipped_observations"] = n
     with threadpool_limits(1):
         estimator = make_estimator(method)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         traj = estimator.estimate(session)
         wall = time.perf_counter() - start
+        cpu = time.process_time() - cpu_start
     n_frames = int(np.unique(session.markers.frame).size)
     info.update(
         {
             "wall_s": wall,
+            # CPU seconds of this process: the machine is shared, so wall time is noisy.
+            "cpu_s": cpu,
+            "load_average_1min": os.getloadavg()[0],
             "frames": n_frames,
             "frames_per_s": n_frames / wall,
             "real_time_factor": duration / wall,
@@ -184,6 +190,7 @@ def _summary(results: list[dict]) -> dict:
             "mean_angle_rmsd_deg": float(np.mean([r["accuracy"]["mean_angle_rmsd_deg"] for r in rows])),
             "mean_translation_rmsd_cm": float(np.mean([r["accuracy"]["mean_translation_rmsd_cm"] for r in rows])),
             "wall_s": float(np.mean([r["wall_s"] for r in rows])),
+            "cpu_s": float(np.mean([r["cpu_s"] for r in rows])) if all("cpu_s" in r for r in rows) else None,
             "frames_per_s": float(np.mean([r["frames_per_s"] for r in rows])),
             "peak_rss_mb": float(np.max([r["peak_rss_mb"] for r in rows])),
             "per_dof_rmsd": per_dof,
@@ -201,6 +208,7 @@ def _summary(results: list[dict]) -> dict:
             "pelvis_translations_under_0.5_cm": b["mean_translation_rmsd_cm"] < 0.5,
             "dofs_worse_than_better_ekf": [n for n in better if b["per_dof_rmsd"][n] > better[n]],
             "batch_wall_under_15_s": b["wall_s"] <= 15.0,
+            "batch_cpu_under_15_s": b["cpu_s"] is not None and b["cpu_s"] <= 15.0,
         }
     for variant, key in (("occlusion", "accuracy_interval"), ("flips", "accuracy")):
         for method in OFFLINE_METHODS:
@@ -302,7 +310,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"  {r['method']:9s} {r['variant']:9s} "
                     + (
-                        f"{acc:6.2f} deg  {r['wall_s']:6.1f} s  {r['peak_rss_mb']:6.0f} MB"
+                        f"{acc:6.2f} deg  {r['wall_s']:6.1f} s wall  {r.get('cpu_s', float('nan')):6.1f} s CPU"
+                        f"  {r['peak_rss_mb']:6.0f} MB"
                         if acc is not None
                         else r.get("error", "")
                     ),

@@ -350,28 +350,44 @@ def q_marginal_covariances(
     difference is negligible.  Bias variables get a very weak prior so that a cut
     random walk never leaves one undetermined.
     """
-    factor_nodes = []
-    for i in range(linear.size()):
-        f = linear.at(i)
-        nodes = [gtsam.Symbol(key).index() for key in f.keys() if chr(gtsam.Symbol(key).chr()) in "qvxwp"]
-        nodes = [n % keys.UNIT_STRIDE for n in nodes]
-        factor_nodes.append((min(nodes), max(nodes)) if nodes else None)
+    # Node span of every factor, once (a scan of all factors per block would make the
+    # cost quadratic in the trial length).
+    node_chars = {ord(c) for c in "qvxwp"}
+    bias_char = ord("b")
+    size = linear.size()
+    lo = np.full(size, -1, dtype=np.int64)
+    hi = np.full(size, -1, dtype=np.int64)
+    bias_of: dict[int, list[int]] = {}
+    unanchored: list[int] = []
+    for i in range(size):
+        nodes, biases = [], []
+        for key in linear.at(i).keys():
+            symbol = gtsam.Symbol(key)
+            if symbol.chr() in node_chars:
+                nodes.append(symbol.index() % keys.UNIT_STRIDE)
+            elif symbol.chr() == bias_char:
+                biases.append(key)
+        if nodes:
+            lo[i], hi[i] = min(nodes), max(nodes)
+            if biases:
+                bias_of[i] = biases
+        else:
+            unanchored.append(i)
     out = np.empty((k1 - k0, N_DOF, N_DOF))
     for a in range(k0, k1, block):
         b = min(a + block, k1)
-        lo, hi = max(k0, a - margin), min(k1, b + margin)
+        first, last = max(k0, a - margin), min(k1, b + margin)
         sub = gtsam.GaussianFactorGraph()
         bias_keys = set()
-        for i, span in enumerate(factor_nodes):
-            if span is not None and span[0] >= lo and span[1] < hi:
-                f = linear.at(i)
-                sub.push_back(f)
-                bias_keys.update(key for key in f.keys() if chr(gtsam.Symbol(key).chr()) == "b")
-        for i, span in enumerate(factor_nodes):
+        for i in np.flatnonzero((lo >= first) & (hi < last) & (lo >= 0)):
+            sub.push_back(linear.at(int(i)))
+            bias_keys.update(bias_of.get(int(i), ()))
+        for i in unanchored:
             # Bias priors and random walks carry no node index: keep those of this block's biases.
-            if span is None and any(key in bias_keys for key in linear.at(i).keys()):
+            factor_keys = linear.at(i).keys()
+            if any(key in bias_keys for key in factor_keys):
                 sub.push_back(linear.at(i))
-                bias_keys.update(linear.at(i).keys())
+                bias_keys.update(factor_keys)
         for key in bias_keys:
             sub.add(key, np.eye(6) * 1e-2, np.zeros(6), gtsam.noiseModel.Unit.Create(6))
         marginals = gtsam.Marginals(sub, gtsam.VectorValues())
