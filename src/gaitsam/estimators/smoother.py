@@ -159,8 +159,14 @@ class SmootherConfig:
     lag_s: float = 1.0
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
+    # The ``[online]`` table: settings only the online smoothers read (lag of the
+    # smoothed estimate, marginalisation blocks, knee-branch guard...).  Its keys are
+    # checked by ``gaitsam.estimators.incremental.OnlineSettings`` when one is built.
+    online: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.online, dict):
+            raise ConfigError(f"online must be a table of online settings, got {self.online!r}")
         for name in (
             "marker_rotation_sigma_deg",
             "marker_position_sigma_m",
