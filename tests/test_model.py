@@ -70,7 +70,9 @@ def test_sign_conventions(model):
     for side, medial in (("r", -1.0), ("l", 1.0)):
         flexed = q.copy()
         flexed[COORDINATE_INDEX[f"hip_flexion_{side}"]] = 0.3
-        forward = model.point_position(flexed, f"knee_centre_{side}")[0] - model.point_position(q, f"knee_centre_{side}")[0]
+        forward = (
+            model.point_position(flexed, f"knee_centre_{side}")[0] - model.point_position(q, f"knee_centre_{side}")[0]
+        )
         assert forward > 0.1
         knee_flexed = q.copy()
         knee_flexed[COORDINATE_INDEX[f"knee_angle_{side}"]] = -0.5
