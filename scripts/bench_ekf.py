@@ -29,52 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_common import load_sim_config, provenance
 from gaitsam.estimators.registry import make_estimator
 from gaitsam.gait.metrics import joint_errors, paper_table_rows
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-def load_sim_config(preset: str, attempts: int = 6):
-    """The preset as a SimConfig, read once (retrying while the file is mid-edit) so that
-    every trial of this run uses the same simulator settings."""
-    from gaitsam.sim.config import SimConfigError, load_preset
-
-    for attempt in range(attempts):
-        try:
-            return load_preset(preset)
-        except SimConfigError:
-            if attempt == attempts - 1:
-                raise
-            time.sleep(20)
-
-
-def provenance(preset: str) -> dict:
-    """Git commit, dirty files of the simulator, and the preset's SHA-1: the numbers depend on them."""
-    import hashlib
-    import subprocess
-
-    from gaitsam.sim.config import preset_path
-
-    repo = Path(__file__).resolve().parents[1]
-
-    def git(*cmd: str) -> str:
-        try:
-            return subprocess.run(["git", *cmd], cwd=repo, capture_output=True, text=True, check=True).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            return ""
-
-    try:
-        sha = hashlib.sha1(preset_path(preset).read_bytes()).hexdigest()
-    except (OSError, ValueError):
-        sha = None
-    return {
-        "commit": git("rev-parse", "HEAD"),
-        "uncommitted_sim_files": git("status", "--short", "src/gaitsam/sim", "src/gaitsam/presets").splitlines(),
-        "preset_sha1": sha,
-    }
 
 
 PAPER_HEADLINE = {

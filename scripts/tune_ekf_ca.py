@@ -28,26 +28,13 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
+from bench_common import load_sim_config
 from gaitsam.estimators.ekf_ca import V_NAMES, V_OPT, EkfCaConfig
 from gaitsam.estimators.tuning import EkfCaTuner, TuningSettings
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-def load_sim_config(preset: str, attempts: int = 6):
-    """The preset as a SimConfig, read once (retrying while the file is mid-edit) so that
-    every trial of this run uses the same simulator settings."""
-    from gaitsam.sim.config import SimConfigError, load_preset
-
-    for attempt in range(attempts):
-        try:
-            return load_preset(preset)
-        except SimConfigError:
-            if attempt == attempts - 1:
-                raise
-            time.sleep(20)
 
 
 def main() -> None:
