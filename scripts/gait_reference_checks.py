@@ -1,6 +1,6 @@
 """Run the gait-analysis checks against the real reference recordings and write JSON.
 
-Usage: python scripts/gait_reference_checks.py [--data ../shared/data] [--out results/gait_reference_checks.json]
+Usage: python scripts/gait_reference_checks.py [--data ../shared/data] [--out scripts/results/gait_reference_checks.json]
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data", help="../shared/data folder")
-    parser.add_argument("--out", type=Path, default=REPO / "results" / "gait_reference_checks.json")
+    parser.add_argument("--out", type=Path, default=REPO / "scripts" / "results" / "gait_reference_checks.json")
     args = parser.parse_args(argv)
     gdi_dir = REPO / "data" / "gdi"
     results = {
@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
         results["treadmill_force_plate"] = rc.treadmill_force_plate_check(
             args.data / "treadmill" / "leg2d_rawdata_treadmill_subject7.txt"
         )
+        results["treadmill_vertical_grf"] = rc.treadmill_grf_check(args.data / "treadmill" / "example_vertical_grf.csv")
         results["gaitmap"] = rc.gaitmap_check(args.data / "imu" / "gaitmap_example")
         results["c3d_events"] = rc.c3d_events_check(args.data / "c3d" / "c3dorg_gait_pig.c3d")
     else:

@@ -11,6 +11,7 @@ from gaitsam.gait.reference_checks import (
     gdi_controls_check,
     gps_controls_check,
     treadmill_force_plate_check,
+    treadmill_grf_check,
 )
 
 
@@ -18,19 +19,33 @@ def test_treadmill_heel_strikes_against_force_plate(shared_data) -> None:
     out = treadmill_force_plate_check(shared_data / "treadmill" / "leg2d_rawdata_treadmill_subject7.txt")
     err = out["heel_strike_error_ms"]
     assert out["unmatched_contacts"] == 0 and err["n"] == 3
-    # Measured: Zeni's heel strike (heel most anterior relative to the greater trochanter) leads
-    # the 20 N force-plate contact by 54 ± 1 ms on this subject; the issue's 30 ms target is NOT
-    # met here.  The lead is systematic (SD ~1 ms): the heel peaks forward, then retracts
-    # backwards with the belt before loading the plate.
-    assert -60.0 < err["mean"] < -45.0
-    assert err["sd"] < 5.0
-    # Context: the heel reaches its lowest point 60 ms before every 20 N crossing, and Zeni's strikes
-    # fall within 10 ms of that kinematic landing; the force signal lags the markers (a marker/force
-    # delay is a known issue of this lab's pipeline, csu-hmc/GaitAnalysisToolKit issue #4).
+    # The plate is quiet (SD ~0.75 N), so the 3 SD onset is ~2 N.  Measured: Zeni's strikes (heel most
+    # anterior relative to the greater trochanter) at +1, -25 and -4 ms from the force onsets.
+    assert 1.5 < out["onset_threshold_n"] < 3.0
+    assert err["max_abs"] < 30.0
+    # The heel touches the belt with 2-10 N for 30-55 ms before the limb is loaded: a fixed 20 N
+    # threshold dates every contact that much later, and Zeni then looks 54 ms early.
+    fixed = out["heel_strike_error_ms_by_contact_definition"]["fixed_20n_first_sample"]
+    assert -60.0 < fixed["mean"] < -45.0 and fixed["sd"] < 5.0
+    assert out["detection_after_onset_ms"]["min"] > 25.0
+    # Kinematic landing (heel lowest) and force onset agree within 35 ms; Zeni's strikes within 10 ms of it.
     landing = np.array(out["heel_lowest_before_contact_s"])
+    assert out["onset_after_heel_lowest_ms"]["max_abs"] < 35.0
     assert np.max(np.abs(np.array(out["zeni_heel_strikes_s"]) - landing)) < 0.010
-    assert out["force_contact_after_heel_lowest_ms"]["mean"] > 45.0
     assert 0.8 < out["estimated_belt_speed_m_per_s"] < 1.2
+
+
+def test_treadmill_vertical_force_gives_a_physiological_gait(shared_data) -> None:
+    out = treadmill_grf_check(shared_data / "treadmill" / "example_vertical_grf.csv")
+    # A noisy plate (SD ~7 N): the onset threshold is capped at the 20 N detection threshold.
+    assert out["plate_noise_sd_n"] > 4.0 and out["onset_threshold_n"] == pytest.approx(20.0)
+    assert out["contacts"] >= 45
+    # Three one-sample spikes just above 20 N (one 40 ms after a toe-off) are rejected, not taken
+    # as strides or as a longer stance.
+    assert len(out["rejected_bursts"]) == 3
+    assert out["stride_time_s"]["max"] < 1.3 and out["stride_time_s"]["min"] > 1.1
+    assert out["stride_time_cv_percent"] < 3.0  # healthy adults: 1-3 %
+    assert 58.0 < out["stance_percent"]["mean"] < 68.0  # about 60 %, a little more at slow speed
 
 
 def test_gaitmap_initial_contacts_and_stride_lengths(shared_data) -> None:

@@ -4,6 +4,7 @@ GDI, GPS, method-comparison metrics and statistics (Mallat et al. 2021, Sec. II.
 One stage of the data flow per module:
 
 - :mod:`~gaitsam.gait.events`: heel strikes and toe-offs (Zeni et al. 2008);
+- :mod:`~gaitsam.gait.force_plate`: contacts and toe-offs from vertical force (the reference);
 - :mod:`~gaitsam.gait.strides`: strides, stride/step lengths (Supakkul 2017), timing;
 - :mod:`~gaitsam.gait.normalise`: resampling to 0–100 % of each stride;
 - :mod:`~gaitsam.gait.variables`: joint angles → the 9 GDI/GPS kinematic variables;

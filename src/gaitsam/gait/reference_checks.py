@@ -8,6 +8,8 @@ against the recording's own truth.  The tests assert on these numbers and
 - :func:`treadmill_force_plate_check`: Zeni heel strikes against force-plate
   contacts (csu-hmc GaitAnalysisToolKit, treadmill, 100 Hz).  The file has no
   sacrum marker: the greater trochanter (RGTRO) stands in for the pelvis.
+- :func:`treadmill_grf_check`: stride timing and stance fraction from the same
+  lab's 55.6 s vertical-force recording.
 - :func:`gaitmap_check`: initial contacts and heel-marker stride lengths
   against the gaitmap example's reference (mad-lab-fau/gaitmap, overground, MIT).
   It has foot markers only: the pelvis stands in as the centroid of the four
@@ -29,6 +31,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 
 from gaitsam.gait.events import ZeniEventDetector, detect_gait_events
+from gaitsam.gait.force_plate import force_plate_events
 from gaitsam.gait.gdi import build_gdi_basis, leave_one_subject_out_gdi
 from gaitsam.gait.gps import load_schwartz2008, normative_from_strides, score_strides, session_overall_gps
 from gaitsam.gait.markers import foot_markers, pelvis_marker, read_c3d_markers
@@ -63,17 +66,15 @@ def _match(detected: np.ndarray, truth: np.ndarray, window: float) -> np.ndarray
 
 
 # --------------------------------------------------------------------------- treadmill + force plate
-def force_plate_contacts(t: np.ndarray, vertical_force: np.ndarray, threshold_n: float) -> np.ndarray:
-    """Times where the vertical force rises through ``threshold_n`` (first sample above)."""
-    on = vertical_force > threshold_n
-    return t[1:][(~on[:-1]) & on[1:]]
-
-
-def treadmill_force_plate_check(path: str | Path, *, threshold_n: float = 20.0) -> dict:
+def treadmill_force_plate_check(path: str | Path, *, onset_sd: float = 3.0) -> dict:
     """Zeni heel strikes (RHEE vs RGTRO) against force-plate FP2 contacts.
 
-    The contact threshold (20 N) sits above the plate's swing-phase noise (max
-    ~15 N in this file).  Columns: RGTRO, RHEE, RMT5 (X forward, Y up, m), FP2.ForY.
+    Contacts are the onsets of :func:`gaitsam.gait.force_plate.force_plate_events`
+    (stance found at 20 N, dated where the force leaves the unloaded plate's noise,
+    baseline + ``onset_sd`` SD).  The errors against fixed 10 N and 20 N thresholds
+    and other onset criteria are reported beside them, because the heel touches the
+    belt lightly for tens of ms before the limb is loaded.  Columns: RGTRO, RHEE,
+    RMT5 (X forward, Y up, m), FP2.ForY (N).
     """
     path = Path(path)
     with path.open() as f:
@@ -81,32 +82,85 @@ def treadmill_force_plate_check(path: str | Path, *, threshold_n: float = 20.0) 
     d = np.loadtxt(path, comments="%")
     col = {n: i for i, n in enumerate(names)}
     t = d[:, col["TimeStamp"]]
+    force = d[:, col["FP2.ForY"]]
 
     def marker(name: str) -> np.ndarray:
         return np.column_stack([d[:, col[f"{name}.PosX"]], d[:, col[f"{name}.PosY"]], np.zeros(t.size)])
 
     heel, pelvis, toe = marker("RHEE"), marker("RGTRO"), marker("RMT5")
     det = ZeniEventDetector().detect(t, heel, pelvis, toe)
-    contacts = force_plate_contacts(t, d[:, col["FP2.ForY"]], threshold_n)
-    err = _match(det.heel_strikes_, contacts, 0.3)
+    plate = force_plate_events(t, force, onset_sd=onset_sd, source=f"{path.name}: FP2.ForY")
+    err = _match(det.heel_strikes_, plate.contacts, 0.3)
     belt = estimate_belt_speed(t, heel, det.heel_strikes_, det.toe_offs_, det.directions_[0])
-    # Kinematic landing for context: the heel's lowest point in the 200 ms before each force contact.
+    # Kinematic landing for context: the heel's lowest point in the 200 ms before each detection crossing.
     landing = []
-    for c in contacts:
+    for c in plate.detection_contacts:
         sel = np.flatnonzero((t >= c - 0.2) & (t <= c))
         landing.append(float(t[sel[np.argmin(heel[sel, 1])]]))
+    sensitivity = {}
+    for k in (2.0, 3.0, 5.0):
+        contacts = force_plate_events(t, force, onset_sd=k).contacts
+        sensitivity[f"onset_{k:g}sd"] = _summary(_match(det.heel_strikes_, contacts, 0.3), 1000.0)
+    for level in (10.0, 20.0):
+        contacts = force_plate_contacts(t, force, level)
+        sensitivity[f"fixed_{level:g}n_first_sample"] = _summary(_match(det.heel_strikes_, contacts, 0.3), 1000.0)
     return {
         "file": path.name,
         "pelvis_substitute": "RGTRO (greater trochanter): the file has no sacrum marker",
         "toe_marker": "RMT5",
-        "force_threshold_n": threshold_n,
-        "force_plate_contacts_s": contacts.tolist(),
+        "contact_definition": (
+            f"stance at {plate.detect_threshold_n:g} N, onset where the force leaves baseline + {onset_sd:g} SD "
+            "of the unloaded plate, interpolated between samples"
+        ),
+        "plate_baseline_n": plate.baseline_n,
+        "plate_noise_sd_n": plate.noise_sd_n,
+        "onset_threshold_n": plate.onset_threshold_n,
+        "force_plate_contacts_s": plate.contacts.tolist(),
         "zeni_heel_strikes_s": det.heel_strikes_.tolist(),
         "heel_strike_error_ms": _summary(err[np.isfinite(err)], 1000.0),
         "unmatched_contacts": int(np.count_nonzero(~np.isfinite(err))),
+        "heel_strike_error_ms_by_contact_definition": sensitivity,
         "estimated_belt_speed_m_per_s": belt,
         "heel_lowest_before_contact_s": landing,
-        "force_contact_after_heel_lowest_ms": _summary(contacts - np.array(landing), 1000.0),
+        "onset_after_heel_lowest_ms": _summary(plate.contacts - np.array(landing), 1000.0),
+        "detection_after_onset_ms": _summary(plate.detection_contacts - plate.contacts, 1000.0),
+    }
+
+
+def force_plate_contacts(t: np.ndarray, vertical_force: np.ndarray, threshold_n: float) -> np.ndarray:
+    """Times of the first sample above a fixed ``threshold_n`` (the simplest contact rule, for comparison)."""
+    on = vertical_force > threshold_n
+    return t[1:][(~on[:-1]) & on[1:]]
+
+
+def treadmill_grf_check(path: str | Path) -> dict:
+    """Stride timing from the 55.6 s treadmill vertical-force recording (time, N).
+
+    No kinematics: the check is that the plate's events give a physiological gait,
+    stance about 60 % of the stride (Perry & Burnfield, Gait Analysis, 2010) and a
+    stride-time CV of a few percent (Hausdorff 2005: 1–3 % in healthy adults).
+    """
+    path = Path(path)
+    d = np.loadtxt(path, delimiter=",")
+    plate = force_plate_events(d[:, 0], d[:, 1], source=f"{path.name}: column 2")
+    c, o = plate.contacts, plate.toe_offs
+    stance = []
+    for i in range(c.size - 1):
+        after = o[(o > c[i]) & (o < c[i + 1])]
+        if after.size == 1:
+            stance.append((after[0] - c[i]) / (c[i + 1] - c[i]))
+    stride = np.diff(c)
+    return {
+        "file": path.name,
+        "plate_baseline_n": plate.baseline_n,
+        "plate_noise_sd_n": plate.noise_sd_n,
+        "onset_threshold_n": plate.onset_threshold_n,
+        "contacts": int(c.size),
+        "toe_offs": int(o.size),
+        "rejected_bursts": [{"time_s": r.time, "reason": r.reason} for r in plate.rejected],
+        "stride_time_s": _summary(stride),
+        "stride_time_cv_percent": float(100.0 * stride.std(ddof=1) / stride.mean()),
+        "stance_percent": _summary(np.array(stance), 100.0),
     }
 
 
