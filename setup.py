@@ -2,10 +2,11 @@
 
 The library lives in ``src/gaitsam`` while the custom GTSAM factors live in the
 top-level ``factors/`` folder (DESIGN.md layout) and are installed as
-``gaitsam.factors``.  ``find_packages`` cannot see that mapping, so the factor
-package is appended here; everything else is declared in pyproject.toml.
+``gaitsam.factors``, and the shipped ``data/`` folder as ``gaitsam/data`` in a wheel
+(:mod:`gaitsam.resources` finds either).  ``find_packages`` cannot see those
+mappings, so they are appended here; everything else is declared in pyproject.toml.
 """
 
 from setuptools import find_packages, setup
 
-setup(packages=[*find_packages("src"), "gaitsam.factors"])
+setup(packages=[*find_packages("src"), "gaitsam.factors", "gaitsam.data"])

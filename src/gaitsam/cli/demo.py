@@ -46,10 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def data_folders() -> list[Path]:
     """Where the embedded ``data/`` can be: the source checkout, then the installed package."""
-    import gaitsam
+    from gaitsam.resources import data_dirs
 
-    here = Path(gaitsam.__file__).resolve().parent
-    return [here.parents[1] / "data", here / "data"]
+    return data_dirs()
 
 
 def find_sample() -> Path | None:

@@ -42,10 +42,11 @@ from gaitsam.gait.normalise import GDI_POINTS, resample_cycle
 from gaitsam.gait.stride_table import StrideKinematics
 from gaitsam.gait.variables import GAIT_VARIABLES, check_degrees
 from gaitsam.io.atomic import atomic_write_text
+from gaitsam.resources import data_path
 
 N_FEATURES: Final = 15
-DEFAULT_BASIS_PATH: Final = Path(__file__).resolve().parents[3] / "data" / "gdi" / "gdi_basis_fukuchi2018.json"
-"""The shipped basis (in the source checkout's ``data/gdi``)."""
+DEFAULT_BASIS_PATH: Final = data_path("gdi/gdi_basis_fukuchi2018.json", must_exist=False)
+"""The shipped basis (``data/gdi``)."""
 
 
 class GdiError(ValueError):

@@ -31,9 +31,10 @@ import numpy as np
 from gaitsam.gait.normalise import GDI_POINTS, resample_cycle
 from gaitsam.gait.stride_table import StrideKinematics
 from gaitsam.gait.variables import GAIT_VARIABLES, SCHWARTZ_KEYS, check_degrees
+from gaitsam.resources import data_path
 
 SPEED_CLASSES: Final = ("VerySlow", "Slow", "Free", "Fast", "VeryFast")
-DEFAULT_NORMATIVE_PATH: Final = Path(__file__).resolve().parents[3] / "data" / "gdi" / "Schwartz2008.json"
+DEFAULT_NORMATIVE_PATH: Final = data_path("gdi/Schwartz2008.json", must_exist=False)
 PELVIS_VARIABLES: Final = ("pelvis_tilt", "pelvis_obliquity", "pelvis_rotation")
 
 

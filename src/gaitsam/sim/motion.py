@@ -55,6 +55,7 @@ from gaitsam.conventions import (
 )
 from gaitsam.io.opensim import MotFileError, read_coordinates
 from gaitsam.model import LowerLimbModel
+from gaitsam.resources import data_dirs
 from gaitsam.sim.noise import SmoothNoise
 from gaitsam.subject import Subject
 
@@ -77,14 +78,14 @@ class MotionError(ValueError):
 def motion_data_dirs() -> list[Path]:
     """Where the motion files are looked for, in order.
 
-    ``$GAITSAM_MOTION_DIR``, the checkout's ``data/motion`` (copies with licence and
-    provenance) and ``../shared/data/motion`` beside the checkout.
+    ``$GAITSAM_MOTION_DIR``, the shipped ``data/motion`` (copies with licence and
+    provenance; :mod:`gaitsam.resources`) and ``../shared/data/motion`` beside a checkout.
     """
-    repo = Path(__file__).resolve().parents[3]
     dirs = []
     if os.environ.get("GAITSAM_MOTION_DIR"):
         dirs.append(Path(os.environ["GAITSAM_MOTION_DIR"]))
-    dirs += [repo / "data" / "motion", repo.parent / "shared" / "data" / "motion"]
+    dirs += [root / "motion" for root in data_dirs()]
+    dirs.append(data_dirs()[0].parent.parent / "shared" / "data" / "motion")
     return dirs
 
 
