@@ -142,3 +142,76 @@ def test_batch_beats_ekf_fs_on_a_short_paper2021_session():
     ekf_err = ekf.q[keep] - truth_at(session, ekf.t[keep])
     ekf_rmsd = np.rad2deg(np.sqrt(np.mean(ekf_err[:, ROTATION_INDICES] ** 2, axis=0))).mean()
     assert batch_rmsd < ekf_rmsd
+
+
+def test_marginal_covariances_match_gtsam_marginals(ideal_session):
+    """The top-down Bayes-tree recovery gives GTSAM's own marginals (to rounding)."""
+    import gtsam
+    from gaitsam.factors import keys
+
+    from gaitsam.estimators.graph import GraphBuilder
+    from gaitsam.estimators.smoother import levenberg_marquardt, q_marginal_covariances
+
+    cfg = SmootherConfig(**IDEAL)
+    builder = GraphBuilder(ideal_session, cfg)
+    k0, k1 = 10, 70
+    window = builder.build(k0, k1, batched_links=True)
+    _, linear, _ = levenberg_marquardt(window.graph, window.values, links=window.links, max_iterations=3)
+    ours = q_marginal_covariances(linear, k0, k1)
+    marginals = gtsam.Marginals(linear, gtsam.VectorValues())
+    reference = np.stack([marginals.marginalCovariance(keys.Q(k)) for k in range(k0, k1)])
+    assert ours.shape == (k1 - k0, 18, 18)
+    assert np.allclose(ours, reference, rtol=1e-8, atol=1e-12 * np.abs(reference).max())
+
+
+def test_workers_setting_is_validated_and_resolved(monkeypatch):
+    from gaitsam.estimators.smoother import WORKERS_ENV, available_cpus, resolve_workers
+
+    with pytest.raises(ConfigError, match="workers"):
+        SmootherConfig(workers=-1)
+    with pytest.raises(ConfigError, match="workers"):
+        SmootherConfig(workers=1.5)
+    monkeypatch.delenv(WORKERS_ENV, raising=False)
+    assert resolve_workers(0) == available_cpus()
+    assert resolve_workers(3) == 3
+    monkeypatch.setenv(WORKERS_ENV, "1")
+    assert resolve_workers(0) == 1
+    assert resolve_workers(2) == 2  # an explicit setting wins over the environment
+    monkeypatch.setenv(WORKERS_ENV, "zero")
+    with pytest.raises(ConfigError, match=WORKERS_ENV):
+        resolve_workers(0)
+
+
+def test_window_layout_covers_the_trial_once():
+    t = np.arange(3600) / 60.0
+    smoother = BatchSmoother(SmootherConfig())
+    assert smoother._windows(t, 1) == [(0, 3600, 0, 3600)]
+    for workers in (2, 3):
+        spans = smoother._windows(t, workers)
+        assert len(spans) == workers
+        kept = np.concatenate([np.arange(keep0, keep1) for _, _, keep0, keep1 in spans])
+        assert np.array_equal(kept, np.arange(3600))  # every node kept by exactly one window
+        for k0, k1, keep0, keep1 in spans:
+            assert k0 <= keep0 < keep1 <= k1
+            assert t[k1 - 1] - t[k0] <= 60.0 / workers + 4.0 + 1e-9
+    # Windows never shorter than min_parallel_window_s: 60 s allows two of 32 s, not five.
+    assert len(BatchSmoother(SmootherConfig(min_parallel_window_s=30.0))._windows(t, 5)) == 2
+    # A trial shorter than two minimal windows stays whole.
+    assert len(smoother._windows(t[:1800], 2)) == 1
+
+
+def test_parallel_windows_give_the_serial_answer(ideal_session):
+    """Independent windows: solving them in worker processes changes nothing but the clock."""
+    options = dict(IDEAL, window_s=1.6, window_overlap_s=0.5, min_parallel_window_s=1.2)
+    serial = BatchSmoother(SmootherConfig(**options, workers=1)).estimate(ideal_session)
+    parallel_smoother = BatchSmoother(SmootherConfig(**options, workers=2))
+    parallel = parallel_smoother.estimate(ideal_session)
+    assert serial.diagnostics["windows"] == parallel.diagnostics["windows"] == 3
+    assert serial.diagnostics["workers"] == 1
+    if parallel.diagnostics["workers"] > 1:  # fork is available (Linux, main thread)
+        assert len({w["pid"] for w in parallel_smoother.windows_}) > 1
+    assert np.allclose(parallel.q, serial.q, rtol=0, atol=1e-9)
+    assert np.allclose(parallel.v, serial.v, rtol=0, atol=1e-8)
+    assert np.allclose(parallel.q_cov, serial.q_cov, rtol=1e-6, atol=1e-15)
+    assert parallel.diagnostics["flips_resolved"] == serial.diagnostics["flips_resolved"]
+    assert parallel.diagnostics["cpu_time_s"] > 0

@@ -22,6 +22,7 @@ Dellaert & Kaess, "Factor Graphs for Robot Perception", Found. Trends Robotics, 
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -99,7 +100,21 @@ class SmootherConfig:
     max_iterations, lambda_initial, lambda_max, relative_tolerance
         Levenberg–Marquardt.
     window_s, window_overlap_s
-        Long trials are solved in windows of this length, overlapping by this much.
+        Long trials are solved in windows of at most this length, overlapping by
+        this much (equal windows, handed over at mid-overlap).
+    workers, min_parallel_window_s
+        Windows solved at once in worker processes: 0 means every CPU this process
+        may run on (``os.sched_getaffinity``), or ``$GAITSAM_SMOOTHER_WORKERS`` when
+        set; 1 solves serially.  With more than one worker, a trial of at least
+        ``2 × min_parallel_window_s`` is cut into at least as many windows as
+        workers (no shorter than ``min_parallel_window_s``), so the window layout,
+        and with it the estimate to within the windowing difference (hundredths of
+        a degree on paper2021), follows the worker count: set ``workers`` explicitly
+        for the same answer on every machine.  Each window initialises itself, so a
+        serial and a parallel solve of the same layout agree to rounding.  Worker
+        processes are forked (Linux); where fork is unavailable, or inside a
+        daemonic process (a Dask worker) or a non-main thread, the windows are
+        solved serially in the same layout.
     compute_covariance
         Marginal covariance of q per node (``Trajectory.q_cov``).
     lag_s, relinearize_threshold, relinearize_skip
@@ -155,6 +170,8 @@ class SmootherConfig:
     relative_tolerance: float = 1e-3
     window_s: float = 70.0
     window_overlap_s: float = 4.0
+    workers: int = 0
+    min_parallel_window_s: float = 20.0
     compute_covariance: bool = True
     lag_s: float = 1.0
     relinearize_threshold: float = 0.01
@@ -201,6 +218,7 @@ class SmootherConfig:
             "lambda_max",
             "relative_tolerance",
             "window_s",
+            "min_parallel_window_s",
             "lag_s",
         ):
             check_positive(name, getattr(self, name))
@@ -223,9 +241,16 @@ class SmootherConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.workers, int) or isinstance(self.workers, bool) or self.workers < 0:
+            raise ConfigError(f"workers must be 0 (every available CPU) or a positive integer, got {self.workers!r}")
         if self.window_overlap_s >= self.window_s / 2:
             raise ConfigError(
                 f"window_overlap_s ({self.window_overlap_s}) must be less than half of window_s ({self.window_s})"
+            )
+        if self.window_overlap_s >= self.min_parallel_window_s / 2:
+            raise ConfigError(
+                f"window_overlap_s ({self.window_overlap_s}) must be less than half of "
+                f"min_parallel_window_s ({self.min_parallel_window_s})"
             )
         if not (self.use_motion_prior or self.use_fourier):
             raise ConfigError(
@@ -343,64 +368,109 @@ def levenberg_marquardt(
 
 
 def q_marginal_covariances(
-    linear: gtsam.GaussianFactorGraph, k0: int, k1: int, block: int = 240, margin: int = 60
+    linear: gtsam.GaussianFactorGraph, k0: int, k1: int, ordering: gtsam.Ordering | None = None
 ) -> np.ndarray:
     """Marginal covariance of q_k for nodes ``[k0, k1)`` from a linearised window.
 
-    ``gtsam.Marginals`` on a long chain answers each query by walking the Bayes
-    tree to its root, a cost that grows with the trial; so the covariances are
-    computed on sub-graphs of ``block`` nodes plus ``margin`` nodes each side
-    (factors whose nodes all lie inside).  Information beyond the margin is dropped,
-    which makes the result slightly conservative; correlations along the chain
-    decay within a fraction of a second, so with the default one-second margin the
-    difference is negligible (block 240 against 120 changed no standard deviation by
-    more than 0.5 % on paper2021 and costs 20 % less: the per-query walk of the Bayes
-    tree, not the sub-graph size, dominates).  Bias variables get a very weak prior so that a cut
-    random walk never leaves one undetermined.
+    One multifrontal elimination of the whole window (COLAMD unless ``ordering`` is
+    given), then the covariances are recovered top-down through the Bayes tree in
+    covariance form (:func:`bayes_tree_covariances`): each clique's joint covariance
+    follows from its conditional and its separator's covariance, which the parent
+    clique already holds.  Every clique is visited once, so the cost is that of
+    about two eliminations and linear in the window, and the marginals are exact.
+    ``gtsam.Marginals`` instead eliminates a clique-sized graph for every queried
+    key (about 1 ms per node on paper2021; the earlier blocked sub-graphs of this
+    function traded exactness for it and were still 2–3 times slower).
     """
-    # Node span of every factor, once (a scan of all factors per block would make the
-    # cost quadratic in the trial length).
-    node_chars = {ord(c) for c in "qvxwp"}
-    bias_char = ord("b")
-    size = linear.size()
-    lo = np.full(size, -1, dtype=np.int64)
-    hi = np.full(size, -1, dtype=np.int64)
-    bias_of: dict[int, list[int]] = {}
-    unanchored: list[int] = []
-    for i in range(size):
-        nodes, biases = [], []
-        for key in linear.at(i).keys():
-            symbol = gtsam.Symbol(key)
-            if symbol.chr() in node_chars:
-                nodes.append(symbol.index() % keys.UNIT_STRIDE)
-            elif symbol.chr() == bias_char:
-                biases.append(key)
-        if nodes:
-            lo[i], hi[i] = min(nodes), max(nodes)
-            if biases:
-                bias_of[i] = biases
+    bayes_tree = linear.eliminateMultifrontal(
+        ordering if ordering is not None else gtsam.Ordering.ColamdGaussianFactorGraph(linear)
+    )
+    zero = linear.gradientAtZero()
+    dims = {key: zero.dim(key) for key in linear.keyVector()}
+    wanted = [keys.Q(k) for k in range(k0, k1)]
+    covariances = bayes_tree_covariances(bayes_tree, dims, wanted)
+    return np.stack([covariances[key] for key in wanted])
+
+
+def bayes_tree_covariances(bayes_tree: gtsam.GaussianBayesTree, dims: dict[int, int], wanted) -> dict[int, np.ndarray]:
+    """Marginal covariances of the variables ``wanted`` from a Gaussian Bayes tree.
+
+    A clique holds the conditional ``R x_F + S x_S = d`` (unit noise) of its frontal
+    variables F on its separator S, so with ``G = −R⁻¹S``
+
+        Σ_FF = R⁻¹R⁻ᵀ + G Σ_SS Gᵀ,    Σ_FS = G Σ_SS,
+
+    and Σ_SS is a block of the parent clique's joint covariance (S ⊂ F_p ∪ S_p), the
+    root's separator being empty.  Cliques are visited parent first; only those on a
+    path from the root to a wanted variable are.  ``dims`` maps every key of the tree
+    to its dimension.
+    """
+    from scipy.linalg.lapack import dtrtri
+
+    wanted = set(wanted)
+    # Cliques by their first frontal key: conditional, keys, parent.
+    cliques: dict[int, tuple] = {}
+    children: dict[int, list[int]] = {}
+    roots: list[int] = []
+    clique_of: dict[int, int] = {}
+    for key in dims:
+        clique = bayes_tree[key]
+        conditional = clique.conditional()
+        cid = conditional.firstFrontalKey()
+        clique_of[key] = cid
+        if cid in cliques:
+            continue
+        parent = None if clique.isRoot() else clique.parent().conditional().firstFrontalKey()
+        cliques[cid] = (conditional, list(conditional.keys()), parent)
+        if parent is None:
+            roots.append(cid)
         else:
-            unanchored.append(i)
-    out = np.empty((k1 - k0, N_DOF, N_DOF))
-    for a in range(k0, k1, block):
-        b = min(a + block, k1)
-        first, last = max(k0, a - margin), min(k1, b + margin)
-        sub = gtsam.GaussianFactorGraph()
-        bias_keys = set()
-        for i in np.flatnonzero((lo >= first) & (hi < last) & (lo >= 0)):
-            sub.push_back(linear.at(int(i)))
-            bias_keys.update(bias_of.get(int(i), ()))
-        for i in unanchored:
-            # Bias priors and random walks carry no node index: keep those of this block's biases.
-            factor_keys = linear.at(i).keys()
-            if any(key in bias_keys for key in factor_keys):
-                sub.push_back(linear.at(i))
-                bias_keys.update(factor_keys)
-        for key in bias_keys:
-            sub.add(key, np.eye(6) * 1e-2, np.zeros(6), gtsam.noiseModel.Unit.Create(6))
-        marginals = gtsam.Marginals(sub, gtsam.VectorValues())
-        for k in range(a, b):
-            out[k - k0] = marginals.marginalCovariance(keys.Q(k))
+            children.setdefault(parent, []).append(cid)
+    needed: set[int] = set()
+    for key in wanted:
+        cid = clique_of[key]
+        while cid is not None and cid not in needed:
+            needed.add(cid)
+            cid = cliques[cid][2]
+    out: dict[int, np.ndarray] = {}
+    stack: list[tuple[int, np.ndarray | None]] = [(r, None) for r in roots if r in needed]
+    while stack:
+        cid, separator_cov = stack.pop()
+        conditional, clique_keys, _ = cliques[cid]
+        R = conditional.R()
+        f = R.shape[0]
+        R_inv, info = dtrtri(R, lower=0)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"singular conditional in the Bayes tree (clique of key {cid})")
+        offsets = np.cumsum([0] + [dims[key] for key in clique_keys])
+        cov = np.empty((offsets[-1], offsets[-1]))
+        if offsets[-1] > f:
+            G = -(R_inv @ conditional.S())
+            FS = G @ separator_cov
+            cov[:f, :f] = R_inv @ R_inv.T + FS @ G.T
+            cov[:f, f:] = FS
+            cov[f:, :f] = FS.T
+            cov[f:, f:] = separator_cov
+        else:
+            cov[:] = R_inv @ R_inv.T
+        position = {key: i for i, key in enumerate(clique_keys)}
+        for i, key in enumerate(clique_keys):
+            if offsets[i] >= f:
+                break
+            if key in wanted:
+                out[key] = cov[offsets[i] : offsets[i + 1], offsets[i] : offsets[i + 1]].copy()
+        for child in children.get(cid, ()):
+            if child not in needed:
+                continue
+            child_conditional, child_keys, _ = cliques[child]
+            frontal_dim, acc, index = child_conditional.R().shape[0], 0, []
+            for key in child_keys:
+                if acc >= frontal_dim:
+                    j = position[key]
+                    index.append(np.arange(offsets[j], offsets[j + 1]))
+                acc += dims[key]
+            index = np.concatenate(index)
+            stack.append((child, cov[np.ix_(index, index)]))
     return out
 
 
@@ -530,6 +600,151 @@ class SeriesFit:
         return q, v
 
 
+WORKERS_ENV = "GAITSAM_SMOOTHER_WORKERS"
+"""Environment variable that sets the worker count when ``SmootherConfig.workers`` is 0
+(e.g. ``1`` inside a process pool that already keeps every core busy)."""
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, not the machine's core count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_workers(workers: int) -> int:
+    """The worker count of a config's ``workers``: itself when positive, else the
+    environment's ``$GAITSAM_SMOOTHER_WORKERS`` or every available CPU."""
+    if workers > 0:
+        return workers
+    env = os.environ.get(WORKERS_ENV, "").strip()
+    if env:
+        try:
+            value = int(env)
+        except ValueError:
+            raise ConfigError(f"${WORKERS_ENV} must be a positive integer, got {env!r}") from None
+        if value < 1:
+            raise ConfigError(f"${WORKERS_ENV} must be a positive integer, got {env!r}")
+        return value
+    return available_cpus()
+
+
+def _can_fork() -> bool:
+    """Worker processes can be forked here: Linux, not a daemon (Dask workers are), main thread."""
+    import multiprocessing
+    import sys
+    import threading
+
+    return (
+        sys.platform.startswith("linux")
+        and "fork" in multiprocessing.get_all_start_methods()
+        and not multiprocessing.current_process().daemon
+        and threading.current_thread() is threading.main_thread()
+    )
+
+
+@dataclass
+class WindowSolution:
+    """What solving one window returns: plain arrays, so that it crosses process boundaries
+    (GTSAM objects do not pickle).  ``q``, ``v`` and ``q_cov`` cover the kept nodes
+    ``[keep0, keep1)`` only."""
+
+    keep0: int
+    keep1: int
+    q: np.ndarray
+    v: np.ndarray
+    q_cov: np.ndarray | None
+    diagnostics: dict
+    flips_resolved: int
+    cpu_s: float
+
+
+def solve_window(builder, k0: int, k1: int, keep0: int, keep1: int) -> WindowSolution:
+    """Build, solve and (optionally) marginalise the window ``[k0, k1)`` of ``builder``'s session.
+
+    The window initialises itself (inverse geometry from its first seen node), so
+    windows are independent and may be solved in any order or at once.
+    """
+    cfg = builder.config
+    flips_before = builder.flips_resolved_
+    t_window, c_window = time.perf_counter(), time.process_time()
+    Q0, V0 = builder.initial_trajectory(k0, k1)
+    fit = SeriesFit(builder, k0, k1).initialise(Q0, V0) if cfg.use_fourier else None
+    window = builder.build(k0, k1, Q0, V0, series=None if fit is None else fit.series(), batched_links=True)
+    t_built, c_built = time.perf_counter(), time.process_time()
+    passes = cfg.flip_passes if cfg.resolve_flips else 1
+    if fit is not None:
+        passes = max(passes, cfg.fourier_rounds)
+    iterations = 0
+    values = window.values
+    for p in range(passes):
+        if p > 0:
+            if fit is not None:
+                fit.update(*BatchSmoother._trajectory(values, k0, k1))
+            series = None if fit is None else fit.series()
+            window = builder.build(k0, k1, Q0, V0, estimate=values, series=series, batched_links=True)
+        values, linear, report = levenberg_marquardt(
+            window.graph,
+            window.values,
+            links=window.links,
+            # Later passes start from a converged solution: a few steps suffice.
+            max_iterations=cfg.max_iterations if p == 0 else max(3, cfg.max_iterations // 5),
+            lambda_initial=cfg.lambda_initial,
+            lambda_max=cfg.lambda_max,
+            relative_tolerance=cfg.relative_tolerance,
+        )
+        iterations += report.iterations
+    report.iterations = iterations
+    t_solved, c_solved = time.perf_counter(), time.process_time()
+    q, v = BatchSmoother._trajectory(values, keep0, keep1)
+    q_cov = None
+    if cfg.compute_covariance:
+        q_cov = q_marginal_covariances(linear, k0, k1)[keep0 - k0 : keep1 - k0]
+    t_end, c_end = time.perf_counter(), time.process_time()
+    diagnostics = {
+        "k0": k0,
+        "k1": k1,
+        "iterations": report.iterations,
+        "initial_error": report.initial_error,
+        "final_error": report.final_error,
+        "converged": report.converged,
+        "build_s": t_built - t_window,
+        "solve_s": t_solved - t_built,
+        "linearize_s": report.linearize_s,
+        "sparse_solve_s": report.solve_s,
+        "covariance_s": t_end - t_solved,
+        # CPU seconds of the process that solved the window (the machine is shared: wall time is noisy).
+        "build_cpu_s": c_built - c_window,
+        "solve_cpu_s": c_solved - c_built,
+        "linearize_cpu_s": report.linearize_cpu_s,
+        "sparse_solve_cpu_s": report.solve_cpu_s,
+        "covariance_cpu_s": c_end - c_solved,
+        "factors": int(window.graph.size()) + (len(window.links) if window.links is not None else 0),
+        "variables": int(window.values.size()),
+        "pid": os.getpid(),
+    }
+    return WindowSolution(
+        keep0=keep0,
+        keep1=keep1,
+        q=q,
+        v=v,
+        q_cov=q_cov,
+        diagnostics=diagnostics,
+        flips_resolved=builder.flips_resolved_ - flips_before,
+        cpu_s=c_end - c_window,
+    )
+
+
+# The builder that forked workers inherit (set by the parent just before the pool forks;
+# a GraphBuilder holds GTSAM and Pinocchio objects, which do not pickle).
+_FORKED_BUILDER = None
+
+
+def _solve_forked_window(span: tuple[int, int, int, int]) -> WindowSolution:
+    return solve_window(_FORKED_BUILDER, *span)
+
+
 class BatchSmoother(Estimator):
     """Offline factor-graph smoother of a whole trial (Levenberg–Marquardt).
 
@@ -540,7 +755,8 @@ class BatchSmoother(Estimator):
     Attributes
     ----------
     windows_ : list of dict
-        Per window: node range, LM report, timings.
+        Per window: node range, LM report, timings (CPU seconds of the process that
+        solved it), the solving process id.
     builder_ : GraphBuilder
         The graph builder of the last session (flip counts, node table).
 
@@ -548,6 +764,8 @@ class BatchSmoother(Estimator):
     -----
     The factor graph of DESIGN.md ("The factor graph"); the paper's EKF models
     (Mallat et al. 2021, Eq. 3–7) become its motion prior and Fourier factors.
+    Windows are solved in parallel worker processes when ``config.workers`` allows
+    (see :class:`SmootherConfig`).
     """
 
     name = "batch"
@@ -565,80 +783,33 @@ class BatchSmoother(Estimator):
         self.builder_ = builder
         nodes = builder.nodes
         n = len(nodes)
-        spans = self._windows(nodes.t)
+        workers = resolve_workers(cfg.workers)
+        spans = self._windows(nodes.t, workers)
+        processes = min(workers, len(spans)) if _can_fork() else 1
+        solutions = self._solve_parallel(builder, spans, processes) if processes > 1 else None
+        if solutions is None:
+            processes = 1
+            solutions = [solve_window(builder, *span) for span in spans]
         q = np.empty((n, N_DOF))
         v = np.empty((n, N_DOF))
         q_cov = np.full((n, N_DOF, N_DOF), np.nan) if cfg.compute_covariance else None
-        self.windows_ = []
-        q_start = None
-        for w, (k0, k1, keep0, keep1) in enumerate(spans):
-            t_window, c_window = time.perf_counter(), time.process_time()
-            Q0, V0 = builder.initial_trajectory(k0, k1, q_start)
-            fit = SeriesFit(builder, k0, k1).initialise(Q0, V0) if cfg.use_fourier else None
-            window = builder.build(k0, k1, Q0, V0, series=None if fit is None else fit.series(), batched_links=True)
-            t_built, c_built = time.perf_counter(), time.process_time()
-            passes = cfg.flip_passes if cfg.resolve_flips else 1
-            if fit is not None:
-                passes = max(passes, cfg.fourier_rounds)
-            iterations = 0
-            values = window.values
-            for p in range(passes):
-                if p > 0:
-                    if fit is not None:
-                        fit.update(*self._trajectory(values, k0, k1))
-                    series = None if fit is None else fit.series()
-                    window = builder.build(k0, k1, Q0, V0, estimate=values, series=series, batched_links=True)
-                values, linear, report = levenberg_marquardt(
-                    window.graph,
-                    window.values,
-                    links=window.links,
-                    # Later passes start from a converged solution: a few steps suffice.
-                    max_iterations=cfg.max_iterations if p == 0 else max(3, cfg.max_iterations // 5),
-                    lambda_initial=cfg.lambda_initial,
-                    lambda_max=cfg.lambda_max,
-                    relative_tolerance=cfg.relative_tolerance,
-                )
-                iterations += report.iterations
-            report.iterations = iterations
-            t_solved, c_solved = time.perf_counter(), time.process_time()
-            for k in range(keep0, keep1):
-                q[k] = values.atVector(keys.Q(k))
-                v[k] = values.atVector(keys.V(k))
+        for sol in solutions:
+            q[sol.keep0 : sol.keep1] = sol.q
+            v[sol.keep0 : sol.keep1] = sol.v
             if q_cov is not None:
-                q_cov[keep0:keep1] = q_marginal_covariances(linear, k0, k1)[keep0 - k0 : keep1 - k0]
-            # The next window starts from this one's estimate at its first node.
-            if w + 1 < len(spans):
-                q_start = values.atVector(keys.Q(spans[w + 1][0])) if spans[w + 1][0] < k1 else None
-            self.windows_.append(
-                {
-                    "k0": k0,
-                    "k1": k1,
-                    "iterations": report.iterations,
-                    "initial_error": report.initial_error,
-                    "final_error": report.final_error,
-                    "converged": report.converged,
-                    "build_s": t_built - t_window,
-                    "solve_s": t_solved - t_built,
-                    "linearize_s": report.linearize_s,
-                    "sparse_solve_s": report.solve_s,
-                    "covariance_s": time.perf_counter() - t_solved,
-                    # CPU seconds of this process (the machine is shared; wall time is noisy).
-                    "build_cpu_s": c_built - c_window,
-                    "solve_cpu_s": c_solved - c_built,
-                    "linearize_cpu_s": report.linearize_cpu_s,
-                    "sparse_solve_cpu_s": report.solve_cpu_s,
-                    "covariance_cpu_s": time.process_time() - c_solved,
-                    "factors": int(window.graph.size()) + (len(window.links) if window.links is not None else 0),
-                    "variables": int(window.values.size()),
-                }
-            )
+                q_cov[sol.keep0 : sol.keep1] = sol.q_cov
+        self.windows_ = [sol.diagnostics for sol in solutions]
+        if processes > 1:
+            builder.flips_resolved_ += sum(sol.flips_resolved for sol in solutions)
         wall = time.perf_counter() - t_start
-        cpu = time.process_time() - c_start
+        # CPU of this process plus that of the workers' window solves.
+        cpu = time.process_time() - c_start + (sum(sol.cpu_s for sol in solutions) if processes > 1 else 0.0)
         diagnostics = {
             "wall_time_s": wall,
             "cpu_time_s": cpu,
             "frames_per_s": n / wall if wall > 0 else float("nan"),
             "windows": len(spans),
+            "workers": processes,
             "iterations": int(sum(w["iterations"] for w in self.windows_)),
             "converged": bool(all(w["converged"] for w in self.windows_)),
             "final_error": float(sum(w["final_error"] for w in self.windows_)),
@@ -647,28 +818,57 @@ class BatchSmoother(Estimator):
         return Trajectory(t=nodes.t.copy(), q=q, v=v, q_cov=q_cov, method=self.name or "batch", diagnostics=diagnostics)
 
     @staticmethod
+    def _solve_parallel(builder, spans, processes: int) -> list[WindowSolution]:
+        """Solve ``spans`` in ``processes`` forked workers (longest windows first)."""
+        import concurrent.futures
+        import multiprocessing
+
+        global _FORKED_BUILDER
+        _FORKED_BUILDER = builder
+        order = sorted(range(len(spans)), key=lambda i: spans[i][0] - spans[i][1])
+        try:
+            context = multiprocessing.get_context("fork")
+            with concurrent.futures.ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
+                futures = {i: pool.submit(_solve_forked_window, spans[i]) for i in order}
+                return [futures[i].result() for i in range(len(spans))]
+        finally:
+            _FORKED_BUILDER = None
+
+    @staticmethod
     def _trajectory(values: gtsam.Values, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
         q = np.stack([values.atVector(keys.Q(k)) for k in range(k0, k1)])
         v = np.stack([values.atVector(keys.V(k)) for k in range(k0, k1)])
         return q, v
 
-    def _windows(self, t: np.ndarray) -> list[tuple[int, int, int, int]]:
+    def _windows(self, t: np.ndarray, workers: int = 1) -> list[tuple[int, int, int, int]]:
         """Windows ``(k0, k1, keep0, keep1)``: solve ``[k0, k1)``, keep ``[keep0, keep1)``.
 
-        Consecutive windows overlap by ``window_overlap_s`` and hand over at the
-        middle of the overlap, where both are far from their own edges.
+        The fewest equal windows of at most ``window_s`` that overlap by
+        ``window_overlap_s``; with ``workers`` > 1, at least ``workers`` windows when
+        the trial allows windows of ``min_parallel_window_s``.  Consecutive windows
+        hand over at the middle of their overlap, where both are far from their own
+        edges.
         """
         cfg = self.config
         n = t.size
-        if t[-1] - t[0] <= cfg.window_s:
+        duration = float(t[-1] - t[0])
+        overlap = cfg.window_overlap_s
+        count = 1 if duration <= cfg.window_s else int(np.ceil((duration - overlap) / (cfg.window_s - overlap)))
+        if workers > 1:
+            # Windows of length L overlapping by o cover count·L − (count − 1)·o.
+            fit = int((duration - overlap) // (cfg.min_parallel_window_s - overlap))
+            count = max(count, min(workers, fit))
+        if count <= 1:
             return [(0, n, 0, n)]
-        step = cfg.window_s - cfg.window_overlap_s
-        starts = np.arange(t[0], t[-1] - cfg.window_overlap_s, step)
+        step = (duration - overlap) / count
+        starts = t[0] + step * np.arange(count)
+        # One index per hand-over, shared by the window that ends and the one that starts there.
+        handover = [int(np.searchsorted(t, s + step + 0.5 * overlap, side="left")) for s in starts[:-1]]
         spans = []
         for i, s in enumerate(starts):
             k0 = int(np.searchsorted(t, s, side="left"))
-            k1 = n if i == len(starts) - 1 else int(np.searchsorted(t, s + cfg.window_s, side="right"))
-            keep0 = 0 if i == 0 else int(np.searchsorted(t, s + 0.5 * cfg.window_overlap_s, side="left"))
-            keep1 = n if i == len(starts) - 1 else int(np.searchsorted(t, s + step + 0.5 * cfg.window_overlap_s))
+            k1 = n if i == count - 1 else int(np.searchsorted(t, s + step + overlap, side="right"))
+            keep0 = 0 if i == 0 else handover[i - 1]
+            keep1 = n if i == count - 1 else handover[i]
             spans.append((k0, k1, keep0, keep1))
         return spans
