@@ -233,3 +233,125 @@ def choose_ippe_solution(
     if d_main > gate and margin * distance(alternative) < d_main:
         return alternative, True
     return main, False
+
+
+def _skew_vector(M: np.ndarray) -> np.ndarray:
+    """``(M − Mᵀ)^∨ / 2`` of (N, 3, 3) matrices: (N, 3)."""
+    return 0.5 * np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], axis=1)
+
+
+def rotation_logmap(R: np.ndarray) -> np.ndarray:
+    """``Rot3.Logmap`` of (N, 3, 3) rotation matrices, vectorised: (N, 3) rotation vectors."""
+    R = np.asarray(R, dtype=float)
+    cos = np.clip(0.5 * (np.einsum("nii->n", R) - 1.0), -1.0, 1.0)
+    theta = np.arccos(cos)
+    axis_sin = _skew_vector(R)  # sin(θ) · axis
+    sin = np.sin(theta)
+    out = np.empty((R.shape[0], 3))
+    small = theta < 1e-4
+    # θ → 0: ω ≈ (1 + θ²/6) · sin(θ) axis.
+    out[small] = axis_sin[small] * (1.0 + theta[small, None] ** 2 / 6.0)
+    near_pi = theta > np.pi - 1e-3
+    regular = ~(small | near_pi)
+    out[regular] = axis_sin[regular] * (theta[regular] / sin[regular])[:, None]
+    if np.any(near_pi):
+        # sin θ ≈ 0 leaves the axis to the symmetric part, R + Rᵀ = 2cos θ I + 2(1 − cos θ) nnᵀ:
+        # n from the largest diagonal entry of nnᵀ, its sign from the antisymmetric part.
+        Rp = R[near_pi]
+        c = cos[near_pi, None, None]
+        nn = (0.5 * (Rp + np.swapaxes(Rp, 1, 2)) - c * np.eye(3)) / (1.0 - c)
+        j = np.argmax(np.einsum("nii->ni", nn), axis=1)
+        col = nn[np.arange(Rp.shape[0]), :, j]
+        axis = col / np.sqrt(np.maximum(nn[np.arange(Rp.shape[0]), j, j], 1e-300))[:, None]
+        sign = np.where(np.einsum("ni,ni->n", axis, axis_sin[near_pi]) < 0.0, -1.0, 1.0)
+        out[near_pi] = sign[:, None] * axis * theta[near_pi, None]
+    return out
+
+
+def pose_logmap(T: np.ndarray) -> np.ndarray:
+    """``Pose3.Logmap`` of (N, 4, 4) poses, vectorised: (N, 6) in GTSAM's [ω; v] order.
+
+    ``v = V(ω)⁻¹ t`` with the closed form of Agrawal (IROS 2006, Eq. 14), as GTSAM.
+    """
+    T = np.asarray(T, dtype=float)
+    w = rotation_logmap(T[:, :3, :3])
+    t = T[:, :3, 3]
+    theta = np.linalg.norm(w, axis=1)
+    u = t.copy()
+    big = theta >= 1e-10
+    if np.any(big):
+        th = theta[big, None]
+        axis = w[big] / th
+        Wt = np.cross(axis, t[big])
+        WWt = np.cross(axis, Wt)
+        u[big] = t[big] - 0.5 * th * Wt + (1.0 - th / (2.0 * np.tan(0.5 * th))) * WWt
+    return np.concatenate([w, u], axis=1)
+
+
+def choose_ippe_solutions(
+    main: np.ndarray,
+    alternative: np.ndarray,
+    predicted: np.ndarray,
+    information: np.ndarray,
+    *,
+    gate: float = 22.5,
+    margin: float = 4.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`choose_ippe_solution` for N observations at once.
+
+    ``main``, ``alternative`` and ``predicted`` are (N, 4, 4) (NaN alternative or
+    prediction: keep the main solution); ``information`` is (N, 6, 6), the inverse of
+    the covariance the scalar function takes.  Returns ``(w_T_marker (N, 4, 4),
+    flipped (N,))``.
+    """
+    main = np.asarray(main, dtype=float)
+    alternative = np.asarray(alternative, dtype=float)
+    predicted = np.asarray(predicted, dtype=float)
+    n = main.shape[0]
+    usable = np.all(np.isfinite(alternative.reshape(n, -1)), axis=1) & np.all(
+        np.isfinite(predicted.reshape(n, -1)), axis=1
+    )
+    flipped = np.zeros(n, dtype=bool)
+    if np.any(usable):
+        info = np.asarray(information, dtype=float)[usable]
+        P = predicted[usable]
+
+        def distance(Z: np.ndarray) -> np.ndarray:
+            # Log(z⁻¹ · P): the relative pose in z's frame.
+            Rz_t = np.swapaxes(Z[:, :3, :3], 1, 2)
+            E = np.zeros_like(P)
+            E[:, :3, :3] = Rz_t @ P[:, :3, :3]
+            E[:, :3, 3] = np.einsum("nij,nj->ni", Rz_t, P[:, :3, 3] - Z[:, :3, 3])
+            E[:, 3, 3] = 1.0
+            e = pose_logmap(E)
+            return np.einsum("ni,nij,nj->n", e, info, e)
+
+        d_main = distance(main[usable])
+        d_alt = distance(alternative[usable])
+        flipped[usable] = (d_main > gate) & (margin * d_alt < d_main)
+    return np.where(flipped[:, None, None], alternative, main), flipped
+
+
+def pose_adjoints(T: np.ndarray) -> np.ndarray:
+    """``Ad(T)`` (N, 6, 6) of (N, 4, 4) poses in GTSAM's [ω; v] order: ``[[R, 0], [[t]× R, R]]``."""
+    T = np.asarray(T, dtype=float)
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    skew = np.zeros((T.shape[0], 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    Ad = np.zeros((T.shape[0], 6, 6))
+    Ad[:, :3, :3] = R
+    Ad[:, 3:, 3:] = R
+    Ad[:, 3:, :3] = skew @ R
+    return Ad
+
+
+def imu_pose_prior_factor(
+    unit: str, k: int, w_T_imu: np.ndarray, covariance: np.ndarray, kernel: str = "huber", threshold: float = 1.345
+) -> gtsam.PriorFactorPose3:
+    """:func:`marker_prior_factor` with its measurement and noise already moved onto the IMU frame.
+
+    ``w_T_imu = z · imu_T_m⁻¹`` (4×4) and ``covariance = Ad(imu_T_m) Σ Ad(imu_T_m)ᵀ``, as
+    the batch builder computes them for a whole window at once.
+    """
+    return gtsam.PriorFactorPose3(keys.X(unit, k), gtsam.Pose3(w_T_imu), robust_noise(covariance, kernel, threshold))

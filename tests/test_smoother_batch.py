@@ -215,3 +215,44 @@ def test_parallel_windows_give_the_serial_answer(ideal_session):
     assert np.allclose(parallel.q_cov, serial.q_cov, rtol=1e-6, atol=1e-15)
     assert parallel.diagnostics["flips_resolved"] == serial.diagnostics["flips_resolved"]
     assert parallel.diagnostics["cpu_time_s"] > 0
+
+
+def test_vectorised_pose_log_and_flip_choice_match_the_scalar_ones():
+    import gtsam
+    from gaitsam.factors import marker
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    n = 400
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    # Generic angles, and the special cases of the closed forms: tiny and close to π.
+    angle = np.concatenate(
+        [rng.uniform(0, np.pi, n - 150), rng.uniform(0, 1e-5, 50), np.pi - rng.uniform(0, 2e-3, 100)]
+    )
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(axis * angle[:, None]).as_matrix()
+    T[:, :3, 3] = rng.normal(size=(n, 3))
+    reference = np.stack([gtsam.Pose3.Logmap(gtsam.Pose3(t)) for t in T])
+    assert np.allclose(marker.pose_logmap(T), reference, rtol=0, atol=1e-6)
+    assert np.allclose(marker.pose_adjoints(T[:3]), [gtsam.Pose3(t).AdjointMap() for t in T[:3]], atol=1e-12)
+
+    # Flip choice: main, alternative and prediction scattered around each other.
+    def perturb(P, rot_sigma, pos_sigma):
+        out = P.copy()
+        out[:, :3, :3] = Rotation.from_rotvec(rng.normal(scale=rot_sigma, size=(len(P), 3))).as_matrix() @ P[:, :3, :3]
+        out[:, :3, 3] += rng.normal(scale=pos_sigma, size=(len(P), 3))
+        return out
+
+    predicted = T[:200]
+    main = perturb(predicted, 0.3, 0.02)
+    alternative = perturb(predicted, 0.05, 0.005)
+    alternative[::7] = np.nan
+    cov = np.stack([np.diag(rng.uniform(0.5, 2.0, 6) * np.r_[np.full(3, 1e-3), np.full(3, 1e-5)]) for _ in range(200)])
+    for options in ({}, dict(gate=0.0, margin=1.0)):
+        chosen, flipped = marker.choose_ippe_solutions(main, alternative, predicted, np.linalg.inv(cov), **options)
+        for i in range(200):
+            z, f = marker.choose_ippe_solution(main[i], alternative[i], predicted[i], cov[i], **options)
+            assert f == flipped[i]
+            assert np.array_equal(z, chosen[i], equal_nan=True)
+        assert 0 < flipped.sum() < 200

@@ -191,6 +191,20 @@ class GraphBuilder:
             m_T_imu = np.linalg.inv(imu_T_m)
             self._obs_imu[rows] = self._obs_pose[rows] @ m_T_imu
             self._obs_imu_alt[rows] = self._obs_alt[rows] @ m_T_imu
+        # Per observation row: unit position in ``units`` (−1: no placement), imu_T_m, the
+        # information of both solutions' covariances and their IMU-frame (adjoint) forms,
+        # so that flips and marker factors of a whole window are computed at once.
+        unit_position = {u: i for i, u in enumerate(self.units)}
+        self._obs_unit_index = np.array([unit_position.get(str(u), -1) for u in self._obs_unit], dtype=np.int64)
+        self._obs_imu_T_m = np.full_like(self._obs_pose, np.nan)
+        for (u, role), imu_T_m in self._imu_T_m.items():
+            self._obs_imu_T_m[(self._obs_unit == u) & (self._obs_role == role)] = imu_T_m
+        self._obs_info = np.linalg.inv(self._obs_cov) if len(markers) else self._obs_cov.copy()
+        known = self._obs_unit_index >= 0
+        adjoint = np.zeros_like(self._obs_cov)
+        adjoint[known] = marker.pose_adjoints(self._obs_imu_T_m[known])
+        self._obs_cov_imu = adjoint @ self._obs_cov @ np.swapaxes(adjoint, 1, 2)
+        self._obs_cov_imu_alt = adjoint @ self._obs_cov_alt @ np.swapaxes(adjoint, 1, 2)
         offset = float(session.imu_to_camera_offset or 0.0)
         self.imu_units = tuple(u for u in self.units if u in session.imu and len(session.imu[u]) > 1)
         self._imu = {
@@ -300,14 +314,25 @@ class GraphBuilder:
                 best, best_d = main, d
         return best
 
-    def fast_inverse_geometry(self, imu_poses: dict[str, np.ndarray], q0: np.ndarray, iterations: int = 8):
+    def fast_inverse_geometry(
+        self,
+        imu_poses: dict[str, np.ndarray],
+        q0: np.ndarray,
+        iterations: int = 8,
+        tolerance: float = 1e-8,
+        step_tolerance: float = 1e-6,
+    ):
         """Warm-started Levenberg–Marquardt inverse geometry on the units' IMU-frame poses.
 
         The cost of :meth:`LowerLimbModel.inverse_geometry` (pose residuals, a weak c1
         pull, the knee limit), solved in a few damped steps from the previous node's
         solution: 0.1–0.3 ms instead of 1–2 ms for a cold scipy solve.  The leg
         chains are ill-conditioned near knee extension, hence the damping and the
-        cost check on every step.
+        cost check on every step.  It stops when a step gains less than ``tolerance``
+        of the cost or moves no coordinate by ``step_tolerance`` (rad or m): tighter
+        settings moved the initial trajectory by under 0.001° on paper2021, which the
+        smoothing of :func:`smooth_trajectory` and the solve then erase, at 40 % more
+        FK passes.
         """
         mdl, data = self.model.model, self.model.data
         w = np.concatenate([np.full(3, 1.0 / np.deg2rad(1.0)), np.full(3, 1.0 / 0.003)])
@@ -352,7 +377,8 @@ class GraphBuilder:
             g, H = A.T @ r, A.T @ A
             while True:
                 dq = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(N_DOF)), -g)
-                r_new, _ = residual(q + dq, False)
+                # The Jacobian comes with the trial: an accepted step (the rule) needs no second FK pass.
+                r_new, A_new = residual(q + dq, True)
                 new_cost = float(r_new @ r_new)
                 if new_cost <= cost or lam > 1e6:
                     break
@@ -361,11 +387,10 @@ class GraphBuilder:
                 break
             q = q + dq
             lam = max(lam / 10.0, 1e-8)
-            converged = cost - new_cost < 1e-10 * max(cost, 1.0) or np.max(np.abs(dq)) < 1e-8
-            cost = new_cost
+            converged = cost - new_cost < tolerance * max(cost, 1.0) or np.max(np.abs(dq)) < step_tolerance
+            cost, r, A = new_cost, r_new, A_new
             if converged:
                 break
-            r, A = residual(q, True)
         return q
 
     def node_values(self, k: int, q: np.ndarray, v: np.ndarray) -> gtsam.Values:
@@ -434,60 +459,90 @@ class GraphBuilder:
         return k // self.config.bias_interval
 
     # ------------------------------------------------------------------ factors
+    def node_rows(self, k: int) -> np.ndarray:
+        """Rows of ``session.markers`` seen at node k on placed units, grouped by unit as
+        :meth:`unit_observations` lists them."""
+        return np.array([r for rows in self.unit_observations(k).values() for r in rows], dtype=np.int64)
+
+    def resolved_observations(
+        self, rows: np.ndarray, predicted_imu: np.ndarray | None = None, *, trusted: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Observation rows with their planar-pose flips resolved: ``(w_T_imu, covariance, flipped)``.
+
+        ``predicted_imu`` (N, 4, 4; NaN rows: no prediction) holds each row's predicted
+        ``w_T_imu``.  A ``trusted`` prediction (a smoothed estimate) picks whichever
+        solution fits it better; an untrusted one (the initial guess) overrides the
+        main solution only when it is implausible and the alternative far better
+        (:func:`gaitsam.factors.marker.choose_ippe_solutions`).  The returned pose is
+        the IMU pose the chosen solution implies, its covariance moved onto the IMU
+        frame (``Ad(imu_T_m) Σ Ad(imu_T_m)ᵀ``, the form of ``marker_prior_factor``).
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        flipped = np.zeros(rows.size, dtype=bool)
+        if self.config.resolve_flips and predicted_imu is not None and rows.size:
+            predicted_marker = predicted_imu @ self._obs_imu_T_m[rows]
+            options = dict(gate=0.0, margin=1.0) if trusted else {}
+            _, flipped = marker.choose_ippe_solutions(
+                self._obs_pose[rows], self._obs_alt[rows], predicted_marker, self._obs_info[rows], **options
+            )
+        pose = np.where(flipped[:, None, None], self._obs_imu_alt[rows], self._obs_imu[rows])
+        cov = np.where(flipped[:, None, None], self._obs_cov_imu_alt[rows], self._obs_cov_imu[rows])
+        return pose, cov, flipped
+
     def marker_factors(
-        self, k: int, predicted_imu_poses: dict[str, np.ndarray] | None = None, *, trusted: bool = False
+        self,
+        k: int,
+        predicted_imu_poses: dict[str, np.ndarray] | None = None,
+        *,
+        trusted: bool = False,
+        resolved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> list:
         """One robust marker-pose factor per observation at node k.
 
         ``predicted_imu_poses`` (``unit -> w_T_imu``) drives the choice between the
-        main and the alternative IPPE solution when ``resolve_flips`` is on.  A
-        ``trusted`` prediction (a smoothed estimate) picks whichever solution fits
-        it better; an untrusted one (the initial guess) overrides the main solution
-        only when it is implausible and the alternative far better.
+        main and the alternative IPPE solution when ``resolve_flips`` is on
+        (:meth:`resolved_observations`, which also says what ``trusted`` does).
+        ``resolved`` is that method's answer for :meth:`node_rows` of k, when the
+        caller has it for a whole window.
         """
         cfg = self.config
+        rows = self.node_rows(k)
+        if resolved is None:
+            predicted = None
+            if predicted_imu_poses is not None:
+                predicted = np.full((rows.size, 4, 4), np.nan)
+                for i, r in enumerate(rows):
+                    u = self.units[self._obs_unit_index[r]]
+                    if u in predicted_imu_poses:
+                        predicted[i] = predicted_imu_poses[u]
+            resolved = self.resolved_observations(rows, predicted, trusted=trusted)
+        imu_pose, imu_cov, flipped = resolved
+        self.flips_resolved_ += int(np.count_nonzero(flipped))
         out = []
-        for u, rows in self.unit_observations(k).items():
-            for r in rows:
-                role = str(self._obs_role[r])
-                z = self._obs_pose[r]
-                cov = self._obs_cov[r]
-                if cfg.resolve_flips and predicted_imu_poses is not None and u in predicted_imu_poses:
-                    predicted_marker = predicted_imu_poses[u] @ self._imu_T_m[(u, role)]
-                    if trusted:
-                        z, flipped = marker.choose_ippe_solution(
-                            z, self._obs_alt[r], predicted_marker, cov, gate=0.0, margin=1.0
-                        )
-                    else:
-                        z, flipped = marker.choose_ippe_solution(z, self._obs_alt[r], predicted_marker, cov)
-                    if flipped:
-                        self.flips_resolved_ += 1
-                        cov = self._obs_cov_alt[r]
-                if cfg.bracelet_variables and role != "central":
-                    out.append(
-                        marker.bracelet_marker_factor(
-                            u,
-                            role,
-                            k,
-                            _pose3(z),
-                            _pose3(self._v_T_imu[u]),
-                            cov,
-                            cfg.marker_kernel,
-                            cfg.marker_kernel_threshold,
-                        )
+        for i, r in enumerate(rows):
+            u = self.units[self._obs_unit_index[r]]
+            role = str(self._obs_role[r])
+            if cfg.bracelet_variables and role != "central":
+                z = self._obs_alt[r] if flipped[i] else self._obs_pose[r]
+                cov = self._obs_cov_alt[r] if flipped[i] else self._obs_cov[r]
+                out.append(
+                    marker.bracelet_marker_factor(
+                        u,
+                        role,
+                        k,
+                        _pose3(z),
+                        _pose3(self._v_T_imu[u]),
+                        cov,
+                        cfg.marker_kernel,
+                        cfg.marker_kernel_threshold,
                     )
-                else:
-                    out.append(
-                        marker.marker_prior_factor(
-                            u,
-                            k,
-                            _pose3(z),
-                            _pose3(self._imu_T_m[(u, role)]),
-                            cov,
-                            cfg.marker_kernel,
-                            cfg.marker_kernel_threshold,
-                        )
+                )
+            else:
+                out.append(
+                    marker.imu_pose_prior_factor(
+                        u, k, imu_pose[i], imu_cov[i], cfg.marker_kernel, cfg.marker_kernel_threshold
                     )
+                )
         return out
 
     def node_factors(
@@ -498,15 +553,17 @@ class GraphBuilder:
         trusted: bool = False,
         q_guess: np.ndarray | None = None,
         include_link: bool = True,
+        resolved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> list:
         """Factors on node k alone: markers, kinematic link, c1 and the knee limit.
 
         With ``q_guess``, the knee limit is added only where a knee is within 25° of it.
         ``include_link=False`` leaves the kinematic link out (the batch smoother
         linearises it itself, :class:`gaitsam.factors.kinematic.KinematicLinkBatch`).
+        ``resolved`` as in :meth:`marker_factors`.
         """
         cfg = self.config
-        out = self.marker_factors(k, predicted_imu_poses, trusted=trusted)
+        out = self.marker_factors(k, predicted_imu_poses, trusted=trusted, resolved=resolved)
         if include_link:
             out.extend(kinematic.kinematic_link_factors(self.model, self.units, k, self.link_sigmas))
         if cfg.use_mean_angle_prior:
@@ -631,11 +688,27 @@ class GraphBuilder:
         pims: dict[tuple[str, int], gtsam.PreintegratedImuMeasurements] = {}
         for i, k in enumerate(range(k0, k1)):
             values.insert(self.node_values(k, q_init[i], v_init[i]))
-            source = values if estimate is None else estimate
-            predicted = {u: source.atPose3(keys.X(u, k)).matrix() for u in self.units}
+        # Flips of the whole window at once, against the initial guess or the estimate.
+        source = values if estimate is None else estimate
+        node_rows = [self.node_rows(k) for k in range(k0, k1)]
+        rows = np.concatenate(node_rows) if node_rows else np.zeros(0, dtype=np.int64)
+        node_of_row = np.repeat(np.arange(k0, k1), [r.size for r in node_rows])
+        predicted = None
+        if cfg.resolve_flips:
+            predicted = np.empty((rows.size, 4, 4))
+            for i, (k, r) in enumerate(zip(node_of_row, rows)):
+                predicted[i] = source.atPose3(keys.X(self.units[self._obs_unit_index[r]], int(k))).matrix()
+        imu_pose, imu_cov, flipped = self.resolved_observations(rows, predicted, trusted=estimate is not None)
+        splits = np.cumsum([r.size for r in node_rows])[:-1]
+        resolved = zip(np.split(imu_pose, splits), np.split(imu_cov, splits), np.split(flipped, splits))
+        for k, node_resolved in zip(range(k0, k1), resolved):
             q_guess = source.atVector(keys.Q(k))
             node = self.node_factors(
-                k, predicted, trusted=estimate is not None, q_guess=q_guess, include_link=not batched_links
+                k,
+                trusted=estimate is not None,
+                q_guess=q_guess,
+                include_link=not batched_links,
+                resolved=node_resolved,
             )
             for f in node:
                 graph.add(f)
