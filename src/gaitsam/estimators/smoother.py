@@ -318,12 +318,15 @@ def levenberg_marquardt(
     key_dims = [(key, zero.at(key).size) for key in values.keys()]
     damping_rows: dict[float, gtsam.GaussianFactorGraph] = {}
 
+    unit_noise = {dim: gtsam.noiseModel.Unit.Create(dim) for dim in {d for _, d in key_dims}}
+
     def damping(lam: float) -> gtsam.GaussianFactorGraph:
         if lam not in damping_rows:
             rows = gtsam.GaussianFactorGraph()
-            s = np.sqrt(lam)
+            # One matrix per dimension, shared by every key of it (the factors copy it).
+            blocks = {dim: (np.sqrt(lam) * np.eye(dim), np.zeros(dim), noise) for dim, noise in unit_noise.items()}
             for key, dim in key_dims:
-                rows.add(key, s * np.eye(dim), np.zeros(dim), gtsam.noiseModel.Unit.Create(dim))
+                rows.add(key, *blocks[dim])
             damping_rows[lam] = rows
         return damping_rows[lam]
 
@@ -822,6 +825,9 @@ class BatchSmoother(Estimator):
         """Solve ``spans`` in ``processes`` forked workers (longest windows first)."""
         import concurrent.futures
         import multiprocessing
+
+        # Imported once here rather than once per worker (0.7 s: the initial trajectory's filter).
+        import scipy.signal  # noqa: F401
 
         global _FORKED_BUILDER
         _FORKED_BUILDER = builder
