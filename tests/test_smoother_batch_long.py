@@ -27,3 +27,28 @@ def test_windowed_long_trial_matches_one_window():
     step_whole = np.abs(np.diff(whole.q[:, ROTATION_INDICES], axis=0)).max()
     assert step_windowed < 1.5 * step_whole
     assert np.all(np.isfinite(windowed.q_cov))
+
+
+@pytest.mark.slow
+def test_parallel_split_keeps_the_accuracy_of_one_window():
+    """With two workers a 45 s paper2021 trial is cut into two windows that initialise
+    themselves; the estimate stays as accurate as the one-window solve and as certain."""
+    from scipy.interpolate import CubicSpline
+
+    session = sim.simulate_session("paper2021", duration=45.0, seed=2)
+    whole = BatchSmoother(SmootherConfig(workers=1)).estimate(session)
+    split = BatchSmoother(SmootherConfig(workers=2)).estimate(session)
+    assert whole.diagnostics["windows"] == 1 and split.diagnostics["windows"] == 2
+    offset = session.imu_to_camera_offset or 0.0
+    truth = CubicSpline(session.truth.t + offset, session.truth.q, axis=0)(whole.t)
+    keep = whole.t >= whole.t[0] + 1.0
+
+    def rmsd(traj):
+        err = (traj.q - truth)[keep][:, ROTATION_INDICES]
+        return np.rad2deg(np.sqrt(np.mean(err**2, axis=0))).mean()
+
+    assert abs(rmsd(split) - rmsd(whole)) < 0.05
+    diff = np.rad2deg(split.q - whole.q)[:, ROTATION_INDICES]
+    assert np.sqrt(np.mean(diff**2)) < 0.5
+    ratio = split.q_std()[:, ROTATION_INDICES] / whole.q_std()[:, ROTATION_INDICES]
+    assert np.all(np.isfinite(ratio)) and abs(np.median(ratio) - 1.0) < 0.02

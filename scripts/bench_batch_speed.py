@@ -1,0 +1,222 @@
+"""Throughput of the batch factor-graph smoother, serial against parallel windows (issue 5).
+
+Target: a 60 s ``paper2021`` trial smoothed in at most 15 s of wall time on a
+2-core machine (≥ 4× real time), marginal covariances of q included, with the
+accuracy of the serial solve.
+
+For each seed, the same simulated session is smoothed twice, each time in a fresh
+process (so that peak memory is that run's own):
+
+- ``serial``: ``SmootherConfig(workers=1)``, one window for 60 s;
+- ``parallel``: ``SmootherConfig(workers=N)`` (N = ``--workers``, default every
+  available CPU), the trial cut into N windows solved in forked worker processes.
+
+Reported per run: wall and CPU time (this process plus the window workers), split
+into build (initial trajectory and factors), solve (Levenberg–Marquardt) and
+covariance, both summed over windows (CPU) and along the slowest window (wall);
+frames per second and real-time factor; peak RSS of the run's process and of its
+largest window worker; the 1-minute load average before and after (the machine is
+shared: CPU time is the steadier figure, and a parallel wall time is only
+meaningful when the load is low); and the mean angle RMSD (first second skipped,
+as ``bench_smoother``), so that the reader sees the accuracy of both.
+
+Writes ``scripts/results/bench_batch_speed.json`` atomically.
+
+Usage::
+
+    python scripts/bench_batch_speed.py --seeds 1 2 3 --duration 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import datetime as dt
+import json
+import multiprocessing as mp
+import os
+import platform
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+SKIP_S = 1.0
+TARGET_WALL_S = 15.0
+STAGES = ("build", "solve", "covariance")
+
+
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
+    """Smooth the session in ``folder`` once (in this fresh process) and measure it."""
+    from threadpoolctl import threadpool_limits
+
+    from gaitsam.estimators.smoother import BatchSmoother, SmootherConfig
+    from gaitsam.gait.metrics import joint_errors
+    from gaitsam.session import Session
+
+    session = Session.load(folder)
+    duration = float(session.truth.t[-1] - session.truth.t[0])
+    load_before = os.getloadavg()[0]
+    # One BLAS thread per process, as bench_smoother: the parallelism under test is the windows'.
+    with threadpool_limits(1):
+        smoother = BatchSmoother(SmootherConfig(workers=workers))
+        start, cpu_start, children_start = time.perf_counter(), time.process_time(), _children_cpu()
+        traj = smoother.estimate(session)
+        wall = time.perf_counter() - start
+        own_cpu = time.process_time() - cpu_start
+        # The window workers have exited (their pool is shut down): their CPU is in RUSAGE_CHILDREN.
+        worker_cpu = _children_cpu() - children_start
+    load_after = os.getloadavg()[0]
+    windows = smoother.windows_
+    offset = session.imu_to_camera_offset or 0.0
+    errors = joint_errors(traj.t, traj.q, session.truth.t + offset, session.truth.q, skip_s=SKIP_S)
+    n = len(traj)
+    slowest = max(windows, key=lambda w: w["build_s"] + w["solve_s"] + w["covariance_s"])
+    std = traj.q_std()
+    return {
+        "seed": seed,
+        "mode": mode,
+        "workers_requested": workers,
+        "workers_used": int(traj.diagnostics["workers"]),
+        "windows": [(w["k0"], w["k1"]) for w in windows],
+        "iterations": [w["iterations"] for w in windows],
+        "converged": bool(traj.diagnostics["converged"]),
+        "frames": n,
+        "duration_s": duration,
+        "wall_s": wall,
+        "cpu_s": own_cpu + worker_cpu,
+        "parent_cpu_s": own_cpu,
+        "worker_cpu_s": worker_cpu,
+        # CPU of each stage summed over windows (whichever process solved them).
+        "cpu_by_stage_s": {stage: float(sum(w[f"{stage}_cpu_s"] for w in windows)) for stage in STAGES},
+        # Wall time of each stage in the slowest window: the critical path when windows run at once.
+        "wall_by_stage_slowest_window_s": {stage: float(slowest[f"{stage}_s"]) for stage in STAGES},
+        "wall_by_stage_summed_s": {stage: float(sum(w[f"{stage}_s"] for w in windows)) for stage in STAGES},
+        # What the parent does besides waiting for windows: graph builder set-up, forking, assembly.
+        "outside_windows_wall_s": wall
+        - (
+            sum(slowest[f"{s}_s"] for s in STAGES)
+            if traj.diagnostics["workers"] > 1
+            else sum(w[f"{s}_s"] for w in windows for s in STAGES)
+        ),
+        "frames_per_s": n / wall,
+        "real_time_factor": duration / wall,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
+        "load_average_1min_before": load_before,
+        "load_average_1min_after": load_after,
+        "mean_angle_rmsd_deg": float(errors["mean_angle_rmsd_deg"]),
+        "mean_translation_rmsd_cm": float(errors["mean_translation_rmsd_cm"]),
+        "covariance_finite": bool(np.all(np.isfinite(traj.q_cov))),
+        "median_angle_std_deg": float(np.rad2deg(np.median(std[:, 6:]))),
+        "q": traj.q.tolist(),
+    }
+
+
+def _summary(runs: list[dict]) -> dict:
+    out: dict = {}
+    for mode in ("serial", "parallel"):
+        rs = [r for r in runs if r["mode"] == mode]
+        if not rs:
+            continue
+        out[mode] = {
+            "wall_s_mean": float(np.mean([r["wall_s"] for r in rs])),
+            "wall_s_max": float(np.max([r["wall_s"] for r in rs])),
+            "cpu_s_mean": float(np.mean([r["cpu_s"] for r in rs])),
+            "real_time_factor_mean": float(np.mean([r["real_time_factor"] for r in rs])),
+            "mean_angle_rmsd_deg_mean": float(np.mean([r["mean_angle_rmsd_deg"] for r in rs])),
+            "load_average_1min_max": float(np.max([r["load_average_1min_after"] for r in rs])),
+        }
+    by_seed: dict[int, dict] = {}
+    for r in runs:
+        by_seed.setdefault(r["seed"], {})[r["mode"]] = r
+    pairs = [v for v in by_seed.values() if {"serial", "parallel"} <= set(v)]
+    if pairs:
+        out["parallel_minus_serial_rmsd_deg"] = {
+            str(p["serial"]["seed"]): p["parallel"]["mean_angle_rmsd_deg"] - p["serial"]["mean_angle_rmsd_deg"]
+            for p in pairs
+        }
+        out["parallel_vs_serial_q_rms_diff_deg"] = {
+            str(p["serial"]["seed"]): float(
+                np.rad2deg(np.sqrt(np.mean((np.array(p["parallel"]["q"]) - np.array(p["serial"]["q"]))[:, 6:] ** 2)))
+            )
+            for p in pairs
+        }
+        out["speed_up_wall"] = float(np.mean([p["serial"]["wall_s"] / p["parallel"]["wall_s"] for p in pairs]))
+    if "parallel" in out:
+        out["target_wall_s"] = TARGET_WALL_S
+        out["parallel_meets_target"] = bool(all(r["wall_s"] <= TARGET_WALL_S for r in runs if r["mode"] == "parallel"))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from bench_common import provenance
+    from gaitsam.estimators.smoother import available_cpus
+    from gaitsam.io.atomic import atomic_write_text
+    from gaitsam.sim.simulate import simulate_session
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--workers", type=int, default=0, help="parallel worker count (0: every available CPU)")
+    parser.add_argument("--modes", nargs="+", default=["serial", "parallel"], choices=["serial", "parallel"])
+    parser.add_argument("--output", type=Path, default=RESULTS / "bench_batch_speed.json")
+    args = parser.parse_args(argv)
+    parallel_workers = args.workers or available_cpus()
+
+    runs: list[dict] = []
+    ctx = mp.get_context("spawn")
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in args.seeds:
+            folder = str(Path(tmp) / f"seed{seed}")
+            simulate_session("paper2021", duration=args.duration, seed=seed).save(folder)
+            for mode in args.modes:
+                workers = 1 if mode == "serial" else parallel_workers
+                # A fresh process per run: its peak RSS is that run's alone.
+                with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+                    result = pool.submit(run_one, folder, seed, mode, workers).result()
+                runs.append(result)
+                print(
+                    f"seed {seed} {mode:8s}: wall {result['wall_s']:5.1f} s, cpu {result['cpu_s']:5.1f} s "
+                    f"(build {result['cpu_by_stage_s']['build']:.1f}, solve {result['cpu_by_stage_s']['solve']:.1f}, "
+                    f"cov {result['cpu_by_stage_s']['covariance']:.1f}), {result['real_time_factor']:.1f}x real time, "
+                    f"RMSD {result['mean_angle_rmsd_deg']:.3f} deg, load {result['load_average_1min_after']:.2f}",
+                    flush=True,
+                )
+    summary = _summary(runs)
+    for r in runs:
+        del r["q"]  # compared in the summary; too long to keep
+    document = {
+        "benchmark": "batch smoother throughput, serial vs parallel windows",
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "preset": "paper2021",
+        "duration_s": args.duration,
+        "seeds": args.seeds,
+        "parallel_workers": parallel_workers,
+        "machine": {
+            "cpus_available": available_cpus(),
+            "cpu_count": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": sys.version.split()[0],
+            "blas_threads_per_process": 1,
+        },
+        "provenance": provenance("paper2021"),
+        "summary": summary,
+        "runs": runs,
+    }
+    atomic_write_text(args.output, json.dumps(document, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
