@@ -33,6 +33,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import keys
+from .marker import pose_adjoints, pose_logmap
 
 _LOCAL = pin.ReferenceFrame.LOCAL
 _PIN_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
@@ -322,6 +323,7 @@ class KinematicLinkBatch:
         if isinstance(sigmas, LinkSigmas):
             sigmas = dict.fromkeys(self.units, sigmas)
         self._inv_sigma = {u: 1.0 / sigmas[u].vector() for u in self.units}
+        self._inv_sigma_stack = np.stack([self._inv_sigma[u] for u in self.units])
         self._fids = [model.frame_id(f"{u}_imu") for u in self.units]
         self._keys = [(keys.Q(k), keys.V(k), [(keys.X(u, k), keys.W(u, k)) for u in self.units]) for k in self.nodes]
         self._pin_from_gaitsam = model._pin_from_gaitsam
@@ -333,52 +335,153 @@ class KinematicLinkBatch:
     def __len__(self) -> int:
         return len(self.nodes) * len(self.units)
 
-    def error(self, values: gtsam.Values) -> float:
-        """``½ Σ ‖whitened residual‖²`` over every link (GTSAM's factor error)."""
+    def _gather(self, values: gtsam.Values, with_derivatives: bool) -> dict:
+        """FK of every node (one Pinocchio pass each) and the unit variables, as arrays (N, U, ...)."""
         pm, pd = self.model.model, self.model.data
         perm = self._pin_from_gaitsam
-        total = 0.0
-        for kq, kv, unit_keys in self._keys:
-            pin.forwardKinematics(pm, pd, values.atVector(kq)[perm], values.atVector(kv)[perm])
-            for fid, u, (kx, kw) in zip(self._fids, self.units, unit_keys):
+        n, m = len(self._keys), len(self.units)
+        R = np.empty((n, m, 3, 3))
+        p = np.empty((n, m, 3))
+        nu = np.empty((n, m, 3))
+        X = np.empty((n, m, 4, 4))
+        W = np.empty((n, m, 3))
+        if with_derivatives:
+            J = np.empty((n, m, 6, perm.size))
+            v_dq = np.empty((n, m, 3, perm.size))
+            v_dv = np.empty((n, m, 3, perm.size))
+        for i, (kq, kv, unit_keys) in enumerate(self._keys):
+            q, v = values.atVector(kq)[perm], values.atVector(kv)[perm]
+            if with_derivatives:
+                pin.computeForwardKinematicsDerivatives(pm, pd, q, v, self._zero)
+            else:
+                pin.forwardKinematics(pm, pd, q, v)
+            for j, (fid, (kx, kw)) in enumerate(zip(self._fids, unit_keys)):
                 oMf = pin.updateFramePlacement(pm, pd, fid)
-                R = oMf.rotation
-                T = gtsam.Pose3(gtsam.Rot3(R), oMf.translation)
-                e_pose = gtsam.Pose3.Logmap(T.between(values.atPose3(kx)))
-                e_vel = values.atVector(kw) - R @ pin.getFrameVelocity(pm, pd, fid, _LOCAL).linear
-                w = self._inv_sigma[u]
-                total += float(np.sum((w[:6] * e_pose) ** 2) + np.sum((w[6:] * e_vel) ** 2))
-        return 0.5 * total
+                R[i, j] = oMf.rotation
+                p[i, j] = oMf.translation
+                nu[i, j] = pin.getFrameVelocity(pm, pd, fid, _LOCAL).linear
+                X[i, j] = values.atPose3(kx).matrix()
+                W[i, j] = values.atVector(kw)
+                if with_derivatives:
+                    J[i, j] = pin.getFrameJacobian(pm, pd, fid, _LOCAL)
+                    dq, dv = pin.getFrameVelocityDerivatives(pm, pd, fid, _LOCAL)
+                    v_dq[i, j] = dq[:3]
+                    v_dv[i, j] = dv[:3]
+        out = {"R": R, "p": p, "nu": nu, "X": X, "W": W}
+        if with_derivatives:
+            out.update(J=J, v_dq=v_dq, v_dv=v_dv)
+        return out
+
+    @staticmethod
+    def _residuals(g: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``E = T⁻¹X`` (N·U, 4, 4), ``e_pose = Log(E)`` (N·U, 6) and ``e_vel`` (N·U, 3)."""
+        R = g["R"].reshape(-1, 3, 3)
+        Rt = np.swapaxes(R, 1, 2)
+        X = g["X"].reshape(-1, 4, 4)
+        E = np.zeros_like(X)
+        E[:, :3, :3] = Rt @ X[:, :3, :3]
+        E[:, :3, 3] = np.einsum("nij,nj->ni", Rt, X[:, :3, 3] - g["p"].reshape(-1, 3))
+        E[:, 3, 3] = 1.0
+        e_vel = g["W"].reshape(-1, 3) - np.einsum("nij,nj->ni", R, g["nu"].reshape(-1, 3))
+        return E, pose_logmap(E), e_vel
+
+    def error(self, values: gtsam.Values) -> float:
+        """``½ Σ ‖whitened residual‖²`` over every link (GTSAM's factor error)."""
+        if not self._keys:
+            return 0.0
+        _, e_pose, e_vel = self._residuals(self._gather(values, with_derivatives=False))
+        w = np.tile(self._inv_sigma_stack, (len(self._keys), 1))
+        return 0.5 * float(np.sum((w[:, :6] * e_pose) ** 2) + np.sum((w[:, 6:] * e_vel) ** 2))
 
     def linearize(self, values: gtsam.Values, out: gtsam.GaussianFactorGraph) -> None:
-        """Append the whitened linearisation of every link at ``values`` to ``out``."""
-        pm, pd = self.model.model, self.model.data
-        perm, back = self._pin_from_gaitsam, self._gaitsam_from_pin
-        zero = self._zero
-        eye3 = np.eye(3)
+        """Append the whitened linearisation of every link at ``values`` to ``out``.
+
+        The Pinocchio passes go node by node; the SE(3) algebra of all links at once
+        (:func:`pose_logmap_derivative`, ``∂(T⁻¹X)/∂T = −Ad(E⁻¹)``).
+        """
+        if not self._keys:
+            return
+        g = self._gather(values, with_derivatives=True)
+        back = self._gaitsam_from_pin
+        E, e_pose, e_vel = self._residuals(g)
+        H_log = pose_logmap_derivative(e_pose)
+        E_inv = np.zeros_like(E)
+        E_inv[:, :3, :3] = np.swapaxes(E[:, :3, :3], 1, 2)
+        E_inv[:, :3, 3] = -np.einsum("nij,nj->ni", E_inv[:, :3, :3], E[:, :3, 3])
+        E_inv[:, 3, 3] = 1.0
+        H_between = -pose_adjoints(E_inv)
+        J = g["J"].reshape(-1, 6, back.size)
+        R = g["R"].reshape(-1, 3, 3)
+        nu = g["nu"].reshape(-1, 3)
+        w = np.tile(self._inv_sigma_stack, (len(self._keys), 1))
+        wp, wv = w[:, :6, None], w[:, 6:, None]
+        # Rows of unit_link_error: pose [q, X], velocity [q, q̇, W]; b = −e.
+        Hq_pose = wp * (H_log @ H_between @ J[:, _PIN_TO_GTSAM])[:, :, back]
+        H_X = wp * H_log
+        Hq_vel = -wv * (R @ (g["v_dq"].reshape(-1, 3, back.size) - _skew(nu) @ J[:, 3:]))[:, :, back]
+        Hv_vel = -wv * (R @ g["v_dv"].reshape(-1, 3, back.size))[:, :, back]
+        H_W = wv * np.eye(3)
+        b_pose = -w[:, :6] * e_pose
+        b_vel = -w[:, 6:] * e_vel
+        i = 0
         for kq, kv, unit_keys in self._keys:
-            pin.computeForwardKinematicsDerivatives(pm, pd, values.atVector(kq)[perm], values.atVector(kv)[perm], zero)
-            for fid, u, (kx, kw) in zip(self._fids, self.units, unit_keys):
-                oMf = pin.updateFramePlacement(pm, pd, fid)
-                R = oMf.rotation
-                nu = pin.getFrameVelocity(pm, pd, fid, _LOCAL).linear
-                J_local = pin.getFrameJacobian(pm, pd, fid, _LOCAL)
-                v_dq, v_dv = pin.getFrameVelocityDerivatives(pm, pd, fid, _LOCAL)
-                T = gtsam.Pose3(gtsam.Rot3(R), oMf.translation)
-                H_between = np.zeros((6, 6), order="F")
-                E = T.between(values.atPose3(kx), H_between, None)
-                H_log = np.zeros((6, 6), order="F")
-                e_pose = gtsam.Pose3.Logmap(E, H_log)
-                e_vel = values.atVector(kw) - R @ nu
-                w = self._inv_sigma[u]
-                wp, wv = w[:6, None], w[6:, None]
-                # Rows of unit_link_error: pose [q, X], velocity [q, q̇, W]; b = −e.
-                Hq_pose = (H_log @ H_between @ J_local[_PIN_TO_GTSAM])[:, back]
-                Hq_vel = -(R @ (v_dq[:3] - pin.skew(nu) @ J_local[3:]))[:, back]
-                Hv_vel = -(R @ v_dv[:3])[:, back]
-                out.push_back(gtsam.JacobianFactor(kq, wp * Hq_pose, kx, wp * H_log, -w[:6] * e_pose, self._pose_noise))
-                out.push_back(
-                    gtsam.JacobianFactor(
-                        kq, wv * Hq_vel, kv, wv * Hv_vel, kw, wv * eye3, -w[6:] * e_vel, self._vel_noise
-                    )
-                )
+            for kx, kw in unit_keys:
+                out.push_back(gtsam.JacobianFactor(kq, Hq_pose[i], kx, H_X[i], b_pose[i], self._pose_noise))
+                out.push_back(gtsam.JacobianFactor(kq, Hq_vel[i], kv, Hv_vel[i], kw, H_W[i], b_vel[i], self._vel_noise))
+                i += 1
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """``[v]×`` of (N, 3) vectors: (N, 3, 3)."""
+    S = np.zeros((v.shape[0], 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return S
+
+
+def rotation_logmap_derivative(w: np.ndarray) -> np.ndarray:
+    """``Rot3.LogmapDerivative`` (right Jacobian inverse of SO(3)) of (N, 3) rotation vectors."""
+    theta2 = np.einsum("ni,ni->n", w, w)
+    W = _skew(w)
+    out = np.tile(np.eye(3), (w.shape[0], 1, 1))
+    big = theta2 > np.finfo(float).eps
+    th = np.sqrt(theta2[big])
+    coef = 1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
+    Wb = W[big]
+    out[big] += 0.5 * Wb + coef[:, None, None] * (Wb @ Wb)
+    return out
+
+
+def pose_logmap_derivative(xi: np.ndarray) -> np.ndarray:
+    """``Pose3.LogmapDerivative`` of (N, 6) twists [ω; v]: (N, 6, 6), ``[[Jw, 0], [−Jw Q Jw, Jw]]``.
+
+    ``Q`` is Barfoot's (T-RO 2014, Eq. 102) with the odd terms' signs for the right
+    Jacobian, as GTSAM's ``ComputeQforExpmapDerivative`` (Taylor series below 1e-5 rad).
+    """
+    w, v = xi[:, :3], xi[:, 3:]
+    W, V = _skew(w), _skew(v)
+    WV, VW = W @ V, V @ W
+    WVW = WV @ W
+    WW = W @ W
+    A1 = WV + VW - WVW
+    A2 = WW @ V + V @ WW - 3.0 * WVW
+    A3 = WVW @ W + W @ WVW
+    phi = np.linalg.norm(w, axis=1)
+    c1 = np.full(phi.shape, 1.0 / 6.0)
+    c2 = np.full(phi.shape, -1.0 / 24.0)
+    c3 = np.full(phi.shape, 1.0 / 120.0)
+    big = phi > 1e-5
+    if np.any(big):
+        f = phi[big]
+        s, c = np.sin(f), np.cos(f)
+        f2, f3 = f * f, f**3
+        c1[big] = (f - s) / f3
+        c2[big] = (1.0 - f2 / 2.0 - c) / f**4
+        c3[big] = -0.5 * (c2[big] - 3.0 * (f - s - f3 / 6.0) / f**5)
+    Q = -0.5 * V + c1[:, None, None] * A1 + c2[:, None, None] * A2 + c3[:, None, None] * A3
+    Jw = rotation_logmap_derivative(w)
+    out = np.zeros((xi.shape[0], 6, 6))
+    out[:, :3, :3] = Jw
+    out[:, 3:, 3:] = Jw
+    out[:, 3:, :3] = -Jw @ Q @ Jw
+    return out
