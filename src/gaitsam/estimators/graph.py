@@ -334,51 +334,52 @@ class GraphBuilder:
         smoothing of :func:`smooth_trajectory` and the solve then erase, at 40 % more
         FK passes.
         """
+        from scipy.linalg.lapack import dgesv
+
         mdl, data = self.model.model, self.model.data
+        perm, back = self.model._pin_from_gaitsam, self.model._gaitsam_from_pin
         w = np.concatenate([np.full(3, 1.0 / np.deg2rad(1.0)), np.full(3, 1.0 / 0.003)])
         prior_w = 1.0 / np.deg2rad(30.0)
+        limit_w = 1.0 / np.deg2rad(1.0)
         knee_limit = np.deg2rad(self.config.knee_limit_deg)
-        fids = {u: self.model.frame_id(f"{u}_imu") for u in imu_poses}
-        Z = {u: _pose3(T) for u, T in imu_poses.items()}
-        prior = np.zeros((12, N_DOF))
-        prior[np.arange(12), np.arange(6, 18)] = prior_w
+        units = [(self.model.frame_id(f"{u}_imu"), _pose3(T)) for u, T in imu_poses.items()]
+        m = 6 * len(units)
+        # Rows: the units' weighted pose errors, the c1 pull on the 12 leg joints, the
+        # two knee hinges; the c1 block of the Jacobian is constant.
+        A_template = np.zeros((m + 14, N_DOF))
+        A_template[m + np.arange(12), np.arange(6, 18)] = prior_w
+        knee_rows = m + 12 + np.arange(2)
 
-        def residual(q: np.ndarray, with_jacobian: bool):
-            if with_jacobian:
-                pin.computeJointJacobians(mdl, data, self.model.to_pin(q))
-            else:
-                pin.forwardKinematics(mdl, data, self.model.to_pin(q))
-            pin.updateFramePlacements(mdl, data)
-            rows, jac = [], []
-            for u, fid in fids.items():
-                oMf = data.oMf[fid]
-                T = gtsam.Pose3(gtsam.Rot3(oMf.rotation), oMf.translation)
+        def residual(q: np.ndarray):
+            pin.computeJointJacobians(mdl, data, q[perm])
+            r = np.empty(m + 14)
+            A = A_template.copy()
+            for i, (fid, Z) in enumerate(units):
+                oMf = pin.updateFramePlacement(mdl, data, fid)
                 H = np.zeros((6, 6), order="F")
-                e = gtsam.Pose3.Logmap(Z[u].between(T), H)
-                rows.append(w * e)
-                if with_jacobian:
-                    J = self.model.jacobian_to_gaitsam(pin.getFrameJacobian(mdl, data, fid, _LOCAL)[_PIN_TO_GTSAM])
-                    jac.append(w[:, None] * (H @ J))
-            rows.append(prior_w * (q[6:] - THETA_M[6:]))
+                e = gtsam.Pose3.Logmap(Z.between(gtsam.Pose3(gtsam.Rot3(oMf.rotation), oMf.translation)), H)
+                r[6 * i : 6 * i + 6] = w * e
+                J = pin.getFrameJacobian(mdl, data, fid, _LOCAL)[_PIN_TO_GTSAM][:, back]
+                A[6 * i : 6 * i + 6] = (w[:, None] * H) @ J
+            r[m : m + 12] = prior_w * (q[6:] - THETA_M[6:])
             over = q[_KNEES] - knee_limit
-            rows.append(np.maximum(over, 0.0) / np.deg2rad(1.0))
-            if with_jacobian:
-                lim = np.zeros((2, N_DOF))
-                lim[np.arange(2), _KNEES] = np.where(over > 0, 1.0 / np.deg2rad(1.0), 0.0)
-                jac += [prior, lim]
-                return np.concatenate(rows), np.vstack(jac)
-            return np.concatenate(rows), None
+            r[m + 12 :] = np.maximum(over, 0.0) * limit_w
+            A[knee_rows, _KNEES] = np.where(over > 0, limit_w, 0.0)
+            return r, A
 
         q = np.asarray(q0, dtype=float).copy()
-        r, A = residual(q, True)
+        r, A = residual(q)
         cost = float(r @ r)
         lam = 1e-4
         for _ in range(iterations):
             g, H = A.T @ r, A.T @ A
             while True:
-                dq = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(N_DOF)), -g)
+                # LAPACK's gesv as numpy.linalg.solve uses, without its per-call overhead (~15 µs).
+                _, _, dq, info = dgesv(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(N_DOF)), -g)
+                if info != 0:
+                    raise np.linalg.LinAlgError("singular inverse-geometry step")
                 # The Jacobian comes with the trial: an accepted step (the rule) needs no second FK pass.
-                r_new, A_new = residual(q + dq, True)
+                r_new, A_new = residual(q + dq)
                 new_cost = float(r_new @ r_new)
                 if new_cost <= cost or lam > 1e6:
                     break
