@@ -57,6 +57,10 @@ def _children_cpu() -> float:
 
 def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
     """Smooth the session in ``folder`` once (in this fresh process) and measure it."""
+    # Module imports are not smoothing work: scipy.signal (0.3–0.7 s, the initial
+    # trajectory's filter) is imported here as gtsam and pinocchio already are; a gaitsam
+    # pipeline imports it anyway for the gait events.
+    import scipy.signal  # noqa: F401
     from threadpoolctl import threadpool_limits
 
     from gaitsam.estimators.smoother import BatchSmoother, SmootherConfig

@@ -262,3 +262,24 @@ def test_vectorised_pose_log_and_flip_choice_match_the_scalar_ones():
             assert f == flipped[i]
             assert np.array_equal(z, chosen[i], equal_nan=True)
         assert 0 < flipped.sum() < 200
+
+
+def _die_in_worker(span):
+    """A worker killed mid-solve (e.g. by the OOM killer); module level, so that it pickles."""
+    import os
+
+    os._exit(1)
+
+
+def test_dead_workers_fall_back_to_the_serial_solve(ideal_session, monkeypatch):
+    import gaitsam.estimators.smoother as smoother_module
+
+    options = dict(IDEAL, window_s=1.6, window_overlap_s=0.5, min_parallel_window_s=1.2)
+    if not smoother_module._can_fork():
+        pytest.skip("worker processes cannot be forked here")
+    serial = BatchSmoother(SmootherConfig(**options, workers=1)).estimate(ideal_session)
+    monkeypatch.setattr(smoother_module, "_solve_forked_window", _die_in_worker)
+    with pytest.warns(UserWarning, match="serially"):
+        fallback = BatchSmoother(SmootherConfig(**options, workers=2)).estimate(ideal_session)
+    assert fallback.diagnostics["workers"] == 1
+    assert np.allclose(fallback.q, serial.q, rtol=0, atol=1e-12)

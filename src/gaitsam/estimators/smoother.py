@@ -821,10 +821,17 @@ class BatchSmoother(Estimator):
         return Trajectory(t=nodes.t.copy(), q=q, v=v, q_cov=q_cov, method=self.name or "batch", diagnostics=diagnostics)
 
     @staticmethod
-    def _solve_parallel(builder, spans, processes: int) -> list[WindowSolution]:
-        """Solve ``spans`` in ``processes`` forked workers (longest windows first)."""
+    def _solve_parallel(builder, spans, processes: int) -> list[WindowSolution] | None:
+        """Solve ``spans`` in ``processes`` forked workers (longest windows first).
+
+        Returns None, with a warning, when the workers cannot be started or die (no
+        memory to fork, a killed worker): the caller then solves the same windows
+        serially.  An exception raised by a window's solve propagates unchanged.
+        """
         import concurrent.futures
         import multiprocessing
+        import warnings
+        from concurrent.futures.process import BrokenProcessPool
 
         # Imported once here rather than once per worker (0.7 s: the initial trajectory's filter).
         import scipy.signal  # noqa: F401
@@ -837,6 +844,11 @@ class BatchSmoother(Estimator):
             with concurrent.futures.ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
                 futures = {i: pool.submit(_solve_forked_window, spans[i]) for i in order}
                 return [futures[i].result() for i in range(len(spans))]
+        except (BrokenProcessPool, OSError) as e:
+            warnings.warn(
+                f"batch smoother: worker processes failed ({e!r}); solving the windows serially", stacklevel=3
+            )
+            return None
         finally:
             _FORKED_BUILDER = None
 
