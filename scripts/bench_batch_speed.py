@@ -112,6 +112,15 @@ def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
             if traj.diagnostics["workers"] > 1
             else sum(w[f"{s}_s"] for w in windows for s in STAGES)
         ),
+        "window_cpu_s": [float(sum(w[f"{s}_cpu_s"] for s in STAGES)) for w in windows],
+        # With a core per process and nothing else running (this machine is shared), the
+        # wall time would be the parent's CPU (set-up, forking, assembly) plus the slowest
+        # window's CPU: a projection from CPU times, reported beside the measured wall.
+        "projected_unloaded_wall_s": (
+            own_cpu + max(float(sum(w[f"{s}_cpu_s"] for s in STAGES)) for w in windows)
+            if traj.diagnostics["workers"] > 1
+            else own_cpu
+        ),
         "frames_per_s": n / wall,
         "real_time_factor": duration / wall,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -139,6 +148,7 @@ def _summary(runs: list[dict]) -> dict:
             "real_time_factor_mean": float(np.mean([r["real_time_factor"] for r in rs])),
             "mean_angle_rmsd_deg_mean": float(np.mean([r["mean_angle_rmsd_deg"] for r in rs])),
             "load_average_1min_max": float(np.max([r["load_average_1min_after"] for r in rs])),
+            "projected_unloaded_wall_s_max": float(np.max([r["projected_unloaded_wall_s"] for r in rs])),
         }
     by_seed: dict[int, dict] = {}
     for r in runs:
@@ -159,6 +169,9 @@ def _summary(runs: list[dict]) -> dict:
     if "parallel" in out:
         out["target_wall_s"] = TARGET_WALL_S
         out["parallel_meets_target"] = bool(all(r["wall_s"] <= TARGET_WALL_S for r in runs if r["mode"] == "parallel"))
+        out["parallel_projection_meets_target"] = bool(
+            all(r["projected_unloaded_wall_s"] <= TARGET_WALL_S for r in runs if r["mode"] == "parallel")
+        )
     return out
 
 
@@ -193,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"seed {seed} {mode:8s}: wall {result['wall_s']:5.1f} s, cpu {result['cpu_s']:5.1f} s "
                     f"(build {result['cpu_by_stage_s']['build']:.1f}, solve {result['cpu_by_stage_s']['solve']:.1f}, "
                     f"cov {result['cpu_by_stage_s']['covariance']:.1f}), {result['real_time_factor']:.1f}x real time, "
-                    f"RMSD {result['mean_angle_rmsd_deg']:.3f} deg, load {result['load_average_1min_after']:.2f}",
+                    f"RMSD {result['mean_angle_rmsd_deg']:.3f} deg, load {result['load_average_1min_after']:.2f}, "
+                    f"unloaded projection {result['projected_unloaded_wall_s']:.1f} s",
                     flush=True,
                 )
     summary = _summary(runs)

@@ -11,7 +11,10 @@ knee-extension limit, and either a white-noise-on-acceleration motion prior
 ``Values`` object Python owns: ``graph.linearize(values)``, a damped sparse solve,
 ``retract``, and λ adjusted here.  GTSAM's own optimizer would hand every Python
 factor a copy of the whole ``Values`` (ENGINEERING-NOTES), a cost quadratic in the
-trial length.  Long trials are solved in overlapping windows.
+trial length.  Long trials are solved in overlapping windows, each initialised on
+its own, so that several CPUs solve them at once in forked worker processes
+(``SmootherConfig.workers``); marginal covariances of q come from one top-down pass
+over each window's Bayes tree (:func:`bayes_tree_covariances`).
 
 References
 ----------
