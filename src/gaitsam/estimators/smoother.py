@@ -748,7 +748,11 @@ _FORKED_BUILDER = None
 
 
 def _solve_forked_window(span: tuple[int, int, int, int]) -> WindowSolution:
-    return solve_window(_FORKED_BUILDER, *span)
+    from threadpoolctl import threadpool_limits
+
+    # The workers already fill the CPUs: a BLAS thread pool in each would only oversubscribe them.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return solve_window(_FORKED_BUILDER, *span)
 
 
 class BatchSmoother(Estimator):
