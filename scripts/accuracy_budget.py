@@ -536,6 +536,20 @@ def run_estimator(task: dict) -> dict:
     from gaitsam.estimators.registry import make_estimator
 
     session = session_for(task["source"], task["seed"], task["duration"])
+    # Robustness perturbations of scripts/bench_smoother.py: heel_r hidden for 2 s at
+    # mid-trial, or 10 % of the observations swapped with their IPPE alternative.
+    interval = None
+    if task.get("perturbation") in ("occlusion", "nominal"):
+        from bench_smoother import OCCLUDED_UNIT, occlude
+
+        # "nominal": the same interval's RMSD without the occlusion, the reference.
+        interval = (0.5 * task["duration"] - 1.0, 0.5 * task["duration"] + 1.0)
+        if task["perturbation"] == "occlusion":
+            session = occlude(session, OCCLUDED_UNIT, *interval)
+    elif task.get("perturbation") == "flips":
+        from bench_smoother import flip
+
+        session, _ = flip(session, 0.10, task["seed"])
     overrides = dict(task.get("overrides") or {})
     per_unit = overrides.pop("per_unit_link", None)
     per_dof = overrides.pop("per_dof_motion_density", None)
@@ -556,6 +570,10 @@ def run_estimator(task: dict) -> dict:
     out["cpu_s"] = cpu
     out["code_sha1"] = dict(_CODE)
     out["accuracy"] = errors(traj.t, traj.q, session)
+    if interval is not None:
+        from bench_smoother import _errors
+
+        out["accuracy_interval"] = _errors(traj, session, *interval)
     return out
 
 
@@ -593,7 +611,7 @@ def summarise(doc: dict) -> None:
             s: {m: {**mean_over(rows), "seeds": sorted(r["seed"] for r in rows)} for m, rows in by_m.items()}
             for s, by_m in table.items()
         }
-    for part in ("tune", "check"):
+    for part in ("tune", "check", "robustness"):
         runs = [r for name, sec in doc.items() if name.startswith(part) for r in sec.get("runs", [])]
         runs = [r for r in runs if "accuracy" in r]
         if runs:
@@ -724,7 +742,7 @@ def report(doc: dict) -> str:
         for source, by_method in summary["sources"].items():
             out += [row(f"{source} {m} {v['seeds']}", v) for m, v in by_method.items()]
         out.append("")
-    for part in ("tune", "check"):
+    for part in ("tune", "check", "robustness"):
         if part in summary:
             out += [f"### {part}", head, rule]
             out += [row(f"{v} {s['seeds']}", s) for v, s in summary[part].items()]
@@ -835,6 +853,24 @@ def main() -> None:
             for v in variants
         ]
         run_pool(tasks, args.workers, runs, writer, "check")
+    if "robustness" in args.parts:
+        variants = args.check_variants or ["default"]
+        runs = writer.part("robustness", {"seeds": args.seeds, "method": "batch", "variants": variants})
+        tasks = [
+            {
+                "source": "paper2021",
+                "seed": seed,
+                "method": "batch",
+                "variant": f"{v} ({p})",
+                "perturbation": p,
+                "overrides": TUNE_VARIANTS[v],
+                "duration": args.duration,
+            }
+            for seed in args.seeds
+            for v in variants
+            for p in ("nominal", "occlusion", "flips")
+        ]
+        run_pool(tasks, args.workers, runs, writer, "robustness")
     writer.write()
     if "report" in args.parts:
         print(report(writer.doc))
