@@ -88,6 +88,12 @@ def flip(session, fraction: float, seed: int):
     return out, int(pick.sum())
 
 
+def _children_cpu() -> float:
+    """CPU seconds of this process's finished child processes."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def run_offline(folder: str, method: str, variant: str, seed: int) -> dict:
     """One (session, method, variant) in this (child) process."""
     from threadpoolctl import threadpool_limits
@@ -108,21 +114,26 @@ def run_offline(folder: str, method: str, variant: str, seed: int) -> dict:
         info["flipped_observations"] = n
     with threadpool_limits(1):
         estimator = make_estimator(method)
-        start, cpu_start = time.perf_counter(), time.process_time()
+        start, cpu_start, children_start = time.perf_counter(), time.process_time(), _children_cpu()
         traj = estimator.estimate(session)
         wall = time.perf_counter() - start
         cpu = time.process_time() - cpu_start
+        # The batch smoother may solve its windows in worker processes: count their CPU too.
+        children_cpu = _children_cpu() - children_start
     n_frames = int(np.unique(session.markers.frame).size)
     info.update(
         {
             "wall_s": wall,
-            # CPU seconds of this process: the machine is shared, so wall time is noisy.
-            "cpu_s": cpu,
+            # CPU seconds of this process and its workers: the machine is shared, so wall time is noisy.
+            "cpu_s": cpu + children_cpu,
+            "worker_cpu_s": children_cpu,
             "load_average_1min": os.getloadavg()[0],
             "frames": n_frames,
             "frames_per_s": n_frames / wall,
             "real_time_factor": duration / wall,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            # Largest worker process (0 when the method ran in this process alone).
+            "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
             "accuracy": _errors(traj, session),
         }
     )
@@ -142,19 +153,21 @@ def run_online(folder: str, method: str, seed: int) -> dict:
     from gaitsam.session import CameraFrame, Session
 
     session = Session.load(folder)
-    latencies = []
+    latencies, cpu_latencies = [], []
     with threadpool_limits(1):
         estimator = make_estimator(method)
         online = estimator.online(session)
         start = time.perf_counter()
         for item in session.measurement_stream():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             online.push(item)
             if isinstance(item, CameraFrame):
                 latencies.append(time.perf_counter() - t)
+                cpu_latencies.append(time.process_time() - c)
         traj = online.finish()
         wall = time.perf_counter() - start
     lat = np.asarray(latencies) * 1e3
+    cpu_lat = np.asarray(cpu_latencies) * 1e3
     third = max(1, lat.size // 3)
     return {
         "method": method,
@@ -169,6 +182,15 @@ def run_online(folder: str, method: str, seed: int) -> dict:
             "p95_first_third": float(np.percentile(lat[:third], 95)),
             "p95_last_third": float(np.percentile(lat[-third:], 95)),
         },
+        # CPU time of each update: what the method costs, free of the other processes on the machine.
+        "cpu_latency_ms": {
+            "p50": float(np.percentile(cpu_lat, 50)),
+            "p95": float(np.percentile(cpu_lat, 95)),
+            "p99": float(np.percentile(cpu_lat, 99)),
+            "p95_first_third": float(np.percentile(cpu_lat[:third], 95)),
+            "p95_last_third": float(np.percentile(cpu_lat[-third:], 95)),
+        },
+        "load_average_1min": os.getloadavg()[0],
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "accuracy": _errors(traj, session),
     }
@@ -210,6 +232,37 @@ def _summary(results: list[dict]) -> dict:
             "batch_wall_under_15_s": b["wall_s"] <= 15.0,
             "batch_cpu_under_15_s": b["cpu_s"] is not None and b["cpu_s"] <= 15.0,
         }
+    for method in ONLINE_METHODS:
+        rows = [r for r in results if r.get("variant") == "online" and r["method"] == method and "latency_ms" in r]
+        if not rows:
+            continue
+        entry: dict = {
+            "seeds": [r["seed"] for r in rows],
+            "mean_angle_rmsd_deg": float(np.mean([r["accuracy"]["mean_angle_rmsd_deg"] for r in rows])),
+            "mean_translation_rmsd_cm": float(np.mean([r["accuracy"]["mean_translation_rmsd_cm"] for r in rows])),
+            "peak_rss_mb": float(np.max([r["peak_rss_mb"] for r in rows])),
+        }
+        for clock in ("latency_ms", "cpu_latency_ms"):
+            if all(clock in r for r in rows):
+                entry[clock] = {
+                    p: {
+                        "mean_over_seeds": float(np.mean([r[clock][p] for r in rows])),
+                        "worst_seed": float(np.max([r[clock][p] for r in rows])),
+                    }
+                    for p in ("p50", "p95", "p99")
+                }
+                # Growth with trial length: p95 of the last third over the first third.
+                entry[clock]["p95_last_over_first_third"] = float(
+                    np.max([r[clock]["p95_last_third"] / r[clock]["p95_first_third"] for r in rows])
+                )
+        lat = entry.get("cpu_latency_ms", entry.get("latency_ms"))
+        entry["targets"] = {
+            "clock": "cpu" if "cpu_latency_ms" in entry else "wall",
+            "p95_under_8_ms_worst_seed": lat["p95"]["worst_seed"] <= 8.0,
+            "p99_under_16.7_ms_worst_seed": lat["p99"]["worst_seed"] <= 16.7,
+            "no_growth_last_over_first_third_under_1.25": lat["p95_last_over_first_third"] < 1.25,
+        }
+        out.setdefault("online", {})[method] = entry
     for variant, key in (("occlusion", "accuracy_interval"), ("flips", "accuracy")):
         for method in OFFLINE_METHODS:
             extra = []

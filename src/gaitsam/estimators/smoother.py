@@ -72,9 +72,11 @@ class SmootherConfig:
         That prior (the paper's c2 = 1e-3 ≈ 0.03 rad / 3 cm is looser).
     link_rotation_sigma_deg, link_position_sigma_m, link_velocity_sigma_mps
         Kinematic link noise: soft-tissue motion of a unit on its bone, and what
-        the calibrated subject's geometry errors leave (segment lengths, joint
-        centres, sensor placement: several mm and degrees on paper2021, so the
-        link is looser than soft tissue alone would need).
+        the calibrated subject's geometry errors leave.  A tight rotation link
+        (1°) lets the gyroscope-driven unit orientations set the joint angles;
+        loosening it to absorb the 2° sensor-placement error of paper2021 made
+        every estimate worse (5° → 1°: 4.15° → 3.4° mean RMSD, seeds 1–3,
+        ``scripts/results/accuracy_budget.json``, tuned on seeds 11–13).
     use_imu, acc_noise_density, gyro_noise_density, acc_bias_random_walk,
     gyro_bias_random_walk, integration_sigma, imu_max_gap_s
         IMU preintegration (continuous-time densities, SI).  The defaults are far
@@ -90,7 +92,11 @@ class SmootherConfig:
         Soft limit on knee extension (OpenSim knee_angle ≤ limit).  Normal gait
         reaches 0–1° of extension; the spurious branch sits tens of degrees beyond.
     use_motion_prior, motion_angular_density, motion_translation_density
-        White noise on acceleration: spectral densities (rad²/s³, m²/s³).
+        White noise on acceleration: spectral densities (rad²/s³, m²/s³).  The
+        angular density is loose (1600): the knee's true RMS angular acceleration
+        in gait is ~45 rad/s², and a stiffer prior (5) smoothed the fast stance
+        flexion away (tuning in ``scripts/accuracy_budget.py``: 5 → 400 → 1600 gave
+        3.86° → 2.58° → 2.51° on seeds 11–13 with the 1° link).
     use_fourier, fourier_harmonics, fourier_node_spacing_s, fourier_angle_sigma_deg,
     fourier_translation_sigma_m, fourier_velocity_factor,
     fourier_coefficient_walk_sigma, phase_sigma, frequency_walk_sigma
@@ -135,7 +141,7 @@ class SmootherConfig:
     bracelet_variables: bool = False
     bracelet_rotation_sigma_deg: float = 1.0
     bracelet_position_sigma_m: float = 0.001
-    link_rotation_sigma_deg: float = 5.0
+    link_rotation_sigma_deg: float = 1.0
     link_position_sigma_m: float = 0.01
     link_velocity_sigma_mps: float = 0.3
     use_imu: bool = True
@@ -155,7 +161,7 @@ class SmootherConfig:
     knee_limit_deg: float = 5.0
     knee_limit_sigma_deg: float = 1.0
     use_motion_prior: bool = True
-    motion_angular_density: float = 5.0
+    motion_angular_density: float = 1600.0
     motion_translation_density: float = 0.2
     use_fourier: bool = False
     fourier_harmonics: int = 4
