@@ -283,3 +283,31 @@ def test_dead_workers_fall_back_to_the_serial_solve(ideal_session, monkeypatch):
         fallback = BatchSmoother(SmootherConfig(**options, workers=2)).estimate(ideal_session)
     assert fallback.diagnostics["workers"] == 1
     assert np.allclose(fallback.q, serial.q, rtol=0, atol=1e-12)
+
+
+def test_each_camera_frame_gets_a_node_at_its_own_time():
+    # Capture 0: cam1 4 ms after cam0 (paper2021's offset) -> two nodes; capture 1: 1 ms
+    # apart -> one node at the mean time; capture 2 unseen -> an interpolated node.
+    from gaitsam.estimators.graph import node_table
+
+    t = [0.0, 0.0, 0.004, 0.0167, 0.0177, 0.050]
+    markers = MarkerObservations(
+        t=t,
+        frame=[0, 0, 0, 1, 1, 3],
+        camera=["cam0", "cam0", "cam1", "cam0", "cam1", "cam0"],
+        unit=["sacrum"] * 6,
+        role=["central", "left", "central", "central", "central", "central"],
+        marker_id=[0, 1, 0, 0, 0, 0],
+        position=np.zeros((6, 3)),
+        quaternion=np.tile([1.0, 0.0, 0.0, 0.0], (6, 1)),
+    )
+    nodes = node_table(markers, merge_tolerance_s=0.002)
+    np.testing.assert_allclose(nodes.t, [0.0, 0.004, 0.0172, 0.5 * (0.0172 + 0.050), 0.050])
+    np.testing.assert_array_equal(nodes.frame, [0, 0, 1, 2, 3])
+    assert [sorted(r.tolist()) for r in nodes.rows] == [[0, 1], [2], [3, 4], [], [5]]
+    # A tolerance wider than the camera offset puts both cameras of a capture on one node.
+    wide = node_table(markers, merge_tolerance_s=0.005)
+    np.testing.assert_allclose(wide.t, [0.002, 0.0172, 0.5 * (0.0172 + 0.050), 0.050])
+    assert [sorted(r.tolist()) for r in wide.rows] == [[0, 1, 2], [3, 4], [], [5]]
+    with pytest.raises(ConfigError, match="node_merge_tolerance_s"):
+        SmootherConfig(node_merge_tolerance_s=0.0005)

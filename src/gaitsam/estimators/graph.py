@@ -5,9 +5,10 @@ One :class:`GraphBuilder` per session serves the batch smoother (whole windows,
 :meth:`GraphBuilder.node_factors`, :meth:`GraphBuilder.transition_factors`,
 :meth:`GraphBuilder.anchor_factors`, :meth:`GraphBuilder.node_values`).
 
-Nodes are the camera captures (the ``frame`` index shared by synchronised cameras),
-at the mean timestamp of the capture; capture indices with no detection at all get
-a node at a time interpolated from their neighbours, so the trajectory has no holes.
+Nodes are the camera frames, each at its own timestamp (frames of different cameras
+closer than ``SmootherConfig.node_merge_tolerance_s`` share one, :func:`node_table`);
+capture indices with no detection at all get a node at a time interpolated from their
+neighbours, so the trajectory has no holes.
 IMU samples are shifted onto the camera clock by ``session.imu_to_camera_offset``
 when it is known and preintegrated between node times (:mod:`gaitsam.factors.imu`).
 
@@ -45,14 +46,15 @@ _KNEES = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angl
 
 @dataclass
 class NodeTable:
-    """The graph's nodes: one per camera capture.
+    """The graph's nodes: one per camera frame (frames of different cameras within a
+    tolerance merged, :func:`node_table`).
 
     Attributes
     ----------
     t : (N,) array
         Node times on the camera clock (s).
     frame : (N,) int array
-        Capture index of each node.
+        Capture index of each node (two cameras' frames of one capture can be two nodes).
     rows : list of int arrays
         Rows of ``session.markers`` observed at each node (possibly empty).
     """
@@ -69,26 +71,63 @@ class NodeTable:
         return int(np.searchsorted(self.t, t0, side="left")), int(np.searchsorted(self.t, t1, side="left"))
 
 
-def node_table(markers) -> NodeTable:
-    """Nodes at the captures of ``markers`` (a :class:`gaitsam.session.MarkerObservations`)."""
+def node_table(markers, merge_tolerance_s: float = 0.002) -> NodeTable:
+    """Nodes at the camera frames of ``markers`` (a :class:`gaitsam.session.MarkerObservations`).
+
+    Every camera's frame gets a node at its own timestamp; frames of different cameras
+    closer than ``merge_tolerance_s`` to a node's first frame share that node, at their
+    mean time.  One node per capture index, at the cameras' mean time, misplaced each
+    observation by half the camera offset: on paper2021 (cameras 4 ms apart, up to
+    8 ms) that is a degree of heel rotation in swing, and it left the batch smoother
+    0.35° of mean RMSD behind the 1 s fixed-lag smoother on seed 1 (3.41° vs 3.07°;
+    3.15° with a node per frame), which already gave every frame its own node.  Capture indices with no detection at all
+    get a node at a time interpolated from their neighbours, so the trajectory has no
+    holes.
+    """
     if len(markers) == 0:
         raise ValueError("the session has no marker observations: the smoother needs camera frames for its nodes")
     frames, inverse = np.unique(markers.frame, return_inverse=True)
     t_seen = np.bincount(inverse, weights=markers.t) / np.bincount(inverse)
     all_frames = np.arange(frames[0], frames[-1] + 1)
-    t = np.interp(all_frames, frames, t_seen)
-    if not np.all(np.diff(t) > 0):
-        bad = int(np.flatnonzero(np.diff(t) <= 0)[0])
+    t_capture = np.interp(all_frames, frames, t_seen)
+    if not np.all(np.diff(t_capture) > 0):
+        bad = int(np.flatnonzero(np.diff(t_capture) <= 0)[0])
         raise ValueError(
             f"markers: capture {all_frames[bad + 1]} is not later than capture {all_frames[bad]}; "
             "frame indices must increase with time"
         )
-    order = np.argsort(inverse, kind="stable")
-    splits = np.searchsorted(inverse[order], np.arange(frames.size + 1))
-    rows = [np.zeros(0, dtype=np.int64) for _ in all_frames]
-    for i, f in enumerate(frames):
-        rows[f - frames[0]] = order[splits[i] : splits[i + 1]]
-    return NodeTable(t=t, frame=all_frames, rows=rows)
+    # Candidate nodes: one per (capture, camera) seen, one per capture index never seen.
+    cameras, camera_index = np.unique(np.asarray(markers.camera).astype(str), return_inverse=True)
+    events, event_of_row = np.unique(inverse * cameras.size + camera_index, return_inverse=True)
+    t_event = np.bincount(event_of_row, weights=markers.t) / np.bincount(event_of_row)
+    unseen = all_frames[~np.isin(all_frames, frames)]
+    t_candidate = np.concatenate([t_event, t_capture[unseen - frames[0]]])
+    frame_candidate = np.concatenate([frames[events // cameras.size], unseen])
+    seen = np.arange(t_candidate.size) < events.size
+    order = np.argsort(t_candidate, kind="stable")
+    node_of_candidate = np.empty(t_candidate.size, dtype=np.int64)
+    node = -1
+    t_first = -np.inf
+    for c in order:
+        if t_candidate[c] - t_first > merge_tolerance_s:
+            node += 1
+            t_first = t_candidate[c]
+        node_of_candidate[c] = node
+    n = node + 1
+    # A node's time: the mean of its frames' times (of its interpolated capture when none was seen).
+    counts = np.bincount(node_of_candidate[seen], minlength=n)
+    sums = np.bincount(node_of_candidate[seen], weights=t_candidate[seen], minlength=n)
+    t = np.zeros(n)
+    t[node_of_candidate[~seen]] = t_candidate[~seen]
+    t = np.where(counts > 0, sums / np.maximum(counts, 1), t)
+    first = np.full(n, -1, dtype=np.int64)
+    for c in order[::-1]:
+        first[node_of_candidate[c]] = c
+    node_of_row = node_of_candidate[event_of_row]
+    row_order = np.argsort(node_of_row, kind="stable")
+    splits = np.searchsorted(node_of_row[row_order], np.arange(n + 1))
+    rows = [row_order[splits[i] : splits[i + 1]] for i in range(n)]
+    return NodeTable(t=t, frame=frame_candidate[first], rows=rows)
 
 
 def _pose3(T: np.ndarray) -> gtsam.Pose3:
@@ -148,7 +187,7 @@ class GraphBuilder:
         self.config = config
         self.model = model if model is not None else LowerLimbModel(session.subject)
         self.units = tuple(u for u in UNIT_NAMES if u in session.subject.units)
-        self.nodes = node_table(session.markers)
+        self.nodes = node_table(session.markers, config.node_merge_tolerance_s)
         markers = session.markers
         self._obs_unit = markers.unit
         self._obs_role = markers.role

@@ -82,6 +82,16 @@ class SmootherConfig:
         IMU preintegration (continuous-time densities, SI).  The defaults are far
         above an MPU-6050's white noise: at the heel the zero-order hold of 100 Hz
         samples over a 60 Hz node interval, not the sensor, dominates the error.
+    node_merge_tolerance_s
+        Camera frames closer in time than this share one node (at their mean time);
+        other frames, the two paper2021 cameras' 4 ms apart included, get a node each
+        at their own timestamp, as in the online estimators
+        (``OnlineSettings.node_merge_tolerance_s``).  One node per capture index at
+        the cameras' mean time (a tolerance of about 10 ms at 60 Hz) halves the
+        nodes and the cost but misplaces every observation by half the camera
+        offset: 3.41°, 3.85°, 2.73° instead of 3.15°, 3.65°, 2.74° mean RMSD on
+        paper2021 seeds 1–3 (60 s), for 16–22 s instead of 34–42 s of CPU.  At
+        least 1 ms: closer nodes make the IMU and motion-prior factors indeterminate.
     bias_interval
         Camera nodes per bias node (1: a bias per node).
     acc_bias_prior_sigma, gyro_bias_prior_sigma
@@ -151,6 +161,7 @@ class SmootherConfig:
     gyro_bias_random_walk: float = 1e-4
     integration_sigma: float = 1e-3
     imu_max_gap_s: float = 0.05
+    node_merge_tolerance_s: float = 0.002
     bias_interval: int = 30
     acc_bias_prior_sigma: float = 0.2
     gyro_bias_prior_sigma: float = 0.02
@@ -233,6 +244,8 @@ class SmootherConfig:
             check_positive(name, getattr(self, name))
         check_positive("window_overlap_s", self.window_overlap_s, allow_zero=True)
         check_positive("relinearize_threshold", self.relinearize_threshold, allow_zero=True)
+        if not self.node_merge_tolerance_s >= 0.001:
+            raise ConfigError(f"node_merge_tolerance_s must be at least 0.001 s, got {self.node_merge_tolerance_s!r}")
         self.mean_angle_relative_variances = [
             float(x)
             for x in check_positive("mean_angle_relative_variances", self.mean_angle_relative_variances, length=6)
