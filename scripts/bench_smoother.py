@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
-OFFLINE_METHODS = ("batch", "ekf-fs", "ekf-ca")
+OFFLINE_METHODS = ("batch", "batch-fast", "ekf-fs", "ekf-ca")
 ONLINE_METHODS = ("isam2", "fixed-lag")
 OCCLUDED_UNIT = "heel_r"
 SKIP_S = 1.0
@@ -138,7 +138,7 @@ def run_offline(folder: str, method: str, variant: str, seed: int) -> dict:
         }
     )
     info["accuracy_interval"] = _errors(traj, session, *interval)
-    if method == "batch":
+    if method.startswith("batch"):
         info["diagnostics"] = {k: v for k, v in traj.diagnostics.items() if not isinstance(v, np.ndarray)}
         std = traj.q_std()
         if std is not None:
@@ -217,21 +217,27 @@ def _summary(results: list[dict]) -> dict:
             "peak_rss_mb": float(np.max([r["peak_rss_mb"] for r in rows])),
             "per_dof_rmsd": per_dof,
         }
-    if "batch" in out and "ekf-fs" in out:
-        b, fs = out["batch"], out["ekf-fs"]
+    targets = {}
+    for smoother in ("batch", "batch-fast"):
+        if smoother not in out or "ekf-fs" not in out:
+            continue
+        b, fs = out[smoother], out["ekf-fs"]
         better = {
             name: min(out[m]["per_dof_rmsd"][name] for m in ("ekf-fs", "ekf-ca") if m in out)
             for name in b["per_dof_rmsd"]
         }
-        out["targets"] = {
-            "batch_over_ekf_fs": b["mean_angle_rmsd_deg"] / fs["mean_angle_rmsd_deg"],
+        targets[smoother] = {
+            "over_ekf_fs": b["mean_angle_rmsd_deg"] / fs["mean_angle_rmsd_deg"],
             "ratio_target_0.6_met": b["mean_angle_rmsd_deg"] <= 0.6 * fs["mean_angle_rmsd_deg"],
             "absolute_under_2.5_deg": b["mean_angle_rmsd_deg"] < 2.5,
             "pelvis_translations_under_0.5_cm": b["mean_translation_rmsd_cm"] < 0.5,
             "dofs_worse_than_better_ekf": [n for n in better if b["per_dof_rmsd"][n] > better[n]],
-            "batch_wall_under_15_s": b["wall_s"] <= 15.0,
-            "batch_cpu_under_15_s": b["cpu_s"] is not None and b["cpu_s"] <= 15.0,
+            "wall_under_15_s_mean": b["wall_s"] <= 15.0,
+            "wall_under_15_s_every_seed": all(r["wall_s"] <= 15.0 for r in base if r["method"] == smoother),
+            "cpu_under_15_s": b["cpu_s"] is not None and b["cpu_s"] <= 15.0,
         }
+    if targets:
+        out["targets"] = targets
     for method in ONLINE_METHODS:
         rows = [r for r in results if r.get("variant") == "online" and r["method"] == method and "latency_ms" in r]
         if not rows:

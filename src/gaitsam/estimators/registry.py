@@ -47,6 +47,13 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
         None,
         "factor-graph batch smoother (Levenberg-Marquardt), offline",
     ),
+    "batch-fast": EstimatorEntry(
+        "gaitsam.estimators.smoother",
+        "BatchSmoother",
+        "SmootherConfig",
+        "batch-fast",
+        "batch smoother with one node per capture (half the cost, slightly less accurate)",
+    ),
     "fg-ca": EstimatorEntry(
         "gaitsam.estimators.smoother",
         "BatchSmoother",
