@@ -75,8 +75,9 @@ class SmootherConfig:
         the calibrated subject's geometry errors leave.  A tight rotation link
         (1°) lets the gyroscope-driven unit orientations set the joint angles;
         loosening it to absorb the 2° sensor-placement error of paper2021 made
-        every estimate worse (5° → 1°: 4.15° → 3.4° mean RMSD, seeds 1–3,
-        ``scripts/results/accuracy_budget.json``, tuned on seeds 11–13).
+        every estimate worse (5° → 1°: 4.15° → 3.4° mean RMSD, seeds 1–3, one
+        node per capture, ``scripts/results/accuracy_budget.json``, tuned on
+        seeds 11–13).
     use_imu, acc_noise_density, gyro_noise_density, acc_bias_random_walk,
     gyro_bias_random_walk, integration_sigma, imu_max_gap_s
         IMU preintegration (continuous-time densities, SI).  The defaults are far
@@ -101,6 +102,9 @@ class SmootherConfig:
     use_knee_limit, knee_limit_deg, knee_limit_sigma_deg
         Soft limit on knee extension (OpenSim knee_angle ≤ limit).  Normal gait
         reaches 0–1° of extension; the spurious branch sits tens of degrees beyond.
+        At the anatomical 0° (was 5°), the straight-leg ambiguity of stance no longer
+        drifts into hyperextension: 2.51° → 2.39° mean RMSD on the tuning seeds
+        11–13 (every seed better; −2° gave 2.41°).
     use_motion_prior, motion_angular_density, motion_translation_density
         White noise on acceleration: spectral densities (rad²/s³, m²/s³).  The
         angular density is loose (1600): the knee's true RMS angular acceleration
@@ -169,7 +173,7 @@ class SmootherConfig:
     mean_angle_sigma_deg: float = 15.0
     mean_angle_relative_variances: list = field(default_factory=lambda: list(C1_RELATIVE_VARIANCES))
     use_knee_limit: bool = True
-    knee_limit_deg: float = 5.0
+    knee_limit_deg: float = 0.0
     knee_limit_sigma_deg: float = 1.0
     use_motion_prior: bool = True
     motion_angular_density: float = 1600.0
