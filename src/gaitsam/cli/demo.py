@@ -44,16 +44,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
-def data_folders() -> list[Path]:
-    """Where the embedded ``data/`` can be: the source checkout, then the installed package."""
-    from gaitsam.resources import data_dirs
-
-    return data_dirs()
-
-
 def find_sample() -> Path | None:
     """The sample session folder shipped in ``data/sample/`` (itself a session, or its first session)."""
-    for data in data_folders():
+    from gaitsam.resources import data_dirs
+
+    for data in data_dirs():
         root = data / SAMPLE_FOLDER
         if (root / "session.toml").is_file():
             return root
