@@ -311,3 +311,66 @@ def test_each_camera_frame_gets_a_node_at_its_own_time():
     assert [sorted(r.tolist()) for r in wide.rows] == [[0, 1, 2], [3, 4], [], [5]]
     with pytest.raises(ConfigError, match="node_merge_tolerance_s"):
         SmootherConfig(node_merge_tolerance_s=0.0005)
+
+
+def test_observations_are_moved_to_their_node_time():
+    # Noiseless markers from two cameras 4 ms apart, both on one node per capture: each
+    # observation is moved to its node's time with the unit's twist, and then agrees with
+    # the true pose there, where before it was a camera offset away.
+    import copy
+
+    import gtsam
+    from gaitsam.factors import keys
+
+    from gaitsam.estimators.graph import GraphBuilder
+    from gaitsam.sim.config import load_preset
+
+    cfg = copy.deepcopy(load_preset("ideal"))
+    cfg.cameras[1].start_time = 0.004
+    session = sim.Simulator(cfg, seed=4).simulate(2.0)
+    builder = GraphBuilder(session, SmootherConfig(**IDEAL, node_merge_tolerance_s=0.010))
+    offset = session.imu_to_camera_offset or 0.0
+    spline = CubicSpline(session.truth.t + offset, session.truth.q, axis=0)
+    rows, node_of_row = [], []
+    values = gtsam.Values()
+    for k, node_rows in enumerate(builder.nodes.rows):
+        t_k = builder.nodes.t[k]
+        values.insert(builder.node_values(k, spline(t_k), spline(t_k, 1)))
+        rows += node_rows.tolist()
+        node_of_row += [k] * node_rows.size
+    rows, node_of_row = np.array(rows), np.array(node_of_row)
+    observed = np.stack([builder.imu_pose_candidates(r)[0] for r in rows])
+    shifted = builder.at_node_time(rows, node_of_row, observed, values)
+    truth = np.stack(
+        [values.atPose3(keys.X(str(session.markers.unit[r]), int(k))).matrix() for r, k in zip(rows, node_of_row)]
+    )
+
+    def errors(T):
+        dR = np.einsum("nji,njk->nik", T[:, :3, :3], truth[:, :3, :3])
+        angle = np.rad2deg(np.arccos(np.clip(0.5 * (np.trace(dR, axis1=1, axis2=2) - 1.0), -1.0, 1.0)))
+        return angle, np.linalg.norm(T[:, :3, 3] - truth[:, :3, 3], axis=1)
+
+    moving = np.abs(builder.nodes.t[node_of_row] - session.markers.t[rows]) > 1e-3
+    assert moving.sum() > 100  # the cameras' frames are 2 ms either side of their node
+    angle_before, position_before = errors(observed)
+    angle_after, position_after = errors(shifted)
+    fast = moving & (angle_before > 0.2)  # a heel in swing: tenths of a degree in 2 ms
+    assert fast.sum() > 10
+    assert np.median(angle_after[fast]) < 0.1 * np.median(angle_before[fast])
+    assert np.median(position_after[moving]) < 0.2 * np.median(position_before[moving])
+
+
+def test_mean_angle_prior_pull_per_second_does_not_depend_on_the_node_rate():
+    from gaitsam.factors.priors import mean_angle_sigmas
+
+    rel = [1.0, 1.0, 1.0, 10.0, 1.0, 10.0]
+    at_60 = mean_angle_sigmas(0.2, rel, 60.0)
+    at_120 = mean_angle_sigmas(0.2, rel, 120.0)
+    assert np.all(np.isinf(at_60[:6]))
+    np.testing.assert_allclose(at_60[6:12], 0.2 * np.sqrt(rel))
+    # Information per second, rate / σ², is the same at both rates.
+    np.testing.assert_allclose(120.0 / at_120[6:] ** 2, 60.0 / at_60[6:] ** 2)
+    with pytest.raises(ValueError, match="6 values"):
+        mean_angle_sigmas(0.2, [1.0, 1.0], 60.0)
+    with pytest.raises(ValueError, match="positive"):
+        mean_angle_sigmas(0.2, rel, 0.0)

@@ -30,8 +30,10 @@ from gaitsam.sim import simulate_session
 
 # The ideal preset has no soft-tissue artefact: a tight kinematic link is the right
 # model there.  A livelier motion prior suits filtering (the newest node is predicted
-# from the motion model alone).
+# from the motion model alone).  On noiseless data the c1 prior only biases: it is kept
+# at its former weight (15° per node at 60 nodes/s, the ideal cameras sharing nodes).
 IDEAL_CONFIG = dict(
+    mean_angle_sigma_deg=15.0,
     motion_angular_density=50.0,
     motion_translation_density=2.0,
     link_rotation_sigma_deg=0.5,

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 import pinocchio as pin
+from scipy.spatial.transform import Rotation
 
 from gaitsam.conventions import (
     C1_VARIANCES_18,
@@ -65,6 +66,11 @@ class NodeTable:
 
     def __len__(self) -> int:
         return self.t.size
+
+    def rate_hz(self, default: float = 60.0) -> float:
+        """Mean number of nodes per second (``default`` for a single node)."""
+        span = float(self.t[-1] - self.t[0]) if self.t.size > 1 else 0.0
+        return (self.t.size - 1) / span if span > 0 else default
 
     def index_range(self, t0: float, t1: float) -> tuple[int, int]:
         """Nodes ``[k0, k1)`` with ``t0 ≤ t < t1``."""
@@ -246,6 +252,19 @@ class GraphBuilder:
         self._obs_cov_imu_alt = adjoint @ self._obs_cov_alt @ np.swapaxes(adjoint, 1, 2)
         offset = float(session.imu_to_camera_offset or 0.0)
         self.imu_units = tuple(u for u in self.units if u in session.imu and len(session.imu[u]) > 1)
+        # How far each observation is from its node's time (merged camera frames), and
+        # the gyroscope at the observation (IMU frame, camera clock), to move it there.
+        node_of_obs = np.full(len(markers), -1, dtype=np.int64)
+        for k, rows in enumerate(self.nodes.rows):
+            node_of_obs[rows] = k
+        self._obs_node_dt = np.where(node_of_obs >= 0, self.nodes.t[node_of_obs] - markers.t, 0.0)
+        self._obs_gyro = np.full((len(markers), 3), np.nan)
+        for u in self.imu_units:
+            rows = self._obs_unit == u
+            stream = session.imu[u]
+            t_cam = stream.t + offset
+            for axis in range(3):
+                self._obs_gyro[rows, axis] = np.interp(markers.t[rows], t_cam, stream.gyro[:, axis])
         self._imu = {
             u: imu.ImuSegments(
                 session.imu[u].t + offset, session.imu[u].acc, session.imu[u].gyro, max_gap=config.imu_max_gap_s
@@ -265,9 +284,13 @@ class GraphBuilder:
             position=config.link_position_sigma_m,
             velocity=config.link_velocity_sigma_mps,
         )
-        rel = np.asarray(config.mean_angle_relative_variances, dtype=float)
-        c1 = np.full(N_DOF, np.inf)
-        c1[6:] = np.deg2rad(config.mean_angle_sigma_deg) * np.sqrt(np.concatenate([rel, rel]))
+        self.node_rate_hz = self.nodes.rate_hz()
+        c1 = priors.mean_angle_sigmas(
+            np.deg2rad(config.mean_angle_sigma_deg),
+            config.mean_angle_relative_variances,
+            self.node_rate_hz,
+            config.mean_angle_rate_hz,
+        )
         self.mean_angle_sigmas = np.where(np.isfinite(C1_VARIANCES_18), c1, np.inf)
         density = np.full(N_DOF, config.motion_angular_density)
         density[TRANSLATION_INDICES] = config.motion_translation_density
@@ -529,6 +552,46 @@ class GraphBuilder:
         cov = np.where(flipped[:, None, None], self._obs_cov_imu_alt[rows], self._obs_cov_imu[rows])
         return pose, cov, flipped
 
+    def at_node_time(
+        self, rows: np.ndarray, node_of_row: np.ndarray, imu_pose: np.ndarray, values: gtsam.Values
+    ) -> np.ndarray:
+        """Observed ``w_T_imu`` (N, 4, 4) moved from each observation's time to its node's.
+
+        Frames of different cameras that share a node (``node_merge_tolerance_s``) are
+        up to a few ms from the node's time; at heel-swing rates that is a degree.
+        Over Δ = t_node − t_obs the unit moves by its body twist,
+        ``T(t_obs + Δ) ≈ T(t_obs) · Exp(Δ [ω; Rᵀ v])``: ω is the gyroscope at the
+        observation (IMU frame), v the unit's world velocity at the node in ``values``
+        (the initial guess or a previous solution).  To first order in Δ, which at
+        Δ ≤ 4 ms leaves under 0.1 mm and 0.01° for gait's accelerations.
+        """
+        dt = self._obs_node_dt[rows]
+        moving = np.abs(dt) > 1e-6
+        if not np.any(moving):
+            return imu_pose
+        out = imu_pose.copy()
+        idx = np.flatnonzero(moving)
+        velocity = np.array(
+            [values.atVector(keys.W(self.units[self._obs_unit_index[rows[i]]], int(node_of_row[i]))) for i in idx]
+        )
+        omega = self._obs_gyro[rows[idx]]
+        missing = ~np.all(np.isfinite(omega), axis=1)
+        if np.any(missing):
+            # No IMU sample for this unit: the angular velocity of the kinematics instead.
+            omega[missing] = [self._unit_angular_velocity(values, rows[i], int(node_of_row[i])) for i in idx[missing]]
+        R = out[idx, :3, :3]
+        out[idx, :3, :3] = R @ Rotation.from_rotvec(omega * dt[idx, None]).as_matrix()
+        out[idx, :3, 3] += velocity * dt[idx, None]
+        return out
+
+    def _unit_angular_velocity(self, values: gtsam.Values, r: int, k: int) -> np.ndarray:
+        """Body angular velocity of observation r's unit at node k from (q, q̇) in ``values``."""
+        unit = self.units[self._obs_unit_index[r]]
+        mdl, data = self.model.model, self.model.data
+        q, v = values.atVector(keys.Q(k)), values.atVector(keys.V(k))
+        pin.forwardKinematics(mdl, data, self.model.to_pin(q), self.model.to_pin(v))
+        return pin.getFrameVelocity(mdl, data, self.model.frame_id(f"{unit}_imu"), _LOCAL).angular.copy()
+
     def marker_factors(
         self,
         k: int,
@@ -739,6 +802,8 @@ class GraphBuilder:
             for i, (k, r) in enumerate(zip(node_of_row, rows)):
                 predicted[i] = source.atPose3(keys.X(self.units[self._obs_unit_index[r]], int(k))).matrix()
         imu_pose, imu_cov, flipped = self.resolved_observations(rows, predicted, trusted=estimate is not None)
+        if cfg.shift_observations_to_nodes:
+            imu_pose = self.at_node_time(rows, node_of_row, imu_pose, source)
         splits = np.cumsum([r.size for r in node_rows])[:-1]
         resolved = zip(np.split(imu_pose, splits), np.split(imu_cov, splits), np.split(flipped, splits))
         for k, node_resolved in zip(range(k0, k1), resolved):

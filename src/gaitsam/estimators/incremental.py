@@ -342,6 +342,14 @@ class OnlineSmootherStream(OnlineEstimator):
         self.unit_T_marker = {
             (u, role): placements[u].unit_T_marker(role) for u in placements for role in ("central", "left", "right")
         }
+        # The node rate scales the per-node c1 prior (priors.mean_angle_sigmas); a
+        # replayed session knows it, a live one without markers yet gets 60 Hz per camera.
+        if len(session.markers):
+            from gaitsam.estimators.graph import node_table
+
+            self.node_rate_hz = node_table(session.markers, settings.node_merge_tolerance_s).rate_hz()
+        else:
+            self.node_rate_hz = 60.0 * max(1, len(session.cameras))
         self._setup_noise()
         self._backend = self._make_backend()
         self._preintegrators = {u: StreamingPreintegrator(self._imu_params, config.imu_max_gap_s) for u in self.units}
@@ -372,9 +380,8 @@ class OnlineSmootherStream(OnlineEstimator):
             integration_sigma=c.integration_sigma,
         )
         self._imu_params = imu_factors.preintegration_params(self._imu_noise)
-        variances = np.tile(np.asarray(c.mean_angle_relative_variances, dtype=float), 2)
-        self._mean_angle_sigmas = np.concatenate(
-            [np.full(6, np.inf), np.deg2rad(c.mean_angle_sigma_deg) * np.sqrt(variances)]
+        self._mean_angle_sigmas = priors.mean_angle_sigmas(
+            np.deg2rad(c.mean_angle_sigma_deg), c.mean_angle_relative_variances, self.node_rate_hz, c.mean_angle_rate_hz
         )
         density = np.full(N_DOF, c.motion_angular_density)
         density[TRANSLATION_INDICES] = c.motion_translation_density

@@ -52,7 +52,7 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
         "BatchSmoother",
         "SmootherConfig",
         "batch-fast",
-        "batch smoother with one node per capture (half the cost, slightly less accurate)",
+        "batch smoother without marginal covariances or camera refinement (a quick look)",
     ),
     "fg-ca": EstimatorEntry(
         "gaitsam.estimators.smoother",

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import gtsam
@@ -66,6 +67,13 @@ class SmootherConfig:
         estimate (``flip_passes`` ≥ 2 re-solves with the re-chosen observations).
         With the Cauchy kernel a second pass changed nothing on paper2021 (4.61° vs
         4.62°, also with 10 % extra flips) and costs 40 %, so the default is one.
+    refine_camera_extrinsics, camera_rotation_sigma_deg, camera_position_sigma_m
+        Batch only: before the graph is built, the cameras' relative extrinsic error
+        is estimated from the markers two cameras see at once, and every observation
+        is moved accordingly (:mod:`gaitsam.vision.extrinsics`; the common error of
+        R0 stays).  The sigmas are the prior on each camera's floor-marker
+        calibration (right perturbation, per axis).  Skipped, with the reason in the
+        diagnostics, for a single camera, unknown camera poses or too few pairs.
     bracelet_variables
         Side-marker transforms as variables with a calibration prior (else fixed).
     bracelet_rotation_sigma_deg, bracelet_position_sigma_m
@@ -84,21 +92,35 @@ class SmootherConfig:
         above an MPU-6050's white noise: at the heel the zero-order hold of 100 Hz
         samples over a 60 Hz node interval, not the sensor, dominates the error.
     node_merge_tolerance_s
-        Camera frames closer in time than this share one node (at their mean time);
-        other frames, the two paper2021 cameras' 4 ms apart included, get a node each
-        at their own timestamp, as in the online estimators
-        (``OnlineSettings.node_merge_tolerance_s``).  One node per capture index at
-        the cameras' mean time (a tolerance of about 10 ms at 60 Hz) halves the
-        nodes and the cost but misplaces every observation by half the camera
-        offset: 3.41°, 3.85°, 2.73° instead of 3.15°, 3.65°, 2.74° mean RMSD on
-        paper2021 seeds 1–3 (60 s), for 16–22 s instead of 34–42 s of CPU.  At
-        least 1 ms: closer nodes make the IMU and motion-prior factors indeterminate.
+        Camera frames closer in time than this share one node, at their mean time:
+        10 ms puts the two paper2021 cameras (4 ms apart) on one node per capture,
+        60 nodes per second.  A node per camera frame (a tolerance under the camera
+        offset, e.g. 0.002 s, as in the online estimators,
+        ``OnlineSettings.node_merge_tolerance_s``) doubles the nodes and the CPU
+        (39–48 s instead of 20–28 s per minute) for no accuracy once the c1 prior is
+        scaled with the node rate (3.55°, 4.24°, 2.41° against 3.39°, 3.97°, 2.53° on
+        seeds 1–3): its apparent gain before (3.41° → 3.15° on seed 1) was the
+        doubled c1 weight.  At least 1 ms: closer nodes make the IMU and
+        motion-prior factors indeterminate.
+    shift_observations_to_nodes
+        Where camera frames share a node, move each observation to the node's time
+        with the unit's twist (gyroscope and velocity,
+        :meth:`gaitsam.estimators.graph.GraphBuilder.at_node_time`) instead of
+        letting it sit up to half the camera offset away.  Physically right, and
+        cheap; on paper2021 seeds 1–3 it changed the mean RMSD by under 0.015°.
     bias_interval
         Camera nodes per bias node (1: a bias per node).
     acc_bias_prior_sigma, gyro_bias_prior_sigma
         Prior on the first bias node (m/s², rad/s).
-    use_mean_angle_prior, mean_angle_sigma_deg, mean_angle_relative_variances
-        Paper c1: leg joints toward θ_M with σ_i = σ · √R_θ,i.
+    use_mean_angle_prior, mean_angle_sigma_deg, mean_angle_relative_variances, mean_angle_rate_hz
+        Paper c1: leg joints toward θ_M with σ_i = σ · √R_θ,i per node at
+        ``mean_angle_rate_hz`` nodes per second, scaled by √(rate / mean_angle_rate_hz)
+        at other node rates so that the pull per second does not depend on the node
+        layout (:func:`gaitsam.factors.priors.mean_angle_sigmas`).  Tuned with one
+        node per capture on seeds 11–18: 10.6°, 15° and 20° gave 3.09°, 3.10° and
+        3.26° mean RMSD (worst seed 4.12°, 5.03°, 5.29°); on 11–13 alone 8° and 30°
+        gave 2.84° and 2.96° against 2.74° for 10.6°.  10.6° at 60 Hz is also the
+        former 15° per node with a node per camera frame.
     use_knee_limit, knee_limit_deg, knee_limit_sigma_deg
         Soft limit on knee extension (OpenSim knee_angle ≤ limit).  Normal gait
         reaches 0–1° of extension; the spurious branch sits tens of degrees beyond.
@@ -152,6 +174,9 @@ class SmootherConfig:
     marker_kernel_threshold: float = 1.0
     resolve_flips: bool = True
     flip_passes: int = 1
+    refine_camera_extrinsics: bool = True
+    camera_rotation_sigma_deg: float = 0.2
+    camera_position_sigma_m: float = 0.002
     bracelet_variables: bool = False
     bracelet_rotation_sigma_deg: float = 1.0
     bracelet_position_sigma_m: float = 0.001
@@ -165,12 +190,14 @@ class SmootherConfig:
     gyro_bias_random_walk: float = 1e-4
     integration_sigma: float = 1e-3
     imu_max_gap_s: float = 0.05
-    node_merge_tolerance_s: float = 0.002
+    node_merge_tolerance_s: float = 0.010
+    shift_observations_to_nodes: bool = True
     bias_interval: int = 30
     acc_bias_prior_sigma: float = 0.2
     gyro_bias_prior_sigma: float = 0.02
     use_mean_angle_prior: bool = True
-    mean_angle_sigma_deg: float = 15.0
+    mean_angle_sigma_deg: float = 10.6
+    mean_angle_rate_hz: float = 60.0
     mean_angle_relative_variances: list = field(default_factory=lambda: list(C1_RELATIVE_VARIANCES))
     use_knee_limit: bool = True
     knee_limit_deg: float = 0.0
@@ -228,6 +255,7 @@ class SmootherConfig:
             "acc_bias_prior_sigma",
             "gyro_bias_prior_sigma",
             "mean_angle_sigma_deg",
+            "mean_angle_rate_hz",
             "knee_limit_sigma_deg",
             "motion_angular_density",
             "motion_translation_density",
@@ -812,6 +840,7 @@ class BatchSmoother(Estimator):
 
         cfg = self.config
         t_start, c_start = time.perf_counter(), time.process_time()
+        session, cameras_report = self._refine_cameras(session)
         builder = GraphBuilder(session, cfg)
         self.builder_ = builder
         nodes = builder.nodes
@@ -847,8 +876,37 @@ class BatchSmoother(Estimator):
             "converged": bool(all(w["converged"] for w in self.windows_)),
             "final_error": float(sum(w["final_error"] for w in self.windows_)),
             "flips_resolved": int(builder.flips_resolved_),
+            "camera_extrinsics": cameras_report,
         }
         return Trajectory(t=nodes.t.copy(), q=q, v=v, q_cov=q_cov, method=self.name or "batch", diagnostics=diagnostics)
+
+    def _refine_cameras(self, session) -> tuple:
+        """The session with its cameras' relative extrinsic error removed, and a report.
+
+        The session is returned unchanged, with the reason in the report, where the
+        refinement does not apply (it is an improvement, never a reason to fail).
+        """
+        from gaitsam.vision.extrinsics import ExtrinsicRefinement, ExtrinsicRefinementError, refine_session_cameras
+
+        cfg = self.config
+        if not cfg.refine_camera_extrinsics:
+            return session, {"applied": False, "reason": "refine_camera_extrinsics = false"}
+        if len(session.markers.camera_names()) < 2:
+            return session, {"applied": False, "reason": "one camera"}
+        refinement = ExtrinsicRefinement(
+            rotation_sigma_deg=cfg.camera_rotation_sigma_deg,
+            position_sigma_m=cfg.camera_position_sigma_m,
+            marker_rotation_sigma_deg=cfg.marker_rotation_sigma_deg,
+            marker_position_sigma_m=cfg.marker_position_sigma_m,
+            depth_factor=cfg.marker_depth_factor,
+            reference_reproj_px=cfg.marker_reference_reproj_px,
+        )
+        try:
+            refined, result = refine_session_cameras(session, refinement)
+        except ExtrinsicRefinementError as exc:
+            warnings.warn(f"camera extrinsics not refined: {exc}", stacklevel=3)
+            return session, {"applied": False, "reason": str(exc)}
+        return refined, {"applied": True, **result.report}
 
     @staticmethod
     def _solve_parallel(builder, spans, processes: int) -> list[WindowSolution] | None:
