@@ -48,7 +48,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from gaitsam.conventions import matrix_to_quat, quat_to_matrix
-from gaitsam.factors.marker import marker_covariances
+from gaitsam.factors.marker import marker_covariances, rotation_logmap
 from gaitsam.session import MarkerObservations
 
 
@@ -165,7 +165,7 @@ class ExtrinsicRefinement:
     max_gap_s: float = 0.025
     max_speed_mps: float = 2.0
     max_rotation_deg: float = 10.0
-    max_pairs: int = 4000
+    max_pairs: int = 3000
     min_pairs: int = 100
     loss_scale: float = 2.0
 
@@ -235,7 +235,7 @@ class ExtrinsicRefinement:
         x_scale = np.tile(
             np.r_[np.full(3, np.deg2rad(self.rotation_sigma_deg)), np.full(3, self.position_sigma_m)], n_cam - 1
         )
-        fit = least_squares(residual, x0, x_scale=x_scale, diff_step=1e-3, max_nfev=100)
+        fit = least_squares(residual, x0, x_scale=x_scale, diff_step=1e-3, ftol=1e-6, xtol=1e-6, max_nfev=100)
         C = corrections(fit.x)
         xi = {
             n: gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(calibrated[n]) @ C[i] @ calibrated[n]))
@@ -349,13 +349,12 @@ class ExtrinsicRefinement:
     # ------------------------------------------------------------------ residuals
     @staticmethod
     def _pair_residuals(pairs: CameraPairs, C: np.ndarray) -> np.ndarray:
-        Ca, Cb = C[pairs.camera_a], C[pairs.camera_b]
-        pa = np.einsum("nij,nj->ni", Ca[:, :3, :3], pairs.p_a) + Ca[:, :3, 3]
-        pb = np.einsum("nij,nj->ni", Cb[:, :3, :3], pairs.p_b) + Cb[:, :3, 3]
-        r_p = np.einsum("nij,nj->ni", pairs.position_whitener, pa - pb)
-        Ra = np.einsum("nij,njk->nik", Ca[:, :3, :3], pairs.R_a)
-        Rb = np.einsum("nij,njk->nik", Cb[:, :3, :3], pairs.R_b)
-        r_r = Rotation.from_matrix(np.einsum("nji,njk->nik", Ra, Rb)).as_rotvec() / pairs.rotation_sigma[:, None]
+        pa, pb = (
+            _apply_per_camera(C, pairs.camera_a, pairs.p_a, pairs.R_a),
+            _apply_per_camera(C, pairs.camera_b, pairs.p_b, pairs.R_b),
+        )
+        r_p = np.matmul(pairs.position_whitener, (pa[0] - pb[0])[:, :, None])[:, :, 0]
+        r_r = rotation_logmap(np.matmul(np.swapaxes(pa[1], 1, 2), pb[1])) / pairs.rotation_sigma[:, None]
         return np.concatenate([r_p, r_r], axis=1).reshape(-1)
 
     @staticmethod
@@ -367,6 +366,16 @@ class ExtrinsicRefinement:
         return float(1e3 * np.median(np.linalg.norm(dp, axis=1))), float(
             np.rad2deg(np.median(np.linalg.norm(dr, axis=1)))
         )
+
+
+def _apply_per_camera(C: np.ndarray, camera: np.ndarray, p: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``C[camera[i]] · (R_i, p_i)`` for every row, one matrix product per camera."""
+    p_out, R_out = np.empty_like(p), np.empty_like(R)
+    for c in range(C.shape[0]):
+        rows = camera == c
+        p_out[rows] = p[rows] @ C[c, :3, :3].T + C[c, :3, 3]
+        R_out[rows] = np.matmul(C[c, :3, :3], R[rows])
+    return p_out, R_out
 
 
 def refine_session_cameras(session, refinement: ExtrinsicRefinement):
