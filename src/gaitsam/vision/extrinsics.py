@@ -47,7 +47,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from gaitsam.conventions import matrix_to_quat, quat_to_matrix
+from gaitsam.conventions import matrix_to_quat, pose_matrix, quat_to_matrix
 from gaitsam.factors.marker import marker_covariances, rotation_logmap
 from gaitsam.session import MarkerObservations
 
@@ -262,23 +262,10 @@ class ExtrinsicRefinement:
     # ------------------------------------------------------------------ pairs
     def pairs(self, markers: MarkerObservations, names: list[str], cameras: dict[str, np.ndarray]) -> CameraPairs:
         """Every usable (marker, camera a, camera b) pair, a < b in ``names`` order."""
-        cov = marker_covariances(
-            np.deg2rad(self.marker_rotation_sigma_deg),
-            self.marker_position_sigma_m,
-            markers.reproj_error if markers.reproj_error is not None else np.full(len(markers), np.nan),
-            markers.poses(),
-            np.stack([cameras[str(c)][:3, 3] for c in markers.camera]) if len(markers) else None,
-            reference_reproj_error=self.reference_reproj_px,
-            depth_factor=self.depth_factor,
-        )
         R_all = quat_to_matrix(markers.quaternion)
-        # Position covariance back in R0 (marker_covariances gives it in the marker frame).
-        world_cov = np.einsum("nij,njk,nlk->nil", R_all, cov[:, 3:, 3:], R_all)
-        rot_var = cov[:, 0, 0]
         parts: list[dict] = []
-        keys = np.unique(np.char.add(np.char.add(markers.unit.astype(str), "/"), markers.marker_id.astype(str)))
         key_of_row = np.char.add(np.char.add(markers.unit.astype(str), "/"), markers.marker_id.astype(str))
-        for key in keys:
+        for key in np.unique(key_of_row):
             rows_key = np.flatnonzero(key_of_row == key)
             for ia, a in enumerate(names):
                 ra = rows_key[markers.camera[rows_key] == a]
@@ -318,13 +305,29 @@ class ExtrinsicRefinement:
                 np.argsort(markers.t[b], kind="stable")[np.linspace(0, b.size - 1, self.max_pairs).astype(int)]
             )
             left, right, b, s, ia, ib = left[keep], right[keep], b[keep], s[keep], ia[keep], ib[keep]
+        # Noise of the rows the pairs use only (a fraction of the trial's).
+        used, inverse = np.unique(np.concatenate([left, right, b]), return_inverse=True)
+        cov = marker_covariances(
+            np.deg2rad(self.marker_rotation_sigma_deg),
+            self.marker_position_sigma_m,
+            markers.reproj_error[used],
+            pose_matrix(R_all[used], markers.position[used]),
+            np.stack([cameras[str(c)][:3, 3] for c in markers.camera[used]]),
+            reference_reproj_error=self.reference_reproj_px,
+            depth_factor=self.depth_factor,
+        )
+        # Position covariance back in R0 (marker_covariances gives it in the marker frame).
+        R_used = R_all[used]
+        world_cov = np.matmul(np.matmul(R_used, cov[:, 3:, 3:]), np.swapaxes(R_used, 1, 2))
+        rot_var = cov[:, 0, 0]
+        i_left, i_right, i_b = np.split(inverse, 3)
         p_a = (1.0 - s)[:, None] * markers.position[left] + s[:, None] * markers.position[right]
         rel = Rotation.from_matrix(np.einsum("nji,njk->nik", R_all[left], R_all[right])).as_rotvec()
         R_a = np.einsum("nij,njk->nik", R_all[left], Rotation.from_rotvec(s[:, None] * rel).as_matrix())
-        total = (1.0 - s)[:, None, None] * world_cov[left] + s[:, None, None] * world_cov[right] + world_cov[b]
+        total = (1.0 - s)[:, None, None] * world_cov[i_left] + s[:, None, None] * world_cov[i_right] + world_cov[i_b]
         # Lᵀ L = Σ⁻¹ with L = chol(Σ)⁻¹ (lower-triangular Cholesky factor of Σ).
         whitener = np.linalg.inv(np.linalg.cholesky(total))
-        rot_sigma = np.sqrt((1.0 - s) * rot_var[left] + s * rot_var[right] + rot_var[b])
+        rot_sigma = np.sqrt((1.0 - s) * rot_var[i_left] + s * rot_var[i_right] + rot_var[i_b])
         return CameraPairs(ia, ib, p_a, R_a, markers.position[b], R_all[b], whitener, rot_sigma)
 
     def _bracket(self, markers, ra, ta, rb, R_all):
