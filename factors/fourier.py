@@ -27,6 +27,7 @@ import gtsam
 import numpy as np
 
 from gaitsam.conventions import N_DOF
+from gaitsam.series import basis_size, evaluate_series, fit_series, fourier_basis_derivatives
 
 from . import keys
 from .priors import linear_factor
@@ -38,30 +39,19 @@ def coefficient_dimension(harmonics: int) -> int:
 
 
 def basis(phase: float, harmonics: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``β(φ) = [1, cos φ, sin φ, …, cos Hφ, sin Hφ]`` and its first two φ-derivatives."""
-    n = np.arange(1, harmonics + 1)
-    c, s = np.cos(n * phase), np.sin(n * phase)
-    b0 = np.empty(1 + 2 * harmonics)
-    b1 = np.empty_like(b0)
-    b2 = np.empty_like(b0)
-    b0[0], b1[0], b2[0] = 1.0, 0.0, 0.0
-    b0[1::2], b0[2::2] = c, s
-    b1[1::2], b1[2::2] = -n * s, n * c
-    b2[1::2], b2[2::2] = -(n**2) * c, -(n**2) * s
-    return b0, b1, b2
+    """``β(φ)`` (:func:`gaitsam.series.fourier_basis`) and its first two φ-derivatives."""
+    b = fourier_basis_derivatives(float(phase), harmonics, 2)
+    return b[0], b[1], b[2]
 
 
 def series(coefficients: np.ndarray, phase: float, harmonics: int) -> np.ndarray:
     """q of the series with ``coefficients`` (18·(1+2H),) at ``phase``."""
-    b0, _, _ = basis(phase, harmonics)
-    return b0 @ np.asarray(coefficients).reshape(1 + 2 * harmonics, N_DOF)
+    return evaluate_series(np.asarray(coefficients).reshape(basis_size(harmonics), N_DOF), float(phase), harmonics)
 
 
 def fit_coefficients(q: np.ndarray, phase: np.ndarray, harmonics: int, ridge: float = 1e-6) -> np.ndarray:
     """Least-squares coefficients of a trajectory ``q`` (N, 18) at phases ``phase`` (N,)."""
-    Bm = np.stack([basis(p, harmonics)[0] for p in np.asarray(phase)])
-    lhs = Bm.T @ Bm + ridge * np.eye(Bm.shape[1])
-    return np.linalg.solve(lhs, Bm.T @ np.asarray(q)).reshape(-1)
+    return fit_series(phase, q, harmonics, ridge=ridge).reshape(-1)
 
 
 def fourier_error(

@@ -39,6 +39,7 @@ from gaitsam.conventions import (
     coordinates_to_display,
     is_angular,
 )
+from gaitsam.series import design_matrix
 
 SIDE_COLOURS = {"l": "#d62728", "r": "#1f77b4"}  # clinical convention: left red, right blue
 SIDE_NAMES = {"l": "left", "r": "right"}
@@ -371,10 +372,7 @@ def fourier_fit_rmsd(t: np.ndarray, q: np.ndarray, frequency_hz: float, harmonic
     names = [f"{j}_r" for j in ("hip_flexion", "knee_angle", "ankle_angle")]
     w = 2 * np.pi * frequency_hz
     for n_h in harmonics:
-        cols = [np.ones_like(t)]
-        for h in range(1, n_h + 1):
-            cols += [np.cos(h * w * t), np.sin(h * w * t)]
-        A = np.column_stack(cols)
+        A = design_matrix(t, w, n_h)
         out[n_h] = {}
         for name in names:
             y = q[:, COORDINATE_INDEX[name]] * RAD2DEG

@@ -56,6 +56,7 @@ from gaitsam.conventions import (
 from gaitsam.io.opensim import MotFileError, read_coordinates
 from gaitsam.model import LowerLimbModel
 from gaitsam.resources import data_dirs
+from gaitsam.series import fit_series, fourier_basis
 from gaitsam.sim.noise import SmoothNoise
 from gaitsam.subject import Subject
 
@@ -103,17 +104,6 @@ def find_motion_file(name: str) -> Path:
 
 
 # ============================================================================ Fourier series in phase
-def _fourier_basis(phi: np.ndarray, harmonics: int, order: int = 0) -> np.ndarray:
-    """Columns [1, cos φ, sin φ, cos 2φ, sin 2φ, ...] differentiated ``order`` times in φ."""
-    phi = np.asarray(phi, dtype=float).reshape(-1)
-    cols = [np.full(phi.size, 1.0 if order == 0 else 0.0)]
-    for n in range(1, harmonics + 1):
-        shift = order * np.pi / 2.0
-        cols.append(n**order * np.cos(n * phi + shift))
-        cols.append(n**order * np.sin(n * phi + shift))
-    return np.column_stack(cols)
-
-
 @dataclass
 class GaitCycleTemplate:
     """One gait cycle of all 18 coordinates as Fourier series in the gait phase.
@@ -149,7 +139,7 @@ class GaitCycleTemplate:
 
     def evaluate(self, phi: np.ndarray, order: int = 0) -> np.ndarray:
         """``d^order q / dφ^order`` at phases ``phi``, shape ``(N, 18)``."""
-        return _fourier_basis(phi, self.harmonics, order) @ self.coefficients.T
+        return fourier_basis(np.atleast_1d(phi), self.harmonics, order) @ self.coefficients.T
 
     def shifted(self, delta: float) -> GaitCycleTemplate:
         """The same cycle with its phase origin moved: ``new(φ) = old(φ + delta)``."""
@@ -170,12 +160,6 @@ class GaitCycleTemplate:
             c[i] = 0.0
             c[i, : 1 + 2 * h] = other.coefficients[i, : 1 + 2 * h]
         return replace(self, coefficients=c, filled=sorted(set(self.filled) | set(names)))
-
-
-def _fit_fourier(phi: np.ndarray, values: np.ndarray, harmonics: int) -> np.ndarray:
-    B = _fourier_basis(phi, harmonics)
-    coef, *_ = np.linalg.lstsq(B, values, rcond=None)
-    return coef.T
 
 
 # ============================================================================ sources
@@ -244,7 +228,7 @@ def template_from_mot(
     angles = q[:, ROTATION_INDICES]
 
     def design(f: float) -> np.ndarray:
-        return np.column_stack([_fourier_basis(2 * np.pi * f * tc, harmonics), tc])
+        return np.column_stack([fourier_basis(2 * np.pi * f * tc, harmonics), tc])
 
     f_lo = max(0.5, 1.0 / duration)
     freqs = np.linspace(f_lo, 1.5, 400)
@@ -328,7 +312,7 @@ def _fit_cycle_curve(percent: np.ndarray, values: np.ndarray, harmonics: int, sh
         values = values - closing * (x - x[0]) / (x[-1] - x[0])
         x, values = x[:-1], values[:-1]
     phi = 2.0 * np.pi * (x + shift)
-    return _fit_fourier(phi, values[:, None], harmonics)[0]
+    return fit_series(np.atleast_1d(phi), values[:, None], harmonics)[:, 0]
 
 
 def template_from_cycle_table(
