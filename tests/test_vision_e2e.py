@@ -96,6 +96,7 @@ def test_world_frame_cli_locates_both_cameras(recording, capsys):
                 *map(str, FLOOR_POSITION),
                 "--dictionary",
                 DICT,
+                "--overwrite",
                 "--every",
                 "1",
             ]
@@ -134,6 +135,7 @@ def test_detect_cli_writes_a_marker_stream_matching_the_truth(recording, tmp_pat
             str(folder / "bracelets.toml"),
             "--session",
             str(session_dir),
+            "--overwrite",
             "--no-progress",
         ]
     )

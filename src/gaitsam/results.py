@@ -43,7 +43,14 @@ from typing import Any
 import numpy as np
 
 from gaitsam import __version__
-from gaitsam.io.atomic import atomic_directory, atomic_write_text
+from gaitsam.io.atomic import (
+    atomic_directory,
+    atomic_write_text,
+    check_replaceable,
+    folder_files,
+    listed_in_manifest,
+    output_lock,
+)
 from gaitsam.io.opensim import write_coordinates
 from gaitsam.trajectory import Trajectory
 
@@ -77,6 +84,15 @@ class ResultsError(ValueError):
     """A results folder that is missing, incomplete or altered; the message says which file."""
 
 
+REPLACEABLE_RESULTS = listed_in_manifest(MANIFEST_FILE)
+"""An existing ``--out`` is replaced only when every file in it is listed in its manifest."""
+
+
+def check_results_destination(out: str | Path) -> Path:
+    """Refuse ``out`` before any work unless it is absent, empty or a gaitsam results folder."""
+    return check_replaceable(out, replaceable=REPLACEABLE_RESULTS)
+
+
 # =========================================================================== checksums
 def file_sha256(path: str | Path) -> str:
     """SHA-256 hex digest of a file's bytes."""
@@ -87,14 +103,18 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def folder_checksums(folder: str | Path) -> dict[str, str]:
+def folder_checksums(folder: str | Path, *, hidden: bool = False) -> dict[str, str]:
     """SHA-256 of every regular file under ``folder`` (relative POSIX path → digest), sorted.
 
-    Hidden files and folders (a leftover ``.x.partial`` of an interrupted save) are skipped.
+    Hidden files and folders (a leftover ``.x.partial`` of an interrupted save) are
+    skipped unless ``hidden``; a results folder's manifest covers them all, so that a
+    dot-file slipped into it makes it incomplete.
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise ResultsError(f"{folder}: not a folder")
+    if hidden:
+        return {rel: file_sha256(folder / rel) for rel in folder_files(folder) if (folder / rel).is_file()}
     out = {}
     for path in sorted(folder.rglob("*")):
         rel = path.relative_to(folder)
@@ -500,7 +520,7 @@ def write_results(
         "input_key": key,
     }
 
-    with atomic_directory(folder) as tmp:
+    with atomic_directory(folder, replaceable=REPLACEABLE_RESULTS) as tmp:
         write_coordinates(tmp / COORDINATES_FILE, trajectory.t, trajectory.q, name=f"gaitsam {method}")
         trajectory.save(tmp / TRAJECTORY_FILE)
         _write_json(tmp / DIAGNOSTICS_FILE, diag)
@@ -514,7 +534,7 @@ def write_results(
             _write_json(tmp / GDI_FILE, gait["gdi"])
         _write_json(tmp / PROVENANCE_FILE, provenance)
         # The manifest last: a folder without it (or with a mismatching one) is not done.
-        manifest = {"input_key": key, "method": method, "files": folder_checksums(tmp)}
+        manifest = {"input_key": key, "method": method, "files": folder_checksums(tmp, hidden=True)}
         _write_json(tmp / MANIFEST_FILE, manifest)
     return folder
 
@@ -571,7 +591,7 @@ def verify_results(folder: str | Path, *, expected_key: str | None = None) -> st
         return f"{manifest_path}: unreadable manifest ({e})"
     if expected_key is not None and manifest.get("input_key") != expected_key:
         return f"{folder}: produced from other inputs (input key differs); rerun"
-    actual = folder_checksums(folder)
+    actual = folder_checksums(folder, hidden=True)
     actual.pop(MANIFEST_FILE, None)
     if set(actual) != set(files):
         return f"{folder}: files {sorted(set(actual) ^ set(files))} differ from the manifest"
@@ -676,6 +696,13 @@ def run_session(
 
     This is ``gaitsam run`` without the command line, and what every study pair does.
     """
+    # One writer per results folder, refused before any work when it is not gaitsam's.
+    with output_lock(out, what="results folder"):
+        check_results_destination(out)
+        return _run_session(session_folder, method, out, config=config, overrides=overrides, options=options)
+
+
+def _run_session(session_folder, method, out, *, config, overrides, options) -> Path:
     from gaitsam.estimators.registry import make_estimator
     from gaitsam.session import Session
 
@@ -712,6 +739,7 @@ __all__ = [
     "RunOptions",
     "RunResults",
     "analyse_gait",
+    "check_results_destination",
     "file_sha256",
     "folder_checksums",
     "input_key",

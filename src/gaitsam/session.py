@@ -44,7 +44,8 @@ from gaitsam.conventions import (
     pose_from_position_quat,
     pose_to_position_quat,
 )
-from gaitsam.io.atomic import atomic_directory
+from gaitsam.io.atomic import atomic_directory, atomic_write_text, folder_files, output_lock
+from gaitsam.io.files import read_text
 from gaitsam.io.opensim import MotFileError, read_coordinates, write_coordinates
 from gaitsam.io.tables import CsvTable, describe_rows, format_floats, format_ints, read_csv, write_csv
 from gaitsam.subject import Subject, SubjectError
@@ -405,8 +406,28 @@ class Session:
         problems = self.validate()
         if problems:
             raise SessionError(problems)
-        with atomic_directory(folder, overwrite=overwrite) as tmp:
+        # An existing folder is replaced only when it holds nothing but a session's files.
+        with atomic_directory(folder, overwrite=overwrite, replaceable=replaceable_session) as tmp:
             _write(self, tmp, default_name=folder.name)
+        return folder
+
+    def update_markers(self, folder: str | Path) -> Path:
+        """Replace only the marker stream and ``[cameras]`` of the session saved in ``folder``.
+
+        The session is validated first.  The marker file ``session.toml`` names and
+        ``session.toml`` itself are each replaced atomically; every other file of the
+        folder (IMU streams, subject, truth, videos, notes) is left as it is.
+        """
+        folder = Path(folder)
+        problems = self.validate()
+        if problems:
+            raise SessionError(problems)
+        files = session_files(folder)
+        doc = tomllib.loads(read_text(files["session"], what="session file"))
+        doc["cameras"] = _cameras_toml(self.cameras)
+        with output_lock(folder, what="session folder"):
+            _write_markers(files["markers"], self.markers.sorted())
+            atomic_write_text(files["session"], tomli_w.dumps(doc))
         return folder
 
     def validate(self) -> list[str]:
@@ -657,6 +678,107 @@ def _check_markers(
                 )
 
 
+# ============================================================================ files
+ALLOW_EXTERNAL_KEY = "allow_external_files"
+"""``[session] allow_external_files = true`` lets session.toml name files outside the folder."""
+
+
+def session_files(folder: str | Path) -> dict[str, Path]:
+    """Every file the ``session.toml`` of ``folder`` makes gaitsam read, by role.
+
+    Roles are ``session``, ``subject``, ``imu/<unit>``, ``markers`` and
+    ``truth/coordinates``, ``truth/sensors``, ``truth/subject``.  Paths are resolved;
+    one that leaves the folder (``..``, an absolute path, a symlink pointing out) is a
+    :class:`SessionError` unless ``[session] allow_external_files = true``.  Only
+    session.toml is read: this is cheap enough for every resume check of a study.
+    """
+    folder = Path(folder)
+    toml_path = folder / SESSION_FILE
+    try:
+        meta = tomllib.loads(read_text(toml_path, what="session file"))
+    except tomllib.TOMLDecodeError as e:
+        raise SessionError(f"{toml_path}: not valid TOML ({e}); fix the syntax at that line") from None
+    problems: list[str] = []
+    files = _session_paths(folder, meta, problems)
+    if problems:
+        raise SessionError(problems)
+    return files
+
+
+def _table(meta: dict, key: str, where: str, problems: list[str]) -> dict:
+    value = meta.get(key, {})
+    if not isinstance(value, dict):
+        problems.append(f"{where}: [{key}] must be a table (a [{key}] header with key = value lines), got {value!r}")
+        return {}
+    return value
+
+
+def _session_paths(folder: Path, meta: dict, problems: list[str]) -> dict[str, Path]:
+    where = str(folder / SESSION_FILE)
+    sess = _table(meta, "session", where, problems)
+    allow = sess.get(ALLOW_EXTERNAL_KEY, False)
+    if not isinstance(allow, bool):
+        problems.append(f"{where}: [session] {ALLOW_EXTERNAL_KEY} = {allow!r}; write true or false")
+        allow = False
+    root = folder.resolve()
+
+    def inside(name: object, field: str) -> Path | None:
+        if not isinstance(name, str) or not name:
+            problems.append(f"{where}: {field} = {name!r}; give a file name relative to the session folder")
+            return None
+        path = (folder / name).resolve()
+        if not allow and not path.is_relative_to(root):
+            problems.append(
+                f"{where}: {field} = {name!r} points outside the session folder ({path}); copy the file into "
+                f"the session, or set [session] {ALLOW_EXTERNAL_KEY} = true to read it from there"
+            )
+            return None
+        return path
+
+    out: dict[str, Path] = {"session": (folder / SESSION_FILE).resolve()}
+    candidates: list[tuple[str, object, str]] = [("subject", sess.get("subject", SUBJECT_FILE), "[session] subject")]
+    units_table = _table(meta, "units", where, problems)
+    streams = _table(meta, "streams", where, problems)
+    names = units_table.get("names", [])
+    units = [u for u in names if isinstance(u, str)] if isinstance(names, list) else []
+    imu_files = streams.get("imu", {})
+    imu_files = imu_files if isinstance(imu_files, dict) else {}
+    for unit in units:
+        candidates.append((f"imu/{unit}", imu_files.get(unit, f"imu_{unit}.csv"), f"[streams.imu] {unit}"))
+    candidates.append(("markers", streams.get("markers", MARKERS_FILE), "[streams] markers"))
+    if "truth" in meta:
+        truth = _table(meta, "truth", where, problems)
+        candidates.append(
+            ("truth/coordinates", truth.get("coordinates", TRUTH_COORDINATES_FILE), "[truth] coordinates")
+        )
+        for key in ("sensors", "subject"):
+            if key in truth:
+                candidates.append((f"truth/{key}", truth[key], f"[truth] {key}"))
+    for role, name, field_name in candidates:
+        path = inside(name, field_name)
+        if path is not None:
+            out[role] = path
+    return out
+
+
+def replaceable_session(folder: Path) -> str | None:
+    """Why the existing ``folder`` may not be replaced by a session save (None: it may).
+
+    It may when every file in it is one its own ``session.toml`` lists: a session
+    gaitsam wrote.  Anything else (videos, notes, another program's files) is kept.
+    """
+    try:
+        listed = set(session_files(folder).values())
+    except (SessionError, FileNotFoundError, OSError) as e:
+        return f"{folder}: exists and is not a gaitsam session ({str(e).splitlines()[0]})"
+    root = folder.resolve()
+    foreign = [rel for rel in folder_files(folder) if (root / rel).resolve() not in listed]
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        return f"{folder}: holds files that are not part of its session ({shown})"
+    return None
+
+
 # ============================================================================ reading
 def _read_table(folder: Path, name: str, columns: tuple[str, ...], problems: list[str]) -> CsvTable | None:
     path = folder / name
@@ -878,13 +1000,7 @@ def _write(session: Session, folder: Path, *, default_name: str) -> None:
     if session.belt_speed is not None:
         doc["treadmill"] = {"belt_speed": float(session.belt_speed)}
     if session.cameras:
-        doc["cameras"] = {}
-        for cam, pose in session.cameras.items():
-            if pose is None:
-                doc["cameras"][cam] = {}
-            else:
-                p, q = pose_to_position_quat(np.asarray(pose, dtype=float))
-                doc["cameras"][cam] = {"position": p.tolist(), "quaternion": q.tolist()}
+        doc["cameras"] = _cameras_toml(session.cameras)
     if session.imu_to_camera_offset is not None:
         doc["clock"] = {"imu_to_camera_offset": float(session.imu_to_camera_offset)}
     if session.truth is not None:
@@ -901,6 +1017,17 @@ def _write(session: Session, folder: Path, *, default_name: str) -> None:
             doc["truth"]["subject"] = TRUTH_SUBJECT_FILE
     # session.toml last: a folder without it never looks like a session.
     (folder / SESSION_FILE).write_text(tomli_w.dumps(doc), encoding="utf-8")
+
+
+def _cameras_toml(cameras: dict[str, np.ndarray | None]) -> dict:
+    out: dict = {}
+    for cam, pose in cameras.items():
+        if pose is None:
+            out[cam] = {}
+        else:
+            p, q = pose_to_position_quat(np.asarray(pose, dtype=float))
+            out[cam] = {"position": p.tolist(), "quaternion": q.tolist()}
+    return out
 
 
 def _toml_value(value):

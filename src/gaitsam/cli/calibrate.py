@@ -28,7 +28,7 @@ from gaitsam.calibration.imu_intrinsics import ImuIntrinsicCalibration
 from gaitsam.calibration.unit_alignment import ImuMarkerAlignment
 from gaitsam.cli import CliError
 from gaitsam.conventions import UNIT_NAMES, pose_to_position_quat
-from gaitsam.io.atomic import atomic_write_text
+from gaitsam.io.atomic import add_overwrite_argument, atomic_write_text, check_new_file
 from gaitsam.io.tables import read_csv
 from gaitsam.session import Session
 from gaitsam.subject import Subject
@@ -44,6 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     imu.add_argument("recording", type=Path, help="CSV with columns " + ",".join(IMU_COLUMNS))
     imu.add_argument("--out", type=Path, default=Path("imu_calibration.toml"))
     imu.add_argument("--initial-static", type=float, default=2.0, help="seconds of stillness at the start")
+    add_overwrite_argument(imu)
     imu.set_defaults(func=run_imu)
 
     unit = sub.add_parser("unit", help="IMU-to-marker rotation, clock offset and bracelet transforms of one unit")
@@ -51,6 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     unit.add_argument("--dynamic", type=Path, required=True, help="session folder: the unit waved in view")
     unit.add_argument("--static", type=Path, required=True, help="session folder: static poses, all markers in view")
     unit.add_argument("--out", type=Path, default=None, help="TOML to write (default: unit_<name>.toml)")
+    add_overwrite_argument(unit)
     unit.set_defaults(func=run_unit)
 
     subject = sub.add_parser("subject", help="anatomical calibration: landmarks + static posture -> subject.toml")
@@ -60,6 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     subject.add_argument("--template", type=Path, help="subject TOML giving the units' internal geometry")
     subject.add_argument("--name", default=None, help="subject name (default: the static session's name)")
     subject.add_argument("--out", type=Path, default=Path("subject.toml"))
+    add_overwrite_argument(subject)
     subject.set_defaults(func=run_subject)
 
 
@@ -86,6 +89,7 @@ def read_imu_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def run_imu(args: argparse.Namespace) -> int:
+    check_new_file(args.out, overwrite=args.overwrite)
     t, acc, gyro = read_imu_csv(args.recording)
     try:
         cal = ImuIntrinsicCalibration(initial_static_s=args.initial_static).calibrate(t, acc, gyro)
@@ -126,6 +130,7 @@ def _frames_with_all_markers(session: Session, unit: str) -> dict[str, np.ndarra
 
 
 def run_unit(args: argparse.Namespace) -> int:
+    out = check_new_file(args.out or Path(f"unit_{args.unit}.toml"), overwrite=args.overwrite)
     dynamic = _load_session(args.dynamic)
     static = _load_session(args.static)
     unit = args.unit
@@ -151,7 +156,6 @@ def run_unit(args: argparse.Namespace) -> int:
         raise CliError(str(e)) from None
     unit_T_imu = np.array(static.subject.units[unit].unit_T_imu, dtype=float)
     unit_T_imu[:3, :3] = alignment.v_R_imu_  # the translation cannot be observed from rotations
-    out = args.out or Path(f"unit_{unit}.toml")
     doc = {
         "unit": unit,
         "unit_T_imu": _pose_table(unit_T_imu),
@@ -220,6 +224,7 @@ def static_unit_poses(session: Session) -> dict[str, np.ndarray]:
 
 
 def run_subject(args: argparse.Namespace) -> int:
+    check_new_file(args.out, overwrite=args.overwrite)
     landmarks = read_landmarks(args.landmarks)
     static = _load_session(args.static)
     template = Subject.load(args.template) if args.template else static.subject

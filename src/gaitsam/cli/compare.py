@@ -33,8 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--fresh",
         action="store_true",
-        help="delete the previous results and rerun every pair (the input key covers the sessions, methods, "
-        "configs and overrides, not the gaitsam code: use this after changing an estimator's code)",
+        help="delete the results the study's ledger records and rerun every pair (the input key covers the "
+        "sessions, methods, configs and overrides, not the gaitsam code: use this after changing an estimator's "
+        "code); nothing the ledger does not name is deleted",
     )
     p.add_argument("--no-report", action="store_true", help="do not write the study's HTML report")
     p.add_argument("--quiet", "-q", action="store_true")
@@ -43,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from gaitsam.study import load_study, run_study
-    from gaitsam.study.runner import plan_pairs, plan_sessions
+    from gaitsam.study.runner import plan_pairs, plan_sessions, study_output
     from gaitsam.study.tables import write_study_tables
 
     spec = load_study(args.study, output=args.out)
@@ -52,45 +53,42 @@ def main(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"[{spec.name}] {message}", flush=True)
 
-    if args.tables_only:
-        pairs = plan_pairs(spec, plan_sessions(spec))
-        tables = write_study_tables(spec, pairs)
-        failed = []
-    else:
-        say(f"output: {spec.output}")
-        if args.fresh:
-            import shutil
-
-            shutil.rmtree(spec.output / "results", ignore_errors=True)
-            shutil.rmtree(spec.output / "ledger", ignore_errors=True)
-            say("--fresh: previous results and ledger removed")
-        try:
-            outcome = run_study(
-                spec,
-                scheduler=args.scheduler,
-                n_workers=args.workers,
-                processes=not args.threads,
-                progress=say,
+    # One writer per study output, and only into a folder that is a study output.
+    with study_output(spec):
+        if args.tables_only:
+            pairs = plan_pairs(spec, plan_sessions(spec))
+            tables = write_study_tables(spec, pairs)
+            failed = []
+        else:
+            say(f"output: {spec.output}")
+            try:
+                outcome = run_study(
+                    spec,
+                    scheduler=args.scheduler,
+                    n_workers=args.workers,
+                    processes=not args.threads,
+                    progress=say,
+                    fresh=args.fresh,
+                )
+            except KeyboardInterrupt:
+                print(
+                    "gaitsam compare: stopped; complete pairs are kept. Run the same command again to resume.",
+                    file=sys.stderr,
+                )
+                return 130
+            tables = outcome.tables
+            failed = outcome.failed
+            say(
+                f"{len(outcome.done)} run, {len(outcome.skipped)} skipped, {len(outcome.failed)} failed "
+                f"in {outcome.wall_time_s:.1f} s"
             )
-        except KeyboardInterrupt:
-            print(
-                "gaitsam compare: stopped; complete pairs are kept. Run the same command again to resume.",
-                file=sys.stderr,
-            )
-            return 130
-        tables = outcome.tables
-        failed = outcome.failed
-        say(
-            f"{len(outcome.done)} run, {len(outcome.skipped)} skipped, {len(outcome.failed)} failed "
-            f"in {outcome.wall_time_s:.1f} s"
-        )
-        for key in failed:
-            print(f"  failed: {key}: {outcome.errors[key]}", file=sys.stderr)
-    if not args.no_report:
-        from gaitsam.report import study_report
+            for key in failed:
+                print(f"  failed: {key}: {outcome.errors[key]}", file=sys.stderr)
+        if not args.no_report:
+            from gaitsam.report import study_report
 
-        report = study_report(spec)
-        say(f"report: {report}")
+            report = study_report(spec)
+            say(f"report: {report}")
     if not args.quiet:
         md = spec.output / "tables" / "table_i.md"
         if md.is_file():

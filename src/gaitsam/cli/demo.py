@@ -100,6 +100,11 @@ def main(args: argparse.Namespace) -> int:
     if not methods:
         raise CliError(f"none of {args.methods} is installed in this version")
 
+    from gaitsam.study.runner import study_output_problem
+
+    problem = study_output_problem(args.out)
+    if problem is not None:  # before any work: the demo writes only into its own output folder
+        raise CliError(f"--out {problem}; choose another folder (the demo's output is a study output)")
     print("gaitsam demo: the whole pipeline on the embedded sample session", flush=True)
     folder = sample_session(say=lambda m: print("  " + m, flush=True))
     session = Session.load(folder)
@@ -122,10 +127,6 @@ def main(args: argparse.Namespace) -> int:
         metrics=("joints", "strides", "gdi"),
         skip_s=0.5,
     )
-    if args.fresh:
-        import shutil
-
-        shutil.rmtree(out / "results", ignore_errors=True)
     bar = tqdm(total=len(methods), desc="estimating", unit="method", file=sys.stdout, dynamic_ncols=True)
     running: list[str] = []
 
@@ -154,7 +155,7 @@ def main(args: argparse.Namespace) -> int:
     ticker = threading.Thread(target=tick, daemon=True)
     ticker.start()
     try:
-        outcome = run_study(spec, n_workers=args.workers, on_pair_done=progress, progress=say)
+        outcome = run_study(spec, n_workers=args.workers, on_pair_done=progress, progress=say, fresh=args.fresh)
     finally:
         ticking.set()
         ticker.join()

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from gaitsam.cli import CliError
+from gaitsam.io.atomic import add_overwrite_argument, check_new_file, check_replaceable, only_files
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,6 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     gait.add_argument("input", help="trajectory (.npz from `gaitsam run`), OpenSim .mot, or .c3d marker file")
     gait.add_argument("--out", required=True, help="output folder (written atomically)")
+    add_overwrite_argument(gait, "the output folder of an earlier `gaitsam gait`")
     gait.add_argument("--belt-speed", type=float, default=None, help="treadmill belt speed (m/s); estimated if absent")
     gait.add_argument("--subject", default=None, help="subject TOML for the model's forward kinematics")
     gait.add_argument("--basis", default=None, help="GDI basis JSON (default: shipped Fukuchi 2018 controls)")
@@ -51,6 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     basis.add_argument("controls", help="stride table of control strides (CSV)")
     basis.add_argument("--out", required=True, help="basis JSON to write")
+    add_overwrite_argument(basis)
     basis.add_argument("--features", type=int, default=15, help="number of gait features (default 15)")
     basis.add_argument("--source", default=None, help="provenance text stored in the basis")
     basis.set_defaults(func=run_gdi_basis)
@@ -68,15 +71,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="ignore --basis: score each SessionID against a basis built from the other sessions",
     )
     gdi.add_argument("--out", required=True, help="CSV to write: SessionID, Side, StrideID, GDI")
+    add_overwrite_argument(gdi)
     gdi.set_defaults(func=run_gdi)
 
 
 def run_gait(args: argparse.Namespace) -> int:
-    from gaitsam.gait.analysis import analyse_coordinates, analyse_markers, write_analysis
+    from gaitsam.gait.analysis import ANALYSIS_FILES, analyse_coordinates, analyse_markers, write_analysis
     from gaitsam.gait.gdi import GdiBasis
     from gaitsam.gait.gps import load_schwartz2008
     from gaitsam.gait.markers import read_c3d_markers
 
+    check_replaceable(args.out, replaceable=only_files(ANALYSIS_FILES), overwrite=args.overwrite)
     path = Path(args.input)
     if not path.exists():
         raise CliError(f"{path}: no such file")
@@ -127,6 +132,7 @@ def run_gdi_basis(args: argparse.Namespace) -> int:
     from gaitsam.gait.gdi import build_gdi_basis
     from gaitsam.gait.stride_table import read_stride_table
 
+    check_new_file(args.out, overwrite=args.overwrite)
     strides = read_stride_table(args.controls)
     source = args.source or f"{Path(args.controls).name}: {len(strides)} control strides"
     basis = build_gdi_basis(strides, n_features=args.features, source=source)
@@ -143,6 +149,7 @@ def run_gdi(args: argparse.Namespace) -> int:
     from gaitsam.gait.stride_table import read_stride_table
     from gaitsam.io.atomic import atomic_write_text
 
+    check_new_file(args.out, overwrite=args.overwrite)
     strides = read_stride_table(args.strides)
     if args.leave_one_subject_out:
         scores = leave_one_subject_out_gdi(strides)

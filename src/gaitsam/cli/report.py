@@ -25,7 +25,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--session", type=Path, default=None, help="the session folder (default: from the provenance)")
     p.add_argument("--out", type=Path, default=None, help="HTML file (default: report.html beside the inputs)")
     p.add_argument("--no-svg", action="store_true", help="write the figures as PNG only (faster)")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing report (the HTML file and its figures folder)"
+    )
     p.set_defaults(func=main)
+
+
+def check_report_destination(out: Path, *, overwrite: bool) -> Path:
+    """Refuse an existing report (HTML file or figures folder) unless ``overwrite``; before any work."""
+    from gaitsam.io.atomic import check_new_file, check_replaceable
+    from gaitsam.report.html import figures_folder
+
+    check_new_file(out, overwrite=overwrite)
+    # With --overwrite the figures are rewritten by name; any other file in their folder stays.
+    check_replaceable(figures_folder(Path(out)), overwrite=overwrite, replaceable=lambda folder: None)
+    return Path(out)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -37,8 +51,15 @@ def main(args: argparse.Namespace) -> int:
         from gaitsam.study import load_study
 
         spec = load_study(args.inputs[0])
-        print(study_html(spec, args.out))
+        out = args.out or spec.output / "report.html"
+        if args.out is not None:  # the default lies in the study's own output, which gaitsam rewrites
+            check_report_destination(out, overwrite=args.overwrite)
+        print(study_html(spec, out))
         return 0
+    # Never inside a results folder: an extra file would break its checksum manifest.
+    first = args.inputs[0].resolve()
+    default = first.parent / (f"{first.name}-report.html" if len(args.inputs) == 1 else "report.html")
+    out = check_report_destination(args.out or default, overwrite=args.overwrite)
     results = {}
     for folder in args.inputs:
         if not folder.is_dir():
@@ -58,9 +79,5 @@ def main(args: argparse.Namespace) -> int:
         session = Session.load(session_folder)
     else:
         print("gaitsam report: session folder not found; figures that need the inputs are left out")
-    # Never inside a results folder: an extra file would break its checksum manifest.
-    first = args.inputs[0].resolve()
-    default = first.parent / (f"{first.name}-report.html" if len(args.inputs) == 1 else "report.html")
-    out = args.out or default
     print(run_report(results, session, out, svg=not args.no_svg))
     return 0

@@ -57,7 +57,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="FIELD=VALUE",
         help="override one config field (Python literal value), repeatable",
     )
-    p.add_argument("--out", type=Path, default=None, help="results folder (default results/<session>/<method>)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="results folder (default results/<session>/<method>); an existing one is replaced only when it is a "
+        "gaitsam results folder, or empty",
+    )
     p.add_argument("--skip", type=float, default=None, help="seconds skipped before comparing with the truth")
     p.add_argument("--no-gait", action="store_true", help="skip gait events, strides and GDI")
     p.add_argument("--follow", action="store_true", help="process the session as if live (online estimator)")
@@ -171,9 +177,11 @@ def follow(session: Any, estimator: Any, *, paced: bool, out=None, quiet: bool =
 
 def main(args: argparse.Namespace) -> int:
     from gaitsam.estimators.registry import make_estimator
+    from gaitsam.io.atomic import output_lock
     from gaitsam.results import (
         DEFAULT_SKIP_S,
         RunOptions,
+        check_results_destination,
         estimator_config_dict,
         run_session,
         write_results,
@@ -189,6 +197,8 @@ def main(args: argparse.Namespace) -> int:
     )
     if args.out is None:
         args.out = Path("results") / session_folder.resolve().name / args.method
+    # Before any work: an --out that is not a gaitsam results folder is never replaced.
+    check_results_destination(args.out)
     if not args.follow:
         if not args.quiet:
             print(f"gaitsam run: {args.method} on {session_folder} ...", flush=True)
@@ -201,30 +211,31 @@ def main(args: argparse.Namespace) -> int:
         print(out)
         return 0
 
-    session = Session.load(session_folder)
-    estimator = make_estimator(args.method, args.config, overrides)
-    try:
-        estimator.online(session)
-    except NotImplementedError as e:
-        raise CliError(f"{args.method} has no online form ({e}); use isam2, fixed-lag, ekf-ca or ekf-fs") from None
-    if not args.quiet:
-        mode = "as fast as possible" if args.as_fast_as_possible else "paced to the timestamps"
-        print(f"gaitsam run --follow: {args.method} on {session_folder}, {mode} (Ctrl-C stops)", flush=True)
-    trajectory, diag = follow(session, estimator, paced=not args.as_fast_as_possible, quiet=args.quiet)
-    if not trajectory.method:
-        trajectory.method = args.method
-    out = write_results(
-        args.out,
-        trajectory,
-        session,
-        method=args.method,
-        session_folder=session_folder,
-        config=args.config,
-        overrides=overrides,
-        estimator_config=estimator_config_dict(estimator),
-        options=options,
-        diagnostics=diag,
-    )
+    with output_lock(args.out, what="results folder"):
+        session = Session.load(session_folder)
+        estimator = make_estimator(args.method, args.config, overrides)
+        try:
+            estimator.online(session)
+        except NotImplementedError as e:
+            raise CliError(f"{args.method} has no online form ({e}); use isam2, fixed-lag, ekf-ca or ekf-fs") from None
+        if not args.quiet:
+            mode = "as fast as possible" if args.as_fast_as_possible else "paced to the timestamps"
+            print(f"gaitsam run --follow: {args.method} on {session_folder}, {mode} (Ctrl-C stops)", flush=True)
+        trajectory, diag = follow(session, estimator, paced=not args.as_fast_as_possible, quiet=args.quiet)
+        if not trajectory.method:
+            trajectory.method = args.method
+        out = write_results(
+            args.out,
+            trajectory,
+            session,
+            method=args.method,
+            session_folder=session_folder,
+            config=args.config,
+            overrides=overrides,
+            estimator_config=estimator_config_dict(estimator),
+            options=options,
+            diagnostics=diag,
+        )
     online = diag["online"]
     for what, key in (("per measurement", "latency"), ("per estimate", "estimate_latency")):
         lat = online[key]

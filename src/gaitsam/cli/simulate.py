@@ -31,7 +31,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="paper2021", help="ideal, paper2021, hard, or a preset TOML (default paper2021)")
     p.add_argument("--duration", type=float, default=60.0, help="seconds of walking (default 60)")
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
-    p.add_argument("--out", type=Path, help="session folder to write (replaced if it exists)")
+    p.add_argument("--out", type=Path, help="session folder to write")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing session folder at --out (only one holding nothing but a session's files)",
+    )
     p.add_argument(
         "--motion",
         help="drive the simulation with this motion: an OpenSim .mot in the 18 gaitsam coordinates, "
@@ -61,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.out is None:
         raise CliError("give --out DIR, the session folder to write")
+    from gaitsam.io.atomic import check_replaceable
+    from gaitsam.session import replaceable_session
+
+    check_replaceable(args.out, replaceable=replaceable_session, overwrite=args.overwrite)
     if not args.duration > 0:
         raise CliError(f"--duration {args.duration} must be > 0 seconds")
     config = load_preset(args.preset)
@@ -75,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="gaitsam simulate: %(message)s")
     simulator = Simulator(config, seed=args.seed)
     session = simulator.simulate(args.duration, name=args.name)
-    session.save(args.out)
+    session.save(args.out, overwrite=args.overwrite)
     meta = session.metadata
     print(f"wrote {args.out}: {args.duration:g} s of {meta['preset']} walking, seed {args.seed}")
     print(

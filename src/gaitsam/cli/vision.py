@@ -5,7 +5,8 @@ A lab sets up two cameras in three steps:
 1. ``gaitsam camera-calibrate board_*.jpg --board 5x7,0.04,0.02,DICT_6X6_250 --out cam1.yaml``
    (or a video of the board: every ``--every``-th frame is used);
 2. ``gaitsam world-frame --camera cam1.yaml floor.jpg --floor-id 0 --floor-size 0.20
-   --dictionary DICT_4X4_50`` adds the camera's pose in R0 to ``cam1.yaml``;
+   --dictionary DICT_4X4_50 --overwrite`` adds the camera's pose in R0 to ``cam1.yaml``
+   (or ``--out cam1_world.yaml`` writes a new file);
 3. ``gaitsam detect cam1.avi cam2.avi --cameras cam1.yaml cam2.yaml --bracelets bracelets.toml
    --session walk01`` writes the session's marker stream (``markers.csv``).
 """
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from gaitsam.cli import CliError
+from gaitsam.io.atomic import add_overwrite_argument, check_new_file
 
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
 
@@ -52,6 +54,7 @@ def _views(inputs: list[str], every: int, max_views: int | None = None):
 def _camera_calibrate(args: argparse.Namespace) -> int:
     from gaitsam.vision.camera import CameraCalibrator, CharucoBoardSpec
 
+    check_new_file(args.out, overwrite=args.overwrite)
     board = CharucoBoardSpec.parse(args.board)
     calibrator = CameraCalibrator(
         board, min_sharpness=args.min_sharpness, max_obliquity_deg=args.max_obliquity, min_corners=args.min_corners
@@ -76,13 +79,18 @@ def _world_frame(args: argparse.Namespace) -> int:
     from gaitsam.vision.camera import Camera
     from gaitsam.vision.world import W_T_FLOOR_DEFAULT, WorldFrameEstimator
 
+    if args.out is None and not args.overwrite:
+        raise CliError(
+            f"{args.camera} would be updated in place with the camera's pose: pass --overwrite to do so, "
+            "or --out NEW.yaml to write a new file"
+        )
+    out = check_new_file(args.out or args.camera, overwrite=args.overwrite)
     camera = Camera.load(args.camera)
     w_T_floor = W_T_FLOOR_DEFAULT.copy()
     w_T_floor[:3, 3] = args.floor_position
     estimator = WorldFrameEstimator(args.floor_id, args.floor_size, args.dictionary, w_T_floor=w_T_floor)
     images = (image for _, image in _views(args.inputs, args.every, args.max_views))
     estimator.estimate(camera, images)
-    out = args.out or args.camera
     estimator.camera_.save(out)
     p = estimator.camera_.w_T_camera[:3, 3]
     print(f"camera {camera.name}: floor marker {args.floor_id} in {estimator.views_used_} view(s)")
@@ -101,6 +109,8 @@ def _detect(args: argparse.Namespace) -> int:
 
     if len(args.videos) != len(args.cameras):
         raise CliError(f"{len(args.videos)} video(s) but {len(args.cameras)} --cameras file(s); give one per video")
+    marker_file = marker_stream_path(Path(args.session))
+    check_new_file(marker_file, overwrite=args.overwrite)
     cameras = [Camera.load(path) for path in args.cameras]
     names = [c.name for c in cameras]
     if len(set(names)) != len(names):
@@ -143,23 +153,34 @@ def _detect(args: argparse.Namespace) -> int:
     return 0
 
 
+def marker_stream_path(folder: Path) -> Path:
+    """The marker file a session folder's ``session.toml`` names (``markers.csv`` without one)."""
+    from gaitsam.session import MARKERS_FILE, SESSION_FILE, session_files
+
+    if (folder / SESSION_FILE).is_file():
+        return session_files(folder)["markers"]
+    return folder / MARKERS_FILE
+
+
 def write_marker_stream(folder: Path, fusion, cameras) -> Path:
     """Add or replace the marker stream of a session folder.
 
-    With a ``session.toml`` the session is loaded, its markers and camera poses are
-    replaced and it is saved again (validated, atomically).  A folder without one
-    receives only ``markers.csv``, for a later step to build the session around it.
+    With a ``session.toml`` the session is loaded with the new markers and camera poses
+    and validated; then only its marker file and the ``[cameras]`` table of its
+    ``session.toml`` are replaced (each atomically), so that nothing else in the folder
+    (videos, notes) is touched.  A folder without one receives only ``markers.csv``,
+    for a later step to build the session around it.
     """
-    from gaitsam.session import MARKERS_FILE, SESSION_FILE, Session
+    from gaitsam.session import SESSION_FILE, Session
 
     if (folder / SESSION_FILE).is_file():
         session = Session.load(folder)
         session.markers = fusion.to_observations()
         session.cameras = {**session.cameras, **{c.name: c.w_T_camera for c in cameras}}
-        session.save(folder)
-        return folder / MARKERS_FILE
+        session.update_markers(folder)
+        return marker_stream_path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    return fusion.save(folder / MARKERS_FILE)
+    return fusion.save(folder / "markers.csv")
 
 
 def register(subparsers) -> None:
@@ -175,6 +196,7 @@ def register(subparsers) -> None:
         help="SQUARESxSQUARES,SQUARE_M,MARKER_M[,DICT] e.g. 5x7,0.04,0.02,DICT_6X6_250, or TOML",
     )
     p.add_argument("--out", required=True, help="camera YAML to write (OpenCV format)")
+    add_overwrite_argument(p)
     p.add_argument("--name", help="camera name (default: the output file's stem)")
     p.add_argument("--every", type=int, default=15, help="use every N-th frame of a video (default 15)")
     p.add_argument("--min-corners", type=int, default=8)
@@ -203,7 +225,8 @@ def register(subparsers) -> None:
         help="the floor marker centre's position in R0 (m); default: it is the origin",
     )
     p.add_argument("--dictionary", default="DICT_4X4_50", help="dictionary name or custom dictionary YAML")
-    p.add_argument("--out", help="camera YAML to write (default: update --camera)")
+    p.add_argument("--out", help="camera YAML to write (default: update --camera, which needs --overwrite)")
+    add_overwrite_argument(p, "the camera YAML")
     p.add_argument("--every", type=int, default=10, help="use every N-th video frame")
     p.add_argument("--max-views", type=int, default=30, help="at most this many views")
     p.set_defaults(func=_world_frame)
@@ -217,6 +240,7 @@ def register(subparsers) -> None:
     p.add_argument("--cameras", nargs="+", required=True, help="camera YAML files (with w_T_camera), in video order")
     p.add_argument("--bracelets", required=True, help="bracelet definition TOML, or a subject TOML")
     p.add_argument("--session", required=True, help="session folder to add the marker stream to")
+    add_overwrite_argument(p, "the session's existing marker stream")
     p.add_argument("--timestamps", nargs="+", help="sidecar timestamp CSVs (frame,t), in video order")
     p.add_argument("--time-offsets", nargs="+", type=float, help="per-camera clock offsets (s), in video order")
     p.add_argument("--downscale", type=float, default=1.0, help="detect on images shrunk by this factor (faster)")

@@ -40,7 +40,7 @@ from gaitsam.gait.variables import (
     foot_progression_angle,
     gait_variables_from_coordinates,
 )
-from gaitsam.io.atomic import atomic_directory
+from gaitsam.io.atomic import atomic_directory, only_files
 
 SIDES = ("r", "l")
 
@@ -248,6 +248,10 @@ def _events_json(events: GaitEvents) -> dict:
     }
 
 
+ANALYSIS_FILES = ("strides.csv", "spatiotemporal.json", "kinematics.csv", "gdi.csv", "gps.json")
+"""What :func:`write_analysis` writes; an existing folder holding anything else is never replaced."""
+
+
 def write_analysis(result: GaitAnalysis, out_dir: str | Path) -> Path:
     """Write a trial's results atomically into ``out_dir``.
 
@@ -255,7 +259,7 @@ def write_analysis(result: GaitAnalysis, out_dir: str | Path) -> Path:
     events, rejected strides, notes), ``kinematics.csv`` (cycle-normalised gait
     variables in the stride-table layout), ``gdi.csv`` and ``gps.json``.
     """
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, replaceable=only_files(ANALYSIS_FILES)) as tmp:
         (tmp / "strides.csv").write_text(strides_to_csv(result.strides))
         doc = {
             "session": result.session,

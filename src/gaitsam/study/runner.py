@@ -9,6 +9,12 @@ Layout of a study's output folder::
       ledger/<session>__<label>.jsonl        every attempt of the pair: start, done or failed
       tables/                     Tables I–III as CSV, Markdown and LaTeX (gaitsam.study.tables)
 
+Ownership: the output folder is marked by ``gaitsam-study.json`` when the study
+first writes to it, and an existing folder that is neither empty nor a study output
+is refused; one writer at a time holds its lock (:func:`study_output`).  ``--fresh``
+removes only the results folders and error files the ledger records, and only when
+every file in such a folder is listed in its manifest.
+
 Resuming: a pair is skipped when its results folder is complete, its manifest
 checksums verify and its input key (session files, method, config content,
 overrides, options) is the one this run would produce; any other pair runs.
@@ -29,13 +35,18 @@ import socket
 import time
 import traceback
 from collections.abc import Callable
-from contextlib import suppress
+from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gaitsam.io.atomic import atomic_write_text
-from gaitsam.study.spec import StudyError, StudySpec, SweepSpec, safe_name
+from gaitsam.io.atomic import atomic_write_text, folder_files, output_lock
+from gaitsam.study.spec import StudyError, StudySpec, SweepSpec, safe_name, unsafe_output
+
+STUDY_MARKER = "gaitsam-study.json"
+"""Written in a study's output folder when the study first writes there: the folder is gaitsam's."""
+LEGACY_STUDY_ENTRIES = frozenset({"sessions", "results", "ledger", "tables", "report.html", "report_figures"})
+"""What an output folder of a study written before the marker existed may hold."""
 
 
 @dataclass(frozen=True)
@@ -147,13 +158,130 @@ def plan_pairs(spec: StudySpec, sessions: list[tuple[str, Path, tuple | None]]) 
     return pairs
 
 
+# =========================================================================== the output folder
+def study_output_problem(output: str | Path) -> str | None:
+    """Why ``output`` may not receive a study's files (None: it is absent, empty or a study output)."""
+    folder = Path(output)
+    unsafe = unsafe_output(folder)
+    if unsafe is not None:
+        return unsafe
+    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+        return f"{folder}: exists and is not a folder"
+    if not folder.exists() or (folder / STUDY_MARKER).is_file():
+        return None
+    entries = {p.name for p in folder.iterdir()}
+    if not entries:
+        return None
+    if "ledger" in entries and entries <= LEGACY_STUDY_ENTRIES and _only_ledgers(folder / "ledger"):
+        return None  # written by a gaitsam of before the marker
+    return f"{folder}: exists and is not a gaitsam study output (no {STUDY_MARKER})"
+
+
+def _only_ledgers(folder: Path) -> bool:
+    return folder.is_dir() and all(name.endswith(".jsonl") for name in folder_files(folder))
+
+
+@contextmanager
+def study_output(spec: StudySpec, *, fresh: bool = False, progress: Callable[[str], None] | None = None):
+    """Hold the study output's writer lock, refuse a folder that is not a study output, mark it.
+
+    With ``fresh``, the results the ledger records are removed first
+    (:func:`remove_recorded_results`).  Re-entrant: :func:`run_study` holds it too.
+    """
+    problem = study_output_problem(spec.output)
+    if problem is not None:
+        raise StudyError(f"{problem}; choose another output folder ([study] output or --out)")
+    with output_lock(spec.output, what="study output"):
+        problem = study_output_problem(spec.output)
+        if problem is not None:
+            raise StudyError(f"{problem}; choose another output folder ([study] output or --out)")
+        marker = spec.output / STUDY_MARKER
+        if not marker.is_file():
+            doc = {
+                "study": spec.name,
+                "study_file": str(spec.path) if spec.path is not None else None,
+                "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            }
+            atomic_write_text(marker, json.dumps(doc, indent=2) + "\n")
+        if fresh:
+            removed, kept = remove_recorded_results(spec.output)
+            if progress is not None:
+                progress(f"--fresh: removed {len(removed)} results folder(s) and error file(s) the ledger records")
+                for note in kept:
+                    progress(f"--fresh: kept {note}")
+        yield spec.output
+
+
+def remove_recorded_results(output: str | Path) -> tuple[list[Path], list[str]]:
+    """Remove what the study's ledger says the study wrote; returns (removed, kept with why).
+
+    A results folder is removed only when every file in it is listed in its manifest
+    (otherwise someone added files: it is kept, and its pair will refuse to replace
+    it); an error file only when it is the JSON a failed pair writes.  The ledger files
+    are removed last.  Nothing the ledger does not name is touched.
+    """
+    import shutil
+
+    from gaitsam.results import REPLACEABLE_RESULTS
+
+    output = Path(output)
+    ledger_folder = output / "ledger"
+    removed: list[Path] = []
+    kept: list[str] = []
+    if not ledger_folder.is_dir():
+        return removed, kept
+    ledgers = sorted(p for p in ledger_folder.glob("*.jsonl") if p.is_file())
+    for ledger in ledgers:
+        outs, errors = set(), set()
+        for entry in read_ledger(ledger):
+            if not isinstance(entry, dict) or not isinstance(entry.get("pair"), str):
+                continue
+            out = entry.get("out") or f"results/{entry['pair']}"
+            outs.add(_inside(output, out))
+            error = entry.get("error_file") or f"results/{entry['pair']}.error.json"
+            errors.add(_inside(output, error))
+        for folder in sorted(p for p in outs if p is not None and p.is_dir()):
+            reason = REPLACEABLE_RESULTS(folder)
+            if reason is None:
+                shutil.rmtree(folder)
+                removed.append(folder)
+            else:
+                kept.append(reason)
+        for file in sorted(p for p in errors if p is not None and p.is_file()):
+            if _is_error_file(file):
+                file.unlink()
+                removed.append(file)
+            else:
+                kept.append(f"{file}: not a pair's error file")
+        ledger.unlink()
+    return removed, kept
+
+
+def _inside(output: Path, relative: str) -> Path | None:
+    """``output / relative`` when it stays inside ``output`` (a ledger cannot point elsewhere)."""
+    path = Path(os.path.abspath(output / relative))
+    return path if path.is_relative_to(Path(os.path.abspath(output))) else None
+
+
+def _is_error_file(path: Path) -> bool:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(doc, dict) and {"pair", "error"} <= set(doc)
+
+
 # =========================================================================== one pair
 def _ledger(pair: Pair, event: str, **extra: Any) -> None:
     path = Path(pair.ledger)
     path.parent.mkdir(parents=True, exist_ok=True)
+    output = path.parent.parent
     entry = {
         "event": event,
         "pair": pair.key,
+        # What this pair writes, relative to the study output: --fresh removes exactly these.
+        "out": os.path.relpath(os.path.abspath(pair.out), os.path.abspath(output)),
+        "error_file": os.path.relpath(os.path.abspath(pair.error_file), os.path.abspath(output)),
         "time": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
         "host": socket.gethostname(),
         "pid": os.getpid(),
@@ -295,6 +423,7 @@ def run_study(
     on_pair_done: Callable[[dict, StudyOutcome], None] | None = None,
     write_tables: bool = True,
     progress: Callable[[str], None] | None = None,
+    fresh: bool = False,
 ) -> StudyOutcome:
     """Run (or resume) a study and write its tables.
 
@@ -316,10 +445,30 @@ def run_study(
         Write Tables I–III over all complete pairs at the end.
     progress : callable, optional
         Receives one-line status messages.
+    fresh : bool
+        First remove the results the ledger records (:func:`remove_recorded_results`),
+        so that every pair runs again.
+
+    The output folder must be absent, empty or a study output; it is locked against
+    a second writer for the whole run (:func:`study_output`).
     """
+    say = progress or (lambda message: None)
+    with study_output(spec, fresh=fresh, progress=say):
+        return _run_study(
+            spec,
+            client=client,
+            scheduler=scheduler,
+            n_workers=n_workers,
+            processes=processes,
+            on_pair_done=on_pair_done,
+            write_tables=write_tables,
+            say=say,
+        )
+
+
+def _run_study(spec, *, client, scheduler, n_workers, processes, on_pair_done, write_tables, say) -> StudyOutcome:
     from distributed import as_completed
 
-    say = progress or (lambda message: None)
     start = time.perf_counter()
     sessions = plan_sessions(spec)
     pairs = plan_pairs(spec, sessions)

@@ -32,6 +32,7 @@ and the fix.
 
 from __future__ import annotations
 
+import os
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -113,6 +114,24 @@ class StudySpec:
     path: Path | None = None
 
 
+def unsafe_output(output: str | Path) -> str | None:
+    """Why ``output`` can never be a study's output folder (None when it can).
+
+    The root folder, a home folder (or a folder holding home folders) are refused:
+    a study writes ``results/``, ``ledger/`` and ``tables/`` there and ``--fresh``
+    removes its own results from them.
+    """
+    folder = Path(os.path.abspath(Path(output).expanduser()))
+    home = Path(os.path.abspath(Path.home()))
+    if folder == Path(folder.anchor):
+        return f"output = {str(output)!r} is the root folder"
+    if home == folder or home.is_relative_to(folder):
+        return f"output = {str(output)!r} is the home folder {home} or holds it"
+    if folder.parent in (Path("/home"), Path("/Users"), Path("/root")) or folder == Path("/root"):
+        return f"output = {str(output)!r} is a home folder"
+    return None
+
+
 def _fail(path: Path, message: str) -> StudyError:
     return StudyError(f"{path}: {message}")
 
@@ -140,7 +159,14 @@ def load_study(path: str | Path, *, output: str | Path | None = None) -> StudySp
             hint = " (put `sessions = [...]` before the first [table])" if key == "sessions" else ""
             raise _fail(path, f"[study] {key}: unknown field{hint}; known: name, output, skip_s, metrics, description")
     name = str(study.get("name", path.stem))
-    out = Path(output) if output is not None else base / str(study.get("output", f"{path.stem}.out"))
+    raw_output = study.get("output", f"{path.stem}.out")
+    if output is None and (not isinstance(raw_output, str) or not raw_output.strip()):
+        raise _fail(path, f"[study] output = {raw_output!r}: give a folder name, e.g. output = '{path.stem}.out'")
+    out = Path(output) if output is not None else base / raw_output
+    unsafe = unsafe_output(out)
+    if unsafe is not None:
+        where = "--out" if output is not None else "[study]"
+        raise _fail(path, f"{where} {unsafe}; give a folder of its own, e.g. output = '{path.stem}.out'")
     skip_s = study.get("skip_s", 0.5)
     if not isinstance(skip_s, int | float) or skip_s < 0:
         raise _fail(path, f"[study] skip_s = {skip_s!r}: give seconds ≥ 0")
