@@ -189,7 +189,7 @@ def test_bad_config_file_names_the_file_and_field(tmp_path):
     with pytest.raises(ConfigError, match=r"bad\.toml: r_a must be positive"):
         load_config(EkfCaConfig, path)
     path.write_text("r_typo = 1.0\n", encoding="utf-8")
-    with pytest.raises(ConfigError, match=r"unknown field\(s\) \['r_typo'\]"):
+    with pytest.raises(ConfigError, match=r"unknown field\(s\) r_typo"):
         load_config(EkfCaConfig, path)
 
 

@@ -41,14 +41,28 @@ def test_latency_statistics_known_values():
     assert stats["p99_ms"] == pytest.approx(0.010 * 1e3 + 0.01 * (100.0 - 10.0), rel=1e-9)
 
 
-def test_parse_overrides_reads_literals_and_refuses_junk():
-    assert parse_overrides(["n_harmonics=4", "joseph=False", "r_theta=[1, 1, 10]", "form=joseph"]) == {
+def test_parse_overrides_types_each_value_by_its_field_and_refuses_junk(capsys):
+    typed = parse_overrides(
+        ["n_harmonics=4", "omega_from_imu=no", "r_theta=[1, 1, 10, 1, 1, 10]", "update_form=standard"], "ekf-fs"
+    )
+    assert typed == {
         "n_harmonics": 4,
-        "joseph": False,
-        "r_theta": [1, 1, 10],
-        "form": "joseph",
+        "omega_from_imu": False,
+        "r_theta": [1.0, 1.0, 10.0, 1.0, 1.0, 10.0],
+        "update_form": "standard",
     }
+    assert type(typed["omega_from_imu"]) is bool
     assert main(["run", "x", "--method", "batch", "--set", "no-equals-sign"]) == 2
+    assert "expected FIELD=VALUE" in capsys.readouterr().err
+    for item, message in (
+        ("n_harmonics=1_0", "expected a whole number"),
+        ("n_harmonics=4.0", "expected a whole number"),
+        ("omega_from_imu=maybe", "expected true or false"),
+        ("n_harmonic=4", "did you mean n_harmonics"),
+    ):
+        assert main(["run", "x", "--method", "ekf-fs", "--set", item]) == 2
+        err = capsys.readouterr().err
+        assert message in err and item.split("=")[0] in err, err
 
 
 @pytest.mark.usefixtures("offset_method")

@@ -34,6 +34,7 @@ import numpy as np
 import tomli_w
 
 from gaitsam import __version__
+from gaitsam.config import ConfigError, check_toml_value
 from gaitsam.conventions import (
     ACC_UNITS,
     GRAVITY_MAGNITUDE,
@@ -45,7 +46,7 @@ from gaitsam.conventions import (
     pose_to_position_quat,
 )
 from gaitsam.io.atomic import atomic_directory, atomic_write_text, folder_files, output_lock
-from gaitsam.io.files import read_text
+from gaitsam.io.files import InputFileError, read_text, regular_file
 from gaitsam.io.opensim import MotFileError, read_coordinates, write_coordinates
 from gaitsam.io.tables import CsvTable, describe_rows, format_floats, format_ints, read_csv, write_csv
 from gaitsam.subject import Subject, SubjectError
@@ -357,6 +358,9 @@ class Session:
     imu_to_camera_offset : float or None
         Clock offset (s) to add to IMU times to express them on the camera clock, when
         it was calibrated.  Recorded only: :meth:`measurement_stream` does not apply it.
+    source_files : dict of str to Path
+        The files :meth:`load` read, by role (:func:`session_files`); empty for a
+        session built in memory.
     """
 
     imu: dict[str, ImuStream]
@@ -367,6 +371,7 @@ class Session:
     belt_speed: float | None = None
     cameras: dict[str, np.ndarray | None] = field(default_factory=dict)
     imu_to_camera_offset: float | None = None
+    source_files: dict[str, Path] = field(default_factory=dict)
 
     @property
     def unit_names(self) -> list[str]:
@@ -687,8 +692,7 @@ def session_files(folder: str | Path) -> dict[str, Path]:
     """Every file the ``session.toml`` of ``folder`` makes gaitsam read, by role.
 
     Roles are ``session``, ``subject``, ``imu/<unit>``, ``markers`` and
-    ``truth/coordinates``, ``truth/sensors``, ``truth/subject``.  Paths are resolved;
-    one that leaves the folder (``..``, an absolute path, a symlink pointing out) is a
+    ``truth/coordinates``, ``truth/sensors``, ``truth/subject``.  A path that leaves the folder (``..``, an absolute path, a symlink pointing out) is a
     :class:`SessionError` unless ``[session] allow_external_files = true``.  Only
     session.toml is read: this is cheap enough for every resume check of a study.
     """
@@ -726,16 +730,16 @@ def _session_paths(folder: Path, meta: dict, problems: list[str]) -> dict[str, P
         if not isinstance(name, str) or not name:
             problems.append(f"{where}: {field} = {name!r}; give a file name relative to the session folder")
             return None
-        path = (folder / name).resolve()
-        if not allow and not path.is_relative_to(root):
+        path = folder / name
+        if not allow and not path.resolve().is_relative_to(root):
             problems.append(
-                f"{where}: {field} = {name!r} points outside the session folder ({path}); copy the file into "
-                f"the session, or set [session] {ALLOW_EXTERNAL_KEY} = true to read it from there"
+                f"{where}: {field} = {name!r} points outside the session folder ({path.resolve()}); copy the file "
+                f"into the session, or set [session] {ALLOW_EXTERNAL_KEY} = true to read it from there"
             )
             return None
         return path
 
-    out: dict[str, Path] = {"session": (folder / SESSION_FILE).resolve()}
+    out: dict[str, Path] = {"session": folder / SESSION_FILE}
     candidates: list[tuple[str, object, str]] = [("subject", sess.get("subject", SUBJECT_FILE), "[session] subject")]
     units_table = _table(meta, "units", where, problems)
     streams = _table(meta, "streams", where, problems)
@@ -768,7 +772,7 @@ def replaceable_session(folder: Path) -> str | None:
     gaitsam wrote.  Anything else (videos, notes, another program's files) is kept.
     """
     try:
-        listed = set(session_files(folder).values())
+        listed = {path.resolve() for path in session_files(folder).values()}
     except (SessionError, FileNotFoundError, OSError) as e:
         return f"{folder}: exists and is not a gaitsam session ({str(e).splitlines()[0]})"
     root = folder.resolve()
@@ -780,15 +784,14 @@ def replaceable_session(folder: Path) -> str | None:
 
 
 # ============================================================================ reading
-def _read_table(folder: Path, name: str, columns: tuple[str, ...], problems: list[str]) -> CsvTable | None:
-    path = folder / name
+def _read_table(path: Path, columns: tuple[str, ...], problems: list[str]) -> CsvTable | None:
     try:
         table = read_csv(path)
     except FileNotFoundError:
         problems.append(f"{path}: file not found; it is listed (or expected) in {SESSION_FILE} [streams]")
         return None
-    except UnicodeDecodeError:
-        problems.append(f"{path}: line 1: not a UTF-8 text file")
+    except InputFileError as e:
+        problems.append(str(e))
         return None
     problems.extend(table.problems)
     if not table.header:
@@ -800,8 +803,8 @@ def _read_table(folder: Path, name: str, columns: tuple[str, ...], problems: lis
     return table
 
 
-def _read_imu(folder: Path, name: str, problems: list[str]) -> tuple[ImuStream, np.ndarray] | None:
-    table = _read_table(folder, name, IMU_COLUMNS, problems)
+def _read_imu(path: Path, problems: list[str]) -> tuple[ImuStream, np.ndarray] | None:
+    table = _read_table(path, IMU_COLUMNS, problems)
     if table is None:
         return None
     local: list[str] = []
@@ -815,8 +818,8 @@ def _read_imu(folder: Path, name: str, problems: list[str]) -> tuple[ImuStream, 
     return stream, table.lines
 
 
-def _read_markers(folder: Path, name: str, problems: list[str]) -> tuple[MarkerObservations, np.ndarray] | None:
-    table = _read_table(folder, name, MARKER_COLUMNS, problems)
+def _read_markers(path: Path, problems: list[str]) -> tuple[MarkerObservations, np.ndarray] | None:
+    table = _read_table(path, MARKER_COLUMNS, problems)
     if table is None:
         return None
     f = {c: table.float_column(c, required=False, problems=problems) for c in _MARKER_REQUIRED_FLOATS}
@@ -859,18 +862,21 @@ def _load(folder: Path) -> Session:
     if not folder.is_dir():
         raise SessionError(f"{folder}: not a folder; a session is a folder with {SESSION_FILE} in it")
     try:
-        meta = tomllib.loads(toml_path.read_text(encoding="utf-8"))
+        meta = tomllib.loads(read_text(toml_path, what="session file"))
     except FileNotFoundError:
         raise SessionError(f"{toml_path}: not found; a session folder starts with {SESSION_FILE}") from None
+    except InputFileError as e:
+        raise SessionError(str(e)) from None
     except tomllib.TOMLDecodeError as e:
         raise SessionError(f"{toml_path}: not valid TOML ({e}); fix the syntax at that line") from None
 
     problems: list[str] = []
-    sess = meta.get("session", {})
-    units_table = meta.get("units", {})
-    streams = meta.get("streams", {})
-    if not all(isinstance(x, dict) for x in (sess, units_table, streams)):
-        raise SessionError(f"{toml_path}: [session], [units] and [streams] must be tables")
+    where = str(toml_path)
+    # Every file comes from session.toml through one resolution, checked to stay in the folder.
+    files = _session_paths(folder, meta, problems)
+    sess = _table(meta, "session", where, problems)
+    units_table = _table(meta, "units", where, problems)
+    streams = _table(meta, "streams", where, problems)
     names = units_table.get("names", [])
     if not isinstance(names, list) or not all(isinstance(u, str) for u in names):
         raise SessionError(f"{toml_path}: [units] names must be a list of unit names, e.g. {list(UNIT_NAMES)}")
@@ -884,11 +890,11 @@ def _load(folder: Path) -> Session:
             )
 
     subject = None
-    subject_name = str(sess.get("subject", SUBJECT_FILE))
-    try:
-        subject = Subject.load(folder / subject_name)
-    except SubjectError as e:
-        problems.append(_subject_problem(folder / subject_name, e))
+    if "subject" in files:
+        try:
+            subject = Subject.load(regular_file(files["subject"], what="subject file"))
+        except (SubjectError, InputFileError, FileNotFoundError) as e:
+            problems.append(_subject_problem(files["subject"], e))
     _check_unit_names(units, subject, str(toml_path), problems)
 
     imu_files = streams.get("imu", {})
@@ -902,24 +908,28 @@ def _load(folder: Path) -> Session:
     imu: dict[str, ImuStream] = {}
     ordered_units = [u for u in UNIT_NAMES if u in units] + [u for u in units if u not in UNIT_NAMES]
     for unit in ordered_units:
-        name = str(imu_files.get(unit, f"imu_{unit}.csv"))
-        read = _read_imu(folder, name, problems)
+        if f"imu/{unit}" not in files:
+            continue
+        read = _read_imu(files[f"imu/{unit}"], problems)
         if read is not None:
             stream, lines = read
-            _check_imu(str(folder / name), stream, lines, problems)
+            _check_imu(str(files[f"imu/{unit}"]), stream, lines, problems)
             imu[unit] = stream
 
-    belt_speed = meta.get("treadmill", {}).get("belt_speed")
-    if belt_speed is not None and not (isinstance(belt_speed, int | float) and 0.0 <= belt_speed < 10.0):
+    belt_speed = _toml_number(_table(meta, "treadmill", where, problems), "belt_speed", "[treadmill]", where, problems)
+    if belt_speed is not None and not 0.0 <= belt_speed < 10.0:
         problems.append(f"{toml_path}: [treadmill] belt_speed = {belt_speed!r}; give m/s, 0–10, or omit it")
         belt_speed = None
     cameras: dict[str, np.ndarray | None] = {}
-    for cam, value in meta.get("cameras", {}).items():
+    for cam, value in _table(meta, "cameras", where, problems).items():
+        if not isinstance(value, dict):
+            problems.append(
+                f"{toml_path}: [cameras] {cam} = {value!r}; each camera is a table [cameras.{cam}] (empty when its "
+                "pose is unknown)"
+            )
+            continue
         cameras[cam] = None if not value else _pose_from_toml(value, f"[cameras.{cam}]", problems)
-    offset = meta.get("clock", {}).get("imu_to_camera_offset")
-    if offset is not None and not isinstance(offset, int | float):
-        problems.append(f"{toml_path}: [clock] imu_to_camera_offset must be a number of seconds")
-        offset = None
+    offset = _toml_number(_table(meta, "clock", where, problems), "imu_to_camera_offset", "[clock]", where, problems)
 
     metadata = dict(sess)
     session = Session(
@@ -927,23 +937,32 @@ def _load(folder: Path) -> Session:
         markers=MarkerObservations.empty(),
         subject=subject if subject is not None else Subject(),
         metadata=metadata,
-        belt_speed=None if belt_speed is None else float(belt_speed),
+        belt_speed=belt_speed,
         cameras=cameras,
-        imu_to_camera_offset=None if offset is None else float(offset),
+        imu_to_camera_offset=offset,
     )
-    markers_name = str(streams.get("markers", MARKERS_FILE))
-    read = _read_markers(folder, markers_name, problems)
-    if read is not None:
-        obs, lines = read
-        _check_markers(str(folder / markers_name), obs, lines, session if subject is not None else None, problems)
-        session.markers = obs
+    if "markers" in files:
+        read = _read_markers(files["markers"], problems)
+        if read is not None:
+            obs, lines = read
+            _check_markers(str(files["markers"]), obs, lines, session if subject is not None else None, problems)
+            session.markers = obs
 
-    truth_table = meta.get("truth")
-    if truth_table is not None:
-        session.truth = _read_truth(folder, truth_table, problems)
+    if "truth" in meta and isinstance(meta["truth"], dict):
+        session.truth = _read_truth(files, problems)
     if problems:
         raise SessionError(problems)
+    session.source_files = files
     return session
+
+
+def _toml_number(table: dict, key: str, section: str, where: str, problems: list[str]) -> float | None:
+    """``table[key]`` as a float, None when absent; anything but a number (a boolean too) is a problem."""
+    try:
+        return check_toml_value(table.get(key), float | None, f"{section} {key}", source=where, default=None)
+    except ConfigError as e:
+        problems.append(str(e))
+        return None
 
 
 def _subject_problem(path: Path, error: SubjectError) -> str:
@@ -951,28 +970,30 @@ def _subject_problem(path: Path, error: SubjectError) -> str:
     return message if str(path) in message else f"{path}: {message}"
 
 
-def _read_truth(folder: Path, table: dict, problems: list[str]) -> SessionTruth | None:
-    coordinates = str(table.get("coordinates", TRUTH_COORDINATES_FILE))
+def _read_truth(files: dict[str, Path], problems: list[str]) -> SessionTruth | None:
+    if "truth/coordinates" not in files:
+        return None
+    path = files["truth/coordinates"]
     try:
-        t, q, missing = read_coordinates(folder / coordinates)
+        t, q, missing = read_coordinates(path)
     except MotFileError as e:
         problems.append(str(e))
         return None
     if missing:
-        problems.append(f"{folder / coordinates}: line 7: true coordinates missing {missing}; write all 18")
+        problems.append(f"{path}: line 7: true coordinates missing {missing}; write all 18")
     subject = None
-    if "subject" in table:
+    if "truth/subject" in files:
         try:
-            subject = Subject.load(folder / str(table["subject"]))
-        except SubjectError as e:
-            problems.append(_subject_problem(folder / str(table["subject"]), e))
+            subject = Subject.load(regular_file(files["truth/subject"], what="true subject file"))
+        except (SubjectError, InputFileError, FileNotFoundError) as e:
+            problems.append(_subject_problem(files["truth/subject"], e))
     sensors: dict[str, np.ndarray] = {}
-    if "sensors" in table:
-        path = folder / str(table["sensors"])
+    if "truth/sensors" in files:
+        path = files["truth/sensors"]
         try:
-            with np.load(path, allow_pickle=False) as npz:
+            with np.load(regular_file(path, what="sensor truth"), allow_pickle=False) as npz:
                 sensors = {k: npz[k] for k in npz.files}
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, EOFError) as e:
             problems.append(f"{path}: cannot read the sensor truth ({e}); it must be a numpy .npz")
     return SessionTruth(t=t, q=q, subject=subject, sensors=sensors)
 

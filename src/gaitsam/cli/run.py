@@ -18,7 +18,6 @@ p99, max) and the real-time factor; they are also stored in ``diagnostics.json``
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 import time
 from pathlib import Path
@@ -55,7 +54,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="override one config field (Python literal value), repeatable",
+        help="override one config field, parsed by its type (true/false, numbers, [lists]); SECTION.FIELD for "
+        "nested sections; repeatable",
     )
     p.add_argument(
         "--out",
@@ -76,18 +76,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``["q_theta=0.1", "joseph=False"]`` → ``{"q_theta": 0.1, "joseph": False}``."""
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise CliError(f"--set {item!r}: expected FIELD=VALUE, e.g. --set n_harmonics=4")
-        key, value = item.split("=", 1)
-        try:
-            out[key.strip()] = ast.literal_eval(value.strip())
-        except (ValueError, SyntaxError):
-            out[key.strip()] = value.strip()
-    return out
+def parse_overrides(items: list[str], method: str | None = None) -> dict[str, Any]:
+    """``--set`` items typed by ``method``'s config fields: ``["use_imu=no"]`` → ``{"use_imu": False}``.
+
+    Without a method the values stay command-line text, typed later by the config.
+    """
+    from gaitsam.config import parse_assignments
+
+    assignments = parse_assignments(items)
+    if method is None:
+        return assignments
+    from gaitsam.estimators.registry import method_overrides
+
+    return method_overrides(method, assignments)
 
 
 def latency_statistics(latencies_s: np.ndarray) -> dict:
@@ -190,7 +191,7 @@ def main(args: argparse.Namespace) -> int:
 
     if args.as_fast_as_possible and not args.follow:
         raise CliError("--as-fast-as-possible only applies with --follow")
-    overrides = parse_overrides(args.overrides)
+    overrides = parse_overrides(args.overrides, args.method)  # typed: recorded as the run used them
     session_folder = args.session
     options = RunOptions(
         skip_s=DEFAULT_SKIP_S if args.skip is None else args.skip, online=args.follow, gait=not args.no_gait

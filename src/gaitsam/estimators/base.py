@@ -1,8 +1,8 @@
 """The interface every estimator shares (STYLE.md, "For gaitsam, concretely").
 
-- A small config dataclass per estimator, loadable from TOML
-  (:func:`load_config`), validated on construction with messages that name the
-  field.
+- A small config dataclass per estimator, loadable from TOML and ``--set``
+  overrides by each field's declared type (:func:`gaitsam.config.load_config`,
+  re-exported here), validated on construction with messages that name the field.
 - ``Estimator(config).estimate(session) -> Trajectory``: offline, whole trial.
 - ``estimator.online(session_meta)`` returns an :class:`OnlineEstimator` whose
   ``push(measurement)`` takes one time-stamped measurement (an IMU sample or a
@@ -15,52 +15,17 @@ calibration and sensor streams only.
 
 from __future__ import annotations
 
-import tomllib
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, fields
-from pathlib import Path
-from typing import Any, TypeVar
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+# The typed config loader lives in gaitsam.config; re-exported here for the estimators.
+from gaitsam.config import ConfigError, load_config
 from gaitsam.trajectory import Trajectory
 
-
-class ConfigError(ValueError):
-    """An estimator configuration that cannot be used; the message names the field and the fix."""
-
-
-C = TypeVar("C")
-
-
-def load_config(cls: type[C], path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> C:
-    """Build config dataclass ``cls`` from an optional TOML file plus overrides.
-
-    Unknown keys are refused (a typo must not be silently ignored).  Lists become
-    numpy arrays where the dataclass default is an array.
-    """
-    values: dict[str, Any] = {}
-    source = "config"
-    if path is not None:
-        path = Path(path)
-        source = str(path)
-        try:
-            values.update(tomllib.loads(path.read_text(encoding="utf-8")))
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{path}: not valid TOML ({e})") from None
-    values.update(overrides or {})
-    known = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(values) - set(known))
-    if unknown:
-        raise ConfigError(f"{source}: unknown field(s) {unknown} for {cls.__name__}; known: {sorted(known)}")
-    try:
-        return cls(**values)
-    except ConfigError as e:
-        raise ConfigError(f"{source}: {e}") from None
-    except TypeError as e:
-        raise ConfigError(f"{source}: {e}") from None
+__all__ = ["ConfigError", "Estimate", "Estimator", "OnlineEstimator", "check_positive", "load_config"]
 
 
 def check_positive(name: str, value: Any, *, length: int | None = None, allow_zero: bool = False) -> np.ndarray:

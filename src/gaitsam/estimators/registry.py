@@ -13,6 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from gaitsam.config import typed_overrides
 from gaitsam.estimators.base import ConfigError, Estimator, load_config
 
 
@@ -98,23 +99,45 @@ def available_methods() -> list[str]:
     return out
 
 
-def make_estimator(method: str, config: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Estimator:
-    """Build the estimator ``method`` with an optional TOML config and overrides."""
+def _module(method: str) -> Any:
     if method not in ESTIMATORS:
         raise ConfigError(f"unknown method {method!r}; choose one of {sorted(ESTIMATORS)}")
-    entry = ESTIMATORS[method]
     try:
-        module = importlib.import_module(entry.module)
+        return importlib.import_module(ESTIMATORS[method].module)
     except ModuleNotFoundError as e:
         raise ConfigError(f"method {method!r} is not available in this installation ({e})") from None
-    config_cls = getattr(module, entry.config)
-    cfg = None
+
+
+def config_class(method: str) -> type:
+    """The config dataclass of estimator ``method``."""
+    return getattr(_module(method), ESTIMATORS[method].config)
+
+
+def method_overrides(method: str, overrides: dict[str, Any] | None, *, source: str | None = None) -> dict[str, Any]:
+    """``overrides`` typed by the fields of ``method``'s config (``--set`` text or TOML values).
+
+    What runs, provenance and input keys use, e.g. ``{"use_imu": "no"}`` typed on the
+    command line → ``{"use_imu": False}``; an unknown field or ill-typed value is a
+    :class:`ConfigError` naming it.
+    """
+    return typed_overrides(config_class(method), overrides, source=source)
+
+
+def make_config(method: str, config: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Any:
+    """The config of ``method`` from its named preset (when no ``config`` file is given), a TOML file, overrides."""
+    entry = ESTIMATORS.get(method)
+    config_cls = config_class(method)
     if entry.preset is not None and config is None:
         preset = resources.files("gaitsam") / "configs" / f"{entry.preset}.toml"
         with resources.as_file(preset) as preset_path:
-            cfg = load_config(config_cls, preset_path, overrides)
-    if cfg is None:
-        cfg = load_config(config_cls, config, overrides)
-    estimator = getattr(module, entry.estimator)(cfg)
+            return load_config(config_cls, preset_path, overrides)
+    return load_config(config_cls, config, overrides)
+
+
+def make_estimator(method: str, config: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Estimator:
+    """Build the estimator ``method`` with an optional TOML config and overrides."""
+    module = _module(method)
+    cfg = make_config(method, config, overrides)
+    estimator = getattr(module, ESTIMATORS[method].estimator)(cfg)
     estimator.name = method
     return estimator

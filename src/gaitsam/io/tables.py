@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from gaitsam.io.atomic import atomic_write_text
+from gaitsam.io.files import read_text
 
 MAX_REPORTED_ROWS = 5
 """How many offending rows a problem lists before it says "and N more"."""
@@ -129,9 +130,13 @@ class CsvTable:
 
 
 def read_csv(path: str | Path) -> CsvTable:
-    """Read a gaitsam CSV; raises ``FileNotFoundError`` when the file is absent."""
+    """Read a gaitsam CSV; raises ``FileNotFoundError`` when the file is absent.
+
+    A path that is not a regular file (a FIFO, a device, a folder), a file too large or
+    not UTF-8 text is an :class:`~gaitsam.io.files.InputFileError` naming it.
+    """
     path = Path(path)
-    text = path.read_text(encoding="utf-8-sig")
+    text = read_text(path, what="table", encoding="utf-8-sig")
     all_lines = text.splitlines()
     while all_lines and not all_lines[-1].strip():
         all_lines.pop()

@@ -275,6 +275,17 @@ def _parse_method(path: Path, base: Path, i: int, m: Any) -> MethodSpec:
     overrides = m.get("overrides", {})
     if not isinstance(overrides, dict):
         raise _fail(path, f"{where}: overrides must be a table, e.g. overrides = {{ n_harmonics = 4 }}")
+    # Typed now, by the estimator's config fields, so that a bad value stops the study before it starts
+    # and the input keys and provenance hold the values the estimator uses.
+    from gaitsam.config import ConfigError
+    from gaitsam.estimators.registry import make_config, method_overrides
+
+    try:
+        overrides = method_overrides(name, overrides, source=f"{path}: {where} overrides")
+        make_config(name, config, overrides)
+    except ConfigError as e:
+        message = str(e)
+        raise StudyError(message if message.startswith(str(path)) else f"{path}: {where}: {message}") from None
     label = str(m.get("label", name))
     if safe_name(label) != label:
         raise _fail(path, f"{where}: label {label!r} must use only letters, digits and . _ + -")
