@@ -175,3 +175,53 @@ def test_events_inside_marker_gaps_are_rejected() -> None:
     assert not np.any(np.abs(det.heel_strikes_ - k) < 0.05)
     assert any(r.kind == "heel strike" and "marker gap" in r.reason for r in det.rejected_)
     assert np.min(np.abs(det.heel_strikes_ - truth_hs["r"][2])) < 1.0 / FS  # the others are kept
+
+
+def _uneven_times(duration: float) -> np.ndarray:
+    """What an estimator outputs: two 60 Hz cameras 4 ms apart and 100 Hz IMU times, merged."""
+    cam0 = np.arange(0.0121, duration, 1.0 / 60.0)
+    return np.unique(np.concatenate([cam0, cam0 + 0.004, np.arange(0.0, duration, 0.01)]))
+
+
+def test_uneven_sampling_gives_the_events_of_uniform_sampling() -> None:
+    # The estimate of a filter (camera and IMU times mixed, 0.1 ms to 10 ms apart) once
+    # decided "overground" from the median of a numerical derivative and then lost the strides.
+    t, sacrum, heels, truth_hs, _, d = _session(0.0, overground=False, duration=12.0)
+    tu = _uneven_times(12.0)
+    rng = np.random.default_rng(0)
+    resampled = {s: np.column_stack([np.interp(tu, t, h[:, j]) for j in range(3)]) for s, h in heels.items()}
+    # A few mm of estimation noise on each sample: the derivative over 0.1 ms steps is then metres per second.
+    noisy_sacrum = np.column_stack([np.interp(tu, t, sacrum[:, j]) for j in range(3)])
+    noisy_sacrum += rng.normal(0.0, 0.003, noisy_sacrum.shape)
+    events = detect_gait_events(tu, resampled, noisy_sacrum)
+    assert not events.overground
+    inner = truth_hs["r"][(truth_hs["r"] > 0.1) & (truth_hs["r"] < tu[-1] - 0.1)]
+    assert events.heel_strikes["r"].size == inner.size
+    assert np.max(np.abs(events.heel_strikes["r"] - inner)) < 0.01
+    assert events.directions.shape == (tu.size, 3)
+    assert np.allclose(events.directions @ d, 1.0, atol=1e-3)
+    strides = measure_strides(tu, resampled, events, events.directions, belt_speed=SPEED)
+    assert np.allclose([s.stride_length_m for s in strides], SPEED * STRIDE_T, atol=0.01)
+    belt = estimate_belt_speed(tu, resampled["r"], events.heel_strikes["r"], events.toe_offs["r"], d)
+    assert belt == pytest.approx(SPEED, abs=0.01)
+
+
+def test_the_session_belt_speed_decides_and_disagreeing_evidence_is_a_warning(caplog) -> None:
+    t, sacrum, heels, *_ = _session(0.0, overground=False)
+    treadmill = detect_gait_events(t, heels, sacrum, belt_speed=SPEED)
+    assert not treadmill.overground
+    assert not any(n.startswith("WARNING") for n in treadmill.notes)
+    assert "session belt speed 1.200 m/s" in treadmill.notes[0]
+    # The same trial without a belt speed: the pelvis (still) decides, and says so.
+    unknown = detect_gait_events(t, heels, sacrum)
+    assert not unknown.overground and "no belt speed" in unknown.notes[0]
+    # An overground trajectory in a session that claims a treadmill: analysed as the
+    # session says, with a warning in the notes and in the log (the terminal).
+    t, sacrum, heels, *_ = _session(0.0, overground=True)
+    with caplog.at_level("WARNING", logger="gaitsam.gait.events"):
+        claimed = detect_gait_events(t, heels, sacrum, belt_speed=SPEED)
+    assert not claimed.overground
+    warnings = [n for n in claimed.notes if n.startswith("WARNING")]
+    assert len(warnings) == 1 and "pelvis moves at 1.20 m/s" in warnings[0]
+    assert sum("session says treadmill" in r.message for r in caplog.records) == 1
+    assert detect_gait_events(t, heels, sacrum).overground

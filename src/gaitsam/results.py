@@ -208,11 +208,16 @@ def analyse_gait(
             pass
     try:
         events = detect_gait_events(
-            trajectory.t, {"r": points["heel_r"], "l": points["heel_l"]}, points["sacrum"], toes or None
+            trajectory.t,
+            {"r": points["heel_r"], "l": points["heel_l"]},
+            points["sacrum"],
+            toes or None,
+            belt_speed=belt_speed,
         )
     except GaitEventError as e:
         out["notes"].append(f"no gait events: {e}")
         return out
+    out["notes"].extend(events.notes)
     out["events"] = {
         "heel_strikes": {s: v.tolist() for s, v in events.heel_strikes.items()},
         "toe_offs": {s: v.tolist() for s, v in events.toe_offs.items()},
@@ -242,7 +247,9 @@ def _strides(trajectory, events, points, belt_speed, notes) -> list[dict] | None
     from gaitsam.gait.events import progression_directions
 
     heels = {"r": points["heel_r"], "l": points["heel_l"]}
-    directions, _ = progression_directions(trajectory.t, points["sacrum"], points["heel_r"])
+    directions, _ = progression_directions(
+        trajectory.t, points["sacrum"], points["heel_r"], overground=events.overground
+    )
     if not events.overground and belt_speed is None:
         try:
             belt_speed = strides.estimate_belt_speed(
@@ -284,7 +291,9 @@ def stride_kinematics(trajectory: Trajectory, events: Any, points: dict, toes: d
     from gaitsam.gait.stride_table import StrideKinematics
     from gaitsam.gait.variables import foot_progression_angle, gait_variables_from_coordinates
 
-    directions, _ = progression_directions(trajectory.t, points["sacrum"], points["heel_r"])
+    directions, _ = progression_directions(
+        trajectory.t, points["sacrum"], points["heel_r"], overground=events.overground
+    )
     out = []
     for side in ("r", "l"):
         if side not in toes:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from gaitsam.conventions import ROTATION_INDICES, UP_AXIS
-from gaitsam.gait.events import GaitEvents, ZeniEventDetector
+from gaitsam.gait.events import GaitEvents, ZeniEventDetector, events_of
 from gaitsam.gait.gdi import GdiBasis
 from gaitsam.gait.gps import NormativeData, load_schwartz2008, score_strides, session_overall_gps
 from gaitsam.gait.markers import MarkerTrial, foot_markers, pelvis_marker
@@ -69,26 +69,22 @@ def _events_from_positions(
     pelvis: np.ndarray,
     up_axis: int,
     detector_options: dict,
+    belt_speed: float | None,
 ) -> tuple[GaitEvents, dict[str, ZeniEventDetector]]:
     detectors = {
-        side: ZeniEventDetector(up_axis=up_axis, **detector_options).detect(t, heels[side], pelvis, toes.get(side))
+        side: ZeniEventDetector(up_axis=up_axis, **detector_options).detect(
+            t, heels[side], pelvis, toes.get(side), belt_speed=belt_speed
+        )
         for side in SIDES
         if side in heels
     }
-    events = GaitEvents(
-        heel_strikes={s: d.heel_strikes_ for s, d in detectors.items()},
-        toe_offs={s: d.toe_offs_ for s, d in detectors.items()},
-        strides={s: d.strides_ for s, d in detectors.items()},
-        rejected={s: d.rejected_ for s, d in detectors.items()},
-        overground=next(iter(detectors.values())).overground_,
-    )
-    return events, detectors
+    return events_of(detectors), detectors
 
 
 def _spatiotemporal(
     t, heels, events, detectors, belt_speed, up_axis, notes
 ) -> tuple[list[Stride], dict, float | None, np.ndarray]:
-    directions = next(iter(detectors.values())).directions_
+    directions = events.directions
     if not events.overground and belt_speed is None:
         speeds = []
         for side, det in detectors.items():
@@ -166,7 +162,8 @@ def analyse_coordinates(
     heels = {s: model.point_positions_batch(q, f"heel_{s}") for s in SIDES}
     toes = {s: model.point_positions_batch(q, f"toe_{s}") for s in SIDES}
     sacrum = model.point_positions_batch(q, "sacrum")
-    events, detectors = _events_from_positions(t, heels, toes, sacrum, UP_AXIS, detector_options or {})
+    events, detectors = _events_from_positions(t, heels, toes, sacrum, UP_AXIS, detector_options or {}, belt_speed)
+    notes.extend(events.notes)
     strides, summary, belt_speed, directions = _spatiotemporal(t, heels, events, detectors, belt_speed, UP_AXIS, notes)
     kinematics = []
     for side in SIDES:
@@ -210,7 +207,10 @@ def analyse_markers(
     for side in SIDES:
         heels[side], toes[side], sources[f"heel_{side}"] = foot_markers(trial, side)
     t = trial.t
-    events, detectors = _events_from_positions(t, heels, toes, pelvis, trial.up_axis, detector_options or {})
+    events, detectors = _events_from_positions(
+        t, heels, toes, pelvis, trial.up_axis, detector_options or {}, belt_speed
+    )
+    notes.extend(events.notes)
     strides, summary, belt_speed, _ = _spatiotemporal(t, heels, events, detectors, belt_speed, trial.up_axis, notes)
     kinematics = []
     axes = {"X": 0, "Y": 1, "Z": 2}

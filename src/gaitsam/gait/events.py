@@ -17,6 +17,7 @@ References
 from __future__ import annotations
 
 import itertools
+import logging
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -28,6 +29,15 @@ from gaitsam.conventions import FORWARD_AXIS, UP_AXIS
 
 TREADMILL_MAX_PELVIS_SPEED: Final = 0.3
 """m/s: below this median horizontal pelvis speed the trial is taken as treadmill walking."""
+
+PELVIS_SPEED_WINDOW_S: Final = 1.0
+"""s: the pelvis speed that tells treadmill from overground is its horizontal displacement over
+windows this long (about a stride), so that sway and estimation noise average out."""
+
+UNIFORM_TOLERANCE: Final = 1e-3
+"""Sample intervals within this fraction of their median count as uniform sampling."""
+
+logger = logging.getLogger(__name__)
 
 
 class GaitEventError(ValueError):
@@ -65,6 +75,128 @@ def _fill_gaps(t: np.ndarray, p: np.ndarray, what: str) -> np.ndarray:
     return np.column_stack([np.interp(t, t[ok], p[ok, j]) for j in range(3)])
 
 
+class UniformGrid:
+    """A uniform time grid spanning samples ``t``, and linear interpolation both ways.
+
+    Estimators output at their own, uneven times (an EKF at every camera frame of two
+    cameras a few ms apart; a smoother at IMU and camera times mixed).  Finite
+    differences and peak spacing over such samples are noise, so events and speeds are
+    found on this grid: the samples' mean rate, from the first to the last sample.
+    Uniform samples are kept as they are (the grid is ``t`` itself).
+    """
+
+    def __init__(self, t: np.ndarray) -> None:
+        t = np.asarray(t, dtype=float).reshape(-1)
+        if t.size < 3 or not np.all(np.diff(t) > 0):
+            raise GaitEventError("times must be at least 3 and strictly increasing")
+        dt = np.diff(t)
+        median = float(np.median(dt))
+        self.t_samples = t
+        self.is_identity = bool(np.all(np.abs(dt - median) <= UNIFORM_TOLERANCE * median))
+        if self.is_identity:
+            self.t = t
+        else:
+            n = t.size
+            self.t = np.linspace(t[0], t[-1], n)
+        self.dt = float((self.t[-1] - self.t[0]) / (self.t.size - 1))
+
+    def to_grid(self, x: np.ndarray) -> np.ndarray:
+        """Samples (N, …) at the grid times (linear interpolation)."""
+        return x if self.is_identity else _interp_rows(self.t, self.t_samples, x)
+
+    def to_samples(self, x: np.ndarray) -> np.ndarray:
+        """Grid values (M, …) back at the sample times."""
+        return x if self.is_identity else _interp_rows(self.t_samples, self.t, x)
+
+    def nearest_sample(self, times: np.ndarray) -> np.ndarray:
+        """Index of the sample nearest to each time."""
+        ts = self.t_samples
+        i = np.clip(np.searchsorted(ts, times), 1, ts.size - 1)
+        return np.where(np.abs(ts[i - 1] - times) <= np.abs(ts[i] - times), i - 1, i).astype(int)
+
+
+def _interp_rows(t_new: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Rows of ``x`` sampled at ``t``, linearly interpolated at ``t_new``."""
+    x = np.asarray(x, dtype=float)
+    flat = x.reshape(x.shape[0], -1)
+    out = np.column_stack([np.interp(t_new, t, flat[:, j]) for j in range(flat.shape[1])])
+    return out.reshape((t_new.size, *x.shape[1:]))
+
+
+def pelvis_speed(t: np.ndarray, sacrum: np.ndarray, *, up_axis: int = UP_AXIS) -> float:
+    """Median horizontal pelvis speed (m/s) over :data:`PELVIS_SPEED_WINDOW_S` windows.
+
+    ``t`` must be uniform (a :class:`UniformGrid`); a trial shorter than one window
+    gives its mean speed.
+    """
+    h = list(horizontal_axes(up_axis))
+    p = sacrum[:, h]
+    dt = (t[-1] - t[0]) / (t.size - 1)
+    lag = round(PELVIS_SPEED_WINDOW_S / dt)
+    if lag >= t.size:
+        return float(np.linalg.norm(p[-1] - p[0]) / (t[-1] - t[0]))
+    return float(np.median(np.linalg.norm(p[lag:] - p[:-lag], axis=1)) / (lag * dt))
+
+
+@dataclass
+class WalkingMode:
+    """Treadmill or overground, what decided it, and what the evidence said.
+
+    Attributes
+    ----------
+    overground : bool
+    decided_by : {"session", "evidence"}
+        ``"session"`` when the session's belt speed is known (a treadmill), else the
+        pelvis speed.
+    pelvis_speed : float
+        Median horizontal pelvis speed over 1 s windows (m/s): the evidence.
+    note : str
+        One line for the results' notes.
+    warning : str or None
+        Set when the evidence disagrees with the session.
+    """
+
+    overground: bool
+    decided_by: str
+    pelvis_speed: float
+    note: str
+    warning: str | None = None
+
+
+def walking_mode(
+    t: np.ndarray, sacrum: np.ndarray, *, belt_speed: float | None = None, up_axis: int = UP_AXIS
+) -> WalkingMode:
+    """Decide treadmill or overground walking.
+
+    The session's belt speed decides when it is known (``belt_speed`` not None: a
+    treadmill, whatever the trajectory says); otherwise the pelvis does: a median
+    horizontal speed above :data:`TREADMILL_MAX_PELVIS_SPEED` over 1 s windows is
+    overground walking.  When both are known and disagree, :attr:`WalkingMode.warning`
+    says so (a wrong belt speed in the session, or a trajectory whose pelvis drifts).
+    """
+    grid = UniformGrid(t)
+    speed = pelvis_speed(grid.t, grid.to_grid(np.asarray(sacrum, dtype=float)), up_axis=up_axis)
+    moving = speed > TREADMILL_MAX_PELVIS_SPEED
+    if belt_speed is None:
+        what = "overground" if moving else "treadmill"
+        return WalkingMode(
+            moving,
+            "evidence",
+            speed,
+            f"no belt speed in the session: taken as {what} walking, the pelvis moving at {speed:.2f} m/s "
+            f"(threshold {TREADMILL_MAX_PELVIS_SPEED} m/s)",
+        )
+    note = f"treadmill walking (session belt speed {belt_speed:.3f} m/s); the pelvis moves at {speed:.2f} m/s"
+    warning = None
+    if moving:
+        warning = (
+            f"the session says treadmill (belt speed {belt_speed:.3f} m/s) but the estimated pelvis moves at "
+            f"{speed:.2f} m/s (over {TREADMILL_MAX_PELVIS_SPEED} m/s, as overground walking would): analysed as "
+            "treadmill walking; check the belt speed in session.toml, or the pelvis translations of the estimate"
+        )
+    return WalkingMode(False, "session", speed, note, warning)
+
+
 def progression_directions(
     t: np.ndarray,
     sacrum: np.ndarray,
@@ -72,43 +204,61 @@ def progression_directions(
     *,
     up_axis: int = UP_AXIS,
     window_s: float = 1.0,
+    overground: bool | None = None,
+    belt_speed: float | None = None,
 ) -> tuple[np.ndarray, bool]:
     """Per-sample unit direction of progression (N, 3) and whether the trial is overground.
 
-    Overground (median horizontal pelvis speed above :data:`TREADMILL_MAX_PELVIS_SPEED`)
+    ``overground`` when given, else :func:`walking_mode` (the session's ``belt_speed``
+    when known, the pelvis speed otherwise) decides the kind of walking.  Overground
     the direction is the pelvis velocity averaged over ``window_s``, so turns are
     followed.  On a treadmill it is the principal horizontal axis of the heel's motion
     relative to the pelvis, signed so that the heel moves backwards during stance
     (the median relative heel velocity points backwards, since stance is longer than
-    swing and slower).
+    swing and slower).  Velocities are taken on a :class:`UniformGrid` of ``t``.
     """
+    grid = UniformGrid(t)
+    sacrum = grid.to_grid(np.asarray(sacrum, dtype=float))
+    heel = grid.to_grid(np.asarray(heel, dtype=float))
+    if overground is None:
+        overground = walking_mode(grid.t, sacrum, belt_speed=belt_speed, up_axis=up_axis).overground
+    d = _grid_directions(grid, sacrum, heel, up_axis, window_s, overground)
+    return _unit_rows(grid.to_samples(d)), overground
+
+
+def _unit_rows(d: np.ndarray) -> np.ndarray:
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _grid_directions(
+    grid: UniformGrid, sacrum: np.ndarray, heel: np.ndarray, up_axis: int, window_s: float, overground: bool
+) -> np.ndarray:
     h = list(horizontal_axes(up_axis))
-    dt = np.gradient(t)
-    v_pelvis = np.gradient(sacrum, axis=0) / dt[:, None]
-    v_pelvis[:, up_axis] = 0.0
-    speed = np.linalg.norm(v_pelvis, axis=1)
-    n_win = max(1, round(window_s / np.median(dt)))
-    if np.median(speed) > TREADMILL_MAX_PELVIS_SPEED:
+    n = grid.t.size
+    if overground:
+        v_pelvis = np.gradient(sacrum, grid.dt, axis=0)
+        v_pelvis[:, up_axis] = 0.0
+        speed = np.linalg.norm(v_pelvis, axis=1)
+        n_win = max(1, round(window_s / grid.dt))
         v_smooth = uniform_filter1d(v_pelvis, size=n_win, axis=0, mode="nearest")
         norm = np.linalg.norm(v_smooth, axis=1, keepdims=True)
         # Where the pelvis stands still (a pause) keep the last valid direction.
         valid = norm[:, 0] > 0.1 * np.median(speed)
         if not valid.any():
             raise GaitEventError("cannot determine the direction of progression: the pelvis does not move")
-        idx = np.maximum.accumulate(np.where(valid, np.arange(t.size), 0))
+        idx = np.maximum.accumulate(np.where(valid, np.arange(n), 0))
         idx[: np.argmax(valid)] = np.argmax(valid)
-        d = v_smooth[idx] / norm[idx]
-        return d, True
+        return v_smooth[idx] / norm[idx]
     rel = heel - sacrum
     rel_h = rel[:, h] - rel[:, h].mean(axis=0)
     _, _, vt = np.linalg.svd(rel_h, full_matrices=False)
     axis2 = vt[0]
-    v_rel = np.gradient(rel[:, h], axis=0) / dt[:, None]
+    v_rel = np.gradient(rel[:, h], grid.dt, axis=0)
     if np.median(v_rel @ axis2) > 0.0:
         axis2 = -axis2
     d = np.zeros(3)
     d[h] = axis2
-    return np.tile(d, (t.size, 1)), False
+    return np.tile(d, (n, 1))
 
 
 def _refine_peak(y: np.ndarray, i: int) -> float:
@@ -186,23 +336,28 @@ class ZeniEventDetector:
         heel: np.ndarray,
         sacrum: np.ndarray,
         toe: np.ndarray | None = None,
+        *,
+        belt_speed: float | None = None,
     ) -> ZeniEventDetector:
         """Detect the events of one foot.
 
         Parameters
         ----------
         t : (N,) array
-            Times (s), strictly increasing.
+            Times (s), strictly increasing; uneven sampling is resampled on a
+            :class:`UniformGrid` first.
         heel, sacrum : (N, 3) arrays
             Heel and pelvis reference point positions (m).  NaN samples are
             interpolated.
         toe : (N, 3) array, optional
             Toe position; without it toe-offs come from the heel's most posterior
             position, which is earlier (nearer heel-off).
+        belt_speed : float, optional
+            The session's treadmill belt speed (m/s): when given, the trial is a
+            treadmill trial (:func:`walking_mode`).
         """
-        t = np.asarray(t, dtype=float).reshape(-1)
-        if t.size < 3 or not np.all(np.diff(t) > 0):
-            raise GaitEventError("times must be at least 3 and strictly increasing")
+        grid = UniformGrid(t)
+        t = grid.t_samples
         heel = _check_positions(t, heel, "heel")
         sacrum = _check_positions(t, sacrum, "sacrum")
         toe = None if toe is None else _check_positions(t, toe, "toe")
@@ -210,49 +365,47 @@ class ZeniEventDetector:
         # but an event found inside a gap would be an artefact of the bridge, so it is dropped.
         gap_hs = ~(np.all(np.isfinite(heel), axis=1) & np.all(np.isfinite(sacrum), axis=1))
         gap_to = gap_hs if toe is None else ~(np.all(np.isfinite(toe), axis=1) & np.all(np.isfinite(sacrum), axis=1))
+        heel = grid.to_grid(_fill_gaps(t, heel, "heel"))
+        sacrum = grid.to_grid(_fill_gaps(t, sacrum, "sacrum"))
+        foot_front = heel if toe is None else grid.to_grid(_fill_gaps(t, toe, "toe"))
         # A bridged peak lands on the gap's edge: a peak next to a gap is not trusted either.
-        gap_hs = np.convolve(gap_hs, np.ones(5), mode="same") > 0
-        gap_to = np.convolve(gap_to, np.ones(5), mode="same") > 0
-        heel = _fill_gaps(t, heel, "heel")
-        sacrum = _fill_gaps(t, sacrum, "sacrum")
-        foot_front = heel if toe is None else _fill_gaps(t, toe, "toe")
+        gap_hs = np.convolve(grid.to_grid(gap_hs.astype(float)) > 0, np.ones(5), mode="same") > 0
+        gap_to = np.convolve(grid.to_grid(gap_to.astype(float)) > 0, np.ones(5), mode="same") > 0
+        tg = grid.t
+        self.walking_ = walking_mode(tg, sacrum, belt_speed=belt_speed, up_axis=self.up_axis)
+        self.overground_ = self.walking_.overground
         if self.progression is not None:
             d = np.asarray(self.progression, dtype=float).reshape(3).copy()
             d[self.up_axis] = 0.0
             if np.linalg.norm(d) == 0.0:
                 raise GaitEventError("the given progression direction is vertical")
-            self.directions_ = np.tile(d / np.linalg.norm(d), (t.size, 1))
-            self.overground_ = bool(
-                np.median(np.linalg.norm(np.delete(np.diff(sacrum, axis=0), self.up_axis, axis=1), axis=1))
-                / np.median(np.diff(t))
-                > TREADMILL_MAX_PELVIS_SPEED
-            )
+            directions = np.tile(d / np.linalg.norm(d), (tg.size, 1))
         else:
-            self.directions_, self.overground_ = progression_directions(t, sacrum, heel, up_axis=self.up_axis)
+            directions = _grid_directions(grid, sacrum, heel, self.up_axis, 1.0, self.overground_)
+        self.directions_ = _unit_rows(grid.to_samples(directions))
 
-        heel_ap = np.sum((heel - sacrum) * self.directions_, axis=1)
-        toe_ap = np.sum((foot_front - sacrum) * self.directions_, axis=1)
-        fs = 1.0 / np.median(np.diff(t))
-        distance = max(1, int(0.8 * self.min_stride_time_s * fs))
+        heel_ap = np.sum((heel - sacrum) * directions, axis=1)
+        toe_ap = np.sum((foot_front - sacrum) * directions, axis=1)
+        distance = max(1, int(0.8 * self.min_stride_time_s / grid.dt))
         hs_idx, _ = find_peaks(heel_ap, distance=distance, prominence=self.min_prominence_m)
         to_idx, _ = find_peaks(-toe_ap, distance=distance, prominence=self.min_prominence_m)
         self.rejected_ = [
-            RejectedEvent(float(t[i]), kind, "inside or next to a marker gap (bridged by interpolation)")
+            RejectedEvent(float(tg[i]), kind, "inside or next to a marker gap (bridged by interpolation)")
             for idx, gap, kind in ((hs_idx, gap_hs, "heel strike"), (to_idx, gap_to, "toe-off"))
             for i in idx
             if gap[i]
         ]
         hs_idx = hs_idx[~gap_hs[hs_idx]]
         to_idx = to_idx[~gap_to[to_idx]]
-        self.heel_ap_ = heel_ap
-        self.toe_ap_ = toe_ap
-        self.heel_strike_indices_ = hs_idx
-        self.toe_off_indices_ = to_idx
+        self.heel_ap_ = grid.to_samples(heel_ap)
+        self.toe_ap_ = grid.to_samples(toe_ap)
         hs_pos = [_refine_peak(heel_ap, i) for i in hs_idx]
         if self.landing_search_s > 0:
-            hs_pos = [self._landing(heel[:, self.up_axis], t, i, p) for i, p in zip(hs_idx, hs_pos)]
-        self.heel_strikes_ = np.interp(hs_pos, np.arange(t.size), t)
-        self.toe_offs_ = np.interp([_refine_peak(-toe_ap, i) for i in to_idx], np.arange(t.size), t)
+            hs_pos = [self._landing(heel[:, self.up_axis], tg, i, p) for i, p in zip(hs_idx, hs_pos)]
+        self.heel_strikes_ = np.interp(hs_pos, np.arange(tg.size), tg)
+        self.toe_offs_ = np.interp([_refine_peak(-toe_ap, i) for i in to_idx], np.arange(tg.size), tg)
+        self.heel_strike_indices_ = grid.nearest_sample(tg[hs_idx])
+        self.toe_off_indices_ = grid.nearest_sample(tg[to_idx])
         self._pair_strides()
         return self
 
@@ -291,13 +444,45 @@ class ZeniEventDetector:
 
 @dataclass
 class GaitEvents:
-    """Events of both feet: times (s) of heel strikes and toe-offs per side ("r", "l")."""
+    """Events of both feet: times (s) of heel strikes and toe-offs per side ("r", "l").
+
+    ``directions`` is the direction of progression at each input sample (N, 3), when
+    known; ``notes`` says how the kind of walking was decided (and warns when the
+    evidence disagrees with the session).
+    """
 
     heel_strikes: dict[str, np.ndarray]
     toe_offs: dict[str, np.ndarray]
     strides: dict[str, list[tuple[float, float]]]
     rejected: dict[str, list[RejectedEvent]]
     overground: bool
+    directions: np.ndarray | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def events_of(detectors: dict[str, ZeniEventDetector]) -> GaitEvents:
+    """:class:`GaitEvents` from one detector per side run on the same samples and pelvis.
+
+    The walking mode's warning (the evidence disagreeing with the session) is logged
+    once, and goes into the notes.
+    """
+    if not detectors:
+        raise GaitEventError("no foot to detect events of")
+    first = next(iter(detectors.values()))
+    mode = first.walking_
+    notes = [mode.note]
+    if mode.warning is not None:
+        logger.warning("gait events: %s", mode.warning)
+        notes.append(f"WARNING: {mode.warning}")
+    return GaitEvents(
+        heel_strikes={s: d.heel_strikes_ for s, d in detectors.items()},
+        toe_offs={s: d.toe_offs_ for s, d in detectors.items()},
+        strides={s: d.strides_ for s, d in detectors.items()},
+        rejected={s: d.rejected_ for s, d in detectors.items()},
+        overground=mode.overground,
+        directions=first.directions_,
+        notes=notes,
+    )
 
 
 def detect_gait_events(
@@ -305,22 +490,21 @@ def detect_gait_events(
     heels: dict[str, np.ndarray],
     sacrum: np.ndarray,
     toes: dict[str, np.ndarray] | None = None,
+    *,
+    belt_speed: float | None = None,
     **detector_options,
 ) -> GaitEvents:
-    """Run :class:`ZeniEventDetector` on each foot in ``heels`` (keys "r"/"l")."""
+    """Run :class:`ZeniEventDetector` on each foot in ``heels`` (keys "r"/"l").
+
+    ``belt_speed`` is the session's treadmill belt speed (m/s) when known: it decides
+    treadmill walking (:func:`walking_mode`).
+    """
     toes = toes or {}
-    hs, to, strides, rejected = {}, {}, {}, {}
-    overground = False
-    for side, heel in heels.items():
-        det = ZeniEventDetector(**detector_options).detect(t, heel, sacrum, toes.get(side))
-        hs[side], to[side], strides[side], rejected[side] = (
-            det.heel_strikes_,
-            det.toe_offs_,
-            det.strides_,
-            det.rejected_,
-        )
-        overground = det.overground_
-    return GaitEvents(hs, to, strides, rejected, overground)
+    detectors = {
+        side: ZeniEventDetector(**detector_options).detect(t, heel, sacrum, toes.get(side), belt_speed=belt_speed)
+        for side, heel in heels.items()
+    }
+    return events_of(detectors)
 
 
 def forward_axis_vector() -> np.ndarray:

@@ -52,7 +52,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from gaitsam.conventions import UP_AXIS
-from gaitsam.gait.events import GaitEvents
+from gaitsam.gait.events import GaitEvents, UniformGrid
 
 STRIDE_COLUMNS = (
     "side",
@@ -116,9 +116,10 @@ def estimate_belt_speed(
     median of ``−v_heel · d`` over 20–80 % of the phase is taken; the belt speed is
     the median over stance phases.
     """
-    t = np.asarray(t, dtype=float)
+    grid = UniformGrid(t)  # a velocity over uneven samples (an estimator's output times) is noise
+    t = grid.t
     d = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
-    v = np.gradient(np.asarray(heel, dtype=float), t, axis=0) @ d
+    v = np.gradient(grid.to_grid(np.asarray(heel, dtype=float)), grid.dt, axis=0) @ d
     speeds = []
     for hs in heel_strikes:
         later = toe_offs[toe_offs > hs]
