@@ -13,7 +13,9 @@ import pytest
 from gaitsam.conventions import MARKER_ROLES, THETA_M, UNIT_NAMES, pose_to_position_quat
 from gaitsam.estimators.base import ConfigError, load_config
 from gaitsam.estimators.ekf_ca import EkfCa, EkfCaConfig
-from gaitsam.estimators.ekf_common import (
+from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig
+from gaitsam.estimators.ekf_process import kalman_update
+from gaitsam.estimators.ekf_rows import (
     KIND_C1,
     KIND_C2,
     KIND_Q,
@@ -21,9 +23,7 @@ from gaitsam.estimators.ekf_common import (
     MarkerMeasurement,
     RowVariances,
     build_rows,
-    kalman_update,
 )
-from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig
 from gaitsam.model import LowerLimbModel
 from gaitsam.subject import Subject
 

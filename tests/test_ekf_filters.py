@@ -17,8 +17,9 @@ from gaitsam.conventions import COORDINATE_INDEX as CI
 from gaitsam.conventions import MARKER_ROLES, THETA_M, pose_to_position_quat
 from gaitsam.estimators.base import load_config
 from gaitsam.estimators.ekf_ca import ConstantAcceleration, EkfCa, EkfCaConfig
-from gaitsam.estimators.ekf_common import KinematicPredictor, RowVariances, build_rows, wrap_angle
+from gaitsam.estimators.ekf_common import wrap_angle
 from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig, FourierSeries, fourier_basis
+from gaitsam.estimators.ekf_rows import KinematicPredictor, RowVariances, build_rows
 from gaitsam.estimators.registry import make_estimator
 from gaitsam.gait.metrics import joint_errors
 from gaitsam.model import LowerLimbModel
@@ -242,7 +243,7 @@ def test_fourier_state_jacobian_matches_finite_differences():
     t = 0.8
     imu = [(u, np.array([0.2, 9.7, -0.1]), np.array([0.3, 0.1, -0.2])) for u in subject.units]
     markers = make_session(0.05).markers
-    from gaitsam.estimators.ekf_common import MarkerMeasurement
+    from gaitsam.estimators.ekf_rows import MarkerMeasurement
 
     mks = [
         MarkerMeasurement(str(markers.unit[i]), str(markers.role[i]), markers.position[i], markers.quaternion[i])

@@ -37,16 +37,10 @@ import numpy as np
 
 from gaitsam.conventions import N_DOF, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, check_positive
-from gaitsam.estimators.ekf_common import (
-    N_BIAS,
-    EkfCommonConfig,
-    EkfEstimator,
-    ProcessModel,
-    Rows,
-    RowVariances,
-    leg_variances,
-    wrap_angle,
-)
+from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
+from gaitsam.estimators.ekf_process import ProcessModel
+from gaitsam.estimators.ekf_rows import Rows, RowVariances
+from gaitsam.estimators.ekf_stepping import EkfEstimator
 
 V_OPT = np.array([165.23, 3.18, 0.17, 0.13, 0.17, 1.09, 0.46, 0.09, 0.04, 0.03, 2.32, 0.1, 1.0])
 """The paper's tuned parameters V_opt (Sec. II.D), in the order of :data:`V_NAMES`."""

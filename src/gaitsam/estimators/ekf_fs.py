@@ -27,17 +27,10 @@ import numpy as np
 
 from gaitsam.conventions import N_DOF, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, check_positive
-from gaitsam.estimators.ekf_common import (
-    N_BIAS,
-    EkfCommonConfig,
-    EkfEstimator,
-    EkfRun,
-    ProcessModel,
-    Rows,
-    RowVariances,
-    leg_variances,
-    wrap_angle,
-)
+from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
+from gaitsam.estimators.ekf_process import ProcessModel
+from gaitsam.estimators.ekf_rows import Rows, RowVariances
+from gaitsam.estimators.ekf_stepping import EkfEstimator, EkfRun, OnlineEkf
 
 STRIDE_PERIOD_RANGE_S = (0.6, 2.0)
 """Plausible stride periods (s) when estimating ω_0 from the heel gyroscopes."""
@@ -254,8 +247,6 @@ class EkfFs(EkfEstimator):
 
     def online(self, session):
         """Streaming form; ω_0 comes from ``stride_frequency_hz`` (no look-ahead)."""
-        from gaitsam.estimators.ekf_common import OnlineEkf
-
         self.omega0_, self.omega0_source_ = 2.0 * np.pi * self.config.stride_frequency_hz, "config"
         return OnlineEkf(self, session.subject)
 
