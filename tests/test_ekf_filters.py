@@ -18,11 +18,12 @@ from gaitsam.conventions import MARKER_ROLES, THETA_M, pose_to_position_quat
 from gaitsam.estimators.base import load_config
 from gaitsam.estimators.ekf_ca import ConstantAcceleration, EkfCa, EkfCaConfig
 from gaitsam.estimators.ekf_common import wrap_angle
-from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig, FourierSeries, fourier_basis
+from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig, FourierSeries, series_time_basis
 from gaitsam.estimators.ekf_rows import KinematicPredictor, RowVariances, build_rows
 from gaitsam.estimators.registry import make_estimator
 from gaitsam.gait.metrics import joint_errors
 from gaitsam.model import LowerLimbModel
+from gaitsam.series import fourier_basis
 from gaitsam.session import ImuStream, MarkerObservations, Session, SessionTruth
 from gaitsam.sim import simulate_session
 from gaitsam.subject import Subject
@@ -221,9 +222,12 @@ def test_constant_acceleration_prediction_is_exact_for_a_parabola():
 
 def test_fourier_basis_derivatives_match_finite_differences():
     w, t, n_h, eps = 5.3, 1.7, 4, 1e-6
-    B = fourier_basis(w, t, n_h)
-    dt = (fourier_basis(w, t + eps, n_h) - fourier_basis(w, t - eps, n_h)) / (2 * eps)
-    dw = (fourier_basis(w + eps, t, n_h) - fourier_basis(w - eps, t, n_h)) / (2 * eps)
+    B = series_time_basis(w, t, n_h)
+    dt = (series_time_basis(w, t + eps, n_h) - series_time_basis(w, t - eps, n_h)) / (2 * eps)
+    dw = (series_time_basis(w + eps, t, n_h) - series_time_basis(w - eps, t, n_h)) / (2 * eps)
+    # The values are gaitsam.series' basis at the phase ωt (harmonic-major: 1, cos, sin, cos 2, …).
+    np.testing.assert_allclose(B[0], fourier_basis(w * t, n_h), atol=1e-15)
+    np.testing.assert_allclose(B[0][1:3], [np.cos(w * t), np.sin(w * t)], atol=1e-15)
     np.testing.assert_allclose(B[1], dt[0], atol=1e-6)
     np.testing.assert_allclose(B[2], dt[1], atol=1e-5)
     np.testing.assert_allclose(B[3:6], dw[0:3], atol=1e-4)

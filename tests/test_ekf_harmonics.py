@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gaitsam.estimators.ekf_fs import fourier_basis
+from gaitsam.estimators.ekf_fs import series_time_basis
 from gaitsam.estimators.harmonics import fit_fourier_series, harmonic_selection, plot_harmonic_selection
 
 
 def _series(t, omega, coef):
     n_h = (coef.shape[0] - 1) // 2
-    B = np.stack([fourier_basis(omega, tk, n_h)[:3] for tk in t])
+    B = np.stack([series_time_basis(omega, tk, n_h)[:3] for tk in t])
     out = B @ coef
     return out[:, 0], out[:, 1], out[:, 2]
 
@@ -23,8 +23,8 @@ def known():
     coef = np.zeros((1 + 2 * n_h, 18))
     coef[0] = rng.normal(scale=0.2, size=18)
     for n in range(1, n_h + 1):  # decaying harmonics, like gait
-        coef[n] = rng.normal(scale=0.3 / n**2, size=18)
-        coef[n_h + n] = rng.normal(scale=0.3 / n**2, size=18)
+        coef[2 * n - 1] = rng.normal(scale=0.3 / n**2, size=18)  # a_n (gaitsam.series order)
+        coef[2 * n] = rng.normal(scale=0.3 / n**2, size=18)  # b_n
     t = np.arange(0.0, 12.0, 0.01)
     return t, omega, coef, _series(t, omega, coef)
 
@@ -34,7 +34,7 @@ def test_fit_recovers_the_pulsation_and_coefficients(known):
     fit = fit_fourier_series(t, q, 3)
     assert fit.omega == pytest.approx(omega, rel=1e-6)
     np.testing.assert_allclose(fit.coefficients, coef, atol=1e-6)
-    qf, vf, af = fit.evaluate(t)  # the vectorised evaluation agrees with fourier_basis
+    qf, vf, af = fit.evaluate(t)  # the vectorised evaluation agrees with the EKF's basis
     np.testing.assert_allclose(qf, q, atol=1e-6)
     np.testing.assert_allclose(vf, v, atol=1e-5)
     np.testing.assert_allclose(af, a, atol=1e-4)

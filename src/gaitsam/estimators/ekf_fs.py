@@ -3,7 +3,8 @@
 Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C "case 2" and Sec. II.D.
 Each joint follows ``θ_i(t) = a_i0 + Σ_n a_in cos(nωt) + b_in sin(nωt)`` (Eq. 6),
 with t the time since the first sample (the paper's k·T_s).  The state is
-``x = [a_0 (18), a_1..a_NH (N_H×18), b_1..b_NH (N_H×18), ω, b_a (9)]``, so
+``x = [a_0 (18), a_1 (18), b_1 (18), …, a_NH (18), b_NH (18), ω, b_a (9)]`` (the
+coefficients in the order of :mod:`gaitsam.series`, the project's one Fourier basis), so
 ``N_x = (1 + 2N_H)·18 + 1 + 9`` (172 for N_H = 4), and F = I (Eq. 7): the
 coefficients are random walks that converge to pseudo-constant values on a
 treadmill.  The series' analytic θ̇ and θ̈ feed the IMU predictions; the
@@ -31,6 +32,7 @@ from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances
 from gaitsam.estimators.ekf_process import ProcessModel
 from gaitsam.estimators.ekf_rows import Rows, RowVariances
 from gaitsam.estimators.ekf_stepping import EkfEstimator, EkfRun, OnlineEkf
+from gaitsam.series import basis_size, fourier_basis_derivatives
 
 STRIDE_PERIOD_RANGE_S = (0.6, 2.0)
 """Plausible stride periods (s) when estimating ω_0 from the heel gyroscopes."""
@@ -79,27 +81,25 @@ class EkfFsConfig(EkfCommonConfig):
             raise ConfigError(f"omega_from_imu must be true or false, got {self.omega_from_imu!r}")
 
 
-def fourier_basis(omega: float, t: float, n_harmonics: int) -> np.ndarray:
-    """Basis values and derivatives at t, shape (6, 1 + 2N_H).
+def series_time_basis(omega: float, tau: float, n_harmonics: int) -> np.ndarray:
+    """Basis values and derivatives at time τ, shape (6, 1 + 2N_H).
 
-    Rows: φ, dφ/dt, d²φ/dt², ∂φ/∂ω, ∂(dφ/dt)/∂ω, ∂(d²φ/dt²)/∂ω; columns: 1,
-    cos(nωt) for n = 1..N_H, then sin(nωt) (Eq. 6).
+    Rows: φ, dφ/dt, d²φ/dt², ∂φ/∂ω, ∂(dφ/dt)/∂ω, ∂(d²φ/dt²)/∂ω of the basis of
+    :func:`gaitsam.series.fourier_basis` (columns 1, cos ψ, sin ψ, …, cos N_Hψ,
+    sin N_Hψ) at the phase ψ = ωτ (Eq. 6), by the chain rule: ∂/∂t = ω ∂/∂ψ and
+    ∂/∂ω = τ ∂/∂ψ.
     """
-    n = np.arange(1, n_harmonics + 1, dtype=float)
-    w = n * omega
-    c, s = np.cos(w * t), np.sin(w * t)
-    out = np.zeros((6, 1 + 2 * n_harmonics))
-    C, S = slice(1, 1 + n_harmonics), slice(1 + n_harmonics, None)
-    out[0, 0] = 1.0
-    out[0, C], out[0, S] = c, s
-    out[1, C], out[1, S] = -w * s, w * c
-    out[2, C], out[2, S] = -(w**2) * c, -(w**2) * s
-    out[3, C], out[3, S] = -n * t * s, n * t * c
-    out[4, C] = -n * s - w * n * t * c
-    out[4, S] = n * c - w * n * t * s
-    out[5, C] = -2.0 * n * w * c + w**2 * n * t * s
-    out[5, S] = -2.0 * n * w * s - w**2 * n * t * c
-    return out
+    d = fourier_basis_derivatives(omega * tau, n_harmonics, 3)
+    return np.stack(
+        [
+            d[0],
+            omega * d[1],
+            omega**2 * d[2],
+            tau * d[1],
+            d[1] + omega * tau * d[2],
+            2.0 * omega * d[2] + omega**2 * tau * d[3],
+        ]
+    )
 
 
 class FourierSeries(ProcessModel):
@@ -108,7 +108,7 @@ class FourierSeries(ProcessModel):
     def __init__(self, config: EkfFsConfig, omega0: float) -> None:
         self.cfg = config
         self.n_h = config.n_harmonics
-        self.k = 1 + 2 * self.n_h
+        self.k = basis_size(self.n_h)
         self.n_coef = self.k * N_DOF
         self.i_omega = self.n_coef
         self.n = self.n_coef + 1 + N_BIAS
@@ -131,17 +131,17 @@ class FourierSeries(ProcessModel):
             P[np.diag_indices_from(P)] += self._q_rate * dt  # F = I (Eq. 7)
 
     def coefficients(self, x: np.ndarray) -> np.ndarray:
-        """(1 + 2N_H, 18): row 0 a_0, rows 1..N_H a_n, then b_n."""
+        """(1 + 2N_H, 18) in :mod:`gaitsam.series` order: a_0, a_1, b_1, …, a_NH, b_NH."""
         return x[: self.n_coef].reshape(self.k, N_DOF)
 
     def joint_state(self, x: np.ndarray, t: float):
-        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
+        B = series_time_basis(x[self.i_omega], self._tau(t), self.n_h)
         C = self.coefficients(x)
         q, v, a = B[:3] @ C
         return q, v, a, x[self.i_omega + 1 :].copy()
 
     def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
-        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
+        B = series_time_basis(x[self.i_omega], self._tau(t), self.n_h)
         C = self.coefficients(x)
         m = len(rows)
         H = np.zeros((m, self.n))
@@ -162,7 +162,7 @@ class FourierSeries(ProcessModel):
 
     def theta_jacobian(self, x: np.ndarray, t: float) -> np.ndarray:
         """∂θ/∂x (18×n)."""
-        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
+        B = series_time_basis(x[self.i_omega], self._tau(t), self.n_h)
         J = np.zeros((N_DOF, self.n))
         J[:, : self.n_coef] = np.kron(B[0][None, :], np.eye(N_DOF))
         J[:, self.i_omega] = B[3] @ self.coefficients(x)
@@ -265,6 +265,6 @@ class EkfFs(EkfEstimator):
             "omega0": float(self.omega0_),
             "omega0_source": self.omega0_source_,
             "omega_final": float(run.x[proc.i_omega]),
-            "fourier_coefficients": proc.coefficients(run.x).copy(),
+            "fourier_coefficients": proc.coefficients(run.x).T.copy(),  # (18, 1 + 2N_H), as the report reads
             "n_harmonics": int(proc.n_h),
         }

@@ -22,6 +22,7 @@ from scipy.optimize import minimize_scalar
 from threadpoolctl import threadpool_limits
 
 from gaitsam.conventions import COORDINATE_NAMES, N_DOF, ROTATION_INDICES, TRANSLATION_INDICES
+from gaitsam.series import design_matrix, evaluate_series
 
 STRIDE_FREQUENCY_RANGE_HZ = (0.4, 1.6)
 """Stride frequencies searched for ω (Hz)."""
@@ -37,7 +38,7 @@ class FourierFit:
     omega : float
         Common pulsation (rad/s).
     coefficients : (1 + 2 N_H, 18) array
-        Row 0 a_0, rows 1..N_H a_n, then b_n (as in :func:`gaitsam.estimators.ekf_fs.fourier_basis`).
+        a_0, a_1, b_1, …, a_NH, b_NH: the order of :mod:`gaitsam.series` (and of EKF-FS's state).
     t0 : float
         Time origin of the series.
     """
@@ -48,27 +49,18 @@ class FourierFit:
     t0: float
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """θ, θ̇, θ̈ of the series at times t, each (N, 18)."""
-        t = np.asarray(t, dtype=float) - self.t0
-        w = self.omega * np.arange(1, self.n_harmonics + 1)
-        c, s = np.cos(np.outer(t, w)), np.sin(np.outer(t, w))
-        zero = np.zeros((t.size, 1))
-        # Same basis order and derivatives as fourier_basis (checked in the tests).
-        phi = np.hstack([np.ones((t.size, 1)), c, s])
-        dphi = np.hstack([zero, -w * s, w * c])
-        ddphi = np.hstack([zero, -(w**2) * c, -(w**2) * s])
-        C = self.coefficients
-        return phi @ C, dphi @ C, ddphi @ C
-
-
-def _design(t: np.ndarray, omega: float, n_harmonics: int) -> np.ndarray:
-    n = np.arange(1, n_harmonics + 1)
-    arg = omega * np.outer(t, n)
-    return np.hstack([np.ones((t.size, 1)), np.cos(arg), np.sin(arg)])
+        """θ, θ̇, θ̈ of the series at times t, each (N, 18) (φ = ω (t − t₀), d/dt = ω d/dφ)."""
+        phase = self.omega * (np.asarray(t, dtype=float) - self.t0)
+        C, H, w = self.coefficients, self.n_harmonics, self.omega
+        return (
+            evaluate_series(C, phase, H),
+            w * evaluate_series(C, phase, H, 1),
+            w**2 * evaluate_series(C, phase, H, 2),
+        )
 
 
 def _residual(t: np.ndarray, q: np.ndarray, omega: float, n_harmonics: int) -> float:
-    A = _design(t, omega, n_harmonics)
+    A = design_matrix(t, omega, n_harmonics)
     coef, *_ = np.linalg.lstsq(A, q, rcond=None)
     return float(np.sum((A @ coef - q) ** 2))
 
@@ -117,7 +109,7 @@ def _fit(t, q, n_harmonics, frequency_range_hz, weights) -> FourierFit:
         lambda om: _residual(tau, qw, om, n_harmonics), bounds=(a, b), method="bounded", options={"xatol": 1e-10}
     )
     omega = float(res.x) if res.fun <= costs[k] else float(grid[k])
-    A = _design(tau, omega, n_harmonics)
+    A = design_matrix(tau, omega, n_harmonics)
     coef, *_ = np.linalg.lstsq(A, q, rcond=None)
     return FourierFit(n_harmonics=n_harmonics, omega=omega, coefficients=coef, t0=float(t[0]))
 
