@@ -27,45 +27,28 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
-BROWSERS = ("chromium", "chromium-browser", "google-chrome")
 WINDOW = (1400, 3000)
 """Tall enough to hold the summary, Tables I–II and the first kinematics grid."""
-CHROMIUM_FLAGS = (
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--hide-scrollbars",
-)
+
+# The tests' headless-Chromium helper (one place for the browser's flags).
+sys.path.insert(0, str(HERE.parent / "tests"))
+from browser import find_chromium  # noqa: E402
+from browser import screenshot as browser_screenshot  # noqa: E402
 
 
 def find_browser() -> str:
-    for name in BROWSERS:
-        path = shutil.which(name)
-        if path:
-            return path
-    sys.exit("no Chromium found: install it with `apt-get update && apt-get install -y chromium`")
+    path = find_chromium()
+    if path is None:
+        sys.exit("no Chromium found: install it with `apt-get update && apt-get install -y chromium`")
+    return path
 
 
 def screenshot(browser: str, url: str, png: Path, window: tuple[int, int]) -> None:
     """One headless screenshot of ``url`` into ``png`` (a fresh profile each time)."""
-    png.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="gaitsam-chromium-") as profile:
-        cmd = [
-            browser,
-            *CHROMIUM_FLAGS,
-            f"--user-data-dir={profile}",
-            f"--screenshot={png}",
-            f"--window-size={window[0]},{window[1]}",
-            "--virtual-time-budget=5000",
-            url,
-        ]
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
-    if done.returncode != 0 or not png.is_file():
-        sys.exit(f"chromium failed ({done.returncode}): {done.stderr[-2000:]}")
+    try:
+        browser_screenshot(browser, url, png, window=window, webgl=True, wait_ms=5000)
+    except RuntimeError as e:
+        sys.exit(str(e))
 
 
 def main() -> int:
