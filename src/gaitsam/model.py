@@ -43,6 +43,7 @@ from gaitsam.conventions import (
     MARKER_ROLES,
     N_DOF,
     PIN_TO_GTSAM_TWIST_PERMUTATION,
+    SEGMENT_NAMES,
     THETA_M,
     UNIT_NAMES,
 )
@@ -79,6 +80,109 @@ def _se3(T: np.ndarray) -> pin.SE3:
 
 def _translation(p) -> pin.SE3:
     return pin.SE3(np.eye(3), np.asarray(p, dtype=float))
+
+
+@dataclass(frozen=True)
+class Visual:
+    """One simple shape drawn on a frame of the model (URDF ``<visual>`` semantics).
+
+    Attributes
+    ----------
+    name : str
+        Unique name (``femur_r``, ``heel_r_marker_left``...).
+    frame : str
+        The model frame it is attached to.
+    shape : str
+        ``box`` (size = x, y, z lengths), ``cylinder`` (size = radius, length; axis along
+        the visual's Z, as URDF has it) or ``sphere`` (size = radius,).
+    size : tuple of float
+        Metres.
+    frame_T_visual : (4, 4) array
+        The shape's placement in ``frame``.
+    rgba : tuple of float
+        Colour, 0–1.
+    """
+
+    name: str
+    frame: str
+    shape: str
+    size: tuple[float, ...]
+    frame_T_visual: np.ndarray
+    rgba: tuple[float, float, float, float]
+
+
+BONE_RGBA = (0.89, 0.85, 0.79, 1.0)
+JOINT_RGBA = (0.35, 0.35, 0.40, 1.0)
+UNIT_RGBA = (0.20, 0.45, 0.75, 1.0)
+MARKER_RGBA = {"central": (0.05, 0.05, 0.05, 1.0), "left": (0.25, 0.25, 0.25, 1.0), "right": (0.25, 0.25, 0.25, 1.0)}
+SIDE_RGBA = {"r": (0.30, 0.50, 0.85, 1.0), "l": (0.85, 0.30, 0.30, 1.0)}
+"""Right blue, left red, as in the clinical plots."""
+
+
+def _cylinder_along_y(length: float) -> np.ndarray:
+    """A URDF cylinder (axis Z) turned onto the segment's −Y, from the origin to ``(0, −length, 0)``."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("x", 90.0, degrees=True).as_matrix()  # Z -> -Y
+    T[:3, 3] = [0.0, -length / 2.0, 0.0]
+    return T
+
+
+def segment_visuals(subject: Subject) -> list[Visual]:
+    """Simple shapes sized from the subject: a box pelvis, cylinder femurs and tibias, box
+    feet from heel to toe, spheres at the joint centres, and each unit's bracelet with its
+    three markers (printed size) where the calibration puts them.
+
+    The same list feeds the URDF's ``<visual>`` elements and the 3D views, so what a URDF
+    viewer shows is what ``gaitsam view`` shows.
+    """
+    out: list[Visual] = []
+    hip_r, hip_l = subject.hip_centre("r"), subject.hip_centre("l")
+    width = float(hip_r[2] - hip_l[2]) + 0.10
+    pelvis_T = np.eye(4)
+    pelvis_T[:3, 3] = [(hip_r[0] + hip_l[0]) / 2.0 + 0.01, (hip_r[1] + hip_l[1]) / 4.0, 0.0]
+    out.append(Visual("pelvis", "pelvis", "box", (0.16, 0.12, width), pelvis_T, BONE_RGBA))
+    for side in ("r", "l"):
+        lf, lt = subject.femur_length(side), subject.tibia_length(side)
+        out.append(
+            Visual(
+                f"femur_{side}", f"femur_{side}", "cylinder", (0.075 * lf, lf), _cylinder_along_y(lf), SIDE_RGBA[side]
+            )
+        )
+        out.append(
+            Visual(
+                f"tibia_{side}", f"tibia_{side}", "cylinder", (0.06 * lt, lt), _cylinder_along_y(lt), SIDE_RGBA[side]
+            )
+        )
+        heel, toe = subject.heel_point(side), subject.toe_point(side)
+        foot_T = np.eye(4)
+        foot_T[:3, 3] = (heel + toe) / 2.0
+        foot_T[1, 3] = min(heel[1], toe[1]) / 2.0
+        length = float(np.linalg.norm((toe - heel)[[0, 2]])) + 0.02
+        height = float(-min(heel[1], toe[1])) + 0.01
+        out.append(Visual(f"foot_{side}", f"foot_{side}", "box", (length, height, 0.09), foot_T, SIDE_RGBA[side]))
+        for joint in ("hip_centre", "knee_centre", "ankle_centre"):
+            out.append(Visual(f"{joint}_{side}", f"{joint}_{side}", "sphere", (0.03,), np.eye(4), JOINT_RGBA))
+    for unit_name, unit in subject.units.items():
+        spread = max(abs(unit.unit_T_left[0, 3]), abs(unit.unit_T_right[0, 3]))
+        body_T = np.eye(4)
+        body_T[:3, 3] = [0.0, 0.0, -0.012]
+        size = (2.0 * spread + unit.marker_size, unit.marker_size, 0.012)
+        out.append(Visual(f"{unit_name}_unit", unit_name, "box", size, body_T, UNIT_RGBA))
+        for role in MARKER_ROLES:
+            frame = LowerLimbModel.unit_frame(unit_name, role)
+            face = np.eye(4)
+            face[2, 3] = 0.001  # just in front of the bracelet
+            out.append(
+                Visual(
+                    f"{unit_name}_marker_{role}",
+                    frame,
+                    "box",
+                    (unit.marker_size, unit.marker_size, 0.002),
+                    face,
+                    MARKER_RGBA[role],
+                )
+            )
+    return out
 
 
 @dataclass(frozen=True)
@@ -490,8 +594,22 @@ class LowerLimbModel:
                 lines.append(f"  {f.name:22s} on {self.model.names[f.parentJoint]}")
         return "\n".join(lines)
 
+    def visuals(self) -> list[Visual]:
+        """The shapes drawn on this model (:func:`segment_visuals` of its subject)."""
+        return segment_visuals(self.subject)
+
+    def segment_of_frame(self, frame: str) -> tuple[str, np.ndarray]:
+        """The segment a frame moves with and the frame's fixed placement in it (4×4)."""
+        f = self.model.frames[self.frame_id(frame)]
+        for segment in SEGMENT_NAMES:
+            body = self.model.frames[self.frame_id(segment)]
+            if body.parentJoint == f.parentJoint:
+                return segment, (body.placement.inverse() * f.placement).homogeneous
+        raise KeyError(f"frame {frame!r} is not attached to a segment")
+
     def write_urdf(self, path: str | Path) -> Path:
-        """Write the model as URDF (links per joint, operational frames as fixed links).
+        """Write the model as URDF (links per joint, operational frames as fixed links),
+        with a ``<visual>`` per shape of :meth:`visuals` so that URDF viewers draw it.
 
         Pinocchio reads URDF but does not write it, so the file is assembled from the
         Pinocchio model itself; tests load it back with ``pin.buildModelFromUrdf`` and
@@ -544,13 +662,31 @@ class LowerLimbModel:
             ET.SubElement(joint, "axis", xyz=" ".join(f"{x:.9g}" for x in axis))
             limit = (-5.0, 5.0) if prismatic else (-np.pi, np.pi)
             ET.SubElement(joint, "limit", lower=f"{limit[0]}", upper=f"{limit[1]}", effort="1000", velocity="100")
+        link_elements = {el.get("name"): el for el in robot.iter("link")}
         for f in self.model.frames[1:]:
             if f.type != pin.FrameType.OP_FRAME:
                 continue
-            ET.SubElement(robot, "link", name=f.name)
+            link_elements[f.name] = ET.SubElement(robot, "link", name=f.name)
             joint = ET.SubElement(robot, "joint", name=f"{f.name}_fixed", type="fixed")
             origin(joint, f.placement)
             ET.SubElement(joint, "parent", link=link_of[f.parentJoint])
             ET.SubElement(joint, "child", link=f.name)
+        for v in self.visuals():
+            f = self.model.frames[self.frame_id(v.frame)]
+            if f.type == pin.FrameType.OP_FRAME:
+                link, placement = f.name, pin.SE3.Identity()
+            else:  # a segment (BODY) frame: its joint's link
+                link, placement = link_of[f.parentJoint], f.placement
+            visual = ET.SubElement(link_elements[link], "visual", name=v.name)
+            origin(visual, placement * _se3(v.frame_T_visual))
+            geometry = ET.SubElement(visual, "geometry")
+            if v.shape == "box":
+                ET.SubElement(geometry, "box", size=" ".join(f"{x:.9g}" for x in v.size))
+            elif v.shape == "cylinder":
+                ET.SubElement(geometry, "cylinder", radius=f"{v.size[0]:.9g}", length=f"{v.size[1]:.9g}")
+            else:
+                ET.SubElement(geometry, "sphere", radius=f"{v.size[0]:.9g}")
+            material = ET.SubElement(visual, "material", name=f"{v.name}_colour")
+            ET.SubElement(material, "color", rgba=" ".join(f"{x:.3g}" for x in v.rgba))
         ET.indent(robot)
         return atomic_write_text(path, '<?xml version="1.0"?>\n' + ET.tostring(robot, encoding="unicode") + "\n")

@@ -28,6 +28,9 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "vision",
     "calibrate",
     "bench",
+    "view",
+    "export",
+    "session_import",
 )
 
 

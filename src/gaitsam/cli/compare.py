@@ -42,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from gaitsam.progress import Progress
     from gaitsam.study import load_study, run_study
     from gaitsam.study.runner import plan_pairs, plan_sessions
     from gaitsam.study.tables import write_study_tables
@@ -64,6 +65,16 @@ def main(args: argparse.Namespace) -> int:
             shutil.rmtree(spec.output / "results", ignore_errors=True)
             shutil.rmtree(spec.output / "ledger", ignore_errors=True)
             say("--fresh: previous results and ledger removed")
+        counter: dict = {}
+
+        def pair_done(result, outcome) -> None:
+            # Pairs to run = all pairs less those already complete; N/M and time left per finished pair.
+            if "bar" not in counter:
+                total = len(outcome.pairs) - len(outcome.skipped)
+                counter["bar"] = Progress(f"[{spec.name}] pairs", total=total, interval_s=0.0)
+            if not args.quiet:
+                counter["bar"].advance(detail=f"{result['status']} {result['pair']}")
+
         try:
             outcome = run_study(
                 spec,
@@ -71,6 +82,7 @@ def main(args: argparse.Namespace) -> int:
                 n_workers=args.workers,
                 processes=not args.threads,
                 progress=say,
+                on_pair_done=pair_done,
             )
         except KeyboardInterrupt:
             print(

@@ -81,10 +81,9 @@ def sample_session(say=print) -> Path:
 
 
 def main(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from gaitsam.cli import CliError
     from gaitsam.estimators.registry import ESTIMATORS, available_methods
+    from gaitsam.progress import Progress, stage
     from gaitsam.results import RunResults
     from gaitsam.session import Session
     from gaitsam.study.runner import run_study
@@ -126,7 +125,8 @@ def main(args: argparse.Namespace) -> int:
         import shutil
 
         shutil.rmtree(out / "results", ignore_errors=True)
-    bar = tqdm(total=len(methods), desc="estimating", unit="method", file=sys.stdout, dynamic_ncols=True)
+    # Plain lines when the output is a log, one redrawn line on a terminal.
+    bar = Progress("  estimating (methods)", total=len(methods), stream=sys.stdout)
     running: list[str] = []
 
     def progress(result, outcome) -> None:
@@ -134,17 +134,17 @@ def main(args: argparse.Namespace) -> int:
         if method in running:
             running.remove(method)
         bar.write(f"  {method}: {result['status']}")
-        bar.update(1)
-        bar.set_postfix_str("running " + ", ".join(running) if running else "")
+        bar.advance(detail="running " + ", ".join(running) if running else "")
 
     def say(message: str) -> None:
         if message.startswith("started: "):
             running.append(message.split("/")[-1])
-            bar.set_postfix_str("running " + ", ".join(running))
+            bar.detail = "running " + ", ".join(running)
+            bar.refresh()
         elif not message.startswith(("done:", "failed:")):
             bar.write("  " + message)
 
-    # Refresh the bar every second so that the elapsed time moves while methods run.
+    # Refresh every second so that the elapsed time moves while methods run.
     ticking = threading.Event()
 
     def tick() -> None:
@@ -158,13 +158,13 @@ def main(args: argparse.Namespace) -> int:
     finally:
         ticking.set()
         ticker.join()
-    bar.update(len(outcome.skipped))
+    bar.advance(len(outcome.skipped), detail=f"{len(outcome.skipped)} reused" if outcome.skipped else "")
     bar.close()
     for key in outcome.failed:
         print(f"  FAILED {key}: {outcome.errors[key]}", flush=True)
 
     estimated = time.perf_counter()
-    print(f"  estimation and gait analysis: {estimated - start:.0f} s; writing the report...", flush=True)
+    print(f"  estimation and gait analysis: {estimated - start:.0f} s", flush=True)
     from gaitsam.report.html import run_report
 
     results = {}
@@ -174,7 +174,8 @@ def main(args: argparse.Namespace) -> int:
             results[m] = RunResults.load(path)
     if not results:
         raise CliError("no method produced results; see the errors above")
-    report = run_report(results, session, out / "report.html", title=f"gaitsam demo: {session.name or folder.name}")
+    with stage("  writing the report (figures, 3D animation)"):
+        report = run_report(results, session, out / "report.html", title=f"gaitsam demo: {session.name or folder.name}")
 
     print()
     print(f"{'method':<10} {'angle RMSD':>11} {'CC':>6} {'pelvis':>8} {'strides R/L':>12} {'GDI R/L':>13} {'time':>7}")

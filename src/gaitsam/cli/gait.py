@@ -60,7 +60,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="score strides with the Gait Deviation Index",
         description="Gait Deviation Index of every stride of a stride table.",
     )
-    gdi.add_argument("strides", help="stride table (CSV)")
+    gdi.add_argument(
+        "strides",
+        help="stride table of joint angles (CSV, e.g. `gait`'s kinematics.csv), or the strides.csv of a `run` results folder",
+    )
     gdi.add_argument("--basis", default=None, help="GDI basis JSON (default: shipped Fukuchi 2018 controls)")
     gdi.add_argument(
         "--leave-one-subject-out",
@@ -138,12 +141,67 @@ def run_gdi_basis(args: argparse.Namespace) -> int:
     return 0
 
 
+RUN_STRIDES_COLUMNS = ("side", "index", "heel_strike_s", "next_heel_strike_s")
+"""The first columns of the spatio-temporal ``strides.csv`` that ``gaitsam run`` writes."""
+
+
+def _is_run_strides(path: Path) -> bool:
+    try:
+        with path.open(encoding="utf-8-sig") as f:
+            header = f.readline().strip().split(",")
+    except OSError:
+        return False
+    return tuple(header[: len(RUN_STRIDES_COLUMNS)]) == RUN_STRIDES_COLUMNS
+
+
+def _run_strides_kinematics(path: Path) -> list:
+    """The GDI variables of the strides of a ``gaitsam run`` results folder.
+
+    Its ``strides.csv`` holds times and lengths only; the joint-angle curves come from
+    the ``trajectory.npz`` and ``events.json`` beside it, with the session's subject for
+    the foot progression angle.
+    """
+    from types import SimpleNamespace
+
+    from gaitsam.model import LowerLimbModel
+    from gaitsam.results import ResultsError, RunResults, stride_kinematics
+
+    folder = path.resolve().parent
+    try:
+        res = RunResults.load(folder)
+    except (ResultsError, FileNotFoundError) as e:
+        raise CliError(
+            f"{path}: this is the spatio-temporal strides.csv of `gaitsam run` (times and lengths, no joint angles), "
+            f"and its results folder cannot be read ({e}); pass a stride table of joint angles instead: "
+            "`gaitsam gait RESULTS/trajectory.npz --out DIR` writes DIR/kinematics.csv"
+        ) from None
+    if res.events is None:
+        raise CliError(f"{folder}: no events.json in this results folder, so its strides have no cycles to score")
+    from gaitsam.cli.view import find_session
+
+    session = find_session(res, None)
+    subject = session.subject if session is not None else None
+    if subject is None:
+        print(f"gaitsam gdi: the session of {folder} was not found; the default subject gives the foot progression")
+    model = LowerLimbModel(subject)
+    q = res.trajectory.q
+    points = {name: model.point_positions_batch(q, name) for name in ("sacrum", "heel_r", "heel_l")}
+    toes = {side: model.point_positions_batch(q, f"toe_{side}") for side in ("r", "l")}
+    events = SimpleNamespace(strides={s: [tuple(p) for p in v] for s, v in res.events["strides"].items()})
+    name = res.provenance.get("inputs", {}).get("session_name") or folder.parent.name
+    strides = stride_kinematics(res.trajectory, events, points, toes, name)
+    if not strides:
+        raise CliError(f"{path}: the results folder has no accepted strides to score")
+    return strides
+
+
 def run_gdi(args: argparse.Namespace) -> int:
     from gaitsam.gait.gdi import GdiBasis, leave_one_subject_out_gdi
     from gaitsam.gait.stride_table import read_stride_table
     from gaitsam.io.atomic import atomic_write_text
 
-    strides = read_stride_table(args.strides)
+    path = Path(args.strides)
+    strides = _run_strides_kinematics(path) if _is_run_strides(path) else read_stride_table(path)
     if args.leave_one_subject_out:
         scores = leave_one_subject_out_gdi(strides)
     else:

@@ -236,6 +236,77 @@ def _figures_for_session(
     return parts
 
 
+ANIMATION_SECONDS = 10.0
+"""Length of the report's 3D animation (from the start of the trial, after the skipped convergence)."""
+ANIMATION_RATE_HZ = 25.0
+
+
+def _animation_section(results: dict[str, Any], session: Any | None) -> str:
+    """The report's 3D animation of the first method (with covariance when one has it)."""
+    from gaitsam.report.scene3d import build_scene, iframe, legend_text, scene_html
+
+    if session is None:
+        return "<p class='note'>3D animation: the session is needed for the subject's model; left out.</p>"
+    label, res = next(
+        ((k, r) for k, r in results.items() if r.trajectory.q_cov is not None), next(iter(results.items()))
+    )
+    t = res.trajectory.t
+    start = float(t[0]) + float(res.provenance.get("options", {}).get("skip_s", 0.0) or 0.0)
+    scene = build_scene(
+        res.trajectory,
+        session.subject,
+        session,
+        rate_hz=ANIMATION_RATE_HZ,
+        t_start=min(start, float(t[-1])),
+        t_end=min(start + ANIMATION_SECONDS, float(t[-1])),
+    )
+    legend = legend_text(session.subject.name, label, 2.0, res.trajectory.q_cov is not None)
+    page = scene_html(scene, title=f"{session.name or 'session'} — {label}", legend=legend)
+    return (
+        "<h2 id='animation'>3D animation</h2>"
+        f"<p class='note'>{escape(label)}, {scene.duration:.1f} s from t = {scene.t0:.2f} s; drag to turn, scroll to "
+        "zoom; Controls → Animations for play, pause and the time slider (<code>gaitsam view</code> shows the "
+        "whole trial).</p>" + iframe(page)
+    )
+
+
+class ReportError(ValueError):
+    """Results that cannot go into one report; the message says what to do instead."""
+
+
+def session_identity(res: Any) -> tuple[str, str]:
+    """(name, fingerprint) of the session a results folder was estimated from.
+
+    The fingerprint is the SHA-256 of the session files' checksums recorded in the
+    provenance, so the same trial copied elsewhere is the same session.
+    """
+    import hashlib
+
+    inputs = res.provenance.get("inputs", {}) or {}
+    files = inputs.get("files_sha256") or {}
+    if files:
+        key = hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()
+    else:
+        key = str(inputs.get("session_folder") or inputs.get("session_name") or "")
+    return str(inputs.get("session_name") or ""), key
+
+
+def check_one_session(results: dict[str, Any]) -> None:
+    """Raise :class:`ReportError` when the results come from different sessions."""
+    groups: dict[str, list[str]] = {}
+    names: dict[str, str] = {}
+    for label, res in results.items():
+        name, key = session_identity(res)
+        groups.setdefault(key, []).append(f"{label} ({res.folder})")
+        names[key] = name or "unnamed"
+    if len(groups) > 1:
+        listing = "; ".join(f"session {names[k]}: {', '.join(v)}" for k, v in groups.items())
+        raise ReportError(
+            f"these results come from {len(groups)} different sessions ({listing}); a report compares methods on "
+            "one session: run `gaitsam report` once per session, or compare sessions with a study (`gaitsam compare`)"
+        )
+
+
 def _provenance(results: dict[str, Any]) -> str:
     blocks = []
     for label, res in results.items():
@@ -279,10 +350,11 @@ def run_report(
     from gaitsam.study.tables import record_from_results, table_i, table_ii
 
     out = Path(out)
+    check_one_session(results)
     name = session.name if session is not None else ""
     labels = list(results)
     records = [record_from_results(name, label, res) for label, res in results.items()]
-    body = [_summary_table(results)]
+    body = [_summary_table(results), _animation_section(results, session)]
     if any(r.rows for r in records):
         body.append("<h2 id='accuracy'>Accuracy against the truth</h2>")
         # One session: the paired tests of Table III need at least two sessions (gaitsam compare).

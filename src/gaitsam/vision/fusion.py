@@ -231,7 +231,7 @@ def detect_videos(
     time_offsets : list of float, optional
         Added to each camera's times (s) to put all cameras on one clock.
     progress : bool or None
-        tqdm progress bar per video (None: automatic on long videos).
+        progress per video (None: automatic on long videos).
     downscale : float
         Detection downscale factor (see :class:`~gaitsam.vision.detect.MarkerDetector`).
     roi_tracking : bool

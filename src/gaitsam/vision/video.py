@@ -130,8 +130,8 @@ class VideoReader:
         Sidecar CSV; ``"auto"`` (default) uses :func:`sidecar_path` when it exists; ``None``
         always uses the container's timestamps.
     progress : bool or None
-        Show a tqdm progress bar; ``None`` shows it for videos longer than 600 frames when
-        stderr is a terminal.
+        Show progress (:mod:`gaitsam.progress`); ``None`` shows it for videos longer than 600 frames
+        (redrawn on a terminal, plain lines every 2 s when stderr is a log).
     gray : bool
         Yield single-channel images (what detection needs; saves a conversion).
     warn : bool
@@ -218,18 +218,13 @@ class VideoReader:
             raise VisionError(f"{self.path}: cannot be opened as a video")
         show = self.progress
         if show is None:
-            show = self.frame_count > 600 and sys.stderr.isatty()
+            show = self.frame_count > 600
         bar = None
         if show:
-            from tqdm import tqdm
+            from gaitsam.progress import Progress
 
-            bar = tqdm(
-                total=self.frame_count or None,
-                desc=self.path.name,
-                unit="frame",
-                file=sys.stderr,
-                position=self.position,
-            )
+            # One line per video: redrawn on a terminal, plain lines every 2 s in a log.
+            bar = Progress(f"{self.path.name} frames", self.frame_count or None, stream=sys.stderr)
         self.frames_read_ = 0
         self.truncated_ = False
         self.messages_: list[str] = []
@@ -265,7 +260,7 @@ class VideoReader:
                 times.append(t)
                 self.frames_read_ += 1
                 if bar is not None:
-                    bar.update(1)
+                    bar.advance()
                 if self.gray and image.ndim == 3:
                     image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
                 yield Frame(index, t, image)

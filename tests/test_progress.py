@@ -1,0 +1,81 @@
+"""The progress reporter: plain lines in logs, one redrawn line on terminals, honest time left."""
+
+from __future__ import annotations
+
+import io
+
+from gaitsam.progress import Progress, format_duration, iterate, stage
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_plain_lines_in_a_log_are_throttled_and_carry_count_share_and_time_left():
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress("pairs", total=10, stream=out, terminal=False, clock=clock)
+    for k in range(10):
+        clock.now += 1.0  # one item per second
+        progress.advance(detail=f"pair {k}")
+    progress.close()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue()
+    # The first line at once, then at most one per 2 s, the 10/10 line, and the closing line.
+    assert lines[0] == "pairs: 1/10 (10 %), 1.0 s, about 9.0 s left: pair 0"
+    assert "pairs: 3/10 (30 %), 3.0 s, about 7.0 s left: pair 2" in lines
+    assert "pairs: 2/10" not in out.getvalue()
+    assert lines[-2] == "pairs: 10/10 (100 %), 10 s: pair 9"
+    assert lines[-1] == "pairs: 10/10 (100 %), 10 s: done"
+    assert len(lines) == progress.lines == 7  # 1, 3, 5, 7, 9, 10, close
+
+
+def test_terminal_redraws_one_line_and_ends_it():
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress("frames", total=4, stream=out, terminal=True, interval_s=0.0, clock=clock)
+    for _ in range(4):
+        clock.now += 0.5
+        progress.advance()
+    progress.close()
+    text = out.getvalue()
+    assert text.count("\n") == 1 and text.endswith("\n")
+    assert text.count("\r") == 5
+    assert text.rstrip().endswith("frames: 4/4 (100 %), 2.0 s: done")
+
+
+def test_unknown_total_reports_count_and_elapsed_only():
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress("LM iterations", stream=out, terminal=False, clock=clock)
+    clock.now = 3.0
+    progress.set(7, detail="error 1.2e+03")
+    assert out.getvalue().splitlines()[-1] == "LM iterations: 7, 3.0 s: error 1.2e+03"
+    assert progress.remaining_s is None
+
+
+def test_write_keeps_messages_apart_from_the_progress_line():
+    out = io.StringIO()
+    progress = Progress("methods", total=2, stream=out, terminal=True, interval_s=0.0)
+    progress.advance()
+    progress.write("  batch: done")
+    progress.close()
+    visible = [part.split("\r")[-1] for part in out.getvalue().split("\n")]
+    assert "  batch: done" in visible
+
+
+def test_iterate_and_stage():
+    out = io.StringIO()
+    assert list(iterate([1, 2, 3], "items", stream=out, terminal=False)) == [1, 2, 3]
+    assert out.getvalue().splitlines()[-1].startswith("items: 3/3 (100 %)")
+    clock, out = FakeClock(), io.StringIO()
+    with stage("writing the report", stream=out, clock=clock):
+        clock.now = 65.0
+    assert out.getvalue().splitlines() == ["writing the report ...", "writing the report: done in 1 min 05 s"]
+
+
+def test_format_duration():
+    assert format_duration(4.25) == "4.2 s"
+    assert format_duration(42.4) == "42 s"
+    assert format_duration(3725) == "1 h 02 min"
