@@ -82,6 +82,13 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
         None,
         "online fixed-lag smoother (IncrementalFixedLagSmoother)",
     ),
+    "opensim-ik": EstimatorEntry(
+        "gaitsam.estimators.opensim_ik",
+        "OpenSimIk",
+        "OpenSimIkConfig",
+        None,
+        "OpenSim's per-frame inverse kinematics on the bracelet markers (peer; needs gaitsam[opensim])",
+    ),
 }
 
 
