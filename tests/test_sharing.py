@@ -6,11 +6,11 @@ import csv
 import json
 
 import pytest
-from test_results import TruthOffset, make_session
 
 from gaitsam.cli import main as cli
 from gaitsam.estimators import registry
 from gaitsam.results import run_session
+from test_results import TruthOffset, make_session
 
 
 @pytest.fixture(scope="module")
