@@ -99,6 +99,11 @@ def main(args: argparse.Namespace) -> int:
     if not methods:
         raise CliError(f"none of {args.methods} is installed in this version")
 
+    from gaitsam.study.runner import study_output_problem
+
+    problem = study_output_problem(args.out)
+    if problem is not None:  # before any work: the demo writes only into its own output folder
+        raise CliError(f"--out {problem}; choose another folder (the demo's output is a study output)")
     print("gaitsam demo: the whole pipeline on the embedded sample session", flush=True)
     folder = sample_session(say=lambda m: print("  " + m, flush=True))
     session = Session.load(folder)
@@ -121,10 +126,6 @@ def main(args: argparse.Namespace) -> int:
         metrics=("joints", "strides", "gdi"),
         skip_s=0.5,
     )
-    if args.fresh:
-        import shutil
-
-        shutil.rmtree(out / "results", ignore_errors=True)
     # Plain lines when the output is a log, one redrawn line on a terminal.
     bar = Progress("  estimating (methods)", total=len(methods), stream=sys.stdout)
     running: list[str] = []
@@ -154,7 +155,7 @@ def main(args: argparse.Namespace) -> int:
     ticker = threading.Thread(target=tick, daemon=True)
     ticker.start()
     try:
-        outcome = run_study(spec, n_workers=args.workers, on_pair_done=progress, progress=say)
+        outcome = run_study(spec, n_workers=args.workers, on_pair_done=progress, progress=say, fresh=args.fresh)
     finally:
         ticking.set()
         ticker.join()
