@@ -1,6 +1,6 @@
 """``gaitsam gait``, ``gaitsam gdi-basis`` and ``gaitsam gdi``: clinical gait outputs.
 
-- ``gaitsam gait TRAJECTORY|C3D|MOT --out DIR`` detects gait events (Zeni 2008),
+- ``gaitsam gait TRAJECTORY|C3D|TRC|MOT --out DIR`` detects gait events (Zeni 2008),
   measures strides and spatio-temporal parameters, and scores the GDI and GPS.
 - ``gaitsam gdi-basis CONTROLS --out FILE`` builds a GDI feature basis from a table
   of control strides.
@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="gait events, strides, spatio-temporal parameters, GDI and GPS of a trial",
         description="Gait events (Zeni 2008), strides, spatio-temporal parameters, GDI and GPS of one trial.",
     )
-    gait.add_argument("input", help="trajectory (.npz from `gaitsam run`), OpenSim .mot, or .c3d marker file")
+    gait.add_argument("input", help="trajectory (.npz from `gaitsam run`), OpenSim .mot, or a .c3d / .trc marker file")
     gait.add_argument("--out", required=True, help="output folder (written atomically)")
     add_overwrite_argument(gait, "the output folder of an earlier `gaitsam gait`")
     gait.add_argument("--belt-speed", type=float, default=None, help="treadmill belt speed (m/s); estimated if absent")
@@ -95,11 +95,15 @@ def run_gait(args: argparse.Namespace) -> int:
     common = dict(session=path.stem, belt_speed=args.belt_speed, basis=basis, normative=normative)
     if suffix == ".c3d":
         result = analyse_markers(read_c3d_markers(path), detector_options=options, **common)
+    elif suffix == ".trc":
+        result = analyse_markers(read_trc_markers(path), detector_options=options, **common)
     elif suffix in (".mot", ".npz"):
         t, q = _read_coordinates(path)
         result = analyse_coordinates(t, q, model=_model(args.subject), detector_options=options, **common)
     else:
-        raise CliError(f"{path}: unknown input type {suffix!r}; give a trajectory .npz, an OpenSim .mot or a .c3d")
+        raise CliError(
+            f"{path}: unknown input type {suffix!r}; give a trajectory .npz, an OpenSim .mot, a .c3d or a .trc"
+        )
     out = write_analysis(result, args.out)
     n = {s: len(v) for s, v in result.events.strides.items()}
     print(f"{path.name}: {n.get('r', 0)} right and {n.get('l', 0)} left strides -> {out}")
@@ -108,6 +112,18 @@ def run_gait(args: argparse.Namespace) -> int:
     for note in result.notes:
         print(f"  note: {note}")
     return 0
+
+
+def read_trc_markers(path: Path):
+    """A TRC file as the marker trial the gait analysis takes (no stored events; the lab's
+    vertical found from the data, as for C3D)."""
+    from gaitsam.gait.markers import MarkerTrial, vertical_axis
+    from gaitsam.io.trc import read_trc
+
+    data = read_trc(path)
+    trial = MarkerTrial(t=data.time, markers=dict(data.markers), up_axis=1, events=[], source=str(path))
+    trial.up_axis = vertical_axis(trial)
+    return trial
 
 
 def _read_coordinates(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -31,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", type=float, default=30.0, help="animation frames per second (default 30)")
     p.add_argument("--sigma", type=float, default=2.0, help="uncertainty ellipsoids in standard deviations")
     p.add_argument("--no-browser", action="store_true", help="only write the page")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing file that is not a gaitsam view page")
     p.set_defaults(func=main)
 
 
@@ -45,6 +46,19 @@ def find_session(results, session_folder: Path | None):
     return Session.load(session_folder) if session_folder is not None else None
 
 
+def check_view_destination(out: Path, *, overwrite: bool) -> Path:
+    """A page ``gaitsam view`` wrote before is replaced; any other existing file only with ``overwrite``."""
+    from gaitsam.io.atomic import check_new_file
+    from gaitsam.report.scene3d import GENERATOR
+
+    if out.is_file() and not out.is_symlink():
+        with out.open("rb") as f:
+            head = f.read(512)
+        if f'content="{GENERATOR}"'.encode() in head:
+            return out
+    return check_new_file(out, overwrite=overwrite)
+
+
 def main(args: argparse.Namespace) -> int:
     from gaitsam.cli import CliError
     from gaitsam.io.atomic import atomic_write_text
@@ -55,6 +69,10 @@ def main(args: argparse.Namespace) -> int:
         raise CliError(f"{args.results}: not a results folder (give a folder written by `gaitsam run`)")
     if args.rate <= 0 or args.sigma <= 0:
         raise CliError("--rate and --sigma must be positive")
+    folder = args.results.resolve()
+    # Never inside the results folder: an extra file would break its checksum manifest.
+    out = args.out or folder.parent / f"{folder.name}-view.html"
+    check_view_destination(out, overwrite=args.overwrite)
     results = RunResults.load(args.results)
     session = find_session(results, args.session)
     if session is None:
@@ -74,9 +92,6 @@ def main(args: argparse.Namespace) -> int:
         t_end=args.end,
         sigma=args.sigma,
     )
-    folder = args.results.resolve()
-    # Never inside the results folder: an extra file would break its checksum manifest.
-    out = args.out or folder.parent / f"{folder.name}-view.html"
     title = f"{results.provenance.get('inputs', {}).get('session_name') or folder.parent.name} — {results.method}"
     legend = legend_text(subject.name, results.method, args.sigma, results.trajectory.q_cov is not None)
     atomic_write_text(out, scene_html(scene, title=title, legend=legend))

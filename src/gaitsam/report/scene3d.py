@@ -59,6 +59,8 @@ HIDDEN_SCALE = 1e-6
 """Scale of an observed-marker sphere in frames where its camera did not see it."""
 
 ROOT = "/meshcat/gaitsam"
+GENERATOR = "gaitsam 3D view"
+"""The page's ``<meta name="generator">``: how ``gaitsam view`` knows a page it may replace."""
 
 
 @dataclass
@@ -398,7 +400,7 @@ def scene_html(scene: Scene3D, *, title: str = "gaitsam 3D view", legend: str = 
     ).replace("{note}", note)
     script = _meshcat_js().replace("</script", "<\\/script")
     return f"""<!DOCTYPE html>
-<html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<html><head><meta charset="utf-8"><meta name="generator" content="{GENERATOR}"><title>{html.escape(title)}</title>
 <style>
 body {{ margin: 0; background: rgb{BACKGROUND_RGB}; }}
 #meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}
