@@ -101,7 +101,10 @@ def calibration_inputs(out: Path) -> None:
     t_static = np.arange(50) / 60.0
     static_markers = _observations({"central": c, "left": lt, "right": rt}, t_static, unit, subject)
     Session(
-        imu=_still_imu(t_static, subject.units), markers=static_markers, subject=subject, metadata={"name": "static_heel_r"}
+        imu=_still_imu(t_static, subject.units),
+        markers=static_markers,
+        subject=subject,
+        metadata={"name": "static_heel_r"},
     ).save(out / "unit_heel_r" / "static")
     truth = {
         "imu_to_camera_offset_s": 0.031,
@@ -149,7 +152,7 @@ def import_inputs(out: Path, *, seconds: float = 1.0) -> None:
     ]
     sim = Simulator(config, seed=1)
     session = sim.simulate(seconds + 0.2, name="import_sample")
-    render_videos(sim, session, out, noise_std=0.0, max_frames=int(round(60 * seconds)), seed=1)
+    render_videos(sim, session, out, noise_std=0.0, max_frames=round(60 * seconds), seed=1)
     (out / "bracelets_subject.toml").unlink()
     offset = float(session.imu_to_camera_offset or 0.0)
 
