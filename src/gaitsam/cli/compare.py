@@ -43,6 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from gaitsam.progress import Progress
     from gaitsam.study import load_study, run_study
     from gaitsam.study.runner import plan_pairs, plan_sessions, study_output
     from gaitsam.study.tables import write_study_tables
@@ -61,6 +62,16 @@ def main(args: argparse.Namespace) -> int:
             failed = []
         else:
             say(f"output: {spec.output}")
+            counter: dict = {}
+
+            def pair_done(result, outcome) -> None:
+                # Pairs to run = all pairs less those already complete; N/M and time left per finished pair.
+                if "bar" not in counter:
+                    total = len(outcome.pairs) - len(outcome.skipped)
+                    counter["bar"] = Progress(f"[{spec.name}] pairs", total=total, interval_s=0.0)
+                if not args.quiet:
+                    counter["bar"].advance(detail=f"{result['status']} {result['pair']}")
+
             try:
                 outcome = run_study(
                     spec,
@@ -69,6 +80,7 @@ def main(args: argparse.Namespace) -> int:
                     processes=not args.threads,
                     progress=say,
                     fresh=args.fresh,
+                    on_pair_done=pair_done,
                 )
             except KeyboardInterrupt:
                 print(
