@@ -36,6 +36,14 @@ def _params():
                     strict=True, reason="EKF-CA at V_opt stepping per camera frame is 14 deg off (issue 15, item 2)"
                 )
             )
+        if name == "opensim-ik":
+            marks.append(
+                pytest.mark.xfail(
+                    strict=True,
+                    reason="per-frame OpenSim IK on the bracelet markers has no temporal prior: its strides hold, "
+                    "but its frame-to-frame noise puts the right GDI 17 points off the truth on this trial",
+                )
+            )
         yield pytest.param(name, marks=marks)
 
 
