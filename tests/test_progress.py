@@ -79,3 +79,12 @@ def test_format_duration():
     assert format_duration(4.25) == "4.2 s"
     assert format_duration(42.4) == "42 s"
     assert format_duration(3725) == "1 h 02 min"
+
+
+def test_a_disabled_reporter_counts_silently():
+    out = io.StringIO()
+    progress = Progress("LM iterations", total=5, stream=out, enabled=False)
+    progress.set(3, detail="error 2.0")
+    progress.write("message")
+    progress.close()
+    assert out.getvalue() == "" and progress.done == 3

@@ -74,6 +74,9 @@ class Progress:
         ``stream`` is a terminal.
     clock : callable
         Seconds (``time.perf_counter``); tests pass a fake clock.
+    enabled : bool
+        False writes nothing, so that library code can always count and let its caller
+        decide (``Progress("LM iterations", enabled=verbose)``).
 
     Attributes
     ----------
@@ -92,7 +95,9 @@ class Progress:
         interval_s: float | None = None,
         terminal: bool | None = None,
         clock: Callable[[], float] = time.perf_counter,
+        enabled: bool = True,
     ) -> None:
+        self.enabled = enabled
         self.label = label
         self.total = None if total is None else max(0, int(total))
         self.stream = stream if stream is not None else sys.stdout
@@ -167,6 +172,8 @@ class Progress:
         return f"{line}: {self.detail}" if self.detail else line
 
     def _write(self, *, force: bool, final: bool = False) -> None:
+        if not self.enabled:
+            return
         now = self.clock()
         if not force and self._last_write is not None and now - self._last_write < self.interval_s:
             return
@@ -184,6 +191,8 @@ class Progress:
     def write(self, message: str) -> None:
         """A message line that does not disturb the progress line (on a terminal it is
         printed above the redrawn line)."""
+        if not self.enabled:
+            return
         if self.terminal and self._width:
             self.stream.write("\r" + " " * self._width + "\r")
             self._width = 0

@@ -209,7 +209,10 @@ def _run_strides_kinematics(path: Path) -> list:
     q = res.trajectory.q
     points = {name: model.point_positions_batch(q, name) for name in ("sacrum", "heel_r", "heel_l")}
     toes = {side: model.point_positions_batch(q, f"toe_{side}") for side in ("r", "l")}
-    events = SimpleNamespace(strides={s: [tuple(p) for p in v] for s, v in res.events["strides"].items()})
+    events = SimpleNamespace(
+        strides={s: [tuple(p) for p in v] for s, v in res.events["strides"].items()},
+        overground=bool(res.events.get("overground", False)),
+    )
     name = res.provenance.get("inputs", {}).get("session_name") or folder.parent.name
     strides = stride_kinematics(res.trajectory, events, points, toes, name)
     if not strides:
