@@ -102,7 +102,8 @@ def _rgb_int(rgba: tuple[float, ...]) -> int:
 def _pack(command: Any) -> bytes:
     import umsgpack
 
-    return umsgpack.packb(command.lower() if hasattr(command, "lower") else command)
+    # Single-precision floats: half the page size, and 0.1 µm at 1 m is far below what is drawn.
+    return umsgpack.packb(command.lower() if hasattr(command, "lower") else command, force_float_precision="single")
 
 
 class _Commands:
