@@ -88,3 +88,20 @@ def test_a_disabled_reporter_counts_silently():
     progress.write("message")
     progress.close()
     assert out.getvalue() == "" and progress.done == 3
+
+
+def test_in_a_log_time_alone_is_written_every_30_s():
+    """A long item with nothing new: one heartbeat line per 30 s, not one per refresh."""
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress("methods", total=4, stream=out, terminal=False, clock=clock)
+    progress.set(0, detail="running batch")
+    for _ in range(60):  # a minute of one-second refreshes
+        clock.now += 1.0
+        progress.refresh()
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 3  # the first line, then at 30 s and 60 s
+    assert lines[1] == "methods: 0/4 (0 %), 30 s: running batch"
+    progress.detail = "running batch, isam2"  # a change is written as soon as the interval allows
+    clock.now += 2.0
+    progress.refresh()
+    assert out.getvalue().splitlines()[-1].endswith("running batch, isam2")

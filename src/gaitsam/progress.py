@@ -34,6 +34,8 @@ from typing import TextIO
 
 DEFAULT_INTERVAL_S = 2.0
 """At most one plain line per this many seconds (the first and the last are always written)."""
+HEARTBEAT_S = 30.0
+"""In a log, a line that only says time has passed is written at most this often (:meth:`Progress.refresh`)."""
 TERMINAL_INTERVAL_S = 0.2
 
 
@@ -111,6 +113,7 @@ class Progress:
         self.lines = 0
         self.detail = ""
         self._last_write: float | None = None
+        self._written: tuple[int, str] | None = None
         self._width = 0
         self._closed = False
 
@@ -128,8 +131,12 @@ class Progress:
         self._write(force=finished or self._last_write is None)
 
     def refresh(self) -> None:
-        """Redraw (on a terminal) or write a line if the interval has passed, so that the
-        elapsed time moves while one long item runs."""
+        """Show that time passes while one long item runs: redrawn on a terminal, a plain
+        line at most every :data:`HEARTBEAT_S` when nothing else changed (and as soon as the
+        interval allows when the detail changed)."""
+        if not self.terminal and self._written == (self.done, self.detail):
+            if self._last_write is not None and self.clock() - self._last_write < HEARTBEAT_S:
+                return
         self._write(force=False)
 
     def close(self, detail: str = "done") -> None:
@@ -178,6 +185,7 @@ class Progress:
         if not force and self._last_write is not None and now - self._last_write < self.interval_s:
             return
         self._last_write = now
+        self._written = (self.done, self.detail)
         line = self.text(final=final)
         if self.terminal:
             pad = " " * max(0, self._width - len(line))
