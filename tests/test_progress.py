@@ -79,3 +79,29 @@ def test_format_duration():
     assert format_duration(4.25) == "4.2 s"
     assert format_duration(42.4) == "42 s"
     assert format_duration(3725) == "1 h 02 min"
+
+
+def test_a_disabled_reporter_counts_silently():
+    out = io.StringIO()
+    progress = Progress("LM iterations", total=5, stream=out, enabled=False)
+    progress.set(3, detail="error 2.0")
+    progress.write("message")
+    progress.close()
+    assert out.getvalue() == "" and progress.done == 3
+
+
+def test_in_a_log_time_alone_is_written_every_30_s():
+    """A long item with nothing new: one heartbeat line per 30 s, not one per refresh."""
+    clock, out = FakeClock(), io.StringIO()
+    progress = Progress("methods", total=4, stream=out, terminal=False, clock=clock)
+    progress.set(0, detail="running batch")
+    for _ in range(60):  # a minute of one-second refreshes
+        clock.now += 1.0
+        progress.refresh()
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 3  # the first line, then at 30 s and 60 s
+    assert lines[1] == "methods: 0/4 (0 %), 30 s: running batch"
+    progress.detail = "running batch, isam2"  # a change is written as soon as the interval allows
+    clock.now += 2.0
+    progress.refresh()
+    assert out.getvalue().splitlines()[-1].endswith("running batch, isam2")
