@@ -1,43 +1,37 @@
-"""Custom GTSAM factors of gaitsam, importable as ``gaitsam.factors``.
+"""The factor families of gaitsam's factor graph, importable as ``gaitsam.factors``.
 
-Each factor is a pure error function over the model and GTSAM types that returns
-the error and fills Jacobians when asked, wrapped as a ``gtsam.CustomFactor`` or
-replaced by a built-in C++ factor where one fits (DESIGN.md, "The factor graph").
+Each family is written once and reaches every solver (batch, ``isam2``,
+``fixed-lag``): its typed config section (one TOML table), its variables, and its
+factors at a node, between two nodes, and at the first node of a problem
+(:class:`family.Family`).  A factor is a built-in C++ factor where one fits, or a
+Python :class:`adapter.Residual` (keys, noise, error with analytic Jacobians) that
+:mod:`adapter` turns into what the solver runs.
 
-Key scheme (:mod:`gaitsam.factors.keys`)
-----------------------------------------
-``Q(k)`` q_k (18), ``V(k)`` q̇_k (18), ``X(unit, k)`` the unit's **IMU-frame** pose
-``w_T_imu`` (Pose3), ``W(unit, k)`` its world velocity (3), ``B(unit, j)`` its IMU
-bias at bias node j (ConstantBias), ``M(unit, role)`` a bracelet transform ``v_T_m``
-(Pose3), ``P(k)`` gait phase and frequency ``[φ, ω]`` (2), ``C(j)`` Fourier
-coefficients at coefficient node j (18·(1+2N_H)).
+To add a family: write ``<name>.py`` here with a ``<Name>Config`` dataclass (validated
+in ``__post_init__``, converting to SI/GTSAM noise once) and a ``<Name>Family``
+subclass of :class:`family.Family`; give its residuals a Jacobian test against
+:mod:`check`; add the section to ``SmootherConfig`` and one line to
+``gaitsam.estimators.problem.Problem.families``.  Nothing else changes.
 
-Factor families
----------------
-=====================  ===================================================  ==============================
-family                 constructor                                          kind
-=====================  ===================================================  ==============================
-marker pose            :func:`marker.marker_prior_factor`                   built-in PriorFactorPose3, robust
-marker + bracelet var  :func:`marker.bracelet_marker_factor` (X, M)         CustomFactor, robust
-bracelet calibration   :func:`marker.bracelet_prior_factor`                 built-in PriorFactorPose3
-kinematic link         :func:`kinematic.kinematic_link_factor` (q, v, X, W)  CustomFactor (Pinocchio)
-IMU preintegration     :class:`imu.ImuSegments`, :func:`imu.imu_factor`     built-in ImuFactor
-bias random walk       :func:`imu.bias_random_walk_factor`                  built-in BetweenFactor
-mean-angle prior (c1)  :func:`priors.mean_angle_prior`                      LinearContainerFactor
-motion prior (WNOA)    :func:`priors.motion_prior`                          LinearContainerFactor
-knee extension limit   :func:`priors.knee_limit_factor`                     CustomFactor (hinge)
-Fourier periodicity    :func:`fourier.fourier_factor` (q, v, C_j, C_j+1, P)  CustomFactor
-phase / frequency      :func:`fourier.phase_factor`                         LinearContainerFactor
-coefficient walk       :func:`fourier.coefficient_random_walk`              LinearContainerFactor
-=====================  ===================================================  ==============================
+======================  ==========================  ==================================  ========================
+family (section)        variables                   factors                             kind
+======================  ==========================  ==================================  ========================
+marker                  X(u, k)                     robust marker pose                  PriorFactorPose3 / Residual
+bracelet                M(u, role, j)               calibration prior, random walk      PriorFactorPose3, Between
+camera                  E(c, j)                     calibration prior, random walk      PriorFactorPose3, Between
+imu                     X, W(u, k), B(u, j)         preintegration, bias walk and prior ImuFactor, Between, Prior
+link                    q, q̇, X, W                  kinematic link (soft tissue)        Residual (batch-vectorised)
+mean_angle (c1)         q_k                         leg joints toward θ_M               LinearContainerFactor
+knee_limit              q_k                         knee-extension hinge                Residual
+motion                  q, q̇ (k, k+1)               white noise on acceleration         LinearContainerFactor
+fourier                 P(k), C(j)                  series, phase, coefficient walk     Residual, linear
+stance                  W(heel, k)                  heel moves with the belt in stance  PriorFactorVector
+======================  ==========================  ==================================  ========================
 
-The pure error functions (``kinematic_link_error``, ``bracelet_marker_error``,
-``fourier_error``, ``knee_limit_error``) return ``(error, jacobians)`` so that an
-online estimator can linearise them itself and hand iSAM2 ``JacobianFactor``s
-(ENGINEERING-NOTES: Python factors inside iSAM2 receive copies of the whole Values).
-:mod:`gaitsam.factors.check` holds the numerical-derivative helpers of the tests.
+The key scheme is :mod:`keys`; :mod:`geometry` holds vectorised SE(3) maps and
+:mod:`check` the numerical-derivative helpers of the tests.
 """
 
-from . import check, fourier, imu, keys, kinematic, marker, priors
+from . import adapter, check, family, geometry, keys
 
-__all__ = ["check", "fourier", "imu", "keys", "kinematic", "marker", "priors"]
+__all__ = ["adapter", "check", "family", "geometry", "keys"]

@@ -12,7 +12,8 @@ joint velocities q̇_k           ``v<k>``     Vector                      18
 unit u's IMU pose w_T_imu      ``x<uN+k>``  Pose3                       6
 unit u's IMU world velocity    ``w<uN+k>``  Vector (3), NavState part   3
 unit u's IMU bias              ``b<uN+j>``  imuBias.ConstantBias        6
-unit u's side marker v_T_m     ``m<3u+r>``  Pose3 (bracelet transform)  6
+unit u's side marker v_T_m     ``m<…+j>``   Pose3 (bracelet transform)  6
+camera c's pose w_T_camera     ``e<cN+j>``  Pose3                       6
 gait phase and frequency       ``p<k>``     Vector [φ, ω]               2
 Fourier coefficients           ``c<j>``     Vector (18·(1+2 N_H))       162 for N_H=4
 =============================  ===========  ==========================  ==============
@@ -23,9 +24,15 @@ unit pose is the pose of the unit's **IMU frame** (``<unit>_imu`` in the model),
 so that GTSAM's IMU preintegration applies to it without a body-to-sensor
 transform; marker observations are mapped onto it through ``imu_T_marker``.
 
-The bias index ``j`` is a *bias node*: with ``bias_interval`` camera nodes per bias
-node (configurable, 1 = one bias per node as the online estimator wants), node k
-uses bias node ``k // bias_interval``.
+Slowly varying variables live at *blocks* ``j`` of nodes or of time, each a random
+walk from the previous block: the IMU bias (``bias_interval`` nodes per block), the
+bracelet transforms and camera poses (``interval_s`` seconds per block), the Fourier
+coefficients (``node_spacing_s``).  Per-block variables instead of one for the whole
+trial keep every elimination clique local (one variable shared by the whole history
+sits in every clique of iSAM2's Bayes tree).
+
+:data:`VALUE_TYPES` says which GTSAM type each key letter holds, so that a variable
+can be copied out of a ``Values`` without knowing its family (:func:`subset`).
 """
 
 from __future__ import annotations
@@ -71,11 +78,16 @@ def B(unit: str, j: int) -> int:
     return gtsam.symbol("b", unit_index(unit) * UNIT_STRIDE + j)
 
 
-def M(unit: str, role: str) -> int:
-    """Key of a bracelet transform ``v_T_m`` (marker ``role`` in the unit frame, Pose3)."""
+def M(unit: str, role: str, j: int = 0) -> int:
+    """Key of a bracelet transform ``v_T_m`` (marker ``role`` in the unit frame, Pose3) at block j."""
     if role not in MARKER_ROLES:
         raise KeyError(f"unknown marker role {role!r}; expected one of {MARKER_ROLES}")
-    return gtsam.symbol("m", 3 * unit_index(unit) + MARKER_ROLES.index(role))
+    return gtsam.symbol("m", (3 * unit_index(unit) + MARKER_ROLES.index(role)) * UNIT_STRIDE + j)
+
+
+def E(camera: int, j: int = 0) -> int:
+    """Key of camera ``camera``'s pose ``w_T_camera`` (Pose3) at block j; cameras by index."""
+    return gtsam.symbol("e", int(camera) * UNIT_STRIDE + j)
 
 
 def P(k: int) -> int:
@@ -88,6 +100,11 @@ def C(j: int) -> int:
     return gtsam.symbol("c", j)
 
 
+def unit_of(key: int) -> str:
+    """The unit of a per-unit key (``X``, ``W``, ``B``)."""
+    return UNIT_NAMES[gtsam.Symbol(key).index() // UNIT_STRIDE]
+
+
 def describe(key: int) -> str:
     """Readable name of a key, e.g. ``x(heel_r, 12)`` or ``q(12)``."""
     s = gtsam.Symbol(key)
@@ -95,5 +112,35 @@ def describe(key: int) -> str:
     if ch in "xwb":
         return f"{ch}({UNIT_NAMES[index // UNIT_STRIDE]}, {index % UNIT_STRIDE})"
     if ch == "m":
-        return f"m({UNIT_NAMES[index // 3]}, {MARKER_ROLES[index % 3]})"
+        pair, j = divmod(index, UNIT_STRIDE)
+        return f"m({UNIT_NAMES[pair // 3]}, {MARKER_ROLES[pair % 3]}, {j})"
+    if ch == "e":
+        return f"e(camera {index // UNIT_STRIDE}, {index % UNIT_STRIDE})"
     return f"{ch}({index})"
+
+
+VALUE_TYPES: dict[str, str] = {
+    "q": "Vector",
+    "v": "Vector",
+    "w": "Vector",
+    "p": "Vector",
+    "c": "Vector",
+    "x": "Pose3",
+    "m": "Pose3",
+    "e": "Pose3",
+    "b": "ConstantBias",
+}
+"""GTSAM value type of each key letter (the ``Values.at<Type>`` accessor to read it with)."""
+
+
+def value(values: gtsam.Values, key: int):
+    """The value of ``key`` in ``values``, whatever its family."""
+    return getattr(values, "at" + VALUE_TYPES[chr(gtsam.Symbol(key).chr())])(key)
+
+
+def subset(values: gtsam.Values, wanted) -> gtsam.Values:
+    """A new ``Values`` with the variables ``wanted`` (keys) copied from ``values``."""
+    out = gtsam.Values()
+    for key in dict.fromkeys(wanted):
+        out.insert(key, value(values, key))
+    return out

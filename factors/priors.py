@@ -1,37 +1,129 @@
-"""Priors on the joint trajectory: linear ones as GTSAM linear factors, one hinge.
+"""Priors on the joint trajectory: mean angles (c1), the motion prior, the knee-extension limit.
 
 Linear residuals ``A·x − b`` over vector variables do not need Python in the
 optimiser loop: they are ``JacobianFactor``s wrapped in ``LinearContainerFactor``s
 linearised at zero, so that at any linearisation point x₀ GTSAM itself shifts the
-right-hand side to ``b − A·x₀`` (3.5–6 µs against 23–49 µs for a CustomFactor,
-ENGINEERING-NOTES).
+right-hand side to ``b − A·x₀`` (3.5–6 µs against 23–49 µs for a CustomFactor).
 
-- :func:`mean_angle_prior`: the paper's c1 (Sec. II.C): joints 7–18 of q_k towards
+- :class:`MeanAngleFamily`: the paper's c1 (Sec. II.C): joints 7–18 of q_k towards
   θ_M, with the relative variances R_θ = [1 1 1 10 1 10] of EKF-FS per leg.
-- :func:`motion_prior`: white noise on acceleration between (q, q̇)_k and
+- :class:`MotionFamily`: white noise on acceleration between (q, q̇)_k and
   (q, q̇)_k+1, the smoother's form of the constant-velocity/acceleration state model
   (EKF-CA, Eq. 3–5).  With spectral density ``S`` per DoF and ``Δt`` the residual
   ``[q₁ − q₀ − Δt q̇₀; q̇₁ − q̇₀]`` has covariance ``S ⊗ [[Δt³/3, Δt²/2], [Δt²/2, Δt]]``
   (Barfoot, Tong, Särkkä, "Batch continuous-time trajectory estimation as exactly
   sparse Gaussian process regression", RSS 2014).
-- :func:`knee_limit_factor`: a one-sided soft limit on knee extension (a hinge, so a
-  small CustomFactor): pelvis and heel poses admit a hyperextended-knee branch.
+- :class:`KneeLimitFamily`: a one-sided soft limit on knee extension (a hinge, a small
+  Python residual): pelvis and heel poses admit a hyperextended-knee branch.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
-from gaitsam.conventions import COORDINATE_INDEX, N_DOF, THETA_M
+from gaitsam.config import check_bool, check_positive, check_positive_fields
+from gaitsam.conventions import (
+    C1_RELATIVE_VARIANCES,
+    C1_VARIANCES_18,
+    COORDINATE_INDEX,
+    N_DOF,
+    THETA_M,
+    TRANSLATION_INDICES,
+)
 
 from . import keys
+from .adapter import Bundle, Residual
+from .family import Family
 
 KNEE_INDICES = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"]])
 
 
+# ============================================================================ configs
+@dataclass
+class MeanAngleConfig:
+    """``[mean_angle]``: paper c1, leg joints toward θ_M.
+
+    Attributes
+    ----------
+    enabled
+    sigma_deg, relative_variances, rate_hz
+        σ_i = σ · √R_θ,i per node at ``rate_hz`` nodes per second, scaled by
+        √(rate / rate_hz) at other node rates so that the pull per second does not
+        depend on the node layout (:func:`mean_angle_sigmas`).  Tuned with one node
+        per capture on seeds 11–18: 10.6°, 15° and 20° gave 3.09°, 3.10° and 3.26°
+        mean RMSD (worst seed 4.12°, 5.03°, 5.29°); on 11–13 alone 8° and 30° gave
+        2.84° and 2.96° against 2.74° for 10.6°.
+    """
+
+    enabled: bool = True
+    sigma_deg: float = 10.6
+    rate_hz: float = 60.0
+    relative_variances: list = field(default_factory=lambda: list(C1_RELATIVE_VARIANCES))
+
+    def __post_init__(self) -> None:
+        check_bool("mean_angle.enabled", self.enabled)
+        check_positive_fields(self, ("sigma_deg", "rate_hz"), "mean_angle.")
+        self.relative_variances = [
+            float(x) for x in check_positive("mean_angle.relative_variances", self.relative_variances, length=6)
+        ]
+
+
+@dataclass
+class KneeLimitConfig:
+    """``[knee_limit]``: soft limit on knee extension (OpenSim knee_angle ≤ limit).
+
+    Attributes
+    ----------
+    enabled, limit_deg, sigma_deg
+        Normal gait reaches 0–1° of extension; the spurious branch sits tens of
+        degrees beyond.  At the anatomical 0° (was 5°), the straight-leg ambiguity of
+        stance no longer drifts into hyperextension: 2.51° → 2.39° mean RMSD on the
+        tuning seeds 11–13 (every seed better; −2° gave 2.41°).
+    """
+
+    enabled: bool = True
+    limit_deg: float = 0.0
+    sigma_deg: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_bool("knee_limit.enabled", self.enabled)
+        check_positive_fields(self, ("sigma_deg",), "knee_limit.")
+
+
+@dataclass
+class MotionConfig:
+    """``[motion]``: white noise on acceleration between consecutive nodes (EKF-CA's model).
+
+    Attributes
+    ----------
+    enabled, angular_density, translation_density
+        Spectral densities (rad²/s³, m²/s³).  The angular density is loose (1600): the
+        knee's true RMS angular acceleration in gait is ~45 rad/s², and a stiffer prior
+        (5) smoothed the fast stance flexion away (tuning in
+        ``scripts/accuracy_budget.py``: 5 → 400 → 1600 gave 3.86° → 2.58° → 2.51° on
+        seeds 11–13 with the 1° link).
+    """
+
+    enabled: bool = True
+    angular_density: float = 1600.0
+    translation_density: float = 0.2
+
+    def __post_init__(self) -> None:
+        check_bool("motion.enabled", self.enabled)
+        check_positive_fields(self, ("angular_density", "translation_density"), "motion.")
+
+    def densities(self) -> np.ndarray:
+        """Spectral density per DoF (18,)."""
+        density = np.full(N_DOF, self.angular_density)
+        density[TRANSLATION_INDICES] = self.translation_density
+        return density
+
+
+# ============================================================================ linear priors
 def linear_factor(
     terms: Sequence[tuple[int, np.ndarray]], b: np.ndarray, sqrt_information: np.ndarray
 ) -> gtsam.LinearContainerFactor:
@@ -143,13 +235,74 @@ def knee_limit_error(q: np.ndarray, limit: float, want_jacobian: bool = False):
     return e, H
 
 
-def knee_limit_factor(k: int, limit: float, sigma: float) -> gtsam.CustomFactor:
-    """Soft one-sided limit on knee extension at node k (OpenSim knee_angle ≤ ``limit``)."""
+class KneeLimitResidual(Residual):
+    """The knee-extension hinge of node k (keys ``[q_k]``)."""
 
-    def error_function(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
-        e, jac = knee_limit_error(values.atVector(this.keys()[0]), limit, H is not None)
-        if H is not None:
-            H[0] = jac
-        return e
+    __slots__ = ("limit",)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(2, sigma), [keys.Q(k)], error_function)
+    def __init__(self, k: int, limit: float, noise) -> None:
+        super().__init__([keys.Q(k)], noise)
+        self.limit = float(limit)
+
+    def evaluate(self, values, jacobians=False):
+        e, H = knee_limit_error(values.atVector(self.keys[0]), self.limit, jacobians)
+        return e, None if H is None else [H]
+
+
+# ============================================================================ families
+class MeanAngleFamily(Family):
+    """Paper c1 on every node (σ scaled with the node rate, :func:`mean_angle_sigmas`)."""
+
+    name = "mean_angle"
+
+    def __init__(self, config: MeanAngleConfig, node_rate_hz: float) -> None:
+        self.config = config
+        c1 = mean_angle_sigmas(np.deg2rad(config.sigma_deg), config.relative_variances, node_rate_hz, config.rate_hz)
+        self.sigmas = np.where(np.isfinite(C1_VARIANCES_18), c1, np.inf)
+
+    def node(self, k: int, values) -> Bundle:
+        return Bundle(factors=[mean_angle_prior(k, self.sigmas)])
+
+
+class KneeLimitFamily(Family):
+    """The knee-extension hinge on nodes whose knees are near the limit in the guess.
+
+    Far inside the limit (25° of flexion) the hinge is inactive and cannot become active
+    within one solve, so it is left out there (it would cost a Python call for nothing).
+    """
+
+    name = "knee_limit"
+    REACH = np.deg2rad(25.0)
+
+    def __init__(self, config: KneeLimitConfig) -> None:
+        self.config = config
+        self.limit = float(np.deg2rad(config.limit_deg))
+        self.noise = gtsam.noiseModel.Isotropic.Sigma(2, float(np.deg2rad(config.sigma_deg)))
+
+    def node(self, k: int, values) -> Bundle:
+        if values is not None and values.exists(keys.Q(k)):
+            if np.max(values.atVector(keys.Q(k))[KNEE_INDICES]) <= self.limit - self.REACH:
+                return Bundle()
+        return Bundle(residuals=[KneeLimitResidual(k, self.limit, self.noise)])
+
+
+class MotionFamily(Family):
+    """White noise on acceleration between consecutive nodes (a linear factor).
+
+    Parameters
+    ----------
+    config : MotionConfig
+    times : indexable of float
+        Node times.
+    """
+
+    name = "motion"
+
+    def __init__(self, config: MotionConfig, times) -> None:
+        self.config = config
+        self.times = times
+        self.density = config.densities()
+
+    def transition(self, k: int, values) -> Bundle:
+        dt = float(self.times[k + 1] - self.times[k])
+        return Bundle(factors=[motion_prior(k, dt, self.density)])

@@ -19,10 +19,11 @@ completes (atomically, so a partial run loses nothing):
     motion, noise and the other sources' draws are unchanged: the comparison is
     paired).  Batch, EKF-FS and EKF-CA on each.
 ``tune``
-    ``SmootherConfig`` variants (and a per-unit kinematic link prototyped by
-    patching :class:`gaitsam.estimators.graph.GraphBuilder`) on seeds 11–13, then
-    ``check``: the best one on seeds 1–3, paired with the ``sources`` runs of the
-    preset as is.
+    ``SmootherConfig`` variants (and a per-unit kinematic link and per-coordinate
+    motion densities, prototyped by patching the link and motion families) on seeds
+    11–13, then ``check``: the best one on seeds 1–3, paired with the ``sources`` runs
+    of the preset as is.  The variants keep the flat field names they were tried
+    with; :data:`FLAT_TO_SECTION` maps them onto today's config sections.
 
 Usage::
 
@@ -164,6 +165,21 @@ TUNE_VARIANTS: dict[str, dict] = {
         "per_unit_link": {"sacrum": (1.0, 0.003)},
     },
 }
+
+
+FLAT_TO_SECTION = {
+    "link_rotation_sigma_deg": "link.rotation_sigma_deg",
+    "link_position_sigma_m": "link.position_sigma_m",
+    "mean_angle_sigma_deg": "mean_angle.sigma_deg",
+    "use_mean_angle_prior": "mean_angle.enabled",
+    "motion_angular_density": "motion.angular_density",
+    "motion_translation_density": "motion.translation_density",
+    "marker_rotation_sigma_deg": "marker.rotation_sigma_deg",
+    "marker_position_sigma_m": "marker.position_sigma_m",
+    "marker_kernel": "marker.kernel",
+    "knee_limit_deg": "knee_limit.limit_deg",
+}
+"""The variants' historical flat config names and their sections today."""
 
 
 # --------------------------------------------------------------------------- simulation
@@ -421,8 +437,10 @@ def measurement_seed(seed: int, duration: float) -> dict:
     ref.truth.t, ref.truth.q = t_frames, Q_ref
     out["framewise_ik_cam0"] = {**errors(t_frames, Q_ik, ref), "fit": fit, "frames_all_units_seen": len(frames)}
     # The batch, split by heel visibility.
+    from gaitsam import pipeline
+
     with threadpool_limits(1):
-        traj = make_estimator("batch").estimate(session)
+        traj = pipeline.estimate(session, make_estimator("batch"))
     offset = session.imu_to_camera_offset or 0.0
     t_ref = truth.t + offset
     keep = (t_ref >= traj.t[0] + SKIP_S) & (t_ref <= traj.t[-1])
@@ -465,32 +483,26 @@ def measurement_seed(seed: int, duration: float) -> dict:
 
 
 # --------------------------------------------------------------------------- estimators
-class _PerUnitLinks(dict):
-    """``unit -> LinkSigmas``, with the ``velocity`` the builder's IMU initialisation reads."""
-
-    velocity: float = 0.3
-
-
 def _install_per_unit_links(spec: dict[str, tuple[float, float]]) -> None:
     """Prototype: per-unit kinematic-link sigmas (rotation deg, position m) for the named
-    units, the config's for the others.  ``KinematicLinkBatch`` already accepts a dict."""
+    units, the config's for the others."""
+    import gtsam
     from gaitsam.factors import kinematic
 
-    from gaitsam.estimators import graph
+    original = kinematic.LinkFamily.node
 
-    original = graph.GraphBuilder.__init__
+    def node(self, k, values):
+        bundle = original(self, k, values)
+        for r in bundle.residuals:
+            unit = self.kinematics.units[r.unit]
+            if unit in spec:
+                rot_deg, pos = spec[unit]
+                sigmas = r.noise.sigmas().copy()
+                sigmas[:3], sigmas[3:6] = np.deg2rad(rot_deg), pos
+                r.noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        return bundle
 
-    def __init__(self, session, config, *args, **kwargs):
-        original(self, session, config, *args, **kwargs)
-        base = self.link_sigmas
-        links = _PerUnitLinks()
-        for u in self.units:
-            rot_deg, pos = spec.get(u, (np.rad2deg(base.rotation), base.position))
-            links[u] = kinematic.LinkSigmas(rotation=np.deg2rad(rot_deg), position=pos, velocity=base.velocity)
-        links.velocity = base.velocity
-        self.link_sigmas = links
-
-    graph.GraphBuilder.__init__ = __init__
+    kinematic.LinkFamily.node = node
 
 
 _CODE: dict[str, str] = {}
@@ -504,35 +516,34 @@ def _init_worker() -> None:
     import importlib
 
     os.environ["GAITSAM_SMOOTHER_WORKERS"] = "1"
-    for name in ("gaitsam.estimators.smoother", "gaitsam.estimators.graph", "gaitsam.factors.kinematic"):
+    for name in ("gaitsam.estimators.smoother", "gaitsam.estimators.problem", "gaitsam.factors.kinematic"):
         module = importlib.import_module(name)
         _CODE[name] = hashlib.sha1(Path(module.__file__).read_bytes()).hexdigest()[:12]
 
 
 def _install_per_dof_motion_density(densities: dict[str, float]) -> None:
     """Prototype: white-noise-acceleration density per coordinate (rad²/s³ or m²/s³) for
-    the named coordinates, the config's for the others (``GraphBuilder.motion_density``
-    is already an 18-vector)."""
+    the named coordinates, the config's for the others."""
+    from gaitsam.factors import priors
+
     from gaitsam.conventions import COORDINATE_INDEX
-    from gaitsam.estimators import graph
 
-    original = graph.GraphBuilder.__init__
+    original = priors.MotionFamily.__init__
 
-    def __init__(self, session, config, *args, **kwargs):
-        original(self, session, config, *args, **kwargs)
-        density = np.array(self.motion_density, dtype=float)
+    def __init__(self, config, times):
+        original(self, config, times)
         for name, value in densities.items():
-            density[COORDINATE_INDEX[name]] = value
-        self.motion_density = density
+            self.density[COORDINATE_INDEX[name]] = value
 
-    graph.GraphBuilder.__init__ = __init__
+    priors.MotionFamily.__init__ = __init__
 
 
 def run_estimator(task: dict) -> dict:
     """One (session, method, config) in a worker process."""
+    from gaitsam.factors import kinematic, priors
     from threadpoolctl import threadpool_limits
 
-    from gaitsam.estimators import graph
+    from gaitsam import pipeline
     from gaitsam.estimators.registry import make_estimator
 
     session = session_for(task["source"], task["seed"], task["duration"])
@@ -550,10 +561,10 @@ def run_estimator(task: dict) -> dict:
         from bench_smoother import flip
 
         session, _ = flip(session, 0.10, task["seed"])
-    overrides = dict(task.get("overrides") or {})
+    overrides = {FLAT_TO_SECTION.get(k, k): v for k, v in (task.get("overrides") or {}).items()}
     per_unit = overrides.pop("per_unit_link", None)
     per_dof = overrides.pop("per_dof_motion_density", None)
-    original = graph.GraphBuilder.__init__
+    originals = (kinematic.LinkFamily.node, priors.MotionFamily.__init__)
     try:
         if per_unit:
             _install_per_unit_links(per_unit)
@@ -562,10 +573,10 @@ def run_estimator(task: dict) -> dict:
         with threadpool_limits(1):
             est = make_estimator(task["method"], overrides=overrides or None)
             cpu = time.process_time()
-            traj = est.estimate(session)
+            traj = pipeline.estimate(session, est)
             cpu = time.process_time() - cpu
     finally:
-        graph.GraphBuilder.__init__ = original
+        kinematic.LinkFamily.node, priors.MotionFamily.__init__ = originals
     out = {k: v for k, v in task.items() if k != "duration"}
     out["cpu_s"] = cpu
     out["code_sha1"] = dict(_CODE)

@@ -7,8 +7,8 @@ accuracy of the serial solve.
 For each seed, the same simulated session is smoothed twice, each time in a fresh
 process (so that peak memory is that run's own):
 
-- ``serial``: ``SmootherConfig(workers=1)``, one window for 60 s;
-- ``parallel``: ``SmootherConfig(workers=N)`` (N = ``--workers``, default every
+- ``serial``: ``batch.workers = 1``, one window for 60 s;
+- ``parallel``: ``batch.workers = N`` (N = ``--workers``, default every
   available CPU), the trial cut into N windows solved in forked worker processes.
 
 Reported per run: wall and CPU time (this process plus the window workers), split
@@ -63,7 +63,8 @@ def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
     import scipy.signal  # noqa: F401
     from threadpoolctl import threadpool_limits
 
-    from gaitsam.estimators.smoother import BatchSmoother, SmootherConfig
+    from gaitsam import pipeline
+    from gaitsam.estimators.registry import make_estimator
     from gaitsam.gait.metrics import joint_errors
     from gaitsam.session import Session
 
@@ -72,9 +73,9 @@ def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
     load_before = os.getloadavg()[0]
     # One BLAS thread per process, as bench_smoother: the parallelism under test is the windows'.
     with threadpool_limits(1):
-        smoother = BatchSmoother(SmootherConfig(workers=workers))
+        smoother = make_estimator("batch", overrides={"batch.workers": workers})
         start, cpu_start, children_start = time.perf_counter(), time.process_time(), _children_cpu()
-        traj = smoother.estimate(session)
+        traj = pipeline.estimate(session, smoother)
         wall = time.perf_counter() - start
         own_cpu = time.process_time() - cpu_start
         # The window workers have exited (their pool is shut down): their CPU is in RUSAGE_CHILDREN.
@@ -177,7 +178,7 @@ def _summary(runs: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     from bench_common import provenance
-    from gaitsam.estimators.smoother import available_cpus
+    from gaitsam.estimators.windows import available_cpus
     from gaitsam.io.atomic import atomic_write_text
     from gaitsam.sim.simulate import simulate_session
 

@@ -98,6 +98,7 @@ def run_offline(folder: str, method: str, variant: str, seed: int) -> dict:
     """One (session, method, variant) in this (child) process."""
     from threadpoolctl import threadpool_limits
 
+    from gaitsam import pipeline
     from gaitsam.estimators.registry import make_estimator
     from gaitsam.session import Session
 
@@ -115,7 +116,7 @@ def run_offline(folder: str, method: str, variant: str, seed: int) -> dict:
     with threadpool_limits(1):
         estimator = make_estimator(method)
         start, cpu_start, children_start = time.perf_counter(), time.process_time(), _children_cpu()
-        traj = estimator.estimate(session)
+        traj = pipeline.estimate(session, estimator)
         wall = time.perf_counter() - start
         cpu = time.process_time() - cpu_start
         # The batch smoother may solve its windows in worker processes: count their CPU too.

@@ -185,8 +185,8 @@ def test_estimator_base_reexports_the_loader():
 @pytest.mark.parametrize(
     ("method", "item", "field_name", "value"),
     [
-        ("batch", "refine_camera_extrinsics=false", "refine_camera_extrinsics", False),
-        ("batch", "use_imu=no", "use_imu", False),
+        ("batch", "camera.refine=false", "camera.refine", False),
+        ("batch", "imu.enabled=no", "imu.enabled", False),
         ("ekf-ca", "apply_clock_offset=0", "apply_clock_offset", False),
         ("ekf-fs", "n_harmonics=6", "n_harmonics", 6),
     ],
@@ -195,8 +195,11 @@ def test_registry_configs_take_typed_overrides(method, item, field_name, value):
     from gaitsam.estimators.registry import make_estimator, method_overrides
 
     typed = method_overrides(method, parse_assignments([item]))
-    assert typed == {field_name: value} and type(typed[field_name]) is type(value)
-    assert getattr(make_estimator(method, None, typed).config, field_name) == value
+    section, _, name = field_name.rpartition(".")
+    leaf = typed[section][name] if section else typed[field_name]
+    assert leaf == value and type(leaf) is type(value)
+    config = make_estimator(method, None, typed).config
+    assert getattr(getattr(config, section) if section else config, name) == value
 
 
 @pytest.fixture(scope="module")
@@ -208,20 +211,20 @@ def two_camera_session(tmp_path_factory) -> Path:
     return folder
 
 
-def test_set_refine_camera_extrinsics_false_changes_the_run(two_camera_session, tmp_path):
+def test_set_camera_refine_false_changes_the_run(two_camera_session, tmp_path):
     """The README's own spelling: before, it was the truthy string 'false' and the run was the default's."""
     runs = {}
-    for label, extra in (("on", []), ("off", ["--set", "refine_camera_extrinsics=false"])):
+    for label, extra in (("on", []), ("off", ["--set", "camera.refine=false"])):
         out = tmp_path / label
         argv = ["run", str(two_camera_session), "--method", "batch", "--out", str(out), "-q", "--no-gait"]
-        assert main([*argv, "--set", "compute_covariance=no", *extra]) == 0
+        assert main([*argv, "--set", "batch.compute_covariance=no", *extra]) == 0
         runs[label] = RunResults.load(out)
     on, off = runs["on"], runs["off"]
     assert on.diagnostics["camera_extrinsics"]["applied"] is True
-    assert off.diagnostics["camera_extrinsics"] == {"applied": False, "reason": "refine_camera_extrinsics = false"}
+    assert off.diagnostics["camera_extrinsics"] == {"applied": False, "reason": "[camera] refine = false"}
     assert np.abs(on.trajectory.q - off.trajectory.q).max() > 1e-4
-    assert off.provenance["overrides"] == {"compute_covariance": False, "refine_camera_extrinsics": False}
-    assert off.provenance["config"]["refine_camera_extrinsics"] is False
+    assert off.provenance["overrides"] == {"batch": {"compute_covariance": False}, "camera": {"refine": False}}
+    assert off.provenance["config"]["camera"]["refine"] is False
     assert on.manifest["input_key"] != off.manifest["input_key"]
 
 
@@ -230,12 +233,12 @@ def test_study_overrides_are_typed_when_the_study_is_read(tmp_path, two_camera_s
 
     study = tmp_path / "study.toml"
     body = f'sessions = ["{two_camera_session}"]\n[study]\noutput = "out"\n[[methods]]\nname = "batch"\n'
-    study.write_text(body + 'overrides = { use_imu = "no" }\n')
-    with pytest.raises(StudyError, match=r"study\.toml.*use_imu = 'no' \(a string\): expected true or false"):
+    study.write_text(body + 'overrides = { imu.enabled = "no" }\n')
+    with pytest.raises(StudyError, match=r"study\.toml.*imu\.enabled = 'no' \(a string\): expected true or false"):
         load_study(study)
-    study.write_text(body + "overrides = { workers = 1.0 }\n")
-    with pytest.raises(StudyError, match=r"workers = 1\.0 .*expected a whole number"):
+    study.write_text(body + "overrides = { batch.workers = 1.0 }\n")
+    with pytest.raises(StudyError, match=r"batch\.workers = 1\.0 .*expected a whole number"):
         load_study(study)
-    study.write_text(body + "overrides = { mean_angle_sigma_deg = 12 }\n")
+    study.write_text(body + "overrides = { mean_angle.sigma_deg = 12 }\n")
     spec = load_study(study)
-    assert spec.methods[0].overrides == {"mean_angle_sigma_deg": 12.0}
+    assert spec.methods[0].overrides == {"mean_angle": {"sigma_deg": 12.0}}

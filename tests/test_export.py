@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gaitsam import pipeline
 from gaitsam.cli import main as cli
 from gaitsam.conventions import COORDINATE_INDEX, RAD2DEG
 from gaitsam.io.c3d import read_c3d
@@ -12,7 +13,7 @@ from gaitsam.io.export import resample, virtual_markers, write_c3d
 from gaitsam.io.trc import read_trc
 from gaitsam.model import LowerLimbModel
 from gaitsam.resources import data_path
-from gaitsam.results import RunResults, write_results
+from gaitsam.results import RunResults
 from gaitsam.session import Session
 from gaitsam.trajectory import Trajectory
 
@@ -24,7 +25,7 @@ def results_folder(tmp_path_factory):
     session = Session.load(folder)
     keep = session.truth.t <= session.truth.t[0] + 6.0
     trajectory = Trajectory(t=session.truth.t[keep], q=session.truth.q[keep], method="truth")
-    return write_results(
+    return pipeline.write(
         tmp_path_factory.mktemp("export") / "truth", trajectory, session, method="truth", session_folder=folder
     )
 

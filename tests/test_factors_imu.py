@@ -33,7 +33,7 @@ def test_preintegration_splits_samples_at_node_times():
     omega = np.array([0.0, 0.0, 0.0])
     acc, gyro = constant_motion(t, omega, np.array([1.0, 0.0, 0.0]))
     segments = imu.ImuSegments(t, acc, gyro)
-    params = imu.preintegration_params(imu.ImuNoise())
+    params = imu.ImuConfig().preintegration_params()
     bias = gtsam.imuBias.ConstantBias()
     nodes = np.arange(0.1, 0.9, 1.0 / 60.0)
     total_dt = 0.0
@@ -56,7 +56,7 @@ def test_preintegration_of_a_constant_rotation_rate():
     omega = np.array([0.3, -1.2, 2.0])
     acc, gyro = constant_motion(t, omega, np.zeros(3))
     segments = imu.ImuSegments(t, acc, gyro)
-    pim = segments.preintegrate(imu.preintegration_params(imu.ImuNoise()), gtsam.imuBias.ConstantBias(), 0.1, 0.4)
+    pim = segments.preintegrate(imu.ImuConfig().preintegration_params(), gtsam.imuBias.ConstantBias(), 0.1, 0.4)
     expected = gtsam.Rot3.Expmap(omega * 0.3)
     assert np.allclose(pim.deltaRij().matrix(), expected.matrix(), atol=1e-12)
 
@@ -65,7 +65,7 @@ def test_gap_yields_no_factor():
     t = np.concatenate([np.arange(0.0, 0.3, 0.01), np.arange(0.5, 1.0, 0.01)])
     acc, gyro = constant_motion(t, np.zeros(3), np.zeros(3))
     segments = imu.ImuSegments(t, acc, gyro, max_gap=0.05)
-    params = imu.preintegration_params(imu.ImuNoise())
+    params = imu.ImuConfig().preintegration_params()
     bias = gtsam.imuBias.ConstantBias()
     assert segments.preintegrate(params, bias, 0.1, 0.2) is not None
     assert segments.preintegrate(params, bias, 0.25, 0.55) is None
@@ -78,15 +78,79 @@ def test_imu_factor_is_zero_on_the_true_states():
     omega = np.array([0.0, 0.5, 0.0])
     acc, gyro = constant_motion(t, omega, np.zeros(3))
     segments = imu.ImuSegments(t, acc, gyro)
-    pim = segments.preintegrate(imu.preintegration_params(imu.ImuNoise()), gtsam.imuBias.ConstantBias(), 0.2, 0.3)
-    factor = imu.imu_factor("heel_l", 4, 0, pim)
+    pim = segments.preintegrate(imu.ImuConfig().preintegration_params(), gtsam.imuBias.ConstantBias(), 0.2, 0.3)
+    config = imu.ImuConfig(bias_interval=5)
+    times = np.arange(0.0, 1.0, 0.05)
+    family = imu.ImuFamily(config, ["heel_l"], times, lambda u, k, t0, t1: pim, node_period_s=0.1)
+    (factor,) = family.transition(3, None).factors  # nodes 3 and 4 share bias block 0
+    assert isinstance(factor, gtsam.ImuFactor)
+    assert list(factor.keys())[:4] == [
+        keys.X("heel_l", 3),
+        keys.W("heel_l", 3),
+        keys.X("heel_l", 4),
+        keys.W("heel_l", 4),
+    ]
     values = gtsam.Values()
-    values.insert(keys.X("heel_l", 4), gtsam.Pose3(gtsam.Rot3.Expmap(omega * 0.2), np.zeros(3)))
+    values.insert(keys.X("heel_l", 3), gtsam.Pose3(gtsam.Rot3.Expmap(omega * 0.2), np.zeros(3)))
+    values.insert(keys.W("heel_l", 3), np.zeros(3))
+    values.insert(keys.X("heel_l", 4), gtsam.Pose3(gtsam.Rot3.Expmap(omega * 0.3), np.zeros(3)))
     values.insert(keys.W("heel_l", 4), np.zeros(3))
-    values.insert(keys.X("heel_l", 5), gtsam.Pose3(gtsam.Rot3.Expmap(omega * 0.3), np.zeros(3)))
-    values.insert(keys.W("heel_l", 5), np.zeros(3))
     values.insert(keys.B("heel_l", 0), gtsam.imuBias.ConstantBias())
     assert factor.error(values) < 1e-12
-    walk = imu.bias_random_walk_factor("heel_l", 0, 0.5, imu.ImuNoise())
+    # Node 5 starts bias block 1: a random walk over one block (5 nodes of 0.1 s).
+    _, walk = family.transition(4, None).factors
+    assert isinstance(walk, gtsam.BetweenFactorConstantBias)
+    assert family.variables(5, None) and not family.variables(6, None)
     values.insert(keys.B("heel_l", 1), gtsam.imuBias.ConstantBias(np.full(3, 1e-3 * np.sqrt(0.5)), np.zeros(3)))
     assert walk.error(values) == pytest.approx(1.5, rel=1e-9)
+
+
+def test_streaming_preintegration_matches_the_batch_preintegration():
+    rng = np.random.default_rng(4)
+    t = np.arange(0.0, 0.5, 0.01) + rng.uniform(-0.001, 0.001, 50)
+    acc = np.column_stack([np.sin(8 * t), 9.81 + np.cos(5 * t), 0.3 * t])
+    gyro = np.column_stack([np.cos(6 * t), 0.2 * np.sin(3 * t), 0.1 + t])
+    params = imu.ImuConfig().preintegration_params()
+    bias = gtsam.imuBias.ConstantBias()
+    segments = imu.ImuSegments(t, acc, gyro, max_gap=0.05)
+    nodes = [0.05, 0.0667, 0.0833, 0.1, 0.2, 0.31]
+    stream = imu.StreamingPreintegrator(params, max_gap=0.05)
+    i = 0
+    for k, t_node in enumerate(nodes):
+        while i < t.size and t[i] <= t_node:
+            stream.add_sample(t[i], acc[i], gyro[i])
+            i += 1
+        # On the camera clock the next sample may already be in (here: always one ahead).
+        if i < t.size:
+            stream.add_sample(t[i], acc[i], gyro[i])
+            i += 1
+        pim = stream.close_interval(t_node)
+        if k == 0:
+            assert pim is None  # before the first node there is no interval
+        else:
+            expected = segments.preintegrate(params, bias, nodes[k - 1], t_node)
+            assert pim.deltaTij() == pytest.approx(expected.deltaTij(), abs=1e-12)
+            # Both are second-order rules (centred hold vs. midpoint of the interpolant).
+            np.testing.assert_allclose(pim.deltaVij(), expected.deltaVij(), atol=2e-4)
+            np.testing.assert_allclose(pim.deltaPij(), expected.deltaPij(), atol=2e-5)
+            np.testing.assert_allclose(gtsam.Rot3.Logmap(pim.deltaRij().between(expected.deltaRij())), 0.0, atol=2e-4)
+        stream.reset(t_node, bias)
+
+
+def test_streaming_preintegration_refuses_an_interval_with_a_gap():
+    params = imu.ImuConfig().preintegration_params()
+    stream = imu.StreamingPreintegrator(params, max_gap=0.05)
+    stream.add_sample(0.0, np.array([0.0, 9.81, 0.0]), np.zeros(3))
+    assert stream.close_interval(0.0) is None
+    stream.reset(0.0, gtsam.imuBias.ConstantBias())
+    for t in (0.01, 0.02, 0.12, 0.13):  # 100 ms without a sample
+        stream.add_sample(t, np.array([0.0, 9.81, 0.0]), np.zeros(3))
+    assert stream.close_interval(0.13) is None
+    stream.reset(0.13, gtsam.imuBias.ConstantBias())
+    stream.add_sample(0.14, np.array([0.0, 9.81, 0.0]), np.zeros(3))
+    pim = stream.close_interval(0.15)
+    assert pim is not None and pim.deltaTij() == pytest.approx(0.02)
+    # The held specific force over 20 ms; standing still it cancels gravity exactly.
+    np.testing.assert_allclose(pim.deltaVij(), [0.0, 9.81 * 0.02, 0.0], atol=1e-12)
+    still = pim.predict(gtsam.NavState(), gtsam.imuBias.ConstantBias())
+    np.testing.assert_allclose(still.velocity(), 0.0, atol=1e-12)

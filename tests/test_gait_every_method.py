@@ -12,7 +12,7 @@ from __future__ import annotations
 import pytest
 
 from gaitsam.estimators.registry import ESTIMATORS, make_estimator
-from gaitsam.results import analyse_gait, stride_errors
+from gaitsam.gait.trial import analyse_gait, stride_errors
 from gaitsam.sim import simulate_session
 from gaitsam.trajectory import Trajectory
 

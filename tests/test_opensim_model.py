@@ -90,14 +90,15 @@ def test_opensim_forward_kinematics_agrees_with_gaitsam(subject, osim_file):
 
 
 def test_every_mot_gaitsam_writes_loads_on_its_osim_and_on_scaled_gait2392(osim_file, tmp_path, shared_data):
+    from gaitsam import pipeline
     from gaitsam.io.opensim import write_coordinates
-    from gaitsam.results import RunOptions, write_results
+    from gaitsam.results import RunOptions
     from gaitsam.trajectory import Trajectory
 
     folder = data_path("sample/walk")
     session = Session.load(folder)
     trajectory = Trajectory(t=session.truth.t[:200], q=session.truth.q[:200], method="truth")
-    results = write_results(tmp_path / "res", trajectory, session, method="truth", options=RunOptions(gait=False))
+    results = pipeline.write(tmp_path / "res", trajectory, session, method="truth", options=RunOptions(gait=False))
     mine = write_coordinates(tmp_path / "coordinates.mot", trajectory.t, trajectory.q)
     gait2392 = shared_data / "opensim" / "gait2392_subject01_simbody.osim"
     for mot in (results / "coordinates.mot", folder / "truth" / "coordinates.mot", mine):

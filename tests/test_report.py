@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from gaitsam.conventions import COORDINATE_INDEX, RAD2DEG
+from gaitsam.pipeline import run_session
 from gaitsam.report.figures import (
     cycle_curves,
     fourier_fit_rmsd,
@@ -22,7 +23,7 @@ from gaitsam.report.figures import (
     visibility_over_cycle,
 )
 from gaitsam.report.html import figures_folder, run_report
-from gaitsam.results import RunResults, run_session
+from gaitsam.results import RunResults
 from gaitsam.session import Session
 from test_results import STRIDE_HZ, TruthOffset, gait_coordinates, make_session
 

@@ -21,13 +21,13 @@ from gaitsam.conventions import COORDINATE_INDEX, N_DOF, ROTATION_INDICES, UNIT_
 from gaitsam.estimators import registry
 from gaitsam.estimators.base import Estimator
 from gaitsam.model import LowerLimbModel
+from gaitsam.pipeline import run_session
 from gaitsam.results import (
     MANIFEST_FILE,
     ResultsError,
     RunOptions,
     RunResults,
     pair_input_key,
-    run_session,
     verify_results,
 )
 from gaitsam.session import ImuStream, MarkerObservations, Session, SessionTruth
@@ -99,7 +99,7 @@ def make_session(name: str, *, duration: float = 4.0, phase: float = 0.0) -> Ses
         markers=markers,
         subject=subject,
         truth=SessionTruth(t=t_cam, q=q_cam),
-        metadata={"name": name},
+        metadata={"name": name, "phase": phase},
         belt_speed=1.1,
     )
 
@@ -115,22 +115,28 @@ class OffsetConfig:
 
 
 class TruthOffset(Estimator):
-    """Test double: the truth plus a known angular offset (never a real estimator)."""
+    """Test double: the analytic motion of :func:`make_session` plus a known angular offset.
+
+    Like every estimator it is given the truth-free input; it knows the answer because
+    it knows how the session was made (its ``phase`` is in the metadata).
+    """
 
     runs: list[tuple[str, str]] = []  # noqa: RUF012  (shared on purpose: counts every estimate call)
 
     def __init__(self, config: OffsetConfig) -> None:
         self.config = config
 
-    def estimate(self, session: Session) -> Trajectory:
+    def estimate(self, session) -> Trajectory:
+        assert not hasattr(session, "truth"), "estimators are given the truth-free input"
         if self.config.fail_on and session.name == self.config.fail_on:
             raise RuntimeError(f"deliberate failure on {session.name}")
         TruthOffset.runs.append((session.name, self.name))
         index = int(session.metadata.get("index", 0))
-        q = session.truth.q.copy()
+        t = np.unique(session.markers.t)
+        q, _, _ = gait_coordinates(t, float(session.metadata.get("phase", 0.0)))
         q[:, ROTATION_INDICES] += np.deg2rad(self.config.offset_deg + index * self.config.per_session_deg)
         cov = np.tile(np.eye(N_DOF) * np.deg2rad(1.0) ** 2, (q.shape[0], 1, 1))
-        return Trajectory(t=session.truth.t, q=q, q_cov=cov, method=self.name, diagnostics={"iterations": 1})
+        return Trajectory(t=t, q=q, q_cov=cov, method=self.name, diagnostics={"iterations": 1})
 
 
 @pytest.fixture
@@ -236,7 +242,7 @@ def test_input_key_changes_with_inputs(session_folder, offset_method, tmp_path):
 
 
 def test_stride_errors_match_both_heel_strikes():
-    from gaitsam.results import stride_errors
+    from gaitsam.gait.trial import stride_errors
 
     def stride(a, b, length, side="r"):
         return {"side": side, "heel_strike_s": a, "next_heel_strike_s": b, "stride_length_m": length}

@@ -9,8 +9,9 @@ from pathlib import Path
 import pytest
 
 from gaitsam.cli import main
-from gaitsam.cli.run import latency_statistics, parse_overrides
+from gaitsam.cli.run import parse_overrides
 from gaitsam.estimators.registry import available_methods
+from gaitsam.pipeline import latency_statistics
 from gaitsam.results import RunResults, verify_results
 from test_results import make_session, offset_method  # noqa: F401  (fixture)
 
@@ -138,9 +139,9 @@ def test_compare_cli_runs_a_study_and_resumes(analytic_session, tmp_path, capsys
 def test_follow_stopped_by_ctrl_c_keeps_what_was_estimated(simulated_session, tmp_path, monkeypatch, capsys):
     if "ekf-ca" not in available_methods():
         pytest.skip("EKF-CA is not installed yet")
-    from gaitsam.session import Session
+    from gaitsam.session import SessionInput
 
-    stream = Session.measurement_stream
+    stream = SessionInput.measurement_stream
 
     def interrupted_stream(self):
         for item in stream(self):
@@ -148,7 +149,7 @@ def test_follow_stopped_by_ctrl_c_keeps_what_was_estimated(simulated_session, tm
                 raise KeyboardInterrupt
             yield item
 
-    monkeypatch.setattr(Session, "measurement_stream", interrupted_stream)
+    monkeypatch.setattr(SessionInput, "measurement_stream", interrupted_stream)
     out = tmp_path / "stopped"
     argv = ["run", str(simulated_session), "--method", "ekf-ca", "--follow", "--as-fast-as-possible", "--out", str(out)]
     assert main(argv) == 0

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gaitsam import session as session_module
+from gaitsam import session_files
 from gaitsam.conventions import MARKER_ROLES, UNIT_NAMES, matrix_to_quat
 from gaitsam.io.tables import CsvTable, format_floats
 from gaitsam.session import (
@@ -414,7 +414,7 @@ def test_failed_save_leaves_old_session_intact_and_nothing_complete(
     def crash(*args, **kwargs):
         raise OSError("disk full (simulated)")
 
-    monkeypatch.setattr(session_module, "_write_markers", crash)
+    monkeypatch.setattr(session_files, "write_markers", crash)
     with pytest.raises(OSError, match="simulated"):
         changed.save(saved)
     after = {p.name: p.read_bytes() for p in saved.iterdir() if p.is_file()}

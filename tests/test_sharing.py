@@ -9,7 +9,7 @@ import pytest
 
 from gaitsam.cli import main as cli
 from gaitsam.estimators import registry
-from gaitsam.results import run_session
+from gaitsam.pipeline import run_session
 from test_results import TruthOffset, make_session
 
 

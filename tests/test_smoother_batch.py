@@ -8,8 +8,9 @@ from scipy.interpolate import CubicSpline
 
 from gaitsam.conventions import LEFT_LEG_INDICES, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, load_config
+from gaitsam.estimators.config import SmootherConfig
 from gaitsam.estimators.registry import make_estimator
-from gaitsam.estimators.smoother import BatchSmoother, SmootherConfig
+from gaitsam.estimators.smoother import BatchSmoother
 from gaitsam.session import MarkerObservations
 
 sim = pytest.importorskip("gaitsam.sim.simulate", reason="the simulator is needed for behavioural tests")
@@ -17,16 +18,21 @@ sim = pytest.importorskip("gaitsam.sim.simulate", reason="the simulator is neede
 # The ideal preset has exact marker poses and IMU signals, so the noise models are
 # set to match: tight markers and kinematic link.  What remains is the zero-order
 # hold of the IMU and the priors, made weak (the motion prior too).
-IDEAL = dict(
-    marker_rotation_sigma_deg=0.05,
-    marker_position_sigma_m=1e-4,
-    marker_depth_factor=1.0,
-    link_rotation_sigma_deg=0.05,
-    link_position_sigma_m=1e-4,
-    link_velocity_sigma_mps=0.002,
-    motion_angular_density=50.0,
-    motion_translation_density=2.0,
-)
+IDEAL = {
+    "marker.rotation_sigma_deg": 0.05,
+    "marker.position_sigma_m": 1e-4,
+    "marker.depth_factor": 1.0,
+    "link.rotation_sigma_deg": 0.05,
+    "link.position_sigma_m": 1e-4,
+    "link.velocity_sigma_mps": 0.002,
+    "motion.angular_density": 50.0,
+    "motion.translation_density": 2.0,
+}
+
+
+def config(**overrides) -> SmootherConfig:
+    """The ideal-session config with ``section__field`` overrides (``batch__workers=1``)."""
+    return load_config(SmootherConfig, None, {**IDEAL, **{k.replace("__", "."): v for k, v in overrides.items()}})
 
 
 def truth_at(session, t: np.ndarray) -> np.ndarray:
@@ -48,30 +54,46 @@ def ideal_session():
 
 @pytest.fixture(scope="module")
 def ideal_trajectory(ideal_session):
-    return BatchSmoother(SmootherConfig(**IDEAL)).estimate(ideal_session)
+    return BatchSmoother(config()).estimate(ideal_session)
 
 
 def test_config_refuses_bad_values(tmp_path):
-    with pytest.raises(ConfigError, match="marker_kernel"):
-        SmootherConfig(marker_kernel="tukey")
-    with pytest.raises(ConfigError, match="link_position_sigma_m"):
-        SmootherConfig(link_position_sigma_m=-1.0)
-    with pytest.raises(ConfigError, match="use_motion_prior or use_fourier"):
-        SmootherConfig(use_motion_prior=False, use_fourier=False)
+    with pytest.raises(ConfigError, match=r"marker\.kernel"):
+        load_config(SmootherConfig, None, {"marker.kernel": "tukey"})
+    with pytest.raises(ConfigError, match=r"link\.position_sigma_m"):
+        load_config(SmootherConfig, None, {"link.position_sigma_m": -1.0})
+    with pytest.raises(ConfigError, match=r"motion\.enabled or fourier\.enabled"):
+        load_config(SmootherConfig, None, {"motion.enabled": False})
     bad = tmp_path / "bad.toml"
-    bad.write_text("marker_sigma = 3.0\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml.*marker_sigma"):
+    bad.write_text("[marker]\nsigma = 3.0\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*marker\.sigma"):
         load_config(SmootherConfig, bad)
+    flat = tmp_path / "flat.toml"
+    flat.write_text("marker_position_sigma_m = 0.003\n")
+    with pytest.raises(ConfigError, match=r"unknown field.*marker_position_sigma_m"):
+        load_config(SmootherConfig, flat)
 
 
 def test_named_presets_mirror_the_paper_models():
     ca = make_estimator("fg-ca")
     fs = make_estimator("fg-fs")
     assert isinstance(ca, BatchSmoother) and isinstance(fs, BatchSmoother)
-    assert ca.config.use_motion_prior and not ca.config.use_fourier
-    assert fs.config.use_fourier and not fs.config.use_motion_prior
-    assert fs.config.fourier_harmonics == 4  # the paper's N_H
+    assert ca.config.motion.enabled and not ca.config.fourier.enabled
+    assert fs.config.fourier.enabled and not fs.config.motion.enabled
+    assert fs.config.fourier.harmonics == 4  # the paper's N_H
     assert make_estimator("batch").name == "batch"
+    fast = make_estimator("batch-fast").config
+    assert not fast.camera.refine and not fast.batch.compute_covariance
+
+
+def test_the_shipped_batch_config_lists_the_defaults():
+    """``configs/batch.toml`` is the complete, commented reference: it must say what the code does."""
+    from importlib import resources
+
+    with resources.as_file(resources.files("gaitsam") / "configs" / "batch.toml") as path:
+        assert load_config(SmootherConfig, path) == SmootherConfig()
+    for method in ("batch", "batch-fast", "fg-ca", "fg-fs", "isam2", "fixed-lag"):
+        assert (resources.files("gaitsam") / "configs" / f"{method}.toml").is_file(), method
 
 
 def test_noiseless_session_is_recovered(ideal_session, ideal_trajectory):
@@ -108,7 +130,7 @@ def test_occlusion_raises_the_uncertainty_of_that_leg(ideal_session):
 
     session = copy.copy(ideal_session)
     session.markers = without_unit(ideal_session.markers, "heel_l", 1.0, 1.8)
-    smoother = BatchSmoother(SmootherConfig(**IDEAL))
+    smoother = BatchSmoother(config())
     traj = smoother.estimate(session)
     std = traj.q_std()
     inside = (traj.t > 1.3) & (traj.t < 1.5)
@@ -117,14 +139,14 @@ def test_occlusion_raises_the_uncertainty_of_that_leg(ideal_session):
     gap = (traj.t > 1.0) & (traj.t < 1.8)
     truth = truth_at(session, traj.t[gap])
     err = np.rad2deg(np.abs(traj.q[gap] - truth))[:, LEFT_LEG_INDICES]
-    q_init, _ = smoother.builder_.initial_trajectory(0, len(traj))
+    q_init, _ = smoother.problem_.initial.trajectory(traj.t, 0, len(traj))
     err_init = np.rad2deg(np.abs(q_init[gap] - truth))[:, LEFT_LEG_INDICES]
     assert err.max() < 10.0
     assert err.mean() < 0.25 * err_init.mean()
 
 
 def test_overlapping_windows_agree_with_one_window(ideal_session, ideal_trajectory):
-    windowed = BatchSmoother(SmootherConfig(**IDEAL, window_s=1.6, window_overlap_s=0.5)).estimate(ideal_session)
+    windowed = BatchSmoother(config(batch__window_s=1.6, batch__window_overlap_s=0.5)).estimate(ideal_session)
     assert windowed.diagnostics["windows"] > 1
     assert np.array_equal(windowed.t, ideal_trajectory.t)
     diff = np.rad2deg(np.abs(windowed.q - ideal_trajectory.q))[:, ROTATION_INDICES]
@@ -147,16 +169,20 @@ def test_batch_beats_ekf_fs_on_a_short_paper2021_session():
 def test_marginal_covariances_match_gtsam_marginals(ideal_session):
     """The top-down Bayes-tree recovery gives GTSAM's own marginals (to rounding)."""
     import gtsam
-    from gaitsam.factors import keys
+    from gaitsam.factors import adapter, keys
 
-    from gaitsam.estimators.graph import GraphBuilder
-    from gaitsam.estimators.smoother import levenberg_marquardt, q_marginal_covariances
+    from gaitsam.estimators.lm import levenberg_marquardt
+    from gaitsam.estimators.marginals import q_marginal_covariances
+    from gaitsam.estimators.problem import offline_problem
+    from gaitsam.estimators.smoother import build_window
 
-    cfg = SmootherConfig(**IDEAL)
-    builder = GraphBuilder(ideal_session, cfg)
+    problem, data = offline_problem(ideal_session, config())
     k0, k1 = 10, 70
-    window = builder.build(k0, k1, batched_links=True)
-    _, linear, _ = levenberg_marquardt(window.graph, window.values, links=window.links, max_iterations=3)
+    q0, v0 = problem.initial.trajectory(data.nodes.t[k0:k1], k0, k1)
+    window = build_window(problem, k0, k1, q0, v0)
+    _, linear, _ = levenberg_marquardt(
+        window.graph, window.values, batches=adapter.batch(window.residuals), max_iterations=3
+    )
     ours = q_marginal_covariances(linear, k0, k1)
     marginals = gtsam.Marginals(linear, gtsam.VectorValues())
     reference = np.stack([marginals.marginalCovariance(keys.Q(k)) for k in range(k0, k1)])
@@ -165,12 +191,12 @@ def test_marginal_covariances_match_gtsam_marginals(ideal_session):
 
 
 def test_workers_setting_is_validated_and_resolved(monkeypatch):
-    from gaitsam.estimators.smoother import WORKERS_ENV, available_cpus, resolve_workers
+    from gaitsam.estimators.windows import WORKERS_ENV, available_cpus, resolve_workers
 
-    with pytest.raises(ConfigError, match="workers"):
-        SmootherConfig(workers=-1)
-    with pytest.raises(ConfigError, match="workers"):
-        SmootherConfig(workers=1.5)
+    with pytest.raises(ConfigError, match=r"batch\.workers"):
+        config(batch__workers=-1)
+    with pytest.raises(ConfigError, match=r"batch\.workers"):
+        config(batch__workers=1.5)
     monkeypatch.delenv(WORKERS_ENV, raising=False)
     assert resolve_workers(0) == available_cpus()
     assert resolve_workers(3) == 3
@@ -183,11 +209,16 @@ def test_workers_setting_is_validated_and_resolved(monkeypatch):
 
 
 def test_window_layout_covers_the_trial_once():
+    from gaitsam.estimators.windows import window_layout
+
     t = np.arange(3600) / 60.0
-    smoother = BatchSmoother(SmootherConfig())
-    assert smoother._windows(t, 1) == [(0, 3600, 0, 3600)]
+
+    def layout(workers, minimum=20.0, tt=t):
+        return window_layout(tt, 70.0, 4.0, workers, minimum)
+
+    assert layout(1) == [(0, 3600, 0, 3600)]
     for workers in (2, 3):
-        spans = smoother._windows(t, workers)
+        spans = layout(workers)
         assert len(spans) == workers
         kept = np.concatenate([np.arange(keep0, keep1) for _, _, keep0, keep1 in spans])
         assert np.array_equal(kept, np.arange(3600))  # every node kept by exactly one window
@@ -195,16 +226,16 @@ def test_window_layout_covers_the_trial_once():
             assert k0 <= keep0 < keep1 <= k1
             assert t[k1 - 1] - t[k0] <= 60.0 / workers + 4.0 + 1e-9
     # Windows never shorter than min_parallel_window_s: 60 s allows two of 32 s, not five.
-    assert len(BatchSmoother(SmootherConfig(min_parallel_window_s=30.0))._windows(t, 5)) == 2
+    assert len(layout(5, 30.0)) == 2
     # A trial shorter than two minimal windows stays whole.
-    assert len(smoother._windows(t[:1800], 2)) == 1
+    assert len(layout(2, tt=t[:1800])) == 1
 
 
 def test_parallel_windows_give_the_serial_answer(ideal_session):
     """Independent windows: solving them in worker processes changes nothing but the clock."""
-    options = dict(IDEAL, window_s=1.6, window_overlap_s=0.5, min_parallel_window_s=1.2)
-    serial = BatchSmoother(SmootherConfig(**options, workers=1)).estimate(ideal_session)
-    parallel_smoother = BatchSmoother(SmootherConfig(**options, workers=2))
+    options = dict(batch__window_s=1.6, batch__window_overlap_s=0.5, batch__min_parallel_window_s=1.2)
+    serial = BatchSmoother(config(**options, batch__workers=1)).estimate(ideal_session)
+    parallel_smoother = BatchSmoother(config(**options, batch__workers=2))
     parallel = parallel_smoother.estimate(ideal_session)
     assert serial.diagnostics["windows"] == parallel.diagnostics["windows"] == 3
     assert serial.diagnostics["workers"] == 1
@@ -217,53 +248,6 @@ def test_parallel_windows_give_the_serial_answer(ideal_session):
     assert parallel.diagnostics["cpu_time_s"] > 0
 
 
-def test_vectorised_pose_log_and_flip_choice_match_the_scalar_ones():
-    import gtsam
-    from gaitsam.factors import kinematic, marker
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(7)
-    n = 400
-    axis = rng.normal(size=(n, 3))
-    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    # Generic angles, and the special cases of the closed forms: tiny and close to π.
-    angle = np.concatenate(
-        [rng.uniform(0, np.pi, n - 150), rng.uniform(0, 1e-5, 50), np.pi - rng.uniform(0, 2e-3, 100)]
-    )
-    T = np.tile(np.eye(4), (n, 1, 1))
-    T[:, :3, :3] = Rotation.from_rotvec(axis * angle[:, None]).as_matrix()
-    T[:, :3, 3] = rng.normal(size=(n, 3))
-    reference = np.stack([gtsam.Pose3.Logmap(gtsam.Pose3(t)) for t in T])
-    assert np.allclose(marker.pose_logmap(T), reference, rtol=0, atol=1e-6)
-    assert np.allclose(marker.pose_adjoints(T[:3]), [gtsam.Pose3(t).AdjointMap() for t in T[:3]], atol=1e-12)
-    # Its derivative (1/sin θ grows near π, where no link error lives).
-    xi = np.concatenate(
-        [marker.pose_logmap(T[angle < 3.0]), rng.normal(size=(20, 6)) * np.r_[1e-6, 1e-6, 1e-6, 1, 1, 1]]
-    )
-    derivative = np.stack([gtsam.Pose3.LogmapDerivative(x) for x in xi])
-    assert np.allclose(kinematic.pose_logmap_derivative(xi), derivative, rtol=1e-9, atol=1e-8)
-
-    # Flip choice: main, alternative and prediction scattered around each other.
-    def perturb(P, rot_sigma, pos_sigma):
-        out = P.copy()
-        out[:, :3, :3] = Rotation.from_rotvec(rng.normal(scale=rot_sigma, size=(len(P), 3))).as_matrix() @ P[:, :3, :3]
-        out[:, :3, 3] += rng.normal(scale=pos_sigma, size=(len(P), 3))
-        return out
-
-    predicted = T[:200]
-    main = perturb(predicted, 0.3, 0.02)
-    alternative = perturb(predicted, 0.05, 0.005)
-    alternative[::7] = np.nan
-    cov = np.stack([np.diag(rng.uniform(0.5, 2.0, 6) * np.r_[np.full(3, 1e-3), np.full(3, 1e-5)]) for _ in range(200)])
-    for options in ({}, dict(gate=0.0, margin=1.0)):
-        chosen, flipped = marker.choose_ippe_solutions(main, alternative, predicted, np.linalg.inv(cov), **options)
-        for i in range(200):
-            z, f = marker.choose_ippe_solution(main[i], alternative[i], predicted[i], cov[i], **options)
-            assert f == flipped[i]
-            assert np.array_equal(z, chosen[i], equal_nan=True)
-        assert 0 < flipped.sum() < 200
-
-
 def _die_in_worker(span):
     """A worker killed mid-solve (e.g. by the OOM killer); module level, so that it pickles."""
     import os
@@ -272,15 +256,15 @@ def _die_in_worker(span):
 
 
 def test_dead_workers_fall_back_to_the_serial_solve(ideal_session, monkeypatch):
-    import gaitsam.estimators.smoother as smoother_module
+    import gaitsam.estimators.windows as windows
 
-    options = dict(IDEAL, window_s=1.6, window_overlap_s=0.5, min_parallel_window_s=1.2)
-    if not smoother_module._can_fork():
+    options = dict(batch__window_s=1.6, batch__window_overlap_s=0.5, batch__min_parallel_window_s=1.2)
+    if not windows.can_fork():
         pytest.skip("worker processes cannot be forked here")
-    serial = BatchSmoother(SmootherConfig(**options, workers=1)).estimate(ideal_session)
-    monkeypatch.setattr(smoother_module, "_solve_forked_window", _die_in_worker)
+    serial = BatchSmoother(config(**options, batch__workers=1)).estimate(ideal_session)
+    monkeypatch.setattr(windows, "_solve_forked", _die_in_worker)
     with pytest.warns(UserWarning, match="serially"):
-        fallback = BatchSmoother(SmootherConfig(**options, workers=2)).estimate(ideal_session)
+        fallback = BatchSmoother(config(**options, batch__workers=2)).estimate(ideal_session)
     assert fallback.diagnostics["workers"] == 1
     assert np.allclose(fallback.q, serial.q, rtol=0, atol=1e-12)
 
@@ -288,7 +272,7 @@ def test_dead_workers_fall_back_to_the_serial_solve(ideal_session, monkeypatch):
 def test_each_camera_frame_gets_a_node_at_its_own_time():
     # Capture 0: cam1 4 ms after cam0 (paper2021's offset) -> two nodes; capture 1: 1 ms
     # apart -> one node at the mean time; capture 2 unseen -> an interpolated node.
-    from gaitsam.estimators.graph import node_table
+    from gaitsam.estimators.nodes import NodeConfig, node_table
 
     t = [0.0, 0.0, 0.004, 0.0167, 0.0177, 0.050]
     markers = MarkerObservations(
@@ -301,16 +285,16 @@ def test_each_camera_frame_gets_a_node_at_its_own_time():
         position=np.zeros((6, 3)),
         quaternion=np.tile([1.0, 0.0, 0.0, 0.0], (6, 1)),
     )
-    nodes = node_table(markers, merge_tolerance_s=0.002)
+    nodes = node_table(markers, NodeConfig(merge_tolerance_s=0.002))
     np.testing.assert_allclose(nodes.t, [0.0, 0.004, 0.0172, 0.5 * (0.0172 + 0.050), 0.050])
     np.testing.assert_array_equal(nodes.frame, [0, 0, 1, 2, 3])
     assert [sorted(r.tolist()) for r in nodes.rows] == [[0, 1], [2], [3, 4], [], [5]]
     # A tolerance wider than the camera offset puts both cameras of a capture on one node.
-    wide = node_table(markers, merge_tolerance_s=0.005)
+    wide = node_table(markers, NodeConfig(merge_tolerance_s=0.005))
     np.testing.assert_allclose(wide.t, [0.002, 0.0172, 0.5 * (0.0172 + 0.050), 0.050])
     assert [sorted(r.tolist()) for r in wide.rows] == [[0, 1, 2], [3, 4], [], [5]]
-    with pytest.raises(ConfigError, match="node_merge_tolerance_s"):
-        SmootherConfig(node_merge_tolerance_s=0.0005)
+    with pytest.raises(ConfigError, match=r"nodes\.merge_tolerance_s"):
+        NodeConfig(merge_tolerance_s=0.0005)
 
 
 def test_observations_are_moved_to_their_node_time():
@@ -319,38 +303,38 @@ def test_observations_are_moved_to_their_node_time():
     # the true pose there, where before it was a camera offset away.
     import copy
 
-    import gtsam
     from gaitsam.factors import keys
 
-    from gaitsam.estimators.graph import GraphBuilder
+    from gaitsam.estimators.problem import offline_problem
     from gaitsam.sim.config import load_preset
 
     cfg = copy.deepcopy(load_preset("ideal"))
     cfg.cameras[1].start_time = 0.004
     session = sim.Simulator(cfg, seed=4).simulate(2.0)
-    builder = GraphBuilder(session, SmootherConfig(**IDEAL, node_merge_tolerance_s=0.010))
+    problem, data = offline_problem(session, config(nodes__merge_tolerance_s=0.010))
     offset = session.imu_to_camera_offset or 0.0
     spline = CubicSpline(session.truth.t + offset, session.truth.q, axis=0)
-    rows, node_of_row = [], []
-    values = gtsam.Values()
-    for k, node_rows in enumerate(builder.nodes.rows):
-        t_k = builder.nodes.t[k]
-        values.insert(builder.node_values(k, spline(t_k), spline(t_k, 1)))
-        rows += node_rows.tolist()
-        node_of_row += [k] * node_rows.size
-    rows, node_of_row = np.array(rows), np.array(node_of_row)
-    observed = np.stack([builder.imu_pose_candidates(r)[0] for r in rows])
-    shifted = builder.at_node_time(rows, node_of_row, observed, values)
-    truth = np.stack(
-        [values.atPose3(keys.X(str(session.markers.unit[r]), int(k))).matrix() for r, k in zip(rows, node_of_row)]
-    )
+    table = data.rows
+    rows = np.concatenate(data.nodes.rows)
+    node_of_row = np.repeat(np.arange(len(data.nodes)), [r.size for r in data.nodes.rows])
+    truth, velocity = [], []
+    for r, k in zip(rows, node_of_row):
+        t_k = data.nodes.t[k]
+        values = problem.node_values(k, spline(t_k), spline(t_k, 1))
+        u = str(session.markers.unit[r])
+        truth.append(values[keys.X(u, k)].matrix())
+        velocity.append(values[keys.W(u, k)])
+    truth, velocity = np.stack(truth), np.stack(velocity)
+    dt = data.nodes.t[node_of_row] - table.t[rows]
+    observed = table.imu[rows]
+    shifted = table.at_node_time(rows, dt, observed, velocity, table.gyro[rows])
 
     def errors(T):
         dR = np.einsum("nji,njk->nik", T[:, :3, :3], truth[:, :3, :3])
         angle = np.rad2deg(np.arccos(np.clip(0.5 * (np.trace(dR, axis1=1, axis2=2) - 1.0), -1.0, 1.0)))
         return angle, np.linalg.norm(T[:, :3, 3] - truth[:, :3, 3], axis=1)
 
-    moving = np.abs(builder.nodes.t[node_of_row] - session.markers.t[rows]) > 1e-3
+    moving = np.abs(dt) > 1e-3
     assert moving.sum() > 100  # the cameras' frames are 2 ms either side of their node
     angle_before, position_before = errors(observed)
     angle_after, position_after = errors(shifted)
@@ -374,3 +358,62 @@ def test_mean_angle_prior_pull_per_second_does_not_depend_on_the_node_rate():
         mean_angle_sigmas(0.2, [1.0, 1.0], 60.0)
     with pytest.raises(ValueError, match="positive"):
         mean_angle_sigmas(0.2, rel, 0.0)
+
+
+# --------------------------------------------------------------------------- nodes without cameras
+def test_a_camera_outage_still_has_nodes_that_the_imu_bridges(ideal_session):
+    """No camera frame at all for 0.6 s: nodes every 1/60 s through it, the IMU carries the legs."""
+    import copy
+
+    session = copy.copy(ideal_session)
+    m = ideal_session.markers
+    session.markers = m.select(~((m.t >= 1.2) & (m.t < 1.8)))
+    traj = BatchSmoother(config()).estimate(session)
+    gap = (traj.t > 1.2) & (traj.t < 1.8)
+    assert gap.sum() >= 30
+    assert np.max(np.diff(traj.t)) < 0.02
+    truth = truth_at(session, traj.t[gap])
+    err = np.rad2deg(np.abs(traj.q[gap] - truth))[:, ROTATION_INDICES]
+    assert np.all(np.isfinite(err)) and err.mean() < 2.0
+
+
+def test_a_session_without_marker_observations_constructs_and_solves(ideal_session):
+    """IMU, kinematic chain and priors alone: nodes on the IMU's clock and a finite answer.
+    (Without any pose observation the heading and position drift: only the solve is checked.)"""
+    import copy
+
+    session = copy.copy(ideal_session)
+    session.markers = MarkerObservations.empty()
+    session.cameras = {}
+    traj = BatchSmoother(config(camera__refine=False)).estimate(session)
+    imu_t = session.imu["sacrum"].t
+    assert traj.t[0] == pytest.approx(imu_t[0], abs=0.02) and traj.t[-1] == pytest.approx(imu_t[-1], abs=0.02)
+    assert np.all(np.isfinite(traj.q))
+    assert traj.diagnostics["converged"]
+
+
+def test_a_regular_grid_of_nodes(ideal_session, ideal_trajectory):
+    traj = BatchSmoother(config(nodes__grid_hz=50.0)).estimate(ideal_session)
+    np.testing.assert_allclose(np.diff(traj.t), 0.02, atol=1e-9)
+    assert angle_rmsd_deg(traj, ideal_session).mean() < 0.2
+
+
+# --------------------------------------------------------------------------- every family offline
+def test_fourier_periodicity_as_factors_of_the_batch():
+    """fg-fs: phase and coefficients are variables solved in turn with the trajectory."""
+    session = sim.simulate_session("paper2021", duration=6.0, seed=3)
+    fs = make_estimator("fg-fs", overrides={"batch.compute_covariance": False, "camera.refine": False})
+    traj = fs.estimate(session)
+    rmsd = angle_rmsd_deg(traj, session, skip_s=0.5).mean()
+    assert rmsd < 6.0
+    assert traj.diagnostics["converged"]
+    assert sum(w["series_iterations"] for w in fs.windows_) > 0
+
+
+def test_bracelet_and_camera_variables_offline(ideal_session, ideal_trajectory):
+    """On calibrated data the variables stay at their priors and the estimate does not move."""
+    traj = BatchSmoother(
+        config(bracelet__variables=True, camera__variables=True, batch__compute_covariance=False)
+    ).estimate(ideal_session)
+    diff = np.rad2deg(np.abs(traj.q - ideal_trajectory.q))[:, ROTATION_INDICES]
+    assert np.sqrt(np.mean(diff**2)) < 0.2

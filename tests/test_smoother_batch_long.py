@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from gaitsam.conventions import ROTATION_INDICES
-from gaitsam.estimators.smoother import BatchSmoother, SmootherConfig
+from gaitsam.estimators.base import load_config
+from gaitsam.estimators.config import SmootherConfig
+from gaitsam.estimators.smoother import BatchSmoother
 
 sim = pytest.importorskip("gaitsam.sim.simulate", reason="the simulator is needed for behavioural tests")
 
@@ -16,8 +18,10 @@ def test_windowed_long_trial_matches_one_window():
     """A 24 s paper2021 trial in 8 s windows (2 s overlap) agrees with one 24 s solve:
     the hand-over at mid-overlap leaves no step, and memory stays per window."""
     session = sim.simulate_session("paper2021", duration=24.0, seed=6)
-    whole = BatchSmoother(SmootherConfig(window_s=30.0)).estimate(session)
-    windowed = BatchSmoother(SmootherConfig(window_s=8.0, window_overlap_s=2.0)).estimate(session)
+    whole = BatchSmoother(load_config(SmootherConfig, None, {"batch.window_s": 30.0})).estimate(session)
+    windowed = BatchSmoother(
+        load_config(SmootherConfig, None, {"batch.window_s": 8.0, "batch.window_overlap_s": 2.0})
+    ).estimate(session)
     assert windowed.diagnostics["windows"] >= 3
     assert np.array_equal(windowed.t, whole.t)
     diff = np.rad2deg(windowed.q - whole.q)[:, ROTATION_INDICES]
@@ -36,8 +40,8 @@ def test_parallel_split_keeps_the_accuracy_of_one_window():
     from scipy.interpolate import CubicSpline
 
     session = sim.simulate_session("paper2021", duration=45.0, seed=2)
-    whole = BatchSmoother(SmootherConfig(workers=1)).estimate(session)
-    split = BatchSmoother(SmootherConfig(workers=2)).estimate(session)
+    whole = BatchSmoother(load_config(SmootherConfig, None, {"batch.workers": 1})).estimate(session)
+    split = BatchSmoother(load_config(SmootherConfig, None, {"batch.workers": 2})).estimate(session)
     assert whole.diagnostics["windows"] == 1 and split.diagnostics["windows"] == 2
     offset = session.imu_to_camera_offset or 0.0
     truth = CubicSpline(session.truth.t + offset, session.truth.q, axis=0)(whole.t)

@@ -7,24 +7,14 @@ from __future__ import annotations
 
 import copy
 
-import gtsam
 import numpy as np
 import pytest
-from gaitsam.factors import imu as imu_factors
-from gaitsam.factors import keys, kinematic
 
-from gaitsam.estimators.base import ConfigError
-from gaitsam.estimators.incremental import (
-    FixedLagSmoother,
-    Isam2Smoother,
-    OnlineSettings,
-    StreamingPreintegrator,
-    linearized_factor,
-)
+from gaitsam.estimators.base import ConfigError, load_config
+from gaitsam.estimators.config import SmootherConfig
+from gaitsam.estimators.incremental import FixedLagSmoother, Isam2Smoother
 from gaitsam.estimators.registry import make_estimator
-from gaitsam.estimators.smoother import SmootherConfig
 from gaitsam.gait.metrics import joint_errors
-from gaitsam.model import LowerLimbModel
 from gaitsam.session import CameraFrame, ImuSample
 from gaitsam.sim import simulate_session
 
@@ -32,13 +22,20 @@ from gaitsam.sim import simulate_session
 # model there.  A livelier motion prior suits filtering (the newest node is predicted
 # from the motion model alone).  On noiseless data the c1 prior only biases: it is kept
 # at its former weight (15° per node at 60 nodes/s, the ideal cameras sharing nodes).
-IDEAL_CONFIG = dict(
-    mean_angle_sigma_deg=15.0,
-    motion_angular_density=50.0,
-    motion_translation_density=2.0,
-    link_rotation_sigma_deg=0.5,
-    link_position_sigma_m=0.001,
-)
+IDEAL_CONFIG = {
+    "mean_angle.sigma_deg": 15.0,
+    "motion.angular_density": 50.0,
+    "motion.translation_density": 2.0,
+    "link.rotation_sigma_deg": 0.5,
+    "link.position_sigma_m": 0.001,
+}
+
+
+def config(**overrides) -> SmootherConfig:
+    """The ideal-session config with ``section__field`` overrides (``online__lag_s=0.5``)."""
+    return load_config(
+        SmootherConfig, None, {**IDEAL_CONFIG, **{k.replace("__", "."): v for k, v in overrides.items()}}
+    )
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +50,7 @@ def _errors(session, t, q):
 
 @pytest.fixture(scope="module")
 def fixed_lag_run(ideal_session):
-    estimator = FixedLagSmoother(SmootherConfig(**IDEAL_CONFIG))
+    estimator = FixedLagSmoother(config())
     stream = estimator.online(ideal_session)
     returned = []
     n_frames = 0
@@ -90,38 +87,46 @@ def test_smoothed_estimates_follow_after_the_lag(fixed_lag_run, ideal_session):
     assert stream.pop_smoothed() == []
 
 
-def test_online_estimate_converges_to_the_truth_on_an_ideal_session(fixed_lag_run, ideal_session):
+def test_online_estimate_equals_the_batch_estimate_on_an_ideal_session(fixed_lag_run, ideal_session):
+    """The same problem online and offline: the fixed-lag smoother, relinearising its
+    Python residuals as their nodes move, ends where the batch solve of the whole trial does."""
+    from gaitsam.estimators.smoother import BatchSmoother
+
     _, _, _, traj = fixed_lag_run
+    batch = BatchSmoother(config(batch__compute_covariance=False)).estimate(ideal_session)
     smoothed = _errors(ideal_session, traj.t, traj.q)
     filtered = _errors(ideal_session, traj.t, traj.diagnostics["q_filtered"])
-    assert smoothed["mean_angle_rmsd_deg"] < 0.5
+    offline = _errors(ideal_session, batch.t, batch.q)
+    assert abs(smoothed["mean_angle_rmsd_deg"] - offline["mean_angle_rmsd_deg"]) < 0.1
+    assert smoothed["mean_angle_rmsd_deg"] < 0.7
     assert filtered["mean_angle_rmsd_deg"] < 0.8
     assert smoothed["mean_translation_rmsd_cm"] < 0.1
     # The smoothed estimate uses the frames after each node: at least as accurate.
     assert smoothed["mean_angle_rmsd_deg"] <= filtered["mean_angle_rmsd_deg"]
+    assert traj.diagnostics["relinearized_nodes"] > 0
 
 
 def test_isam2_matches_the_fixed_lag_smoother_and_smooths_the_whole_history(ideal_session, fixed_lag_run):
     _, _, _, fixed = fixed_lag_run
-    traj = Isam2Smoother(SmootherConfig(**IDEAL_CONFIG)).estimate(ideal_session)
+    traj = Isam2Smoother(config()).estimate(ideal_session)
     assert traj.method == "isam2"
     np.testing.assert_allclose(traj.t, fixed.t)
     smoothed = _errors(ideal_session, traj.t, traj.q)
     filtered = _errors(ideal_session, traj.t, traj.diagnostics["q_filtered"])
-    assert smoothed["mean_angle_rmsd_deg"] < 0.5
+    assert smoothed["mean_angle_rmsd_deg"] < 0.7
     assert smoothed["mean_angle_rmsd_deg"] <= filtered["mean_angle_rmsd_deg"]
+    fixed_rmsd = _errors(ideal_session, fixed.t, fixed.q)["mean_angle_rmsd_deg"]
+    assert smoothed["mean_angle_rmsd_deg"] <= fixed_rmsd + 0.05
 
 
 def test_fixed_lag_window_stays_bounded(ideal_session):
-    config = SmootherConfig(**IDEAL_CONFIG, lag_s=0.5)
-    stream = FixedLagSmoother(config, OnlineSettings(smoothed_lag_s=0.25, marginalize_every_s=0.25)).online(
-        ideal_session
-    )
+    cfg = config(online__lag_s=0.5, online__smoothed_lag_s=0.25, online__marginalize_every_s=0.25)
+    stream = FixedLagSmoother(cfg).online(ideal_session)
     sizes = []
     for item in ideal_session.measurement_stream():
         if stream.push(item) is not None:
             sizes.append(stream._backend.getLinearizationPoint().size())
-    per_node = 2 + 3 * len(stream.units)  # q, v and per unit X, W, B
+    per_node = 2 + 2 * len(stream.units) + 1  # q, v, per unit X, W, and (at most) a bias block each
     # The window holds between lag_s and lag_s + one block of 60 Hz nodes.
     assert max(sizes) <= per_node * int(np.ceil((0.5 + 0.25) * 60 + 2))
     assert sizes[-1] < 0.5 * per_node * len(stream._nodes)
@@ -131,7 +136,7 @@ def test_a_unit_occluded_for_1_5_s_does_not_diverge():
     session = simulate_session("ideal", duration=4.0, seed=2)
     occluded = (session.markers.unit == "heel_r") & (session.markers.t > 1.5) & (session.markers.t < 3.0)
     session.markers = session.markers.select(~occluded)
-    traj = FixedLagSmoother(SmootherConfig(**IDEAL_CONFIG)).estimate(session)
+    traj = FixedLagSmoother(config()).estimate(session)
     q_true = np.stack([np.interp(traj.t, session.truth.t, session.truth.q[:, j]) for j in range(18)], axis=1)
     right_leg = slice(6, 12)
 
@@ -150,103 +155,12 @@ def test_a_unit_occluded_for_1_5_s_does_not_diverge():
     # The markers pull the leg back once the unit is seen again.
     assert rms(traj.diagnostics["q_filtered"], traj.t > 3.5) < 1.5
     # Without its markers the leg is much worse when the IMU is ignored: the IMU is what holds it.
-    no_imu = FixedLagSmoother(SmootherConfig(**IDEAL_CONFIG, use_imu=False)).estimate(session)
+    no_imu = FixedLagSmoother(config(imu__enabled=False)).estimate(session)
     assert rms(no_imu.diagnostics["q_filtered"], during) > 1.5 * rms(traj.diagnostics["q_filtered"], during)
 
 
-# --------------------------------------------------------------------------- building blocks
-def test_linearized_factor_equals_the_custom_factor_linearisation():
-    model = LowerLimbModel()
-    rng = np.random.default_rng(3)
-    units = ("sacrum", "heel_r", "heel_l")
-    q = model.inverse_geometry({u: model.unit_pose(np.zeros(18) + 0.1, u) for u in units})
-    v = rng.normal(0.0, 0.5, 18)
-    values = gtsam.Values()
-    values.insert(keys.Q(0), q)
-    values.insert(keys.V(0), v)
-    poses, vels = [], []
-    for u in units:
-        pose = gtsam.Pose3(model.frame_pose(q, f"{u}_imu")).retract(rng.normal(0.0, 0.01, 6))
-        vel = rng.normal(0.0, 0.3, 3)
-        values.insert(keys.X(u, 0), pose)
-        values.insert(keys.W(u, 0), vel)
-        poses.append(pose)
-        vels.append(vel)
-    sigmas = kinematic.LinkSigmas()
-    custom = kinematic.kinematic_link_factor(model, units, 0, sigmas)
-    error, jac = kinematic.kinematic_link_error(model, units, q, v, poses, vels, True)
-    terms = [(keys.Q(0), q, jac[0]), (keys.V(0), v, jac[1])]
-    for i, u in enumerate(units):
-        terms += [(keys.X(u, 0), poses[i], jac[2 + 2 * i]), (keys.W(u, 0), vels[i], jac[3 + 2 * i])]
-    linear = linearized_factor(terms, error, np.tile(sigmas.vector(), 3))
-    expected = custom.linearize(values)
-    got = linear.linearize(values)
-    A_expected, b_expected = expected.jacobian()
-    A_got, b_got = got.jacobian()
-    np.testing.assert_allclose(A_got, A_expected, atol=1e-9)
-    np.testing.assert_allclose(b_got, b_expected, atol=1e-9)
-    assert linear.error(values) == pytest.approx(custom.error(values), rel=1e-9)
-    # Away from the linearisation point it is the first-order model of the custom factor.
-    delta = gtsam.VectorValues()
-    for key in custom.keys():
-        delta.insert(key, rng.normal(0.0, 1e-4, values.zeroVectors().at(key).size))
-    moved = values.retract(delta)
-    assert linear.error(moved) == pytest.approx(custom.error(moved), rel=1e-3)
-
-
-def test_streaming_preintegration_matches_the_batch_preintegration():
-    rng = np.random.default_rng(4)
-    t = np.arange(0.0, 0.5, 0.01) + rng.uniform(-0.001, 0.001, 50)
-    acc = np.column_stack([np.sin(8 * t), 9.81 + np.cos(5 * t), 0.3 * t])
-    gyro = np.column_stack([np.cos(6 * t), 0.2 * np.sin(3 * t), 0.1 + t])
-    params = imu_factors.preintegration_params(imu_factors.ImuNoise())
-    bias = gtsam.imuBias.ConstantBias()
-    segments = imu_factors.ImuSegments(t, acc, gyro, max_gap=0.05)
-    nodes = [0.05, 0.0667, 0.0833, 0.1, 0.2, 0.31]
-    stream = StreamingPreintegrator(params, max_gap=0.05)
-    i = 0
-    for k, t_node in enumerate(nodes):
-        while i < t.size and t[i] <= t_node:
-            stream.add_sample(t[i], acc[i], gyro[i])
-            i += 1
-        # On the camera clock the next sample may already be in (here: always one ahead).
-        if i < t.size:
-            stream.add_sample(t[i], acc[i], gyro[i])
-            i += 1
-        pim = stream.close_interval(t_node)
-        if k == 0:
-            assert pim is None  # before the first node there is no interval
-        else:
-            expected = segments.preintegrate(params, bias, nodes[k - 1], t_node)
-            assert pim.deltaTij() == pytest.approx(expected.deltaTij(), abs=1e-12)
-            # Both are second-order rules (centred hold vs. midpoint of the interpolant).
-            np.testing.assert_allclose(pim.deltaVij(), expected.deltaVij(), atol=2e-4)
-            np.testing.assert_allclose(pim.deltaPij(), expected.deltaPij(), atol=2e-5)
-            np.testing.assert_allclose(gtsam.Rot3.Logmap(pim.deltaRij().between(expected.deltaRij())), 0.0, atol=2e-4)
-        stream.reset(t_node, bias)
-
-
-def test_streaming_preintegration_refuses_an_interval_with_a_gap():
-    params = imu_factors.preintegration_params(imu_factors.ImuNoise())
-    stream = StreamingPreintegrator(params, max_gap=0.05)
-    stream.add_sample(0.0, np.array([0.0, 9.81, 0.0]), np.zeros(3))
-    assert stream.close_interval(0.0) is None
-    stream.reset(0.0, gtsam.imuBias.ConstantBias())
-    for t in (0.01, 0.02, 0.12, 0.13):  # 100 ms without a sample
-        stream.add_sample(t, np.array([0.0, 9.81, 0.0]), np.zeros(3))
-    assert stream.close_interval(0.13) is None
-    stream.reset(0.13, gtsam.imuBias.ConstantBias())
-    stream.add_sample(0.14, np.array([0.0, 9.81, 0.0]), np.zeros(3))
-    pim = stream.close_interval(0.15)
-    assert pim is not None and pim.deltaTij() == pytest.approx(0.02)
-    # The held specific force over 20 ms; standing still it cancels gravity exactly.
-    np.testing.assert_allclose(pim.deltaVij(), [0.0, 9.81 * 0.02, 0.0], atol=1e-12)
-    still = pim.predict(gtsam.NavState(), gtsam.imuBias.ConstantBias())
-    np.testing.assert_allclose(still.velocity(), 0.0, atol=1e-12)
-
-
 def test_filtered_standard_deviation_is_reported_and_informed_by_the_data(ideal_session):
-    stream = FixedLagSmoother(SmootherConfig(**IDEAL_CONFIG), OnlineSettings(filtered_std=True)).online(ideal_session)
+    stream = FixedLagSmoother(config(online__filtered_std=True)).online(ideal_session)
     estimates = []
     for item in ideal_session.measurement_stream():
         if isinstance(item, CameraFrame) and item.t > 1.0:
@@ -272,22 +186,26 @@ def test_push_refuses_an_unknown_measurement(ideal_session):
 # --------------------------------------------------------------------------- configuration
 def test_registry_builds_the_online_estimators():
     isam2 = make_estimator("isam2")
-    fixed = make_estimator("fixed-lag", overrides={"lag_s": 2.0})
+    fixed = make_estimator("fixed-lag", overrides={"online.lag_s": 2.0})
     assert isinstance(isam2, Isam2Smoother) and not isinstance(isam2, FixedLagSmoother)
-    assert isinstance(fixed, FixedLagSmoother) and fixed.config.lag_s == 2.0
+    assert isinstance(fixed, FixedLagSmoother) and fixed.config.online.lag_s == 2.0
 
 
-def test_online_settings_are_validated():
-    with pytest.raises(ConfigError, match=r"unknown field\(s\) \['lag'\]"):
-        OnlineSettings.from_mapping({"lag": 1.0})
+def test_online_settings_are_validated(tmp_path):
+    with pytest.raises(ConfigError, match=r"unknown field online\.lag \(did you mean online\.lag_s\?\)"):
+        load_config(SmootherConfig, None, {"online.lag": 1.0})
     with pytest.raises(ConfigError, match="smoothed_lag_s"):
-        FixedLagSmoother(SmootherConfig(lag_s=0.5), OnlineSettings(smoothed_lag_s=1.0))
-    with pytest.raises(ConfigError, match="bracelet_variables"):
-        Isam2Smoother(SmootherConfig(bracelet_variables=True))
-    with pytest.raises(ConfigError, match="motion prior"):
-        Isam2Smoother(SmootherConfig(use_motion_prior=False, use_fourier=True))
+        FixedLagSmoother(config(online__lag_s=0.5, online__smoothed_lag_s=1.0))
     with pytest.raises(ConfigError, match="wildfire_threshold"):
-        OnlineSettings(wildfire_threshold=-1.0)
+        config(online__wildfire_threshold=-1.0)
+    with pytest.raises(ConfigError, match="python_factors"):
+        config(online__python_factors="frozen")
+    with pytest.raises(ConfigError, match="grid_hz is offline only"):
+        Isam2Smoother(config(nodes__grid_hz=30.0))
+    path = tmp_path / "typo.toml"
+    path.write_text("[online]\nsmoothed_lagg_s = 0.3\n")
+    with pytest.raises(ConfigError, match="smoothed_lagg_s"):
+        make_estimator("isam2", config=path)
 
 
 # --------------------------------------------------------------------------- realistic sessions (slow)

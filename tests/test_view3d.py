@@ -13,6 +13,7 @@ import pinocchio as pin
 import pytest
 
 from browser import chromium_or_skip, differs_from_background, screenshot
+from gaitsam import pipeline
 from gaitsam.cli import main as cli
 from gaitsam.conventions import COORDINATE_INDEX, N_DOF
 from gaitsam.model import LowerLimbModel
@@ -24,7 +25,7 @@ from gaitsam.report.scene3d import (
     scene_html,
 )
 from gaitsam.resources import data_path
-from gaitsam.results import RunOptions, write_results
+from gaitsam.results import RunOptions
 from gaitsam.session import Session
 from gaitsam.trajectory import Trajectory
 
@@ -47,7 +48,7 @@ def results_folder(tmp_path_factory):
     cov[:, COORDINATE_INDEX["pelvis_tx"], COORDINATE_INDEX["pelvis_tx"]] = TX_SD**2
     trajectory = Trajectory(t=session.truth.t[keep], q=session.truth.q[keep], q_cov=cov, method="truth")
     out = tmp_path_factory.mktemp("view") / "truth"
-    return write_results(
+    return pipeline.write(
         out, trajectory, session, method="truth", session_folder=folder, options=RunOptions(gait=False)
     )
 

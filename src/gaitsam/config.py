@@ -522,10 +522,56 @@ def config_to_dict(config: Any) -> dict:
     return to_plain(config)
 
 
+# =========================================================================== checks
+# What config sections validate in ``__post_init__`` (ranges, counts, choices), beyond
+# the types :func:`coerce` already enforces; each message names the dotted field.
+def check_positive(name: str, value: Any, *, length: int | None = None, allow_zero: bool = False) -> np.ndarray:
+    """Validate a variance-like scalar or vector; return it as a float array."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a number, got {value!r}") from None
+    if length is not None and arr.size != length:
+        raise ConfigError(f"{name} must have {length} values, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
+    bad = arr < 0 if allow_zero else arr <= 0
+    if np.any(bad):
+        raise ConfigError(f"{name} must be {'non-negative' if allow_zero else 'positive'}, got {value!r}")
+    return arr
+
+
+def check_positive_fields(section: Any, names: tuple[str, ...], prefix: str = "", *, allow_zero: bool = False) -> None:
+    """:func:`check_positive` on each named field of ``section``."""
+    for name in names:
+        check_positive(prefix + name, getattr(section, name), allow_zero=allow_zero)
+
+
+def check_bool(name: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+
+
+def check_count(name: str, value: Any, *, minimum: int = 1) -> None:
+    """An integer of at least ``minimum`` (a bool is not a count)."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ConfigError(f"{name} must be an integer of at least {minimum}, got {value!r}")
+
+
+def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"{name} must be one of {choices}, got {value!r}")
+
+
 __all__ = [
     "CommandLineText",
     "ConfigError",
     "build_config",
+    "check_bool",
+    "check_choice",
+    "check_count",
+    "check_positive",
+    "check_positive_fields",
     "check_toml_value",
     "coerce",
     "config_to_dict",

@@ -22,6 +22,10 @@ altered or truncated afterwards does not count as done either.
 The *input key* is the SHA-256 of the session files' checksums, the method name,
 the config file's content and the overrides: a study skips a pair whose folder is
 complete with the same input key, and reruns it when any input changed.
+
+This module is the folder's format only (write, verify, read): what goes in is
+computed by :mod:`gaitsam.pipeline` (the estimate) and :mod:`gaitsam.gait.trial` (gait
+analysis, comparison with the truth); :mod:`gaitsam.report` reads it back.
 """
 
 from __future__ import annotations
@@ -35,7 +39,6 @@ import json
 import platform
 import subprocess
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,13 +46,13 @@ from typing import Any
 import numpy as np
 
 from gaitsam import __version__
+from gaitsam.config import to_plain
 from gaitsam.io.atomic import (
     atomic_directory,
     atomic_write_text,
     check_replaceable,
     folder_files,
     listed_in_manifest,
-    output_lock,
 )
 from gaitsam.io.opensim import write_coordinates
 from gaitsam.trajectory import Trajectory
@@ -123,20 +126,6 @@ def folder_checksums(folder: str | Path, *, hidden: bool = False) -> dict[str, s
     return out
 
 
-def _canonical(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
-    if isinstance(obj, list | tuple):
-        return [_canonical(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def input_key(
     session_checksums: dict[str, str],
     method: str,
@@ -152,11 +141,11 @@ def input_key(
     output (``skip_s``, online mode).
     """
     doc = {
-        "session": _canonical(session_checksums),
+        "session": to_plain(session_checksums),
         "method": method,
         "config_sha256": file_sha256(config) if config is not None else None,
-        "overrides": _canonical(overrides or {}),
-        "options": _canonical(options or {}),
+        "overrides": to_plain(overrides or {}),
+        "options": to_plain(options or {}),
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
@@ -194,237 +183,8 @@ def estimator_config_dict(estimator: Any) -> dict | None:
     for attr in ("config", "cfg", "config_"):
         cfg = getattr(estimator, attr, None)
         if cfg is not None and dataclasses.is_dataclass(cfg):
-            return _canonical(dataclasses.asdict(cfg))
+            return to_plain(dataclasses.asdict(cfg))
     return None
-
-
-# =========================================================================== gait analysis
-def analyse_gait(
-    trajectory: Trajectory, subject: Any, *, belt_speed: float | None = None, session_name: str = ""
-) -> dict:
-    """Gait events (and strides, GDI, GPS where :mod:`gaitsam.gait` provides them) of a trajectory.
-
-    Sacrum, heel and toe positions come from forward kinematics of the estimated
-    angles, as in the paper (Sec. II.E): events follow Zeni et al. 2008.
-
-    Returns
-    -------
-    dict
-        ``events`` (heel strikes, toe-offs, strides per side, or None), ``strides``
-        (list of row dicts or None), ``gdi`` (dict or None) and ``notes`` (why a part
-        is missing).
-    """
-    from gaitsam.gait.events import GaitEventError, detect_gait_events
-    from gaitsam.model import LowerLimbModel
-
-    out: dict[str, Any] = {"events": None, "strides": None, "gdi": None, "notes": []}
-    model = LowerLimbModel(subject)
-    points = {name: model.point_positions_batch(trajectory.q, name) for name in ("sacrum", "heel_r", "heel_l")}
-    toes = {}
-    for side in ("r", "l"):
-        try:
-            toes[side] = model.point_positions_batch(trajectory.q, f"toe_{side}")
-        except (KeyError, ValueError):
-            pass
-    try:
-        events = detect_gait_events(
-            trajectory.t,
-            {"r": points["heel_r"], "l": points["heel_l"]},
-            points["sacrum"],
-            toes or None,
-            belt_speed=belt_speed,
-        )
-    except GaitEventError as e:
-        out["notes"].append(f"no gait events: {e}")
-        return out
-    out["notes"].extend(events.notes)
-    out["events"] = {
-        "heel_strikes": {s: v.tolist() for s, v in events.heel_strikes.items()},
-        "toe_offs": {s: v.tolist() for s, v in events.toe_offs.items()},
-        "strides": {s: [list(p) for p in v] for s, v in events.strides.items()},
-        "rejected": {s: [dataclasses.asdict(r) for r in v] for s, v in events.rejected.items()},
-        "overground": bool(events.overground),
-    }
-    out["strides"] = _strides(trajectory, events, points, belt_speed, out["notes"])
-    out["gdi"] = _gdi(trajectory, events, points, toes, session_name, out["notes"])
-    return out
-
-
-def _optional(module: str, notes: list[str]) -> Any | None:
-    try:
-        return importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name != module:
-            raise
-        notes.append(f"{module} is not installed in this version; its outputs are absent")
-        return None
-
-
-def _strides(trajectory, events, points, belt_speed, notes) -> list[dict] | None:
-    strides = _optional("gaitsam.gait.strides", notes)
-    if strides is None:
-        return None
-    from gaitsam.gait.events import progression_directions
-
-    heels = {"r": points["heel_r"], "l": points["heel_l"]}
-    directions, _ = progression_directions(
-        trajectory.t, points["sacrum"], points["heel_r"], overground=events.overground
-    )
-    if not events.overground and belt_speed is None:
-        try:
-            belt_speed = strides.estimate_belt_speed(
-                trajectory.t, heels["r"], events.heel_strikes["r"], events.toe_offs["r"], directions[0]
-            )
-            notes.append(f"belt speed not in the session; estimated {belt_speed:.3f} m/s from the heel in stance")
-        except strides.StrideError as e:
-            notes.append(f"no stride lengths: {e}")
-            return None
-    try:
-        rows = strides.measure_strides(trajectory.t, heels, events, directions, belt_speed=belt_speed)
-    except strides.StrideError as e:
-        notes.append(f"no strides: {e}")
-        return None
-    return [_canonical(dataclasses.asdict(r)) for r in rows]
-
-
-_GDI_BASIS_CACHE: dict[str, Any] = {}
-
-
-def _gdi_basis(gdi_mod: Any) -> Any:
-    """The shipped GDI basis; when only the controls table ships, built from it once."""
-    if "basis" not in _GDI_BASIS_CACHE:
-        try:
-            basis = gdi_mod.GdiBasis.load()
-        except FileNotFoundError:
-            from gaitsam.gait.stride_table import read_stride_table
-
-            controls = Path(gdi_mod.DEFAULT_BASIS_PATH).with_name("fukuchi2018_controls_gdi9_strides.csv")
-            basis = gdi_mod.build_gdi_basis(read_stride_table(controls), source=f"{controls.name} (Fukuchi 2018)")
-        _GDI_BASIS_CACHE["basis"] = basis
-    return _GDI_BASIS_CACHE["basis"]
-
-
-def stride_kinematics(trajectory: Trajectory, events: Any, points: dict, toes: dict, session: str) -> list:
-    """The 9 GDI/GPS variables of every accepted stride, cycle-normalised (101 points, deg)."""
-    from gaitsam.gait.events import progression_directions
-    from gaitsam.gait.normalise import normalise_cycle
-    from gaitsam.gait.stride_table import StrideKinematics
-    from gaitsam.gait.variables import foot_progression_angle, gait_variables_from_coordinates
-
-    directions, _ = progression_directions(
-        trajectory.t, points["sacrum"], points["heel_r"], overground=events.overground
-    )
-    out = []
-    for side in ("r", "l"):
-        if side not in toes:
-            continue
-        fpa = foot_progression_angle(points[f"heel_{side}"], toes[side], directions, side)
-        for k, (a, b) in enumerate(events.strides.get(side, [])):
-            q_cycle = normalise_cycle(trajectory.t, trajectory.q, a, b)
-            fpa_cycle = normalise_cycle(trajectory.t, fpa, a, b)
-            variables = gait_variables_from_coordinates(q_cycle, side, fpa_cycle)
-            out.append(StrideKinematics(session=session, side=side, stride=str(k), variables=variables))
-    return out
-
-
-def _gdi(trajectory, events, points, toes, session_name, notes) -> dict | None:
-    gdi_mod = _optional("gaitsam.gait.gdi", notes)
-    gps_mod = _optional("gaitsam.gait.gps", notes)
-    if gdi_mod is None:
-        return None
-    if not toes:
-        notes.append("no toe landmarks in the model: foot progression, GDI and GPS are absent")
-        return None
-    strides = stride_kinematics(trajectory, events, points, toes, session_name)
-    if not strides:
-        notes.append("no accepted strides: GDI and GPS are absent")
-        return None
-    try:
-        basis = _gdi_basis(gdi_mod)
-    except (FileNotFoundError, ValueError) as e:
-        notes.append(f"no GDI basis: {e}")
-        return None
-    scores = np.asarray(gdi_mod.gait_deviation_index(strides, basis), dtype=float)
-    out: dict[str, Any] = {"basis": basis.source, "n_controls": basis.n_controls}
-    for side in ("r", "l"):
-        sel = np.array([s.side == side for s in strides])
-        if sel.any():
-            x = scores[sel]
-            out[side] = {
-                "gdi": float(x.mean()),
-                "sd": float(x.std(ddof=1)) if x.size > 1 else None,
-                "n_strides": int(x.size),
-                "per_stride": x.tolist(),
-            }
-    if gps_mod is not None:
-        try:
-            normative = gps_mod.load_schwartz2008()
-        except (FileNotFoundError, ValueError) as e:
-            notes.append(f"no GPS: {e}")
-        else:
-            rows = gps_mod.score_strides(strides, normative)
-            gps = {"normative": normative.name}
-            for side in ("r", "l"):
-                sel = [r["gps"] for r in rows if r["side"] == side]
-                if sel:
-                    gps[side] = float(np.mean(sel))
-            overall = gps_mod.session_overall_gps(rows)
-            gps["overall"] = overall.get(session_name)
-            gps["gvs"] = {
-                side: {v: float(np.mean([r["gvs"][v] for r in rows if r["side"] == side])) for v in rows[0]["gvs"]}
-                for side in ("r", "l")
-                if any(r["side"] == side for r in rows)
-            }
-            out["gps"] = gps
-    return out
-
-
-# =========================================================================== metrics
-def truth_metrics(trajectory: Trajectory, truth: Any, *, skip_s: float = DEFAULT_SKIP_S) -> dict:
-    """Per-DoF RMSD and CC against the session truth (cm, deg), and Table I's rows."""
-    from gaitsam.gait.metrics import joint_errors, paper_table_rows
-
-    errors = joint_errors(trajectory.t, trajectory.q, truth.t, truth.q, skip_s=skip_s)
-    return {"skip_s": skip_s, "joint_errors": errors, "table_i_rows": paper_table_rows(errors)}
-
-
-STRIDE_MATCH_TOLERANCE_S = 0.2
-"""Two strides are the same stride when both their heel strikes are this close (s)."""
-
-
-def stride_errors(estimated: list[dict] | None, reference: list[dict] | None) -> dict | None:
-    """Stride-length RMSD/NRMSD of the estimate's strides matched to the truth's (Table II).
-
-    A stride of the estimate is matched to the truth's stride of the same side whose
-    two heel strikes are both within :data:`STRIDE_MATCH_TOLERANCE_S`; strides
-    without a match (missed or spurious events) are counted, not compared.
-    """
-    from gaitsam.gait.metrics import stride_length_errors
-
-    if not estimated or not reference:
-        return None
-    out = {}
-    for side in ("r", "l"):
-        est = [r for r in estimated if r.get("side") == side and np.isfinite(r.get("stride_length_m", np.nan))]
-        ref = [r for r in reference if r.get("side") == side and np.isfinite(r.get("stride_length_m", np.nan))]
-        if not est or not ref:
-            continue
-        starts = np.array([r["heel_strike_s"] for r in ref])
-        ends = np.array([r["next_heel_strike_s"] for r in ref])
-        pairs = []
-        for r in est:
-            gap = np.maximum(np.abs(starts - r["heel_strike_s"]), np.abs(ends - r["next_heel_strike_s"]))
-            k = int(np.argmin(gap))
-            if gap[k] <= STRIDE_MATCH_TOLERANCE_S:
-                pairs.append((r["stride_length_m"], ref[k]["stride_length_m"]))
-        entry: dict[str, Any] = {"n_estimated": len(est), "n_reference": len(ref), "n_matched": len(pairs)}
-        if pairs:
-            e, g = np.array(pairs).T
-            entry.update(stride_length_errors(e, g))
-        else:
-            entry["n_strides"] = 0
-        out[side] = entry
-    return out or None
 
 
 # =========================================================================== writing
@@ -443,15 +203,17 @@ class RunOptions:
 def write_results(
     folder: str | Path,
     trajectory: Trajectory,
-    session: Any,
     *,
     method: str,
+    session_name: str = "",
     session_folder: str | Path | None = None,
     config: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
     estimator_config: dict | None = None,
     options: RunOptions | None = None,
     diagnostics: dict | None = None,
+    gait: dict | None = None,
+    metrics: dict | None = None,
 ) -> Path:
     """Write one complete results folder atomically and return its path.
 
@@ -461,10 +223,9 @@ def write_results(
         The results folder (replaced as a whole when it exists).
     trajectory : Trajectory
         The estimate.
-    session : Session
-        The session it was estimated from; its truth (if any) gives ``metrics.json``.
     method : str
         Registry name of the estimator.
+    session_name : str
     session_folder : path, optional
         Where the session was read from; its files' SHA-256 go into the provenance
         and the input key.
@@ -474,16 +235,17 @@ def write_results(
     diagnostics : dict
         Run-level diagnostics (wall time, online latency statistics) added to the
         trajectory's own scalar diagnostics.
+    gait : dict, optional
+        :func:`gaitsam.gait.trial.analyse_gait` of the trajectory (events, strides,
+        GDI and notes); None when gait analysis was off.
+    metrics : dict, optional
+        The comparison with the session's truth (``metrics.json``), when it has one.
     """
     folder = Path(folder)
     options = options or RunOptions()
     checksums = folder_checksums(session_folder) if session_folder is not None else {}
     key = input_key(checksums, method, config=config, overrides=overrides, options=options.as_dict())
-    gait = (
-        analyse_gait(trajectory, session.subject, belt_speed=session.belt_speed, session_name=session.name)
-        if options.gait
-        else {"events": None, "strides": None, "gdi": None, "notes": ["gait analysis switched off"]}
-    )
+    gait = gait or {"events": None, "strides": None, "gdi": None, "notes": ["gait analysis switched off"]}
 
     diag = {k: v for k, v in trajectory.diagnostics.items() if not isinstance(v, np.ndarray)}
     diag["arrays"] = {k: list(np.shape(v)) for k, v in trajectory.diagnostics.items() if isinstance(v, np.ndarray)}
@@ -494,19 +256,6 @@ def write_results(
     diag["gait_notes"] = gait["notes"]
     diag.update(diagnostics or {})
 
-    metrics = None
-    if getattr(session, "truth", None) is not None and len(trajectory) >= 2:
-        metrics = truth_metrics(trajectory, session.truth, skip_s=options.skip_s)
-        if options.gait:
-            truth_traj = Trajectory(t=session.truth.t, q=session.truth.q, method="truth")
-            truth_subject = session.truth.subject if session.truth.subject is not None else session.subject
-            truth_gait = analyse_gait(
-                truth_traj, truth_subject, belt_speed=session.belt_speed, session_name=session.name
-            )
-            metrics["stride_lengths"] = stride_errors(gait["strides"], truth_gait["strides"])
-            metrics["truth_gdi"] = truth_gait["gdi"]
-            metrics["truth_events"] = truth_gait["events"]
-
     provenance = {
         "gaitsam_version": __version__,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
@@ -514,7 +263,7 @@ def write_results(
         "method": method,
         "config_file": str(config) if config is not None else None,
         "config_file_text": Path(config).read_text(encoding="utf-8") if config is not None else None,
-        "overrides": _canonical(overrides or {}),
+        "overrides": to_plain(overrides or {}),
         "config": estimator_config,
         "options": options.as_dict(),
         "python": sys.version.split()[0],
@@ -523,7 +272,7 @@ def write_results(
         "git_revision": git_revision(),
         "inputs": {
             "session_folder": str(Path(session_folder).resolve()) if session_folder is not None else None,
-            "session_name": getattr(session, "name", ""),
+            "session_name": session_name,
             "files_sha256": checksums,
         },
         "input_key": key,
@@ -685,60 +434,10 @@ def pair_input_key(
     overrides: dict[str, Any] | None = None,
     options: RunOptions | None = None,
 ) -> str:
-    """The input key :func:`run_session` would record, computed without running."""
+    """The input key :func:`gaitsam.pipeline.run_session` would record, computed without running."""
     options = options or RunOptions()
     return input_key(
         folder_checksums(session_folder), method, config=config, overrides=overrides, options=options.as_dict()
-    )
-
-
-def run_session(
-    session_folder: str | Path,
-    method: str,
-    out: str | Path,
-    *,
-    config: str | Path | None = None,
-    overrides: dict[str, Any] | None = None,
-    options: RunOptions | None = None,
-) -> Path:
-    """Load a session folder, estimate it with ``method`` offline and write ``out``.
-
-    This is ``gaitsam run`` without the command line, and what every study pair does.
-    """
-    # One writer per results folder, refused before any work when it is not gaitsam's.
-    with output_lock(out, what="results folder"):
-        check_results_destination(out)
-        return _run_session(session_folder, method, out, config=config, overrides=overrides, options=options)
-
-
-def _run_session(session_folder, method, out, *, config, overrides, options) -> Path:
-    from gaitsam.estimators.registry import make_estimator
-    from gaitsam.session import Session
-
-    session = Session.load(session_folder)
-    estimator = make_estimator(method, config, overrides)
-    wall = time.perf_counter()
-    cpu = time.process_time()
-    trajectory = estimator.estimate(session)
-    timings = {
-        "wall_time_s": time.perf_counter() - wall,
-        "cpu_time_s": time.process_time() - cpu,
-    }
-    span = float(trajectory.t[-1] - trajectory.t[0]) if len(trajectory) > 1 else 0.0
-    timings["real_time_factor"] = span / timings["wall_time_s"] if timings["wall_time_s"] > 0 else None
-    if not trajectory.method:
-        trajectory.method = method
-    return write_results(
-        out,
-        trajectory,
-        session,
-        method=method,
-        session_folder=session_folder,
-        config=config,
-        overrides=overrides,
-        estimator_config=estimator_config_dict(estimator),
-        options=options,
-        diagnostics={"timings": timings},
     )
 
 
@@ -747,14 +446,11 @@ __all__ = [
     "ResultsError",
     "RunOptions",
     "RunResults",
-    "analyse_gait",
     "check_results_destination",
     "file_sha256",
     "folder_checksums",
     "input_key",
     "pair_input_key",
-    "run_session",
-    "truth_metrics",
     "verify_results",
     "write_results",
 ]

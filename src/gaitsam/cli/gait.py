@@ -185,8 +185,9 @@ def _run_strides_kinematics(path: Path) -> list:
     """
     from types import SimpleNamespace
 
+    from gaitsam.gait.trial import stride_kinematics
     from gaitsam.model import LowerLimbModel
-    from gaitsam.results import ResultsError, RunResults, stride_kinematics
+    from gaitsam.results import ResultsError, RunResults
 
     folder = path.resolve().parent
     try:

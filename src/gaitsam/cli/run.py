@@ -10,30 +10,21 @@ Online, as if live (the lab)::
     gaitsam run data/sample/walk --method ekf-ca --follow --as-fast-as-possible
 
 ``--follow`` feeds :meth:`Session.measurement_stream` one measurement at a time to
-the estimator's online form, prints the current estimate about once per second of
-session time, and at the end the per-measurement latency statistics (median, p95,
-p99, max) and the real-time factor; they are also stored in ``diagnostics.json``.
+the estimator's online form (:func:`gaitsam.pipeline.follow`), prints the current
+estimate about once per second of session time, and at the end the per-measurement
+latency statistics (median, p95, p99, max) and the real-time factor; they are also
+stored in ``diagnostics.json``.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from gaitsam.cli import CliError
-
-SHOWN_COORDINATES: tuple[tuple[str, str], ...] = (
-    ("hip_flexion_r", "hip flex R"),
-    ("knee_angle_r", "knee flex R"),
-    ("hip_flexion_l", "hip flex L"),
-    ("knee_angle_l", "knee flex L"),
-)
-"""What ``--follow`` prints live, in clinical signs (knee flexion positive)."""
+from gaitsam.estimators.base import Estimator
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -91,103 +82,10 @@ def parse_overrides(items: list[str], method: str | None = None) -> dict[str, An
     return method_overrides(method, assignments)
 
 
-def latency_statistics(latencies_s: np.ndarray) -> dict:
-    """Median, p95, p99 and max of per-measurement latencies, in milliseconds."""
-    x = np.asarray(latencies_s, dtype=float) * 1e3
-    if x.size == 0:
-        return {"n": 0}
-    return {
-        "n": int(x.size),
-        "median_ms": float(np.median(x)),
-        "p95_ms": float(np.percentile(x, 95)),
-        "p99_ms": float(np.percentile(x, 99)),
-        "max_ms": float(x.max()),
-        "mean_ms": float(x.mean()),
-    }
-
-
-def follow(session: Any, estimator: Any, *, paced: bool, out=None, quiet: bool = False) -> tuple[Any, dict]:
-    """Feed ``session`` to ``estimator.online`` one measurement at a time.
-
-    Returns the finished trajectory and the run diagnostics (latencies, lateness).
-    Ctrl-C stops the feed; what was estimated until then is finished and returned.
-    """
-    from gaitsam.conventions import COORDINATE_INDEX, coordinates_to_display, opensim_to_clinical
-
-    out = out or sys.stdout
-    online = estimator.online(session)
-    latencies: list[float] = []
-    estimate_latencies: list[float] = []
-    lateness: list[float] = []
-    n_estimates = 0
-    t0_session = None
-    wall0 = time.perf_counter()
-    next_print = 0.0
-    interrupted = False
-    try:
-        for item in session.measurement_stream():
-            if t0_session is None:
-                t0_session = item.t
-                wall0 = time.perf_counter()
-            if paced:
-                due = wall0 + (item.t - t0_session)
-                wait = due - time.perf_counter()
-                if wait > 0:
-                    time.sleep(wait)
-                else:
-                    lateness.append(-wait)
-            start = time.perf_counter()
-            estimate = online.push(item)
-            latencies.append(time.perf_counter() - start)
-            if estimate is not None:
-                n_estimates += 1
-                estimate_latencies.append(latencies[-1])
-                if not quiet and item.t - t0_session >= next_print:
-                    next_print += 1.0
-                    shown = coordinates_to_display(opensim_to_clinical(np.asarray(estimate.q)))
-                    parts = [f"{label} {shown[COORDINATE_INDEX[c]]:6.1f}°" for c, label in SHOWN_COORDINATES]
-                    recent = latency_statistics(np.array(estimate_latencies[-200:]))
-                    print(
-                        f"t = {estimate.t:7.2f} s  " + "  ".join(parts) + f"  | p95 latency {recent['p95_ms']:.1f} ms",
-                        file=out,
-                        flush=True,
-                    )
-    except KeyboardInterrupt:
-        # Ctrl-C ends the live session: keep and write what was estimated so far.
-        interrupted = True
-        print("stopped by Ctrl-C: finishing with the measurements received so far", file=out, flush=True)
-    wall = time.perf_counter() - wall0
-    trajectory = online.finish()
-    span = float(trajectory.t[-1] - trajectory.t[0]) if len(trajectory) > 1 else 0.0
-    diag = {
-        "online": {
-            "paced": paced,
-            "interrupted": interrupted,
-            "measurements": len(latencies),
-            "estimates": n_estimates,
-            "latency": latency_statistics(np.array(latencies)),
-            "estimate_latency": latency_statistics(np.array(estimate_latencies)),
-            "late_measurements": len(lateness),
-            "max_lateness_ms": float(max(lateness) * 1e3) if lateness else 0.0,
-            "wall_time_s": wall,
-            "real_time_factor": span / wall if wall > 0 else None,
-        }
-    }
-    return trajectory, diag
-
-
 def main(args: argparse.Namespace) -> int:
     from gaitsam.estimators.registry import make_estimator
-    from gaitsam.io.atomic import output_lock
-    from gaitsam.results import (
-        DEFAULT_SKIP_S,
-        RunOptions,
-        check_results_destination,
-        estimator_config_dict,
-        run_session,
-        write_results,
-    )
-    from gaitsam.session import Session
+    from gaitsam.pipeline import run_session
+    from gaitsam.results import DEFAULT_SKIP_S, RunOptions, RunResults, check_results_destination
 
     if args.as_fast_as_possible and not args.follow:
         raise CliError("--as-fast-as-possible only applies with --follow")
@@ -200,57 +98,42 @@ def main(args: argparse.Namespace) -> int:
         args.out = Path("results") / session_folder.resolve().name / args.method
     # Before any work: an --out that is not a gaitsam results folder is never replaced.
     check_results_destination(args.out)
-    if not args.follow:
-        if not args.quiet:
-            print(f"gaitsam run: {args.method} on {session_folder} ...", flush=True)
-        start = time.perf_counter()
-        out = run_session(
-            session_folder, args.method, args.out, config=args.config, overrides=overrides, options=options
-        )
-        if not args.quiet:
-            _print_summary(out, time.perf_counter() - start)
-        print(out)
-        return 0
-
-    with output_lock(args.out, what="results folder"):
-        session = Session.load(session_folder)
+    if args.follow:
         estimator = make_estimator(args.method, args.config, overrides)
-        try:
-            estimator.online(session)
-        except NotImplementedError as e:
-            raise CliError(f"{args.method} has no online form ({e}); use isam2, fixed-lag, ekf-ca or ekf-fs") from None
-        if not args.quiet:
+        if type(estimator).online is Estimator.online:
+            raise CliError(f"{args.method} has no online form; use isam2, fixed-lag, batch, ekf-ca or ekf-fs")
+    if not args.quiet:
+        if args.follow:
             mode = "as fast as possible" if args.as_fast_as_possible else "paced to the timestamps"
             print(f"gaitsam run --follow: {args.method} on {session_folder}, {mode} (Ctrl-C stops)", flush=True)
-        trajectory, diag = follow(session, estimator, paced=not args.as_fast_as_possible, quiet=args.quiet)
-        if not trajectory.method:
-            trajectory.method = args.method
-        out = write_results(
-            args.out,
-            trajectory,
-            session,
-            method=args.method,
-            session_folder=session_folder,
-            config=args.config,
-            overrides=overrides,
-            estimator_config=estimator_config_dict(estimator),
-            options=options,
-            diagnostics=diag,
-        )
-    online = diag["online"]
-    for what, key in (("per measurement", "latency"), ("per estimate", "estimate_latency")):
-        lat = online[key]
-        if lat["n"]:
-            print(
-                f"latency {what} ({lat['n']}): median {lat['median_ms']:.2f} ms, p95 {lat['p95_ms']:.2f} ms, "
-                f"p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms"
-            )
-    print(
-        f"real-time factor {online['real_time_factor']:.1f}×"
-        + (f"; {online['late_measurements']} measurements arrived late" if online["paced"] else "")
+        else:
+            print(f"gaitsam run: {args.method} on {session_folder} ...", flush=True)
+    start = time.perf_counter()
+    out = run_session(
+        session_folder,
+        args.method,
+        args.out,
+        config=args.config,
+        overrides=overrides,
+        options=options,
+        paced=not args.as_fast_as_possible,
+        quiet=args.quiet,
     )
+    if args.follow:
+        online = RunResults.load(out).diagnostics["online"]
+        for what, key in (("per measurement", "latency"), ("per estimate", "estimate_latency")):
+            lat = online[key]
+            if lat["n"]:
+                print(
+                    f"latency {what} ({lat['n']}): median {lat['median_ms']:.2f} ms, p95 {lat['p95_ms']:.2f} ms, "
+                    f"p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms"
+                )
+        print(
+            f"real-time factor {online['real_time_factor']:.1f}×"
+            + (f"; {online['late_measurements']} measurements arrived late" if online["paced"] else "")
+        )
     if not args.quiet:
-        _print_summary(out, diag["online"]["wall_time_s"])
+        _print_summary(out, time.perf_counter() - start)
     print(out)
     return 0
 

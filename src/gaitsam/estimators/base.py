@@ -9,8 +9,9 @@
   camera frame's marker observations) and returns the current estimate, or None
   when the measurement produced no new state.
 
-Estimators never see the truth (DESIGN.md): they read a Session's subject,
-calibration and sensor streams only.
+Estimators never see the truth: they are given a
+:class:`~gaitsam.session.SessionInput` (a session without its truth: subject,
+calibration and sensor streams), by :mod:`gaitsam.pipeline`.
 """
 
 from __future__ import annotations
@@ -21,24 +22,11 @@ from typing import Any
 
 import numpy as np
 
-# The typed config loader lives in gaitsam.config; re-exported here for the estimators.
-from gaitsam.config import ConfigError, load_config
+# The typed config loader and its checks live in gaitsam.config; re-exported here for the estimators.
+from gaitsam.config import ConfigError, check_positive, load_config
 from gaitsam.trajectory import Trajectory
 
 __all__ = ["ConfigError", "Estimate", "Estimator", "OnlineEstimator", "check_positive", "load_config"]
-
-
-def check_positive(name: str, value: Any, *, length: int | None = None, allow_zero: bool = False) -> np.ndarray:
-    """Validate a variance-like scalar or vector; return it as a float array."""
-    arr = np.asarray(value, dtype=float)
-    if length is not None and arr.size != length:
-        raise ConfigError(f"{name} must have {length} values, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{name} must be finite, got {value!r}")
-    bad = arr < 0 if allow_zero else arr <= 0
-    if np.any(bad):
-        raise ConfigError(f"{name} must be {'non-negative' if allow_zero else 'positive'}, got {value!r}")
-    return arr
 
 
 @dataclass

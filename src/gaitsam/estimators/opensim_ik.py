@@ -90,7 +90,7 @@ class FusedMarkers:
 
 def fuse_marker_positions(session, config: OpenSimIkConfig) -> FusedMarkers:
     """One target per (capture, marker): the cameras' positions fused by inverse covariance."""
-    from gaitsam.factors.marker import marker_covariances
+    from gaitsam.factors.marker import MarkerNoise
     from gaitsam.io.opensim import marker_name
 
     obs = session.markers
@@ -101,15 +101,10 @@ def fuse_marker_positions(session, config: OpenSimIkConfig) -> FusedMarkers:
     for name, T in session.cameras.items():
         if T is not None:
             camera_position[obs.camera == name] = np.asarray(T)[:3, 3]
-    cov = marker_covariances(
-        1.0,
-        config.marker_position_sigma_m,
-        obs.reproj_error,
-        poses,
-        camera_position,
-        reference_reproj_error=config.marker_reference_reproj_px,
-        depth_factor=config.marker_depth_factor,
+    noise = MarkerNoise(
+        1.0, config.marker_position_sigma_m, config.marker_reference_reproj_px, config.marker_depth_factor
     )
+    cov = noise.covariances(obs.reproj_error, poses, camera_position)
     R = poses[:, :3, :3]
     world_cov = np.einsum("nij,njk,nlk->nil", R, cov[:, 3:, 3:], R)  # marker frame -> R0
     information = np.linalg.inv(world_cov)

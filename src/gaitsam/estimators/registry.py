@@ -45,7 +45,7 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
         "gaitsam.estimators.smoother",
         "BatchSmoother",
         "SmootherConfig",
-        None,
+        "batch",
         "factor-graph batch smoother (Levenberg-Marquardt), offline",
     ),
     "batch-fast": EstimatorEntry(
@@ -73,15 +73,15 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
         "gaitsam.estimators.incremental",
         "Isam2Smoother",
         "SmootherConfig",
-        None,
-        "online incremental smoother (iSAM2)",
+        "isam2",
+        "online incremental smoother (iSAM2 over the whole history)",
     ),
     "fixed-lag": EstimatorEntry(
         "gaitsam.estimators.incremental",
         "FixedLagSmoother",
         "SmootherConfig",
-        None,
-        "online fixed-lag smoother (IncrementalFixedLagSmoother)",
+        "fixed-lag",
+        "online fixed-lag smoother (IncrementalFixedLagSmoother), bounded cost",
     ),
     "opensim-ik": EstimatorEntry(
         "gaitsam.estimators.opensim_ik",

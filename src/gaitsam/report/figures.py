@@ -396,8 +396,8 @@ def cycle_curves(trajectory: Any, subject: Any, events: dict) -> dict:
     uncertainty from the covariance (K × 101, or None) and toe-off percentages."""
     from gaitsam.gait.events import GaitEvents
     from gaitsam.gait.normalise import normalise_cycle
+    from gaitsam.gait.trial import stride_kinematics
     from gaitsam.model import LowerLimbModel
-    from gaitsam.results import stride_kinematics
 
     model = LowerLimbModel(subject)
     points = {n: model.point_positions_batch(trajectory.q, n) for n in ("sacrum", "heel_r", "heel_l")}

@@ -313,7 +313,8 @@ def run_pair(pair: Pair, _session_ready: Any = None) -> dict:
     Never raises for a failing estimator: the error is returned and written to
     ``<label>.error.json`` so that one bad pair does not stop the study.
     """
-    from gaitsam.results import RunOptions, run_session
+    from gaitsam.pipeline import run_session
+    from gaitsam.results import RunOptions
 
     _ledger(pair, "start")
     start = time.perf_counter()

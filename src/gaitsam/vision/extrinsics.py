@@ -28,7 +28,7 @@ the residuals are
 
 - the position difference of the corrected poses, whitened by the two observations'
   covariances (depth along each camera's ray is the weakest direction, as in the
-  marker factor, :func:`gaitsam.factors.marker.marker_covariances`);
+  marker factor, :meth:`gaitsam.factors.marker.MarkerNoise.covariances`);
 - the rotation difference, whitened by the two marker rotation noises;
 - the prior ξ_c / σ of each camera's calibration.
 
@@ -48,7 +48,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from gaitsam.conventions import matrix_to_quat, pose_matrix, quat_to_matrix
-from gaitsam.factors.marker import marker_covariances, rotation_logmap
+from gaitsam.factors.geometry import rotation_logmap
+from gaitsam.factors.marker import MarkerConfig, MarkerNoise
 from gaitsam.session import MarkerObservations
 
 
@@ -140,8 +141,8 @@ class ExtrinsicRefinement:
     rotation_sigma_deg, position_sigma_m : float
         Prior on each camera's calibration error (right perturbation, per axis): what
         the floor-marker calibration of :mod:`gaitsam.vision.world` leaves.
-    marker_rotation_sigma_deg, marker_position_sigma_m, depth_factor, reference_reproj_px : float
-        Noise of one marker pose observation, as in the smoother's marker factor.
+    marker_noise : MarkerNoise
+        Noise of one marker pose observation, the smoother's (``MarkerConfig.noise()``).
     max_gap_s : float
         Camera a's two frames around b's time may be at most this far apart.
     max_speed_mps, max_rotation_deg : float
@@ -158,10 +159,7 @@ class ExtrinsicRefinement:
 
     rotation_sigma_deg: float = 0.2
     position_sigma_m: float = 0.002
-    marker_rotation_sigma_deg: float = 3.0
-    marker_position_sigma_m: float = 0.003
-    depth_factor: float = 4.0
-    reference_reproj_px: float = 0.15
+    marker_noise: MarkerNoise = field(default_factory=lambda: MarkerConfig().noise())
     max_gap_s: float = 0.025
     max_speed_mps: float = 2.0
     max_rotation_deg: float = 10.0
@@ -175,13 +173,13 @@ class ExtrinsicRefinement:
         if len(names) < 2:
             raise ExtrinsicRefinementError(
                 f"the marker stream has {len(names)} camera(s) ({', '.join(names) or 'none'}): "
-                "cross-camera refinement needs at least two; turn it off (refine_camera_extrinsics = false)"
+                "cross-camera refinement needs at least two; turn it off ([camera] refine = false)"
             )
         missing = [n for n in names if cameras.get(n) is None]
         if missing:
             raise ExtrinsicRefinementError(
                 f"no calibrated pose for camera(s) {', '.join(missing)}: add w_T_camera to the session's "
-                "[cameras] table (gaitsam vision world) or turn refinement off (refine_camera_extrinsics = false)"
+                "[cameras] table (gaitsam vision world) or turn refinement off ([camera] refine = false)"
             )
         calibrated = {n: np.asarray(cameras[n], dtype=float) for n in names}
         pairs = self.pairs(markers, names, calibrated)
@@ -190,7 +188,7 @@ class ExtrinsicRefinement:
             raise ExtrinsicRefinementError(
                 f"only {m} usable observations of one marker by two cameras at once (need {self.min_pairs}): "
                 "the cameras must see the same markers; check their frame times and fields of view, "
-                "or turn refinement off (refine_camera_extrinsics = false)"
+                "or turn refinement off ([camera] refine = false)"
             )
         n_cam = len(names)
         # Corrections as twists η_c in a frame G at the markers' centroid (R0's axes):
@@ -307,14 +305,10 @@ class ExtrinsicRefinement:
             left, right, b, s, ia, ib = left[keep], right[keep], b[keep], s[keep], ia[keep], ib[keep]
         # Noise of the rows the pairs use only (a fraction of the trial's).
         used, inverse = np.unique(np.concatenate([left, right, b]), return_inverse=True)
-        cov = marker_covariances(
-            np.deg2rad(self.marker_rotation_sigma_deg),
-            self.marker_position_sigma_m,
+        cov = self.marker_noise.covariances(
             markers.reproj_error[used],
             pose_matrix(R_all[used], markers.position[used]),
             np.stack([cameras[str(c)][:3, 3] for c in markers.camera[used]]),
-            reference_reproj_error=self.reference_reproj_px,
-            depth_factor=self.depth_factor,
         )
         # Position covariance back in R0 (marker_covariances gives it in the marker frame).
         R_used = R_all[used]

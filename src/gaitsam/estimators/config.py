@@ -1,0 +1,207 @@
+"""`SmootherConfig`: every switch and weight of the factor-graph smoothers, one section per table.
+
+The batch smoother, ``isam2`` and ``fixed-lag`` read the same config: one section per
+factor family, each defined beside its family in :mod:`gaitsam.factors` (and the
+node layout beside :mod:`gaitsam.estimators.nodes`), plus the two solvers' own
+sections here.  In TOML every section is a table::
+
+    [marker]
+    position_sigma_m = 0.003
+    [motion]
+    enabled = false
+    [fourier]
+    enabled = true
+
+Angles are in degrees and lengths in metres in the config only (the names say so);
+each section converts its values to SI and GTSAM noise once.  The shipped presets
+(``gaitsam/configs/<method>.toml``) are complete, commented examples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from gaitsam.config import ConfigError, check_bool, check_count, check_positive, check_positive_fields
+from gaitsam.estimators.nodes import NodeConfig
+from gaitsam.factors.bracelet import BraceletConfig
+from gaitsam.factors.camera import CameraConfig
+from gaitsam.factors.fourier import FourierConfig
+from gaitsam.factors.imu import ImuConfig
+from gaitsam.factors.kinematic import LinkConfig
+from gaitsam.factors.marker import MarkerConfig
+from gaitsam.factors.priors import KneeLimitConfig, MeanAngleConfig, MotionConfig
+
+
+@dataclass
+class BatchConfig:
+    """``[batch]``: the offline solver (Levenberg–Marquardt over windows, marginals).
+
+    Attributes
+    ----------
+    max_iterations, lambda_initial, lambda_max, relative_tolerance
+        Levenberg–Marquardt (:func:`gaitsam.estimators.lm.levenberg_marquardt`).
+    window_s, window_overlap_s
+        Long trials are solved in windows of at most this length, overlapping by this
+        much (equal windows, handed over at mid-overlap).
+    workers, min_parallel_window_s
+        Windows solved at once in worker processes: 0 means every CPU this process may
+        run on, or ``$GAITSAM_SMOOTHER_WORKERS`` when set; 1 solves serially.  With
+        more than one worker, a trial of at least ``2 × min_parallel_window_s`` is cut
+        into at least as many windows as workers, so the window layout, and with it
+        the estimate to within the windowing difference (hundredths of a degree on
+        paper2021), follows the worker count: set ``workers`` explicitly for the same
+        answer on every machine (:mod:`gaitsam.estimators.windows`).
+    compute_covariance
+        Marginal covariance of q per node (``Trajectory.q_cov``).
+    """
+
+    max_iterations: int = 30
+    lambda_initial: float = 1e-3
+    lambda_max: float = 1e6
+    relative_tolerance: float = 1e-3
+    window_s: float = 70.0
+    window_overlap_s: float = 4.0
+    workers: int = 0
+    min_parallel_window_s: float = 20.0
+    compute_covariance: bool = True
+
+    def __post_init__(self) -> None:
+        check_count("batch.max_iterations", self.max_iterations)
+        check_positive_fields(
+            self, ("lambda_initial", "lambda_max", "relative_tolerance", "window_s", "min_parallel_window_s"), "batch."
+        )
+        check_positive("batch.window_overlap_s", self.window_overlap_s, allow_zero=True)
+        check_count("batch.workers", self.workers, minimum=0)
+        check_bool("batch.compute_covariance", self.compute_covariance)
+        if self.window_overlap_s >= self.window_s / 2:
+            raise ConfigError(
+                f"batch.window_overlap_s ({self.window_overlap_s}) must be less than half of "
+                f"batch.window_s ({self.window_s})"
+            )
+        if self.window_overlap_s >= self.min_parallel_window_s / 2:
+            raise ConfigError(
+                f"batch.window_overlap_s ({self.window_overlap_s}) must be less than half of "
+                f"batch.min_parallel_window_s ({self.min_parallel_window_s})"
+            )
+
+
+PYTHON_FACTOR_FORMS = ("relinearize", "custom")
+
+
+@dataclass
+class OnlineConfig:
+    """``[online]``: the incremental solvers (``isam2``, ``fixed-lag``).
+
+    Attributes
+    ----------
+    lag_s
+        Fixed-lag window (rounded up to whole blocks of ``marginalize_every_s``).
+    smoothed_lag_s
+        Age of a node at which its smoothed estimate is released (``pop_smoothed``);
+        for the fixed-lag smoother at most ``lag_s``.
+    marginalize_every_s
+        Fixed-lag smoother: variables are time-stamped in blocks of this length, so
+        that a whole block is marginalised at once (each marginalisation re-eliminates
+        the window: 11 ms per frame with a 1 s lag when done at every frame).
+    python_factors
+        How the Python residuals (kinematic link, knee limit, Fourier, markers with
+        variable transforms) reach iSAM2: ``relinearize`` linearises them here and
+        swaps the linearisation whenever the estimate moves it by more than
+        ``relinearize_threshold`` (at most every ``relinearize_skip`` frames, within
+        ``relinearize_horizon_s`` of the newest node); ``custom`` hands them over as
+        ``CustomFactor``s, which iSAM2 relinearises itself.
+    relinearize_threshold, relinearize_skip, relinearize_horizon_s
+        When a variable has moved far enough from its linearisation point to be
+        linearised again (per component, rad or m), how often it is checked, and how
+        far back (the swapped residuals).
+    relinearize_builtin
+        Let iSAM2 relinearise the built-in factors (markers, IMU) too, with
+        ``relinearize_threshold`` every ``relinearize_skip`` updates.
+    wildfire_threshold
+        iSAM2's back-substitution stops where the update falls below this.
+    filtered_std
+        Marginal standard deviation of the filtered q (one covariance query per frame).
+    knee_branch_margin_deg
+        The predicted knee of a new node is kept flexed by at least this much (OpenSim
+        knee_angle ≤ −margin), so that the first linearisation cannot cross the
+        straight leg onto the hyperextended mirror branch; None turns the guard off.
+    """
+
+    lag_s: float = 1.0
+    smoothed_lag_s: float = 0.5
+    marginalize_every_s: float = 1.0
+    python_factors: str = "relinearize"
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    relinearize_horizon_s: float = 0.25
+    relinearize_builtin: bool = False
+    wildfire_threshold: float = 0.01
+    filtered_std: bool = False
+    knee_branch_margin_deg: float | None = 2.0
+
+    def __post_init__(self) -> None:
+        check_positive_fields(self, ("lag_s",), "online.")
+        check_positive_fields(
+            self,
+            (
+                "smoothed_lag_s",
+                "marginalize_every_s",
+                "relinearize_threshold",
+                "relinearize_horizon_s",
+                "wildfire_threshold",
+            ),
+            "online.",
+            allow_zero=True,
+        )
+        check_count("online.relinearize_skip", self.relinearize_skip)
+        check_bool("online.filtered_std", self.filtered_std)
+        check_bool("online.relinearize_builtin", self.relinearize_builtin)
+        if self.python_factors not in PYTHON_FACTOR_FORMS:
+            raise ConfigError(
+                f"online.python_factors must be one of {PYTHON_FACTOR_FORMS}, got {self.python_factors!r}"
+            )
+        if self.knee_branch_margin_deg is not None:
+            check_positive("online.knee_branch_margin_deg", self.knee_branch_margin_deg, allow_zero=True)
+
+
+@dataclass
+class SmootherConfig:
+    """Every switch and weight of the factor-graph smoothers (batch and online).
+
+    Loadable from TOML with :func:`gaitsam.estimators.base.load_config`, one table per
+    section; each section's fields are documented on its class.
+
+    Attributes
+    ----------
+    nodes : NodeConfig
+    marker : gaitsam.factors.marker.MarkerConfig
+    bracelet : gaitsam.factors.bracelet.BraceletConfig
+    camera : gaitsam.factors.camera.CameraConfig
+    imu : gaitsam.factors.imu.ImuConfig
+    link : gaitsam.factors.kinematic.LinkConfig
+    mean_angle : gaitsam.factors.priors.MeanAngleConfig
+    knee_limit : gaitsam.factors.priors.KneeLimitConfig
+    motion : gaitsam.factors.priors.MotionConfig
+    fourier : gaitsam.factors.fourier.FourierConfig
+    batch : BatchConfig
+    online : OnlineConfig
+    """
+
+    nodes: NodeConfig = field(default_factory=NodeConfig)
+    marker: MarkerConfig = field(default_factory=MarkerConfig)
+    bracelet: BraceletConfig = field(default_factory=BraceletConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    mean_angle: MeanAngleConfig = field(default_factory=MeanAngleConfig)
+    knee_limit: KneeLimitConfig = field(default_factory=KneeLimitConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    fourier: FourierConfig = field(default_factory=FourierConfig)
+    batch: BatchConfig = field(default_factory=BatchConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+
+    def __post_init__(self) -> None:
+        if not (self.motion.enabled or self.fourier.enabled):
+            raise ConfigError(
+                "enable motion.enabled or fourier.enabled: without either the joint velocities are not defined"
+            )

@@ -1,0 +1,264 @@
+"""Initial values of a batch window: inverse geometry of the observed unit poses (paper Sec. II.D, x̂₀).
+
+Each node's unit poses (the IMU poses its marker observations imply) are solved for
+q by a few damped Gauss–Newton steps warm-started from the previous node
+(:meth:`InitialTrajectory.inverse_geometry`); among several observations of a unit
+the one closest to the previous node's prediction is used, so that an ArUco flip
+does not derail the start.  The frame-wise answer is then smoothed
+(:func:`smooth_trajectory`), which also gives q̇.  Nodes before the first seen one
+hold its estimate; a window without any observation starts from the mean angles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import gtsam
+import numpy as np
+import pinocchio as pin
+
+from gaitsam.conventions import COORDINATE_INDEX, GRAVITY, N_DOF, THETA_M
+from gaitsam.factors import keys
+
+_LOCAL = pin.ReferenceFrame.LOCAL
+_PIN_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
+_KNEES = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"]])
+
+
+def _pose_distance(A: np.ndarray, B: np.ndarray, position_scale: float = 0.05) -> float:
+    """Rotation angle (rad) plus translation in units of ``position_scale`` rad per 5 cm."""
+    dR = A[:3, :3].T @ B[:3, :3]
+    angle = np.arccos(np.clip(0.5 * (np.trace(dR) - 1.0), -1.0, 1.0))
+    return float(angle + np.linalg.norm(A[:3, 3] - B[:3, 3]) / position_scale)
+
+
+def _pose_distances(T: np.ndarray) -> np.ndarray:
+    """:func:`_pose_distance` between every pair of the poses ``T`` (n, 4, 4): (n, n)."""
+    trace = np.einsum("aji,bji->ab", T[:, :3, :3], T[:, :3, :3])
+    angle = np.arccos(np.clip(0.5 * (trace - 1.0), -1.0, 1.0))
+    return angle + np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=2) / 0.05
+
+
+def smooth_trajectory(t: np.ndarray, Q: np.ndarray, window_s: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """Savitzky–Golay smoothing (cubic, ~0.15 s) of a frame-wise trajectory, and its derivative.
+
+    Frame-wise inverse geometry jitters by degrees from frame to frame; finite
+    differences of it would give velocities of hundreds of degrees per second and
+    an initial motion-prior error that costs the optimiser many iterations.
+    """
+    from scipy.signal import savgol_filter
+
+    n = t.size
+    if n < 5:
+        V = np.gradient(Q, t, axis=0) if n > 1 else np.zeros_like(Q)
+        return Q, V
+    dt = float(np.median(np.diff(t)))
+    window = min(n - (1 - n % 2), max(5, round(window_s / dt) | 1))
+    Qs = savgol_filter(Q, window, 3, axis=0, mode="interp")
+    Vs = savgol_filter(Q, window, 3, deriv=1, delta=dt, axis=0, mode="interp")
+    return Qs, Vs
+
+
+class InitialTrajectory:
+    """Warm-started inverse geometry of a window's observed unit poses.
+
+    Parameters
+    ----------
+    model : gaitsam.model.LowerLimbModel
+    units : sequence of str
+        The problem's units (the marker rows' unit indices).
+    placements : dict of str to UnitPlacement
+    observations_at : callable
+        ``k → [(MarkerRows, rows, dt), ...]`` as for the marker family.
+    knee_limit_deg : float
+        The knee-extension limit the inverse geometry respects (a stiff hinge).
+    """
+
+    def __init__(self, model, units, placements, observations_at: Callable, knee_limit_deg: float = 0.0) -> None:
+        self.model = model
+        self.units = tuple(units)
+        self.observations_at = observations_at
+        self.knee_limit = float(np.deg2rad(knee_limit_deg))
+        self.v_T_imu = {u: np.asarray(placements[u].unit_T_imu, dtype=float) for u in self.units}
+
+    def trajectory(self, times: np.ndarray, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
+        """q and q̇ (n, 18) for nodes ``[k0, k1)`` at ``times`` (their node times)."""
+        n = k1 - k0
+        Q = np.empty((n, N_DOF))
+        seen = np.zeros(n, dtype=bool)
+        q_prev = None
+        for i, k in enumerate(range(k0, k1)):
+            observed = self._unit_observations(k)
+            if not observed:
+                Q[i] = q_prev if q_prev is not None else THETA_M
+                continue
+            poses = {u: self._consensus_pose(u, candidates, q_prev) for u, candidates in observed.items()}
+            if q_prev is None:
+                unit_poses = {u: T @ np.linalg.inv(self.v_T_imu[u]) for u, T in poses.items()}
+                q_prev = self.model.inverse_geometry(unit_poses)
+            q_prev = self.inverse_geometry(poses, q_prev)
+            Q[i] = q_prev
+            seen[i] = True
+        if np.any(seen) and not np.all(seen):
+            first = int(np.argmax(seen))
+            Q[:first] = Q[first]
+        return smooth_trajectory(np.asarray(times, dtype=float), Q)
+
+    def _unit_observations(self, k: int) -> dict[str, list[tuple[np.ndarray, np.ndarray | None]]]:
+        """Per unit, the (main, alternative or None) IMU poses of its observations at node k."""
+        out: dict[str, list] = {}
+        for table, rows, _ in self.observations_at(k):
+            for r in rows:
+                if not table.usable[r]:
+                    continue
+                alt = table.imu_alt[r] if np.all(np.isfinite(table.alt[r])) else None
+                out.setdefault(self.units[table.unit[r]], []).append((table.imu[r], alt))
+        return out
+
+    def _consensus_pose(self, unit: str, candidates: list, q_prev: np.ndarray | None) -> np.ndarray:
+        """One ``w_T_imu`` for a unit from all its observations at a node, robust to flips.
+
+        With three or more observations, the medoid of their main solutions (a flipped
+        marker disagrees with the others); with fewer, the main solution closest to
+        the previous node's prediction, or its IPPE alternative when that is far
+        closer (the rule of :func:`gaitsam.factors.marker.choose_ippe_solutions`).
+        """
+        mains = np.stack([main for main, _ in candidates])
+        if len(candidates) >= 3 or q_prev is None:
+            return mains[int(np.argmin(_pose_distances(mains).sum(axis=1)))]
+        predicted = self.model.frame_pose(q_prev, f"{unit}_imu")
+        best, best_d = mains[0], np.inf
+        for main, alt in candidates:
+            d = _pose_distance(main, predicted)
+            if alt is not None and d > 0.2 and 4.0 * _pose_distance(alt, predicted) < d:
+                main, d = alt, _pose_distance(alt, predicted)
+            if d < best_d:
+                best, best_d = main, d
+        return best
+
+    def inverse_geometry(
+        self,
+        imu_poses: dict[str, np.ndarray],
+        q0: np.ndarray,
+        iterations: int = 8,
+        tolerance: float = 1e-8,
+        step_tolerance: float = 1e-6,
+    ) -> np.ndarray:
+        """Warm-started Levenberg–Marquardt inverse geometry on the units' IMU-frame poses.
+
+        The cost of :meth:`LowerLimbModel.inverse_geometry` (pose residuals, a weak c1
+        pull, the knee limit), solved in a few damped steps from the previous node's
+        solution: 0.1–0.3 ms instead of 1–2 ms for a cold scipy solve.  The leg
+        chains are ill-conditioned near knee extension, hence the damping and the
+        cost check on every step.  It stops when a step gains less than ``tolerance``
+        of the cost or moves no coordinate by ``step_tolerance`` (rad or m): tighter
+        settings moved the initial trajectory by under 0.001° on paper2021, which the
+        smoothing and the solve then erase, at 40 % more FK passes.
+        """
+        from scipy.linalg.lapack import dgesv
+
+        mdl, data = self.model.model, self.model.data
+        perm, back = self.model._pin_from_gaitsam, self.model._gaitsam_from_pin
+        w = np.concatenate([np.full(3, 1.0 / np.deg2rad(1.0)), np.full(3, 1.0 / 0.003)])
+        prior_w = 1.0 / np.deg2rad(30.0)
+        limit_w = 1.0 / np.deg2rad(1.0)
+        units = [
+            (self.model.frame_id(f"{u}_imu"), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3]))
+            for u, T in imu_poses.items()
+        ]
+        m = 6 * len(units)
+        # Rows: the units' weighted pose errors, the c1 pull on the 12 leg joints, the
+        # two knee hinges; the c1 block of the Jacobian is constant.
+        A_template = np.zeros((m + 14, N_DOF))
+        A_template[m + np.arange(12), np.arange(6, 18)] = prior_w
+        knee_rows = m + 12 + np.arange(2)
+
+        def residual(q: np.ndarray):
+            pin.computeJointJacobians(mdl, data, q[perm])
+            r = np.empty(m + 14)
+            A = A_template.copy()
+            for i, (fid, Z) in enumerate(units):
+                oMf = pin.updateFramePlacement(mdl, data, fid)
+                H = np.zeros((6, 6), order="F")
+                e = gtsam.Pose3.Logmap(Z.between(gtsam.Pose3(gtsam.Rot3(oMf.rotation), oMf.translation)), H)
+                r[6 * i : 6 * i + 6] = w * e
+                J = pin.getFrameJacobian(mdl, data, fid, _LOCAL)[_PIN_TO_GTSAM][:, back]
+                A[6 * i : 6 * i + 6] = (w[:, None] * H) @ J
+            r[m : m + 12] = prior_w * (q[6:] - THETA_M[6:])
+            over = q[_KNEES] - self.knee_limit
+            r[m + 12 :] = np.maximum(over, 0.0) * limit_w
+            A[knee_rows, _KNEES] = np.where(over > 0, limit_w, 0.0)
+            return r, A
+
+        q = np.asarray(q0, dtype=float).copy()
+        r, A = residual(q)
+        cost = float(r @ r)
+        lam = 1e-4
+        for _ in range(iterations):
+            g, H = A.T @ r, A.T @ A
+            while True:
+                # LAPACK's gesv as numpy.linalg.solve uses, without its per-call overhead (~15 µs).
+                _, _, dq, info = dgesv(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(N_DOF)), -g)
+                if info != 0:
+                    raise np.linalg.LinAlgError("singular inverse-geometry step")
+                # The Jacobian comes with the trial: an accepted step (the rule) needs no second FK pass.
+                r_new, A_new = residual(q + dq)
+                new_cost = float(r_new @ r_new)
+                if new_cost <= cost or lam > 1e6:
+                    break
+                lam *= 10.0
+            if new_cost > cost:
+                break
+            q = q + dq
+            lam = max(lam / 10.0, 1e-8)
+            converged = cost - new_cost < tolerance * max(cost, 1.0) or np.max(np.abs(dq)) < step_tolerance
+            cost, r, A = new_cost, r_new, A_new
+            if converged:
+                break
+        return q
+
+
+def imu_consistent_velocities(
+    values: gtsam.Values, units, k0: int, k1: int, imu_factors: dict, link_sigma: float
+) -> None:
+    """Initial unit velocities in ``values`` that agree with both the kinematics and the IMU.
+
+    The velocities of FK(q̂, q̂̇) from the smoothed inverse geometry miss the swing's
+    peaks by tenths of a m/s, while preintegration pins velocity increments to mm/s:
+    at the initial guess the IMU factors held over 99 % of the cost, and
+    Levenberg–Marquardt spent its first iterations reconciling them.  So per unit and
+    axis the velocities ``W_k`` solve the linear least-squares problem
+    ``Σ |W_k − W_k^FK|²/σ_link² + Σ |W_k+1 − W_k − (R_k Δv_k + g Δt_k)|²/σ_Δv,k²`` (the
+    velocity rows of the IMU factor at zero bias, rotations from FK), a tridiagonal
+    system.  ``imu_factors`` maps ``(unit, k)`` to the ``ImuFactor`` between k and k+1.
+    """
+    from scipy.linalg import solveh_banded
+
+    n = k1 - k0
+    gravity = np.asarray(GRAVITY, dtype=float)
+    for u in units:
+        W_fk = np.stack([values.atVector(keys.W(u, k)) for k in range(k0, k1)])
+        d = np.zeros((n - 1, 3))
+        weight = np.zeros(n - 1)
+        for i in range(n - 1):
+            factor = imu_factors.get((u, k0 + i))
+            if factor is None:
+                continue
+            pim = factor.preintegratedMeasurements()
+            R = values.atPose3(keys.X(u, k0 + i)).rotation().matrix()
+            d[i] = R @ pim.deltaVij() + gravity * pim.deltaTij()
+            weight[i] = 3.0 / max(float(np.trace(pim.preintMeasCov()[6:9, 6:9])), 1e-12)
+        w_link = 1.0 / link_sigma**2
+        # Banded (upper form) normal matrix of the chain: diagonal and super-diagonal.
+        diag = np.full(n, w_link)
+        diag[:-1] += weight
+        diag[1:] += weight
+        banded = np.zeros((2, n))
+        banded[0, 1:] = -weight
+        banded[1] = diag
+        rhs = w_link * W_fk
+        rhs[:-1] -= weight[:, None] * d
+        rhs[1:] += weight[:, None] * d
+        W = solveh_banded(banded, rhs)
+        for i, k in enumerate(range(k0, k1)):
+            values.update(keys.W(u, k), W[i])

@@ -1,0 +1,498 @@
+"""`OnlineSmootherStream`: the problem grown node by node and solved by iSAM2 as measurements arrive.
+
+The streaming form of :class:`~gaitsam.estimators.incremental.Isam2Smoother` and
+:class:`~gaitsam.estimators.incremental.FixedLagSmoother` (whose module says how the
+problem reaches the solvers).  A camera frame opens a node (or joins the newest one,
+:mod:`gaitsam.estimators.streaming`); the node is predicted from the previous one (the
+motion model for q, each unit's IMU preintegration for its NavState), the families'
+bundles for it are asked from the problem with that prediction, and one update adds
+them; the Python residuals go through :class:`~gaitsam.estimators.relinearization.PythonFactors`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from gaitsam.conventions import N_DOF
+from gaitsam.estimators.base import ConfigError, Estimate, OnlineEstimator
+from gaitsam.estimators.config import SmootherConfig
+from gaitsam.estimators.problem import Problem, session_units
+from gaitsam.estimators.relinearization import PythonFactors
+from gaitsam.estimators.streaming import StreamData
+from gaitsam.factors import adapter, keys
+from gaitsam.factors.priors import KNEE_INDICES
+from gaitsam.trajectory import Trajectory
+
+NEVER = 1e12
+"""A relinearisation threshold iSAM2 never reaches."""
+
+
+@dataclass
+class _Node:
+    """What the stream keeps of one node: its estimate after the latest update."""
+
+    t: float
+    stamp: float
+    q: np.ndarray
+    v: np.ndarray
+    poses: dict
+    velocities: dict
+    biases: dict
+
+
+class OnlineSmootherStream(OnlineEstimator):
+    """The streaming form of :class:`Isam2Smoother` and :class:`FixedLagSmoother`.
+
+    Feed it :class:`~gaitsam.session.ImuSample` and :class:`~gaitsam.session.CameraFrame`
+    items in time order (``SessionInput.measurement_stream()``).  ``push`` returns the
+    filtered estimate of every camera frame, None for an IMU sample (or a frame before
+    the first unit is seen); smoothed estimates wait in :meth:`pop_smoothed`.
+
+    Attributes
+    ----------
+    problem : Problem
+        Built at the first node.
+    filtered_, smoothed_ : list of Estimate
+    timings_ : dict of str to list of float
+        Per update: ``push`` wall time, and its ``build``, ``update``, ``read`` and
+        ``relinearize`` parts (s).
+    counts_ : dict
+    """
+
+    def __init__(self, config: SmootherConfig, session, *, fixed_lag: bool, method: str) -> None:
+        self.config = config
+        self.settings = config.online
+        self.fixed_lag = fixed_lag
+        self.method = method
+        self.session = session
+        self.units, self.imu_units = session_units(session)
+        if not self.units:
+            raise ConfigError(
+                f"session {session.name!r} has no unit known to its subject ({sorted(session.subject.units)}); "
+                "nothing to estimate"
+            )
+        self.data = StreamData(session, config, self.units, self.imu_units)
+        self.problem: Problem | None = None
+        self._relinearize_here = self.settings.python_factors == "relinearize"
+        self._python = PythonFactors(
+            self._relinearize_here, self.settings.relinearize_threshold, self.settings.relinearize_horizon_s
+        )
+        self._backend = self._make_backend()
+        self._nodes: list[_Node] = []
+        self._estimate = gtsam.Values()
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._frames_since_check = 0
+        self._released = 0
+        self._ready: list[Estimate] = []
+        self._final: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._no_markers = len(session.markers) == 0 and not session.cameras
+        self.filtered_: list[Estimate] = []
+        self.smoothed_: list[Estimate] = []
+        self.timings_: dict[str, list[float]] = {k: [] for k in ("push", "build", "update", "read", "relinearize")}
+        self.counts_ = {"marker_factors": 0, "imu_factors": 0, "imu_gaps": 0, "frames": 0}
+
+    def _make_backend(self):
+        c = self.settings
+        params = gtsam.ISAM2Params()  # no keyword arguments
+        thresholds = gtsam.ISAM2ThresholdMap()
+        # q, q̇, phase and coefficients enter only linear factors and the residuals linearised here.
+        frozen = NEVER if self._relinearize_here else c.relinearize_threshold
+        fourier_dim = 18 * (1 + 2 * self.config.fourier.harmonics)
+        for letter, dim, threshold in (
+            ("q", N_DOF, frozen),
+            ("v", N_DOF, frozen),
+            ("p", 2, frozen),
+            ("c", fourier_dim, frozen),
+            ("x", 6, c.relinearize_threshold),
+            ("w", 3, c.relinearize_threshold),
+            ("b", 6, c.relinearize_threshold),
+            ("m", 6, c.relinearize_threshold),
+            ("e", 6, c.relinearize_threshold),
+        ):
+            thresholds.insert((letter, np.full(dim, threshold)))
+        params.setRelinearizeThreshold(thresholds)
+        params.relinearizeSkip = c.relinearize_skip
+        params.enableRelinearization = c.relinearize_builtin or not self._relinearize_here
+        gauss_newton = gtsam.ISAM2GaussNewtonParams()
+        gauss_newton.setWildfireThreshold(c.wildfire_threshold)
+        params.setOptimizationParams(gauss_newton)
+        if self.fixed_lag:
+            return gtsam.IncrementalFixedLagSmoother(self._smoother_lag(), params)
+        return gtsam.ISAM2(params)
+
+    # ------------------------------------------------------------------ streaming
+    def push(self, measurement) -> Estimate | None:
+        """Take one ``ImuSample`` or ``CameraFrame``; return the frame's filtered estimate."""
+        if hasattr(measurement, "observations"):
+            return self._push_frame(measurement)
+        if hasattr(measurement, "acc") and hasattr(measurement, "gyro"):
+            if self.config.imu.enabled:
+                self.data.add_imu(measurement)
+            if not self._nodes and self._no_markers and measurement.unit in self.imu_units:
+                self._new_node(float(measurement.t) + self.data.offset, None)
+            else:
+                for t in self.data.outage_nodes_due(self.data.last_imu_t):
+                    self._new_node(t, None)
+            return None
+        raise TypeError(
+            f"push() takes an ImuSample or a CameraFrame of gaitsam.session, got {type(measurement).__name__}"
+        )
+
+    def pop_smoothed(self) -> list[Estimate]:
+        """The smoothed estimates released since the last call (oldest first)."""
+        out, self._ready = self._ready, []
+        return out
+
+    def _push_frame(self, frame) -> Estimate | None:
+        t = float(frame.t)
+        rows = self.data.frame_rows(frame)
+        if not self._nodes and rows is None:
+            return None  # nothing to start from yet
+        for t_outage in self.data.outage_nodes_due(t):
+            self._new_node(t_outage, None)
+        if self._nodes and abs(t - self._nodes[-1].t) <= self.config.nodes.merge_tolerance_s:
+            if rows is None:
+                return self._latest_filtered()
+            return self._merge(len(self._nodes) - 1, rows)
+        return self._new_node(t, rows)
+
+    # ------------------------------------------------------------------ nodes
+    def _stamp(self, t: float) -> float:
+        block = self.settings.marginalize_every_s
+        return t if block <= 0 else (np.floor(t / block) + 1.0) * block
+
+    def _new_node(self, t: float, rows) -> Estimate:
+        start = time.perf_counter()
+        data = self.data
+        k = data.open_node(t)
+        if self.problem is None:
+            self.problem = Problem(
+                self.config,
+                self.session.subject,
+                self.units,
+                self.imu_units,
+                data.cameras,
+                data.times,
+                data.observations_at,
+                data.preintegrated,
+                node_rate_hz=data.node_rate_hz,
+                node_period_s=1.0 / data.node_rate_hz,
+                origin_s=t,
+            )
+        group = data.attach(k, *rows) if rows is not None else None
+        q, v, poses, velocities, biases = self._predict(k, group)
+        # The context the families read: the current estimate and the new node's prediction.
+        ctx = self._estimate if self.fixed_lag else self._context()
+        new_values = gtsam.Values()
+        for key, value in self.problem.node_values(k, q, v).items():
+            letter = chr(gtsam.Symbol(key).chr())
+            if letter == "x":
+                value = poses[keys.unit_of(key)]
+            elif letter == "w":
+                value = velocities[keys.unit_of(key)]
+            new_values.insert(key, value)
+        _insert_or_update(ctx, new_values)
+        family_values = gtsam.Values()
+        for key, value in self.problem.variables(k, ctx, first=k == 0).items():
+            family_values.insert(key, value)
+        _insert_or_update(ctx, family_values)
+        new_values.insert(family_values)
+        bundle = self.problem.node(k, ctx)
+        if k > 0:
+            bundle.extend(self.problem.transition(k - 1, ctx))
+        else:
+            bundle.extend(self.problem.anchor(0, ctx))
+        self.counts_["imu_factors"] += sum(isinstance(f, gtsam.ImuFactor) for f in bundle.factors)
+        if k > 0 and self.imu_units and not any(isinstance(f, gtsam.ImuFactor) for f in bundle.factors):
+            self.counts_["imu_gaps"] += 1
+        stamp = self._stamp(t)
+        self._nodes.append(_Node(t, stamp, q, v, poses, velocities, biases))
+        return self._update(k, bundle, ctx, new_values, start, new_node=True)
+
+    def _merge(self, k: int, rows) -> Estimate:
+        """Another camera's frame at node k: its marker factors only."""
+        start = time.perf_counter()
+        group = self.data.attach(k, *rows)
+        ctx = self._context(k)
+        bundle = self.problem.marker.group_factors(k, group, ctx)
+        return self._update(k, bundle, ctx, gtsam.Values(), start, new_node=False)
+
+    def _predict(self, k: int, group):
+        """(q, q̇) and the units' NavStates predicted for node k."""
+        problem = self.problem
+        if k == 0:
+            q = self._first_q(group)
+            v = np.zeros(N_DOF)
+            fk = problem.node_values(0, q, v)
+            poses = {u: fk[keys.X(u, 0)] for u in self.units}
+            velocities = {u: np.zeros(3) for u in self.units}
+            biases = {u: gtsam.imuBias.ConstantBias() for u in self.imu_units}
+            return q, v, poses, velocities, biases
+        prev = self._nodes[-1]
+        dt = self.data.times[k] - prev.t
+        # Motion model (white noise on acceleration): constant-velocity prediction.
+        q = prev.q + dt * prev.v
+        v = prev.v.copy()
+        margin = self.settings.knee_branch_margin_deg
+        if margin is not None:
+            # Pelvis and heel poses admit a hyperextended-knee branch, the mirror image of
+            # the flexed one about the straight leg.  The Python factors are first
+            # linearised at this prediction, so a prediction that crosses the straight
+            # leg could drag the estimate onto the mirror branch: keep the knee flexed.
+            guard = -np.deg2rad(margin)
+            crossed = KNEE_INDICES[q[KNEE_INDICES] > guard]
+            q[crossed] = guard
+            v[crossed] = np.minimum(v[crossed], 0.0)
+        fk = None
+        poses, velocities = {}, {}
+        for u in self.units:
+            pim = self.data.preintegrated(u, k - 1, prev.t, self.data.times[k]) if u in self.imu_units else None
+            if pim is not None:
+                state = pim.predict(gtsam.NavState(prev.poses[u], prev.velocities[u]), prev.biases[u])
+                poses[u], velocities[u] = state.pose(), np.asarray(state.velocity())
+            else:
+                if fk is None:
+                    fk = self.problem.node_values(k, q, v)
+                poses[u], velocities[u] = fk[keys.X(u, k)], np.asarray(fk[keys.W(u, k)])
+        return q, v, poses, velocities, dict(prev.biases)
+
+    def _first_q(self, group) -> np.ndarray:
+        """q of node 0: inverse geometry of the first frame's unit poses (paper Sec. II.D, x̂₀)."""
+        from gaitsam.conventions import THETA_M
+
+        if group is None:
+            return THETA_M.copy()
+        rows, usable, _ = group
+        unit_poses = {}
+        for r in usable:
+            u = self.units[rows.unit[r]]
+            if u not in unit_poses or rows.role[r] == "central":
+                unit_poses[u] = rows.imu[r] @ np.linalg.inv(rows.unit_T_imu[r])
+        return self.problem.model.inverse_geometry(unit_poses)
+
+    # ------------------------------------------------------------------ assembling and updating
+    def _add(self, k: int, bundle: adapter.Bundle, ctx: gtsam.Values) -> None:
+        for f in bundle.factors:
+            self._pending_factors.add(f)
+        if bundle.residuals:
+            self._python.add(k, bundle.residuals, ctx, self._pending_factors)
+
+    def _update(self, k, bundle, ctx, new_values, start, *, new_node: bool) -> Estimate:
+        self._add(k, bundle, ctx)
+        self.counts_["marker_factors"] += sum(isinstance(f, gtsam.PriorFactorPose3) for f in bundle.factors)
+        built = time.perf_counter()
+        graph, removals = self._pending_factors, list(self._python.removals)
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        node = self._nodes[k]
+        if self.fixed_lag:
+            # Every variable the node's new factors touch lives as long as this node (the
+            # swapped linearisations of older nodes keep their variables' stamps).
+            stamps = {}
+            for f in bundle.factors:
+                for key in f.keys():
+                    stamps[key] = node.stamp
+            for r in bundle.residuals:
+                for key in r.keys:
+                    stamps[key] = node.stamp
+            self._record_leaving(k, node.stamp)
+            self._backend.update(graph, new_values, stamps, removals)
+            result = self._backend.getISAM2Result()
+        else:
+            result = self._backend.update(graph, new_values, removals)
+        self._python.updated(list(result.getNewFactorsIndices()))
+        updated = time.perf_counter()
+        estimate = self._read(k, new_node)
+        read = time.perf_counter()
+        self._check_relinearization(k)
+        done = time.perf_counter()
+        self._release_smoothed(self._nodes[k].t)
+        estimate.latency_s = done - start
+        self.filtered_.append(estimate)
+        self.counts_["frames"] += 1
+        for name, value in (
+            ("push", done - start),
+            ("build", built - start),
+            ("update", updated - built),
+            ("read", read - updated),
+            ("relinearize", done - read),
+        ):
+            self.timings_[name].append(value)
+        return estimate
+
+    def _context(self, k: int | None = None) -> gtsam.Values:
+        """The current estimate of what node k's (default: the newest node's) factors touch."""
+        if self.fixed_lag:
+            return self._estimate
+        out = gtsam.Values()
+        if not self._nodes:
+            return out
+        k = len(self._nodes) - 1 if k is None else k
+        for key in self._node_keys(k):
+            out.insert(key, keys.value(self._estimate_of(key), key))
+        return out
+
+    def _estimate_of(self, key: int) -> gtsam.Values:
+        value = gtsam.Values()
+        letter = keys.VALUE_TYPES[chr(gtsam.Symbol(key).chr())]
+        value.insert(key, getattr(self._backend, "calculateEstimate" + letter)(key))
+        return value
+
+    def _node_keys(self, k: int) -> list[int]:
+        out = [keys.Q(k), keys.V(k)]
+        for u in self.units:
+            out += [keys.X(u, k), keys.W(u, k)]
+        problem = self.problem
+        if problem.imu is not None:
+            out += [problem.imu.bias_key(u, k) for u in self.imu_units]
+        if problem.fourier is not None:
+            j, _ = problem.fourier.slot(k)
+            out += [keys.P(k), keys.C(j), keys.C(j + 1)]
+        for family in (problem.bracelet, problem.camera):
+            if family is not None:
+                out += [family.poses.key(name, k) for name in family.poses.calibrated]
+        return out
+
+    def _read(self, k: int, new_node: bool) -> Estimate:
+        """The filtered estimate of node k, and node k's NavStates for the next prediction."""
+        be = self._backend
+        if self.fixed_lag:
+            self._estimate = be.calculateEstimate()
+            est = self._estimate
+        else:
+            est = self._context(k)
+            self._estimate = est
+        node = self._nodes[k]
+        node.q, node.v = est.atVector(keys.Q(k)), est.atVector(keys.V(k))
+        for u in self.units:
+            node.poses[u] = est.atPose3(keys.X(u, k))
+            node.velocities[u] = est.atVector(keys.W(u, k))
+        if self.problem.imu is not None:
+            for u in self.imu_units:
+                node.biases[u] = est.atConstantBias(self.problem.imu.bias_key(u, k))
+        if new_node:
+            self.data.start_interval(k, node.biases)
+        q_std = None
+        if self.settings.filtered_std:
+            q_std = np.sqrt(np.clip(np.diag(be.marginalCovariance(keys.Q(k))), 0.0, None))
+        return Estimate(t=node.t, q=node.q, v=node.v, q_std=q_std, smoothed=False)
+
+    def _latest_filtered(self) -> Estimate | None:
+        return self.filtered_[-1] if self.filtered_ else None
+
+    # ------------------------------------------------------------------ relinearisation
+    def _check_relinearization(self, k: int) -> None:
+        """Linearise again, for the next update, the residuals of nodes whose q moved."""
+        if not self._relinearize_here:
+            return
+        self._frames_since_check += 1
+        if self._frames_since_check < self.settings.relinearize_skip:
+            return
+        self._frames_since_check = 0
+        horizon = self._nodes[k].t - self.settings.relinearize_horizon_s
+        # A node whose block may leave the window in the next update keeps its factors.
+        leaving = self._stamp(self._nodes[k].t + 0.1) - self._smoother_lag() if self.fixed_lag else -np.inf
+        nodes = []
+        for j in range(k, -1, -1):
+            node = self._nodes[j]
+            if node.t < horizon or j in self._final or node.stamp < leaving:
+                break
+            nodes.append(j)
+        if self.fixed_lag:
+            estimate = self._estimate
+            self._python.swap_stale(
+                nodes, lambda j: estimate.atVector(keys.Q(j)), lambda _: estimate, self._pending_factors
+            )
+        else:
+            self._python.swap_stale(
+                nodes, lambda j: self._backend.calculateEstimateVector(keys.Q(j)), self._point_of, self._pending_factors
+            )
+
+    def _point_of(self, residuals) -> gtsam.Values:
+        out = gtsam.Values()
+        for key in {key for r in residuals for key in r.keys}:
+            out.insert(key, keys.value(self._estimate_of(key), key))
+        return out
+
+    # ------------------------------------------------------------------ fixed lag
+    def _smoother_lag(self) -> float:
+        """The lag handed to GTSAM: ``lag_s`` rounded up to whole stamp blocks, so that the
+        window always holds at least ``lag_s`` of history."""
+        block = self.settings.marginalize_every_s
+        if block <= 0:
+            return self.settings.lag_s
+        return float(np.ceil(self.settings.lag_s / block - 1e-9) * block)
+
+    def _record_leaving(self, k: int, stamp: float) -> None:
+        """Nodes whose block leaves the window in this update: keep their last estimate."""
+        cutoff = stamp - self._smoother_lag()
+        for j in range(len(self._final), len(self._nodes)):
+            if self._nodes[j].stamp >= cutoff or j == k:
+                break
+            self._final[j] = (self._nodes[j].q.copy(), self._nodes[j].v.copy())
+            if self._estimate.exists(keys.Q(j)):
+                self._final[j] = (self._estimate.atVector(keys.Q(j)), self._estimate.atVector(keys.V(j)))
+            self._python.forget(j)
+            if j >= self._released:
+                self._release(j, *self._final[j])
+
+    # ------------------------------------------------------------------ estimates
+    def _release_smoothed(self, t_now: float) -> None:
+        lag = self.settings.smoothed_lag_s
+        while self._released < len(self._nodes) and self._nodes[self._released].t <= t_now - lag + 1e-9:
+            j = self._released
+            if self.fixed_lag:
+                self._release(j, self._estimate.atVector(keys.Q(j)), self._estimate.atVector(keys.V(j)))
+            else:
+                be = self._backend
+                self._release(j, be.calculateEstimateVector(keys.Q(j)), be.calculateEstimateVector(keys.V(j)))
+
+    def _release(self, j: int, q: np.ndarray, v: np.ndarray) -> None:
+        estimate = Estimate(t=self._nodes[j].t, q=q, v=v, smoothed=True)
+        self._ready.append(estimate)
+        self.smoothed_.append(estimate)
+        self._released = j + 1
+
+    def finish(self) -> Trajectory:
+        """The trajectory so far: iSAM2's full smoothed solution, or the fixed-lag estimates."""
+        n = len(self._nodes)
+        if n == 0:
+            raise ValueError("no camera frame with a marker of a known unit was pushed; nothing was estimated")
+        Qs = np.empty((n, N_DOF))
+        Vs = np.empty((n, N_DOF))
+        current = self._backend.calculateEstimate() if self.fixed_lag else self._backend.calculateBestEstimate()
+        for j in range(n):
+            if j in self._final:
+                Qs[j], Vs[j] = self._final[j]
+            else:
+                Qs[j], Vs[j] = current.atVector(keys.Q(j)), current.atVector(keys.V(j))
+        t = np.array([node.t for node in self._nodes])
+        filtered = {e.t: e.q for e in self.filtered_}  # a merged frame overwrites its node's estimate
+        q_filtered = np.array([filtered.get(node.t, Qs[j]) for j, node in enumerate(self._nodes)])
+        push_ms = 1e3 * np.asarray(self.timings_["push"])
+        diagnostics = {
+            "q_filtered": q_filtered,
+            "push_s": np.asarray(self.timings_["push"]),
+            "update_s": np.asarray(self.timings_["update"]),
+            "push_ms_p50": float(np.percentile(push_ms, 50)),
+            "push_ms_p95": float(np.percentile(push_ms, 95)),
+            "push_ms_p99": float(np.percentile(push_ms, 99)),
+            "smoothed_lag_s": self.settings.smoothed_lag_s,
+            "fixed_lag_s": self._smoother_lag() if self.fixed_lag else None,
+            "flips_resolved": self.problem.marker.flips_resolved,
+            "nodes": n,
+            "relinearized_nodes": self._python.relinearized,
+            **self.counts_,
+        }
+        return Trajectory(t=t, q=Qs, v=Vs, method=self.method, diagnostics=diagnostics)
+
+
+def _insert_or_update(values: gtsam.Values, new: gtsam.Values) -> None:
+    for key in new.keys():
+        if values.exists(key):
+            values.update(key, keys.value(new, key))
+        else:
+            values.insert(key, keys.value(new, key))

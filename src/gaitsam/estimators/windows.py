@@ -1,0 +1,157 @@
+"""Windows of a long batch solve, and their solves in parallel worker processes.
+
+A trial is solved in overlapping windows (:func:`window_layout`), each initialised on
+its own, so that several CPUs can solve them at once in forked worker processes
+(:func:`solve_windows`).  Consecutive windows hand over at the middle of their
+overlap, where both are far from their own edges.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from gaitsam.config import ConfigError
+
+WORKERS_ENV = "GAITSAM_SMOOTHER_WORKERS"
+"""Environment variable that sets the worker count when ``batch.workers`` is 0
+(e.g. ``1`` inside a process pool that already keeps every core busy)."""
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, not the machine's core count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_workers(workers: int) -> int:
+    """The worker count of a config's ``workers``: itself when positive, else the
+    environment's ``$GAITSAM_SMOOTHER_WORKERS`` or every available CPU."""
+    if workers > 0:
+        return workers
+    env = os.environ.get(WORKERS_ENV, "").strip()
+    if env:
+        try:
+            value = int(env)
+        except ValueError:
+            raise ConfigError(f"${WORKERS_ENV} must be a positive integer, got {env!r}") from None
+        if value < 1:
+            raise ConfigError(f"${WORKERS_ENV} must be a positive integer, got {env!r}")
+        return value
+    return available_cpus()
+
+
+def can_fork() -> bool:
+    """Worker processes can be forked here: Linux, not a daemon (Dask workers are), main thread."""
+    import multiprocessing
+    import sys
+    import threading
+
+    return (
+        sys.platform.startswith("linux")
+        and "fork" in multiprocessing.get_all_start_methods()
+        and not multiprocessing.current_process().daemon
+        and threading.current_thread() is threading.main_thread()
+    )
+
+
+def window_layout(
+    t: np.ndarray, window_s: float, overlap_s: float, workers: int = 1, min_parallel_window_s: float = 20.0
+) -> list[tuple[int, int, int, int]]:
+    """Windows ``(k0, k1, keep0, keep1)`` over node times ``t``: solve ``[k0, k1)``, keep ``[keep0, keep1)``.
+
+    The fewest equal windows of at most ``window_s`` that overlap by ``overlap_s``;
+    with ``workers`` > 1, at least ``workers`` windows when the trial allows windows
+    of ``min_parallel_window_s``.
+    """
+    n = t.size
+    duration = float(t[-1] - t[0])
+    count = 1 if duration <= window_s else int(np.ceil((duration - overlap_s) / (window_s - overlap_s)))
+    if workers > 1:
+        # Windows of length L overlapping by o cover count·L − (count − 1)·o.
+        fit = int((duration - overlap_s) // (min_parallel_window_s - overlap_s))
+        count = max(count, min(workers, fit))
+    if count <= 1:
+        return [(0, n, 0, n)]
+    step = (duration - overlap_s) / count
+    starts = t[0] + step * np.arange(count)
+    # One index per hand-over, shared by the window that ends and the one that starts there.
+    handover = [int(np.searchsorted(t, s + step + 0.5 * overlap_s, side="left")) for s in starts[:-1]]
+    spans = []
+    for i, s in enumerate(starts):
+        k0 = int(np.searchsorted(t, s, side="left"))
+        k1 = n if i == count - 1 else int(np.searchsorted(t, s + step + overlap_s, side="right"))
+        keep0 = 0 if i == 0 else handover[i - 1]
+        keep1 = n if i == count - 1 else handover[i]
+        spans.append((k0, k1, keep0, keep1))
+    return spans
+
+
+@dataclass
+class WindowSolution:
+    """What solving one window returns: plain arrays, so that it crosses process boundaries
+    (GTSAM objects do not pickle).  ``q``, ``v`` and ``q_cov`` cover the kept nodes
+    ``[keep0, keep1)`` only."""
+
+    keep0: int
+    keep1: int
+    q: np.ndarray
+    v: np.ndarray
+    q_cov: np.ndarray | None
+    diagnostics: dict
+    flips_resolved: int
+    cpu_s: float
+
+
+# What forked workers inherit (set by the parent just before the pool forks: the
+# problem holds GTSAM and Pinocchio objects, which do not pickle).
+_FORKED: tuple[Callable, object] | None = None
+
+
+def _solve_forked(span: tuple[int, int, int, int]) -> WindowSolution:
+    from threadpoolctl import threadpool_limits
+
+    solve, problem = _FORKED
+    # The workers already fill the CPUs: a BLAS thread pool in each would only oversubscribe them.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return solve(problem, *span)
+
+
+def solve_windows(solve: Callable, problem, spans: list, processes: int) -> tuple[list[WindowSolution], int]:
+    """``solve(problem, *span)`` for every span, in ``processes`` forked workers when possible.
+
+    Returns the solutions in span order and the number of processes used.  Where
+    workers cannot be started or die (no memory to fork, a killed worker) the windows
+    are solved serially in the same layout, with a warning; an exception raised by a
+    window's solve propagates unchanged.
+    """
+    processes = min(processes, len(spans)) if can_fork() else 1
+    if processes > 1:
+        import concurrent.futures
+        import multiprocessing
+        from concurrent.futures.process import BrokenProcessPool
+
+        # Imported once here rather than once per worker (0.7 s: the initial trajectory's filter).
+        import scipy.signal  # noqa: F401
+
+        global _FORKED
+        _FORKED = (solve, problem)
+        order = sorted(range(len(spans)), key=lambda i: spans[i][0] - spans[i][1])
+        try:
+            context = multiprocessing.get_context("fork")
+            with concurrent.futures.ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
+                futures = {i: pool.submit(_solve_forked, spans[i]) for i in order}
+                return [futures[i].result() for i in range(len(spans))], processes
+        except (BrokenProcessPool, OSError) as e:
+            warnings.warn(
+                f"batch smoother: worker processes failed ({e!r}); solving the windows serially", stacklevel=3
+            )
+        finally:
+            _FORKED = None
+    return [solve(problem, *span) for span in spans], 1
