@@ -81,6 +81,17 @@ class MarkerNoise:
         camera ray is ``depth_factor`` times the lateral one (a monocular planar pose
         is weakest in depth).
         """
+        return self._noise(reproj_error, w_T_marker, camera_position, information=False)
+
+    def informations(
+        self, reproj_error: np.ndarray, w_T_marker: np.ndarray, camera_position: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The inverses of :meth:`covariances`, in closed form (Sherman–Morrison on the ray)."""
+        return self._noise(reproj_error, w_T_marker, camera_position, information=True)
+
+    def _noise(self, reproj_error, w_T_marker, camera_position, *, information: bool) -> np.ndarray:
+        # Σ_pos = s² (I + c u uᵀ) in the marker frame, u the camera ray there and
+        # c = depth² − 1; its inverse is (I − c/(1 + c) u uᵀ) / s².
         w_T_marker = np.asarray(w_T_marker, dtype=float)
         n = w_T_marker.shape[0]
         reproj = np.asarray(reproj_error, dtype=float).reshape(n)
@@ -88,19 +99,22 @@ class MarkerNoise:
         if self.reference_reproj_px > 0:
             ok = np.isfinite(reproj)
             scale[ok] = np.maximum(1.0, reproj[ok] / self.reference_reproj_px)
-        cov = np.zeros((n, 6, 6))
-        cov[:, :3, :3] = np.eye(3) * ((scale * self.rotation_sigma) ** 2)[:, None, None]
+        rotation = (scale * self.rotation_sigma) ** 2
         lateral = (scale * self.position_sigma) ** 2
-        world = np.eye(3)[None] * lateral[:, None, None]
+        out = np.zeros((n, 6, 6))
+        diagonal = np.arange(3)
+        out[:, diagonal, diagonal] = (1.0 / rotation if information else rotation)[:, None]
+        out[:, 3 + diagonal, 3 + diagonal] = (1.0 / lateral if information else lateral)[:, None]
         if camera_position is not None:
             ray = w_T_marker[:, :3, 3] - np.asarray(camera_position, dtype=float)
             norm = np.linalg.norm(ray, axis=1, keepdims=True)
             known = np.all(np.isfinite(ray), axis=1) & (norm[:, 0] > 1e-9)
             ray = np.where(known[:, None], ray / np.where(norm > 1e-9, norm, 1.0), 0.0)
-            world = world + (self.depth_factor**2 - 1.0) * lateral[:, None, None] * np.einsum("ni,nj->nij", ray, ray)
-        R = w_T_marker[:, :3, :3]
-        cov[:, 3:, 3:] = np.einsum("nji,njk,nkl->nil", R, world, R)
-        return cov
+            u = np.einsum("nji,nj->ni", w_T_marker[:, :3, :3], ray)  # the ray in the marker frame
+            c = self.depth_factor**2 - 1.0
+            weight = -c / (1.0 + c) / lateral if information else c * lateral
+            out[:, 3:, 3:] += weight[:, None, None] * (u[:, :, None] * u[:, None, :])
+        return out
 
 
 @dataclass
@@ -374,7 +388,7 @@ class MarkerRows:
         if np.any(has_alt):
             alt_reproj = np.where(np.isfinite(m.alt_reproj_error), m.alt_reproj_error, m.reproj_error)
             self.cov_alt[has_alt] = noise.covariances(alt_reproj[has_alt], self.alt[has_alt], camera_position[has_alt])
-        self.info = np.linalg.inv(self.cov) if n else self.cov.copy()
+        self.info = noise.informations(m.reproj_error, self.pose, camera_position)
         self.imu = self.pose @ m_T_imu
         self.imu_alt = self.alt @ m_T_imu
         adjoint_t = np.swapaxes(adjoint, 1, 2)

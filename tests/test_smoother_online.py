@@ -262,3 +262,55 @@ def test_a_unit_occluded_for_2_s_on_a_noisy_session_costs_a_bounded_error(paper_
     assert mean_rms(difference(6.0)) < 0.5 * mean_rms(difference(5.0))
     assert mean_rms(difference(6.0)) < 0.5
     assert np.abs(difference(6.5)).max() < 3.0
+
+
+# --------------------------------------------------------------------------- every family online
+def test_fourier_bracelet_and_camera_variables_online(ideal_session):
+    """fg-fs online (phase and coefficients as variables of the window) with the bracelet
+    and camera transforms as variables: every family reaches the fixed-lag smoother."""
+    from gaitsam.factors import keys
+
+    cfg = config(motion__enabled=False, fourier__enabled=True, bracelet__variables=True, camera__variables=True)
+    stream = FixedLagSmoother(cfg).online(ideal_session)
+    for item in ideal_session.measurement_stream():
+        stream.push(item)
+    names = {family.name for family in stream.problem.families}
+    assert {"fourier", "bracelet", "camera"} <= names and "motion" not in names
+    window = stream._backend.getLinearizationPoint()
+    letters = {chr(gtsam_symbol(key)) for key in window.keys()}
+    assert {"p", "c", "m", "e"} <= letters
+    # The frequency is estimated: near the simulated stride frequency, not the 0.9 Hz start.
+    k = len(stream._nodes) - 1
+    omega = stream._backend.calculateEstimateVector(keys.P(k))[1]
+    stride_hz = 1.0 / np.mean(np.diff(ideal_session.truth.sensors["right_heel_strikes"]))
+    assert abs(omega / (2 * np.pi) - stride_hz) < 0.1 * stride_hz
+    traj = stream.finish()
+    assert np.all(np.isfinite(traj.q))
+    assert _errors(ideal_session, traj.t, traj.q)["mean_angle_rmsd_deg"] < 1.5
+
+
+def gtsam_symbol(key: int) -> int:
+    import gtsam
+
+    return gtsam.Symbol(key).chr()
+
+
+def test_a_camera_outage_gets_nodes_from_the_imu_clock(ideal_session):
+    m = ideal_session.markers
+    session = copy.copy(ideal_session)
+    session.markers = m.select(~((m.t >= 1.2) & (m.t < 1.8)))
+    traj = FixedLagSmoother(config()).estimate(session)
+    assert np.max(np.diff(traj.t)) < 1.5 / 60.0 + 1e-6
+    gap = (traj.t > 1.2) & (traj.t < 1.8)
+    assert gap.sum() >= 30 and np.all(np.isfinite(traj.q))
+
+
+def test_a_stream_without_cameras_starts_on_the_imu_and_runs(ideal_session):
+    from gaitsam.session import MarkerObservations
+
+    session = copy.copy(ideal_session)
+    session.markers = MarkerObservations.empty()
+    session.cameras = {}
+    traj = FixedLagSmoother(config()).estimate(session)
+    assert len(traj) > 100 and np.all(np.isfinite(traj.q))
+    assert traj.t[0] == pytest.approx(session.imu["sacrum"].t[0], abs=0.02)

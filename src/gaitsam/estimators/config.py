@@ -30,6 +30,7 @@ from gaitsam.factors.imu import ImuConfig
 from gaitsam.factors.kinematic import LinkConfig
 from gaitsam.factors.marker import MarkerConfig
 from gaitsam.factors.priors import KneeLimitConfig, MeanAngleConfig, MotionConfig
+from gaitsam.factors.stance import StanceConfig
 
 
 @dataclass
@@ -183,6 +184,7 @@ class SmootherConfig:
     knee_limit : gaitsam.factors.priors.KneeLimitConfig
     motion : gaitsam.factors.priors.MotionConfig
     fourier : gaitsam.factors.fourier.FourierConfig
+    stance : gaitsam.factors.stance.StanceConfig
     batch : BatchConfig
     online : OnlineConfig
     """
@@ -197,6 +199,7 @@ class SmootherConfig:
     knee_limit: KneeLimitConfig = field(default_factory=KneeLimitConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
     fourier: FourierConfig = field(default_factory=FourierConfig)
+    stance: StanceConfig = field(default_factory=StanceConfig)
     batch: BatchConfig = field(default_factory=BatchConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
 

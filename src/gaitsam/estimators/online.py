@@ -81,15 +81,14 @@ class OnlineSmootherStream(OnlineEstimator):
         self._python = PythonFactors(
             self._relinearize_here, self.settings.relinearize_threshold, self.settings.relinearize_horizon_s
         )
+        self._no_markers = len(session.markers) == 0 and not session.cameras
         self._backend = self._make_backend()
         self._nodes: list[_Node] = []
-        self._estimate = gtsam.Values()
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._frames_since_check = 0
         self._released = 0
         self._ready: list[Estimate] = []
         self._final: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._no_markers = len(session.markers) == 0 and not session.cameras
         self.filtered_: list[Estimate] = []
         self.smoothed_: list[Estimate] = []
         self.timings_: dict[str, list[float]] = {k: [] for k in ("push", "build", "update", "read", "relinearize")}
@@ -117,6 +116,10 @@ class OnlineSmootherStream(OnlineEstimator):
         params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = c.relinearize_skip
         params.enableRelinearization = c.relinearize_builtin or not self._relinearize_here
+        if self._no_markers:
+            # Nothing but priors holds heading and position: Cholesky fails on the
+            # ill-conditioned system, QR does not.
+            params.setFactorization("QR")
         gauss_newton = gtsam.ISAM2GaussNewtonParams()
         gauss_newton.setWildfireThreshold(c.wildfire_threshold)
         params.setOptimizationParams(gauss_newton)
@@ -152,7 +155,7 @@ class OnlineSmootherStream(OnlineEstimator):
         rows = self.data.frame_rows(frame)
         if not self._nodes and rows is None:
             return None  # nothing to start from yet
-        for t_outage in self.data.outage_nodes_due(t):
+        for t_outage in self.data.outage_nodes_due(t, frame=True):
             self._new_node(t_outage, None)
         if self._nodes and abs(t - self._nodes[-1].t) <= self.config.nodes.merge_tolerance_s:
             if rows is None:
@@ -179,6 +182,8 @@ class OnlineSmootherStream(OnlineEstimator):
                 data.times,
                 data.observations_at,
                 data.preintegrated,
+                data.samples,
+                self.session.belt_speed,
                 node_rate_hz=data.node_rate_hz,
                 node_period_s=1.0 / data.node_rate_hz,
                 origin_s=t,
@@ -186,7 +191,7 @@ class OnlineSmootherStream(OnlineEstimator):
         group = data.attach(k, *rows) if rows is not None else None
         q, v, poses, velocities, biases = self._predict(k, group)
         # The context the families read: the current estimate and the new node's prediction.
-        ctx = self._estimate if self.fixed_lag else self._context()
+        ctx = self._context()
         new_values = gtsam.Values()
         for key, value in self.problem.node_values(k, q, v).items():
             letter = chr(gtsam.Symbol(key).chr())
@@ -324,9 +329,11 @@ class OnlineSmootherStream(OnlineEstimator):
         return estimate
 
     def _context(self, k: int | None = None) -> gtsam.Values:
-        """The current estimate of what node k's (default: the newest node's) factors touch."""
-        if self.fixed_lag:
-            return self._estimate
+        """The current estimate of what node k's (default: the newest node's) factors touch.
+
+        Read key by key (about 20 µs each): the whole window's estimate costs
+        milliseconds, and grows with iSAM2's history.
+        """
         out = gtsam.Values()
         if not self._nodes:
             return out
@@ -359,12 +366,7 @@ class OnlineSmootherStream(OnlineEstimator):
     def _read(self, k: int, new_node: bool) -> Estimate:
         """The filtered estimate of node k, and node k's NavStates for the next prediction."""
         be = self._backend
-        if self.fixed_lag:
-            self._estimate = be.calculateEstimate()
-            est = self._estimate
-        else:
-            est = self._context(k)
-            self._estimate = est
+        est = self._context(k)
         node = self._nodes[k]
         node.q, node.v = est.atVector(keys.Q(k)), est.atVector(keys.V(k))
         for u in self.units:
@@ -401,15 +403,9 @@ class OnlineSmootherStream(OnlineEstimator):
             if node.t < horizon or j in self._final or node.stamp < leaving:
                 break
             nodes.append(j)
-        if self.fixed_lag:
-            estimate = self._estimate
-            self._python.swap_stale(
-                nodes, lambda j: estimate.atVector(keys.Q(j)), lambda _: estimate, self._pending_factors
-            )
-        else:
-            self._python.swap_stale(
-                nodes, lambda j: self._backend.calculateEstimateVector(keys.Q(j)), self._point_of, self._pending_factors
-            )
+        self._python.swap_stale(
+            nodes, lambda j: self._backend.calculateEstimateVector(keys.Q(j)), self._point_of, self._pending_factors
+        )
 
     def _point_of(self, residuals) -> gtsam.Values:
         out = gtsam.Values()
@@ -432,9 +428,7 @@ class OnlineSmootherStream(OnlineEstimator):
         for j in range(len(self._final), len(self._nodes)):
             if self._nodes[j].stamp >= cutoff or j == k:
                 break
-            self._final[j] = (self._nodes[j].q.copy(), self._nodes[j].v.copy())
-            if self._estimate.exists(keys.Q(j)):
-                self._final[j] = (self._estimate.atVector(keys.Q(j)), self._estimate.atVector(keys.V(j)))
+            self._final[j] = self._read_qv(j)
             self._python.forget(j)
             if j >= self._released:
                 self._release(j, *self._final[j])
@@ -444,11 +438,11 @@ class OnlineSmootherStream(OnlineEstimator):
         lag = self.settings.smoothed_lag_s
         while self._released < len(self._nodes) and self._nodes[self._released].t <= t_now - lag + 1e-9:
             j = self._released
-            if self.fixed_lag:
-                self._release(j, self._estimate.atVector(keys.Q(j)), self._estimate.atVector(keys.V(j)))
-            else:
-                be = self._backend
-                self._release(j, be.calculateEstimateVector(keys.Q(j)), be.calculateEstimateVector(keys.V(j)))
+            self._release(j, *self._read_qv(j))
+
+    def _read_qv(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        be = self._backend
+        return be.calculateEstimateVector(keys.Q(j)), be.calculateEstimateVector(keys.V(j))
 
     def _release(self, j: int, q: np.ndarray, v: np.ndarray) -> None:
         estimate = Estimate(t=self._nodes[j].t, q=q, v=v, smoothed=True)

@@ -40,6 +40,7 @@ from gaitsam.factors.imu import ImuFamily, ImuSegments
 from gaitsam.factors.kinematic import LinkFamily
 from gaitsam.factors.marker import MarkerFamily, MarkerGeometry, MarkerRows
 from gaitsam.factors.priors import KneeLimitFamily, MeanAngleFamily, MotionFamily, vector_prior
+from gaitsam.factors.stance import StanceFamily
 from gaitsam.model import LowerLimbModel
 
 _LOCAL = pin.ReferenceFrame.LOCAL
@@ -71,6 +72,10 @@ class Problem:
         ``k → [(MarkerRows, rows, dt), ...]``.
     preintegrated : callable
         ``(unit, k, t0, t1) → PreintegratedImuMeasurements or None``.
+    samples : callable
+        ``(unit, t0, t1) → (acc, gyro)``: a unit's IMU samples in a time span.
+    belt_speed : float or None
+        The treadmill's belt speed (m/s); None overground.
     node_rate_hz, node_period_s : float
         Mean node rate (scales c1) and nominal spacing (bias walk).
     origin_s : float
@@ -94,6 +99,8 @@ class Problem:
         times,
         observations_at: Callable,
         preintegrated: Callable,
+        samples: Callable,
+        belt_speed: float | None,
         *,
         node_rate_hz: float,
         node_period_s: float | None,
@@ -133,6 +140,7 @@ class Problem:
             KneeLimitFamily(cfg.knee_limit) if cfg.knee_limit.enabled else None,
             MotionFamily(cfg.motion, times) if cfg.motion.enabled else None,
             self.fourier,
+            StanceFamily(cfg.stance, self.imu_units, times, samples, belt_speed) if cfg.stance.enabled else None,
         ]
         self.families = [f for f in families if f is not None]
         self.initial = InitialTrajectory(self.model, self.units, placements, observations_at, cfg.knee_limit.limit_deg)
@@ -262,6 +270,11 @@ class OfflineData:
     def preintegrated(self, unit: str, k: int, t0: float, t1: float):
         return self._segments[unit].preintegrate(self._params, self._bias, t0, t1)
 
+    def samples(self, unit: str, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
+        segments = self._segments[unit]
+        i0, i1 = np.searchsorted(segments.t, [t0, t1], side="left")
+        return segments.acc[i0:i1], segments.gyro[i0:i1]
+
 
 def offline_problem(
     session, config: SmootherConfig, model: LowerLimbModel | None = None
@@ -277,6 +290,8 @@ def offline_problem(
         data.nodes.t,
         data.observations_at,
         data.preintegrated,
+        data.samples,
+        session.belt_speed,
         node_rate_hz=data.nodes.rate_hz(),
         node_period_s=data.nodes.period_s(),
         origin_s=float(data.nodes.t[0]),

@@ -19,6 +19,8 @@ Times are on the camera clock: IMU samples are shifted by the session's
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from gaitsam.factors.imu import StreamingPreintegrator
@@ -53,7 +55,8 @@ class StreamData:
         self.observations: list[list] = []
         self._params = config.imu.preintegration_params()
         self.preintegrators = {u: StreamingPreintegrator(self._params, config.imu.max_gap_s) for u in self.imu_units}
-        self._gyro = {u: np.full(3, np.nan) for u in self.imu_units}
+        # The last second of each unit's samples (t, acc, gyro), for the stance detector.
+        self._recent = {u: deque(maxlen=64) for u in self.imu_units}
         self._closed: dict = {}
         self.last_imu_t = -np.inf
         self.node_rate_hz = NOMINAL_NODE_RATE_HZ
@@ -72,6 +75,23 @@ class StreamData:
         """The unit's samples between nodes k and k+1 (closed when node k+1 opened)."""
         return self._closed.get((unit, k))
 
+    def gyro_at(self, unit: str, t: float) -> np.ndarray:
+        """The unit's gyroscope at ``t`` (camera clock), interpolated between the samples
+        received (the newest one past them); NaN for a unit without samples."""
+        recent = self._recent.get(unit)
+        if not recent:
+            return np.full(3, np.nan)
+        times = np.array([r[0] for r in recent])
+        gyro = np.array([r[2] for r in recent])
+        return np.array([np.interp(t, times, gyro[:, axis]) for axis in range(3)])
+
+    def samples(self, unit: str, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
+        """The unit's samples received in ``[t0, t1)`` (camera clock)."""
+        rows = [(a, g) for t, a, g in self._recent.get(unit, ()) if t0 <= t < t1]
+        if not rows:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        return np.array([a for a, _ in rows]), np.array([g for _, g in rows])
+
     # ------------------------------------------------------------------ feeding
     def add_imu(self, sample) -> None:
         """One IMU sample (its own clock)."""
@@ -80,7 +100,7 @@ class StreamData:
             return
         t = float(sample.t) + self.offset
         integrator.add_sample(t, sample.acc, sample.gyro)
-        self._gyro[sample.unit] = np.asarray(sample.gyro, dtype=float)
+        self._recent[sample.unit].append((t, np.asarray(sample.acc, dtype=float), np.asarray(sample.gyro, dtype=float)))
         self.last_imu_t = max(self.last_imu_t, t)
 
     def frame_rows(self, frame) -> tuple | None:
@@ -88,7 +108,7 @@ class StreamData:
         obs = frame.observations
         if len(obs) == 0:
             return None
-        gyro = np.stack([self._gyro.get(str(u), np.full(3, np.nan)) for u in obs.unit])
+        gyro = np.stack([self.gyro_at(str(u), float(t)) for u, t in zip(obs.unit, obs.t)])
         rows = MarkerRows(obs, self.geometry, self.noise, self.cameras, gyro)
         usable = np.flatnonzero(rows.usable)
         return (rows, usable) if usable.size else None
@@ -116,12 +136,18 @@ class StreamData:
         self.observations[k].append(group)
         return group
 
-    def outage_nodes_due(self, t: float) -> list[float]:
-        """Times of the nodes to open before time ``t`` because no frame came for too long."""
+    def outage_nodes_due(self, t: float, *, frame: bool = False) -> list[float]:
+        """Times of the nodes to open before time ``t`` because no frame came for too long.
+
+        The IMU's clock opens them once 2.5 node periods have passed without a frame (a
+        late frame is not an outage); a frame closes the outage with nodes up to 1.5
+        periods before it, as offline.
+        """
         if not self.times:
             return []
         out, last = [], self.times[-1]
-        while t - last > self.outage_after:
+        limit = 1.5 * self.outage_period if frame else self.outage_after
+        while t - last > limit:
             last += self.outage_period
             out.append(last)
         return out

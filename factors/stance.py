@@ -1,0 +1,117 @@
+"""Treadmill stance family: during stance a heel unit moves with the belt.
+
+On a treadmill the foot in mid-stance rests on the belt, which runs backwards along
+R0's X (the walking direction) at the session's belt speed: the heel unit's velocity
+is then ``(−v_belt, 0, 0)``, with no vertical and no sideways motion.  Overground
+(no belt speed) it is zero, the zero-velocity update of foot-mounted inertial
+navigation.  Contact is detected from the unit's own signals, as a zero-velocity
+detector does: over the last ``window_s`` before the node, the gyroscope stays below
+``gyro_threshold_rad_s`` and the specific force's magnitude within
+``acc_tolerance_mps2`` of gravity (the belt's constant velocity is an inertial frame,
+so the test is the same on a treadmill and overground).  The window ends at the node,
+so that offline and online detect the same stance.
+
+The factor is GTSAM's built-in ``PriorFactorVector`` on the unit's velocity ``W(u, k)``;
+where the heel is not detected in stance it adds nothing.  Between a camera outage's
+edges it is what keeps the heel from drifting: the IMU alone integrates its velocity
+error, the kinematic chain only ties it to the leg.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from gaitsam.config import check_bool, check_positive_fields
+from gaitsam.conventions import GRAVITY_MAGNITUDE
+
+from . import keys
+from .adapter import Bundle
+from .family import Family
+
+
+@dataclass
+class StanceConfig:
+    """``[stance]``: the heel units' velocity during detected stance.
+
+    Attributes
+    ----------
+    enabled
+    units
+        The units on a foot.
+    velocity_sigma_mps
+        How far the unit's velocity may be from the belt's in stance (per axis): the
+        foot rolls over heel and toe, and soft tissue moves the unit on the heel.
+    gyro_threshold_rad_s, acc_tolerance_mps2, window_s
+        The zero-velocity detector: largest angular rate, largest deviation of the
+        specific force's magnitude from gravity, over the window before the node.
+    """
+
+    enabled: bool = False
+    units: list = field(default_factory=lambda: ["heel_r", "heel_l"])
+    velocity_sigma_mps: float = 0.05
+    gyro_threshold_rad_s: float = 0.8
+    acc_tolerance_mps2: float = 1.5
+    window_s: float = 0.06
+
+    def __post_init__(self) -> None:
+        check_bool("stance.enabled", self.enabled)
+        check_positive_fields(
+            self, ("velocity_sigma_mps", "gyro_threshold_rad_s", "acc_tolerance_mps2", "window_s"), "stance."
+        )
+        self.units = [str(u) for u in self.units]
+
+
+def in_stance(acc: np.ndarray, gyro: np.ndarray, config: StanceConfig) -> bool:
+    """True when samples ``acc``, ``gyro`` (n, 3) (at least two) are those of a foot at rest."""
+    if len(acc) < 2:
+        return False
+    still = np.max(np.linalg.norm(gyro, axis=1)) < config.gyro_threshold_rad_s
+    level = np.max(np.abs(np.linalg.norm(acc, axis=1) - GRAVITY_MAGNITUDE)) < config.acc_tolerance_mps2
+    return bool(still and level)
+
+
+class StanceFamily(Family):
+    """The belt's velocity on every heel unit detected in stance.
+
+    Parameters
+    ----------
+    config : StanceConfig
+    units : sequence of str
+        The problem's units with an IMU (those of ``config.units`` among them are used).
+    times : indexable of float
+        Node times (camera clock).
+    samples : callable
+        ``(unit, t0, t1) → (acc, gyro)``: the unit's samples in ``[t0, t1]`` (camera clock).
+    belt_speed : float or None
+        The session's belt speed (m/s); None overground.
+
+    Attributes
+    ----------
+    stance_nodes : int
+        (node, unit) pairs found in stance so far.
+    """
+
+    name = "stance"
+
+    def __init__(self, config: StanceConfig, units: Sequence[str], times, samples: Callable, belt_speed) -> None:
+        self.config = config
+        self.units = [u for u in units if u in config.units]
+        self.times = times
+        self.samples = samples
+        self.velocity = np.array([-(belt_speed or 0.0), 0.0, 0.0])
+        self.noise = gtsam.noiseModel.Isotropic.Sigma(3, config.velocity_sigma_mps)
+        self.stance_nodes = 0
+
+    def node(self, k: int, values) -> Bundle:
+        t = float(self.times[k])
+        out = Bundle()
+        for u in self.units:
+            acc, gyro = self.samples(u, t - self.config.window_s, t)
+            if in_stance(acc, gyro, self.config):
+                out.factors.append(gtsam.PriorFactorVector(keys.W(u, k), self.velocity, self.noise))
+                self.stance_nodes += 1
+        return out
