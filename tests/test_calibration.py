@@ -270,10 +270,10 @@ def test_cli_subject_from_landmarks_and_static_session(tmp_path):
         "name,x,y,z\n"
         + "\n".join(f"{k},{float(v[0])!r},{float(v[1])!r},{float(v[2])!r}" for k, v in rec.landmarks.items())
     )
-    # A static session: 30 frames of each unit's central marker at its static pose.
+    # A static session: 2.5 s of each unit's central marker at its static pose.
     rows = {k: [] for k in ("t", "frame", "camera", "unit", "role", "marker_id", "position", "quaternion")}
     template = Subject()
-    for f in range(30):
+    for f in range(150):
         for unit, T in rec.unit_poses.items():
             p, q = pose_to_position_quat(T)
             for key, val in (("t", f / 60), ("frame", f), ("camera", "cam0"), ("unit", unit), ("role", "central")):
@@ -344,10 +344,14 @@ def test_cli_unit_calibration_end_to_end(tmp_path):
         tmp_path / "dynamic"
     )
     left, right = default_bracelet(side_angle_deg=35.0, side_offset=0.033)
-    c, l, r = bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=50, seed=1)
-    t_static = np.arange(50) / 60.0
+    c, l, r = bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=20, seed=1)
+    # Each static pose held for a second (60 frames); the unit jumps between them.
+    hold = 60
+    c, l, r = (np.repeat(x, hold, axis=0) for x in (c, l, r))
+    t_static = np.arange(c.shape[0]) / 60.0
     static_markers = _observations({"central": c, "left": l, "right": r}, t_static, unit, subject)
-    imu_static = {u: ImuStream(t_static, np.tile([0.0, 9.81, 0.0], (50, 1)), np.zeros((50, 3))) for u in subject.units}
+    n = t_static.size
+    imu_static = {u: ImuStream(t_static, np.tile([0.0, 9.81, 0.0], (n, 1)), np.zeros((n, 3))) for u in subject.units}
     assert isinstance(static_markers, MarkerObservations)
     Session(imu=imu_static, markers=static_markers, subject=subject).save(tmp_path / "static")
     out = tmp_path / "unit.toml"

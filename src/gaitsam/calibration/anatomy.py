@@ -12,10 +12,15 @@ malleoli on each side.  From them:
 - femur and tibia frames follow ISB where the landmarks allow: Y from the distal to the
   proximal joint centre, Z medio-lateral (pointing right on both sides) from the
   epicondyles or malleoli, X = Y × Z forward;
-- **the foot**, which has no toe landmark, takes the tibia's orientation in the static
-  posture: static ankle flexion and inversion are zero by definition (as the
-  Conventional Gait Model's "foot flat" static option does), and its heel and toe points
-  keep the subject template's values;
+- the hip joint centres may instead come from a hip movement (:mod:`.functional_hjc`),
+  given in the sacrum unit's frame and carried into the pelvis frame through the static
+  posture;
+- **the foot**, which has no toe landmark, takes by default the tibia's orientation in the
+  static posture: static ankle flexion and inversion are zero by definition.  With
+  ``feet_flat`` (both feet flat on the floor in the static posture, the Conventional Gait
+  Model's "foot flat" option) the foot's pitch and roll come from the floor instead
+  (:data:`FOOT_FLAT_DEFINITION`) and only its heading from the tibia; its heel and toe
+  points keep the subject template's values;
 - segment lengths are the distances between consecutive joint centres;
 - the static joint angles are found by fitting the model's segment frames to these
   landmark frames, and each unit's pose on its segment is
@@ -61,7 +66,22 @@ LANDMARK_NAMES = (
 )
 """The 11 landmarks of the paper, in R0 (m)."""
 
-HJC_METHODS = ("bell", "harrington")
+HJC_METHODS = ("bell", "harrington", "functional")
+
+FOOT_FLAT_DEFINITION = (
+    "a foot is flat when its heel and toe points are at the same height and its medio-lateral (Z) axis is level"
+)
+"""What "foot flat on the floor" means for the model's foot frame (simulator and calibration alike)."""
+MAX_FLAT_ANKLE_DEG = 25.0
+"""A foot-flat static posture whose ankle or subtalar angle comes out beyond this is refused."""
+
+
+def foot_flat_residual(w_T_foot: np.ndarray, subject: Subject, side: str) -> np.ndarray:
+    """How far a foot pose is from flat (:data:`FOOT_FLAT_DEFINITION`): the heel-to-toe
+    direction's and the foot Z axis's vertical components (0 when flat)."""
+    d = subject.toe_point(side) - subject.heel_point(side)
+    R = np.asarray(w_T_foot)[:3, :3]
+    return np.array([(R @ d)[1] / np.linalg.norm(d), R[1, 2]])
 
 
 def hip_joint_centres(pelvis_width: float, pelvis_depth: float, method: str = "bell") -> dict[str, np.ndarray]:
@@ -102,7 +122,11 @@ class AnatomicalCalibration:
 
     Parameters
     ----------
-    hjc_method : {"bell", "harrington"}
+    hjc_method : {"bell", "harrington", "functional"}
+        ``functional`` takes the centres given to :meth:`calibrate` as ``hip_centres_unit``.
+    feet_flat : bool
+        Both feet stood flat on the floor in the static posture: the foot frames' pitch and
+        roll come from the floor (:data:`FOOT_FLAT_DEFINITION`), not from the tibia.
     template : Subject, optional
         Supplies what the landmarks cannot: heel and toe points, the units' internal
         geometry (IMU and bracelet transforms, marker ids), height and mass.
@@ -120,10 +144,26 @@ class AnatomicalCalibration:
 
     hjc_method: str = "bell"
     template: Subject | None = None
+    feet_flat: bool = False
 
     def calibrate(
-        self, landmarks: dict[str, np.ndarray], static_unit_poses: dict[str, np.ndarray]
+        self,
+        landmarks: dict[str, np.ndarray],
+        static_unit_poses: dict[str, np.ndarray],
+        *,
+        hip_centres_unit: dict[str, np.ndarray] | None = None,
     ) -> AnatomicalCalibration:
+        """Calibrate from landmarks (R0) and the units' mean poses in the same static posture.
+
+        ``hip_centres_unit`` (``{"r": (3,), "l": (3,)}``, in the sacrum unit's frame) replaces
+        the regression when ``hjc_method == "functional"``.
+        """
+        if self.hjc_method not in HJC_METHODS:
+            raise CalibrationError(f"unknown hip-joint-centre method {self.hjc_method!r}; choose one of {HJC_METHODS}")
+        if (self.hjc_method == "functional") != (hip_centres_unit is not None):
+            raise CalibrationError(
+                "the functional hip joint centres need hip_centres_unit (from a hip movement), and only they use it"
+            )
         lm = self._check_landmarks(landmarks)
         missing_units = [u for u in UNIT_NAMES if u not in static_unit_poses]
         if missing_units:
@@ -149,7 +189,14 @@ class AnatomicalCalibration:
         w_T_pelvis = np.eye(4)
         w_T_pelvis[:3, :3] = np.column_stack([x_p, y_p, z_p])
         w_T_pelvis[:3, 3] = mid_asis
-        hjc_local = hip_joint_centres(pelvis_width, pelvis_depth, self.hjc_method)
+        if hip_centres_unit is not None:
+            w_T_sacrum = np.asarray(static_unit_poses["sacrum"], dtype=float)
+            hjc_local = {
+                side: w_T_pelvis[:3, :3].T @ (w_T_sacrum[:3, :3] @ np.asarray(c) + w_T_sacrum[:3, 3] - mid_asis)
+                for side, c in hip_centres_unit.items()
+            }
+        else:
+            hjc_local = hip_joint_centres(pelvis_width, pelvis_depth, self.hjc_method)
 
         frames = {"pelvis": w_T_pelvis}
         lengths = {}
@@ -190,6 +237,8 @@ class AnatomicalCalibration:
         subject = Subject.from_dict(d, source="anatomical calibration")
         model = LowerLimbModel(subject)
         q_static, fit_rms = self._fit_posture(model, frames)
+        if self.feet_flat:
+            q_static = self._feet_flat(model, q_static)
         for unit in UNIT_NAMES:
             segment = subject.units[unit].segment
             w_T_seg = model.segment_pose(q_static, segment)
@@ -206,9 +255,40 @@ class AnatomicalCalibration:
             "pelvis_depth_m": pelvis_depth,
             **lengths,
             "posture_fit_rms": fit_rms,
-            "foot_frame": "tibia orientation in the static posture (no toe landmark): static ankle angles are zero",
+            "foot_frame": (
+                f"feet flat on the floor ({FOOT_FLAT_DEFINITION}); heading from the tibia"
+                if self.feet_flat
+                else "tibia orientation in the static posture (no toe landmark): static ankle angles are zero"
+            ),
+            "hip_centre_r": hjc_local["r"].tolist(),
+            "hip_centre_l": hjc_local["l"].tolist(),
         }
         return self
+
+    @staticmethod
+    def _feet_flat(model: LowerLimbModel, q: np.ndarray) -> np.ndarray:
+        """The static posture with each foot's ankle and subtalar angles making it flat."""
+        from gaitsam.conventions import COORDINATE_INDEX
+
+        out = q.copy()
+        for side in ("r", "l"):
+            idx = [COORDINATE_INDEX[f"ankle_angle_{side}"], COORDINATE_INDEX[f"subtalar_angle_{side}"]]
+
+            def fun(x, idx=idx, side=side):
+                qq = out.copy()
+                qq[idx] = x
+                return foot_flat_residual(model.segment_pose(qq, f"foot_{side}"), model.subject, side)
+
+            sol = least_squares(fun, np.zeros(2), xtol=1e-14, ftol=1e-14)
+            angles = np.rad2deg(sol.x)
+            if np.any(np.abs(angles) > MAX_FLAT_ANKLE_DEG) or np.max(np.abs(sol.fun)) > 1e-6:
+                raise CalibrationError(
+                    f"with foot {side} flat on the floor its ankle would be at {angles[0]:.0f} deg flexion and "
+                    f"{angles[1]:.0f} deg inversion: the feet were not flat, or the knee and ankle landmarks are wrong; "
+                    "record the static posture standing upright with both feet flat, or drop --feet-flat"
+                )
+            out[idx] = sol.x
+        return out
 
     @staticmethod
     def _check_landmarks(landmarks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -233,15 +233,18 @@ class ImuIntrinsicCalibration:
                 "bias": a.bias.tolist(),
             },
             "gyroscope": {
-                "misalignment_rad": dict(zip(("yz", "zy", "xz", "zx", "xy", "yx"), map(float, g.misalignment))),
+                "misalignment_rad": dict(zip(_GYRO_MISALIGNMENT, map(float, g.misalignment))),
                 "scale": g.scale.tolist(),
                 "bias": g.bias.tolist(),
             },
             "quality": self.report_,
         }
 
-    def save(self, path) -> None:
+    def save(self, path, *, unit: str | None = None) -> None:
+        """Write the intrinsics as TOML (with the unit's name when given, for ``calibrate apply``)."""
         d = self.to_dict()
+        if unit is not None:
+            d = {"unit": unit, **d}
         d["accelerometer"]["misalignment_rad"] = {
             k: float(v) for k, v in d["accelerometer"]["misalignment_rad"].items()
         }
@@ -251,3 +254,62 @@ class ImuIntrinsicCalibration:
 def accelerometer_norm_residuals(intervals: list[StaticInterval], gravity: float = GRAVITY_MAGNITUDE) -> np.ndarray:
     """|mean acc| − g of each static interval (m/s²): the quality of a factory calibration."""
     return np.linalg.norm(np.array([iv.acc_mean for iv in intervals]), axis=1) - gravity
+
+
+_ACC_MISALIGNMENT = ("yz", "zy", "zx")
+_GYRO_MISALIGNMENT = ("yz", "zy", "xz", "zx", "xy", "yx")
+
+
+@dataclass
+class ImuIntrinsics:
+    """The intrinsics read back from a ``calibrate imu`` TOML."""
+
+    accelerometer: AccelerometerModel
+    gyroscope: GyroscopeModel
+    unit: str | None = None
+
+    def apply(self, acc_raw: np.ndarray, gyro_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated accelerometer and gyroscope readings from raw ones."""
+        return self.accelerometer.apply(acc_raw), self.gyroscope.apply(gyro_raw)
+
+
+def load_imu_intrinsics(path) -> ImuIntrinsics:
+    """Read a TOML written by :meth:`ImuIntrinsicCalibration.save`; errors name the file and field."""
+    import tomllib
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CalibrationError(f"{path}: IMU calibration file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise CalibrationError(f"{path}: not valid TOML ({e})") from None
+
+    def vec(table: dict, key: str, where: str, n: int) -> np.ndarray:
+        if key not in table:
+            raise CalibrationError(f"{path}: missing {where}.{key}; write the file with gaitsam calibrate imu")
+        v = np.asarray(table[key], dtype=float)
+        if v.shape != (n,) or not np.all(np.isfinite(v)):
+            raise CalibrationError(f"{path}: {where}.{key} must be {n} finite numbers, got {table[key]!r}")
+        return v
+
+    try:
+        acc, gyro = doc["accelerometer"], doc["gyroscope"]
+        acc_mis = [acc["misalignment_rad"][k] for k in _ACC_MISALIGNMENT]
+        gyro_mis = [gyro["misalignment_rad"][k] for k in _GYRO_MISALIGNMENT]
+    except (KeyError, TypeError) as e:
+        raise CalibrationError(f"{path}: missing field {e}; write the file with gaitsam calibrate imu") from None
+    return ImuIntrinsics(
+        accelerometer=AccelerometerModel(
+            misalignment=np.asarray(acc_mis, dtype=float),
+            scale=vec(acc, "scale", "accelerometer", 3),
+            bias=vec(acc, "bias", "accelerometer", 3),
+        ),
+        gyroscope=GyroscopeModel(
+            misalignment=np.asarray(gyro_mis, dtype=float),
+            scale=vec(gyro, "scale", "gyroscope", 3),
+            bias=vec(gyro, "bias", "gyroscope", 3),
+        ),
+        unit=doc.get("unit"),
+    )

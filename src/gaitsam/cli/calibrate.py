@@ -1,12 +1,17 @@
-"""``gaitsam calibrate imu|unit|subject``: the paper's calibration procedures (Sec. II.B).
+"""``gaitsam calibrate imu|unit|wand|subject|apply``: the calibration chain (paper Sec. II.B).
 
-- ``gaitsam calibrate imu RECORDING.csv --out imu.toml``: IMU intrinsics (Tedaldi 2014)
-  from a static multi-pose recording (columns ``t,acc_x,acc_y,acc_z,gyro_x,gyro_y,gyro_z``).
+- ``gaitsam calibrate imu RECORDING.csv --unit heel_r --out imu_heel_r.toml``: IMU
+  intrinsics (Tedaldi 2014) from a static multi-pose recording (columns
+  ``t,acc_x,acc_y,acc_z,gyro_x,gyro_y,gyro_z``).
 - ``gaitsam calibrate unit --unit heel_r --dynamic SESSION --static SESSION --out unit.toml``:
-  IMU-to-marker rotation and clock offset from a dynamic recording, bracelet transforms
-  from a static one.
+  IMU-to-marker rotation and clock offset from the unit waved in view, bracelet transforms
+  from static poses.
+- ``gaitsam calibrate wand PIVOT.csv --out wand.toml``: the wand's tip by pivot calibration.
 - ``gaitsam calibrate subject --landmarks FILE --static SESSION --out subject.toml``:
-  anatomical calibration into a Subject file.
+  anatomical calibration into a Subject file (several postures, feet flat, functional hip
+  joint centres: ``docs/calibration.md``).
+- ``gaitsam calibrate apply TRIAL --subject S --units U... --imu I... --out OUT``: the trial
+  with the calibration applied.
 
 Each writes TOML with its quality figures; a refused input writes nothing.
 """
@@ -22,12 +27,27 @@ import tomli_w
 from scipy.spatial.transform import Rotation
 
 from gaitsam.calibration import CalibrationError
-from gaitsam.calibration.anatomy import HJC_METHODS, LANDMARK_NAMES, AnatomicalCalibration
-from gaitsam.calibration.bracelet import BraceletCalibration
-from gaitsam.calibration.imu_intrinsics import ImuIntrinsicCalibration
-from gaitsam.calibration.unit_alignment import ImuMarkerAlignment
+from gaitsam.calibration.anatomy import HJC_METHODS, LANDMARK_NAMES
+from gaitsam.calibration.chain import (
+    StaticPosture,
+    UnitCalibration,
+    apply_calibration,
+    apply_units,
+    calibrate_subject,
+    calibrate_unit,
+    calibrate_wand,
+    clock_offset,
+)
+from gaitsam.calibration.imu_intrinsics import ImuIntrinsicCalibration, ImuIntrinsics, load_imu_intrinsics
+from gaitsam.calibration.landmarks import WAND_COLUMNS, Pointing, WandRows, pointings_from_wand, wand_rows
 from gaitsam.cli import CliError
-from gaitsam.conventions import UNIT_NAMES, pose_to_position_quat
+from gaitsam.conventions import (
+    COORDINATE_NAMES,
+    ROTATION_INDICES,
+    UNIT_NAMES,
+    pose_from_position_quat,
+    pose_to_position_quat,
+)
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.io.tables import read_csv
 from gaitsam.session import Session
@@ -37,11 +57,12 @@ IMU_COLUMNS = ("t", "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("calibrate", help="IMU, unit and subject calibration (paper Sec. II.B)")
+    p = subparsers.add_parser("calibrate", help="IMU, unit, wand and subject calibration (paper Sec. II.B)")
     sub = p.add_subparsers(dest="step", metavar="STEP", required=True)
 
     imu = sub.add_parser("imu", help="IMU intrinsics from a static multi-pose recording (Tedaldi 2014)")
     imu.add_argument("recording", type=Path, help="CSV with columns " + ",".join(IMU_COLUMNS))
+    imu.add_argument("--unit", choices=UNIT_NAMES, help="the unit this IMU belongs to (for calibrate apply)")
     imu.add_argument("--out", type=Path, default=Path("imu_calibration.toml"))
     imu.add_argument("--initial-static", type=float, default=2.0, help="seconds of stillness at the start")
     imu.set_defaults(func=run_imu)
@@ -50,17 +71,52 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     unit.add_argument("--unit", required=True, choices=UNIT_NAMES)
     unit.add_argument("--dynamic", type=Path, required=True, help="session folder: the unit waved in view")
     unit.add_argument("--static", type=Path, required=True, help="session folder: static poses, all markers in view")
+    unit.add_argument("--imu", type=Path, help="the unit's IMU intrinsics (calibrate imu), applied to --dynamic")
     unit.add_argument("--out", type=Path, default=None, help="TOML to write (default: unit_<name>.toml)")
     unit.set_defaults(func=run_unit)
 
+    wand = sub.add_parser("wand", help="the wand's tip from a pivot recording (tip held in a dimple, wand turned)")
+    wand.add_argument("recording", type=Path, help="CSV of wand marker poses: " + ",".join(WAND_COLUMNS))
+    wand.add_argument("--out", type=Path, default=Path("wand.toml"))
+    wand.set_defaults(func=run_wand)
+
     subject = sub.add_parser("subject", help="anatomical calibration: landmarks + static posture -> subject.toml")
-    subject.add_argument("--landmarks", type=Path, required=True, help="CSV name,x,y,z (m, R0) or TOML name = [x,y,z]")
-    subject.add_argument("--static", type=Path, required=True, help="session folder of the static posture")
-    subject.add_argument("--hjc", choices=HJC_METHODS, default="bell", help="hip-joint-centre regression")
+    subject.add_argument(
+        "--landmarks",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="one file per --static: CSV name,x,y,z[,t] (m, R0; repeated names are averaged), TOML name = [x,y,z], "
+        "or wand marker poses (" + ",".join(WAND_COLUMNS[:5]) + ",...) with --wand",
+    )
+    subject.add_argument("--static", type=Path, nargs="+", required=True, help="session folder(s) of static postures")
+    subject.add_argument("--wand", type=Path, help="wand tip (calibrate wand), for landmark files of wand poses")
+    subject.add_argument("--units", type=Path, nargs="*", default=[], help="unit calibrations (calibrate unit)")
+    subject.add_argument("--hjc", choices=HJC_METHODS, default="bell", help="hip-joint-centre method")
+    subject.add_argument(
+        "--hip-motion", type=Path, nargs=2, metavar=("RIGHT", "LEFT"), help="hip movement sessions (--hjc functional)"
+    )
+    subject.add_argument("--feet-flat", action="store_true", help="both feet stood flat on the floor when static")
     subject.add_argument("--template", type=Path, help="subject TOML giving the units' internal geometry")
     subject.add_argument("--name", default=None, help="subject name (default: the static session's name)")
     subject.add_argument("--out", type=Path, default=Path("subject.toml"))
     subject.set_defaults(func=run_subject)
+
+    apply = sub.add_parser("apply", help="write a trial with the calibrated subject, clock offset and IMU intrinsics")
+    apply.add_argument("session", type=Path, help="the trial's session folder")
+    apply.add_argument("--subject", type=Path, help="calibrated subject (calibrate subject)")
+    apply.add_argument("--units", type=Path, nargs="*", default=[], help="unit calibrations: their clock offset")
+    apply.add_argument("--imu", type=Path, nargs="*", default=[], help="IMU intrinsics (calibrate imu --unit)")
+    apply.add_argument("--out", type=Path, required=True, help="session folder to write (must not exist)")
+    apply.set_defaults(func=run_apply)
+
+
+def _refused(source: Path | str, e: Exception) -> CliError:
+    return CliError(f"{source}: {e}")
+
+
+def _load_session(path: Path) -> Session:
+    return Session.load(path)
 
 
 # ---------------------------------------------------------------------------- imu
@@ -90,8 +146,8 @@ def run_imu(args: argparse.Namespace) -> int:
     try:
         cal = ImuIntrinsicCalibration(initial_static_s=args.initial_static).calibrate(t, acc, gyro)
     except CalibrationError as e:
-        raise CliError(f"{args.recording}: {e}") from None
-    cal.save(args.out)
+        raise _refused(args.recording, e) from None
+    cal.save(args.out, unit=args.unit)
     r = cal.report_
     print(
         f"{args.recording}: {r['static_intervals']} static poses ({r['distinct_orientations']} distinct); "
@@ -108,75 +164,128 @@ def _pose_table(T: np.ndarray) -> dict:
     return {"position": p.tolist(), "quaternion": q.tolist()}
 
 
-def _load_session(path: Path) -> Session:
-    return Session.load(path)
-
-
-def _frames_with_all_markers(session: Session, unit: str) -> dict[str, np.ndarray]:
-    """World poses of the three markers in every (camera, frame) where all are seen."""
-    obs = session.markers.for_unit(unit)
-    poses = obs.poses()
-    groups: dict[tuple[str, int], dict[str, np.ndarray]] = {}
-    for k in range(len(obs)):
-        groups.setdefault((str(obs.camera[k]), int(obs.frame[k])), {})[str(obs.role[k])] = poses[k]
-    complete = [g for g in groups.values() if {"central", "left", "right"} <= set(g)]
-    if not complete:
-        raise CliError(f"no frame shows all three markers of unit {unit}; record the static poses with all in view")
-    return {role: np.array([g[role] for g in complete]) for role in ("central", "left", "right")}
+def _pose_from_table(table: dict, where: str, path: Path) -> np.ndarray:
+    try:
+        p = np.asarray(table["position"], dtype=float)
+        q = np.asarray(table["quaternion"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        raise CliError(f"{path}: {where} needs position [x, y, z] and quaternion [w, x, y, z]") from None
+    if p.shape != (3,) or q.shape != (4,) or not 0.9 < np.linalg.norm(q) < 1.1:
+        raise CliError(f"{path}: {where} needs position [x, y, z] and a unit quaternion [w, x, y, z]")
+    return pose_from_position_quat(p, q / np.linalg.norm(q))
 
 
 def run_unit(args: argparse.Namespace) -> int:
     dynamic = _load_session(args.dynamic)
     static = _load_session(args.static)
-    unit = args.unit
-    if unit not in dynamic.imu:
-        raise CliError(f"{args.dynamic}: no IMU stream for unit {unit}")
-    central = dynamic.markers.for_unit(unit)
-    central = central.select(central.role == "central")
-    if len(central) < 30:
-        raise CliError(f"{args.dynamic}: only {len(central)} central-marker observations of {unit}; need 30+")
-    # One camera's stream: angular velocity needs consecutive frames of one camera.
-    camera = max(central.camera_names(), key=lambda c: int(np.sum(central.camera == c)))
-    central = central.select(central.camera == camera)
-    order = np.argsort(central.t)
-    w_R_v = central.poses()[order][:, :3, :3]
-    stream = dynamic.imu[unit]
+    intrinsics = load_imu_intrinsics(args.imu) if args.imu else None
     try:
-        alignment = ImuMarkerAlignment().estimate(stream.t, stream.gyro, central.t[order], w_R_v)
-        markers = _frames_with_all_markers(static, unit)
-        bracelet = BraceletCalibration(marker_size=static.subject.units[unit].marker_size).estimate(
-            markers["central"], markers["left"], markers["right"]
-        )
+        cal = calibrate_unit(args.unit, dynamic, static, intrinsics=intrinsics)
     except CalibrationError as e:
-        raise CliError(str(e)) from None
-    unit_T_imu = np.array(static.subject.units[unit].unit_T_imu, dtype=float)
-    unit_T_imu[:3, :3] = alignment.v_R_imu_  # the translation cannot be observed from rotations
-    out = args.out or Path(f"unit_{unit}.toml")
-    doc = {
-        "unit": unit,
-        "unit_T_imu": _pose_table(unit_T_imu),
-        "unit_T_left": _pose_table(bracelet.unit_T_left_),
-        "unit_T_right": _pose_table(bracelet.unit_T_right_),
-        "imu_to_camera_offset_s": alignment.time_offset_,
-        "quality": {
-            "alignment": alignment.report_,
-            "bracelet": {k: v for k, v in bracelet.report_.items()},
-            "note": "unit_T_imu translation is kept from the session subject: angular velocities do not observe it",
-        },
-    }
-    atomic_write_text(out, tomli_w.dumps(doc))
-    angle = np.rad2deg(Rotation.from_matrix(alignment.v_R_imu_).magnitude())
+        raise CliError(f"{args.dynamic} / {args.static}: {e}") from None
+    out = args.out or Path(f"unit_{args.unit}.toml")
+    save_unit_calibration(out, cal)
+    angle = np.rad2deg(Rotation.from_matrix(cal.unit_T_imu[:3, :3]).magnitude())
+    a, b = cal.quality["alignment"], cal.quality["bracelet"]
     print(
-        f"{unit}: IMU-to-marker rotation {angle:.2f} deg, clock offset {1000 * alignment.time_offset_:.2f} ms, "
-        f"angular-velocity residual {alignment.residual_rms_:.3f} rad/s; bracelet from "
-        f"{bracelet.report_['left']['used_poses']} poses (flagged {bracelet.flagged_})"
+        f"{args.unit}: IMU-to-marker rotation {angle:.2f} deg, clock offset {1000 * cal.imu_to_camera_offset:.2f} ms, "
+        f"angular-velocity residual {a['angular_velocity_residual_rms_rad_s']:.3f} rad/s; bracelet from "
+        f"{b['left']['used_poses']} still frames"
     )
     print(f"wrote {out}")
     return 0
 
 
+def save_unit_calibration(path: Path, cal: UnitCalibration) -> Path:
+    doc = {
+        "unit": cal.unit,
+        "unit_T_imu": _pose_table(cal.unit_T_imu),
+        "unit_T_left": _pose_table(cal.unit_T_left),
+        "unit_T_right": _pose_table(cal.unit_T_right),
+        "imu_to_camera_offset_s": cal.imu_to_camera_offset,
+        "quality": cal.quality,
+    }
+    return atomic_write_text(path, tomli_w.dumps(_plain(doc)))
+
+
+def load_unit_calibration(path: Path) -> UnitCalibration:
+    try:
+        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CliError(f"{path}: unit calibration not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise CliError(f"{path}: not valid TOML ({e})") from None
+    if doc.get("unit") not in UNIT_NAMES:
+        raise CliError(f"{path}: unit = {doc.get('unit')!r} must be one of {UNIT_NAMES}; write it with calibrate unit")
+    if "imu_to_camera_offset_s" not in doc:
+        raise CliError(f"{path}: missing imu_to_camera_offset_s; write it with calibrate unit")
+    return UnitCalibration(
+        unit=doc["unit"],
+        unit_T_imu=_pose_from_table(doc.get("unit_T_imu", {}), "unit_T_imu", path),
+        unit_T_left=_pose_from_table(doc.get("unit_T_left", {}), "unit_T_left", path),
+        unit_T_right=_pose_from_table(doc.get("unit_T_right", {}), "unit_T_right", path),
+        imu_to_camera_offset=float(doc["imu_to_camera_offset_s"]),
+        quality=doc.get("quality", {}),
+    )
+
+
+# ---------------------------------------------------------------------------- wand
+def read_wand_csv(path: Path) -> WandRows:
+    try:
+        table = read_csv(path)
+    except FileNotFoundError:
+        raise CliError(f"{path}: file not found") from None
+    problems = list(table.problems)
+    missing = [c for c in WAND_COLUMNS if c not in table.header]
+    if missing:
+        raise CliError(f"{path}: line 1: missing column(s) {missing}; the header must be {','.join(WAND_COLUMNS)}")
+    cols: dict[str, np.ndarray] = {c: table.text_column(c) for c in ("name", "camera")}
+    for c in WAND_COLUMNS:
+        if c not in cols:
+            cols[c] = table.float_column(c, required=not c.startswith("alt_"), problems=problems)
+    if problems:
+        raise CliError("\n".join(problems))
+    return wand_rows(cols)
+
+
+def run_wand(args: argparse.Namespace) -> int:
+    rows = read_wand_csv(args.recording)
+    try:
+        pivot = calibrate_wand(rows)
+    except CalibrationError as e:
+        raise _refused(args.recording, e) from None
+    doc = {
+        "tip": pivot.tip_.tolist(),
+        "quality": {
+            "frames": len(rows),
+            "frames_with_other_pose": int(pivot.used_alt_.sum()),
+            "residual_rms_mm": 1000 * pivot.rms_,
+            "pivot": pivot.pivot_.tolist(),
+        },
+    }
+    atomic_write_text(args.out, tomli_w.dumps(doc))
+    print(
+        f"{args.recording}: tip {np.round(1000 * pivot.tip_, 1).tolist()} mm in the marker frame, residual "
+        f"{1000 * pivot.rms_:.2f} mm RMS over {len(rows)} frames"
+    )
+    print(f"wrote {args.out}")
+    return 0
+
+
+def load_wand_tip(path: Path) -> np.ndarray:
+    try:
+        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CliError(f"{path}: wand calibration not found") from None
+    tip = np.asarray(doc.get("tip", []), dtype=float)
+    if tip.shape != (3,):
+        raise CliError(f"{path}: tip must be [x, y, z] (m); write it with calibrate wand")
+    return tip
+
+
 # ---------------------------------------------------------------------------- subject
-def read_landmarks(path: Path) -> dict[str, np.ndarray]:
+def read_landmarks(path: Path, *, tip: np.ndarray | None = None) -> list[Pointing]:
+    """Pointings from a landmark file: positions (CSV or TOML) or wand marker poses (with ``tip``)."""
     if not path.exists():
         raise CliError(f"{path}: landmark file not found")
     if path.suffix.lower() == ".toml":
@@ -185,78 +294,127 @@ def read_landmarks(path: Path) -> dict[str, np.ndarray]:
         except tomllib.TOMLDecodeError as e:
             raise CliError(f"{path}: not valid TOML ({e})") from None
         table = doc.get("landmarks", doc)
-        return {k: np.asarray(v, dtype=float) for k, v in table.items() if isinstance(v, list)}
+        return [
+            Pointing(k, 0, np.nan, np.asarray(v, dtype=float), 1, 0.0) for k, v in table.items() if isinstance(v, list)
+        ]
     table = read_csv(path)
+    if "px" in table.header and "name" in table.header:
+        if tip is None:
+            raise CliError(f"{path}: holds wand marker poses; give the wand's tip with --wand wand.toml")
+        try:
+            return pointings_from_wand(read_wand_csv(path), tip, source=str(path))
+        except CalibrationError as e:
+            raise CliError(str(e)) from None
     problems = list(table.problems)
     missing = [c for c in ("name", "x", "y", "z") if c not in table.header]
     if missing:
         raise CliError(f"{path}: line 1: missing column(s) {missing}; the header must be name,x,y,z (metres, R0)")
     xyz = np.column_stack([table.float_column(c, required=True, problems=problems) for c in ("x", "y", "z")])
+    t = table.float_column("t", required=True, problems=problems) if "t" in table.header else np.full(len(xyz), np.nan)
     if problems:
         raise CliError("\n".join(problems))
     names = table.text_column("name")
     unknown = sorted(set(names.tolist()) - set(LANDMARK_NAMES))
     if unknown:
         raise CliError(f"{path}: unknown landmark name(s) {unknown}; expected {list(LANDMARK_NAMES)}")
-    return {str(n): xyz[i] for i, n in enumerate(names)}
-
-
-def static_unit_poses(session: Session) -> dict[str, np.ndarray]:
-    """Average world pose of each unit over a static session, from its central markers and,
-    through the bracelet transforms, its side markers."""
-    out = {}
-    for unit, placement in session.subject.units.items():
-        obs = session.markers.for_unit(unit)
-        if not len(obs):
-            continue
-        poses = obs.poses()
-        w_T_unit = np.array([T @ np.linalg.inv(placement.unit_T_marker(str(role))) for T, role in zip(poses, obs.role)])
-        R = Rotation.from_matrix(w_T_unit[:, :3, :3]).mean().as_matrix()
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = w_T_unit[:, :3, 3].mean(axis=0)
-        out[unit] = T
+    count: dict[str, int] = {}
+    out = []
+    for i, n in enumerate(names):
+        out.append(Pointing(str(n), count.get(str(n), 0), float(t[i]), xyz[i], 1, 0.0))
+        count[str(n)] = count.get(str(n), 0) + 1
     return out
 
 
 def run_subject(args: argparse.Namespace) -> int:
-    landmarks = read_landmarks(args.landmarks)
-    static = _load_session(args.static)
-    template = Subject.load(args.template) if args.template else static.subject
+    if len(args.landmarks) != len(args.static):
+        raise CliError(
+            f"{len(args.static)} --static posture(s) but {len(args.landmarks)} --landmarks file(s): give one "
+            "landmark file per static posture, in the same order"
+        )
+    if (args.hjc == "functional") != (args.hip_motion is not None):
+        raise CliError("--hjc functional needs --hip-motion RIGHT LEFT (the hip movement sessions), and only it does")
+    tip = load_wand_tip(args.wand) if args.wand else None
+    statics = [_load_session(p) for p in args.static]
+    template = Subject.load(args.template) if args.template else statics[0].subject
+    template = apply_units(template, [load_unit_calibration(p) for p in args.units])
+    postures = [
+        StaticPosture(session=s, pointings=read_landmarks(lm, tip=tip), source=str(p))
+        for s, p, lm in zip(statics, args.static, args.landmarks)
+    ]
+    hip = None
+    if args.hip_motion:
+        hip = {"r": _load_session(args.hip_motion[0]), "l": _load_session(args.hip_motion[1])}
     try:
-        cal = AnatomicalCalibration(hjc_method=args.hjc, template=template).calibrate(
-            landmarks, static_unit_poses(static)
+        subject, report = calibrate_subject(
+            postures, template, hjc_method=args.hjc, feet_flat=args.feet_flat, hip_sessions=hip
         )
     except CalibrationError as e:
-        raise CliError(f"{args.landmarks}: {e}") from None
-    subject = cal.subject_
-    subject.name = args.name or static.name or subject.name
+        raise CliError(f"{args.landmarks[0]}: {e}") from None
+    subject.name = args.name or statics[0].name or subject.name
     doc = subject.to_dict()
-    doc["calibration"] = {
-        "method": "anatomical calibration from wand landmarks (paper Sec. II.B.2)",
-        "static_joint_angles_deg": {
-            name: float(np.rad2deg(v)) for name, v in zip(_angle_names(), cal.q_static_[_angle_indices()])
-        },
-        **{k: v for k, v in cal.report_.items()},
+    angles = {
+        COORDINATE_NAMES[i]: float(np.mean([q[i] for q in report["static_joint_angles_deg"]])) for i in ROTATION_INDICES
     }
+    doc["calibration"] = _plain(
+        {
+            "method": "anatomical calibration from wand landmarks (paper Sec. II.B.2)",
+            "units": [str(p) for p in args.units],
+            "static_joint_angles_deg": angles,
+            **{k: v for k, v in report.items() if k != "static_joint_angles_deg"},
+        }
+    )
     atomic_write_text(args.out, tomli_w.dumps(doc))
-    r = cal.report_
+    r = report["postures"][0]
     print(
-        f"{subject.name}: pelvis width {100 * r['pelvis_width_m']:.1f} cm, femur {100 * r['femur_length_r']:.1f}/"
-        f"{100 * r['femur_length_l']:.1f} cm, tibia {100 * r['tibia_length_r']:.1f}/{100 * r['tibia_length_l']:.1f} cm "
-        f"(R/L), HJC by {args.hjc}"
+        f"{subject.name}: {len(postures)} static posture(s), pelvis width {100 * r['pelvis_width_m']:.1f} cm, femur "
+        f"{100 * subject.femur_length_r:.1f}/{100 * subject.femur_length_l:.1f} cm, tibia "
+        f"{100 * subject.tibia_length_r:.1f}/{100 * subject.tibia_length_l:.1f} cm (R/L), HJC by {args.hjc}"
+        + (", feet flat" if args.feet_flat else "")
     )
     print(f"wrote {args.out}")
     return 0
 
 
-def _angle_indices() -> list[int]:
-    from gaitsam.conventions import ROTATION_INDICES
+# ---------------------------------------------------------------------------- apply
+def run_apply(args: argparse.Namespace) -> int:
+    if args.out.exists():
+        raise CliError(f"{args.out}: already exists; give a new folder for the calibrated trial")
+    session = _load_session(args.session)
+    subject = Subject.load(args.subject) if args.subject else None
+    units = [load_unit_calibration(p) for p in args.units]
+    intrinsics: dict[str, ImuIntrinsics] = {}
+    for p in args.imu:
+        cal = load_imu_intrinsics(p)
+        if cal.unit is None:
+            raise CliError(f"{p}: names no unit; write it with gaitsam calibrate imu --unit NAME")
+        intrinsics[cal.unit] = cal
+    try:
+        offset = clock_offset(units)[0] if units else None
+        out = apply_calibration(session, subject=subject, imu_to_camera_offset=offset, intrinsics=intrinsics)
+    except CalibrationError as e:
+        raise CliError(f"{args.session}: {e}") from None
+    out.save(args.out, overwrite=False)
+    print(
+        f"wrote {args.out}: "
+        + ", ".join(
+            x
+            for x in (
+                "subject " + str(args.subject) if subject else "",
+                f"clock offset {1000 * offset:.2f} ms" if offset is not None else "",
+                f"IMU intrinsics of {sorted(intrinsics)}" if intrinsics else "",
+            )
+            if x
+        )
+    )
+    return 0
 
-    return ROTATION_INDICES.tolist()
 
-
-def _angle_names() -> list[str]:
-    from gaitsam.conventions import COORDINATE_NAMES
-
-    return [COORDINATE_NAMES[i] for i in _angle_indices()]
+def _plain(x):
+    """numpy values as plain TOML values; None dropped."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items() if v is not None}
+    if isinstance(x, np.generic | np.ndarray):
+        return x.tolist()
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x if v is not None]
+    return x

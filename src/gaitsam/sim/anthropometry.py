@@ -49,6 +49,11 @@ class AnthropometryConfig:
         Inter-ASIS width and ASIS–PSIS depth over stature.
     hjc_method : str
         ``"harrington"`` or ``"bell"``.
+    hjc_residual_std : float
+        How far (m, per axis and side) the person's hip joint centres lie from the
+        regression: Harrington's equations miss the CT-measured centre by 12.3 ± 5.9 mm
+        (Mantovani, Ng & Lamontagne 2016, Gait Posture 44:48), about 7 mm per axis.  Drawn
+        from a stream of its own, so that every other draw is unchanged.
     sacrum_position_std, heel_position_std : float
         Spread of where the units are strapped (m).
     placement_rotation_std_deg : float
@@ -62,6 +67,7 @@ class AnthropometryConfig:
     pelvis_width_ratio: float = 0.137
     pelvis_depth_ratio: float = 0.090
     hjc_method: str = "harrington"
+    hjc_residual_std: float = 0.0
     sacrum_position_std: float = 0.005
     heel_position_std: float = 0.003
     placement_rotation_std_deg: float = 3.0
@@ -156,13 +162,19 @@ def sample_subject(
     pelvis_width = ratio(config.pelvis_width_ratio) * H
     pelvis_depth = ratio(config.pelvis_depth_ratio) * H
     hjc = hip_joint_centre(pelvis_width, pelvis_depth, config.hjc_method)
+    hjc_r, hjc_l = hjc, hjc * np.array([1.0, 1.0, -1.0])
+    if config.hjc_residual_std > 0:
+        # A stream spawned from the subject's, drawn from only here: the other draws stay.
+        residual = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
+        hjc_r = hjc_r + residual.normal(0.0, config.hjc_residual_std, 3)
+        hjc_l = hjc_l + residual.normal(0.0, config.hjc_residual_std, 3)
     if measures is not None:
         measures.update(height=float(H), pelvis_width=float(pelvis_width), pelvis_depth=float(pelvis_depth))
     reference = Subject()
     subject = Subject(
         name=name,
-        hip_centre_r=hjc,
-        hip_centre_l=hjc * np.array([1.0, 1.0, -1.0]),
+        hip_centre_r=hjc_r,
+        hip_centre_l=hjc_l,
         femur_length_r=femur_r,
         femur_length_l=femur_l,
         tibia_length_r=tibia_r,

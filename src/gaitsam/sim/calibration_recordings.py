@@ -86,8 +86,30 @@ def imu_multipose_recording(
         )
     acc_noise_std = white_noise_std(MPU6050_ACC_NOISE_DENSITY, rate_hz) if acc_noise_std is None else acc_noise_std
     gyro_noise_std = white_noise_std(MPU6050_GYRO_NOISE_DENSITY, rate_hz) if gyro_noise_std is None else gyro_noise_std
-    dt = 1.0 / rate_hz
+    t, f_true, omega, orientations = multipose_motion(
+        rng, n_poses=n_poses, initial_static_s=initial_static_s, static_s=static_s, move_s=move_s, rate_hz=rate_hz
+    )
+    acc = accelerometer.invert(f_true) + rng.normal(0.0, acc_noise_std, f_true.shape)
+    gyro = gyroscope.invert(omega) + rng.normal(0.0, gyro_noise_std, omega.shape)
+    return MultiPoseRecording(t, acc, gyro, accelerometer, gyroscope, orientations)
 
+
+def multipose_motion(
+    rng: np.random.Generator,
+    *,
+    n_poses: int = 12,
+    initial_static_s: float = 3.0,
+    static_s: float = 3.0,
+    move_s: float = 1.5,
+    rate_hz: float = 100.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """True signals of the Tedaldi protocol: still, then ``n_poses − 1`` turns between static poses.
+
+    Returns ``t``, the true specific force and body angular velocity (N, 3) in the sensor
+    frame, and ``world_R_body`` of each static pose.  The sensor turns about its own origin
+    (the translational acceleration of a hand-held turn is left out).
+    """
+    dt = 1.0 / rate_hz
     R = Rotation.random(random_state=rng).as_matrix()
     orientations = [R]
     t_parts, omega_parts, R_parts = [], [], []
@@ -127,9 +149,7 @@ def imu_multipose_recording(
     Rs = np.concatenate(R_parts)
     # Rotation about the sensor's own origin: the specific force is −g seen in the body frame.
     f_true = np.einsum("nji,j->ni", Rs, -GRAVITY)
-    acc = accelerometer.invert(f_true) + rng.normal(0.0, acc_noise_std, f_true.shape)
-    gyro = gyroscope.invert(omega) + rng.normal(0.0, gyro_noise_std, omega.shape)
-    return MultiPoseRecording(t, acc, gyro, accelerometer, gyroscope, orientations)
+    return t, f_true, omega, orientations
 
 
 @dataclass

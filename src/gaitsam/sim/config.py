@@ -17,6 +17,7 @@ from pathlib import Path
 
 from gaitsam.conventions import GAIT2392_PELVIS_TO_ISB_TILT_DEG
 from gaitsam.sim.anthropometry import AnthropometryConfig, CalibrationErrorConfig
+from gaitsam.sim.calibration_chain import CalibrationProtocolConfig
 from gaitsam.sim.cameras import CameraConfig, MarkerObservationConfig, default_cameras
 from gaitsam.sim.imu import ImuConfig, SensorErrorConfig
 from gaitsam.sim.motion import VariabilityConfig
@@ -83,7 +84,8 @@ class ClockConfig:
 @dataclass
 class SimConfig:
     """Everything that defines a simulated session (see the module docstrings of
-    :mod:`gaitsam.sim.motion`, ``anthropometry``, ``sta``, ``imu`` and ``cameras``)."""
+    :mod:`gaitsam.sim.motion`, ``anthropometry``, ``sta``, ``imu``, ``cameras`` and
+    ``calibration_chain``)."""
 
     name: str = "custom"
     description: str = ""
@@ -91,6 +93,7 @@ class SimConfig:
     variability: VariabilityConfig = field(default_factory=VariabilityConfig)
     anthropometry: AnthropometryConfig = field(default_factory=AnthropometryConfig)
     calibration: CalibrationErrorConfig = field(default_factory=CalibrationErrorConfig)
+    calibration_protocol: CalibrationProtocolConfig = field(default_factory=CalibrationProtocolConfig)
     sta: StaConfig = field(default_factory=StaConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)
     markers: MarkerObservationConfig = field(default_factory=MarkerObservationConfig)

@@ -163,12 +163,22 @@ class SensorOutput:
     estimated_intrinsics: SensorIntrinsics
 
 
-def simulate_sensor(x: np.ndarray, rate_hz: float, config: SensorErrorConfig, rng: np.random.Generator) -> SensorOutput:
-    """Raw and calibrated output of one 3-axis sensor whose true input is ``x`` (N, 3)."""
+def simulate_sensor(
+    x: np.ndarray,
+    rate_hz: float,
+    config: SensorErrorConfig,
+    rng: np.random.Generator,
+    intrinsics: SensorIntrinsics | None = None,
+) -> SensorOutput:
+    """Raw and calibrated output of one 3-axis sensor whose true input is ``x`` (N, 3).
+
+    ``intrinsics``, when given, is the sensor's true ``M, b`` (the same sensor in another
+    recording, e.g. a calibration recording of a trial's IMU); otherwise they are drawn.
+    """
     x = np.asarray(x, dtype=float)
     n = x.shape[0]
     dt = 1.0 / rate_hz
-    true = SensorIntrinsics.draw(config, rng)
+    true = SensorIntrinsics.draw(config, rng) if intrinsics is None else intrinsics
     estimated = true.estimated(config, rng)
     white = rng.normal(0.0, config.noise_density * np.sqrt(rate_hz), (n, 3))
     steps = rng.normal(0.0, config.bias_walk * np.sqrt(dt), (n, 3))
