@@ -8,6 +8,7 @@ kept small; the formats are in ``docs/file-formats.md``::
     data/calibration/unit_heel_r/static/          gaitsam calibrate unit --static (50 static poses)
     data/calibration/subject/landmarks.csv        gaitsam calibrate subject --landmarks
     data/calibration/subject/static/              gaitsam calibrate subject --static
+    data/calibration/world_frame/                 gaitsam world-frame (floor-marker views, intrinsics-only cameras)
     data/import/                                  gaitsam import-session data/import/session_import.toml
       session_import.toml   the recipe
       imu_columns.toml      the raw logs' column mapping
@@ -138,7 +139,7 @@ def calibration_inputs(out: Path) -> None:
     )
 
 
-def import_inputs(out: Path, *, seconds: float = 1.0) -> None:
+def import_inputs(out: Path, *, seconds: float = 1.0) -> Path:
     from gaitsam.sim.config import load_preset
     from gaitsam.sim.simulate import Simulator
     from gaitsam.sim.video import render_videos
@@ -214,6 +215,42 @@ def import_inputs(out: Path, *, seconds: float = 1.0) -> None:
     (out / "expected.toml").write_text(
         tomli_w.dumps({"imu_to_camera_offset_s": offset, "imu_samples": {u: len(s) for u, s in session.imu.items()}})
     )
+    return out
+
+
+FLOOR_ID, FLOOR_SIZE, FLOOR_POSITION = 20, 0.25, (-0.5, 0.0, 0.0)
+
+
+def world_frame_inputs(out: Path, cameras: Path) -> None:
+    """A view of the floor marker from each sample camera, and the cameras' intrinsics alone:
+    ``gaitsam world-frame`` finds the poses that ``data/import/cam*.yml`` hold."""
+    import cv2
+
+    from gaitsam.conventions import pose_matrix
+    from gaitsam.vision.camera import Camera
+    from gaitsam.vision.render import render_markers
+    from gaitsam.vision.world import R0_R_FLOOR_MARKER
+
+    out.mkdir(parents=True, exist_ok=True)
+    w_T_floor = pose_matrix(R0_R_FLOOR_MARKER, np.array(FLOOR_POSITION))
+    rng = np.random.default_rng(5)
+    for path in sorted(cameras.glob("cam*.yml")):
+        camera = Camera.load(path)
+        image = render_markers(camera, {FLOOR_ID: w_T_floor}, FLOOR_SIZE, "DICT_4X4_50", noise_std=1.0, rng=rng)
+        cv2.imwrite(str(out / f"floor_{camera.name}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        Camera(camera.camera_matrix, camera.dist_coeffs, camera.image_size, name=camera.name).save(
+            out / f"{camera.name}_intrinsics.yml"
+        )
+    (out / "truth.toml").write_text(
+        tomli_w.dumps(
+            {
+                "floor_id": FLOOR_ID,
+                "floor_size_m": FLOOR_SIZE,
+                "floor_position": list(FLOOR_POSITION),
+                "camera_poses": "the w_T_camera of data/import/cam*.yml",
+            }
+        )
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -221,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "data")
     args = parser.parse_args(argv)
     calibration_inputs(args.out / "calibration")
-    import_inputs(args.out / "import")
+    cameras = import_inputs(args.out / "import")
+    world_frame_inputs(args.out / "calibration" / "world_frame", cameras)
     for path in sorted(p for p in (args.out / "calibration").rglob("*") if p.is_file()):
         print(path)
     for path in sorted(p for p in (args.out / "import").rglob("*") if p.is_file()):

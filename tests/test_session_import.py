@@ -114,3 +114,20 @@ def test_import_keeps_a_folder_it_did_not_write(tmp_path, capsys):
     assert cli(["import-session", str(data_path("import/session_import.toml")), "--out", str(out), "--overwrite"]) == 2
     assert "notes.txt" in capsys.readouterr().err or (out / "notes.txt").read_text() == "mine"
     assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_world_frame_sample_locates_the_import_cameras(tmp_path):
+    """The floor-marker views of data/calibration/world_frame give the poses data/import's cameras hold."""
+    from gaitsam.vision.camera import Camera
+
+    folder = data_path("calibration/world_frame")
+    truth = tomllib.loads((folder / "truth.toml").read_text())
+    for name in ("cam0", "cam1"):
+        out = tmp_path / f"{name}.yml"
+        argv = ["world-frame", str(folder / f"floor_{name}.jpg"), "--camera", str(folder / f"{name}_intrinsics.yml")]
+        argv += ["--floor-id", str(truth["floor_id"]), "--floor-size", str(truth["floor_size_m"])]
+        argv += ["--floor-position", *map(str, truth["floor_position"]), "--out", str(out)]
+        assert cli(argv) == 0
+        found, expected = Camera.load(out).w_T_camera, Camera.load(data_path(f"import/{name}.yml")).w_T_camera
+        assert np.linalg.norm(found[:3, 3] - expected[:3, 3]) < 0.01
+        assert _angle_deg(found[:3, :3], expected[:3, :3]) < 0.5
