@@ -41,10 +41,14 @@ def test_report_refuses_results_of_different_sessions(runs, tmp_path, capsys):
     assert not (tmp_path / "r.html").exists()
 
 
-def test_report_of_one_session_with_two_methods_is_written(runs, tmp_path):
-    out = tmp_path / "r.html"
-    assert cli(["report", str(runs["a"]), str(runs["a2"]), "--out", str(out), "--no-svg"]) == 0
-    assert "gaitsam report: a" in out.read_text(encoding="utf-8")
+def test_results_of_one_session_with_two_methods_go_together(runs):
+    """The same session (by its files' checksums) under two methods is one report's input."""
+    from gaitsam.report.html import ReportError, check_one_session
+    from gaitsam.results import RunResults
+
+    check_one_session({"A": RunResults.load(runs["a"]), "B": RunResults.load(runs["a2"])})  # no error
+    with pytest.raises(ReportError):
+        check_one_session({"A": RunResults.load(runs["a"]), "b": RunResults.load(runs["b"])})
 
 
 def test_gdi_scores_the_strides_csv_that_run_writes(runs, tmp_path):
