@@ -42,8 +42,13 @@ def test_demo_writes_results_tables_and_report(short_sample, tmp_path, monkeypat
     if not methods:
         pytest.skip("EKF-CA is not installed yet")
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--methods", *methods, "--workers", "1"]) == 0
+    code = main(["demo", "--out", str(out), "--methods", *methods, "--workers", "1"])
     printed = capsys.readouterr().out
+    # A method whose estimate leaves the anatomical ranges (EKF-CA at V_opt, issue 15) is written,
+    # shown and flagged, and the demo's exit status says so.
+    flagged = [m for m in methods if (out / "results" / "sample_short" / m / "FLAGGED").is_file()]
+    assert code == (1 if flagged else 0)
+    assert all(f"FLAGGED sample_short/{m}" in printed for m in flagged)
     assert f"report:  {out.resolve() / 'report.html'}" in printed
     cells = mean_angle_rmsd((out / "tables" / "table_i.md").read_text())
     assert set(cells) == set(methods)
@@ -57,8 +62,10 @@ def test_demo_writes_results_tables_and_report(short_sample, tmp_path, monkeypat
 @pytest.mark.slow
 def test_demo_as_the_user_runs_it(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    assert main(["demo"]) == 0
+    code = main(["demo"])
     out = tmp_path / "gaitsam-demo"
+    flagged = list((out / "results").glob("*/*/FLAGGED"))
+    assert code == (1 if flagged else 0)
     cells = mean_angle_rmsd((out / "tables" / "table_i.md").read_text())
     expected = [m for m in demo_cli.DEMO_METHODS if m in available_methods()]
     assert sorted(cells) == sorted(expected)
@@ -73,5 +80,5 @@ def test_demo_as_the_user_runs_it(tmp_path, monkeypatch, capsys):
         assert re.fullmatch(r"\d+/\d+ / \d+/\d+", cells[5]), row
     assert "report:" in capsys.readouterr().out
     # A second demo reuses the complete results.
-    assert main(["demo"]) == 0
+    assert main(["demo"]) == code
     assert f"{len(expected)} already complete, 0 to run" in capsys.readouterr().out

@@ -62,6 +62,7 @@ def assert_untouched(folder: Path) -> None:
 
 def refused(argv: list[str], capsys, *names: str) -> str:
     """Run the command, expect exit 2 and an error naming every one of ``names``."""
+    capsys.readouterr()  # what earlier commands printed
     code = main(argv)
     err = capsys.readouterr().err
     assert code == 2, err

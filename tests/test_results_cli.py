@@ -98,8 +98,13 @@ def test_follow_prints_latency_and_writes_results(simulated_session, tmp_path, c
     argv = ["run", str(simulated_session), "--method", "ekf-ca", "--follow", "--out", str(out)]
     if not paced:
         argv.append("--as-fast-as-possible")
-    assert main(argv) == 0
-    printed = capsys.readouterr().out
+    code = main(argv)
+    captured = capsys.readouterr()
+    printed = captured.out
+    # EKF-CA at the paper's V_opt can leave the anatomical ranges (issue 15): such a result is
+    # written but flagged, and the exit status says so.
+    assert code == (1 if RunResults.load(out).flagged else 0)
+    assert ("FLAGGED" in captured.err) == bool(code)
     assert re.search(r"latency per estimate \(\d+\): median \d+\.\d\d ms, p95 \d+\.\d\d ms, p99 \d+\.\d\d ms", printed)
     assert re.search(r"t =\s+\d+\.\d\d s\s+hip flex R", printed)
     res = RunResults.load(out)
@@ -151,9 +156,10 @@ def test_follow_stopped_by_ctrl_c_keeps_what_was_estimated(simulated_session, tm
     monkeypatch.setattr(Session, "measurement_stream", interrupted_stream)
     out = tmp_path / "stopped"
     argv = ["run", str(simulated_session), "--method", "ekf-ca", "--follow", "--as-fast-as-possible", "--out", str(out)]
-    assert main(argv) == 0
+    code = main(argv)
     assert "stopped by Ctrl-C" in capsys.readouterr().out
     res = RunResults.load(out)
+    assert code == (1 if res.flagged else 0)  # see test_follow_prints_latency_and_writes_results
     assert res.diagnostics["online"]["interrupted"] is True
     assert res.trajectory.t[-1] <= 1.0 + 1e-9
     assert len(res.trajectory) > 10

@@ -12,6 +12,7 @@ A results folder::
       strides.csv         one row per stride (when gaitsam.gait.strides is installed)
       gdi.json            GDI / GPS per side (when gaitsam.gait.gdi / gps are installed)
       provenance.json     config, package versions, git revision, SHA-256 of every input file
+      FLAGGED             only when the estimate failed the output checks (gaitsam.checks): the reasons
       COMPLETE            the manifest: SHA-256 of every file above and the input key; written last
 
 The folder is built aside with :func:`gaitsam.io.atomic.atomic_directory` and renamed
@@ -43,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from gaitsam import __version__
+from gaitsam.checks import check_outputs, require_estimable
 from gaitsam.io.atomic import (
     atomic_directory,
     atomic_write_text,
@@ -63,6 +65,9 @@ STRIDES_FILE = "strides.csv"
 GDI_FILE = "gdi.json"
 PROVENANCE_FILE = "provenance.json"
 MANIFEST_FILE = "COMPLETE"
+FLAGGED_FILE = "FLAGGED"
+"""Present (and listed in the manifest, which repeats its reasons) when the estimate failed the
+output checks of :mod:`gaitsam.checks`: the folder is written and intact, but not certified."""
 
 DEFAULT_SKIP_S = 0.5
 """Seconds dropped at the start of a trial before comparing with the truth (filter convergence)."""
@@ -493,6 +498,10 @@ def write_results(
     diag["has_covariance"] = trajectory.q_cov is not None
     diag["gait_notes"] = gait["notes"]
     diag.update(diagnostics or {})
+    # Plausibility before certification: a failing estimate is written, but flagged.
+    output_checks = check_outputs(trajectory, session)
+    diag["output_checks"] = output_checks.as_dict()
+    flagged = output_checks.problems
 
     metrics = None
     if getattr(session, "truth", None) is not None and len(trajectory) >= 2:
@@ -542,8 +551,12 @@ def write_results(
         if gait["gdi"] is not None:
             _write_json(tmp / GDI_FILE, gait["gdi"])
         _write_json(tmp / PROVENANCE_FILE, provenance)
+        if flagged:
+            _write_json(tmp / FLAGGED_FILE, {"reasons": flagged})
         # The manifest last: a folder without it (or with a mismatching one) is not done.
         manifest = {"input_key": key, "method": method, "files": folder_checksums(tmp, hidden=True)}
+        if flagged:
+            manifest["flagged"] = flagged
         _write_json(tmp / MANIFEST_FILE, manifest)
     return folder
 
@@ -583,11 +596,13 @@ def _write_strides(path: Path, rows: list[dict]) -> Path:
 
 
 # =========================================================================== reading
-def verify_results(folder: str | Path, *, expected_key: str | None = None) -> str | None:
-    """Why ``folder`` is not a complete, intact results folder, or None when it is.
+def verify_results(folder: str | Path, *, expected_key: str | None = None, allow_flagged: bool = False) -> str | None:
+    """Why ``folder`` is not a complete, intact, certified results folder, or None when it is.
 
     Checks the manifest exists, lists every file, that every checksum matches and,
     when ``expected_key`` is given, that the folder was produced from those inputs.
+    A folder whose estimate failed the output checks (``FLAGGED``) is not certified:
+    its reasons are returned, unless ``allow_flagged`` (intact is then enough).
     """
     folder = Path(folder)
     manifest_path = folder / MANIFEST_FILE
@@ -607,7 +622,21 @@ def verify_results(folder: str | Path, *, expected_key: str | None = None) -> st
     for name, digest in files.items():
         if actual[name] != digest:
             return f"{folder}/{name}: checksum differs from the manifest (file altered or truncated)"
+    flagged = manifest.get("flagged") if isinstance(manifest, dict) else None
+    if flagged and not allow_flagged:
+        more = f" (and {len(flagged) - 1} more)" if len(flagged) > 1 else ""
+        return f"{folder}: flagged, not certified: {flagged[0]}{more}; see its {FLAGGED_FILE}"
     return None
+
+
+def flag_reasons(folder: str | Path) -> list[str]:
+    """Why the results folder's estimate is flagged (its manifest's ``flagged``), empty when it is not."""
+    try:
+        manifest = json.loads((Path(folder) / MANIFEST_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []
+    flagged = manifest.get("flagged") if isinstance(manifest, dict) else None
+    return [str(r) for r in flagged] if isinstance(flagged, list) else []
 
 
 @dataclass
@@ -639,11 +668,17 @@ class RunResults:
     def method(self) -> str:
         return str(self.provenance.get("method", self.trajectory.method))
 
+    @property
+    def flagged(self) -> list[str]:
+        """Why the estimate failed the output checks (empty when it is certified)."""
+        return list(self.manifest.get("flagged") or [])
+
     @classmethod
     def load(cls, folder: str | Path, *, verify: bool = True) -> RunResults:
+        """Read a results folder; ``verify`` checks it is complete and intact (a flagged one loads)."""
         folder = Path(folder)
         if verify:
-            problem = verify_results(folder)
+            problem = verify_results(folder, allow_flagged=True)
             if problem is not None:
                 raise ResultsError(problem)
 
@@ -716,6 +751,7 @@ def _run_session(session_folder, method, out, *, config, overrides, options) -> 
     from gaitsam.session import Session
 
     session = Session.load(session_folder)
+    input_checks = require_estimable(session)  # refuses impossible inputs before any estimation
     estimator = make_estimator(method, config, overrides)
     wall = time.perf_counter()
     cpu = time.process_time()
@@ -738,11 +774,12 @@ def _run_session(session_folder, method, out, *, config, overrides, options) -> 
         overrides=overrides,
         estimator_config=estimator_config_dict(estimator),
         options=options,
-        diagnostics={"timings": timings},
+        diagnostics={"timings": timings, "input_checks": input_checks.as_dict()},
     )
 
 
 __all__ = [
+    "FLAGGED_FILE",
     "MANIFEST_FILE",
     "ResultsError",
     "RunOptions",
@@ -750,6 +787,7 @@ __all__ = [
     "analyse_gait",
     "check_results_destination",
     "file_sha256",
+    "flag_reasons",
     "folder_checksums",
     "input_key",
     "pair_input_key",

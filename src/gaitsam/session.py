@@ -34,10 +34,16 @@ import numpy as np
 import tomli_w
 
 from gaitsam import __version__
+from gaitsam.checks import (  # noqa: F401  (the unit thresholds, importable from here as before)
+    ACC_IN_G_RANGE,
+    ACC_NO_GRAVITY_MAX,
+    GYRO_DEG_S_THRESHOLD,
+    imu_unit_problems,
+    marker_unit_problems,
+)
 from gaitsam.config import ConfigError, check_toml_value
 from gaitsam.conventions import (
     ACC_UNITS,
-    GRAVITY_MAGNITUDE,
     GYRO_UNITS,
     MARKER_ROLES,
     N_DOF,
@@ -98,13 +104,6 @@ MARKER_COLUMNS: tuple[str, ...] = (
 _MARKER_REQUIRED_FLOATS = ("t", "px", "py", "pz", "qw", "qx", "qy", "qz")
 _MARKER_OPTIONAL_FLOATS = tuple(c for c in MARKER_COLUMNS[13:])
 
-GYRO_DEG_S_THRESHOLD = 35.0
-"""rad/s: a 99th-percentile |gyro| above this (2000 °/s) means the file is in °/s.
-Heel angular rates in gait peak near 10 rad/s."""
-ACC_IN_G_RANGE = (0.5, 2.0)
-"""A median |acc| in this range (instead of ≈ 9.81) means the file is in g."""
-ACC_NO_GRAVITY_MAX = 0.5
-"""A median |acc| below this (m/s²) means gravity was removed ("free acceleration")."""
 QUATERNION_NORM_TOLERANCE = 1e-3
 GAP_FACTOR = 1.5
 """An interval longer than this many nominal periods counts as a gap in the summary."""
@@ -563,28 +562,9 @@ def _check_imu(file: str, stream: ImuStream, lines: np.ndarray, problems: list[s
                 "every sample needs t and all six channels — delete or fill the rows"
             )
     _check_times(file, stream.t, lines, problems)
-    gyro_norm = np.linalg.norm(stream.gyro, axis=1)
-    acc_norm = np.linalg.norm(stream.acc, axis=1)
-    if np.isfinite(gyro_norm).all() and np.percentile(gyro_norm, 99) > GYRO_DEG_S_THRESHOLD:
-        i = int(np.argmax(gyro_norm))
-        problems.append(
-            f"{file}: line {lines[i]}: gyro looks like deg/s, not the declared {GYRO_UNITS}: 99th percentile "
-            f"|gyro| = {np.percentile(gyro_norm, 99):.1f} > {GYRO_DEG_S_THRESHOLD} rad/s (largest here, "
-            f"{gyro_norm[i]:.1f}); multiply gyro_x/y/z by pi/180"
-        )
-    if np.isfinite(acc_norm).all():
-        median = float(np.median(acc_norm))
-        i = int(np.argmin(np.abs(acc_norm - median)))
-        if ACC_IN_G_RANGE[0] <= median <= ACC_IN_G_RANGE[1]:
-            problems.append(
-                f"{file}: line {lines[i]}: acc looks like g, not the declared {ACC_UNITS}: median |acc| = "
-                f"{median:.3f} instead of about {GRAVITY_MAGNITUDE}; multiply acc_x/y/z by {GRAVITY_MAGNITUDE}"
-            )
-        elif median < ACC_NO_GRAVITY_MAX:
-            problems.append(
-                f"{file}: line {lines[i]}: median |acc| = {median:.3f} m/s², so gravity seems removed; the "
-                "accelerometer columns must be the raw specific force (gravity included, about 9.81 at rest)"
-            )
+    # Units any recording must have (m/s², rad/s, seconds): gaitsam.checks.
+    if all(np.isfinite(v).all() for v in (stream.t, stream.acc, stream.gyro)):
+        problems.extend(imu_unit_problems(file, stream.t, stream.acc, stream.gyro, lines))
 
 
 def _check_markers(
@@ -637,6 +617,7 @@ def _check_markers(
                 f"{file}: {describe_rows(lines[bad])}: {name} is empty, NaN or infinite; a row is one seen marker — "
                 "delete rows of unseen markers"
             )
+    problems.extend(marker_unit_problems(file, obs.t, obs.camera, obs.position))
     norm = np.linalg.norm(obs.quaternion, axis=1)
     bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE))
     if bad.size:

@@ -7,7 +7,8 @@
 Pairs already complete with the same inputs are skipped, so running the same
 command again after a stop resumes where it stopped.  A failing pair is recorded
 (``results/<session>/<label>.error.json``) and the study goes on; the exit code is 1
-when any pair failed.
+when any pair failed or was flagged (its estimate failed the output checks: it is
+written and in the tables, with a note, but not certified).
 """
 
 from __future__ import annotations
@@ -77,13 +78,19 @@ def main(args: argparse.Namespace) -> int:
                 )
                 return 130
             tables = outcome.tables
-            failed = outcome.failed
+            failed = outcome.failed + list(outcome.flagged)
             say(
                 f"{len(outcome.done)} run, {len(outcome.skipped)} skipped, {len(outcome.failed)} failed "
-                f"in {outcome.wall_time_s:.1f} s"
+                f"in {outcome.wall_time_s:.1f} s" + (f"; {len(outcome.flagged)} flagged" if outcome.flagged else "")
             )
-            for key in failed:
+            for key in outcome.failed:
                 print(f"  failed: {key}: {outcome.errors[key]}", file=sys.stderr)
+            for key, reasons in outcome.flagged.items():
+                # Written and in the tables (its errors against the truth are real), but not certified.
+                print(
+                    f"  FLAGGED: {key}: {reasons[0]}" + (f" (+{len(reasons) - 1} more)" if len(reasons) > 1 else ""),
+                    file=sys.stderr,
+                )
         if not args.no_report:
             from gaitsam.report import study_report
 

@@ -163,6 +163,8 @@ def main(args: argparse.Namespace) -> int:
     bar.close()
     for key in outcome.failed:
         print(f"  FAILED {key}: {outcome.errors[key]}", flush=True)
+    for key, reasons in outcome.flagged.items():
+        print(f"  FLAGGED {key} (written, not certified): {reasons[0]}", flush=True)
 
     estimated = time.perf_counter()
     print(f"  estimation and gait analysis: {estimated - start:.0f} s; writing the report...", flush=True)
@@ -189,10 +191,11 @@ def main(args: argparse.Namespace) -> int:
             f"{m:<10} {e.get('mean_angle_rmsd_deg', float('nan')):>9.2f}° {e.get('mean_angle_cc', float('nan')):>6.2f} "
             f"{e.get('mean_translation_rmsd_cm', float('nan')):>6.2f}cm "
             f"{len(strides.get('r', [])):>6}/{len(strides.get('l', [])):<5} {g:>13} {wall:>6.1f}s"
+            + ("  FLAGGED" if res.flagged else "")
         )
     print()
     print(f"results: {out / 'results' / folder.name}")
     print(f"tables:  {out / 'tables'} (table_i/ii/iii .csv .md .tex)")
     print(f"report:  {report}")
     print(f"report written in {time.perf_counter() - estimated:.0f} s; done in {time.perf_counter() - start:.0f} s")
-    return 1 if outcome.failed else 0
+    return 1 if outcome.failed or outcome.flagged else 0

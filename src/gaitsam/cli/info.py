@@ -2,7 +2,10 @@
 
 Prints the streams (rows, rate, duration, gaps), the cameras, the marker
 occlusion per unit and role, and whether truth is attached.  A corrupt session is
-reported with the file and line of every problem, and the exit code is 2.
+reported with the file and line of every problem, and the exit code is 2.  What
+the checks before estimation (:func:`gaitsam.checks.check_inputs`) would refuse
+or warn about in a walking trial is listed too (exit code 0: a calibration
+recording need not be a walking trial).
 """
 
 from __future__ import annotations
@@ -35,10 +38,22 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {problem}", file=sys.stderr)
         return 2
     summary = session.summary()
+    from gaitsam.checks import check_inputs
+
+    # What `gaitsam run` would say before estimating it (a calibration recording need not pass).
+    checks = check_inputs(session)
+    summary["checks_before_estimation"] = {"problems": checks.problems, "warnings": checks.warnings}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         print(format_summary(summary, args.session))
+        if checks.problems or checks.warnings:
+            print("")
+            print("checks before estimation (gaitsam run):")
+            for problem in checks.problems:
+                print(f"  cannot be estimated: {problem}")
+            for warning in checks.warnings:
+                print(f"  warning: {warning}")
     return 0
 
 

@@ -177,6 +177,7 @@ def follow(session: Any, estimator: Any, *, paced: bool, out=None, quiet: bool =
 
 
 def main(args: argparse.Namespace) -> int:
+    from gaitsam.checks import require_estimable
     from gaitsam.estimators.registry import make_estimator
     from gaitsam.io.atomic import output_lock
     from gaitsam.results import (
@@ -210,10 +211,11 @@ def main(args: argparse.Namespace) -> int:
         if not args.quiet:
             _print_summary(out, time.perf_counter() - start)
         print(out)
-        return 0
+        return _report_checks(out)
 
     with output_lock(args.out, what="results folder"):
         session = Session.load(session_folder)
+        input_checks = require_estimable(session)
         estimator = make_estimator(args.method, args.config, overrides)
         try:
             estimator.online(session)
@@ -223,6 +225,7 @@ def main(args: argparse.Namespace) -> int:
             mode = "as fast as possible" if args.as_fast_as_possible else "paced to the timestamps"
             print(f"gaitsam run --follow: {args.method} on {session_folder}, {mode} (Ctrl-C stops)", flush=True)
         trajectory, diag = follow(session, estimator, paced=not args.as_fast_as_possible, quiet=args.quiet)
+        diag["input_checks"] = input_checks.as_dict()
         if not trajectory.method:
             trajectory.method = args.method
         out = write_results(
@@ -252,6 +255,25 @@ def main(args: argparse.Namespace) -> int:
     if not args.quiet:
         _print_summary(out, diag["online"]["wall_time_s"])
     print(out)
+    return _report_checks(out)
+
+
+def _report_checks(out: Path) -> int:
+    """Print the input warnings and the output flags of a results folder; 1 when it is flagged."""
+    from gaitsam.results import FLAGGED_FILE, RunResults
+
+    res = RunResults.load(out)
+    for checks in ("input_checks", "output_checks"):
+        for warning in (res.diagnostics.get(checks) or {}).get("warnings", []):
+            print(f"gaitsam run: warning: {warning}", file=sys.stderr)
+    if res.flagged:
+        for reason in res.flagged:
+            print(f"gaitsam run: FLAGGED: {reason}", file=sys.stderr)
+        print(
+            f"gaitsam run: {out} is written but not certified (see {out / FLAGGED_FILE}); check the inputs above",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

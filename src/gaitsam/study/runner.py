@@ -81,6 +81,9 @@ class StudyOutcome:
         Pair keys (``session/label``) skipped as already complete, run now, failed now.
     errors : dict
         Pair key → error message of the failed pairs.
+    flagged : dict
+        Pair key → why its estimate failed the output checks (:mod:`gaitsam.checks`), for
+        pairs run now or skipped: written, but not certified.
     tables : dict
         Table name → written files (empty when the tables were not written).
     """
@@ -90,6 +93,7 @@ class StudyOutcome:
     done: list[str] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
     errors: dict[str, str] = field(default_factory=dict)
+    flagged: dict[str, list[str]] = field(default_factory=dict)
     tables: dict[str, list[Path]] = field(default_factory=dict)
     wall_time_s: float = 0.0
 
@@ -341,8 +345,14 @@ def run_pair(pair: Pair, _session_ready: Any = None) -> dict:
     with suppress(FileNotFoundError):
         os.unlink(pair.error_file)
     wall = time.perf_counter() - start
-    _ledger(pair, "done", wall_time_s=wall)
-    return {"pair": pair.key, "status": "done", "wall_time_s": wall}
+    from gaitsam.results import flag_reasons
+
+    flagged = flag_reasons(pair.out)
+    _ledger(pair, "done", wall_time_s=wall, **({"flagged": flagged} if flagged else {}))
+    result = {"pair": pair.key, "status": "flagged" if flagged else "done", "wall_time_s": wall}
+    if flagged:
+        result["flagged"] = flagged
+    return result
 
 
 def pair_is_complete(pair: Pair, session_checksums: dict[str, str] | None = None) -> bool:
@@ -357,7 +367,8 @@ def pair_is_complete(pair: Pair, session_checksums: dict[str, str] | None = None
         return False
     checksums = session_checksums if session_checksums is not None else folder_checksums(pair.session_folder)
     key = input_key(checksums, pair.method, config=pair.config, overrides=pair.overrides, options=pair.options)
-    return verify_results(pair.out, expected_key=key) is None
+    # A flagged pair is complete (rerunning it would give the same flags); the outcome lists it.
+    return verify_results(pair.out, expected_key=key, allow_flagged=True) is None
 
 
 # =========================================================================== the engine
@@ -502,6 +513,10 @@ def _run_study(spec, *, client, scheduler, n_workers, processes, on_pair_done, w
                 checksums[pair.session_folder] = folder_checksums(pair.session_folder)
             if pair_is_complete(pair, checksums.get(pair.session_folder)):
                 outcome.skipped.append(pair.key)
+                from gaitsam.results import flag_reasons
+
+                if flag_reasons(pair.out):
+                    outcome.flagged[pair.key] = flag_reasons(pair.out)
             else:
                 todo.append(pair)
         say(f"{len(pairs)} pairs: {len(outcome.skipped)} already complete, {len(todo)} to run")
@@ -538,8 +553,10 @@ def _run_study(spec, *, client, scheduler, n_workers, processes, on_pair_done, w
                 result = future.result()
             except Exception as e:  # the worker itself died: record and go on
                 result = {"pair": "?", "status": "failed", "error": f"{type(e).__name__}: {e}"}
-            if result["status"] == "done":
+            if result["status"] in ("done", "flagged"):
                 outcome.done.append(result["pair"])
+                if result.get("flagged"):
+                    outcome.flagged[result["pair"]] = result["flagged"]
             else:
                 outcome.failed.append(result["pair"])
                 outcome.errors[result["pair"]] = result["error"]

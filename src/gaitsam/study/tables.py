@@ -155,6 +155,8 @@ def collect(pairs: list, *, verify: bool = True) -> tuple[list[PairRecord], list
             reason = "failed (see its .error.json)" if err.is_file() else f"not complete ({e})"
             notes.append(f"{pair.key}: {reason}")
             continue
+        if res.flagged:  # its errors against the truth are real numbers; the flag says it is no result to use
+            notes.append(f"{pair.key}: flagged, not certified ({res.flagged[0]})")
         records.append(record_from_results(pair.session, pair.label, res))
     return records, notes
 
