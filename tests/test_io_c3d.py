@@ -100,3 +100,53 @@ def test_force_plate_analogs_are_scaled_to_newtons(shared_data: Path) -> None:
     # and is zero while nobody stands on it.
     assert 600 < np.abs(fz).max() < 1500
     assert np.mean(np.abs(fz) < 1.0) > 0.3
+
+
+# ---------------------------------------------------------------------------- files that crash ezc3d
+CORPUS = Path(__file__).parent / "corpus" / "c3d"
+
+
+def test_a_small_c3d_reads_through_the_child_process() -> None:
+    data = read_c3d(CORPUS / "valid_small.c3d")
+    assert data.points.shape == (20, 3, 3) and data.point_labels == ["SACR", "LHEE", "RHEE"]
+    np.testing.assert_allclose(data.point("LHEE")[:, 1], -0.1)  # written in mm, read in metres
+    assert data.analogs.shape == (200, 2) and data.analog_rate == 1000.0
+    assert [e.side for e in data.events] == ["left"]
+
+
+@pytest.mark.parametrize(
+    ("name", "phrase"),
+    [
+        ("sigsegv_ezc3d_1.c3d", r"ezc3d crashed reading it \(signal 11\)"),
+        ("sigsegv_ezc3d_2.c3d", r"ezc3d crashed reading it \(signal 11\)"),
+        ("truncated.c3d", r"holds 19 of the 20 frames its header announces .*truncated"),
+        ("parameter_dimensions.c3d", r"parameter 'SCALE': 134 dimensions"),
+        ("analog_used_inconsistent.c3d", r"ANALOG:USED = 3586 channels .*inconsistent"),
+    ],
+)
+def test_corrupted_c3d_files_are_refused_and_gaitsam_survives(name: str, phrase: str) -> None:
+    with pytest.raises(C3dError, match=phrase) as info:
+        read_c3d(CORPUS / name)
+    assert str(CORPUS / name) in str(info.value)
+    assert read_c3d(CORPUS / "valid_small.c3d").n_frames == 20  # the reader (re)starts as needed
+
+
+def test_a_c3d_that_makes_ezc3d_loop_is_stopped() -> None:
+    with pytest.raises(C3dError, match="did not finish reading it within 2 s"):
+        read_c3d(CORPUS / "hangs_ezc3d.c3d", timeout_s=2.0)
+
+
+def test_a_truncated_real_c3d_is_refused(shared_data: Path, tmp_path: Path) -> None:
+    source = (shared_data / "c3d" / "c3dorg_gait_pig.c3d").read_bytes()
+    cut = tmp_path / "cut.c3d"
+    cut.write_bytes(source[:-5000])  # a copy interrupted before its last frames
+    with pytest.raises(C3dError, match="holds 138 of the 142 frames"):
+        read_c3d(cut)
+
+
+def test_gait_on_a_crashing_c3d_is_one_line_exit_2(tmp_path: Path, capsys) -> None:
+    from gaitsam.cli import main
+
+    assert main(["gait", str(CORPUS / "sigsegv_ezc3d_1.c3d"), "--out", str(tmp_path / "g")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "ezc3d crashed" in err and "sigsegv_ezc3d_1.c3d" in err

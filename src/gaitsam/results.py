@@ -89,6 +89,19 @@ class ResultsError(ValueError):
     """A results folder that is missing, incomplete or altered; the message says which file."""
 
 
+class EstimationError(RuntimeError):
+    """An estimator that failed on a session (a solver's error, a numerical failure); names both."""
+
+
+def estimation_failed(session_folder: str | Path, method: str, error: BaseException) -> EstimationError:
+    """The error to raise when ``method`` fails on ``session_folder`` (the cause is chained)."""
+    message = " ".join(str(error).split()) or type(error).__name__
+    return EstimationError(
+        f"{session_folder}: {method} could not estimate this session ({type(error).__name__}: {message}); "
+        f"check it with `gaitsam info {session_folder}`, try another --method, or rerun with --debug and report it"
+    )
+
+
 REPLACEABLE_RESULTS = listed_in_manifest(MANIFEST_FILE)
 """An existing ``--out`` is replaced only when every file in it is listed in its manifest."""
 
@@ -755,7 +768,10 @@ def _run_session(session_folder, method, out, *, config, overrides, options) -> 
     estimator = make_estimator(method, config, overrides)
     wall = time.perf_counter()
     cpu = time.process_time()
-    trajectory = estimator.estimate(session)
+    try:
+        trajectory = estimator.estimate(session)
+    except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError, IndexError, KeyError) as e:
+        raise estimation_failed(session_folder, method, e) from e  # e.g. GTSAM's RuntimeError from a solve
     timings = {
         "wall_time_s": time.perf_counter() - wall,
         "cpu_time_s": time.process_time() - cpu,
@@ -781,6 +797,7 @@ def _run_session(session_folder, method, out, *, config, overrides, options) -> 
 __all__ = [
     "FLAGGED_FILE",
     "MANIFEST_FILE",
+    "EstimationError",
     "ResultsError",
     "RunOptions",
     "RunResults",

@@ -51,6 +51,7 @@ from gaitsam.conventions import (
     pose_to_position_quat,
 )
 from gaitsam.io.atomic import atomic_write_text
+from gaitsam.io.files import InputFileError, read_text
 
 
 class SubjectError(ValueError):
@@ -347,12 +348,22 @@ class Subject:
         """Read a subject TOML; errors name the file and the field."""
         path = Path(path)
         try:
-            d = tomllib.loads(path.read_text(encoding="utf-8"))
+            d = tomllib.loads(read_text(path, what="subject file"))
         except FileNotFoundError:
             raise SubjectError(f"{path}: subject file not found") from None
+        except InputFileError as e:
+            raise SubjectError(str(e)) from None
         except tomllib.TOMLDecodeError as e:
             raise SubjectError(f"{path}: not valid TOML ({e})") from None
-        return cls.from_dict(d, source=str(path))
+        try:
+            return cls.from_dict(d, source=str(path))
+        except SubjectError:
+            raise
+        except (AttributeError, TypeError, ValueError, KeyError) as e:  # a table where a number belongs, etc.
+            raise SubjectError(
+                f"{path}: a field has the wrong type ({type(e).__name__}: {e}); see the Subject file format in "
+                "gaitsam.subject (numbers in metres, [x, y, z] lists, one [units.NAME] table per unit)"
+            ) from None
 
 
 def default_units() -> dict[str, UnitPlacement]:

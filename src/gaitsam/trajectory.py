@@ -20,6 +20,7 @@ import numpy as np
 
 from gaitsam.conventions import COORDINATE_NAMES, N_DOF
 from gaitsam.io.atomic import atomic_write_bytes
+from gaitsam.io.files import regular_file
 
 
 class TrajectoryError(ValueError):
@@ -117,11 +118,11 @@ class Trajectory:
     def load(cls, path: str | Path) -> Trajectory:
         path = Path(path)
         try:
-            with np.load(path) as f:
+            with np.load(regular_file(path, what="trajectory file"), allow_pickle=False) as f:
                 arrays = {k: f[k] for k in f.files}
         except FileNotFoundError:
             raise TrajectoryError(f"{path}: trajectory file not found") from None
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, EOFError) as e:
             raise TrajectoryError(f"{path}: not a gaitsam trajectory.npz ({e})") from None
         if "t" not in arrays or "q" not in arrays or "meta_json" not in arrays:
             raise TrajectoryError(f"{path}: missing arrays t, q or meta_json; was it written by Trajectory.save?")

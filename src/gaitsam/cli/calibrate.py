@@ -14,7 +14,6 @@ Each writes TOML with its quality figures; a refused input writes nothing.
 from __future__ import annotations
 
 import argparse
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -184,12 +183,20 @@ def read_landmarks(path: Path) -> dict[str, np.ndarray]:
     if not path.exists():
         raise CliError(f"{path}: landmark file not found")
     if path.suffix.lower() == ".toml":
-        try:
-            doc = tomllib.loads(path.read_text(encoding="utf-8"))
-        except tomllib.TOMLDecodeError as e:
-            raise CliError(f"{path}: not valid TOML ({e})") from None
+        from gaitsam.config import read_toml
+
+        doc = read_toml(path, what="landmark file")
         table = doc.get("landmarks", doc)
-        return {k: np.asarray(v, dtype=float) for k, v in table.items() if isinstance(v, list)}
+        if not isinstance(table, dict):
+            raise CliError(f"{path}: landmarks must be a table NAME = [x, y, z] (metres, R0)")
+        out = {}
+        for name, value in table.items():
+            if isinstance(value, list):
+                try:
+                    out[name] = np.asarray(value, dtype=float).reshape(3)
+                except (TypeError, ValueError):
+                    raise CliError(f"{path}: landmark {name} = {value!r}; give [x, y, z] in metres") from None
+        return out
     table = read_csv(path)
     problems = list(table.problems)
     missing = [c for c in ("name", "x", "y", "z") if c not in table.header]

@@ -184,6 +184,7 @@ def main(args: argparse.Namespace) -> int:
         DEFAULT_SKIP_S,
         RunOptions,
         check_results_destination,
+        estimation_failed,
         estimator_config_dict,
         run_session,
         write_results,
@@ -224,7 +225,10 @@ def main(args: argparse.Namespace) -> int:
         if not args.quiet:
             mode = "as fast as possible" if args.as_fast_as_possible else "paced to the timestamps"
             print(f"gaitsam run --follow: {args.method} on {session_folder}, {mode} (Ctrl-C stops)", flush=True)
-        trajectory, diag = follow(session, estimator, paced=not args.as_fast_as_possible, quiet=args.quiet)
+        try:
+            trajectory, diag = follow(session, estimator, paced=not args.as_fast_as_possible, quiet=args.quiet)
+        except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError, IndexError, KeyError) as e:
+            raise estimation_failed(session_folder, args.method, e) from e
         diag["input_checks"] = input_checks.as_dict()
         if not trajectory.method:
             trajectory.method = args.method

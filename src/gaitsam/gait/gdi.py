@@ -42,6 +42,7 @@ from gaitsam.gait.normalise import GDI_POINTS, resample_cycle
 from gaitsam.gait.stride_table import StrideKinematics
 from gaitsam.gait.variables import GAIT_VARIABLES, check_degrees
 from gaitsam.io.atomic import atomic_write_text
+from gaitsam.io.files import InputFileError, read_text
 from gaitsam.resources import data_path
 
 N_FEATURES: Final = 15
@@ -138,11 +139,11 @@ class GdiBasis:
                 f"{path}: no such GDI basis (build one with `gaitsam gdi-basis CONTROLS --out FILE`)"
             )
         try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
+            doc = json.loads(read_text(path, what="GDI basis"))
+        except (json.JSONDecodeError, InputFileError) as e:
             raise GdiError(f"{path}: not a JSON GDI basis ({e})") from e
-        if doc.get("format") != "gaitsam GDI basis 1":
-            raise GdiError(f"{path}: not a gaitsam GDI basis (field 'format' is {doc.get('format')!r})")
+        if not isinstance(doc, dict) or doc.get("format") != "gaitsam GDI basis 1":
+            raise GdiError(f"{path}: not a gaitsam GDI basis (no field 'format' = 'gaitsam GDI basis 1')")
         if doc.get("variables") != list(GAIT_VARIABLES) or doc.get("n_points") != GDI_POINTS:
             raise GdiError(f"{path}: basis variables/points differ from {list(GAIT_VARIABLES)} at {GDI_POINTS}")
         try:

@@ -40,6 +40,7 @@ from gaitsam.conventions import (
     coordinates_to_degrees,
 )
 from gaitsam.io.atomic import atomic_write_text
+from gaitsam.io.files import InputFileError, read_text
 
 logger = logging.getLogger(__name__)
 
@@ -91,9 +92,11 @@ def read_mot(path: str | Path) -> MotionTable:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        text = read_text(path, what="motion file", encoding="utf-8-sig")
     except FileNotFoundError:
         raise MotFileError(f"{path}: file not found") from None
+    except InputFileError as e:
+        raise MotFileError(str(e)) from None
     lines = text.splitlines()
     try:
         end = next(i for i, line in enumerate(lines) if line.strip().lower() == "endheader")
@@ -149,6 +152,11 @@ def read_mot(path: str | Path) -> MotionTable:
     _check_count(path, header, "nRows", len(rows), lines)
     _check_count(path, header, "nColumns", len(labels), lines)
     time = table[:, 0]
+    bad_time = np.flatnonzero(~np.isfinite(time))
+    if bad_time.size:
+        raise MotFileError(
+            f"{path}: line {row_lines[bad_time[0]]}: time is {time[bad_time[0]]}; give a number of seconds"
+        )
     not_increasing = np.flatnonzero(np.diff(time) <= 0.0)
     if not_increasing.size:
         k = not_increasing[0] + 1
@@ -260,6 +268,12 @@ def read_coordinates(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str
             continue
         q[:, i] = table.column(column)
         used.add(column)
+        bad = np.flatnonzero(~np.isfinite(q[:, i]))
+        if bad.size:  # a gap in a coordinate is not a coordinate: nothing downstream can use it
+            raise MotFileError(
+                f"{path}: {column} is {q[bad[0], i]} at time {table.time[bad[0]]!r} ({bad.size} row(s)); "
+                "fill the gap (interpolate) or cut the trial there"
+            )
     if table.in_degrees:
         q = coordinates_from_degrees(q)
     ignored = [c for c in table.columns if c not in used]

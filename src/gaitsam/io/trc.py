@@ -24,6 +24,7 @@ import numpy as np
 
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.io.c3d import LENGTH_TO_METRES
+from gaitsam.io.files import InputFileError, read_text
 
 
 class TrcFileError(ValueError):
@@ -132,9 +133,11 @@ def read_trc(path: str | Path) -> TrcData:
     """Read a TRC file; positions are returned in metres."""
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
+        lines = read_text(path, what="TRC file", encoding="utf-8-sig").splitlines()
     except FileNotFoundError:
         raise TrcFileError(f"{path}: file not found") from None
+    except InputFileError as e:
+        raise TrcFileError(str(e)) from None
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise TrcFileError(f"{path}: line 1: not a TRC file (it must start with 'PathFileType')")
     keys = lines[1].split("\t")

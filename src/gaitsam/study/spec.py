@@ -138,11 +138,15 @@ def _fail(path: Path, message: str) -> StudyError:
 
 def load_study(path: str | Path, *, output: str | Path | None = None) -> StudySpec:
     """Read and validate a study TOML (see the module docstring for the format)."""
+    from gaitsam.io.files import InputFileError, read_text
+
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        doc = tomllib.loads(read_text(path, what="study file"))
     except FileNotFoundError:
         raise StudyError(f"{path}: study file not found") from None
+    except InputFileError as e:
+        raise StudyError(str(e)) from None
     except tomllib.TOMLDecodeError as e:
         raise StudyError(f"{path}: not valid TOML ({e})") from None
     base = path.resolve().parent
