@@ -53,7 +53,9 @@ from gaitsam.io.atomic import (
     listed_in_manifest,
     output_lock,
 )
+from gaitsam.io.files import file_sha256
 from gaitsam.io.opensim import write_coordinates
+from gaitsam.session import session_input_checksums
 from gaitsam.trajectory import Trajectory
 
 COORDINATES_FILE = "coordinates.mot"
@@ -112,15 +114,6 @@ def check_results_destination(out: str | Path) -> Path:
 
 
 # =========================================================================== checksums
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 hex digest of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def folder_checksums(folder: str | Path, *, hidden: bool = False) -> dict[str, str]:
     """SHA-256 of every regular file under ``folder`` (relative POSIX path → digest), sorted.
 
@@ -162,12 +155,14 @@ def input_key(
     config: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
     options: dict[str, Any] | None = None,
+    dependencies: dict[str, str] | None = None,
 ) -> str:
     """SHA-256 naming one (session, method, configuration) pair's inputs.
 
     The config file enters by its content, not its path, so moving a study folder
     does not invalidate its results; ``options`` holds run options that change the
-    output (``skip_s``, online mode).
+    output (``skip_s``, online mode); ``dependencies`` the checksums of the other files
+    the result depends on (:func:`dependency_checksums`).
     """
     doc = {
         "session": _canonical(session_checksums),
@@ -176,7 +171,36 @@ def input_key(
         "overrides": _canonical(overrides or {}),
         "options": _canonical(options or {}),
     }
+    if dependencies:
+        doc["dependencies"] = _canonical(dependencies)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def dependency_checksums(method: str, config: str | Path | None = None, *, gait: bool = True) -> dict[str, str]:
+    """SHA-256 of the files besides the session and the config file that a result depends on.
+
+    The method's named preset (``batch-fast``, ``fg-ca``, ``fg-fs``) when no config
+    file is given, and, with gait analysis, the GDI basis and the normative data.
+    """
+    out: dict[str, str] = {}
+    if config is None:
+        from gaitsam.estimators.registry import ESTIMATORS
+
+        entry = ESTIMATORS.get(method)
+        if entry is not None and entry.preset is not None:
+            from importlib import resources
+
+            preset = resources.files("gaitsam") / "configs" / f"{entry.preset}.toml"
+            with resources.as_file(preset) as path:
+                out[f"preset/{entry.preset}.toml"] = file_sha256(path)
+    if gait:
+        from gaitsam.gait.gdi import DEFAULT_BASIS_PATH
+        from gaitsam.gait.gps import DEFAULT_NORMATIVE_PATH
+
+        for path in (DEFAULT_BASIS_PATH, DEFAULT_NORMATIVE_PATH):
+            if Path(path).is_file():
+                out[f"data/{Path(path).name}"] = file_sha256(path)
+    return out
 
 
 # =========================================================================== provenance
@@ -495,8 +519,11 @@ def write_results(
     """
     folder = Path(folder)
     options = options or RunOptions()
-    checksums = folder_checksums(session_folder) if session_folder is not None else {}
-    key = input_key(checksums, method, config=config, overrides=overrides, options=options.as_dict())
+    checksums = session_input_checksums(session_folder) if session_folder is not None else {}
+    dependencies = dependency_checksums(method, config, gait=options.gait)
+    key = input_key(
+        checksums, method, config=config, overrides=overrides, options=options.as_dict(), dependencies=dependencies
+    )
     gait = (
         analyse_gait(trajectory, session.subject, belt_speed=session.belt_speed, session_name=session.name)
         if options.gait
@@ -547,6 +574,7 @@ def write_results(
             "session_folder": str(Path(session_folder).resolve()) if session_folder is not None else None,
             "session_name": getattr(session, "name", ""),
             "files_sha256": checksums,
+            "dependencies_sha256": dependencies,
         },
         "input_key": key,
     }
@@ -736,7 +764,12 @@ def pair_input_key(
     """The input key :func:`run_session` would record, computed without running."""
     options = options or RunOptions()
     return input_key(
-        folder_checksums(session_folder), method, config=config, overrides=overrides, options=options.as_dict()
+        session_input_checksums(session_folder),
+        method,
+        config=config,
+        overrides=overrides,
+        options=options.as_dict(),
+        dependencies=dependency_checksums(method, config, gait=options.gait),
     )
 
 
@@ -803,6 +836,7 @@ __all__ = [
     "RunResults",
     "analyse_gait",
     "check_results_destination",
+    "dependency_checksums",
     "file_sha256",
     "flag_reasons",
     "folder_checksums",

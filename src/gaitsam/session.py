@@ -52,7 +52,7 @@ from gaitsam.conventions import (
     pose_to_position_quat,
 )
 from gaitsam.io.atomic import atomic_directory, atomic_write_text, folder_files, output_lock
-from gaitsam.io.files import InputFileError, read_text, regular_file
+from gaitsam.io.files import InputFileError, file_sha256, read_text, regular_file
 from gaitsam.io.opensim import MotFileError, read_coordinates, write_coordinates
 from gaitsam.io.tables import CsvTable, describe_rows, format_floats, format_ints, read_csv, write_csv
 from gaitsam.subject import Subject, SubjectError
@@ -744,6 +744,26 @@ def _session_paths(folder: Path, meta: dict, problems: list[str]) -> dict[str, P
         if path is not None:
             out[role] = path
     return out
+
+
+def session_input_checksums(folder: str | Path) -> dict[str, str]:
+    """SHA-256 of every file the session's results depend on: those its session.toml names.
+
+    Keys are paths relative to the folder, or absolute for a file outside it
+    (``[session] allow_external_files``), so that a change to any of them, inside or
+    out, changes a result's input key; files the session does not read (videos,
+    notes) do not count.  A listed file that is missing is left out (loading the
+    session reports it).
+    """
+    folder = Path(folder)
+    root = folder.resolve()
+    out: dict[str, str] = {}
+    for path in session_files(folder).values():
+        real = path.resolve()
+        if real.is_file():
+            name = real.relative_to(root).as_posix() if real.is_relative_to(root) else str(real)
+            out[name] = file_sha256(real)
+    return dict(sorted(out.items()))
 
 
 def replaceable_session(folder: Path) -> str | None:

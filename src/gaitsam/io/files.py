@@ -9,6 +9,7 @@ file's name and the fix.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import stat
 from pathlib import Path
@@ -96,4 +97,13 @@ def read_text(
         raise InputFileError(f"{path}: not enough memory to read this {what}") from None
 
 
-__all__ = ["MAX_INPUT_BYTES", "InputFileError", "read_bytes", "read_text", "regular_file"]
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 hex digest of a file's bytes (read in chunks, any size)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+__all__ = ["MAX_INPUT_BYTES", "InputFileError", "file_sha256", "read_bytes", "read_text", "regular_file"]

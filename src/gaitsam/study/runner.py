@@ -358,15 +358,27 @@ def run_pair(pair: Pair, _session_ready: Any = None) -> dict:
 def pair_is_complete(pair: Pair, session_checksums: dict[str, str] | None = None) -> bool:
     """True when the pair's results folder is complete, intact and from the same inputs.
 
-    ``session_checksums`` (from :func:`gaitsam.results.folder_checksums`) saves hashing
-    the session's files again for every method of the session.
+    ``session_checksums`` (from :func:`gaitsam.session.session_input_checksums`) saves
+    hashing the session's files again for every method of the session.
     """
-    from gaitsam.results import folder_checksums, input_key, verify_results
+    from gaitsam.results import dependency_checksums, input_key, verify_results
+    from gaitsam.session import SessionError, session_input_checksums
 
     if not Path(pair.session_folder, "session.toml").is_file() or not Path(pair.out).is_dir():
         return False
-    checksums = session_checksums if session_checksums is not None else folder_checksums(pair.session_folder)
-    key = input_key(checksums, pair.method, config=pair.config, overrides=pair.overrides, options=pair.options)
+    try:
+        checksums = session_checksums if session_checksums is not None else session_input_checksums(pair.session_folder)
+    except (SessionError, OSError):
+        return False  # the pair runs, and its failure says what is wrong with the session
+    dependencies = dependency_checksums(pair.method, pair.config, gait=bool(pair.options.get("gait", True)))
+    key = input_key(
+        checksums,
+        pair.method,
+        config=pair.config,
+        overrides=pair.overrides,
+        options=pair.options,
+        dependencies=dependencies,
+    )
     # A flagged pair is complete (rerunning it would give the same flags); the outcome lists it.
     return verify_results(pair.out, expected_key=key, allow_flagged=True) is None
 
@@ -504,13 +516,14 @@ def _run_study(spec, *, client, scheduler, n_workers, processes, on_pair_done, w
                 except Exception as e:
                     raise StudyError(f"simulating session {name} failed: {type(e).__name__}: {e}") from e
 
-        from gaitsam.results import folder_checksums
+        from gaitsam.session import SessionError, session_input_checksums
 
         todo = []
         checksums: dict[str, dict[str, str]] = {}
         for pair in pairs:
             if pair.session_folder not in checksums and Path(pair.session_folder).is_dir():
-                checksums[pair.session_folder] = folder_checksums(pair.session_folder)
+                with suppress(SessionError, OSError):
+                    checksums[pair.session_folder] = session_input_checksums(pair.session_folder)
             if pair_is_complete(pair, checksums.get(pair.session_folder)):
                 outcome.skipped.append(pair.key)
                 from gaitsam.results import flag_reasons
