@@ -167,15 +167,15 @@ def test_full_occlusion_of_a_unit_for_seconds_does_not_diverge(cls, config_cls, 
     cannot undo; it then tracks the markers but not the angles (reported in the benchmark).
     """
     session = without_unit(simulate_session("ideal", duration=6.0, seed=2), "heel_l", 1.5, 4.5)
-    est = cls(load_config(config_cls, None, {**overrides, "occlusion": occlusion, "stepping": "event"}))
+    est = cls(load_config(config_cls, None, {**overrides, "occlusion": occlusion}))
     traj = est.estimate(session)
     assert not traj.diagnostics["diverged"] and np.all(np.isfinite(traj.q)) and np.all(np.isfinite(traj.q_cov))
     assert np.all(np.abs(traj.q[:, 3:6]) < 5.0)  # pelvis stays on the treadmill (m)
     rp = traj.diagnostics["residual_p_heel_l"]
     # No central-marker residual of the occluded unit during the gap (nor of the paper's held rows).
     assert not np.any((rp[:, 0] >= 1.5) & (rp[:, 0] < 4.5))
-    # Re-acquired: from half a second after the gap, the heel markers are tracked again.
-    back = rp[:, 0] >= 5.0
+    # Re-acquired: from a second after the gap (60 paper steps), the heel markers are tracked again.
+    back = rp[:, 0] >= 5.5
     assert back.sum() > 20
     assert np.sqrt(np.mean(np.sum(rp[back, 1:] ** 2, axis=1))) < 0.01
     if cls is EkfFs:
@@ -192,18 +192,32 @@ def test_flipped_measured_quaternions_give_the_same_estimate():
     np.testing.assert_allclose(est.estimate(flipped).q, est.estimate(plain).q, atol=1e-9)
 
 
-@pytest.mark.parametrize("cls", [EkfCa, EkfFs])
-def test_online_push_matches_offline_estimate(cls):
-    session = make_session(1.0)
-    est = cls()
+@pytest.mark.parametrize(
+    "est",
+    [
+        EkfCa(),
+        EkfCa(EkfCaConfig(stepping="camera")),
+        EkfCa(EkfCaConfig(stepping="event")),
+        EkfFs(EkfFsConfig(omega_window_s=1.4)),
+    ],
+)
+def test_online_push_matches_offline_estimate(est):
+    """The online form, fed the session's stream, gives the offline estimate to round-off,
+    with the IMU clock offset applied (measurements re-ordered) and EKF-FS's ω_0 from the
+    first seconds of the gyroscopes (held, then filtered at once)."""
+    session = make_session(2.0)
+    session.imu_to_camera_offset = 0.004
     offline = est.estimate(session)
     online = est.online(session)
-    estimates = [e for e in (online.push(m) for m in session.measurement_stream()) if e is not None]
+    pushed = [online.push(m) for m in session.measurement_stream()]
+    estimates = [e for e in pushed if e is not None]
     traj = online.finish()
     assert estimates and estimates[-1].q_std.shape == (18,)
-    np.testing.assert_allclose(traj.t, offline.t)
-    if cls is EkfCa:  # EKF-FS online takes ω_0 from the config, offline from the gyros
-        np.testing.assert_allclose(traj.q, offline.q, atol=1e-6)
+    if isinstance(est, EkfFs):  # nothing comes out during the warm-up, then all of it at once
+        assert pushed[: 3 * 100].count(None) == 3 * 100 and est.omega0_source_ == "imu"
+    np.testing.assert_array_equal(traj.t, offline.t)
+    np.testing.assert_allclose(traj.q, offline.q, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(traj.q_cov, offline.q_cov, atol=1e-12, rtol=0)
     with pytest.raises(ValueError, match="time order"):
         online.push(next(iter(session.markers.frames())))
 
@@ -298,4 +312,4 @@ def test_trajectory_with_diagnostics_round_trips(tmp_path):
     np.testing.assert_array_equal(back.q, traj.q)
     np.testing.assert_array_equal(back.q_cov, traj.q_cov)
     np.testing.assert_array_equal(back.diagnostics["nis"], traj.diagnostics["nis"])
-    assert back.diagnostics["stepping"] == "camera" and back.method == "ekf-ca"
+    assert back.diagnostics["stepping"] == "capture" and back.method == "ekf-ca"

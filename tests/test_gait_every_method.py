@@ -33,7 +33,8 @@ def _params():
         if name == "ekf-ca":
             marks.append(
                 pytest.mark.xfail(
-                    strict=True, reason="EKF-CA at V_opt stepping per camera frame is 14 deg off (issue 15, item 2)"
+                    strict=True,
+                    reason="EKF-CA at the paper's V_opt is 15-18 deg off on this simulator (see scripts/results)",
                 )
             )
         yield pytest.param(name, marks=marks)

@@ -16,9 +16,10 @@ How we read the paper's ``V_opt = [165.23 3.18 0.17 0.13 0.17 1.09 0.46 [0.09 0.
   component)², R_a in (m/s²)², R_Ω in (rad/s)², R_θ in rad⁴ (c1 is the squared
   difference (θ − θ_M)², so its "measurement" is in rad²);
 - Q entries are per paper step T_s = 1/60 s, scaled by dt/T_s for other steps;
-- the step is the paper's synchronous 60 Hz one (``stepping = "camera"``, the
-  latest IMU sample of each unit held): V_opt was tuned for it, and with its
-  Q_θ = 165 an IMU-only step (``"event"``) diverges;
+- the step is the paper's synchronous 60 Hz one (``stepping = "capture"``: both
+  cameras' frames of a capture and the latest IMU sample of each unit in one
+  update): V_opt was tuned for it, and with its Q_θ = 165 an IMU-only step
+  (``"event"``) diverges;
 - R_θ is per leg joint (hip flexion, adduction, rotation, knee, ankle, subtalar),
   the same on both legs (the paper assumes left/right symmetry).
 
@@ -90,10 +91,6 @@ class EkfCaConfig(EkfCommonConfig):
     r_omega: float = float(V_OPT[6])
     r_theta: np.ndarray = field(default_factory=lambda: V_OPT[7:].copy())
     q_bias: float = 1e-6
-    # The paper's synchronous 60 Hz step (see the module notes): V_opt's huge Q_θ makes
-    # IMU-only steps ill-posed, since between camera frames P_θθ grows by ~100 rad² and
-    # an update on accelerometer rows alone then jumps far from its linearisation point.
-    stepping: str = "camera"
 
     def __post_init__(self) -> None:
         self._check_common()

@@ -34,6 +34,7 @@ from gaitsam.conventions import (
     UNIT_NAMES,
 )
 from gaitsam.estimators.base import ConfigError, check_positive
+from gaitsam.estimators.ekf_schedule import STEPPINGS
 
 N_BIAS = 3 * len(UNIT_NAMES)
 """Length of the accelerometer bias b_a (paper Eq. 5: one 9-vector for 3 units)."""
@@ -66,8 +67,10 @@ class EkfCommonConfig:
         optimum, but the Jacobian does not vanish at it.
     update_form : {"joseph", "standard"}
         Covariance update of Eq. 8 (Joseph, the paper's) or ``(I − KH)P`` (half the cost).
-    stepping : {"event", "camera"}
-        See the module notes.
+    stepping : {"capture", "camera", "event"}
+        When the filter steps (:mod:`gaitsam.estimators.ekf_schedule`): once per capture
+        with both cameras' frames (the paper's synchronous 60 Hz step, the default),
+        once per camera frame, or once per measurement.
     reference_step_s : float
         The step at which Q is a per-step covariance (the paper's T_s = 1/60 s).
     track_residuals : bool
@@ -103,7 +106,7 @@ class EkfCommonConfig:
     r_occluded: float = 1e3
     constraint_form: str = "squared"
     update_form: str = "joseph"
-    stepping: str = "event"
+    stepping: str = "capture"
     reference_step_s: float = PAPER_STEP_S
     track_residuals: bool = True
     blas_threads: int = 1
@@ -121,7 +124,7 @@ class EkfCommonConfig:
         _check_choice("occlusion", self.occlusion, ("hold", "drop"))
         _check_choice("constraint_form", self.constraint_form, ("squared", "linear"))
         _check_choice("update_form", self.update_form, ("joseph", "standard"))
-        _check_choice("stepping", self.stepping, ("event", "camera"))
+        _check_choice("stepping", self.stepping, STEPPINGS)
         if not isinstance(self.track_residuals, bool):
             raise ConfigError(f"track_residuals must be true or false, got {self.track_residuals!r}")
         if self.knee_extension_limit_deg is not None:

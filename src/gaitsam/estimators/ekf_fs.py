@@ -15,9 +15,10 @@ A-priori tuning (Sec. II.D): Q = 0.01·I, R = 0.1 for every measurement row,
 R_θ = [1 1 1 10 1 10] for c1 and 1e-3 for c2; variances, SI, Q per 1/60 s step.
 
 ω_0: the paper does not say how ω is initialised.  By default it is estimated
-from the first seconds of the heel gyroscopes (the stride is their fundamental
-period), falling back on ``stride_frequency_hz``; the online form uses
-``stride_frequency_hz`` (it has no look-ahead).
+from the first ``omega_window_s`` seconds of the heel gyroscopes (the stride is their
+fundamental period), falling back on ``stride_frequency_hz``; online, the filter holds
+the measurements of that window, then filters them at once (the same estimate as
+offline).  ``omega_from_imu = false`` starts at once from ``stride_frequency_hz``.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from gaitsam.estimators.base import ConfigError, check_positive
 from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
 from gaitsam.estimators.ekf_process import ProcessModel
 from gaitsam.estimators.ekf_rows import Rows, RowVariances
-from gaitsam.estimators.ekf_stepping import EkfEstimator, EkfRun, OnlineEkf
+from gaitsam.estimators.ekf_stepping import EkfEstimator, EkfRun
 from gaitsam.series import basis_size, fourier_basis_derivatives
 
 STRIDE_PERIOD_RANGE_S = (0.6, 2.0)
@@ -176,22 +177,23 @@ class FourierSeries(ProcessModel):
         return J @ P @ J.T
 
 
-def stride_pulsation_from_gyros(session, window_s: float) -> float | None:
+def stride_pulsation_from_gyros(imu: dict[str, list]) -> float | None:
     """ω (rad/s) from the autocorrelation of the heel gyroscopes over the first seconds.
 
+    ``imu[unit]`` holds a unit's first IMU samples (:class:`gaitsam.session.ImuSample`).
     The stride is the fundamental period of a heel's angular velocity; the first
     autocorrelation peak within :data:`STRIDE_PERIOD_RANGE_S` gives it.  None when
     there is not enough data or no clear peak.
     """
     scores, rate = None, None
     for unit in ("heel_r", "heel_l"):
-        stream = session.imu.get(unit)
-        if stream is None or len(stream) < 10:
+        samples = imu.get(unit, [])
+        if len(samples) < 10:
             continue
-        t = stream.t - stream.t[0]
-        keep = t <= window_s
-        g = stream.gyro[keep] - stream.gyro[keep].mean(axis=0)
-        dt = float(np.median(np.diff(stream.t)))
+        t = np.array([s.t for s in samples])
+        gyro = np.array([s.gyro for s in samples])
+        g = gyro - gyro.mean(axis=0)
+        dt = float(np.median(np.diff(t)))
         if g.shape[0] * dt < 2 * STRIDE_PERIOD_RANGE_S[0]:
             continue
         ac = sum(np.correlate(g[:, j], g[:, j], mode="full")[g.shape[0] - 1 :] for j in range(3))
@@ -238,17 +240,15 @@ class EkfFs(EkfEstimator):
         self.omega0_ = 2.0 * np.pi * self.config.stride_frequency_hz
         self.omega0_source_ = "config"
 
-    def prepare(self, session) -> None:
-        self.omega0_, self.omega0_source_ = 2.0 * np.pi * self.config.stride_frequency_hz, "config"
-        if self.config.omega_from_imu:
-            w = stride_pulsation_from_gyros(session, self.config.omega_window_s)
-            if w is not None:
-                self.omega0_, self.omega0_source_ = float(w), "imu"
+    def warm_up_s(self) -> float | None:
+        """The first ``omega_window_s`` of the heel gyroscopes give ω_0 (None when from the config)."""
+        return self.config.omega_window_s if self.config.omega_from_imu else None
 
-    def online(self, session):
-        """Streaming form; ω_0 comes from ``stride_frequency_hz`` (no look-ahead)."""
+    def warm_up(self, imu: dict[str, list]) -> None:
         self.omega0_, self.omega0_source_ = 2.0 * np.pi * self.config.stride_frequency_hz, "config"
-        return OnlineEkf(self, session.subject)
+        w = stride_pulsation_from_gyros(imu)
+        if w is not None:
+            self.omega0_, self.omega0_source_ = float(w), "imu"
 
     def make_process_model(self) -> FourierSeries:
         return FourierSeries(self.config, self.omega0_)

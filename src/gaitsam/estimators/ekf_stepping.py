@@ -2,33 +2,25 @@
 
 Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C–D, III.A.
 
-Stepping (how the filter meets asynchronous streams)
-----------------------------------------------------
-``stepping = "event"`` (default): the filter predicts to the time of each
-measurement with that interval's own dt and updates with the rows of the
-measurements stamped at that time only (an IMU sample of a unit: its a and Ω
-rows; a camera frame: the p, q and c2 rows of the markers it saw, plus the c1
-rows once per camera time).  Nothing is resampled and no sample is dropped: IMU
-samples at 100 Hz and camera frames at 60 Hz keep their own clocks (DESIGN.md).
+- :class:`EkfRun`: the filter's state, one predict and one update per step, its
+  outputs and diagnostics;
+- :class:`OnlineEkf`: the streaming form, and :class:`EkfEstimator`, whose offline
+  estimate pushes the session's stream through it (so that online and offline give
+  the same estimate);
+- when the filter steps is :mod:`gaitsam.estimators.ekf_schedule`.
 
-``stepping = "camera"``: the paper's own scheme (Sec. III.A: the C++ reader
-sampled all VIMU data synchronously at 60 Hz): one step per camera time, with the
-latest IMU sample of each unit (each sample used once, so a second camera a few
-ms later does not count it again).  It drops 40 % of the IMU samples and is
-offered to reproduce the paper and for speed.
-
-The paper's Q is a per-step covariance at its 60 Hz step T_s.  With irregular
-steps, Q is scaled by ``dt / reference_step_s`` so that the process noise per unit
-of time is the paper's whatever the step rate (a random walk's variance grows
-linearly with time).  c1 is applied once per camera time, i.e. at the paper's rate.
-
+The paper's Q is a per-step covariance at its 60 Hz step T_s.  With other steps, Q is
+scaled by ``dt / reference_step_s`` so that the process noise per unit of time is the
+paper's whatever the step rate (a random walk's variance grows linearly with time).
+c1 is applied once per step with camera frames (at the paper's rate with
+``stepping = "capture"``).
 """
 
 from __future__ import annotations
 
 import time
 from abc import abstractmethod
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,6 +45,7 @@ from gaitsam.estimators.ekf_rows import (
     align_sign,
     build_rows,
 )
+from gaitsam.estimators.ekf_schedule import ClockAlignment, Step, StepSchedule, is_frame
 from gaitsam.model import LowerLimbModel
 from gaitsam.trajectory import Trajectory
 
@@ -73,8 +66,8 @@ class StepLog:
 class EkfRun:
     """The filter's state machine: initialise, then predict/update per step.
 
-    Shared by :meth:`EkfEstimator.estimate` (steps grouped by timestamp) and
-    :class:`OnlineEkf` (one step per pushed measurement).
+    Driven by :class:`OnlineEkf` (which :meth:`EkfEstimator.estimate` also uses) with
+    the steps of :class:`~gaitsam.estimators.ekf_schedule.StepSchedule`.
     """
 
     def __init__(self, estimator: EkfEstimator, subject) -> None:
@@ -112,7 +105,7 @@ class EkfRun:
         self.t0: float | None = None
         self._last_c1_t: float | None = None
         self._last_markers: dict[str, list[MarkerMeasurement]] = {}
-        self._latest_imu: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.stopped = False  # diverged: no further step
         self.log = StepLog()
         # Outputs at camera times.
         self.out_t: list[float] = []
@@ -315,26 +308,16 @@ class EkfRun:
         )
 
 
-def grouped_by_time(items: Iterable) -> Iterator[tuple[float, list, list]]:
-    """Consecutive measurements sharing one timestamp: ``(t, imu_samples, camera_frames)``."""
-    t_cur, imu, frames = None, [], []
-    for item in items:
-        t = float(item.t)
-        if t_cur is not None and t != t_cur:
-            yield t_cur, imu, frames
-            imu, frames = [], []
-        t_cur = t
-        (frames if hasattr(item, "observations") else imu).append(item)
-    if t_cur is not None:
-        yield t_cur, imu, frames
-
-
 Monitor = Callable[[float, np.ndarray], bool]
 """Called with (t, q) at each output; returning True stops the run (tuning's early stop)."""
 
 
 class EkfEstimator(Estimator):
-    """Offline and online EKF over a session (shared by EKF-CA and EKF-FS)."""
+    """Offline and online EKF over a session (shared by EKF-CA and EKF-FS).
+
+    The offline estimate pushes the session's measurement stream through the online
+    form (:class:`OnlineEkf`), so both give the same estimate on the same stream.
+    """
 
     config: Any
 
@@ -347,98 +330,122 @@ class EkfEstimator(Estimator):
     def extra_diagnostics(self, run: EkfRun) -> dict:
         return {}
 
-    def prepare(self, session) -> None:
-        """Hook to look at the session's streams before filtering (e.g. EKF-FS's ω_0)."""
+    def warm_up_s(self) -> float | None:
+        """Seconds of heel-IMU data the filter looks at before its first step (None: none)."""
+        return None
+
+    def warm_up(self, imu: dict[str, list]) -> None:
+        """Look at the first :meth:`warm_up_s` seconds of IMU samples per unit (e.g. EKF-FS's ω_0)."""
 
     def estimate(self, session, *, monitor: Monitor | None = None) -> Trajectory:
-        """Filter the whole trial; returns the estimates at the camera frame times.
+        """Filter the whole trial; returns the estimates at the step times.
 
-        ``monitor(t, q)`` is called at each camera time and may stop the run early by
+        ``monitor(t, q)`` is called at each output and may stop the run early by
         returning True (used by the tuning); the trajectory then ends there and
         ``diagnostics["stopped_early"]`` is True.
         """
-        self.prepare(session)
-        run = EkfRun(self, session.subject)
+        online = self.online(session)
         stopped = False
-        with threadpool_limits(limits=self.config.blas_threads, user_api="blas"):
-            for t, imu, frames in grouped_by_time(self._stream(session)):
-                if self.config.stepping == "camera":
-                    for s in imu:
-                        run._latest_imu[s.unit] = s
-                    if not frames:
-                        continue
-                    # Each held sample is used once: two cameras a few ms apart must not
-                    # count the same IMU sample twice.
-                    imu = list(run._latest_imu.values())
-                    run._latest_imu.clear()
-                if not run.initialised:
-                    if not frames or not run.initialise(t, frames):
-                        continue
-                run.step(t, imu, frames)
-                if run.diverged():
+        n_out = 0
+        for item in session.measurement_stream():
+            online.feed(item)
+            run = online.run
+            if run is None:
+                continue
+            if run.stopped:
+                stopped = True
+                break
+            if monitor is not None and len(run.out_t) > n_out:
+                n_out = len(run.out_t)
+                if monitor(run.out_t[-1], run.out_q[-1]):
                     stopped = True
                     break
-                if monitor is not None and frames and monitor(run.t, run.out_q[-1]):
-                    stopped = True
-                    break
-        traj = run.trajectory(self.name or type(self).__name__.lower())
+        traj = online.finish(flush=not stopped)
         traj.diagnostics["stopped_early"] = stopped
-        traj.diagnostics["diverged"] = run.diverged()
         return traj
 
-    def _stream(self, session) -> Iterator:
-        offset = session.imu_to_camera_offset if self.config.apply_clock_offset else None
-        if not offset:
-            yield from session.measurement_stream()
-            return
-        # IMU times on the camera clock (Session.imu_to_camera_offset), merged again in time order.
-        from gaitsam.session import ImuSample
-
-        items = []
-        for item in session.measurement_stream():
-            if hasattr(item, "observations"):
-                items.append((item.t, 1, item))
-            else:
-                items.append((item.t + offset, 0, ImuSample(item.t + offset, item.unit, item.acc, item.gyro)))
-        items.sort(key=lambda x: (x[0], x[1]))
-        for _, _, item in items:
-            yield item
-
     def online(self, session) -> OnlineEkf:
-        """Streaming form for the subject of ``session``: push measurements in time order."""
-        self.prepare(session)
-        return OnlineEkf(self, session.subject)
+        """Streaming form for the subject, cameras and clock offset of ``session``:
+        push measurements in the order of :meth:`Session.measurement_stream`."""
+        return OnlineEkf(self, session)
+
+
+def session_cameras(session) -> tuple[str, ...]:
+    """The cameras a capture waits for: the session's declared ones, else those in its markers."""
+    cameras = tuple(getattr(session, "cameras", None) or ())
+    if not cameras and getattr(session, "markers", None) is not None:
+        cameras = tuple(session.markers.camera_names())
+    return cameras
 
 
 class OnlineEkf(OnlineEstimator):
     """Streaming EKF: ``push(ImuSample | CameraFrame) -> Estimate | None``.
 
-    Each push is one filter step (``stepping="event"``): predict to the
-    measurement's time, update with its rows.  With ``stepping="camera"``, IMU
-    samples are held and the step happens at the next camera frame.  Nothing is
-    returned before the first camera frame that sees a unit (x̂_0 needs it).
+    Measurements go through the session's clock alignment (IMU times on the camera
+    clock, when ``apply_clock_offset``) and the step schedule of the config's
+    ``stepping`` (:mod:`gaitsam.estimators.ekf_schedule`); ``push`` returns the
+    estimate after the last step it completed, None when it completed none.  Nothing is
+    returned before the first camera frame that sees a unit (x̂_0 needs it), nor during
+    the estimator's warm-up (EKF-FS looks at the first seconds of the heel gyroscopes
+    for ω_0, as offline), after which the held measurements are filtered at once.
+    A diverged filter stops (``run.stopped``) and takes no further step.
     """
 
-    def __init__(self, estimator: EkfEstimator, subject) -> None:
-        self.run = EkfRun(estimator, subject)
+    def __init__(self, estimator: EkfEstimator, session) -> None:
+        self.est = estimator
+        self.subject = session.subject
         self.name = estimator.name or type(estimator).__name__.lower()
-        self._limits = threadpool_limits(limits=estimator.config.blas_threads, user_api="blas")
+        cfg = estimator.config
+        offset = getattr(session, "imu_to_camera_offset", None) if cfg.apply_clock_offset else None
+        self.alignment = ClockAlignment(offset)
+        self.schedule = StepSchedule(cfg.stepping, session_cameras(session))
+        self.run: EkfRun | None = None
+        self._limits = threadpool_limits(limits=cfg.blas_threads, user_api="blas")
+        window = estimator.warm_up_s()
+        self._warm_up = None if window is None else WarmUp(window, self.subject)
+        if self._warm_up is None:
+            self.run = EkfRun(estimator, self.subject)
+
+    def feed(self, measurement) -> int:
+        """Take one measurement; returns the number of filter steps it completed."""
+        if self._warm_up is not None:
+            if not self._warm_up.push(measurement):
+                return 0
+            return self._end_warm_up()
+        return self._steps(self.alignment.push(measurement))
+
+    def _end_warm_up(self) -> int:
+        warm, self._warm_up = self._warm_up, None
+        self.est.warm_up(warm.imu_window())
+        self.run = EkfRun(self.est, self.subject)
+        return sum(self._steps(self.alignment.push(m)) for m in warm.held)
+
+    def _steps(self, items: list) -> int:
+        n = 0
+        for item in items:
+            for step in self.schedule.push(item):
+                n += self._step(step)
+        return n
+
+    def _step(self, step: Step) -> int:
+        run = self.run
+        if run.stopped:
+            return 0
+        if not run.initialised and (not step.frames or not run.initialise(step.t, step.frames)):
+            return 0
+        run.step(step.t, step.imu, step.frames)
+        if run.diverged():
+            run.stopped = True
+        return 1
 
     def push(self, measurement) -> Estimate | None:
         wall = time.perf_counter()
+        if not self.feed(measurement) or not self.run.initialised:
+            return None
+        return self._estimate(wall)
+
+    def _estimate(self, wall: float) -> Estimate:
         run = self.run
-        is_frame = hasattr(measurement, "observations")
-        imu, frames = ([], [measurement]) if is_frame else ([measurement], [])
-        if run.cfg.stepping == "camera":
-            if not is_frame:
-                run._latest_imu[measurement.unit] = measurement
-                return None
-            imu = list(run._latest_imu.values())
-            run._latest_imu.clear()
-        if not run.initialised:
-            if not is_frame or not run.initialise(float(measurement.t), frames):
-                return None
-        run.step(float(measurement.t), imu, frames)
         q, v, _, _ = run.process.joint_state(run.x, run.t)
         cov = run.process.q_covariance(run.x, run.P, run.t)
         return Estimate(
@@ -449,6 +456,55 @@ class OnlineEkf(OnlineEstimator):
             latency_s=time.perf_counter() - wall,
         )
 
-    def finish(self) -> Trajectory:
-        self._limits.restore_original_limits()
-        return self.run.trajectory(self.name)
+    def finish(self, *, flush: bool = True) -> Trajectory:
+        """Filter what is still held (unless ``flush`` is False) and return the trajectory."""
+        try:
+            if flush:
+                if self._warm_up is not None:
+                    self._end_warm_up()
+                n = self._steps(self.alignment.finish())
+                for step in self.schedule.finish():
+                    n += self._step(step)
+        finally:
+            self._limits.restore_original_limits()
+        if self.run is None:
+            raise ValueError("the filter produced no estimate: it received no measurement")
+        traj = self.run.trajectory(self.name)
+        traj.diagnostics["diverged"] = self.run.diverged()
+        return traj
+
+
+class WarmUp:
+    """Measurements held until each heel IMU has delivered ``window_s`` seconds of samples.
+
+    The samples of each unit within ``window_s`` of its first (the selection the
+    offline estimate makes) go to :meth:`EkfEstimator.warm_up`.  A heel stream that
+    stays silent ends the warm-up ``window_s + 2`` s after the first measurement.
+    """
+
+    def __init__(self, window_s: float, subject) -> None:
+        self.window_s = float(window_s)
+        self.heels = [u for u in ("heel_r", "heel_l") if u in subject.units]
+        self.held: list = []
+        self._first: dict[str, float] = {}
+        self._done: set[str] = set()
+        self._t0: float | None = None
+
+    def push(self, item) -> bool:
+        """Hold ``item``; True when the warm-up is complete (``item`` included)."""
+        self.held.append(item)
+        t = float(item.t)
+        self._t0 = t if self._t0 is None else self._t0
+        if not is_frame(item):
+            first = self._first.setdefault(item.unit, t)
+            if t - first > self.window_s:
+                self._done.add(item.unit)
+        return set(self.heels) <= self._done or t - self._t0 > self.window_s + 2.0
+
+    def imu_window(self) -> dict[str, list]:
+        """Per unit, the IMU samples within ``window_s`` of its first sample."""
+        out: dict[str, list] = {}
+        for item in self.held:
+            if not is_frame(item) and item.t - self._first[item.unit] <= self.window_s:
+                out.setdefault(item.unit, []).append(item)
+        return out
