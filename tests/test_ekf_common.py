@@ -14,12 +14,12 @@ from gaitsam.conventions import MARKER_ROLES, THETA_M, UNIT_NAMES, pose_to_posit
 from gaitsam.estimators.base import ConfigError, load_config
 from gaitsam.estimators.ekf_ca import EkfCa, EkfCaConfig
 from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig
+from gaitsam.estimators.ekf_kinematics import KinematicPredictor
 from gaitsam.estimators.ekf_process import kalman_update
 from gaitsam.estimators.ekf_rows import (
     KIND_C1,
     KIND_C2,
     KIND_Q,
-    KinematicPredictor,
     MarkerMeasurement,
     RowVariances,
     build_rows,
@@ -154,7 +154,7 @@ def test_joseph_update_equals_the_linear_gaussian_posterior():
     x_post = x + P_post @ H.T @ ((z - H @ x) / r)
     for joseph in (True, False):
         xx, PP = x.copy(), P.copy()
-        res = kalman_update(xx, PP, H, z - H @ x, r, joseph=joseph)
+        res = kalman_update(xx, PP, PP @ H.T, H @ PP @ H.T, z - H @ x, r, joseph=joseph)
         np.testing.assert_allclose(xx, x_post, atol=1e-10)
         np.testing.assert_allclose(PP, P_post, atol=1e-10)
         S = H @ P @ H.T + np.diag(r)
@@ -211,3 +211,73 @@ def test_tuning_vector_round_trip():
     np.testing.assert_allclose(cfg.with_vector(V).vector(), V)
     with pytest.raises(ConfigError, match="13 values"):
         cfg.with_vector(V[:12])
+
+
+def test_compressed_marker_rows_give_the_same_update(model):
+    """Each unit's marker rows through their 6×6 information factor: the same x, P and NIS."""
+    from gaitsam.estimators.ekf_ca import ConstantAcceleration
+    from gaitsam.estimators.ekf_rows import compress_marker_rows
+
+    q, v, a, b = _state(7)
+    predictor = KinematicPredictor(model)
+    markers = _markers(model, q + 0.03)
+    markers[2].held = True  # an occluded unit's held row (R = 1e3) goes in as well
+    rows = build_rows(
+        predictor,
+        q,
+        v,
+        a,
+        b,
+        markers=markers,
+        imu=[(u, np.array([0.3, 9.6, 0.2]), np.array([0.1, -0.2, 0.3])) for u in UNIT_NAMES],
+        with_c1=True,
+        variances=VARIANCES,
+        bracelet=_bracelet(model.subject),
+    )
+    small = compress_marker_rows(rows)
+    assert len(small) == 6 * 3 + 6 * 3 + 12 and small.n_measurements == len(rows)
+    proc = ConstantAcceleration(EkfCaConfig())
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(proc.n, proc.n))
+    P0 = 0.01 * A @ A.T + 0.1 * np.eye(proc.n)
+    x0 = rng.normal(size=proc.n)
+    out = []
+    for r in (rows, small):
+        x, P = x0.copy(), P0.copy()
+        PHt, HPHt = proc.innovation_terms(P, r, x, 0.0)
+        res = kalman_update(x, P, PHt, HPHt, r.innovation, r.variance)
+        out.append((x, P, res.nis + r.nis_offset))
+    np.testing.assert_allclose(out[1][0], out[0][0], atol=1e-10)
+    np.testing.assert_allclose(out[1][1], out[0][1], atol=1e-10)
+    assert out[1][2] == pytest.approx(out[0][2], rel=1e-9)
+
+
+def test_fourier_joint_space_products_equal_the_dense_ones(model):
+    """EKF-FS's P Hᵀ, H P Hᵀ and q covariance through the 63-column joint space."""
+    from gaitsam.estimators.ekf_fs import FourierSeries
+
+    proc = FourierSeries(EkfFsConfig(), omega0=5.9)
+    rng = np.random.default_rng(4)
+    x, _ = proc.initial_state(np.full(18, 0.1), 0.3)
+    x[18 : proc.n_coef] = 0.05 * rng.normal(size=proc.n_coef - 18)
+    A = rng.normal(size=(proc.n, proc.n))
+    P = A @ A.T / proc.n
+    q, v, a, b = proc.joint_state(x, 1.7)
+    rows = build_rows(
+        KinematicPredictor(model),
+        q,
+        v,
+        a,
+        b,
+        markers=_markers(model, q + 0.02),
+        imu=[(u, np.array([0.3, 9.6, 0.2]), np.array([0.1, -0.2, 0.3])) for u in UNIT_NAMES],
+        with_c1=True,
+        variances=VARIANCES,
+        bracelet=_bracelet(model.subject),
+    )
+    H = proc.state_jacobian(rows, x, 1.7)
+    PHt, HPHt = proc.innovation_terms(P, rows, x, 1.7)
+    np.testing.assert_allclose(PHt, P @ H.T, atol=1e-12)
+    np.testing.assert_allclose(HPHt, H @ P @ H.T, atol=1e-11)
+    J = proc.theta_jacobian(x, 1.7)
+    np.testing.assert_allclose(proc.q_covariance(x, P, 1.7), J @ P @ J.T, atol=1e-12)

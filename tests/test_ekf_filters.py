@@ -19,7 +19,8 @@ from gaitsam.estimators.base import load_config
 from gaitsam.estimators.ekf_ca import ConstantAcceleration, EkfCa, EkfCaConfig
 from gaitsam.estimators.ekf_common import wrap_angle
 from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig, FourierSeries, series_time_basis
-from gaitsam.estimators.ekf_rows import KinematicPredictor, RowVariances, build_rows
+from gaitsam.estimators.ekf_kinematics import KinematicPredictor
+from gaitsam.estimators.ekf_rows import RowVariances, build_rows
 from gaitsam.estimators.registry import make_estimator
 from gaitsam.gait.metrics import joint_errors
 from gaitsam.model import LowerLimbModel
@@ -124,7 +125,7 @@ def _errors(traj, session, skip=1.0):
     ("cls", "config_cls", "overrides"), [(EkfCa, EkfCaConfig, IDEAL_CA), (EkfFs, EkfFsConfig, IDEAL_FS)]
 )
 def test_filters_converge_to_the_truth_on_ideal_data(ideal_session, cls, config_cls, overrides):
-    est = cls(load_config(config_cls, None, overrides))
+    est = cls(load_config(config_cls, None, {**overrides, "track_residuals": True}))
     traj = est.estimate(ideal_session)
     err = _errors(traj, ideal_session)
     assert err["mean_angle_rmsd_deg"] < 0.5
@@ -167,7 +168,7 @@ def test_full_occlusion_of_a_unit_for_seconds_does_not_diverge(cls, config_cls, 
     cannot undo; it then tracks the markers but not the angles (reported in the benchmark).
     """
     session = without_unit(simulate_session("ideal", duration=6.0, seed=2), "heel_l", 1.5, 4.5)
-    est = cls(load_config(config_cls, None, {**overrides, "occlusion": occlusion}))
+    est = cls(load_config(config_cls, None, {**overrides, "occlusion": occlusion, "track_residuals": True}))
     traj = est.estimate(session)
     assert not traj.diagnostics["diverged"] and np.all(np.isfinite(traj.q)) and np.all(np.isfinite(traj.q_cov))
     assert np.all(np.abs(traj.q[:, 3:6]) < 5.0)  # pelvis stays on the treadmill (m)
@@ -313,3 +314,35 @@ def test_trajectory_with_diagnostics_round_trips(tmp_path):
     np.testing.assert_array_equal(back.q_cov, traj.q_cov)
     np.testing.assert_array_equal(back.diagnostics["nis"], traj.diagnostics["nis"])
     assert back.diagnostics["stepping"] == "capture" and back.method == "ekf-ca"
+
+
+@pytest.mark.parametrize(
+    ("cls", "config_cls", "overrides"),
+    [(EkfCa, EkfCaConfig, {**IDEAL_CA, "stepping": "camera"}), (EkfFs, EkfFsConfig, {"omega_from_imu": False})],
+)
+def test_fast_update_gives_the_estimate_of_the_literal_equation_8(session4, cls, config_cls, overrides):
+    """Compressed marker rows, the joint-space products of EKF-FS, the structured F P Fᵀ
+    of EKF-CA and the rank-m Joseph downdate give Eq. 8's estimate with dense matrices."""
+    fast = cls(load_config(config_cls, None, overrides)).estimate(session4)
+    literal = cls(load_config(config_cls, None, {**overrides, "update_form": "literal"})).estimate(session4)
+    np.testing.assert_allclose(fast.q, literal.q, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(fast.q_cov, literal.q_cov, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(fast.diagnostics["nis"], literal.diagnostics["nis"], rtol=1e-6)
+    assert np.array_equal(fast.diagnostics["nis_dof"], literal.diagnostics["nis_dof"])
+
+
+def test_constant_acceleration_covariance_prediction_is_f_p_ft():
+    """The block-structured prediction equals Eq. 4 with Eq. 5's F as a dense matrix."""
+    proc = ConstantAcceleration(EkfCaConfig())
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(proc.n, proc.n))
+    P0 = A @ A.T
+    x, P = rng.normal(size=proc.n), P0.copy()
+    dt, n = 0.0167, 18
+    F = np.eye(proc.n)
+    F[:n, n : 2 * n] = F[n : 2 * n, 2 * n : 3 * n] = dt * np.eye(n)
+    F[:n, 2 * n : 3 * n] = 0.5 * dt * dt * np.eye(n)
+    x_expected = F @ x
+    proc.predict(x, P, dt)
+    np.testing.assert_allclose(x, x_expected, atol=1e-12)
+    np.testing.assert_allclose(P, F @ P0 @ F.T + np.diag(proc._q_rate * dt), atol=1e-10)

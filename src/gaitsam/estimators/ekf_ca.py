@@ -39,9 +39,9 @@ import numpy as np
 from gaitsam.conventions import N_DOF, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, check_positive
 from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
+from gaitsam.estimators.ekf_estimator import EkfEstimator
 from gaitsam.estimators.ekf_process import ProcessModel
 from gaitsam.estimators.ekf_rows import Rows, RowVariances
-from gaitsam.estimators.ekf_stepping import EkfEstimator
 
 V_OPT = np.array([165.23, 3.18, 0.17, 0.13, 0.17, 1.09, 0.46, 0.09, 0.04, 0.03, 2.32, 0.1, 1.0])
 """The paper's tuned parameters V_opt (Sec. II.D), in the order of :data:`V_NAMES`."""
@@ -132,24 +132,11 @@ class ConstantAcceleration(ProcessModel):
                 np.full(N_BIAS, config.q_bias),
             ]
         ) / float(config.reference_step_s)
-        self._F = np.eye(self.n)
-        self._F_dt: float | None = None
 
     def initial_state(self, q0: np.ndarray, t0: float) -> tuple[np.ndarray, np.ndarray]:
         x = np.zeros(self.n)
         x[:N_DOF] = q0  # θ̇ = θ̈ = 0, b_a = 0 (Sec. II.D: x̂_0 from inverse geometry)
         return x, self.cfg.p0 * np.eye(self.n)
-
-    def _transition(self, dt: float) -> np.ndarray:
-        if dt != self._F_dt:
-            n = N_DOF
-            F = self._F
-            idx = np.arange(n)
-            F[idx, n + idx] = dt
-            F[idx, 2 * n + idx] = 0.5 * dt * dt
-            F[n + idx, 2 * n + idx] = dt
-            self._F_dt = dt
-        return self._F
 
     def predict(self, x: np.ndarray, P: np.ndarray, dt: float) -> None:
         if dt <= 0.0:
@@ -157,8 +144,14 @@ class ConstantAcceleration(ProcessModel):
         n = N_DOF
         x[:n] += dt * x[n : 2 * n] + 0.5 * dt * dt * x[2 * n : 3 * n]
         x[n : 2 * n] += dt * x[2 * n : 3 * n]
-        F = self._transition(dt)
-        P[:] = F @ P @ F.T
+        # P = F P Fᵀ with Eq. 5's F = I + dt N₁ + ½dt² N₂, applied as block row and column
+        # operations (O(n²) instead of two n³ products).
+        h = 0.5 * dt * dt
+        th, thd, thdd = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
+        P[th] += dt * P[thd] + h * P[thdd]
+        P[thd] += dt * P[thdd]
+        P[:, th] += dt * P[:, thd] + h * P[:, thdd]
+        P[:, thd] += dt * P[:, thdd]
         P[np.diag_indices_from(P)] += self._q_rate * dt
 
     def joint_state(self, x: np.ndarray, t: float):
@@ -166,16 +159,7 @@ class ConstantAcceleration(ProcessModel):
         return x[:n].copy(), x[n : 2 * n].copy(), x[2 * n : 3 * n].copy(), x[3 * n :].copy()
 
     def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
-        m, n = len(rows), N_DOF
-        H = np.zeros((m, self.n))
-        H[:, :n] = rows.H_q
-        if rows.H_v is not None:
-            H[:, n : 2 * n] = rows.H_v
-        if rows.H_a is not None:
-            H[:, 2 * n : 3 * n] = rows.H_a
-        if rows.H_b is not None:
-            H[:, 3 * n :] = rows.H_b
-        return H
+        return rows.joint_jacobian()  # the state is (θ, θ̇, θ̈, b_a) itself
 
     def normalise(self, x: np.ndarray) -> None:
         x[ROTATION_INDICES] = wrap_angle(x[ROTATION_INDICES])  # θ (CA) or a_0 (FS) of the angles

@@ -8,12 +8,17 @@ state maps to (q, q̇, q̈) and in the process model.  The filter is spread over
 
 - :mod:`gaitsam.estimators.ekf_common` (here): :class:`EkfCommonConfig`, the
   settings both filters share, and the constants;
-- :mod:`gaitsam.estimators.ekf_rows`: the measurement model, the rows of Eq. 3 with
-  their analytic Jacobians;
+- :mod:`gaitsam.estimators.ekf_kinematics`: the units' poses and IMU signals from
+  forward kinematics, with their analytic derivatives (Eq. 1);
+- :mod:`gaitsam.estimators.ekf_rows`: the measurement rows of Eq. 3 with their
+  Jacobians, and their exact compression for the update;
 - :mod:`gaitsam.estimators.ekf_process`: the process-model interface and the update
   of Eq. 8;
-- :mod:`gaitsam.estimators.ekf_stepping`: how the filter meets the session's
-  asynchronous streams, offline and online;
+- :mod:`gaitsam.estimators.ekf_schedule`: when the filter steps (the paper's
+  synchronous capture, per camera frame or per measurement);
+- :mod:`gaitsam.estimators.ekf_stepping`: one step and the run's outputs;
+- :mod:`gaitsam.estimators.ekf_estimator`: the offline estimator and the online form,
+  which share one code path;
 - :mod:`gaitsam.estimators.ekf_ca`, :mod:`gaitsam.estimators.ekf_fs`: the two
   process models (Eq. 5, Eq. 6–7) and their estimators.
 
@@ -65,8 +70,11 @@ class EkfCommonConfig:
         ``"squared"`` (paper Eq. 3): h_c1 = (θ − θ_M)², h_c2 = (r − r_c)², y = 0.
         ``"linear"`` (extension): h = θ resp. r with y = θ_M resp. r_c; the same
         optimum, but the Jacobian does not vanish at it.
-    update_form : {"joseph", "standard"}
-        Covariance update of Eq. 8 (Joseph, the paper's) or ``(I − KH)P`` (half the cost).
+    update_form : {"joseph", "standard", "literal"}
+        Covariance update of Eq. 8: ``"joseph"`` (the paper's; for the optimal gain a
+        symmetric rank-m downdate, on the compressed marker rows), ``"standard"``
+        ``(I − KH)P``, or ``"literal"``: Eq. 8 as printed with dense matrices and all rows
+        (slow; the check that the fast path gives the same estimate).
     stepping : {"capture", "camera", "event"}
         When the filter steps (:mod:`gaitsam.estimators.ekf_schedule`): once per capture
         with both cameras' frames (the paper's synchronous 60 Hz step, the default),
@@ -74,8 +82,10 @@ class EkfCommonConfig:
     reference_step_s : float
         The step at which Q is a per-step covariance (the paper's T_s = 1/60 s).
     track_residuals : bool
-        Record posterior tracking residuals of p, q, a and Ω per unit (paper Fig. 6);
-        the tuning turns it off for speed.
+        Record the posterior tracking residuals of p, q, a and Ω per unit at every step
+        (a forward-kinematics pass per step, ~20 % of the time).  Off by default: the
+        report computes the same residuals (paper Fig. 6) from the estimate for every
+        method (:func:`gaitsam.report.figures.tracking_residuals`).
     blas_threads : int
         BLAS threads during estimation; 1 is fastest for EKF-sized matrices
         (ENGINEERING-NOTES).
@@ -108,7 +118,7 @@ class EkfCommonConfig:
     update_form: str = "joseph"
     stepping: str = "capture"
     reference_step_s: float = PAPER_STEP_S
-    track_residuals: bool = True
+    track_residuals: bool = False
     blas_threads: int = 1
     knee_extension_limit_deg: float | None = None
     knee_limit_std_deg: float = 1.0
@@ -123,7 +133,7 @@ class EkfCommonConfig:
         self.reference_step_s = float(check_positive("reference_step_s", self.reference_step_s))
         _check_choice("occlusion", self.occlusion, ("hold", "drop"))
         _check_choice("constraint_form", self.constraint_form, ("squared", "linear"))
-        _check_choice("update_form", self.update_form, ("joseph", "standard"))
+        _check_choice("update_form", self.update_form, ("joseph", "standard", "literal"))
         _check_choice("stepping", self.stepping, STEPPINGS)
         if not isinstance(self.track_residuals, bool):
             raise ConfigError(f"track_residuals must be true or false, got {self.track_residuals!r}")

@@ -30,9 +30,10 @@ import numpy as np
 from gaitsam.conventions import N_DOF, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, check_positive
 from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
+from gaitsam.estimators.ekf_estimator import EkfEstimator
 from gaitsam.estimators.ekf_process import ProcessModel
 from gaitsam.estimators.ekf_rows import Rows, RowVariances
-from gaitsam.estimators.ekf_stepping import EkfEstimator, EkfRun
+from gaitsam.estimators.ekf_stepping import EkfRun
 from gaitsam.series import basis_size, fourier_basis_derivatives
 
 STRIDE_PERIOD_RANGE_S = (0.6, 2.0)
@@ -90,7 +91,12 @@ def series_time_basis(omega: float, tau: float, n_harmonics: int) -> np.ndarray:
     sin N_Hψ) at the phase ψ = ωτ (Eq. 6), by the chain rule: ∂/∂t = ω ∂/∂ψ and
     ∂/∂ω = τ ∂/∂ψ.
     """
-    d = fourier_basis_derivatives(omega * tau, n_harmonics, 3)
+    d = np.empty((4, basis_size(n_harmonics)))
+    d[:2] = fourier_basis_derivatives(omega * tau, n_harmonics, 1)
+    # d²/dψ² of cos nψ and sin nψ is −n² times themselves (and 0 for the constant).
+    n2 = np.repeat(np.arange(n_harmonics + 1, dtype=float) ** 2, 2)[1:]
+    d[2:] = -n2 * d[:2]
+    d[2:, 0] = 0.0
     return np.stack(
         [
             d[0],
@@ -116,12 +122,14 @@ class FourierSeries(ProcessModel):
         self.omega0 = omega0
         self.t0 = 0.0
         self._q_rate = config.q / config.reference_step_s
+        self._cache: tuple = (None, None)
 
     def _tau(self, t: float) -> float:
         return t - self.t0
 
     def initial_state(self, q0: np.ndarray, t0: float) -> tuple[np.ndarray, np.ndarray]:
         self.t0 = t0
+        self._cache = (None, None)
         x = np.zeros(self.n)
         x[:N_DOF] = q0  # a_0 from inverse geometry, a_n = b_n = 0
         x[self.i_omega] = self.omega0
@@ -136,45 +144,72 @@ class FourierSeries(ProcessModel):
         return x[: self.n_coef].reshape(self.k, N_DOF)
 
     def joint_state(self, x: np.ndarray, t: float):
-        B = series_time_basis(x[self.i_omega], self._tau(t), self.n_h)
+        B = self._basis(x[self.i_omega], t)
         C = self.coefficients(x)
         q, v, a = B[:3] @ C
         return q, v, a, x[self.i_omega + 1 :].copy()
 
+    def _basis(self, omega: float, t: float) -> np.ndarray:
+        """:func:`series_time_basis` at (ω, t), kept for the next calls of the same step."""
+        key = (float(omega), float(t))
+        if self._cache[0] != key:
+            self._cache = (key, series_time_basis(omega, self._tau(t), self.n_h))
+        return self._cache[1]
+
+    def _chain(self, x: np.ndarray, t: float, orders: int) -> tuple[np.ndarray, np.ndarray]:
+        """The basis rows of θ, θ̇, θ̈ (first ``orders``) and their ω-derivatives (orders × 18)."""
+        B = self._basis(x[self.i_omega], t)
+        return B[:orders], B[3 : 3 + orders] @ self.coefficients(x)
+
+    def _times_joint_jacobian_t(self, M: np.ndarray, basis: np.ndarray, d_omega: np.ndarray, bias: bool) -> np.ndarray:
+        """``M J_zᵀ`` for M (r × n), with J_z = ∂(θ, θ̇, θ̈ [, b_a])/∂x of the series.
+
+        J_z is sparse (θ_j depends on joint j's 1 + 2N_H coefficients and on ω), so the
+        product is a contraction over the basis instead of an r×n×n multiplication.
+        """
+        r, o = M.shape[0], basis.shape[0]
+        out = np.empty((r, o * N_DOF + (N_BIAS if bias else 0)))
+        cols = np.matmul(basis, M[:, : self.n_coef].reshape(r, self.k, N_DOF)).reshape(r, o * N_DOF)
+        out[:, : o * N_DOF] = cols + M[:, self.i_omega, None] * d_omega.reshape(1, -1)
+        if bias:
+            out[:, o * N_DOF :] = M[:, self.i_omega + 1 :]
+        return out
+
     def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
-        B = series_time_basis(x[self.i_omega], self._tau(t), self.n_h)
-        C = self.coefficients(x)
+        basis, d_omega = self._chain(x, t, 3)
+        Hz = rows.joint_jacobian()
         m = len(rows)
         H = np.zeros((m, self.n))
-        blocks = rows.H_q[:, None, :] * B[0][None, :, None]
-        dq_dw = B[3] @ C
-        col_w = rows.H_q @ dq_dw
-        if rows.H_v is not None:
-            blocks += rows.H_v[:, None, :] * B[1][None, :, None]
-            col_w += rows.H_v @ (B[4] @ C)
-        if rows.H_a is not None:
-            blocks += rows.H_a[:, None, :] * B[2][None, :, None]
-            col_w += rows.H_a @ (B[5] @ C)
-        H[:, : self.n_coef] = blocks.reshape(m, self.n_coef)
-        H[:, self.i_omega] = col_w
-        if rows.H_b is not None:
-            H[:, self.i_omega + 1 :] = rows.H_b
+        H[:, : self.n_coef] = np.einsum("mrj,rk->mkj", Hz[:, : 3 * N_DOF].reshape(m, 3, N_DOF), basis).reshape(m, -1)
+        H[:, self.i_omega] = Hz[:, : 3 * N_DOF] @ d_omega.reshape(-1)
+        H[:, self.i_omega + 1 :] = Hz[:, 3 * N_DOF :]
         return H
+
+    def innovation_terms(self, P: np.ndarray, rows: Rows, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``P Hᵀ`` and ``H P Hᵀ`` through the joint space: H = H_z J_z, with H_z the rows'
+        Jacobian w.r.t. (θ, θ̇, θ̈, b_a) (m × 63), so P Hᵀ = (P J_zᵀ) H_zᵀ and
+        H P Hᵀ = H_z (J_z P J_zᵀ) H_zᵀ: products with 63 columns instead of 172."""
+        basis, d_omega = self._chain(x, t, 3)
+        U = self._times_joint_jacobian_t(P, basis, d_omega, True)  # P J_zᵀ (n × 63)
+        V = self._times_joint_jacobian_t(U.T, basis, d_omega, True)  # J_z P J_zᵀ (63 × 63)
+        Hz = rows.joint_jacobian()
+        return U @ Hz.T, Hz @ V @ Hz.T
 
     def theta_jacobian(self, x: np.ndarray, t: float) -> np.ndarray:
         """∂θ/∂x (18×n)."""
-        B = series_time_basis(x[self.i_omega], self._tau(t), self.n_h)
+        basis, d_omega = self._chain(x, t, 1)
         J = np.zeros((N_DOF, self.n))
-        J[:, : self.n_coef] = np.kron(B[0][None, :], np.eye(N_DOF))
-        J[:, self.i_omega] = B[3] @ self.coefficients(x)
+        J[:, : self.n_coef] = np.kron(basis[0][None, :], np.eye(N_DOF))
+        J[:, self.i_omega] = d_omega[0]
         return J
 
     def normalise(self, x: np.ndarray) -> None:
         x[ROTATION_INDICES] = wrap_angle(x[ROTATION_INDICES])  # θ (CA) or a_0 (FS) of the angles
 
     def q_covariance(self, x: np.ndarray, P: np.ndarray, t: float) -> np.ndarray:
-        J = self.theta_jacobian(x, t)
-        return J @ P @ J.T
+        basis, d_omega = self._chain(x, t, 1)
+        U = self._times_joint_jacobian_t(P, basis, d_omega, False)  # P J_θᵀ
+        return self._times_joint_jacobian_t(U.T, basis, d_omega, False)  # J_θ P J_θᵀ
 
 
 def stride_pulsation_from_gyros(imu: dict[str, list]) -> float | None:

@@ -7,12 +7,13 @@ EKF-FS implement it.  :func:`kalman_update` is Eq. 8.
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
-import scipy.stats
+import scipy.linalg.blas
+import scipy.linalg.lapack
 
 from gaitsam.estimators.ekf_rows import Rows
 
@@ -26,33 +27,77 @@ class UpdateResult:
 
 
 def kalman_update(
-    x: np.ndarray, P: np.ndarray, H: np.ndarray, innovation: np.ndarray, variance: np.ndarray, *, joseph: bool = True
+    x: np.ndarray,
+    P: np.ndarray,
+    PHt: np.ndarray,
+    HPHt: np.ndarray,
+    innovation: np.ndarray,
+    variance: np.ndarray,
+    *,
+    joseph: bool = True,
 ) -> UpdateResult:
-    """EKF update of Eq. 8 in place: S = HPHᵀ + R, K = PHᵀS⁻¹, x += Kν, and the Joseph form
-    ``P = KRKᵀ + (I − KH) P (I − KH)ᵀ`` (or ``(I − KH) P`` when ``joseph=False``).
+    """EKF update of Eq. 8 in place, from ``PHt = P Hᵀ`` (n×m) and ``HPHt = H P Hᵀ`` (m×m).
+
+    S = HPHᵀ + R = L Lᵀ (Cholesky), W = L⁻¹ (PHᵀ)ᵀ, K = PHᵀS⁻¹ = Wᵀ L⁻¹, x += Kν.
+    For this gain, Eq. 8's Joseph form ``KRKᵀ + (I − KH) P (I − KH)ᵀ`` equals
+    ``P − PHᵀS⁻¹HP = P − WᵀW``: a symmetric rank-m downdate (``joseph=True``, one
+    triangular solve and one symmetric product).  ``joseph=False`` takes the standard
+    form ``(I − KH) P`` with its product, then symmetrises.
 
     Returns the normalised innovation squared ``νᵀ S⁻¹ ν`` (NIS) and its degrees of freedom.
     A numerically non-positive S leaves the state unchanged (``ok=False``).
     """
-    PHt = P @ H.T
-    S = H @ PHt
+    n, m = P.shape[0], innovation.size
+    S = HPHt
     S[np.diag_indices_from(S)] += variance
-    try:
-        cho = scipy.linalg.cho_factor(S, lower=True, check_finite=False)
-    except (np.linalg.LinAlgError, ValueError):
-        return UpdateResult(nis=float("nan"), dof=innovation.size, ok=False)
-    K = scipy.linalg.cho_solve(cho, PHt.T, check_finite=False).T
-    Sinv_nu = scipy.linalg.cho_solve(cho, innovation, check_finite=False)
-    x += K @ innovation
-    KPHt = K @ PHt.T  # K H P  (n×n from n×m · m×n)
+    L, info = _dpotrf(S, lower=1, clean=0, overwrite_a=1)
+    if info != 0:
+        return UpdateResult(nis=float("nan"), dof=m, ok=False)
+    Z = np.empty((m, n + 1), order="F")
+    Z[:, :n] = PHt.T
+    Z[:, n] = innovation
+    Z = _dtrsm(1.0, L, Z, lower=1, overwrite_b=1)
+    W, w_nu = Z[:, :n], Z[:, n]
+    x += W.T @ w_nu
     if joseph:
-        # Eq. 8's Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, expanded to
-        # P − KHP − (KHP)ᵀ + K S Kᵀ: the same matrix for any K, in O(n²m) instead of O(n³).
-        P += (K @ S) @ K.T - KPHt - KPHt.T
+        # P − WᵀW (BLAS syrk) on one triangle, in place: P is symmetric, so Pᵀ is a
+        # Fortran-ordered view of the same memory; then mirrored.
+        _dsyrk(-1.0, W, 1.0, P.T, trans=1, lower=1, overwrite_c=1)
+        np.copyto(P, P.T, where=_strictly_lower(n))
     else:
-        P -= KPHt
-    P[:] = 0.5 * (P + P.T)
-    return UpdateResult(nis=float(innovation @ Sinv_nu), dof=innovation.size, ok=True)
+        K = _dtrsm(1.0, L, W, lower=1, trans_a=1).T  # (L⁻ᵀ W)ᵀ = PHᵀS⁻¹
+        P -= K @ PHt.T
+        P[:] = 0.5 * (P + P.T)
+    return UpdateResult(nis=float(w_nu @ w_nu), dof=m, ok=True)
+
+
+def kalman_update_literal(
+    x: np.ndarray, P: np.ndarray, H: np.ndarray, innovation: np.ndarray, variance: np.ndarray
+) -> UpdateResult:
+    """Eq. 8 as printed, with dense matrices: the check of :func:`kalman_update`.
+
+    ``K = PHᵀS⁻¹``, ``x += Kν``, ``P = KRKᵀ + (I − KH) P (I − KH)ᵀ``: O(n³) per step
+    (``update_form = "literal"``); the fast path must give the same estimate.
+    """
+    S = H @ P @ H.T + np.diag(variance)
+    try:
+        K = np.linalg.solve(S, H @ P).T
+    except np.linalg.LinAlgError:
+        return UpdateResult(nis=float("nan"), dof=innovation.size, ok=False)
+    x += K @ innovation
+    IKH = np.eye(P.shape[0]) - K @ H
+    P[:] = K @ np.diag(variance) @ K.T + IKH @ P @ IKH.T
+    return UpdateResult(nis=float(innovation @ np.linalg.solve(S, innovation)), dof=innovation.size, ok=True)
+
+
+_dpotrf = scipy.linalg.lapack.dpotrf
+_dtrsm = scipy.linalg.blas.dtrsm
+_dsyrk = scipy.linalg.blas.dsyrk
+
+
+@functools.cache
+def _strictly_lower(n: int) -> np.ndarray:
+    return np.tril(np.ones((n, n), dtype=bool), -1)
 
 
 # ============================================================================ process models
@@ -76,6 +121,12 @@ class ProcessModel(ABC):
     @abstractmethod
     def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
         """H = ∂h/∂x (m×n) from the rows' derivatives w.r.t. q, q̇, q̈ and b_a."""
+
+    def innovation_terms(self, P: np.ndarray, rows: Rows, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``P Hᵀ`` (n×m) and ``H P Hᵀ`` (m×m) for the rows; models with structure override it."""
+        H = self.state_jacobian(rows, x, t)
+        PHt = P @ H.T
+        return PHt, H @ PHt
 
     @abstractmethod
     def q_covariance(self, x: np.ndarray, P: np.ndarray, t: float) -> np.ndarray:

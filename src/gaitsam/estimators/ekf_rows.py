@@ -2,10 +2,7 @@
 
 Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.A, II.C.
 
-- :class:`KinematicPredictor`: one Pinocchio pass per step for the units' poses,
-  LOCAL Jacobians and IMU predictions with their analytic derivatives (the
-  formulas of :meth:`LowerLimbModel.imu_measurement_jacobians`, batched over the
-  units so that the forward-kinematics derivatives are computed once per step).
+- the predictions come from :class:`gaitsam.estimators.ekf_kinematics.KinematicPredictor`;
 - :func:`build_rows`: the rows of Eq. 3 for the measurements available at one
   step — p and q of each seen central marker, a and Ω of each IMU sample, c1 and
   c2 — with their variances, innovations and Jacobians w.r.t. (q, q̇, q̈, b_a).
@@ -13,156 +10,30 @@ Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.A, II.C.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 
 from gaitsam.conventions import (
     COORDINATE_INDEX,
-    GRAVITY,
     LEG_INDICES,
+    MARKER_ROLES,
     N_DOF,
     THETA_M,
-    UNIT_NAMES,
-    quat_xyzw_to_wxyz,
 )
 from gaitsam.estimators.ekf_common import N_BIAS
-from gaitsam.model import LowerLimbModel
+from gaitsam.estimators.ekf_kinematics import KinematicPredictor, UnitKinematics
 
 # Row kinds, for diagnostics.
 KIND_P, KIND_Q, KIND_ACC, KIND_GYRO, KIND_C1, KIND_C2, KIND_KNEE = range(7)
 KIND_NAMES = ("p", "q", "acc", "gyro", "c1", "c2", "knee_limit")
 KNEE_INDICES = (COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"])
 
-_LOCAL = pin.ReferenceFrame.LOCAL
-
-
-# ============================================================================ kinematics
-@dataclass
-class UnitKinematics:
-    """FK of one unit's central marker frame: pose and LOCAL Jacobian (Pinocchio rows [v; ω])."""
-
-    R: np.ndarray
-    p: np.ndarray
-    quat: np.ndarray  # (w, x, y, z), sign as Pinocchio returns it
-    J_local: np.ndarray | None  # 6×18, gaitsam columns
-
-
-@dataclass
-class ImuPrediction:
-    """One unit's predicted gyro and specific force, with derivatives (3×18 each)."""
-
-    gyro: np.ndarray
-    acc: np.ndarray
-    gyro_dq: np.ndarray | None = None
-    gyro_dv: np.ndarray | None = None
-    acc_dq: np.ndarray | None = None
-    acc_dv: np.ndarray | None = None
-    acc_da: np.ndarray | None = None
-
-
-class KinematicPredictor:
-    """Batched Pinocchio evaluation of the units' poses and IMU signals (paper Eq. 1).
-
-    One call does one forward pass for all units that need it.  The IMU formulas are
-    those of :meth:`LowerLimbModel.imu_measurement_jacobians` (LOCAL velocity ν, ω and
-    spatial acceleration α of the IMU frame; specific force ``α_lin + ω × ν − Rᵀ g``).
-    """
-
-    def __init__(self, model: LowerLimbModel) -> None:
-        self.model = model
-        self._pm, self._pd = model.model, model.data
-        self.units = tuple(u for u in UNIT_NAMES if u in model.subject.units)
-        self._fid_unit = {u: model.frame_id(u) for u in self.units}
-        self._fid_imu = {u: model.frame_id(f"{u}_imu") for u in self.units}
-        # The model's own permutations, read through its public converters.
-        self._perm = model.jacobian_to_gaitsam(np.arange(N_DOF)[None, :]).ravel().astype(int)
-        self._to_pin = model.to_pin(np.arange(N_DOF)).astype(int)
-
-    def evaluate(
-        self,
-        q: np.ndarray,
-        v: np.ndarray,
-        a: np.ndarray,
-        pose_units: Iterable[str],
-        imu_units: Iterable[str],
-        *,
-        jacobians: bool = True,
-    ) -> tuple[dict[str, UnitKinematics], dict[str, ImuPrediction]]:
-        """Poses (and LOCAL Jacobians) of ``pose_units``, IMU predictions of ``imu_units``."""
-        pm, pd = self._pm, self._pd
-        pose_units, imu_units = list(pose_units), list(imu_units)
-        qp = q[self._to_pin]
-        if imu_units:
-            vp, ap = v[self._to_pin], a[self._to_pin]
-            if jacobians:
-                # Fills placements, velocities, accelerations, data.J and the derivative terms.
-                pin.computeForwardKinematicsDerivatives(pm, pd, qp, vp, ap)
-            else:
-                pin.forwardKinematics(pm, pd, qp, vp, ap)
-        elif jacobians:
-            pin.computeJointJacobians(pm, pd, qp)
-        else:
-            pin.forwardKinematics(pm, pd, qp)
-        pin.updateFramePlacements(pm, pd)
-        poses: dict[str, UnitKinematics] = {}
-        for u in pose_units:
-            fid = self._fid_unit[u]
-            M = pd.oMf[fid]
-            R = M.rotation.copy()
-            quat = quat_xyzw_to_wxyz(pin.Quaternion(R).coeffs())
-            J = pin.getFrameJacobian(pm, pd, fid, _LOCAL)[:, self._perm] if jacobians else None
-            poses[u] = UnitKinematics(R=R, p=M.translation.copy(), quat=quat, J_local=J)
-        imus: dict[str, ImuPrediction] = {}
-        for u in imu_units:
-            fid = self._fid_imu[u]
-            nu = pin.getFrameVelocity(pm, pd, fid, _LOCAL)
-            lin, ang = nu.linear, nu.angular
-            R = pd.oMf[fid].rotation
-            g_local = R.T @ GRAVITY
-            # Classical acceleration = spatial α_lin + ω × ν (ENGINEERING-NOTES).
-            alpha = pin.getFrameAcceleration(pm, pd, fid, _LOCAL).linear
-            acc = alpha + np.cross(ang, lin) - g_local
-            pred = ImuPrediction(gyro=ang.copy(), acc=acc)
-            if jacobians:
-                v_dq, a_dq, a_dv, a_da = pin.getFrameAccelerationDerivatives(pm, pd, fid, _LOCAL)
-                v_dv = a_da
-                S_w, S_v = pin.skew(ang), pin.skew(lin)
-                p = self._perm
-                pred.gyro_dq = v_dq[3:][:, p]
-                pred.gyro_dv = v_dv[3:][:, p]
-                pred.acc_dq = (a_dq[:3] + S_w @ v_dq[:3] - S_v @ v_dq[3:] - pin.skew(g_local) @ v_dv[3:])[:, p]
-                pred.acc_dv = (a_dv[:3] + S_w @ v_dv[:3] - S_v @ v_dv[3:])[:, p]
-                pred.acc_da = a_da[:3][:, p]
-            imus[u] = pred
-        return poses, imus
-
-
-# ============================================================================ quaternion algebra
-def quat_left(q: np.ndarray) -> np.ndarray:
-    """``L(q)`` with ``q ⊗ p = L(q) p`` (w, x, y, z)."""
-    w, x, y, z = q
-    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
-
-
-def quat_right(q: np.ndarray) -> np.ndarray:
-    """``R(q)`` with ``p ⊗ q = R(q) p`` (w, x, y, z)."""
-    w, x, y, z = q
-    return np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def align_sign(q: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """``±q``, whichever is closer to ``reference`` (PAPER.md: sign resolved against the prediction)."""
-    return -q if float(q @ reference) < 0.0 else q
-
-
 # ============================================================================ measurement rows
+N_JOINT_STATE = 3 * N_DOF + N_BIAS
+"""Columns of a row's Jacobian w.r.t. (q, q̇, q̈, b_a)."""
+
+
 @dataclass
 class MarkerMeasurement:
     """One observed (or held) marker pose in R0, from one camera."""
@@ -177,41 +48,171 @@ class MarkerMeasurement:
 
 
 @dataclass
+class MarkerSet:
+    """The marker observations of one step as arrays, one row per marker (and camera).
+
+    ``unit`` indexes :attr:`KinematicPredictor.units`, ``role`` indexes
+    :data:`gaitsam.conventions.MARKER_ROLES` (0: central); ``alt_*`` hold the other
+    solution of the planar pose problem (IPPE), NaN when there is none.
+    """
+
+    unit: np.ndarray
+    role: np.ndarray
+    position: np.ndarray
+    quaternion: np.ndarray
+    held: np.ndarray
+    alt_position: np.ndarray
+    alt_quaternion: np.ndarray
+
+    def __len__(self) -> int:
+        return self.unit.size
+
+    @classmethod
+    def empty(cls) -> MarkerSet:
+        return cls(np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool),
+                   np.zeros((0, 3)), np.zeros((0, 4)))  # fmt: skip
+
+    @classmethod
+    def concatenate(cls, sets: list[MarkerSet]) -> MarkerSet:
+        sets = [m for m in sets if len(m)]
+        if not sets:
+            return cls.empty()
+        if len(sets) == 1:
+            return sets[0]
+        return cls(*(np.concatenate([getattr(m, f) for m in sets]) for f in cls.__dataclass_fields__))
+
+    def select(self, keep: np.ndarray) -> MarkerSet:
+        return MarkerSet(*(getattr(self, f)[keep] for f in self.__dataclass_fields__))
+
+    @classmethod
+    def from_measurements(cls, markers: list[MarkerMeasurement], units: tuple[str, ...]) -> MarkerSet:
+        if not markers:
+            return cls.empty()
+        nan3, nan4 = np.full(3, np.nan), np.full(4, np.nan)
+        return cls(
+            np.array([units.index(m.unit) for m in markers]),
+            np.array([MARKER_ROLES.index(m.role) for m in markers]),
+            np.array([m.position for m in markers], dtype=float),
+            np.array([m.quaternion for m in markers], dtype=float),
+            np.array([m.held for m in markers]),
+            np.array([nan3 if m.alt_position is None else m.alt_position for m in markers], dtype=float),
+            np.array([nan4 if m.alt_quaternion is None else m.alt_quaternion for m in markers], dtype=float),
+        )
+
+
+@dataclass
 class Rows:
     """Stacked measurement rows of one step (paper Eq. 3) with their Jacobians.
 
-    ``H_q, H_v, H_a`` are m×18 (w.r.t. q, q̇, q̈) and ``H_b`` m×9 (w.r.t. b_a);
-    ``innovation = y − h`` (Eq. 8) and ``variance`` is the diagonal of R.
+    ``innovation = y − h`` (Eq. 8) and ``variance`` is the diagonal of R.  A marker row
+    depends on the state only through its unit's pose, so its Jacobian is kept as
+    ``A`` (w.r.t. the unit's LOCAL twist [v; ω], 6 columns) and the unit's LOCAL
+    Jacobian ``J_local[unit]`` (6×18); the other rows (IMU, c1, knee limit) keep theirs
+    w.r.t. (q, q̇, q̈, b_a) in ``H_other``.  :attr:`Hz` assembles the full Jacobian
+    (m × (3·18 + 9)); ``H_q``, ``H_v``, ``H_a`` and ``H_b`` are its blocks.
+
+    After :func:`compress_marker_rows`, ``n_measurements`` and ``nis_offset`` carry
+    what the NIS of the original rows needs.
     """
 
     innovation: np.ndarray
     variance: np.ndarray
-    H_q: np.ndarray
-    H_v: np.ndarray | None
-    H_a: np.ndarray | None
-    H_b: np.ndarray | None
     kind: np.ndarray
     unit: np.ndarray
     group: np.ndarray  # marker measurement index of each row (−1: not a marker row)
+    held: np.ndarray  # rows of held (occluded) markers
+    A: np.ndarray
+    H_other: np.ndarray
+    J_local: np.ndarray  # (units, 6, 18)
+    n_measurements: int = -1
+    nis_offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.n_measurements < 0:
+            self.n_measurements = self.innovation.size
 
     def __len__(self) -> int:
         return self.innovation.size
 
-    def select(self, keep: np.ndarray) -> Rows:
-        def sub(a):
-            return None if a is None else a[keep]
+    @property
+    def Hz(self) -> np.ndarray:
+        """The rows' Jacobian w.r.t. (q, q̇, q̈, b_a): m × (3·18 + 9)."""
+        mk = self.group >= 0
+        if not mk.any():
+            return self.H_other
+        H = self.H_other.copy()
+        H[mk, :N_DOF] += np.einsum("mi,mij->mj", self.A[mk], self.J_local[self.unit[mk]])
+        return H
 
-        return Rows(
-            self.innovation[keep],
-            self.variance[keep],
-            self.H_q[keep],
-            sub(self.H_v),
-            sub(self.H_a),
-            sub(self.H_b),
-            self.kind[keep],
-            self.unit[keep],
-            self.group[keep],
-        )
+    @property
+    def H_q(self) -> np.ndarray:
+        return self.Hz[:, :N_DOF]
+
+    @property
+    def H_v(self) -> np.ndarray:
+        return self.Hz[:, N_DOF : 2 * N_DOF]
+
+    @property
+    def H_a(self) -> np.ndarray:
+        return self.Hz[:, 2 * N_DOF : 3 * N_DOF]
+
+    @property
+    def H_b(self) -> np.ndarray:
+        return self.Hz[:, 3 * N_DOF :]
+
+    def joint_jacobian(self) -> np.ndarray:
+        return self.Hz
+
+    def select(self, keep: np.ndarray) -> Rows:
+        per_row = ("innovation", "variance", "kind", "unit", "group", "held", "A", "H_other")
+        return Rows(**{f: getattr(self, f)[keep] for f in per_row}, J_local=self.J_local)
+
+
+def compress_marker_rows(rows: Rows) -> Rows:
+    """The same update with each unit's marker rows replaced by 6 whitened rows.
+
+    A unit's marker rows are ``ν ≈ A δξ + e`` with δξ = J_local δq its 6-DoF pose
+    change and e ~ N(0, R) diagonal.  With ``Aᵀ R⁻¹ A = L Lᵀ`` (Cholesky, 6×6), the rows
+    ``Lᵀ J_local δq ≈ L⁻¹ Aᵀ R⁻¹ ν`` with unit variance carry the same information
+    (``HᵀR⁻¹H`` and ``HᵀR⁻¹ν`` are unchanged), so the Kalman update of Eq. 8 is the
+    same, on ≤ 18 marker rows instead of ~100.  The whitened innovation's part that the
+    pose cannot explain, ``νᵀR⁻¹ν − ‖L⁻¹AᵀR⁻¹ν‖²``, goes into ``nis_offset``: the NIS of
+    the original rows is that of the compressed ones plus it.
+    """
+    marker = rows.group >= 0
+    if not marker.any():
+        return rows
+    other = ~marker
+    idx = np.flatnonzero(marker)
+    idx = idx[np.argsort(rows.unit[idx], kind="stable")]  # each unit's rows together
+    unit = rows.unit[idx]
+    starts = np.flatnonzero(np.r_[True, unit[1:] != unit[:-1]])
+    units = unit[starts]
+    w = 1.0 / rows.variance[idx]
+    A, nu = rows.A[idx], rows.innovation[idx]
+    N = np.add.reduceat(A[:, :, None] * (w[:, None] * A)[:, None, :], starts)  # Aᵀ R⁻¹ A per unit
+    g = np.add.reduceat(A * (w * nu)[:, None], starts)  # Aᵀ R⁻¹ ν
+    L = np.linalg.cholesky(N)
+    z = np.linalg.solve(L, g[:, :, None])[:, :, 0]
+    k = 6 * units.size
+    m_other = int(np.count_nonzero(other))
+    H = np.zeros((k + m_other, rows.H_other.shape[1]))
+    H[:k, :N_DOF] = (np.swapaxes(L, 1, 2) @ rows.J_local[units]).reshape(k, N_DOF)
+    H[k:] = rows.H_other[other]
+    offset = float(np.sum(w * nu * nu) - np.sum(z * z))
+    return Rows(
+        np.concatenate([z.ravel(), rows.innovation[other]]),
+        np.concatenate([np.ones(k), rows.variance[other]]),
+        np.concatenate([np.full(k, -1), rows.kind[other]]),
+        np.concatenate([np.repeat(units, 6), rows.unit[other]]),
+        np.full(k + m_other, -1),
+        np.zeros(k + m_other, bool),
+        np.zeros((k + m_other, 6)),
+        H,
+        rows.J_local,
+        n_measurements=rows.n_measurements,
+        nis_offset=rows.nis_offset + max(offset, 0.0),
+    )
 
 
 @dataclass
@@ -227,57 +228,8 @@ class RowVariances:
     occluded: float
 
 
-class _RowBuilder:
-    def __init__(self) -> None:
-        self.innov: list[np.ndarray] = []
-        self.var: list[np.ndarray] = []
-        self.Hq: list[np.ndarray] = []
-        self.Hv: list[tuple[int, np.ndarray]] = []
-        self.Ha: list[tuple[int, np.ndarray]] = []
-        self.Hb: list[tuple[int, np.ndarray]] = []
-        self.kind: list[np.ndarray] = []
-        self.unit: list[np.ndarray] = []
-        self.group: list[np.ndarray] = []
-        self.m = 0
-
-    def add(self, innov, var, Hq, kind, unit_index, Hv=None, Ha=None, Hb=None, group=-1) -> None:
-        n = innov.size
-        self.group.append(np.full(n, group))
-        self.innov.append(innov)
-        self.var.append(np.broadcast_to(np.asarray(var, dtype=float), (n,)))
-        self.Hq.append(Hq)
-        if Hv is not None:
-            self.Hv.append((self.m, Hv))
-        if Ha is not None:
-            self.Ha.append((self.m, Ha))
-        if Hb is not None:
-            self.Hb.append((self.m, Hb))
-        self.kind.append(np.full(n, kind))
-        self.unit.append(np.full(n, unit_index))
-        self.m += n
-
-    def build(self) -> Rows:
-        m = self.m
-
-        def dense(blocks: list[tuple[int, np.ndarray]], width: int) -> np.ndarray | None:
-            if not blocks:
-                return None
-            out = np.zeros((m, width))
-            for start, block in blocks:
-                out[start : start + block.shape[0]] = block
-            return out
-
-        return Rows(
-            innovation=np.concatenate(self.innov) if m else np.zeros(0),
-            variance=np.concatenate(self.var) if m else np.zeros(0),
-            H_q=np.vstack(self.Hq) if m else np.zeros((0, N_DOF)),
-            H_v=dense(self.Hv, N_DOF),
-            H_a=dense(self.Ha, N_DOF),
-            H_b=dense(self.Hb, N_BIAS),
-            kind=np.concatenate(self.kind) if m else np.zeros(0, dtype=int),
-            unit=np.concatenate(self.unit) if m else np.zeros(0, dtype=int),
-            group=np.concatenate(self.group) if m else np.zeros(0, dtype=int),
-        )
+_P_Q_KINDS = np.array([KIND_P] * 3 + [KIND_Q] * 4)
+_IMU_KINDS = np.array([KIND_ACC] * 3 + [KIND_GYRO] * 3)
 
 
 def build_rows(
@@ -287,7 +239,7 @@ def build_rows(
     a: np.ndarray,
     bias: np.ndarray,
     *,
-    markers: list[MarkerMeasurement],
+    markers: MarkerSet | list[MarkerMeasurement],
     imu: list[tuple[str, np.ndarray, np.ndarray]],
     with_c1: bool,
     variances: RowVariances,
@@ -300,11 +252,12 @@ def build_rows(
 
     Parameters
     ----------
-    markers : list of MarkerMeasurement
+    markers : MarkerSet or list of MarkerMeasurement
         Central markers give p (3 rows) and q (4 rows) of their unit; side markers give
         the unit's c2 rows (7 per marker).  PAPER.md's reading of c2: the side marker's
         measured pose expressed in the FK-predicted central frame,
         ``r_l^v(θ) = R_v(θ)ᵀ (r_l,measured − p_v(θ))``, against its calibrated value.
+        Rows come in the markers' order, 7 per marker.
     imu : list of (unit, acc, gyro)
         One IMU sample per entry: a (3 rows, with the unit's b_a) and Ω (3 rows).
     with_c1 : bool
@@ -316,86 +269,157 @@ def build_rows(
         Soft one-sided knee-extension limit rows (an extension, see EkfCommonConfig).
     """
     units = predictor.units
-    pose_units = sorted({m.unit for m in markers}, key=units.index)
+    ms = markers if isinstance(markers, MarkerSet) else MarkerSet.from_measurements(markers, units)
+    if len(ms) > 1:  # central markers first, then side markers (each by unit): two blocks of rows
+        ms = ms.select(np.lexsort((ms.unit, ms.role > 0)))
+    marker_units = np.unique(ms.unit)
     imu_units = sorted({s[0] for s in imu}, key=units.index)
-    poses, imus = predictor.evaluate(q, v, a, pose_units, imu_units, jacobians=jacobians)
-    rb = _RowBuilder()
+    poses, imus = predictor.evaluate(q, v, a, [units[i] for i in marker_units], imu_units, jacobians=jacobians)
+    knee = [] if knee_limit is None else [j for j in KNEE_INDICES if q[j] > knee_limit[0]]
+    n_mk = len(ms)
+    m = 7 * n_mk + 6 * len(imu) + (LEG_INDICES.size if with_c1 else 0) + len(knee)
+    J_local = np.zeros((len(units), 6, N_DOF))
+    if jacobians:
+        for unit, k in poses.items():
+            J_local[units.index(unit)] = k.J_local
+    out = Rows(np.empty(m), np.empty(m), np.empty(m, int), np.empty(m, int), np.full(m, -1), np.zeros(m, bool),
+               np.zeros((m, 6)), np.zeros((m, N_JOINT_STATE)), J_local)  # fmt: skip
     squared = constraint_form == "squared"
-    zeros3 = np.zeros((3, N_DOF))
-    for gi, mk in enumerate(markers):
-        k = poses[mk.unit]
-        ui = units.index(mk.unit)
-        J = k.J_local
-        if mk.alt_quaternion is not None:
-            mk = _closest_solution(mk, k, bracelet)
-        if mk.role == "central":
-            var_p = variances.occluded if mk.held else variances.p
-            var_q = variances.occluded if mk.held else variances.q
-            # p = FK(θ): d p_world = R · J_v,local dθ
-            Hp = k.R @ J[:3] if jacobians else zeros3
-            rb.add(mk.position - k.p, var_p, Hp, KIND_P, ui, group=gi)
-            # q = f(R): q(θ + dθ) = q ⊗ [1, ½ J_ω dθ]; measured sign aligned to the prediction.
-            y_q = align_sign(mk.quaternion, k.quat)
-            Hqq = 0.5 * quat_left(k.quat)[:, 1:] @ J[3:] if jacobians else np.zeros((4, N_DOF))
-            rb.add(y_q - k.quat, var_q, Hqq, KIND_Q, ui, group=gi)
-        else:
-            var = variances.occluded if mk.held else variances.c2
-            # c2 (PAPER.md reading): side marker in the predicted central frame.
-            r_rel = k.R.T @ (mk.position - k.p)
-            q_rel = _quat_mul(quat_conj(k.quat), mk.quaternion)
-            ref = bracelet[mk.unit][mk.role]
-            q_rel = align_sign(q_rel, ref[3:])
-            h = np.concatenate([r_rel, q_rel])
-            if jacobians:
-                # R_v → R_v Exp(δ), δ = J_ω dθ:  d r = [r]× δ − J_v,local dθ;
-                # q_rel → [1, −δ/2] ⊗ q_rel:  d q = −½ R(q_rel)[:, 1:] δ.
-                Hr = pin.skew(r_rel) @ J[3:] - J[:3]
-                Hqr = -0.5 * quat_right(q_rel)[:, 1:] @ J[3:]
-                Hc = np.vstack([Hr, Hqr])
-            else:
-                Hc = np.zeros((7, N_DOF))
-            d = h - ref
-            if squared:
-                rb.add(-(d**2), var, 2.0 * d[:, None] * Hc, KIND_C2, ui, group=gi)
-            else:
-                rb.add(-d, var, Hc, KIND_C2, ui, group=gi)
+    if n_mk:
+        _marker_rows(out, ms, [poses.get(u) for u in units], [bracelet.get(u, {}) for u in units], variances,
+                     squared, jacobians)  # fmt: skip
+        out.unit[: 7 * n_mk] = np.repeat(ms.unit, 7)
+        out.group[: 7 * n_mk] = np.repeat(np.arange(n_mk), 7)
+        out.held[: 7 * n_mk] = np.repeat(ms.held, 7)
+    r = 7 * n_mk
     for unit, acc, gyro in imu:
-        pred = imus[unit]
-        ui = units.index(unit)
-        b = bias[3 * ui : 3 * ui + 3]
-        Hb = np.zeros((3, N_BIAS))
-        Hb[:, 3 * ui : 3 * ui + 3] = np.eye(3)
+        pred, ui = imus[unit], units.index(unit)
+        rows = slice(r, r + 6)
+        out.innovation[r : r + 3] = acc - pred.acc - bias[3 * ui : 3 * ui + 3]
+        out.innovation[r + 3 : r + 6] = gyro - pred.gyro
+        out.variance[r : r + 3], out.variance[r + 3 : r + 6] = variances.acc, variances.gyro
+        out.kind[rows], out.unit[rows] = _IMU_KINDS, ui
         if jacobians:
-            rb.add(acc - pred.acc - b, variances.acc, pred.acc_dq, KIND_ACC, ui, Hv=pred.acc_dv, Ha=pred.acc_da, Hb=Hb)
-            rb.add(gyro - pred.gyro, variances.gyro, pred.gyro_dq, KIND_GYRO, ui, Hv=pred.gyro_dv)
-        else:
-            rb.add(acc - pred.acc - b, variances.acc, zeros3, KIND_ACC, ui)
-            rb.add(gyro - pred.gyro, variances.gyro, zeros3, KIND_GYRO, ui)
+            H = out.H_other
+            H[r : r + 3, :N_DOF], H[r : r + 3, N_DOF : 2 * N_DOF] = pred.acc_dq, pred.acc_dv
+            H[r : r + 3, 2 * N_DOF : 3 * N_DOF] = pred.acc_da
+            H[r : r + 3, 3 * N_DOF + 3 * ui : 3 * N_DOF + 3 * ui + 3] = np.eye(3)
+            H[r + 3 : r + 6, :N_DOF], H[r + 3 : r + 6, N_DOF : 2 * N_DOF] = pred.gyro_dq, pred.gyro_dv
+        r += 6
     if with_c1:
         d = q[LEG_INDICES] - THETA_M[LEG_INDICES]
-        H = np.zeros((LEG_INDICES.size, N_DOF))
-        H[np.arange(LEG_INDICES.size), LEG_INDICES] = 2.0 * d if squared else 1.0
-        rb.add(-(d**2) if squared else -d, variances.theta_legs, H, KIND_C1, -1)
-    if knee_limit is not None:
+        rows = slice(r, r + LEG_INDICES.size)
+        out.innovation[rows] = -(d**2) if squared else -d
+        out.variance[rows], out.kind[rows], out.unit[rows] = variances.theta_legs, KIND_C1, -1
+        out.H_other[r + np.arange(LEG_INDICES.size), LEG_INDICES] = 2.0 * d if squared else 1.0
+        r += LEG_INDICES.size
+    for j in knee:
         limit, var = knee_limit
-        for j in KNEE_INDICES:
-            if q[j] > limit:
-                H = np.zeros((1, N_DOF))
-                H[0, j] = 1.0
-                rb.add(np.array([limit - q[j]]), var, H, KIND_KNEE, -1)
-    return rb.build()
+        out.innovation[r], out.variance[r], out.kind[r], out.unit[r] = limit - q[j], var, KIND_KNEE, -1
+        out.H_other[r, j] = 1.0
+        r += 1
+    return out
 
 
-def _closest_solution(mk: MarkerMeasurement, k: UnitKinematics, bracelet: dict) -> MarkerMeasurement:
-    """The marker's pose solution (primary or IPPE alternative) closest in orientation to the prediction."""
-    if mk.role == "central":
-        predicted = k.quat
-    else:
-        predicted = _quat_mul(k.quat, bracelet[mk.unit][mk.role][3:])
-    if abs(float(mk.alt_quaternion @ predicted)) > abs(float(mk.quaternion @ predicted)):
-        return MarkerMeasurement(mk.unit, mk.role, mk.alt_position, mk.alt_quaternion, mk.held)
-    return mk
+def _marker_rows(
+    out: Rows,
+    ms: MarkerSet,
+    poses: list[UnitKinematics | None],
+    bracelet: list[dict[str, np.ndarray]],
+    variances: RowVariances,
+    squared: bool,
+    jacobians: bool,
+) -> None:
+    """Fill the 7 rows of every marker (central markers first, as ``ms`` is sorted), all
+    markers at once: each row gathers its unit's FK pose."""
+    seen = [k for k in poses if k is not None]
+    i = np.cumsum([k is not None for k in poses]) - 1  # unit index → row of the stacked poses
+    u = i[ms.unit]
+    Rs = np.stack([k.R for k in seen])[u]
+    ps = np.stack([k.p for k in seen])[u]
+    quats = np.stack([k.quat for k in seen])[u]
+    ref = np.zeros((len(poses), len(MARKER_ROLES), 7))  # the side markers' calibrated pose in the central frame
+    for ui, roles in enumerate(bracelet):
+        for ri, role in enumerate(MARKER_ROLES[1:], start=1):
+            if role in roles:
+                ref[ui, ri] = roles[role]
+    ref = ref[ms.unit, ms.role]
+    position, quaternion = ms.position, ms.quaternion
+    central = ms.role == 0
+    alt = np.isfinite(ms.alt_quaternion[:, 0])
+    if alt.any():
+        # The pose solution (primary or IPPE alternative) closest in orientation to the prediction.
+        side_pred = np.einsum("kij,kj->ki", _quat_left_rows(quats), ref[:, 3:])
+        predicted = np.where(central[:, None], quats, side_pred)
+        use = alt & (np.abs(np.sum(ms.alt_quaternion * predicted, 1)) > np.abs(np.sum(quaternion * predicted, 1)))
+        position = np.where(use[:, None], ms.alt_position, position)
+        quaternion = np.where(use[:, None], ms.alt_quaternion, quaternion)
+    held = ms.held
+    n_c = int(np.count_nonzero(central))
+    if n_c:
+        c = slice(0, 7 * n_c)
+        # p = FK(θ): d p_world = R · J_v,local dθ;  q = f(R): q(θ + dθ) = q ⊗ [1, ½ J_ω dθ].
+        qc, kq = quaternion[:n_c], quats[:n_c]
+        innov = np.empty((n_c, 7))
+        innov[:, :3] = position[:n_c] - ps[:n_c]
+        innov[:, 3:] = qc * np.where(np.sum(qc * kq, 1) < 0.0, -1.0, 1.0)[:, None] - kq
+        out.innovation[c] = innov.ravel()
+        var = np.empty((n_c, 7))
+        var[:, :3] = np.where(held[:n_c], variances.occluded, variances.p)[:, None]
+        var[:, 3:] = np.where(held[:n_c], variances.occluded, variances.q)[:, None]
+        out.variance[c] = var.ravel()
+        out.kind[c] = np.tile(_P_Q_KINDS, n_c)
+        if jacobians:
+            # w.r.t. the LOCAL twist [v; ω]: d p = R v,  d q = ½ L(q)[:, 1:] ω.
+            block = np.zeros((n_c, 7, 6))
+            block[:, :3, :3] = Rs[:n_c]
+            block[:, 3:, 3:] = 0.5 * _quat_left_rows(kq)[:, :, 1:]
+            out.A[c] = block.reshape(-1, 6)
+    n_s = len(ms) - n_c
+    if n_s:
+        c = slice(7 * n_c, 7 * len(ms))
+        # c2 (PAPER.md reading): the side marker in the predicted central frame.
+        r_rel = np.einsum("ki,kij->kj", position[n_c:] - ps[n_c:], Rs[n_c:])
+        kq = quats[n_c:] * np.array([1.0, -1.0, -1.0, -1.0])
+        q_rel = np.einsum("kij,kj->ki", _quat_left_rows(kq), quaternion[n_c:])
+        ref_s = ref[n_c:]
+        q_rel *= np.where(np.sum(q_rel * ref_s[:, 3:], 1) < 0.0, -1.0, 1.0)[:, None]
+        d = np.hstack([r_rel, q_rel]) - ref_s
+        out.innovation[c] = (-(d**2) if squared else -d).ravel()
+        out.variance[c] = np.repeat(np.where(held[n_c:], variances.occluded, variances.c2), 7)
+        out.kind[c] = KIND_C2
+        if jacobians:
+            # R_v → R_v Exp(δ) and p_v → p_v + R_v v for the LOCAL twist [v; δ]:
+            # d r = [r]× δ − v;  q_rel → [1, −δ/2] ⊗ q_rel:  d q = −½ R(q_rel)[:, 1:] δ.
+            Hc = np.zeros((n_s, 7, 6))
+            x, y, z = r_rel[:, 0], r_rel[:, 1], r_rel[:, 2]
+            Hc[:, 0, 0] = Hc[:, 1, 1] = Hc[:, 2, 2] = -1.0
+            Hc[:, 0, 4], Hc[:, 0, 5] = -z, y
+            Hc[:, 1, 3], Hc[:, 1, 5] = z, -x
+            Hc[:, 2, 3], Hc[:, 2, 4] = -y, x
+            Hc[:, 3:, 3:] = -0.5 * _quat_right_vector_part(q_rel)
+            if squared:
+                Hc *= 2.0 * d[:, :, None]
+            out.A[c] = Hc.reshape(-1, 6)
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return quat_left(a) @ b
+def _quat_left_rows(q: np.ndarray) -> np.ndarray:
+    """``L(q)`` with ``q ⊗ p = L(q) p`` (w, x, y, z) for each row of q (k, 4): (k, 4, 4)."""
+    w, x, y, z = q.T
+    out = np.empty((q.shape[0], 4, 4))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2], out[:, 0, 3] = w, -x, -y, -z
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2], out[:, 1, 3] = x, w, -z, y
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2], out[:, 2, 3] = y, z, w, -x
+    out[:, 3, 0], out[:, 3, 1], out[:, 3, 2], out[:, 3, 3] = z, -y, x, w
+    return out
+
+
+def _quat_right_vector_part(q: np.ndarray) -> np.ndarray:
+    """``R(q)[:, 1:]``, with ``p ⊗ q = R(q) p`` (w, x, y, z), for each row of q (k, 4): (k, 4, 3)."""
+    w, x, y, z = q.T
+    out = np.empty((q.shape[0], 4, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = -x, -y, -z
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = w, z, -y
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = -z, w, x
+    out[:, 3, 0], out[:, 3, 1], out[:, 3, 2] = y, -x, w
+    return out

@@ -1,13 +1,9 @@
-"""EKF stepping: the filter over a session's asynchronous streams, offline and online.
+"""One EKF step: predict, measurement rows, update (Eq. 4, 3, 8), and the run's outputs.
 
-Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C–D, III.A.
-
-- :class:`EkfRun`: the filter's state, one predict and one update per step, its
-  outputs and diagnostics;
-- :class:`OnlineEkf`: the streaming form, and :class:`EkfEstimator`, whose offline
-  estimate pushes the session's stream through it (so that online and offline give
-  the same estimate);
-- when the filter steps is :mod:`gaitsam.estimators.ekf_schedule`.
+Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C–D.  :class:`EkfRun` holds the
+filter's state, takes one step at a time (the steps come from
+:mod:`gaitsam.estimators.ekf_schedule`, driven by
+:mod:`gaitsam.estimators.ekf_estimator`) and collects the outputs and diagnostics.
 
 The paper's Q is a per-step covariance at its 60 Hz step T_s.  With other steps, Q is
 scaled by ``dt / reference_step_s`` so that the process noise per unit of time is the
@@ -19,35 +15,34 @@ c1 is applied once per step with camera frames (at the paper's rate with
 from __future__ import annotations
 
 import time
-from abc import abstractmethod
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
 import scipy.linalg
 import scipy.stats
-from threadpoolctl import threadpool_limits
 
 from gaitsam.conventions import (
     MARKER_ROLES,
     quat_xyzw_to_wxyz,
 )
-from gaitsam.estimators.base import Estimate, Estimator, OnlineEstimator
-from gaitsam.estimators.ekf_process import ProcessModel, kalman_update
+from gaitsam.estimators.ekf_process import kalman_update, kalman_update_literal
 from gaitsam.estimators.ekf_rows import (
     KIND_NAMES,
     KinematicPredictor,
-    MarkerMeasurement,
+    MarkerSet,
     Rows,
-    RowVariances,
-    align_sign,
     build_rows,
+    compress_marker_rows,
 )
-from gaitsam.estimators.ekf_schedule import ClockAlignment, Step, StepSchedule, is_frame
 from gaitsam.model import LowerLimbModel
 from gaitsam.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from gaitsam.estimators.ekf_estimator import EkfEstimator
+
+_ROLE_INDEX = {role: i for i, role in enumerate(MARKER_ROLES)}
 
 
 # ============================================================================ stepping
@@ -104,7 +99,8 @@ class EkfRun:
         self.t: float | None = None
         self.t0: float | None = None
         self._last_c1_t: float | None = None
-        self._last_markers: dict[str, list[MarkerMeasurement]] = {}
+        self._last_markers: dict[int, MarkerSet] = {}
+        self._unit_index = {u: i for i, u in enumerate(self.units)}
         self.stopped = False  # diverged: no further step
         self.log = StepLog()
         # Outputs at camera times.
@@ -116,38 +112,54 @@ class EkfRun:
         self.residuals: dict[str, list] = {}
 
     # ------------------------------------------------------------------ helpers
-    def _measurements_of(self, frames: list) -> list[MarkerMeasurement]:
-        out = []
+    def _measurements_of(self, frames: list) -> MarkerSet:
+        """The frames' observations of the model's units as one :class:`MarkerSet`, in frame order."""
+        sets = []
         for frame in frames:
             obs = frame.observations
-            for i in range(len(obs)):
-                unit, role = str(obs.unit[i]), str(obs.role[i])
-                if unit not in self.units or role not in MARKER_ROLES:
-                    continue
-                m = MarkerMeasurement(unit, role, obs.position[i].copy(), obs.quaternion[i].copy())
-                if self.cfg.resolve_flips and np.all(np.isfinite(obs.alt_quaternion[i])):
-                    m.alt_position = obs.alt_position[i].copy()
-                    m.alt_quaternion = obs.alt_quaternion[i].copy()
-                out.append(m)
-        return out
+            unit = np.array([self._unit_index.get(u, -1) for u in obs.unit.tolist()], dtype=int)
+            role = np.array([_ROLE_INDEX.get(r, -1) for r in obs.role.tolist()], dtype=int)
+            keep = (unit >= 0) & (role >= 0)
+            if not keep.any():
+                continue
+            alt_q, alt_p = obs.alt_quaternion[keep], obs.alt_position[keep]
+            if not self.cfg.resolve_flips:
+                alt_q, alt_p = np.full_like(alt_q, np.nan), np.full_like(alt_p, np.nan)
+            else:
+                bad = ~np.all(np.isfinite(alt_q), axis=1)
+                alt_q, alt_p = alt_q.copy(), alt_p.copy()
+                alt_q[bad], alt_p[bad] = np.nan, np.nan
+            sets.append(
+                MarkerSet(
+                    unit[keep],
+                    role[keep],
+                    obs.position[keep],
+                    obs.quaternion[keep],
+                    np.zeros(int(keep.sum()), dtype=bool),
+                    alt_p,
+                    alt_q,
+                )
+            )
+        return MarkerSet.concatenate(sets)
 
-    def unit_pose_from_marker(self, m: MarkerMeasurement) -> np.ndarray:
+    def unit_pose_from_marker(self, unit: int, role: int, position: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
         """``w_T_unit`` implied by one marker observation (through the bracelet calibration)."""
         T = np.eye(4)
-        T[:3, :3] = pin.Quaternion(m.quaternion[0], *m.quaternion[1:]).toRotationMatrix()
-        T[:3, 3] = m.position
-        return T @ self._side_T_unit[(m.unit, m.role)]
+        T[:3, :3] = pin.Quaternion(quaternion[0], *quaternion[1:]).toRotationMatrix()
+        T[:3, 3] = position
+        return T @ self._side_T_unit[(self.units[unit], MARKER_ROLES[role])]
 
     def initialise(self, t: float, frames: list) -> bool:
         """x̂_0 from inverse geometry on the first frame(s) that see a unit (Sec. II.D)."""
-        measurements = self._measurements_of(frames)
-        if not measurements:
+        ms = self._measurements_of(frames)
+        if not len(ms):
             return False
         poses: dict[str, np.ndarray] = {}
-        for role in MARKER_ROLES:  # central markers first, side markers stand in
-            for m in measurements:
-                if m.role == role and m.unit not in poses:
-                    poses[m.unit] = self.unit_pose_from_marker(m)
+        for role in range(len(MARKER_ROLES)):  # central markers first, side markers stand in
+            for i in np.flatnonzero(ms.role == role):
+                unit = self.units[ms.unit[i]]
+                if unit not in poses:
+                    poses[unit] = self.unit_pose_from_marker(ms.unit[i], role, ms.position[i], ms.quaternion[i])
         q0 = self.model.inverse_geometry(poses)
         self.x, self.P = self.process.initial_state(q0, t)
         self.t = self.t0 = t
@@ -168,14 +180,20 @@ class EkfRun:
         self.t = max(t, self.t)
         markers = self._measurements_of(frames)
         if frames:
-            seen = {m.unit for m in markers}
-            for u in self.units:
-                if u in seen:
-                    self._last_markers[u] = [m for m in markers if m.unit == u]
-                elif cfg.occlusion == "hold" and u in self._last_markers:
+            seen = set(markers.unit.tolist())
+            held = []
+            for ui in range(len(self.units)):
+                if ui in seen:
+                    self._last_markers[ui] = markers  # the unit's markers of this step, selected if needed
+                elif cfg.occlusion == "hold" and ui in self._last_markers:
                     # Paper Sec. II.D: all three markers lost → previous values, R = 1e3.
-                    for m in self._last_markers[u]:
-                        markers.append(MarkerMeasurement(m.unit, m.role, m.position, m.quaternion, held=True))
+                    last = self._last_markers[ui]
+                    last = last.select((last.unit == ui) & ~last.held)
+                    nan = np.full_like(last.alt_quaternion, np.nan)
+                    held.append(
+                        replace(last, held=np.ones(len(last), bool), alt_quaternion=nan, alt_position=nan[:, :3])
+                    )
+            markers = MarkerSet.concatenate([markers, *held])
         with_c1 = bool(frames) and (self._last_c1_t is None or t > self._last_c1_t)
         if with_c1:
             self._last_c1_t = t
@@ -196,16 +214,24 @@ class EkfRun:
             knee_limit=self.knee_limit,
         )
         nis, dof = float("nan"), 0
-        innov = np.full(len(KIND_NAMES), np.nan)
-        for kind in np.unique(rows.kind):
-            innov[kind] = np.sqrt(np.mean(rows.innovation[rows.kind == kind] ** 2))
-        self.log.innovation_rms.append(innov)
+        counts = np.bincount(rows.kind, minlength=len(KIND_NAMES))
+        sums = np.bincount(rows.kind, weights=rows.innovation**2, minlength=len(KIND_NAMES))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.log.innovation_rms.append(np.sqrt(sums / counts))
         if len(rows) and self.gate is not None:
             rows = self._gated(rows)
-        if len(rows):
+        if len(rows) and cfg.update_form == "literal":
             H = self.process.state_jacobian(rows, self.x, self.t)
-            res = kalman_update(self.x, self.P, H, rows.innovation, rows.variance, joseph=cfg.update_form == "joseph")
+            res = kalman_update_literal(self.x, self.P, H, rows.innovation, rows.variance)
             nis, dof = res.nis, res.dof
+            self.process.normalise(self.x)
+        elif len(rows):
+            rows = compress_marker_rows(rows)
+            PHt, HPHt = self.process.innovation_terms(self.P, rows, self.x, self.t)
+            res = kalman_update(
+                self.x, self.P, PHt, HPHt, rows.innovation, rows.variance, joseph=cfg.update_form == "joseph"
+            )
+            nis, dof = res.nis + rows.nis_offset, rows.n_measurements
             self.process.normalise(self.x)
         self.log.t.append(self.t)
         self.log.nis.append(nis)
@@ -235,23 +261,33 @@ class EkfRun:
         self.n_gated += int(np.count_nonzero(~keep))
         return rows if keep.all() else rows.select(keep)
 
-    def _track(self, markers: list[MarkerMeasurement], imu: list) -> None:
-        """Posterior tracking residuals (measured − predicted) per unit: paper Fig. 6."""
+    def _track(self, markers: MarkerSet, imu: list) -> None:
+        """Posterior tracking residuals (measured − predicted) per unit: paper Fig. 6.
+
+        From the posterior's forward kinematics (an update is not small enough for its
+        linearisation to give them): p and q of the seen (not held) central markers, a
+        and Ω of every IMU sample.
+        """
         q, v, a, b = self.process.joint_state(self.x, self.t)
-        central = [m for m in markers if m.role == "central" and not m.held]
-        imu_units = [s[0] for s in imu]
-        poses, imus = self.predictor.evaluate(q, v, a, [m.unit for m in central], imu_units, jacobians=False)
-        for m in central:
-            k = poses[m.unit]
-            self.residuals.setdefault(f"residual_p_{m.unit}", []).append((self.t, *(m.position - k.p)))
-            dq = align_sign(m.quaternion, k.quat) - k.quat
-            self.residuals.setdefault(f"residual_q_{m.unit}", []).append((self.t, *dq))
+        central = markers.select((markers.role == 0) & ~markers.held)
+        pose_units = [self.units[i] for i in np.unique(central.unit)]
+        poses, imus = self.predictor.evaluate(q, v, a, pose_units, [s[0] for s in imu], jacobians=False)
+        for unit in pose_units:
+            k, sel = poses[unit], central.unit == self._unit_index[unit]
+            t = np.full((int(sel.sum()), 1), self.t)
+            quat = central.quaternion[sel]
+            dq = quat * np.where(quat @ k.quat < 0.0, -1.0, 1.0)[:, None] - k.quat
+            self.residuals.setdefault(f"residual_p_{unit}", []).append(np.hstack([t, central.position[sel] - k.p]))
+            self.residuals.setdefault(f"residual_q_{unit}", []).append(np.hstack([t, dq]))
         for unit, acc, gyro in imu:
-            ui = self.units.index(unit)
+            ui = self._unit_index[unit]
             pred = imus[unit]
-            r_acc = acc - pred.acc - b[3 * ui : 3 * ui + 3]
-            self.residuals.setdefault(f"residual_acc_{unit}", []).append((self.t, *r_acc))
-            self.residuals.setdefault(f"residual_gyro_{unit}", []).append((self.t, *(gyro - pred.gyro)))
+            r = np.empty((2, 4))
+            r[:, 0] = self.t
+            r[0, 1:] = acc - pred.acc - b[3 * ui : 3 * ui + 3]
+            r[1, 1:] = gyro - pred.gyro
+            self.residuals.setdefault(f"residual_acc_{unit}", []).append(r[:1])
+            self.residuals.setdefault(f"residual_gyro_{unit}", []).append(r[1:])
 
     def _output(self) -> None:
         q, v, a, _ = self.process.joint_state(self.x, self.t)
@@ -293,7 +329,7 @@ class EkfRun:
             "gated_rows": int(self.n_gated),
         }
         for key, rows in self.residuals.items():
-            arr = np.asarray(rows, dtype=float)
+            arr = np.concatenate(rows)
             diagnostics[key] = arr
             diagnostics[f"{key}_rms"] = float(np.sqrt(np.mean(np.sum(arr[:, 1:] ** 2, axis=1))))
         diagnostics.update(self.est.extra_diagnostics(self))
@@ -306,205 +342,3 @@ class EkfRun:
             method=method,
             diagnostics=diagnostics,
         )
-
-
-Monitor = Callable[[float, np.ndarray], bool]
-"""Called with (t, q) at each output; returning True stops the run (tuning's early stop)."""
-
-
-class EkfEstimator(Estimator):
-    """Offline and online EKF over a session (shared by EKF-CA and EKF-FS).
-
-    The offline estimate pushes the session's measurement stream through the online
-    form (:class:`OnlineEkf`), so both give the same estimate on the same stream.
-    """
-
-    config: Any
-
-    @abstractmethod
-    def make_process_model(self) -> ProcessModel: ...
-
-    @abstractmethod
-    def row_variances(self) -> RowVariances: ...
-
-    def extra_diagnostics(self, run: EkfRun) -> dict:
-        return {}
-
-    def warm_up_s(self) -> float | None:
-        """Seconds of heel-IMU data the filter looks at before its first step (None: none)."""
-        return None
-
-    def warm_up(self, imu: dict[str, list]) -> None:
-        """Look at the first :meth:`warm_up_s` seconds of IMU samples per unit (e.g. EKF-FS's ω_0)."""
-
-    def estimate(self, session, *, monitor: Monitor | None = None) -> Trajectory:
-        """Filter the whole trial; returns the estimates at the step times.
-
-        ``monitor(t, q)`` is called at each output and may stop the run early by
-        returning True (used by the tuning); the trajectory then ends there and
-        ``diagnostics["stopped_early"]`` is True.
-        """
-        online = self.online(session)
-        stopped = False
-        n_out = 0
-        for item in session.measurement_stream():
-            online.feed(item)
-            run = online.run
-            if run is None:
-                continue
-            if run.stopped:
-                stopped = True
-                break
-            if monitor is not None and len(run.out_t) > n_out:
-                n_out = len(run.out_t)
-                if monitor(run.out_t[-1], run.out_q[-1]):
-                    stopped = True
-                    break
-        traj = online.finish(flush=not stopped)
-        traj.diagnostics["stopped_early"] = stopped
-        return traj
-
-    def online(self, session) -> OnlineEkf:
-        """Streaming form for the subject, cameras and clock offset of ``session``:
-        push measurements in the order of :meth:`Session.measurement_stream`."""
-        return OnlineEkf(self, session)
-
-
-def session_cameras(session) -> tuple[str, ...]:
-    """The cameras a capture waits for: the session's declared ones, else those in its markers."""
-    cameras = tuple(getattr(session, "cameras", None) or ())
-    if not cameras and getattr(session, "markers", None) is not None:
-        cameras = tuple(session.markers.camera_names())
-    return cameras
-
-
-class OnlineEkf(OnlineEstimator):
-    """Streaming EKF: ``push(ImuSample | CameraFrame) -> Estimate | None``.
-
-    Measurements go through the session's clock alignment (IMU times on the camera
-    clock, when ``apply_clock_offset``) and the step schedule of the config's
-    ``stepping`` (:mod:`gaitsam.estimators.ekf_schedule`); ``push`` returns the
-    estimate after the last step it completed, None when it completed none.  Nothing is
-    returned before the first camera frame that sees a unit (x̂_0 needs it), nor during
-    the estimator's warm-up (EKF-FS looks at the first seconds of the heel gyroscopes
-    for ω_0, as offline), after which the held measurements are filtered at once.
-    A diverged filter stops (``run.stopped``) and takes no further step.
-    """
-
-    def __init__(self, estimator: EkfEstimator, session) -> None:
-        self.est = estimator
-        self.subject = session.subject
-        self.name = estimator.name or type(estimator).__name__.lower()
-        cfg = estimator.config
-        offset = getattr(session, "imu_to_camera_offset", None) if cfg.apply_clock_offset else None
-        self.alignment = ClockAlignment(offset)
-        self.schedule = StepSchedule(cfg.stepping, session_cameras(session))
-        self.run: EkfRun | None = None
-        self._limits = threadpool_limits(limits=cfg.blas_threads, user_api="blas")
-        window = estimator.warm_up_s()
-        self._warm_up = None if window is None else WarmUp(window, self.subject)
-        if self._warm_up is None:
-            self.run = EkfRun(estimator, self.subject)
-
-    def feed(self, measurement) -> int:
-        """Take one measurement; returns the number of filter steps it completed."""
-        if self._warm_up is not None:
-            if not self._warm_up.push(measurement):
-                return 0
-            return self._end_warm_up()
-        return self._steps(self.alignment.push(measurement))
-
-    def _end_warm_up(self) -> int:
-        warm, self._warm_up = self._warm_up, None
-        self.est.warm_up(warm.imu_window())
-        self.run = EkfRun(self.est, self.subject)
-        return sum(self._steps(self.alignment.push(m)) for m in warm.held)
-
-    def _steps(self, items: list) -> int:
-        n = 0
-        for item in items:
-            for step in self.schedule.push(item):
-                n += self._step(step)
-        return n
-
-    def _step(self, step: Step) -> int:
-        run = self.run
-        if run.stopped:
-            return 0
-        if not run.initialised and (not step.frames or not run.initialise(step.t, step.frames)):
-            return 0
-        run.step(step.t, step.imu, step.frames)
-        if run.diverged():
-            run.stopped = True
-        return 1
-
-    def push(self, measurement) -> Estimate | None:
-        wall = time.perf_counter()
-        if not self.feed(measurement) or not self.run.initialised:
-            return None
-        return self._estimate(wall)
-
-    def _estimate(self, wall: float) -> Estimate:
-        run = self.run
-        q, v, _, _ = run.process.joint_state(run.x, run.t)
-        cov = run.process.q_covariance(run.x, run.P, run.t)
-        return Estimate(
-            t=run.t,
-            q=q,
-            v=v,
-            q_std=np.sqrt(np.clip(np.diag(cov), 0.0, None)),
-            latency_s=time.perf_counter() - wall,
-        )
-
-    def finish(self, *, flush: bool = True) -> Trajectory:
-        """Filter what is still held (unless ``flush`` is False) and return the trajectory."""
-        try:
-            if flush:
-                if self._warm_up is not None:
-                    self._end_warm_up()
-                n = self._steps(self.alignment.finish())
-                for step in self.schedule.finish():
-                    n += self._step(step)
-        finally:
-            self._limits.restore_original_limits()
-        if self.run is None:
-            raise ValueError("the filter produced no estimate: it received no measurement")
-        traj = self.run.trajectory(self.name)
-        traj.diagnostics["diverged"] = self.run.diverged()
-        return traj
-
-
-class WarmUp:
-    """Measurements held until each heel IMU has delivered ``window_s`` seconds of samples.
-
-    The samples of each unit within ``window_s`` of its first (the selection the
-    offline estimate makes) go to :meth:`EkfEstimator.warm_up`.  A heel stream that
-    stays silent ends the warm-up ``window_s + 2`` s after the first measurement.
-    """
-
-    def __init__(self, window_s: float, subject) -> None:
-        self.window_s = float(window_s)
-        self.heels = [u for u in ("heel_r", "heel_l") if u in subject.units]
-        self.held: list = []
-        self._first: dict[str, float] = {}
-        self._done: set[str] = set()
-        self._t0: float | None = None
-
-    def push(self, item) -> bool:
-        """Hold ``item``; True when the warm-up is complete (``item`` included)."""
-        self.held.append(item)
-        t = float(item.t)
-        self._t0 = t if self._t0 is None else self._t0
-        if not is_frame(item):
-            first = self._first.setdefault(item.unit, t)
-            if t - first > self.window_s:
-                self._done.add(item.unit)
-        return set(self.heels) <= self._done or t - self._t0 > self.window_s + 2.0
-
-    def imu_window(self) -> dict[str, list]:
-        """Per unit, the IMU samples within ``window_s`` of its first sample."""
-        out: dict[str, list] = {}
-        for item in self.held:
-            if not is_frame(item) and item.t - self._first[item.unit] <= self.window_s:
-                out.setdefault(item.unit, []).append(item)
-        return out
