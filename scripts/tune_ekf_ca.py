@@ -1,19 +1,22 @@
-"""Tune the EKF-CA's 13 parameters (paper Eq. 9) on simulated training trials.
+"""Tune the EKF-CA's 13 parameters (paper Eq. 9) on training trials; confirm on held-out seeds.
 
-The paper tuned on one subject's trial against stereophotogrammetry and used the
-result for all subjects (Sec. II.D).  Here the training trials are paper2021
-sessions with seeds *different* from the benchmark's (``scripts/bench_ekf.py``
-uses 1, 2, 3), and the reference is the simulated truth.  Writes:
+The paper tuned on one subject's trial against stereophotogrammetry and used the result
+for all subjects (Sec. II.D).  Here the training trials are several paper2021 sessions
+(seeds 11–14 by default), the reference is the simulated truth, the search is CMA-ES on
+the Dask study engine (:class:`gaitsam.estimators.tuning.EkfCaTuner`) and stops on
+convergence.  The tuned filter is then run on held-out seeds (21–30 by default) beside
+EKF-FS and EKF-CA with the paper's V_opt, on the same sessions.  Writes:
 
-- ``scripts/results/ekf_ca_tuning.json``: start, bounds, every evaluation, the best
-  vector, the cost reduction, the wall time and the number of filter runs;
-- ``scripts/results/ekf_ca_tuned.toml``: a complete EKF-CA config with the tuned
-  vector, usable as ``gaitsam run --method ekf-ca --config ...`` or
-  ``bench_ekf.py --ca-config``.
+- ``scripts/results/ekf_ca_tuning.json``: settings, every evaluation and generation, the
+  stop reason, the best vector, wall and CPU time, machine load, and the held-out
+  comparison (mean angle RMSD per seed and method);
+- ``scripts/results/ekf_ca_tuned.toml``: a complete EKF-CA config with the tuned vector,
+  usable as ``gaitsam run --method ekf-ca --config ...``.
 
 Usage::
 
-    .venv/bin/python scripts/tune_ekf_ca.py --seeds 101 --duration 20 --max-seconds 900
+    nice -n 10 .venv/bin/python scripts/tune_ekf_ca.py
+    .venv/bin/python scripts/tune_ekf_ca.py --train-seeds 11 12 --duration 8 --held-out 21 22
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -28,33 +32,61 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
-from bench_common import load_sim_config
+from bench_common import load_sim_config, provenance
 from gaitsam.estimators.ekf_ca import V_NAMES, V_OPT, EkfCaConfig
+from gaitsam.estimators.registry import make_estimator
 from gaitsam.estimators.tuning import EkfCaTuner, TuningSettings
+from gaitsam.gait.metrics import joint_errors
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session
+from gaitsam.study import connect, evaluate_on_cluster
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def held_out_trial(item: tuple) -> dict:
+    """Mean angle RMSD of EKF-FS, EKF-CA (V_opt) and the tuned EKF-CA on one held-out seed."""
+    sim_config, seed, duration, tuned, skip_s = item
+    session = simulate_session(sim_config, duration=duration, seed=seed)
+    out = {"seed": seed}
+    for label, method, overrides in (
+        ("ekf-fs", "ekf-fs", {}),
+        ("ekf-ca V_opt", "ekf-ca", {}),
+        ("ekf-ca tuned", "ekf-ca", tuned),
+    ):
+        cpu = time.process_time()
+        traj = make_estimator(method, overrides=overrides).estimate(session)
+        errors = joint_errors(traj.t, traj.q, session.truth.t, session.truth.q, skip_s=skip_s)
+        out[label] = {
+            "mean_angle_rmsd_deg": errors["mean_angle_rmsd_deg"],
+            "mean_translation_rmsd_cm": errors["mean_translation_rmsd_cm"],
+            "diverged": bool(traj.diagnostics["diverged"]),
+            "cpu_seconds": time.process_time() - cpu,
+        }
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="paper2021")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[101])
-    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--train-seeds", type=int, nargs="+", default=[11, 12, 13, 14])
+    ap.add_argument("--duration", type=float, default=10.0, help="training trial length (s)")
+    ap.add_argument("--held-out", type=int, nargs="+", default=list(range(21, 31)))
+    ap.add_argument("--held-out-duration", type=float, default=60.0)
     ap.add_argument("--bound-factor", type=float, default=1e3, help="bounds = V_opt ×/÷ this")
-    ap.add_argument("--initial-step", type=float, default=1.0, help="log10 step of the first polls")
-    ap.add_argument("--min-step", type=float, default=0.125)
-    ap.add_argument("--max-evaluations", type=int, default=400)
-    ap.add_argument("--max-seconds", type=float, default=None)
+    ap.add_argument("--initial-step", type=float, default=1.0, help="CMA-ES σ₀ in log10(V)")
+    ap.add_argument("--tol-x", type=float, default=0.05)
+    ap.add_argument("--tol-rel-cost", type=float, default=1e-3)
+    ap.add_argument("--max-evaluations", type=int, default=3000)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a Dask scheduler (default: local)")
     ap.add_argument("--out", type=Path, default=RESULTS / "ekf_ca_tuning.json")
     ap.add_argument("--config-out", type=Path, default=RESULTS / "ekf_ca_tuned.toml")
     args = ap.parse_args()
 
-    trials = []
     sim_config = load_sim_config(args.preset)
-    for seed in args.seeds:
+    trials = []
+    for seed in args.train_seeds:
         s = simulate_session(sim_config, duration=args.duration, seed=seed)
         trials.append((s, s.truth.t, s.truth.q))
     settings = TuningSettings(
@@ -62,59 +94,91 @@ def main() -> None:
         lower=V_OPT / args.bound_factor,
         upper=V_OPT * args.bound_factor,
         initial_step_log10=args.initial_step,
-        min_step_log10=args.min_step,
+        tol_x_log10=args.tol_x,
+        tol_rel_cost=args.tol_rel_cost,
         max_evaluations=args.max_evaluations,
-        max_seconds=args.max_seconds,
     )
-    wall = time.perf_counter()
-    tuner = EkfCaTuner(settings, base_config=EkfCaConfig(), max_workers=args.workers).tune(trials)
-    wall = time.perf_counter() - wall
-    n_samples = sum(len(s.markers) for s, _, _ in trials)  # marker rows, for scale only
-    complete = [h for h in tuner.history_ if h["complete"]]
+    client = connect(args.scheduler, n_workers=args.workers)
+    try:
+        wall, cpu = time.perf_counter(), _cpu()
+        tuner = EkfCaTuner(settings, base_config=EkfCaConfig(), client=client).tune(trials)
+        wall, cpu = time.perf_counter() - wall, _cpu() - cpu
+        print(
+            f"tuning: cost {tuner.generations_[0]['best_cost']:.4g} -> {tuner.best_cost_:.4g} in "
+            f"{tuner.n_evaluations_} runs, {len(tuner.generations_)} generations, {wall:.0f} s wall, "
+            f"stop: {tuner.stop_reason_}",
+            flush=True,
+        )
+        tuned = dict(zip(V_NAMES[:7], tuner.best_vector_[:7].tolist()))
+        tuned["r_theta"] = tuner.best_vector_[7:].tolist()
+        items = [(sim_config, seed, args.held_out_duration, tuned, 1.0) for seed in args.held_out]
+        held_wall = time.perf_counter()
+        held = evaluate_on_cluster(held_out_trial, items, client=client)
+        held_wall = time.perf_counter() - held_wall
+    finally:
+        cluster = getattr(client, "cluster", None)
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    summary = {}
+    for label in ("ekf-fs", "ekf-ca V_opt", "ekf-ca tuned"):
+        x = np.array([h[label]["mean_angle_rmsd_deg"] for h in held])
+        summary[label] = {
+            "mean_angle_rmsd_deg_mean": float(x.mean()),
+            "sd": float(x.std(ddof=1)) if x.size > 1 else 0.0,
+        }
+    gap = np.array([h["ekf-ca tuned"]["mean_angle_rmsd_deg"] - h["ekf-fs"]["mean_angle_rmsd_deg"] for h in held])
+    summary["tuned_minus_fs_deg"] = {"mean": float(gap.mean()), "max": float(gap.max())}
     result = {
-        "what": "EKF-CA tuning (Mallat et al. 2021, Eq. 9) by parallel compass search in log10(V)",
+        "what": "EKF-CA tuning (Mallat et al. 2021, Eq. 9) by CMA-ES in log10(V) on Dask; held-out check",
         "preset": args.preset,
-        "training_seeds": args.seeds,
-        "duration_s": args.duration,
+        "provenance": provenance(args.preset),
+        "training_seeds": args.train_seeds,
+        "training_duration_s": args.duration,
+        "held_out_seeds": args.held_out,
+        "held_out_duration_s": args.held_out_duration,
+        "settings": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(settings).items()},
         "parameter_names": list(V_NAMES),
         "start_V_opt_paper": V_OPT.tolist(),
-        "lower": settings.lower.tolist(),
-        "upper": settings.upper.tolist(),
-        "start_cost": tuner.history_[0]["cost"],
-        "best_cost": tuner.best_cost_,
-        "cost_ratio": tuner.best_cost_ / tuner.history_[0]["cost"],
         "best_vector": tuner.best_vector_.tolist(),
         "best": dict(zip(V_NAMES, tuner.best_vector_.tolist())),
+        "best_cost": tuner.best_cost_,
+        "first_generation_best_cost": tuner.generations_[0]["best_cost"],
         "stop_reason": tuner.stop_reason_,
+        "converged": tuner.converged_,
         "n_evaluations": tuner.n_evaluations_,
-        "n_complete_evaluations": len(complete),
-        "n_early_stopped": tuner.n_evaluations_ - len(complete),
-        "wall_seconds": wall,
+        "n_early_stopped": sum(not h["complete"] for h in tuner.history_),
+        "n_generations": len(tuner.generations_),
+        "tuning_wall_seconds": wall,
+        "tuning_cpu_seconds_main_process": cpu,
+        "tuning_cpu_seconds_filter_runs": float(sum(h["cpu_seconds"] for h in tuner.history_)),
+        "held_out_wall_seconds": held_wall,
         "workers": args.workers,
-        "median_seconds_per_complete_run": float(np.median([h["seconds"] for h in complete])) if complete else None,
-        "median_seconds_per_early_stopped_run": float(
-            np.median([h["seconds"] for h in tuner.history_ if not h["complete"]])
-        )
-        if tuner.n_evaluations_ > len(complete)
-        else None,
-        "marker_rows_in_training": int(n_samples),
         "load_average_at_end": os.getloadavg(),
+        "held_out_summary": summary,
+        "held_out": held,
+        "generations": tuner.generations_,
         "history": tuner.history_,
     }
     atomic_write_text(args.out, json.dumps(result, indent=1, default=float) + "\n")
     config = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(tuner.config_).items()}
     config = {k: v for k, v in config.items() if v is not None}
     header = (
-        f"# EKF-CA tuned by scripts/tune_ekf_ca.py (Eq. 9) on {args.preset} seeds {args.seeds}, "
-        f"{args.duration:g} s; cost {result['start_cost']:.4g} -> {result['best_cost']:.4g}\n"
+        f"# EKF-CA tuned by scripts/tune_ekf_ca.py (Eq. 9, CMA-ES) on {args.preset} seeds {args.train_seeds}, "
+        f"{args.duration:g} s each; held-out seeds {args.held_out[0]}-{args.held_out[-1]}: "
+        f"{summary['ekf-ca tuned']['mean_angle_rmsd_deg_mean']:.2f} deg (EKF-FS "
+        f"{summary['ekf-fs']['mean_angle_rmsd_deg_mean']:.2f} deg)\n"
     )
     atomic_write_text(args.config_out, header + tomli_w.dumps(config))
-    print(
-        f"cost {result['start_cost']:.4g} -> {result['best_cost']:.4g} ({tuner.n_evaluations_} runs, "
-        f"{result['n_early_stopped']} stopped early, {wall:.0f} s, stop: {tuner.stop_reason_})"
-    )
-    print("best V:", ", ".join(f"{n}={v:.4g}" for n, v in result["best"].items()))
+    for label, v in summary.items():
+        print(label, v)
     print(f"wrote {args.out} and {args.config_out}")
+
+
+def _cpu() -> float:
+    """CPU seconds of this process (the filter runs' own CPU time is in the history)."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    return me.ru_utime + me.ru_stime
 
 
 if __name__ == "__main__":

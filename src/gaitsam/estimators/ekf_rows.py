@@ -190,16 +190,22 @@ def compress_marker_rows(rows: Rows) -> Rows:
     units = unit[starts]
     w = 1.0 / rows.variance[idx]
     A, nu = rows.A[idx], rows.innovation[idx]
-    N = np.add.reduceat(A[:, :, None] * (w[:, None] * A)[:, None, :], starts)  # Aᵀ R⁻¹ A per unit
-    g = np.add.reduceat(A * (w * nu)[:, None], starts)  # Aᵀ R⁻¹ ν
-    L = np.linalg.cholesky(N)
-    z = np.linalg.solve(L, g[:, :, None])[:, :, 0]
+    try:
+        N = np.add.reduceat(A[:, :, None] * (w[:, None] * A)[:, None, :], starts)  # Aᵀ R⁻¹ A per unit
+        g = np.add.reduceat(A * (w * nu)[:, None], starts)  # Aᵀ R⁻¹ ν
+        L = np.linalg.cholesky(N)
+        T = np.swapaxes(L, 1, 2)
+        z = np.linalg.solve(L, g[:, :, None])[:, :, 0]
+        offset = float(np.sum(w * nu * nu) - np.sum(z * z))
+    except np.linalg.LinAlgError:
+        # A unit whose rows do not fix its 6-DoF pose (e.g. one side marker at the optimum of
+        # the squared c2, whose Jacobian vanishes): the thin QR of the whitened rows instead.
+        T, z, offset = _qr_factors(A * np.sqrt(w)[:, None], nu * np.sqrt(w), np.r_[starts, unit.size])
     k = 6 * units.size
     m_other = int(np.count_nonzero(other))
     H = np.zeros((k + m_other, rows.H_other.shape[1]))
-    H[:k, :N_DOF] = (np.swapaxes(L, 1, 2) @ rows.J_local[units]).reshape(k, N_DOF)
+    H[:k, :N_DOF] = (T @ rows.J_local[units]).reshape(k, N_DOF)
     H[k:] = rows.H_other[other]
-    offset = float(np.sum(w * nu * nu) - np.sum(z * z))
     return Rows(
         np.concatenate([z.ravel(), rows.innovation[other]]),
         np.concatenate([np.ones(k), rows.variance[other]]),
@@ -213,6 +219,20 @@ def compress_marker_rows(rows: Rows) -> Rows:
         n_measurements=rows.n_measurements,
         nis_offset=rows.nis_offset + max(offset, 0.0),
     )
+
+
+def _qr_factors(A: np.ndarray, nu: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per block ``bounds[i]:bounds[i+1]`` of whitened rows: T (6×6, zero-padded), Qᵀν, and
+    the residual ``‖ν − QQᵀν‖²`` summed over blocks."""
+    n = bounds.size - 1
+    T, z, offset = np.zeros((n, 6, 6)), np.zeros((n, 6)), 0.0
+    for i in range(n):
+        a, b = bounds[i], bounds[i + 1]
+        Q, R = np.linalg.qr(A[a:b])
+        r = R.shape[0]
+        T[i, :r], z[i, :r] = R, Q.T @ nu[a:b]
+        offset += float(np.sum((nu[a:b] - Q @ z[i, :r]) ** 2))
+    return T, z, offset
 
 
 @dataclass

@@ -1,29 +1,33 @@
-"""EKF-CA tuning (paper Eq. 9): bounded derivative-free search of the 13 parameters.
+"""EKF-CA tuning (paper Eq. 9): a derivative-free search of the 13 parameters that converges.
 
 Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.D: find
 ``V = [Q_θ, Q_θ̇, Q_θ̈, R_p, R_q, R_a, R_Ω, R_θ(6)]`` minimising the squared
-difference between the estimated and reference joint coordinates over a trial,
-subject to ``V⁻ ≤ V ≤ V⁺``.  The paper used IPOPT's local derivative-free solver
-and needed more than 10 h.
+difference between the estimated and reference joint coordinates, subject to
+``V⁻ ≤ V ≤ V⁺``.  The paper used IPOPT's local derivative-free solver on one trial and
+needed more than 10 h.
 
 Here:
 
-- The search is a **parallel compass (pattern) search** in log10(V) (Kolda, Lewis &
-  Torczon, SIAM Review 45:385, 2003): from the incumbent, poll ±step along each of
-  the 13 axes (26 candidates, evaluated concurrently; ``free`` restricts the axes), move to the best poll that
-  improves, otherwise halve the step.  Parameters are variances spanning orders of
-  magnitude, so the search works on their logarithm; bounds clip the polls.
-- **Early stopping, per candidate:** the cost is a sum of non-negative terms
-  accumulated as the filter runs, so a candidate whose partial cost already exceeds
-  the incumbent's is stopped at once (it cannot win).  A diverging filter stops too.
-- **Early stopping, per search:** the search ends when the step falls below
-  ``min_step_log10``, after ``max_evaluations`` runs, after ``max_seconds``, or when
-  ``patience`` iterations in a row improve the cost by less than ``rel_tol``.
-- Candidates run through any :class:`concurrent.futures.Executor` (a process pool by
-  default; a Dask ``client.get_executor()`` fits the same slot).
+- **CMA-ES** (Hansen's ``cma`` package, the maintained reference implementation of the
+  covariance-matrix-adaptation evolution strategy) in log10(V): the parameters are
+  variances spanning orders of magnitude, and what matters is their ratios (the paper
+  notes that the elements of Q and R are interdependent), which CMA-ES's learnt
+  covariance follows; it is invariant to the scale of each coordinate and handles the
+  bounds.  Each generation's candidates (4 + 3 ln 13 = 11 by default) run in parallel on
+  the study engine (:func:`gaitsam.study.evaluate_on_cluster`: a Dask ``LocalCluster``
+  or a ``tcp://`` scheduler); the training sessions are sent to the workers once.
+- **The cost** (Eq. 9) is the mean over output samples of ``Σ_j (θ_ref,j − θ_j)²`` (all 18
+  coordinates, SI, reference linearly interpolated, the first ``skip_s`` of each trial
+  left out as the filter's start-up), summed over **several training trials**.
+- **A stop on convergence**: CMA-ES ends when its steps in log10(V) are all below
+  ``tol_x_log10`` or when the best cost of recent generations changes by less than
+  ``tol_rel_cost`` of the progress so far (``tolfunrel``), and reports which.
+  ``max_evaluations`` is a safety net only, reported as such if it is ever what stops.
+- **Early stopping of hopeless candidates**: the cost accumulates as the filter runs,
+  so a candidate whose partial cost exceeds ``abort_factor`` × the best complete cost
+  so far is stopped; its cost is extrapolated to the whole trial (it ranks last in its
+  generation either way).  A diverging filter gets ``DIVERGED_PENALTY`` × that best.
 
-The cost (Eq. 9) is ``Σ_k Σ_j (θ_ref,j(t_k) − θ_j(t_k))²`` over the filter's output
-times t_k (reference linearly interpolated), in SI units, all 18 coordinates.
 Estimators never see the truth: the reference is handed to the cost, not the filter.
 """
 
@@ -31,8 +35,8 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -41,79 +45,123 @@ from gaitsam.estimators.base import ConfigError
 from gaitsam.estimators.ekf_ca import V_NAMES, V_OPT, EkfCa, EkfCaConfig
 from gaitsam.session import Session
 
+DIVERGED_PENALTY = 1e3
+"""A diverged candidate costs this many times the best complete cost (CMA-ES ranks, so it is last)."""
+
 
 @dataclass
 class CandidateResult:
-    """One filter run of the search."""
+    """One candidate's cost over the training trials."""
 
     vector: np.ndarray
     cost: float
-    complete: bool  # False when stopped early (pruned or diverged)
+    complete: bool  # False when stopped early (hopeless or diverged)
     diverged: bool
     seconds: float
+    cpu_seconds: float = 0.0
 
 
 class _ReferenceCost:
-    """Running Eq. 9 cost of a filter run against a reference trajectory; stops when above a threshold."""
+    """Running Eq. 9 cost of one trial against its reference; says when the candidate is hopeless.
 
-    def __init__(self, t_ref: np.ndarray, q_ref: np.ndarray, abort_above: float) -> None:
+    ``projected(mean)`` maps the trial's mean cost so far to the candidate's projected
+    total; the run stops once that exceeds ``abort_above`` (after 10 samples).
+    """
+
+    def __init__(self, t_ref: np.ndarray, q_ref: np.ndarray, skip_s: float, abort_above: float, projected) -> None:
         self.t_ref = np.asarray(t_ref, dtype=float)
         self.q_ref = np.asarray(q_ref, dtype=float)
+        self.t_from = self.t_ref[0] + skip_s
         self.abort_above = abort_above
-        self.cost = 0.0
+        self.projected = projected
+        self.sum = 0.0
         self.n = 0
 
     def __call__(self, t: float, q: np.ndarray) -> bool:
-        if t < self.t_ref[0] or t > self.t_ref[-1]:
+        if t < self.t_from or t > self.t_ref[-1]:
             return False
-        k = int(np.searchsorted(self.t_ref, t))
-        k = min(max(k, 1), self.t_ref.size - 1)
+        k = min(max(int(np.searchsorted(self.t_ref, t)), 1), self.t_ref.size - 1)
         t0, t1 = self.t_ref[k - 1], self.t_ref[k]
         w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
         ref = (1.0 - w) * self.q_ref[k - 1] + w * self.q_ref[k]
-        self.cost += float(np.sum((ref - q) ** 2))
+        self.sum += float(np.sum((ref - q) ** 2))
         self.n += 1
-        return self.cost > self.abort_above
+        return self.n >= 10 and self.projected(self.mean()) > self.abort_above
+
+    def mean(self) -> float:
+        """The trial's mean cost per sample so far."""
+        return self.sum / self.n if self.n else 0.0
 
 
-def evaluate_candidate(
-    base: dict, vector: np.ndarray, trials: list[tuple[Session, np.ndarray, np.ndarray]], abort_above: float
-) -> CandidateResult:
-    """Eq. 9 cost of the EKF-CA with tuning vector ``vector`` over ``trials``.
+def evaluate_candidate(item: tuple) -> CandidateResult:
+    """Eq. 9 cost of the EKF-CA with one tuning vector over the training trials.
 
-    Module-level (picklable) so that process pools and Dask can run it.  Stops as soon
-    as the accumulated cost exceeds ``abort_above``.
+    ``item = (base_config, vector, trials, skip_s, abort_above)``; ``trials`` is a list of
+    ``(session, t_ref, q_ref)``.  Module-level so that Dask workers can run it.  The
+    cost is the sum over trials of the mean squared error per sample; the run stops
+    once the cost of the trials done plus the current trial's mean so far times the
+    trials left exceeds ``abort_above``, and reports that projection.
     """
-    wall = time.perf_counter()
-    config = EkfCaConfig(**base).with_vector(np.asarray(vector, dtype=float))
-    est = EkfCa(config)
-    total, complete, diverged = 0.0, True, False
-    for session, t_ref, q_ref in trials:
-        monitor = _ReferenceCost(t_ref, q_ref, abort_above - total)
-        traj = est.estimate(session, monitor=monitor)
-        total += monitor.cost
+    base, vector, trials, skip_s, abort_above = item
+    wall, cpu = time.perf_counter(), time.process_time()
+    est = EkfCa(EkfCaConfig(**base).with_vector(np.asarray(vector, dtype=float)))
+    total = 0.0
+    for i, (session, t_ref, q_ref) in enumerate(trials):
+        left = len(trials) - i
+        cost = _ReferenceCost(t_ref, q_ref, skip_s, abort_above, lambda mean, done=total, k=left: done + k * mean)
+        traj = est.estimate(session, monitor=cost)
+        times = (time.perf_counter() - wall, time.process_time() - cpu)
         if traj.diagnostics["diverged"]:
-            return CandidateResult(np.asarray(vector), math.inf, False, True, time.perf_counter() - wall)
+            return CandidateResult(np.asarray(vector), math.inf, False, True, *times)
         if traj.diagnostics["stopped_early"]:
-            complete = False
-            break
-    return CandidateResult(np.asarray(vector), total, complete, diverged, time.perf_counter() - wall)
+            return CandidateResult(np.asarray(vector), cost.projected(cost.mean()), False, False, *times)
+        total += cost.mean()
+    return CandidateResult(
+        np.asarray(vector), total, True, False, time.perf_counter() - wall, time.process_time() - cpu
+    )
 
 
 @dataclass
 class TuningSettings:
-    """Bounds and stopping rules of the search (all in the units of V, variances)."""
+    """Start, bounds and convergence criteria of the search (V in variances, steps in log10).
+
+    Attributes
+    ----------
+    start, lower, upper : (13,) arrays
+        Start (default: the paper's V_opt) and bounds (default: V_opt ×/÷ 1000).
+    initial_step_log10 : float
+        CMA-ES's initial step σ₀ in log10(V) (1: a factor of 10).
+    tol_x_log10 : float
+        Converged when every coordinate's step is below this (0.05: 12 %).
+    tol_rel_cost : float
+        Converged when the cost of recent generations varies by less than this fraction
+        of the improvement since the first generation.
+    max_evaluations : int
+        Safety net on the number of filter runs.
+    population : int or None
+        Candidates per generation (None: CMA-ES's default, 11 for 13 parameters).
+    abort_factor : float
+        A candidate is stopped once its cost exceeds this many times the best so far.
+    skip_s : float
+        Seconds left out at the start of each trial (the filter's start-up from P₀).
+    seed : int
+        CMA-ES's random seed (the search is reproducible).
+    free : tuple of str, optional
+        Names (V_NAMES) to tune; the others stay at ``start``.  None: all 13.
+    """
 
     start: np.ndarray = field(default_factory=lambda: V_OPT.copy())
     lower: np.ndarray = field(default_factory=lambda: V_OPT * 1e-3)
     upper: np.ndarray = field(default_factory=lambda: V_OPT * 1e3)
     initial_step_log10: float = 1.0
-    min_step_log10: float = 0.1
-    max_evaluations: int = 400
-    max_seconds: float | None = None
-    patience: int = 4
-    rel_tol: float = 1e-3
-    free: tuple[str, ...] | None = None  # names (V_NAMES) to tune; None = all 13
+    tol_x_log10: float = 0.05
+    tol_rel_cost: float = 1e-3
+    max_evaluations: int = 3000
+    population: int | None = None
+    abort_factor: float = 3.0
+    skip_s: float = 1.0
+    seed: int = 1
+    free: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.free is not None:
@@ -132,24 +180,31 @@ class TuningSettings:
             bad = [V_NAMES[i] for i in np.flatnonzero(self.lower > self.upper)]
             raise ConfigError(f"lower bound above upper bound for {bad}")
         self.start = np.clip(self.start, self.lower, self.upper)
-        if not (self.initial_step_log10 > 0 and self.min_step_log10 > 0):
-            raise ConfigError("initial_step_log10 and min_step_log10 must be positive")
+        for name in ("initial_step_log10", "tol_x_log10", "tol_rel_cost", "abort_factor"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if self.abort_factor <= 1.0:
+            raise ConfigError(
+                f"abort_factor must be above 1 (a candidate is stopped above it × the best), got {self.abort_factor}"
+            )
 
 
 class EkfCaTuner:
-    """Solve Eq. 9 for the EKF-CA's 13 parameters.
+    """Solve Eq. 9 for the EKF-CA's parameters by CMA-ES on the study engine.
 
     Parameters
     ----------
     settings : TuningSettings, optional
-        Start (default: the paper's V_opt), bounds (default: V_opt ×/÷ 1000) and stopping rules.
     base_config : EkfCaConfig, optional
-        Everything that is not tuned (stepping, occlusion, c2...); ``track_residuals``
-        is switched off during the search.
-    executor : concurrent.futures.Executor, optional
-        Where candidates run; by default a process pool of ``max_workers``.
-    max_workers : int
-        Size of the default pool.
+        Everything that is not tuned (stepping, occlusion, c2...); ``track_residuals`` is
+        off during the search.
+    client : distributed.Client, optional
+        Where candidates run; by default a ``LocalCluster`` of ``n_workers`` (or the
+        ``scheduler`` given), closed at the end.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running Dask scheduler.
+    n_workers : int, optional
+        Size of the default local cluster (one single-threaded worker per core).
 
     Attributes
     ----------
@@ -158,27 +213,33 @@ class EkfCaTuner:
     config_ : EkfCaConfig
         ``base_config`` with the best vector.
     history_ : list of dict
-        Every evaluation: vector, cost, complete, diverged, seconds, iteration.
-    n_evaluations_, seconds_, stop_reason_ :
-        Counters of the search.
+        Every evaluation: generation, vector, cost, complete, diverged, seconds.
+    generations_ : list of dict
+        Per generation: best and median cost, CMA-ES's step σ, elapsed seconds.
+    n_evaluations_, seconds_, stop_reason_, converged_ :
+        What the search did and why it stopped (``converged_`` False only when the
+        safety net stopped it).
 
     Notes
     -----
-    Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Eq. 9; Kolda, Lewis & Torczon,
-    "Optimization by direct search", SIAM Review 45:385–482, 2003.
+    Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Eq. 9; N. Hansen, "The CMA Evolution
+    Strategy: A Tutorial", arXiv:1604.00772.
     """
 
     def __init__(
         self,
         settings: TuningSettings | None = None,
         base_config: EkfCaConfig | None = None,
-        executor: Executor | None = None,
-        max_workers: int = 2,
+        *,
+        client: Any = None,
+        scheduler: str | None = None,
+        n_workers: int | None = None,
     ) -> None:
         self.settings = settings if settings is not None else TuningSettings()
         self.base_config = base_config if base_config is not None else EkfCaConfig()
-        self.executor = executor
-        self.max_workers = max_workers
+        self.client = client
+        self.scheduler = scheduler
+        self.n_workers = n_workers
 
     def _base_dict(self) -> dict:
         d = asdict(self.base_config)
@@ -191,89 +252,109 @@ class EkfCaTuner:
         ``q_ref`` is (N, 18) in gaitsam order, SI.  The sessions are passed without their
         truth (estimators never see it).
         """
-        if not trials:
-            raise ValueError("tune() needs at least one (session, t_ref, q_ref) trial")
-        for i, (_, t_ref, q_ref) in enumerate(trials):
-            if np.asarray(q_ref).shape != (np.asarray(t_ref).size, N_DOF):
-                raise ValueError(f"trial {i}: q_ref must be (len(t_ref), 18), got {np.asarray(q_ref).shape}")
-        trials = [
-            (
-                Session(
-                    imu=s.imu,
-                    markers=s.markers,
-                    subject=s.subject,
-                    metadata=s.metadata,
-                    cameras=s.cameras,
-                    imu_to_camera_offset=s.imu_to_camera_offset,
-                ),
-                np.asarray(t, dtype=float),
-                np.asarray(q, dtype=float),
-            )
-            for s, t, q in trials
-        ]
+        import cma
+
+        from gaitsam.study import connect, evaluate_on_cluster
+
+        trials = _truth_free(trials)
         st = self.settings
-        base = self._base_dict()
-        own_pool = self.executor is None
-        pool = ProcessPoolExecutor(max_workers=self.max_workers) if own_pool else self.executor
+        free = np.arange(13) if st.free is None else np.array([V_NAMES.index(n) for n in st.free])
+        lo, hi = np.log10(st.lower[free]), np.log10(st.upper[free])
+        x_start = np.log10(st.start)
+        own = self.client is None
+        client = connect(self.scheduler, n_workers=self.n_workers) if own else self.client
         wall = time.perf_counter()
         self.history_: list[dict] = []
+        self.generations_: list[dict] = []
         try:
-            x = np.log10(st.start)
-            lo, hi = np.log10(st.lower), np.log10(st.upper)
-            first = evaluate_candidate(base, 10.0**x, trials, math.inf)
-            self._record(first, 0)
-            f = first.cost
-            step = st.initial_step_log10
-            iteration, stale = 0, 0
-            self.stop_reason_ = "min_step"
-            while step >= st.min_step_log10:
-                iteration += 1
-                if len(self.history_) >= st.max_evaluations:
-                    self.stop_reason_ = "max_evaluations"
-                    break
-                if st.max_seconds is not None and time.perf_counter() - wall > st.max_seconds:
-                    self.stop_reason_ = "max_seconds"
-                    break
-                polls = []
-                axes = range(13) if st.free is None else [V_NAMES.index(n) for n in st.free]
-                for i in axes:
-                    for sign in (1.0, -1.0):
-                        y = x.copy()
-                        y[i] = np.clip(y[i] + sign * step, lo[i], hi[i])
-                        if not np.allclose(y, x) and not any(np.allclose(y, p) for p in polls):
-                            polls.append(y)
-                futures = [pool.submit(evaluate_candidate, base, 10.0**y, trials, f) for y in polls]
-                results = [fu.result() for fu in futures]
+            shared = client.scatter(trials, broadcast=True)
+            options = {
+                "bounds": [lo.tolist(), hi.tolist()],
+                "tolx": st.tol_x_log10,
+                "tolfunrel": st.tol_rel_cost,
+                "tolfun": 0.0,
+                "tolfunhist": 0.0,
+                "maxfevals": st.max_evaluations,
+                "seed": st.seed,
+                "verbose": -9,
+            }
+            if st.population is not None:
+                options["popsize"] = st.population
+            es = cma.CMAEvolutionStrategy(x_start[free].tolist(), st.initial_step_log10, options)
+            best = (math.inf, 10.0**x_start)
+            while not es.stop():
+                X = es.ask()
+                vectors = []
+                for x in X:
+                    full = x_start.copy()
+                    full[free] = x
+                    vectors.append(10.0**full)
+                abort = st.abort_factor * best[0]
+                items = [(self._base_dict(), v, shared, st.skip_s, abort) for v in vectors]
+                results = evaluate_on_cluster(evaluate_candidate, items, client=client)
+                finite = [r.cost for r in results if r.complete]
+                if finite and min(finite) < best[0]:
+                    r = min((r for r in results if r.complete), key=lambda r: r.cost)
+                    best = (r.cost, r.vector)
+                ceiling = max([r.cost for r in results if np.isfinite(r.cost)] + [best[0]])
+                costs = [r.cost if np.isfinite(r.cost) else DIVERGED_PENALTY * ceiling for r in results]
+                es.tell(X, costs)
                 for r in results:
-                    self._record(r, iteration)
-                best = min(results, key=lambda r: r.cost) if results else None
-                if best is not None and best.complete and best.cost < f:
-                    improvement = (f - best.cost) / f if np.isfinite(f) and f > 0 else 1.0
-                    x, f = np.log10(best.vector), best.cost
-                    stale = stale + 1 if improvement < st.rel_tol else 0
-                    if stale >= st.patience:
-                        self.stop_reason_ = "no_improvement"
-                        break
-                else:
-                    step *= 0.5
+                    self._record(r, len(self.generations_))
+                self.generations_.append(
+                    {
+                        "generation": len(self.generations_),
+                        "best_cost": float(min(costs)),
+                        "median_cost": float(np.median(costs)),
+                        "best_so_far": float(best[0]),
+                        "sigma_log10": float(es.sigma),
+                        "seconds": time.perf_counter() - wall,
+                    }
+                )
+            stop = es.stop()
         finally:
-            if own_pool:
-                pool.shutdown()
-        self.best_vector_ = 10.0**x
-        self.best_cost_ = f
+            if own:
+                cluster = getattr(client, "cluster", None)
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+        self.stop_reason_ = ", ".join(sorted(stop))
+        self.converged_ = "maxfevals" not in stop
+        self.best_cost_, self.best_vector_ = float(best[0]), np.asarray(best[1], dtype=float)
         self.config_ = self.base_config.with_vector(self.best_vector_)
         self.n_evaluations_ = len(self.history_)
         self.seconds_ = time.perf_counter() - wall
         return self
 
-    def _record(self, r: CandidateResult, iteration: int) -> None:
+    def _record(self, r: CandidateResult, generation: int) -> None:
         self.history_.append(
             {
-                "iteration": iteration,
+                "generation": generation,
                 "vector": r.vector.tolist(),
                 "cost": r.cost,
                 "complete": r.complete,
                 "diverged": r.diverged,
                 "seconds": r.seconds,
+                "cpu_seconds": r.cpu_seconds,
             }
         )
+
+
+def _truth_free(trials: list) -> list[tuple[Session, np.ndarray, np.ndarray]]:
+    if not trials:
+        raise ValueError("tune() needs at least one (session, t_ref, q_ref) trial")
+    out = []
+    for i, (s, t, q) in enumerate(trials):
+        t, q = np.asarray(t, dtype=float), np.asarray(q, dtype=float)
+        if q.shape != (t.size, N_DOF):
+            raise ValueError(f"trial {i}: q_ref must be (len(t_ref), 18), got {q.shape}")
+        session = Session(
+            imu=s.imu,
+            markers=s.markers,
+            subject=s.subject,
+            metadata=s.metadata,
+            cameras=s.cameras,
+            imu_to_camera_offset=s.imu_to_camera_offset,
+        )
+        out.append((session, t, q))
+    return out
