@@ -82,6 +82,27 @@ def test_kinematics_grid_writes_png_and_svg(two_runs, session_folder, tmp_path):
     assert kinematics_grid(two_runs["B"].trajectory, session.subject, None) is None
 
 
+def test_kinematics_axes_follow_the_curves_and_bands_are_claimed_only_when_drawn(two_runs, session_folder):
+    """A filter's 1σ of hundreds of degrees (EKF-CA with V_opt) must not set the axes, and a
+    method without covariance must not be captioned with bands it does not have."""
+    from dataclasses import replace
+
+    session = Session.load(session_folder)
+    traj = two_runs["B"].trajectory
+    plain = kinematics_grid(traj, session.subject, two_runs["B"].events)
+    assert plain.gaitsam_bands == {"drawn": True, "clipped": False} and "±2σ" in plain.texts[0].get_text()
+    wide = kinematics_grid(replace(traj, q_cov=traj.q_cov * 1e4), session.subject, two_runs["B"].events)  # σ = 100°
+    assert wide.gaitsam_bands == {"drawn": True, "clipped": True} and "clipped" in wide.texts[0].get_text()
+    knee = next(ax for ax in wide.axes if ax.get_title() == "Knee flexion")
+    lo, hi = knee.get_ylim()
+    knee_ref = next(ax for ax in plain.axes if ax.get_title() == "Knee flexion").get_ylim()
+    assert lo >= knee_ref[0] - 60.0 and hi <= knee_ref[1] + 60.0  # at most half the curves' range more
+    assert hi - lo <= 2.0 * (knee_ref[1] - knee_ref[0]) < 200.0  # the curves and the normal band, not ±200°
+    bare = kinematics_grid(replace(traj, q_cov=None), session.subject, two_runs["B"].events)
+    assert bare.gaitsam_bands == {"drawn": False, "clipped": False}
+    assert "±2σ" not in bare.texts[0].get_text() and "band" not in bare.texts[0].get_text()
+
+
 def test_marker_visibility_counts_seen_frames(two_runs, session_folder):
     session = Session.load(session_folder)
     obs = session.markers

@@ -434,6 +434,25 @@ def cycle_curves(trajectory: Any, subject: Any, events: dict) -> dict:
     return out
 
 
+def _curve_limits(values: list[np.ndarray], bands: list[np.ndarray], pad: float = 0.08) -> tuple[float, float]:
+    """y-limits that hold ``values`` (curves and the normal band), padded by ``pad`` of their
+    range, and the uncertainty ``bands`` up to half that range beyond them."""
+
+    def extent(arrays):
+        v = np.concatenate([np.ravel(x) for x in arrays]) if arrays else np.zeros(0)
+        v = v[np.isfinite(v)]
+        return (float(v.min()), float(v.max())) if v.size else None
+
+    held = extent(values) or (-1.0, 1.0)
+    span = max(held[1] - held[0], 1.0)
+    lo, hi = held[0] - pad * span, held[1] + pad * span
+    band = extent(bands)
+    if band is not None:
+        lo = min(lo, max(band[0], held[0] - 0.5 * span))
+        hi = max(hi, min(band[1], held[1] + 0.5 * span))
+    return lo, hi
+
+
 def kinematics_grid(trajectory: Any, subject: Any, events: dict | None, *, title: str = "") -> Figure | None:
     """The clinical kinematics grid over 0–100 % of the gait cycle.
 
@@ -441,6 +460,12 @@ def kinematics_grid(trajectory: Any, subject: Any, events: dict | None, *, title
     ±2σ band of the estimator's marginal covariance around the mean (where the
     estimator gives one), the Schwartz et al. 2008 normative mean ± 1 SD in grey
     (free speed), and the mean toe-off of each side as a vertical line.
+
+    Each panel's y-axis holds the curves and the normal band (the 1st–99th percentile
+    of the single strides, so that one wild stride does not flatten the others), and
+    the ±2σ bands up to half that range beyond them; a wider band is clipped, and the
+    title says so.  The title mentions
+    the bands only when the figure draws one.
     """
     if not events or not any(events.get("strides", {}).values()):
         return None
@@ -450,18 +475,15 @@ def kinematics_grid(trajectory: Any, subject: Any, events: dict | None, *, title
     normative = _normative()
     pct = np.linspace(0.0, 100.0, 101)
     fig, axes = plt.subplots(3, 3, figsize=(10.5, 8.0), sharex=True)
+    drew_band, clipped = False, False
     for ax, (var, label) in zip(axes.flat, GRID_PANELS):
+        held: list[np.ndarray] = []  # what the axis must show
+        bands: list[np.ndarray] = []
         if normative is not None:
             x = np.linspace(0.0, 100.0, normative.mean[var].size)
-            ax.fill_between(
-                x,
-                normative.mean[var] - normative.sd[var],
-                normative.mean[var] + normative.sd[var],
-                color=NORMATIVE_COLOUR,
-                alpha=0.6,
-                lw=0,
-                label=f"normal ({normative.name})",
-            )
+            low, high = normative.mean[var] - normative.sd[var], normative.mean[var] + normative.sd[var]
+            ax.fill_between(x, low, high, color=NORMATIVE_COLOUR, alpha=0.6, lw=0, label=f"normal ({normative.name})")
+            held += [low, high]
         for side in ("l", "r"):
             if side not in data:
                 continue
@@ -472,11 +494,18 @@ def kinematics_grid(trajectory: Any, subject: Any, events: dict | None, *, title
                 ax.plot(pct, c[k], color=colour, lw=0.4, alpha=0.35, rasterized=True)
             mean = c.mean(axis=0)
             ax.plot(pct, mean, color=colour, lw=1.6, label=f"{SIDE_NAMES[side]} (n = {d['n']})")
+            held += [mean, np.percentile(c, [1, 99], axis=0)]
             if d["sigma"] is not None and var in d["sigma"]:
                 s = d["sigma"][var].mean(axis=0)
                 ax.fill_between(pct, mean - 2 * s, mean + 2 * s, color=colour, alpha=0.2, lw=0, label=f"±2σ {side}")
+                bands += [mean - 2 * s, mean + 2 * s]
+                drew_band = True
             if d["toe_off_percent"]:
                 ax.axvline(np.mean(d["toe_off_percent"]), color=colour, ls="--", lw=0.9)
+        lo, hi = _curve_limits(held, bands)
+        ax.set_ylim(lo, hi)
+        if bands and (min(np.min(b) for b in bands) < lo or max(np.max(b) for b in bands) > hi):
+            clipped = True
         ax.set_title(label, fontsize=9)
         ax.set_xlim(0, 100)
         ax.tick_params(labelsize=7)
@@ -486,13 +515,11 @@ def kinematics_grid(trajectory: Any, subject: Any, events: dict | None, *, title
     for ax in axes[:, 0]:
         ax.set_ylabel("deg", fontsize=8)
     handles, labels = axes[1, 0].get_legend_handles_labels()
-    _title_and_legend(
-        fig,
-        (title or f"Kinematics, {trajectory.method}") + " — dashed: toe-off; bands: ±2σ from the covariance",
-        handles,
-        labels,
-        min(6, len(labels)),
-    )
+    note = " — dashed: toe-off"
+    if drew_band:
+        note += "; bands: ±2σ from the covariance" + (" (clipped where wider than the curves)" if clipped else "")
+    _title_and_legend(fig, (title or f"Kinematics, {trajectory.method}") + note, handles, labels, min(6, len(labels)))
+    fig.gaitsam_bands = {"drawn": drew_band, "clipped": clipped}
     return fig
 
 

@@ -184,11 +184,15 @@ def _figures_for_session(
     if subject is not None:
         parts.append("<h2 id='kinematics'>Clinical kinematics over the gait cycle</h2>")
         for label, res in results.items():
+            fig = F.kinematics_grid(res.trajectory, subject, res.events, title=f"Kinematics, {label}")
+            bands = getattr(fig, "gaitsam_bands", {})
+            shaded = "; shaded: ±2σ from the estimator's covariance" if bands.get("drawn") else ""
+            shaded += " (clipped where wider than the curves)" if bands.get("clipped") else ""
             emit(
-                F.kinematics_grid(res.trajectory, subject, res.events, title=f"Kinematics, {label}"),
+                fig,
                 f"kinematics_grid_{label}",
                 f"{label}: clinical kinematics (left red, right blue; grey: Schwartz 2008 normal ±1 SD; "
-                "dashed: toe-off; shaded: ±2σ from the estimator's covariance).",
+                f"dashed: toe-off{shaded}).",
             )
     trajectories = {label: res.trajectory for label, res in results.items()}
     parts.append("<h2>Joint coordinates against the reference</h2>")
