@@ -7,7 +7,8 @@
 Pairs already complete with the same inputs are skipped, so running the same
 command again after a stop resumes where it stopped.  A failing pair is recorded
 (``results/<session>/<label>.error.json``) and the study goes on; the exit code is 1
-when any pair failed.
+when any pair failed or was flagged (its estimate failed the output checks: it is
+written and in the tables, with a note, but not certified).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from gaitsam.progress import Progress
     from gaitsam.study import load_study, run_study
     from gaitsam.study.runner import plan_pairs, plan_sessions, study_output
     from gaitsam.study.tables import write_study_tables
@@ -61,6 +63,16 @@ def main(args: argparse.Namespace) -> int:
             failed = []
         else:
             say(f"output: {spec.output}")
+            counter: dict = {}
+
+            def pair_done(result, outcome) -> None:
+                # Pairs to run = all pairs less those already complete; N/M and time left per finished pair.
+                if "bar" not in counter:
+                    total = len(outcome.pairs) - len(outcome.skipped)
+                    counter["bar"] = Progress(f"[{spec.name}] pairs", total=total, interval_s=0.0)
+                if not args.quiet:
+                    counter["bar"].advance(detail=f"{result['status']} {result['pair']}")
+
             try:
                 outcome = run_study(
                     spec,
@@ -69,6 +81,7 @@ def main(args: argparse.Namespace) -> int:
                     processes=not args.threads,
                     progress=say,
                     fresh=args.fresh,
+                    on_pair_done=pair_done,
                 )
             except KeyboardInterrupt:
                 print(
@@ -77,13 +90,19 @@ def main(args: argparse.Namespace) -> int:
                 )
                 return 130
             tables = outcome.tables
-            failed = outcome.failed
+            failed = outcome.failed + list(outcome.flagged)
             say(
                 f"{len(outcome.done)} run, {len(outcome.skipped)} skipped, {len(outcome.failed)} failed "
-                f"in {outcome.wall_time_s:.1f} s"
+                f"in {outcome.wall_time_s:.1f} s" + (f"; {len(outcome.flagged)} flagged" if outcome.flagged else "")
             )
-            for key in failed:
+            for key in outcome.failed:
                 print(f"  failed: {key}: {outcome.errors[key]}", file=sys.stderr)
+            for key, reasons in outcome.flagged.items():
+                # Written and in the tables (its errors against the truth are real), but not certified.
+                print(
+                    f"  FLAGGED: {key}: {reasons[0]}" + (f" (+{len(reasons) - 1} more)" if len(reasons) > 1 else ""),
+                    file=sys.stderr,
+                )
         if not args.no_report:
             from gaitsam.report import study_report
 

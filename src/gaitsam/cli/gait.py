@@ -1,6 +1,6 @@
 """``gaitsam gait``, ``gaitsam gdi-basis`` and ``gaitsam gdi``: clinical gait outputs.
 
-- ``gaitsam gait TRAJECTORY|C3D|MOT --out DIR`` detects gait events (Zeni 2008),
+- ``gaitsam gait TRAJECTORY|C3D|TRC|MOT --out DIR`` detects gait events (Zeni 2008),
   measures strides and spatio-temporal parameters, and scores the GDI and GPS.
 - ``gaitsam gdi-basis CONTROLS --out FILE`` builds a GDI feature basis from a table
   of control strides.
@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="gait events, strides, spatio-temporal parameters, GDI and GPS of a trial",
         description="Gait events (Zeni 2008), strides, spatio-temporal parameters, GDI and GPS of one trial.",
     )
-    gait.add_argument("input", help="trajectory (.npz from `gaitsam run`), OpenSim .mot, or .c3d marker file")
+    gait.add_argument("input", help="trajectory (.npz from `gaitsam run`), OpenSim .mot, or a .c3d / .trc marker file")
     gait.add_argument("--out", required=True, help="output folder (written atomically)")
     add_overwrite_argument(gait, "the output folder of an earlier `gaitsam gait`")
     gait.add_argument("--belt-speed", type=float, default=None, help="treadmill belt speed (m/s); estimated if absent")
@@ -63,7 +63,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="score strides with the Gait Deviation Index",
         description="Gait Deviation Index of every stride of a stride table.",
     )
-    gdi.add_argument("strides", help="stride table (CSV)")
+    gdi.add_argument(
+        "strides",
+        help="stride table of joint angles (CSV, e.g. `gait`'s kinematics.csv), or the strides.csv of a `run` results folder",
+    )
     gdi.add_argument("--basis", default=None, help="GDI basis JSON (default: shipped Fukuchi 2018 controls)")
     gdi.add_argument(
         "--leave-one-subject-out",
@@ -92,11 +95,15 @@ def run_gait(args: argparse.Namespace) -> int:
     common = dict(session=path.stem, belt_speed=args.belt_speed, basis=basis, normative=normative)
     if suffix == ".c3d":
         result = analyse_markers(read_c3d_markers(path), detector_options=options, **common)
+    elif suffix == ".trc":
+        result = analyse_markers(read_trc_markers(path), detector_options=options, **common)
     elif suffix in (".mot", ".npz"):
         t, q = _read_coordinates(path)
         result = analyse_coordinates(t, q, model=_model(args.subject), detector_options=options, **common)
     else:
-        raise CliError(f"{path}: unknown input type {suffix!r}; give a trajectory .npz, an OpenSim .mot or a .c3d")
+        raise CliError(
+            f"{path}: unknown input type {suffix!r}; give a trajectory .npz, an OpenSim .mot, a .c3d or a .trc"
+        )
     out = write_analysis(result, args.out)
     n = {s: len(v) for s, v in result.events.strides.items()}
     print(f"{path.name}: {n.get('r', 0)} right and {n.get('l', 0)} left strides -> {out}")
@@ -105,6 +112,18 @@ def run_gait(args: argparse.Namespace) -> int:
     for note in result.notes:
         print(f"  note: {note}")
     return 0
+
+
+def read_trc_markers(path: Path):
+    """A TRC file as the marker trial the gait analysis takes (no stored events; the lab's
+    vertical found from the data, as for C3D)."""
+    from gaitsam.gait.markers import MarkerTrial, vertical_axis
+    from gaitsam.io.trc import read_trc
+
+    data = read_trc(path)
+    trial = MarkerTrial(t=data.time, markers=dict(data.markers), up_axis=1, events=[], source=str(path))
+    trial.up_axis = vertical_axis(trial)
+    return trial
 
 
 def _read_coordinates(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -144,13 +163,71 @@ def run_gdi_basis(args: argparse.Namespace) -> int:
     return 0
 
 
+RUN_STRIDES_COLUMNS = ("side", "index", "heel_strike_s", "next_heel_strike_s")
+"""The first columns of the spatio-temporal ``strides.csv`` that ``gaitsam run`` writes."""
+
+
+def _is_run_strides(path: Path) -> bool:
+    try:
+        with path.open(encoding="utf-8-sig") as f:
+            header = f.readline().strip().split(",")
+    except OSError:
+        return False
+    return tuple(header[: len(RUN_STRIDES_COLUMNS)]) == RUN_STRIDES_COLUMNS
+
+
+def _run_strides_kinematics(path: Path) -> list:
+    """The GDI variables of the strides of a ``gaitsam run`` results folder.
+
+    Its ``strides.csv`` holds times and lengths only; the joint-angle curves come from
+    the ``trajectory.npz`` and ``events.json`` beside it, with the session's subject for
+    the foot progression angle.
+    """
+    from types import SimpleNamespace
+
+    from gaitsam.model import LowerLimbModel
+    from gaitsam.results import ResultsError, RunResults, stride_kinematics
+
+    folder = path.resolve().parent
+    try:
+        res = RunResults.load(folder)
+    except (ResultsError, FileNotFoundError) as e:
+        raise CliError(
+            f"{path}: this is the spatio-temporal strides.csv of `gaitsam run` (times and lengths, no joint angles), "
+            f"and its results folder cannot be read ({e}); pass a stride table of joint angles instead: "
+            "`gaitsam gait RESULTS/trajectory.npz --out DIR` writes DIR/kinematics.csv"
+        ) from None
+    if res.events is None:
+        raise CliError(f"{folder}: no events.json in this results folder, so its strides have no cycles to score")
+    from gaitsam.cli.view import find_session
+
+    session = find_session(res, None)
+    subject = session.subject if session is not None else None
+    if subject is None:
+        print(f"gaitsam gdi: the session of {folder} was not found; the default subject gives the foot progression")
+    model = LowerLimbModel(subject)
+    q = res.trajectory.q
+    points = {name: model.point_positions_batch(q, name) for name in ("sacrum", "heel_r", "heel_l")}
+    toes = {side: model.point_positions_batch(q, f"toe_{side}") for side in ("r", "l")}
+    events = SimpleNamespace(
+        strides={s: [tuple(p) for p in v] for s, v in res.events["strides"].items()},
+        overground=bool(res.events.get("overground", False)),
+    )
+    name = res.provenance.get("inputs", {}).get("session_name") or folder.parent.name
+    strides = stride_kinematics(res.trajectory, events, points, toes, name)
+    if not strides:
+        raise CliError(f"{path}: the results folder has no accepted strides to score")
+    return strides
+
+
 def run_gdi(args: argparse.Namespace) -> int:
     from gaitsam.gait.gdi import GdiBasis, leave_one_subject_out_gdi
     from gaitsam.gait.stride_table import read_stride_table
     from gaitsam.io.atomic import atomic_write_text
 
     check_new_file(args.out, overwrite=args.overwrite)
-    strides = read_stride_table(args.strides)
+    path = Path(args.strides)
+    strides = _run_strides_kinematics(path) if _is_run_strides(path) else read_stride_table(path)
     if args.leave_one_subject_out:
         scores = leave_one_subject_out_gdi(strides)
     else:
