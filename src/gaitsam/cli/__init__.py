@@ -22,6 +22,8 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "model",
     "simulate",
     "run",
+    "live",
+    "replay",
     "compare",
     "report",
     "gait",

@@ -88,4 +88,12 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"  {len(session.markers)} marker observations from {len(session.cameras)} cameras; truth in {args.out / 'truth'}"
     )
+    if args.video:
+        from gaitsam.sim.video import write_session_videos
+
+        sensors = session.truth.sensors
+        n_frames = sum(sensors[f"camera__{name}__t_recorded"].size for name in session.cameras)
+        print(f"  rendering {n_frames} video frames ...", flush=True)
+        videos = write_session_videos(simulator, session, args.out)
+        print(f"  videos in {videos} (one per camera, with timestamp sidecars and camera files)")
     return 0

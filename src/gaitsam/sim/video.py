@@ -9,11 +9,16 @@ files (true intrinsics, calibrated extrinsics, as the session uses them) and the
 subject file, which doubles as the bracelet map (``gaitsam.vision.detect.BraceletMap``).
 
 The vision pipeline run on these videos can then be compared with the session's
-marker rows and with the truth (``truth/sensors.npz``).
+marker rows and with the truth (``truth/sensors.npz``).  ``gaitsam simulate --video``
+writes them into the session folder's ``videos/`` (:func:`write_session_videos`), where
+``gaitsam replay`` finds them.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +29,10 @@ from gaitsam.sim.sensors import marker_poses, unit_poses
 from gaitsam.sim.simulate import Simulator
 from gaitsam.vision.camera import Camera
 from gaitsam.vision.render import VideoWriter, render_markers
+
+VIDEOS_FOLDER = "videos"
+"""Where a simulated session keeps its rendered videos, inside the session folder."""
+BRACELETS_FILE = "bracelets_subject.toml"
 
 
 def render_videos(
@@ -89,5 +98,31 @@ def render_videos(
             w_T_camera=session.cameras.get(name),
         ).save(folder / f"{name}.yml")
         out[name] = path
-    session.subject.save(folder / "bracelets_subject.toml")
+    session.subject.save(folder / BRACELETS_FILE)
     return out
+
+
+def write_session_videos(simulator: Simulator, session: Session, session_folder: str | Path, **kwargs) -> Path:
+    """Render the videos of a saved session into ``<session_folder>/videos``, all or nothing.
+
+    The videos, their timestamp sidecars and the camera files are rendered into a
+    hidden sibling folder and renamed into place when every camera is done, so an
+    interrupted render leaves no ``videos/`` folder that looks complete.  An existing
+    ``videos/`` is replaced only once the new one is complete.  ``kwargs`` go to
+    :func:`render_videos`.  Returns the ``videos/`` folder.
+    """
+    target = Path(session_folder) / VIDEOS_FOLDER
+    tmp = Path(tempfile.mkdtemp(prefix=f".{VIDEOS_FOLDER}.", suffix=".partial", dir=Path(session_folder)))
+    try:
+        render_videos(simulator, session, tmp, **kwargs)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if target.exists():
+        old = target.with_name(f".{VIDEOS_FOLDER}.old-{os.getpid()}")
+        os.replace(target, old)
+        os.replace(tmp, target)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, target)
+    return target

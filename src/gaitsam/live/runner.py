@@ -1,0 +1,600 @@
+"""``gaitsam live``: the live loop, from the IMU streams and the cameras to published joint angles.
+
+One process runs the loop; each camera has its detection worker
+(:mod:`gaitsam.live.capture`), and one thread per IMU stream waits on its LSL inlet.
+Everything they deliver goes through one event queue to the loop, which
+
+1. appends the raw measurements to the session folder (:class:`SessionRecorder`),
+2. puts them back in time order (:class:`MeasurementSequencer`),
+3. feeds them to the online estimator (:class:`LiveEstimator`),
+4. publishes each estimate on LSL (:class:`EstimateOutlet`) and to the browser view,
+5. prints the hip and knee angles about once a second.
+
+The latency of an estimate is measured from its frame's capture time to the moment
+it is pushed to the outlet, both on the LSL clock, and split into its stages (frame
+delivery, decoding, detection, waiting for order, estimation).  The run's counts and
+timings go to ``live.json`` in the session folder.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import multiprocessing as mp
+import os
+import queue as queue_module
+import signal
+import sys
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gaitsam import __version__
+from gaitsam.live.config import LabConfig, load_cameras, session_header
+from gaitsam.session import CameraFrame, ImuSample
+
+SHOWN = (
+    ("hip_flexion_r", "hip flex R"),
+    ("knee_angle_r", "knee flex R"),
+    ("hip_flexion_l", "hip flex L"),
+    ("knee_angle_l", "knee flex L"),
+)
+"""What is printed once a second, in clinical signs (knee flexion positive)."""
+LIVE_JSON_INTERVAL_S = 5.0
+SOURCES_ENDED_SILENCE_S = 1.0
+"""Once every camera source has ended, IMU streams silent this long (s) end the session."""
+
+
+class LiveError(RuntimeError):
+    """The live session cannot start or go on (a stream or camera is missing, a worker failed)."""
+
+
+def percentiles_ms(values_s) -> dict:
+    """Median, p95, p99 and max of durations given in seconds, in milliseconds."""
+    x = np.asarray(values_s, dtype=float) * 1e3
+    if x.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(x.size),
+        "median_ms": float(np.median(x)),
+        "p95_ms": float(np.percentile(x, 95)),
+        "p99_ms": float(np.percentile(x, 99)),
+        "max_ms": float(x.max()),
+    }
+
+
+@dataclass
+class LatencyLog:
+    """Per published estimate: the capture-to-publish latency and its stages (s)."""
+
+    total: list[float] = field(default_factory=list)
+    stages: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    t: list[float] = field(default_factory=list)
+
+    def add(self, t: float, total: float, stages: dict[str, float]) -> None:
+        self.t.append(t)
+        self.total.append(total)
+        for name, value in stages.items():
+            self.stages[name].append(value)
+
+    def summary(self) -> dict:
+        return {
+            "capture_to_publish": percentiles_ms(self.total),
+            "stages": {name: percentiles_ms(v) for name, v in self.stages.items()},
+        }
+
+
+class LiveRun:
+    """One live session (module docstring).
+
+    Parameters
+    ----------
+    lab : LabConfig
+    duration_s : float, optional
+        Stop after this many seconds of session time (default: until Ctrl-C or until
+        every source has ended).
+    out : text stream
+        Where the angles and messages are printed.
+    quiet : bool
+        Print only the start, warnings and the final summary.
+
+    Attributes (after :meth:`run`)
+    -------------------------------
+    summary_ : dict
+        What ``live.json`` holds.
+    trajectory_ : Trajectory
+        The estimator's trajectory (``finish()``).
+    """
+
+    def __init__(self, lab: LabConfig, *, duration_s: float | None = None, out=None, quiet: bool = False) -> None:
+        self.lab = lab
+        self.duration_s = duration_s
+        self.out = out or sys.stdout
+        self.quiet = quiet
+        self._stop = threading.Event()
+        self.stop_reason = ""
+
+    def say(self, message: str, *, always: bool = False) -> None:
+        if always or not self.quiet:
+            print(message, file=self.out, flush=True)
+
+    def request_stop(self, reason: str) -> None:
+        if not self._stop.is_set():
+            self.stop_reason = reason
+            self._stop.set()
+
+    # ------------------------------------------------------------------ setup
+    def run(self) -> dict:
+        """Run until stopped; returns the summary (also written to ``live.json``)."""
+        from gaitsam.live import lsl
+        from gaitsam.live.estimation import LiveEstimator
+        from gaitsam.live.recorder import SessionRecorder
+        from gaitsam.live.sequencer import MeasurementSequencer
+        from gaitsam.vision.detect import BraceletMap
+
+        lab = self.lab
+        lsl.configure(lab.lsl_api_config)
+        cameras = load_cameras(lab)
+        header = session_header(lab, cameras)
+        if not header.imu:
+            raise LiveError(f"{lab.path}: no IMU stream of a unit the subject knows")
+        estimator = LiveEstimator(lab.method, lab.method_config, lab.method_overrides, header)
+        bracelets = BraceletMap.from_subject(header.subject, dictionary=lab.detection.dictionary)
+        if lab.session_folder.exists():
+            raise LiveError(f"{lab.session_folder} exists; a live session is written into a new folder")
+
+        self.say(f"gaitsam live: {lab.method}; waiting for {len(lab.imu)} IMU stream(s) and {len(cameras)} camera(s)")
+        inlets = {u: lsl.ImuInlet(lab.imu[u], timeout=lab.resolve_timeout_s) for u in header.imu}
+        lsl_t0 = lsl.local_clock()
+        events: queue_module.Queue = queue_module.Queue()
+        workers = _CameraWorkers(lab, cameras, bracelets, lsl_t0, events)
+        threads: list[threading.Thread] = []
+        recorder = None
+        try:
+            workers.start()
+            workers.wait_ready(lab.resolve_timeout_s + 30.0, self._stop)
+            for unit, inlet in inlets.items():
+                thread = threading.Thread(target=_pull_imu, args=(unit, inlet, events, self._stop), daemon=True)
+                thread.start()
+                threads.append(thread)
+            created = _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat()
+            self._metadata = {
+                "created": created,
+                "gaitsam_version": __version__,
+                "recorded_live": True,
+                "live_state": "recording",
+                "lsl_t0": lsl_t0,
+                "method": lab.method,
+                "lab_config": str(lab.path.resolve()),
+                "imu_sources": {u: inlet.source_id for u, inlet in inlets.items()},
+                "camera_sources": {n: str(c.source) for n, c in lab.cameras.items()},
+            }
+            recorder = SessionRecorder(
+                lab.session_folder,
+                header,
+                flush_interval_s=lab.timing.flush_interval_s,
+                fsync_interval_s=lab.timing.fsync_interval_s,
+            )
+            sequencer = MeasurementSequencer(
+                list(header.imu),
+                list(cameras),
+                imu_rate_hz={u: inlet.nominal_rate or 100.0 for u, inlet in inlets.items()},
+                camera_rate_hz={n: workers.fps.get(n) or 60.0 for n in cameras},
+                reorder_guard_s=lab.timing.reorder_guard_s,
+                imu_wait_s=lab.timing.imu_wait_s,
+                frame_wait_s=lab.timing.frame_wait_s,
+            )
+            rate = sum(workers.fps.get(n) or 60.0 for n in cameras) or 60.0
+            outlets = (
+                lsl.EstimateOutlet(f"{lab.outlet_name}_coordinates", lab.method, rate, smoothed=False),
+                lsl.EstimateOutlet(f"{lab.outlet_name}_coordinates_smoothed", lab.method, rate, smoothed=True),
+            )
+            view = self._start_view(header.subject)
+            self.say(f"recording to {lab.session_folder}; publishing {lab.outlet_name}_coordinates (Ctrl-C stops)")
+            loop = _Loop(self, lsl_t0, events, workers, recorder, sequencer, estimator, outlets, view)
+            self._install_signal_handlers()
+            loop.run()
+            summary = loop.finish()
+        finally:
+            self._stop.set()
+            workers.stop()
+            for thread in threads:
+                thread.join(timeout=1.0)
+            for inlet in inlets.values():
+                inlet.close()
+            if recorder is not None and not recorder.closed:
+                # An error stopped the loop: keep what was recorded.
+                recorder.close({**getattr(self, "_metadata", {}), "live_state": "failed"}, {"stopped": "error"})
+        self.summary_ = summary
+        return summary
+
+    def _start_view(self, subject):
+        d = self.lab.display
+        if not d.view:
+            return None
+        from gaitsam.live.view import LiveView
+
+        view = LiveView(subject, history_s=d.view_history_s, rate_hz=d.view_rate_hz)
+        view.serve(d.view_address, d.view_port)
+        self.say(f"live view: {view.url}")
+        return view
+
+    def _install_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def handler(signum, _frame):
+            self.request_stop("Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+
+# ============================================================================ inputs
+def _pull_imu(unit, inlet, events, stop) -> None:
+    """One IMU stream's thread: chunks of samples onto the event queue, until stopped."""
+    from gaitsam.live.lsl import lost_error
+
+    try:
+        while not stop.is_set():
+            stamps, values = inlet.pull(timeout=0.1)
+            if stamps.size:
+                events.put(("imu", unit, stamps, values))
+    except lost_error():
+        events.put(("imu_lost", unit))
+    except Exception as e:  # the loop must hear of it
+        events.put(("imu_error", unit, f"{type(e).__name__}: {e}"))
+
+
+class _CameraWorkers:
+    """The detection workers of every camera, and the thread that forwards their messages."""
+
+    def __init__(self, lab: LabConfig, cameras: dict, bracelets, lsl_t0: float, events) -> None:
+        from gaitsam.live.capture import CameraWorkerSpec
+
+        self.lab = lab
+        self.events = events
+        self.specs = [
+            CameraWorkerSpec(
+                config=lab.cameras[name],
+                camera=camera,
+                bracelets=bracelets,
+                detection=lab.detection,
+                lsl_t0=lsl_t0,
+                max_frame_age_s=lab.timing.max_frame_age_s,
+                resolve_timeout_s=lab.resolve_timeout_s,
+            )
+            for name, camera in cameras.items()
+        ]
+        self.fps: dict[str, float | None] = {}
+        self.ended: dict[str, dict] = {}
+        self._workers: list = []
+        self._forwarder = None
+        self._ready: set[str] = set()
+        self._early: list = []
+
+    def start(self) -> None:
+        from gaitsam.live.capture import camera_worker
+
+        if self.lab.detection.processes:
+            context = mp.get_context("spawn")
+            self.queue = context.Queue()
+            self.stop_event = context.Event()
+            for spec in self.specs:
+                process = context.Process(
+                    target=camera_worker,
+                    args=(spec, self.queue, self.stop_event),
+                    name=f"gaitsam-camera-{spec.config.name}",
+                )
+                process.daemon = True
+                process.start()
+                self._workers.append(process)
+            self._forward_stop = threading.Event()
+            self._forwarder = threading.Thread(target=self._forward, daemon=True)
+            self._forwarder.start()
+        else:
+            self.queue = self.events
+            self.stop_event = threading.Event()
+            for spec in self.specs:
+                thread = threading.Thread(target=camera_worker, args=(spec, self.events, self.stop_event), daemon=True)
+                thread.start()
+                self._workers.append(thread)
+
+    def _forward(self) -> None:
+        while not self._forward_stop.is_set():
+            try:
+                message = self.queue.get(timeout=0.1)
+            except queue_module.Empty:
+                continue
+            except (EOFError, OSError):
+                return
+            self.events.put(message)
+
+    def wait_ready(self, timeout: float, stop) -> None:
+        """Until every worker has opened its source (its first frame); errors are raised."""
+        deadline = time.monotonic() + timeout
+        while len(self._ready) < len(self.specs):
+            if stop.is_set():
+                raise LiveError("stopped before every camera was ready")
+            if time.monotonic() > deadline:
+                missing = sorted({s.config.name for s in self.specs} - self._ready)
+                raise LiveError(f"camera(s) {missing} delivered no frame within {timeout:.0f} s")
+            try:
+                message = self.events.get(timeout=0.1)
+            except queue_module.Empty:
+                continue
+            if message[0] == "ready":
+                self._ready.add(message[1])
+                self.fps[message[1]] = message[2].get("fps")
+            elif message[0] == "error":
+                raise LiveError(f"camera {message[1]}: {message[2]}")
+            else:
+                self._early.append(message)
+        for message in self._early:
+            self.events.put(message)
+
+    @property
+    def all_ended(self) -> bool:
+        return len(self.ended) == len(self.specs)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        for worker in self._workers:
+            worker.join(timeout=3.0)
+            if hasattr(worker, "terminate") and worker.is_alive():
+                worker.terminate()
+                worker.join(timeout=1.0)
+        if self._forwarder is not None:
+            # Forward what the workers sent before they stopped, then stop forwarding.
+            time.sleep(0.1)
+            self._forward_stop.set()
+            self._forwarder.join(timeout=1.0)
+
+
+# ============================================================================ the loop
+class _Loop:
+    """The body of :meth:`LiveRun.run`, with its state."""
+
+    def __init__(self, run: LiveRun, lsl_t0, events, workers, recorder, sequencer, estimator, outlets, view) -> None:
+        from gaitsam.live import lsl
+
+        self.run_ = run
+        self.lsl = lsl
+        self.lsl_t0 = lsl_t0
+        self.events = events
+        self.workers = workers
+        self.recorder = recorder
+        self.sequencer = sequencer
+        self.estimator = estimator
+        self.outlets = outlets
+        self.view = view
+        self.latency = LatencyLog()
+        self.push_s: list[float] = []
+        self.frame_timing: dict[tuple[str, float], dict] = {}
+        self.n_filtered = 0
+        self.n_smoothed = 0
+        self.restarts = 0
+        self.imu_lost: set[str] = set()
+        self.errors: list[str] = []
+        self.next_print: float | None = None
+        self.last_estimate = None
+        self.wall0 = time.perf_counter()
+        self.cpu0 = time.process_time()
+        self.load_start = os.getloadavg()
+        self.first_t: float | None = None
+        self.last_t: float | None = None
+        self.last_imu_wall = time.monotonic()
+
+    def now(self) -> float:
+        return self.lsl.local_clock() - self.lsl_t0
+
+    def run(self) -> None:
+        run = self.run_
+        last_json = time.monotonic()
+        while not run._stop.is_set():
+            timeout = 0.002 if self.sequencer.held else 0.05
+            try:
+                self.handle(self.events.get(timeout=timeout))
+                while True:
+                    self.handle(self.events.get_nowait())
+            except queue_module.Empty:
+                pass
+            for item in self.sequencer.release(self.now()):
+                self.process(item)
+            self.recorder.tick(time.monotonic(), run._metadata)
+            if time.monotonic() - last_json > LIVE_JSON_INTERVAL_S and self.recorder.session_written:
+                self.recorder.write_live_json(self.summary(final=False))
+                last_json = time.monotonic()
+            if run.duration_s is not None and self.last_t is not None and self.first_t is not None:
+                if self.last_t - self.first_t >= run.duration_s:
+                    run.request_stop(f"duration {run.duration_s:g} s reached")
+            imu_silent = time.monotonic() - self.last_imu_wall > SOURCES_ENDED_SILENCE_S
+            if self.workers.all_ended and (imu_silent or len(self.imu_lost) == len(self.recorder.header.imu)):
+                run.request_stop("every source ended")
+
+    def handle(self, message) -> None:
+        kind = message[0]
+        if kind == "imu":
+            _, unit, stamps, values = message
+            for t_lsl, row in zip(stamps.tolist(), values, strict=True):
+                t = t_lsl - self.lsl_t0
+                sample = ImuSample(t=t, unit=unit, acc=row[:3], gyro=row[3:])
+                status = self.sequencer.add_imu(sample)
+                self.recorder.add_imu(unit, t, row[:3], row[3:], rejected=status == "rejected")
+            if self.first_t is None:
+                self.first_t = float(stamps[0] - self.lsl_t0)
+            self.last_t = float(stamps[-1] - self.lsl_t0)
+            self.last_imu_wall = time.monotonic()
+        elif kind == "captured":
+            _, camera, index, t = message
+            self.sequencer.announce_frame(camera, index, t)
+        elif kind == "frame":
+            _, camera, index, t, observations, timing = message
+            timing["received"] = self.lsl.local_clock() - (self.lsl_t0 + t)
+            frame = CameraFrame(t=t, camera=camera, observations=observations)
+            status = self.sequencer.add_frame(index, frame)
+            if status == "late":
+                self.recorder.add_frame(frame, late=True)
+            elif status == "ok":
+                self.frame_timing[(camera, t)] = timing
+        elif kind == "skipped":
+            _, camera, index, _t = message
+            self.sequencer.skip_frame(camera, index)
+        elif kind == "end":
+            self.workers.ended[message[1]] = message[2]
+        elif kind == "imu_lost":
+            self.imu_lost.add(message[1])
+            self.run_.say(f"warning: IMU stream of {message[1]} lost", always=True)
+        elif kind == "imu_error":
+            self.imu_lost.add(message[1])
+            self.errors.append(f"IMU {message[1]}: {message[2]}")
+            self.run_.say(f"error: IMU stream of {message[1]}: {message[2]}", always=True)
+        elif kind == "error":
+            self.errors.append(f"camera {message[1]}: {message[2]}")
+            self.run_.say(f"error: camera {message[1]}: {message[2]}", always=True)
+            self.workers.ended[message[1]] = {"error": message[2]}
+        elif kind == "ready":
+            pass
+
+    def process(self, item) -> None:
+        start = time.perf_counter()
+        if isinstance(item, CameraFrame):
+            self.recorder.add_frame(item)
+            if not len(item.observations):
+                self.frame_timing.pop((item.camera, item.t), None)
+                return  # no marker seen: it numbers a capture, and gives the estimator nothing
+            estimate = self.push(item)
+            self.push_s.append(time.perf_counter() - start)
+            timing = self.frame_timing.pop((item.camera, item.t), {})
+            if estimate is not None:
+                self.publish(estimate, smoothed=False)
+                published = self.lsl.local_clock() - (self.lsl_t0 + item.t)
+                stages = dict(timing)
+                stages["released"] = published - (time.perf_counter() - start)
+                stages["published"] = published
+                self.latency.add(item.t, published, _stage_durations(stages))
+            for smoothed in self.estimator.pop_smoothed():
+                self.publish(smoothed, smoothed=True)
+        else:
+            self.push(item)
+
+    def push(self, item):
+        """Push to the estimator; a failing estimator restarts at the next frame, the recording goes on."""
+        try:
+            return self.estimator.push(item)
+        except Exception as e:
+            self.errors.append(f"t = {item.t:.3f} s: estimator failed ({type(e).__name__}: {str(e).strip()[:300]})")
+            self.run_.say(f"error: the estimator failed at t = {item.t:.2f} s; restarting it", always=True)
+            self.estimator.restart()
+            self.restarts += 1
+            return None
+
+    def publish(self, estimate, *, smoothed: bool) -> None:
+        outlet = self.outlets[1 if smoothed else 0]
+        outlet.push(estimate.q, estimate.q_std, self.lsl_t0 + estimate.t)
+        if smoothed:
+            self.n_smoothed += 1
+            return
+        self.n_filtered += 1
+        self.last_estimate = estimate
+        if self.view is not None:
+            self.view.update(estimate.t, estimate.q)
+        self.maybe_print(estimate)
+
+    def maybe_print(self, estimate) -> None:
+        from gaitsam.conventions import COORDINATE_INDEX, coordinates_to_display, opensim_to_clinical
+
+        interval = self.run_.lab.display.print_interval_s
+        if self.run_.quiet or interval <= 0:
+            return
+        if self.next_print is None:
+            self.next_print = estimate.t
+        if estimate.t < self.next_print:
+            return
+        self.next_print = estimate.t + interval
+        shown = coordinates_to_display(opensim_to_clinical(estimate.q))
+        parts = [f"{label} {shown[COORDINATE_INDEX[c]]:6.1f}°" for c, label in SHOWN]
+        recent = percentiles_ms(self.latency.total[-200:])
+        latency = f"  | latency p95 {recent['p95_ms']:.0f} ms" if recent["n"] else ""
+        self.run_.say(f"t = {estimate.t:7.2f} s  " + "  ".join(parts) + latency)
+
+    # ------------------------------------------------------------------ end
+    def drain(self) -> None:
+        """Take what the workers sent before stopping, then release everything held."""
+        try:
+            while True:
+                self.handle(self.events.get(timeout=0.2))
+        except queue_module.Empty:
+            pass
+        for item in self.sequencer.flush():
+            self.process(item)
+
+    def summary(self, *, final: bool) -> dict:
+        wall = time.perf_counter() - self.wall0
+        span = (self.last_t - self.first_t) if self.first_t is not None and self.last_t is not None else 0.0
+        return {
+            "final": final,
+            "stopped": self.run_.stop_reason,
+            "method": self.run_.lab.method,
+            "session_time_s": span,
+            "wall_time_s": wall,
+            "cpu_time_s": time.process_time() - self.cpu0,
+            "load_average_start": list(self.load_start),
+            "load_average_now": list(os.getloadavg()),
+            "estimates": {"filtered": self.n_filtered, "smoothed": self.n_smoothed},
+            "latency": self.latency.summary(),
+            "estimator_push": percentiles_ms(self.push_s),
+            "estimator_restarts": self.restarts,
+            "sequencer": self.sequencer.summary(),
+            "workers": dict(self.workers.ended),
+            "rows_written": self.recorder.rows_written(),
+            "late_frames_recorded": self.recorder.late_frames,
+            "errors": self.errors,
+        }
+
+    def finish(self) -> dict:
+        run = self.run_
+        self.workers.stop()
+        self.drain()
+        try:
+            run.trajectory_ = self.estimator.finish()
+        except ValueError as e:  # nothing was estimated
+            run.trajectory_ = None
+            self.errors.append(str(e))
+        summary = self.summary(final=True)
+        ended = run.stop_reason == "every source ended" or run.stop_reason.startswith("duration")
+        state = "complete" if ended else "stopped"
+        metadata = {**run._metadata, "live_state": state, "live_stopped": run.stop_reason}
+        self.recorder.close(metadata, summary)
+        if self.view is not None:
+            self.view.close()
+        return summary
+
+
+def _stage_durations(stages: dict[str, float]) -> dict[str, float]:
+    """Cumulative stage times since capture → the time spent in each stage."""
+    order = ["arrival", "decoded", "detected", "received", "released", "published"]
+    names = {
+        "arrival": "frame_delivery",
+        "decoded": "decode",
+        "detected": "detect",
+        "received": "to_loop",
+        "released": "ordering",
+        "published": "estimate_and_publish",
+    }
+    out = {}
+    previous = 0.0
+    for key in order:
+        if key in stages:
+            out[names[key]] = stages[key] - previous
+            previous = stages[key]
+    return out
+
+
+def run_live(lab: LabConfig, **kwargs) -> LiveRun:
+    """Run a live session from ``lab``; returns the finished :class:`LiveRun`."""
+    run = LiveRun(lab, **kwargs)
+    run.run()
+    return run
