@@ -524,12 +524,16 @@ def session_header(lab: LabConfig, cameras: dict, *, metadata: dict | None = Non
             "(`gaitsam calibrate subject`) or remove their [imu.<unit>] tables"
         )
     units = [u for u in UNIT_NAMES if u in lab.imu]
-    return Session(
-        imu={u: ImuStream(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))) for u in units},
-        markers=MarkerObservations.empty(),
-        subject=subject,
-        metadata={"name": lab.name, "description": lab.description, **(metadata or {})},
-        belt_speed=lab.belt_speed,
-        cameras={name: camera.w_T_camera for name, camera in cameras.items()},
-        imu_to_camera_offset=lab.imu_to_camera_offset,
+    from gaitsam.live.recorder import as_recorded
+
+    return as_recorded(
+        Session(
+            imu={u: ImuStream(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))) for u in units},
+            markers=MarkerObservations.empty(),
+            subject=subject,
+            metadata={"name": lab.name, "description": lab.description, **(metadata or {})},
+            belt_speed=lab.belt_speed,
+            cameras={name: camera.w_T_camera for name, camera in cameras.items()},
+            imu_to_camera_offset=lab.imu_to_camera_offset,
+        )
     )

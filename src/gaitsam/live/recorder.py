@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
-from gaitsam.conventions import ACC_UNITS, GYRO_UNITS, pose_to_position_quat
+from gaitsam.conventions import ACC_UNITS, GYRO_UNITS, pose_from_position_quat, pose_to_position_quat
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.session import (
     IMU_COLUMNS,
@@ -234,6 +234,11 @@ class SessionRecorder:
         self.fsync_interval_s = float(fsync_interval_s)
         self.folder.mkdir(parents=True)
         header.subject.save(self.folder / SUBJECT_FILE)
+        # The camera poses exactly as session.toml will hold them.
+        self._camera_poses = {
+            name: None if pose is None else pose_to_position_quat(np.asarray(pose, dtype=float))
+            for name, pose in header.cameras.items()
+        }
         self._imu = {u: PageAlignedAppender(self.folder / _imu_file(u), ",".join(IMU_COLUMNS)) for u in header.imu}
         self._markers = PageAlignedAppender(self.folder / MARKERS_FILE, ",".join(MARKER_COLUMNS))
         self._late: PageAlignedAppender | None = None
@@ -245,6 +250,31 @@ class SessionRecorder:
         self.late_frames = 0
         self._indexer = CaptureIndexer()
         self.closed = False
+
+    def header_as_recorded(self) -> Session:
+        """The header as it reads back from the session files (subject file, camera poses).
+
+        Subject placements are stored as positions and quaternions, and so are the
+        camera poses; read back, they differ from the in-memory originals in the last
+        bits.  The live estimator is built from this version, so that an offline
+        estimator on the recorded session takes every decision (a flip resolved, a knee
+        guard) exactly as the live one did.
+        """
+        from gaitsam.subject import Subject
+
+        h = self.header
+        cameras = {
+            name: None if pose is None else pose_from_position_quat(*pose) for name, pose in self._camera_poses.items()
+        }
+        return Session(
+            imu=h.imu,
+            markers=h.markers,
+            subject=Subject.load(self.folder / SUBJECT_FILE),
+            metadata=dict(h.metadata),
+            belt_speed=h.belt_speed,
+            cameras=cameras,
+            imu_to_camera_offset=h.imu_to_camera_offset,
+        )
 
     # ------------------------------------------------------------------ rows
     def add_imu(self, unit: str, t: float, acc: np.ndarray, gyro: np.ndarray, *, rejected: bool = False) -> None:
@@ -339,14 +369,12 @@ class SessionRecorder:
         }
         if h.belt_speed is not None:
             doc["treadmill"] = {"belt_speed": float(h.belt_speed)}
-        if h.cameras:
+        if self._camera_poses:
             doc["cameras"] = {}
-            for cam, pose in h.cameras.items():
-                if pose is None:
-                    doc["cameras"][cam] = {}
-                else:
-                    p, q = pose_to_position_quat(np.asarray(pose, dtype=float))
-                    doc["cameras"][cam] = {"position": p.tolist(), "quaternion": q.tolist()}
+            for cam, pose in self._camera_poses.items():
+                doc["cameras"][cam] = (
+                    {} if pose is None else {"position": pose[0].tolist(), "quaternion": pose[1].tolist()}
+                )
         if h.imu_to_camera_offset is not None:
             doc["clock"] = {"imu_to_camera_offset": float(h.imu_to_camera_offset)}
         atomic_write_text(self.folder / SESSION_FILE, tomli_w.dumps(doc))

@@ -353,6 +353,86 @@ class _CameraWorkers:
             self._forwarder.join(timeout=1.0)
 
 
+# ============================================================================ the chain
+@dataclass
+class Released:
+    """What one released camera frame gave: its filtered estimate, smoothed ones that fell due, push time."""
+
+    frame: CameraFrame
+    estimate: object | None
+    smoothed: list
+    push_s: float
+
+
+class LiveChain:
+    """What the live loop does with each measurement, without any I/O of its own.
+
+    IMU samples and detected frames go to the recorder (raw, as they arrive) and to the
+    sequencer; what the sequencer releases, in time order, goes to the recorder's
+    marker file and to the estimator.  An estimator that fails is restarted at the next
+    frame (from that frame's unit poses, as at the start): the recording goes on.
+
+    Parameters
+    ----------
+    recorder : SessionRecorder
+    sequencer : MeasurementSequencer
+    estimator : LiveEstimator
+    """
+
+    def __init__(self, recorder, sequencer, estimator) -> None:
+        self.recorder = recorder
+        self.sequencer = sequencer
+        self.estimator = estimator
+        self.errors: list[str] = []
+        self.restarts = 0
+
+    def imu(self, sample: ImuSample) -> str:
+        status = self.sequencer.add_imu(sample)
+        self.recorder.add_imu(sample.unit, sample.t, sample.acc, sample.gyro, rejected=status == "rejected")
+        return status
+
+    def captured(self, camera: str, index: int, t: float) -> None:
+        self.sequencer.announce_frame(camera, index, t)
+
+    def skipped(self, camera: str, index: int) -> None:
+        self.sequencer.skip_frame(camera, index)
+
+    def frame(self, index: int, frame: CameraFrame) -> str:
+        status = self.sequencer.add_frame(index, frame)
+        if status == "late":
+            self.recorder.add_frame(frame, late=True)
+        return status
+
+    def release(self, now: float) -> list[Released]:
+        """Process what the sequencer releases at ``now``; the frames' results, in time order."""
+        return [r for r in map(self._process, self.sequencer.release(now)) if r is not None]
+
+    def flush(self) -> list[Released]:
+        """Process everything still held (end of the session)."""
+        return [r for r in map(self._process, self.sequencer.flush()) if r is not None]
+
+    def _process(self, item) -> Released | None:
+        if not isinstance(item, CameraFrame):
+            self._push(item)
+            return None
+        self.recorder.add_frame(item)
+        if not len(item.observations):
+            return None  # no marker seen: it numbers a capture, and gives the estimator nothing
+        start = time.perf_counter()
+        estimate = self._push(item)
+        push_s = time.perf_counter() - start
+        return Released(item, estimate, self.estimator.pop_smoothed(), push_s)
+
+    def _push(self, item):
+        try:
+            return self.estimator.push(item)
+        except Exception as e:
+            self.errors.append(f"t = {item.t:.3f} s: estimator failed ({type(e).__name__}: {str(e).strip()[:300]})")
+            self.estimator.restart()
+            self.restarts += 1
+            return None
+
+
 # ============================================================================ the loop
 class _Loop:
     """The body of :meth:`LiveRun.run`, with its state."""
@@ -367,7 +447,7 @@ class _Loop:
         self.workers = workers
         self.recorder = recorder
         self.sequencer = sequencer
-        self.estimator = estimator
+        self.chain = LiveChain(recorder, sequencer, estimator)
         self.outlets = outlets
         self.view = view
         self.latency = LatencyLog()
@@ -375,9 +455,8 @@ class _Loop:
         self.frame_timing: dict[tuple[str, float], dict] = {}
         self.n_filtered = 0
         self.n_smoothed = 0
-        self.restarts = 0
         self.imu_lost: set[str] = set()
-        self.errors: list[str] = []
+        self.errors = self.chain.errors
         self.next_print: float | None = None
         self.last_estimate = None
         self.wall0 = time.perf_counter()
@@ -386,6 +465,7 @@ class _Loop:
         self.first_t: float | None = None
         self.last_t: float | None = None
         self.last_imu_wall = time.monotonic()
+        self.reported_restarts = 0
 
     def now(self) -> float:
         return self.lsl.local_clock() - self.lsl_t0
@@ -401,8 +481,7 @@ class _Loop:
                     self.handle(self.events.get_nowait())
             except queue_module.Empty:
                 pass
-            for item in self.sequencer.release(self.now()):
-                self.process(item)
+            self.publish_all(self.chain.release(self.now()))
             self.recorder.tick(time.monotonic(), run._metadata)
             if time.monotonic() - last_json > LIVE_JSON_INTERVAL_S and self.recorder.session_written:
                 self.recorder.write_live_json(self.summary(final=False))
@@ -419,29 +498,23 @@ class _Loop:
         if kind == "imu":
             _, unit, stamps, values = message
             for t_lsl, row in zip(stamps.tolist(), values, strict=True):
-                t = t_lsl - self.lsl_t0
-                sample = ImuSample(t=t, unit=unit, acc=row[:3], gyro=row[3:])
-                status = self.sequencer.add_imu(sample)
-                self.recorder.add_imu(unit, t, row[:3], row[3:], rejected=status == "rejected")
+                self.chain.imu(ImuSample(t=t_lsl - self.lsl_t0, unit=unit, acc=row[:3], gyro=row[3:]))
             if self.first_t is None:
                 self.first_t = float(stamps[0] - self.lsl_t0)
             self.last_t = float(stamps[-1] - self.lsl_t0)
             self.last_imu_wall = time.monotonic()
         elif kind == "captured":
             _, camera, index, t = message
-            self.sequencer.announce_frame(camera, index, t)
+            self.chain.captured(camera, index, t)
         elif kind == "frame":
             _, camera, index, t, observations, timing = message
             timing["received"] = self.lsl.local_clock() - (self.lsl_t0 + t)
-            frame = CameraFrame(t=t, camera=camera, observations=observations)
-            status = self.sequencer.add_frame(index, frame)
-            if status == "late":
-                self.recorder.add_frame(frame, late=True)
-            elif status == "ok":
+            status = self.chain.frame(index, CameraFrame(t=t, camera=camera, observations=observations))
+            if status == "ok":
                 self.frame_timing[(camera, t)] = timing
         elif kind == "skipped":
             _, camera, index, _t = message
-            self.sequencer.skip_frame(camera, index)
+            self.chain.skipped(camera, index)
         elif kind == "end":
             self.workers.ended[message[1]] = message[2]
         elif kind == "imu_lost":
@@ -458,38 +531,22 @@ class _Loop:
         elif kind == "ready":
             pass
 
-    def process(self, item) -> None:
-        start = time.perf_counter()
-        if isinstance(item, CameraFrame):
-            self.recorder.add_frame(item)
-            if not len(item.observations):
-                self.frame_timing.pop((item.camera, item.t), None)
-                return  # no marker seen: it numbers a capture, and gives the estimator nothing
-            estimate = self.push(item)
-            self.push_s.append(time.perf_counter() - start)
-            timing = self.frame_timing.pop((item.camera, item.t), {})
-            if estimate is not None:
-                self.publish(estimate, smoothed=False)
-                published = self.lsl.local_clock() - (self.lsl_t0 + item.t)
+    def publish_all(self, released: list[Released]) -> None:
+        for r in released:
+            timing = self.frame_timing.pop((r.frame.camera, r.frame.t), {})
+            self.push_s.append(r.push_s)
+            if r.estimate is not None:
+                self.publish(r.estimate, smoothed=False)
+                published = self.lsl.local_clock() - (self.lsl_t0 + r.frame.t)
                 stages = dict(timing)
-                stages["released"] = published - (time.perf_counter() - start)
+                stages["released"] = published - r.push_s
                 stages["published"] = published
-                self.latency.add(item.t, published, _stage_durations(stages))
-            for smoothed in self.estimator.pop_smoothed():
+                self.latency.add(r.frame.t, published, _stage_durations(stages))
+            for smoothed in r.smoothed:
                 self.publish(smoothed, smoothed=True)
-        else:
-            self.push(item)
-
-    def push(self, item):
-        """Push to the estimator; a failing estimator restarts at the next frame, the recording goes on."""
-        try:
-            return self.estimator.push(item)
-        except Exception as e:
-            self.errors.append(f"t = {item.t:.3f} s: estimator failed ({type(e).__name__}: {str(e).strip()[:300]})")
-            self.run_.say(f"error: the estimator failed at t = {item.t:.2f} s; restarting it", always=True)
-            self.estimator.restart()
-            self.restarts += 1
-            return None
+        if self.chain.restarts > self.reported_restarts:
+            self.reported_restarts = self.chain.restarts
+            self.run_.say(f"error: the estimator failed ({self.errors[-1]}); restarted", always=True)
 
     def publish(self, estimate, *, smoothed: bool) -> None:
         outlet = self.outlets[1 if smoothed else 0]
@@ -528,8 +585,7 @@ class _Loop:
                 self.handle(self.events.get(timeout=0.2))
         except queue_module.Empty:
             pass
-        for item in self.sequencer.flush():
-            self.process(item)
+        self.publish_all(self.chain.flush())
 
     def summary(self, *, final: bool) -> dict:
         wall = time.perf_counter() - self.wall0
@@ -546,7 +602,7 @@ class _Loop:
             "estimates": {"filtered": self.n_filtered, "smoothed": self.n_smoothed},
             "latency": self.latency.summary(),
             "estimator_push": percentiles_ms(self.push_s),
-            "estimator_restarts": self.restarts,
+            "estimator_restarts": self.chain.restarts,
             "sequencer": self.sequencer.summary(),
             "workers": dict(self.workers.ended),
             "rows_written": self.recorder.rows_written(),
@@ -559,7 +615,7 @@ class _Loop:
         self.workers.stop()
         self.drain()
         try:
-            run.trajectory_ = self.estimator.finish()
+            run.trajectory_ = self.chain.estimator.finish()
         except ValueError as e:  # nothing was estimated
             run.trajectory_ = None
             self.errors.append(str(e))
