@@ -67,6 +67,7 @@ class CameraWorkerSpec:
     lsl_t0: float
     max_frame_age_s: float = 0.5
     resolve_timeout_s: float = 30.0
+    clock_sync: bool = True
 
 
 @dataclass
@@ -153,9 +154,10 @@ class _VideoFile:
 class FrameSource:
     """Frames of one camera with their capture times on the LSL clock (module docstring)."""
 
-    def __init__(self, config: CameraConfig, *, resolve_timeout_s: float = 30.0) -> None:
+    def __init__(self, config: CameraConfig, *, resolve_timeout_s: float = 30.0, clock_sync: bool = True) -> None:
         self.config = config
         self.resolve_timeout_s = resolve_timeout_s
+        self.clock_sync = clock_sync
         self.fps: float | None = None
         self.image_size: tuple[int, int] | None = None
 
@@ -188,7 +190,9 @@ class FrameSource:
         from gaitsam.live.lsl import FrameTriggerInlet, local_clock
 
         video = self._open_video()
-        triggers = FrameTriggerInlet(self.config.frame_stream, timeout=self.resolve_timeout_s)
+        triggers = FrameTriggerInlet(
+            self.config.frame_stream, timeout=self.resolve_timeout_s, clock_sync=self.clock_sync
+        )
         try:
             while not stop.is_set():
                 trigger = triggers.pull(timeout=0.2)
@@ -288,7 +292,7 @@ def _run_worker(spec: CameraWorkerSpec, queue, stop) -> None:
 
     name = spec.config.name
     d = spec.detection
-    source = FrameSource(spec.config, resolve_timeout_s=spec.resolve_timeout_s)
+    source = FrameSource(spec.config, resolve_timeout_s=spec.resolve_timeout_s, clock_sync=spec.clock_sync)
     detector = spec.bracelets.detector(
         spec.camera, downscale=d.downscale, roi_tracking=d.roi_tracking, corner_refinement=d.corner_refinement
     )

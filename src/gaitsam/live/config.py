@@ -190,6 +190,7 @@ class LabConfig:
     belt_speed: float | None = None
     imu_to_camera_offset: float | None = None
     lsl_api_config: Path | None = None
+    clock_sync: bool = True
     resolve_timeout_s: float = 30.0
     outlet_name: str = "gaitsam"
     detection: DetectionConfig = field(default_factory=DetectionConfig)
@@ -317,7 +318,7 @@ class _Reader:
             overrides = {}
 
         lsl = self.table(doc, "lsl")
-        self.unknown(lsl, ("api_config", "resolve_timeout_s", "outlet_name"), "[lsl]")
+        self.unknown(lsl, ("api_config", "clock_sync", "resolve_timeout_s", "outlet_name"), "[lsl]")
         api_config = self.file(lsl.get("api_config"), "[lsl] api_config", required=False)
         resolve_timeout = self.number(lsl, "resolve_timeout_s", 30.0, "[lsl]")
         outlet_name = self.text(lsl, "outlet_name", "gaitsam", "[lsl]")
@@ -338,6 +339,7 @@ class _Reader:
             belt_speed=belt_speed,
             imu_to_camera_offset=offset,
             lsl_api_config=api_config,
+            clock_sync=self.flag(lsl, "clock_sync", True, "[lsl]"),
             resolve_timeout_s=resolve_timeout,
             outlet_name=outlet_name,
             detection=self.detection(self.table(doc, "detection")),
@@ -524,16 +526,12 @@ def session_header(lab: LabConfig, cameras: dict, *, metadata: dict | None = Non
             "(`gaitsam calibrate subject`) or remove their [imu.<unit>] tables"
         )
     units = [u for u in UNIT_NAMES if u in lab.imu]
-    from gaitsam.live.recorder import as_recorded
-
-    return as_recorded(
-        Session(
-            imu={u: ImuStream(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))) for u in units},
-            markers=MarkerObservations.empty(),
-            subject=subject,
-            metadata={"name": lab.name, "description": lab.description, **(metadata or {})},
-            belt_speed=lab.belt_speed,
-            cameras={name: camera.w_T_camera for name, camera in cameras.items()},
-            imu_to_camera_offset=lab.imu_to_camera_offset,
-        )
+    return Session(
+        imu={u: ImuStream(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))) for u in units},
+        markers=MarkerObservations.empty(),
+        subject=subject,
+        metadata={"name": lab.name, "description": lab.description, **(metadata or {})},
+        belt_speed=lab.belt_speed,
+        cameras={name: camera.w_T_camera for name, camera in cameras.items()},
+        imu_to_camera_offset=lab.imu_to_camera_offset,
     )

@@ -124,6 +124,15 @@ def resolve(name: str, *, source_id: str = "", timeout: float = 30.0):
     return found[0]
 
 
+def _flags(clock_sync: bool) -> int:
+    """Inlet processing: LSL's clock synchronisation (streams from other computers), or none.
+
+    On one computer the streams already share the clock, and the synchronisation only
+    adds its estimate's jitter (tens of microseconds) to every timestamp.
+    """
+    return pylsl().proc_clocksync if clock_sync else 0
+
+
 def channel_labels(info) -> list[str]:
     """The ``desc/channels/channel/label`` values of a stream (empty when absent)."""
     labels = []
@@ -153,7 +162,7 @@ class ImuInlet:
         Seconds to wait for the stream to appear.
     """
 
-    def __init__(self, config: ImuStreamConfig, *, timeout: float = 30.0) -> None:
+    def __init__(self, config: ImuStreamConfig, *, timeout: float = 30.0, clock_sync: bool = True) -> None:
         lsl = pylsl()
         self.config = config
         self.info = resolve(config.stream, source_id=config.source_id, timeout=timeout)
@@ -162,7 +171,7 @@ class ImuInlet:
         n = self.info.channel_count()
         self.channels = self._channel_indices(n)
         self.inlet = lsl.StreamInlet(
-            self.info, max_buflen=60, processing_flags=lsl.proc_clocksync, recover=True, as_numpy=True
+            self.info, max_buflen=60, processing_flags=_flags(clock_sync), recover=True, as_numpy=True
         )
         self.inlet.open_stream(timeout)
         self._scale = np.array([config.acc_scale] * 3 + [config.gyro_scale] * 3)
@@ -217,10 +226,10 @@ def frame_outlet(name: str, camera: str, rate_hz: float, *, video: str = ""):
 class FrameTriggerInlet:
     """A camera's frame-trigger stream, read in its worker process."""
 
-    def __init__(self, name: str, *, timeout: float = 30.0) -> None:
+    def __init__(self, name: str, *, timeout: float = 30.0, clock_sync: bool = True) -> None:
         lsl = pylsl()
         self.info = resolve(name, timeout=timeout)
-        self.inlet = lsl.StreamInlet(self.info, max_buflen=60, processing_flags=lsl.proc_clocksync, recover=True)
+        self.inlet = lsl.StreamInlet(self.info, max_buflen=60, processing_flags=_flags(clock_sync), recover=True)
         self.inlet.open_stream(timeout)
 
     def pull(self, timeout: float) -> tuple[int, float] | None:
@@ -252,7 +261,7 @@ class EstimateOutlet:
     method : str
         The estimator, written into the stream's description.
     rate_hz : float
-        Nominal rate (the camera frame rate the estimates follow).
+        Nominal rate; 0 (LSL's irregular rate) for estimates that follow free-running cameras.
     """
 
     def __init__(self, name: str, method: str, rate_hz: float, *, smoothed: bool, source_id: str = "") -> None:

@@ -111,7 +111,7 @@ class PageAlignedAppender:
     def __init__(self, path: str | Path, header: str, *, page_size: int = PAGE_SIZE) -> None:
         self.path = Path(path)
         self.page_size = int(page_size)
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o666)  # the umask applies
         self._lines: list[bytes] = [header.encode("utf-8")]
         self.rows_written = 0
         self._rows_pending = 0

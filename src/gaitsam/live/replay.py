@@ -159,7 +159,8 @@ class ReplayPublisher:
             session["imu_to_camera_offset"] = float(s.imu_to_camera_offset)
         doc: dict = {"session": session, "method": {"name": method}}
         if api_config is not None:
-            doc["lsl"] = {"api_config": str(Path(api_config).resolve())}
+            # A loopback config keeps the replay and the live chain on one computer, one clock.
+            doc["lsl"] = {"api_config": str(Path(api_config).resolve()), "clock_sync": False}
         doc["imu"] = {u: {"stream": self.imu_stream_name(u)} for u in s.imu}
         doc["cameras"] = {
             name: {

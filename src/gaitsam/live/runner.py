@@ -140,18 +140,28 @@ class LiveRun:
         header = session_header(lab, cameras)
         if not header.imu:
             raise LiveError(f"{lab.path}: no IMU stream of a unit the subject knows")
-        estimator = LiveEstimator(lab.method, lab.method_config, lab.method_overrides, header)
+        # Built now to refuse a bad method config before anything starts; rebuilt from the
+        # header as the recorded files give it back once the recorder has written them.
+        LiveEstimator(lab.method, lab.method_config, lab.method_overrides, header)
         bracelets = BraceletMap.from_subject(header.subject, dictionary=lab.detection.dictionary)
         if lab.session_folder.exists():
             raise LiveError(f"{lab.session_folder} exists; a live session is written into a new folder")
 
         self.say(f"gaitsam live: {lab.method}; waiting for {len(lab.imu)} IMU stream(s) and {len(cameras)} camera(s)")
-        inlets = {u: lsl.ImuInlet(lab.imu[u], timeout=lab.resolve_timeout_s) for u in header.imu}
+        inlets = {
+            u: lsl.ImuInlet(lab.imu[u], timeout=lab.resolve_timeout_s, clock_sync=lab.clock_sync) for u in header.imu
+        }
         lsl_t0 = lsl.local_clock()
         events: queue_module.Queue = queue_module.Queue()
         workers = _CameraWorkers(lab, cameras, bracelets, lsl_t0, events)
         threads: list[threading.Thread] = []
         recorder = None
+        # The outlets go up before the cameras start, so that the lab's recorder is subscribed
+        # by the first estimate.  Estimates follow the frames of free-running cameras: irregular.
+        outlets = (
+            lsl.EstimateOutlet(f"{lab.outlet_name}_coordinates", lab.method, 0.0, smoothed=False),
+            lsl.EstimateOutlet(f"{lab.outlet_name}_coordinates_smoothed", lab.method, 0.0, smoothed=True),
+        )
         try:
             workers.start()
             workers.wait_ready(lab.resolve_timeout_s + 30.0, self._stop)
@@ -177,6 +187,9 @@ class LiveRun:
                 flush_interval_s=lab.timing.flush_interval_s,
                 fsync_interval_s=lab.timing.fsync_interval_s,
             )
+            estimator = LiveEstimator(
+                lab.method, lab.method_config, lab.method_overrides, recorder.header_as_recorded()
+            )
             sequencer = MeasurementSequencer(
                 list(header.imu),
                 list(cameras),
@@ -185,11 +198,6 @@ class LiveRun:
                 reorder_guard_s=lab.timing.reorder_guard_s,
                 imu_wait_s=lab.timing.imu_wait_s,
                 frame_wait_s=lab.timing.frame_wait_s,
-            )
-            rate = sum(workers.fps.get(n) or 60.0 for n in cameras) or 60.0
-            outlets = (
-                lsl.EstimateOutlet(f"{lab.outlet_name}_coordinates", lab.method, rate, smoothed=False),
-                lsl.EstimateOutlet(f"{lab.outlet_name}_coordinates_smoothed", lab.method, rate, smoothed=True),
             )
             view = self._start_view(header.subject)
             self.say(f"recording to {lab.session_folder}; publishing {lab.outlet_name}_coordinates (Ctrl-C stops)")
@@ -265,6 +273,7 @@ class _CameraWorkers:
                 lsl_t0=lsl_t0,
                 max_frame_age_s=lab.timing.max_frame_age_s,
                 resolve_timeout_s=lab.resolve_timeout_s,
+                clock_sync=lab.clock_sync,
             )
             for name, camera in cameras.items()
         ]

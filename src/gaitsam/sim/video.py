@@ -108,21 +108,20 @@ def write_session_videos(simulator: Simulator, session: Session, session_folder:
     The videos, their timestamp sidecars and the camera files are rendered into a
     hidden sibling folder and renamed into place when every camera is done, so an
     interrupted render leaves no ``videos/`` folder that looks complete.  An existing
-    ``videos/`` is replaced only once the new one is complete.  ``kwargs`` go to
-    :func:`render_videos`.  Returns the ``videos/`` folder.
+    ``videos/`` is never replaced.  ``kwargs`` go to :func:`render_videos`.  Returns the
+    ``videos/`` folder.
     """
+    from gaitsam.io.atomic import OutputError, folder_mode
+
     target = Path(session_folder) / VIDEOS_FOLDER
+    if target.exists():
+        raise OutputError(f"{target} exists; gaitsam does not replace videos: remove it or choose another session")
     tmp = Path(tempfile.mkdtemp(prefix=f".{VIDEOS_FOLDER}.", suffix=".partial", dir=Path(session_folder)))
     try:
+        os.chmod(tmp, folder_mode())
         render_videos(simulator, session, tmp, **kwargs)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if target.exists():
-        old = target.with_name(f".{VIDEOS_FOLDER}.old-{os.getpid()}")
-        os.replace(target, old)
-        os.replace(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, target)
+    os.replace(tmp, target)
     return target
