@@ -118,15 +118,20 @@ def test_the_live_smoother_is_within_a_tenth_of_a_degree_of_the_offline_one(tmp_
     assert 0 < rmsd.mean() < 0.1
 
 
-def test_a_failing_estimator_restarts_and_the_recording_goes_on(tmp_path, sample):
+@pytest.mark.parametrize("failure", ["raises", "diverges"])
+def test_a_failing_estimator_restarts_and_the_recording_goes_on(tmp_path, sample, failure):
     class Failing(LiveEstimator):
         pushes = 0
 
         def push(self, measurement):
             Failing.pushes += 1
-            if Failing.pushes == 400:
-                raise RuntimeError("indeterminate linear system (simulated)")
-            return super().push(measurement)
+            estimate = super().push(measurement)
+            if Failing.pushes >= 400 and estimate is not None and Failing.pushes < 10_000:
+                Failing.pushes = 10_000  # once
+                if failure == "raises":
+                    raise RuntimeError("indeterminate linear system (simulated)")
+                estimate.q = estimate.q * 1e4  # a diverged filter
+            return estimate
 
     header = _header(sample)
     chain = LiveChain(
@@ -144,7 +149,9 @@ def test_a_failing_estimator_restarts_and_the_recording_goes_on(tmp_path, sample
         released += chain.release(m.t)
     released += chain.flush()
     chain.recorder.close({}, {})
-    assert chain.restarts == 1 and "simulated" in chain.errors[0]
+    assert chain.restarts == 1
+    assert ("simulated" if failure == "raises" else "implausible") in chain.errors[0]
+    assert all(np.abs(r.estimate.q).max() < 10 for r in released if r.estimate is not None)  # never published
     after = [r for r in released if r.frame.t > released[-1].frame.t - 0.5]
     assert all(r.estimate is not None for r in after)  # estimating again after the restart
     recorded = Session.load(tmp_path / "live")

@@ -19,6 +19,7 @@ timings go to ``live.json`` in the session folder.
 from __future__ import annotations
 
 import datetime as _dt
+import itertools
 import multiprocessing as mp
 import os
 import queue as queue_module
@@ -79,10 +80,19 @@ class LatencyLog:
         for name, value in stages.items():
             self.stages[name].append(value)
 
-    def summary(self) -> dict:
+    def summary(self, block_s: float = 30.0) -> dict:
+        """Percentiles overall, per stage, and per ``block_s`` of session time (does it grow?)."""
+        t = np.asarray(self.t)
+        total = np.asarray(self.total)
+        blocks = {}
+        if t.size:
+            edges = np.arange(t.min(), t.max() + block_s, block_s)
+            for a, b in itertools.pairwise(edges):
+                blocks[f"{a - t.min():.0f}-{b - t.min():.0f} s"] = percentiles_ms(total[(t >= a) & (t < b)])
         return {
             "capture_to_publish": percentiles_ms(self.total),
             "stages": {name: percentiles_ms(v) for name, v in self.stages.items()},
+            "per_block": blocks,
         }
 
 
@@ -363,6 +373,22 @@ class _CameraWorkers:
 
 
 # ============================================================================ the chain
+PLAUSIBLE_ANGLE_RAD = np.pi
+PLAUSIBLE_TRANSLATION_M = 10.0
+
+
+def plausible(q: np.ndarray) -> bool:
+    """False for an estimate no walking person has: non-finite, a joint beyond 180°, the pelvis 10 m away."""
+    from gaitsam.conventions import ROTATION_INDICES, TRANSLATION_INDICES
+
+    q = np.asarray(q)
+    return bool(
+        np.isfinite(q).all()
+        and np.all(np.abs(q[ROTATION_INDICES]) <= PLAUSIBLE_ANGLE_RAD)
+        and np.all(np.abs(q[TRANSLATION_INDICES]) <= PLAUSIBLE_TRANSLATION_M)
+    )
+
+
 @dataclass
 class Released:
     """What one released camera frame gave: its filtered estimate, smoothed ones that fell due, push time."""
@@ -379,7 +405,8 @@ class LiveChain:
     IMU samples and detected frames go to the recorder (raw, as they arrive) and to the
     sequencer; what the sequencer releases, in time order, goes to the recorder's
     marker file and to the estimator.  An estimator that fails is restarted at the next
-    frame (from that frame's unit poses, as at the start): the recording goes on.
+    frame (from that frame's unit poses, as at the start), and so is one whose estimate
+    is implausible (:func:`plausible`, a diverged filter): the recording goes on.
 
     Parameters
     ----------
@@ -434,12 +461,21 @@ class LiveChain:
 
     def _push(self, item):
         try:
-            return self.estimator.push(item)
+            estimate = self.estimator.push(item)
         except Exception as e:
             self.errors.append(f"t = {item.t:.3f} s: estimator failed ({type(e).__name__}: {str(e).strip()[:300]})")
             self.estimator.restart()
             self.restarts += 1
             return None
+        if estimate is not None and not plausible(estimate.q):
+            # A diverged estimate is not published: the estimator starts again at the next frame.
+            self.errors.append(
+                f"t = {item.t:.3f} s: implausible estimate (a joint beyond 180° or the pelvis 10 m away)"
+            )
+            self.estimator.restart()
+            self.restarts += 1
+            return None
+        return estimate
 
 
 # ============================================================================ the loop
