@@ -196,24 +196,39 @@ def profile(session: Path, frames: int) -> dict:
                 "markers_per_frame": rows / len(images),
                 "luma_decoding": video._pending is None,
             }
-    # The fixed-lag smoother, one push per measurement of the first seconds, as the live loop does.
+    # The fixed-lag smoother, one push per measurement of the first 30 s, as the live loop does: as
+    # published (with the standard deviations), without them, and with the two cameras' frames merged
+    # into one node (they are 4 ms apart: a looser node_merge_tolerance_s).
     from gaitsam.live.estimation import LiveEstimator
 
-    estimator = LiveEstimator("fixed-lag", None, None, s)
-    t_end = s.markers.t.min() + 30.0
-    push_cpu, n_frames, imu_cpu, n_imu = 0.0, 0, 0.0, 0
-    for m in s.measurement_stream():
-        if m.t > t_end:
-            break
-        c0 = time.process_time()
-        estimator.push(m)
-        spent = time.process_time() - c0
-        if hasattr(m, "observations"):
-            push_cpu, n_frames = push_cpu + spent, n_frames + 1
-        else:
-            imu_cpu, n_imu = imu_cpu + spent, n_imu + 1
-    out["fixed_lag_cpu_ms_per_frame"] = 1e3 * push_cpu / n_frames
-    out["fixed_lag_cpu_ms_per_imu_sample"] = 1e3 * imu_cpu / n_imu
+    variants = {
+        "as_published": (None, True),
+        "without_std": (None, False),
+        "cameras_merged": ({"online": {"filtered_std": True, "node_merge_tolerance_s": 0.009}}, True),
+    }
+    out["fixed_lag"] = {}
+    for label, (overrides, std) in variants.items():
+        estimator = LiveEstimator("fixed-lag", None, overrides, s, filtered_std=std)
+        t_end = s.markers.t.min() + 30.0
+        push_cpu, n_frames, imu_cpu, n_imu, n_nodes = 0.0, 0, 0.0, 0, 0
+        for m in s.measurement_stream():
+            if m.t > t_end:
+                break
+            c0 = time.process_time()
+            estimator.push(m)
+            spent = time.process_time() - c0
+            if hasattr(m, "observations"):
+                push_cpu, n_frames = push_cpu + spent, n_frames + 1
+            else:
+                imu_cpu, n_imu = imu_cpu + spent, n_imu + 1
+        n_nodes = len(estimator.finish().t)
+        out["fixed_lag"][label] = {
+            "cpu_ms_per_frame": 1e3 * push_cpu / n_frames,
+            "cpu_ms_per_imu_sample": 1e3 * imu_cpu / n_imu,
+            "nodes_per_frame": n_nodes / n_frames,
+        }
+    out["fixed_lag_cpu_ms_per_frame"] = out["fixed_lag"]["as_published"]["cpu_ms_per_frame"]
+    out["fixed_lag_cpu_ms_per_imu_sample"] = out["fixed_lag"]["as_published"]["cpu_ms_per_imu_sample"]
     cams = out["cameras"].values()
     vision = sum(60.0 * (c["decode_cpu_ms"] + c["detect_cpu_ms"]) for c in cams) / 1e3
     smoother = 120.0 * out["fixed_lag_cpu_ms_per_frame"] / 1e3 + 300.0 * out["fixed_lag_cpu_ms_per_imu_sample"] / 1e3

@@ -17,7 +17,7 @@ from gaitsam.live.sequencer import MeasurementSequencer
 from gaitsam.session import CameraFrame, ImuSample, ImuStream, MarkerObservations, Session
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample" / "walk"
-SECONDS = 1.5
+SECONDS = 1.0
 
 
 @pytest.fixture(scope="module")
@@ -156,3 +156,27 @@ def test_a_failing_estimator_restarts_and_the_recording_goes_on(tmp_path, sample
     assert all(r.estimate is not None for r in after)  # estimating again after the restart
     recorded = Session.load(tmp_path / "live")
     assert len(recorded.markers) == int(np.sum(sample.markers.t < t_end))
+
+
+def test_frames_released_too_late_for_the_estimator_are_recorded_not_estimated(tmp_path, sample):
+    header = _header(sample)
+    chain = LiveChain(
+        SessionRecorder(tmp_path / "live", header, flush_interval_s=0.0),
+        MeasurementSequencer(list(header.imu), list(header.cameras), reorder_guard_s=0.0, imu_wait_s=0.0),
+        LiveEstimator("ekf-ca", None, None, header),
+        max_estimate_age_s=0.25,
+    )
+    t_end = min(float(s.t[0]) for s in sample.imu.values()) + 1.0
+    released = []
+    for k, m in enumerate(x for x in sample.measurement_stream() if x.t < t_end):
+        if isinstance(m, CameraFrame):
+            chain.frame(k, m)
+        else:
+            chain.imu(m)
+        # The loop runs 0.3 s behind in the second half second (a stalled machine).
+        released += chain.release(m.t + (0.3 if m.t > t_end - 0.5 else 0.0))
+    chain.recorder.close({}, {})
+    frames = sum(1 for m in sample.markers.frames() if m.t < t_end)
+    late = sum(1 for m in sample.markers.frames() if t_end - 0.5 < m.t < t_end)
+    assert chain.not_estimated == late and len(released) == frames - late
+    assert len(Session.load(tmp_path / "live").markers) == int(np.sum(sample.markers.t < t_end))

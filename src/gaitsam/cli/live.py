@@ -95,6 +95,9 @@ def _print_summary(summary: dict, folder: Path) -> None:
         )
     for event, n in summary["sequencer"]["events"].items():
         print(f"  {event}: {n}")
+    for key in ("frames_not_estimated", "estimator_restarts"):
+        if summary.get(key):
+            print(f"  {key.replace('_', ' ')}: {summary[key]}")
     for error in summary["errors"]:
         print(f"  error: {error}", file=sys.stderr)
     print(f"session recorded in {folder} (reprocess with `gaitsam run {folder} --method batch`)")

@@ -146,8 +146,11 @@ class TimingConfig:
         holding later frames back; if it comes later it is late (recorded, not estimated).
     max_frame_age_s : float
         A worker skips the detection of a frame already this old when it is decoded
-        (counted per camera as ``skipped_behind``), so a slow machine falls behind by
-        frames, not by ever-growing latency.
+        (counted per camera as ``skipped``), so a slow machine falls behind by frames,
+        not by ever-growing latency.
+    max_estimate_age_s : float
+        Likewise for the estimator: a frame released this long after its capture is
+        recorded but not estimated (``frames_not_estimated``).
     flush_interval_s, fsync_interval_s : float
         The session files are appended every ``flush_interval_s`` and forced to disk
         every ``fsync_interval_s``.
@@ -157,6 +160,7 @@ class TimingConfig:
     imu_wait_s: float = 0.05
     frame_wait_s: float = 0.25
     max_frame_age_s: float = 0.5
+    max_estimate_age_s: float = 0.25
     flush_interval_s: float = 0.25
     fsync_interval_s: float = 1.0
 

@@ -235,7 +235,13 @@ class LiveRun:
         from gaitsam.live.view import LiveView
 
         view = LiveView(subject, history_s=d.view_history_s, rate_hz=d.view_rate_hz)
-        view.serve(d.view_address, d.view_port)
+        try:
+            view.serve(d.view_address, d.view_port)
+        except OSError as e:  # the port is taken: the session matters more than its view
+            self.say(
+                f"warning: no live view ({d.view_address}:{d.view_port}: {e}); set [display] view_port", always=True
+            )
+            return None
         self.say(f"live view: {view.url}")
         return view
 
@@ -415,12 +421,14 @@ class LiveChain:
     estimator : LiveEstimator
     """
 
-    def __init__(self, recorder, sequencer, estimator) -> None:
+    def __init__(self, recorder, sequencer, estimator, *, max_estimate_age_s: float = np.inf) -> None:
         self.recorder = recorder
         self.sequencer = sequencer
         self.estimator = estimator
+        self.max_estimate_age_s = float(max_estimate_age_s)
         self.errors: list[str] = []
         self.restarts = 0
+        self.not_estimated = 0
 
     def imu(self, sample: ImuSample) -> str:
         status = self.sequencer.add_imu(sample)
@@ -441,19 +449,24 @@ class LiveChain:
 
     def release(self, now: float) -> list[Released]:
         """Process what the sequencer releases at ``now``; the frames' results, in time order."""
-        return [r for r in map(self._process, self.sequencer.release(now)) if r is not None]
+        return [r for r in (self._process(m, now) for m in self.sequencer.release(now)) if r is not None]
 
     def flush(self) -> list[Released]:
         """Process everything still held (end of the session)."""
-        return [r for r in map(self._process, self.sequencer.flush()) if r is not None]
+        return [r for r in (self._process(m, None) for m in self.sequencer.flush()) if r is not None]
 
-    def _process(self, item) -> Released | None:
+    def _process(self, item, now: float | None) -> Released | None:
         if not isinstance(item, CameraFrame):
             self._push(item)
             return None
         self.recorder.add_frame(item)
         if not len(item.observations):
             return None  # no marker seen: it numbers a capture, and gives the estimator nothing
+        if now is not None and now - item.t > self.max_estimate_age_s:
+            # The estimator is behind: this frame is recorded, not estimated, so that the
+            # estimates catch up with the present instead of falling further behind.
+            self.not_estimated += 1
+            return None
         start = time.perf_counter()
         estimate = self._push(item)
         push_s = time.perf_counter() - start
@@ -492,7 +505,7 @@ class _Loop:
         self.workers = workers
         self.recorder = recorder
         self.sequencer = sequencer
-        self.chain = LiveChain(recorder, sequencer, estimator)
+        self.chain = LiveChain(recorder, sequencer, estimator, max_estimate_age_s=run.lab.timing.max_estimate_age_s)
         self.outlets = outlets
         self.view = view
         self.latency = LatencyLog()
@@ -648,6 +661,7 @@ class _Loop:
             "latency": self.latency.summary(),
             "estimator_push": percentiles_ms(self.push_s),
             "estimator_restarts": self.chain.restarts,
+            "frames_not_estimated": self.chain.not_estimated,
             "sequencer": self.sequencer.summary(),
             "workers": dict(self.workers.ended),
             "rows_written": self.recorder.rows_written(),
