@@ -296,6 +296,9 @@ class _Reader:
         )
         if session_folder is not None:
             folder = Path(session_folder)
+        elif session.get("folder") is None:
+            self.problem("[session] folder", "missing; give the session folder to write (or --out)")
+            folder = Path("live-session")
         else:
             folder = self.file(session.get("folder"), "[session] folder", must_exist=False) or Path("live-session")
         subject = self.file(session.get("subject"), "[session] subject") or Path("subject.toml")

@@ -328,10 +328,13 @@ class _CameraWorkers:
                 self._workers.append(thread)
 
     def _forward(self) -> None:
-        while not self._forward_stop.is_set():
+        """Move the workers' messages to the event queue; once told to stop, until their queue is empty."""
+        while True:
             try:
                 message = self.queue.get(timeout=0.1)
             except queue_module.Empty:
+                if self._forward_stop.is_set():
+                    return
                 continue
             except (EOFError, OSError):
                 return
@@ -373,9 +376,8 @@ class _CameraWorkers:
                 worker.join(timeout=1.0)
         if self._forwarder is not None:
             # Forward what the workers sent before they stopped, then stop forwarding.
-            time.sleep(0.1)
             self._forward_stop.set()
-            self._forwarder.join(timeout=1.0)
+            self._forwarder.join(timeout=10.0)
 
 
 # ============================================================================ the chain
@@ -567,8 +569,7 @@ class _Loop:
         elif kind == "frame":
             _, camera, index, t, observations, timing = message
             timing["received"] = self.lsl.local_clock() - (self.lsl_t0 + t)
-            status = self.chain.frame(index, CameraFrame(t=t, camera=camera, observations=observations))
-            if status == "ok":
+            if self.chain.frame(index, CameraFrame(t=t, camera=camera, observations=observations)) == "ok":
                 self.frame_timing[(camera, t)] = timing
         elif kind == "skipped":
             _, camera, index, _t = message
