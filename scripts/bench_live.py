@@ -289,7 +289,7 @@ def _wait(process: subprocess.Popen, timeout: float) -> tuple[int, dict]:
         time.sleep(0.2)
 
 
-def run(session: Path, duration: float, work: Path, *, keep: bool) -> dict:
+def run(session: Path, duration: float, work: Path, *, keep: bool, overrides: dict | None = None) -> dict:
     from gaitsam.live.lsl import decode_estimate
     from gaitsam.session import Session
 
@@ -306,6 +306,16 @@ def run(session: Path, duration: float, work: Path, *, keep: bool) -> dict:
         if replay.poll() is not None:
             sys.exit((tmp / "replay.log").read_text())
         time.sleep(0.1)
+    if overrides:
+        import tomllib
+
+        import tomli_w
+
+        from gaitsam.io.atomic import atomic_write_text
+
+        doc = tomllib.loads(lab.read_text())
+        doc["method"]["overrides"] = overrides
+        atomic_write_text(lab, tomli_w.dumps(doc))
     lsl_env = {**env, "LSLAPICFG": str(lab.with_name("lab.lsl_api.cfg"))}
     recorder = subprocess.Popen(
         [sys.executable, "-c", RECORDER, str(tmp / "recorded.npz")],
@@ -340,16 +350,21 @@ def run(session: Path, duration: float, work: Path, *, keep: bool) -> dict:
     smooth_q = np.array([decode_estimate(v)[0] for v in recorded["gaitsam_coordinates_smoothed__values"]])
 
     # The offline fixed-lag smoother on the recorded session (the same files, pushed in time order).
-    # Through the live chain's adapter, restarted on a failure as the live loop restarts it.
+    # Through the live chain's adapter, restarted on a failure or an implausible estimate as the live loop does.
     from gaitsam.live.estimation import LiveEstimator
+    from gaitsam.live.runner import plausible
 
     c0 = time.process_time()
-    online = LiveEstimator("fixed-lag", None, None, live_session)
+    online = LiveEstimator("fixed-lag", None, overrides, live_session)
     off_t, off_q, offline_restarts = [], [], 0
     for m in live_session.measurement_stream():
         try:
             e = online.push(m)
         except RuntimeError:
+            e = None
+            online.restart()
+            offline_restarts += 1
+        if e is not None and not plausible(e.q):
             online.restart()
             offline_restarts += 1
             continue
@@ -379,6 +394,7 @@ def run(session: Path, duration: float, work: Path, *, keep: bool) -> dict:
     result = {
         "session": str(session),
         "duration_s": duration,
+        "method_overrides": overrides or {},
         "wall_s": wall,
         "load_average_before": load_before,
         "load_average_after": load_after,
@@ -428,6 +444,11 @@ def main() -> None:
     p.add_argument("--duration", type=float, default=300.0)
     p.add_argument("--keep", action="store_true", help="keep the recorded live session")
     p.add_argument("--label", default=None, help="key of this run in the JSON (default run_seed<seed>_<duration>s)")
+    p.add_argument(
+        "--merge-cameras",
+        action="store_true",
+        help="one smoother node for the two cameras' frames 4 ms apart (online.node_merge_tolerance_s = 0.009)",
+    )
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     if args.stage == "prepare":
@@ -442,7 +463,8 @@ def main() -> None:
         result["load_average_before"] = start_load
         write_result(args.results, f"profile_seed{args.seed}", result)
     else:
-        result = {"machine": machine(), **run(session, args.duration, args.work, keep=args.keep)}
+        overrides = {"online": {"filtered_std": True, "node_merge_tolerance_s": 0.009}} if args.merge_cameras else None
+        result = {"machine": machine(), **run(session, args.duration, args.work, keep=args.keep, overrides=overrides)}
         write_result(args.results, args.label or f"run_seed{args.seed}_{args.duration:g}s", result)
     print(
         json.dumps(
