@@ -679,6 +679,7 @@ class _Loop:
         except ValueError as e:  # nothing was estimated
             run.trajectory_ = None
             self.errors.append(str(e))
+        self.recorder.flush()  # so that the summary's row counts are the files'
         summary = self.summary(final=True)
         ended = run.stop_reason == "every source ended" or run.stop_reason.startswith("duration")
         state = "complete" if ended else "stopped"
