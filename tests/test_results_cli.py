@@ -41,14 +41,28 @@ def test_latency_statistics_known_values():
     assert stats["p99_ms"] == pytest.approx(0.010 * 1e3 + 0.01 * (100.0 - 10.0), rel=1e-9)
 
 
-def test_parse_overrides_reads_literals_and_refuses_junk():
-    assert parse_overrides(["n_harmonics=4", "joseph=False", "r_theta=[1, 1, 10]", "form=joseph"]) == {
+def test_parse_overrides_types_each_value_by_its_field_and_refuses_junk(capsys):
+    typed = parse_overrides(
+        ["n_harmonics=4", "omega_from_imu=no", "r_theta=[1, 1, 10, 1, 1, 10]", "update_form=standard"], "ekf-fs"
+    )
+    assert typed == {
         "n_harmonics": 4,
-        "joseph": False,
-        "r_theta": [1, 1, 10],
-        "form": "joseph",
+        "omega_from_imu": False,
+        "r_theta": [1.0, 1.0, 10.0, 1.0, 1.0, 10.0],
+        "update_form": "standard",
     }
+    assert type(typed["omega_from_imu"]) is bool
     assert main(["run", "x", "--method", "batch", "--set", "no-equals-sign"]) == 2
+    assert "expected FIELD=VALUE" in capsys.readouterr().err
+    for item, message in (
+        ("n_harmonics=1_0", "expected a whole number"),
+        ("n_harmonics=4.0", "expected a whole number"),
+        ("omega_from_imu=maybe", "expected true or false"),
+        ("n_harmonic=4", "did you mean n_harmonics"),
+    ):
+        assert main(["run", "x", "--method", "ekf-fs", "--set", item]) == 2
+        err = capsys.readouterr().err
+        assert message in err and item.split("=")[0] in err, err
 
 
 @pytest.mark.usefixtures("offset_method")
@@ -84,8 +98,13 @@ def test_follow_prints_latency_and_writes_results(simulated_session, tmp_path, c
     argv = ["run", str(simulated_session), "--method", "ekf-ca", "--follow", "--out", str(out)]
     if not paced:
         argv.append("--as-fast-as-possible")
-    assert main(argv) == 0
-    printed = capsys.readouterr().out
+    code = main(argv)
+    captured = capsys.readouterr()
+    printed = captured.out
+    # EKF-CA at the paper's V_opt can leave the anatomical ranges (issue 15): such a result is
+    # written but flagged, and the exit status says so.
+    assert code == (1 if RunResults.load(out).flagged else 0)
+    assert ("FLAGGED" in captured.err) == bool(code)
     assert re.search(r"latency per estimate \(\d+\): median \d+\.\d\d ms, p95 \d+\.\d\d ms, p99 \d+\.\d\d ms", printed)
     assert re.search(r"t =\s+\d+\.\d\d s\s+hip flex R", printed)
     res = RunResults.load(out)
@@ -137,9 +156,10 @@ def test_follow_stopped_by_ctrl_c_keeps_what_was_estimated(simulated_session, tm
     monkeypatch.setattr(Session, "measurement_stream", interrupted_stream)
     out = tmp_path / "stopped"
     argv = ["run", str(simulated_session), "--method", "ekf-ca", "--follow", "--as-fast-as-possible", "--out", str(out)]
-    assert main(argv) == 0
+    code = main(argv)
     assert "stopped by Ctrl-C" in capsys.readouterr().out
     res = RunResults.load(out)
+    assert code == (1 if res.flagged else 0)  # see test_follow_prints_latency_and_writes_results
     assert res.diagnostics["online"]["interrupted"] is True
     assert res.trajectory.t[-1] <= 1.0 + 1e-9
     assert len(res.trajectory) > 10

@@ -30,6 +30,9 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "vision",
     "calibrate",
     "bench",
+    "view",
+    "export",
+    "session_import",
 )
 
 
