@@ -1,8 +1,11 @@
-"""A real headless Chromium for the tests, driven through ``chromedriver`` (W3C WebDriver over HTTP).
+"""A real headless Chromium driven through ``chromedriver`` (W3C WebDriver over HTTP), for live pages.
 
-Only the standard library is used: chromedriver listens on a free loopback port, and a
-session is a few JSON requests.  :func:`chromium_or_skip` skips a test, with the reason,
-where Debian's ``chromium`` or ``chromedriver`` is absent.
+``tests/browser.py`` takes a screenshot of a page after a budget of virtual time; a
+page that streams (the live view) needs real time and questions asked of it while it
+runs: how many updates it drew in two seconds.  Only the standard library is used:
+chromedriver listens on a free loopback port, and a session is a few JSON requests.
+:func:`chromium_or_skip` skips a test, with the reason, where Debian's ``chromium`` or
+``chromium-driver`` is absent.
 """
 
 from __future__ import annotations
@@ -19,25 +22,17 @@ from pathlib import Path
 
 import pytest
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
-FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--window-size=1200,800",
-]
+from browser import BASE_FLAGS, find_chromium
+
+FLAGS = [*BASE_FLAGS, "--window-size=1200,800"]
 
 
 def chromium_or_skip() -> tuple[str, str]:
-    binary = shutil.which("chromium") or (CHROMIUM if Path(CHROMIUM).exists() else None)
-    driver = shutil.which("chromedriver") or (CHROMEDRIVER if Path(CHROMEDRIVER).exists() else None)
+    """``(chromium, chromedriver)``; skips the calling test with the reason when either is absent."""
+    binary = find_chromium()
+    driver = shutil.which("chromedriver")
     if binary is None or driver is None:
-        pytest.skip("Chromium and chromedriver are not installed (Debian: apt-get install chromium chromium-driver)")
+        pytest.skip("headless Chromium and chromedriver not found (apt-get install -y chromium chromium-driver)")
     return binary, driver
 
 
