@@ -12,6 +12,7 @@ A results folder::
       strides.csv         one row per stride (when gaitsam.gait.strides is installed)
       gdi.json            GDI / GPS per side (when gaitsam.gait.gdi / gps are installed)
       provenance.json     config, package versions, git revision, SHA-256 of every input file
+      FLAGGED             only when the estimate failed the output checks (gaitsam.checks): the reasons
       COMPLETE            the manifest: SHA-256 of every file above and the input key; written last
 
 The folder is built aside with :func:`gaitsam.io.atomic.atomic_directory` and renamed
@@ -43,8 +44,18 @@ from typing import Any
 import numpy as np
 
 from gaitsam import __version__
-from gaitsam.io.atomic import atomic_directory, atomic_write_text
+from gaitsam.checks import check_outputs, require_estimable
+from gaitsam.io.atomic import (
+    atomic_directory,
+    atomic_write_text,
+    check_replaceable,
+    folder_files,
+    listed_in_manifest,
+    output_lock,
+)
+from gaitsam.io.files import file_sha256
 from gaitsam.io.opensim import write_coordinates
+from gaitsam.session import session_input_checksums
 from gaitsam.trajectory import Trajectory
 
 COORDINATES_FILE = "coordinates.mot"
@@ -56,6 +67,9 @@ STRIDES_FILE = "strides.csv"
 GDI_FILE = "gdi.json"
 PROVENANCE_FILE = "provenance.json"
 MANIFEST_FILE = "COMPLETE"
+FLAGGED_FILE = "FLAGGED"
+"""Present (and listed in the manifest, which repeats its reasons) when the estimate failed the
+output checks of :mod:`gaitsam.checks`: the folder is written and intact, but not certified."""
 
 DEFAULT_SKIP_S = 0.5
 """Seconds dropped at the start of a trial before comparing with the truth (filter convergence)."""
@@ -77,24 +91,41 @@ class ResultsError(ValueError):
     """A results folder that is missing, incomplete or altered; the message says which file."""
 
 
+class EstimationError(RuntimeError):
+    """An estimator that failed on a session (a solver's error, a numerical failure); names both."""
+
+
+def estimation_failed(session_folder: str | Path, method: str, error: BaseException) -> EstimationError:
+    """The error to raise when ``method`` fails on ``session_folder`` (the cause is chained)."""
+    message = " ".join(str(error).split()) or type(error).__name__
+    return EstimationError(
+        f"{session_folder}: {method} could not estimate this session ({type(error).__name__}: {message}); "
+        f"check it with `gaitsam info {session_folder}`, try another --method, or rerun with --debug and report it"
+    )
+
+
+REPLACEABLE_RESULTS = listed_in_manifest(MANIFEST_FILE)
+"""An existing ``--out`` is replaced only when every file in it is listed in its manifest."""
+
+
+def check_results_destination(out: str | Path) -> Path:
+    """Refuse ``out`` before any work unless it is absent, empty or a gaitsam results folder."""
+    return check_replaceable(out, replaceable=REPLACEABLE_RESULTS)
+
+
 # =========================================================================== checksums
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 hex digest of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def folder_checksums(folder: str | Path) -> dict[str, str]:
+def folder_checksums(folder: str | Path, *, hidden: bool = False) -> dict[str, str]:
     """SHA-256 of every regular file under ``folder`` (relative POSIX path → digest), sorted.
 
-    Hidden files and folders (a leftover ``.x.partial`` of an interrupted save) are skipped.
+    Hidden files and folders (a leftover ``.x.partial`` of an interrupted save) are
+    skipped unless ``hidden``; a results folder's manifest covers them all, so that a
+    dot-file slipped into it makes it incomplete.
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise ResultsError(f"{folder}: not a folder")
+    if hidden:
+        return {rel: file_sha256(folder / rel) for rel in folder_files(folder) if (folder / rel).is_file()}
     out = {}
     for path in sorted(folder.rglob("*")):
         rel = path.relative_to(folder)
@@ -124,12 +155,14 @@ def input_key(
     config: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
     options: dict[str, Any] | None = None,
+    dependencies: dict[str, str] | None = None,
 ) -> str:
     """SHA-256 naming one (session, method, configuration) pair's inputs.
 
     The config file enters by its content, not its path, so moving a study folder
     does not invalidate its results; ``options`` holds run options that change the
-    output (``skip_s``, online mode).
+    output (``skip_s``, online mode); ``dependencies`` the checksums of the other files
+    the result depends on (:func:`dependency_checksums`).
     """
     doc = {
         "session": _canonical(session_checksums),
@@ -138,7 +171,36 @@ def input_key(
         "overrides": _canonical(overrides or {}),
         "options": _canonical(options or {}),
     }
+    if dependencies:
+        doc["dependencies"] = _canonical(dependencies)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def dependency_checksums(method: str, config: str | Path | None = None, *, gait: bool = True) -> dict[str, str]:
+    """SHA-256 of the files besides the session and the config file that a result depends on.
+
+    The method's named preset (``batch-fast``, ``fg-ca``, ``fg-fs``) when no config
+    file is given, and, with gait analysis, the GDI basis and the normative data.
+    """
+    out: dict[str, str] = {}
+    if config is None:
+        from gaitsam.estimators.registry import ESTIMATORS
+
+        entry = ESTIMATORS.get(method)
+        if entry is not None and entry.preset is not None:
+            from importlib import resources
+
+            preset = resources.files("gaitsam") / "configs" / f"{entry.preset}.toml"
+            with resources.as_file(preset) as path:
+                out[f"preset/{entry.preset}.toml"] = file_sha256(path)
+    if gait:
+        from gaitsam.gait.gdi import DEFAULT_BASIS_PATH
+        from gaitsam.gait.gps import DEFAULT_NORMATIVE_PATH
+
+        for path in (DEFAULT_BASIS_PATH, DEFAULT_NORMATIVE_PATH):
+            if Path(path).is_file():
+                out[f"data/{Path(path).name}"] = file_sha256(path)
+    return out
 
 
 # =========================================================================== provenance
@@ -208,11 +270,16 @@ def analyse_gait(
             pass
     try:
         events = detect_gait_events(
-            trajectory.t, {"r": points["heel_r"], "l": points["heel_l"]}, points["sacrum"], toes or None
+            trajectory.t,
+            {"r": points["heel_r"], "l": points["heel_l"]},
+            points["sacrum"],
+            toes or None,
+            belt_speed=belt_speed,
         )
     except GaitEventError as e:
         out["notes"].append(f"no gait events: {e}")
         return out
+    out["notes"].extend(events.notes)
     out["events"] = {
         "heel_strikes": {s: v.tolist() for s, v in events.heel_strikes.items()},
         "toe_offs": {s: v.tolist() for s, v in events.toe_offs.items()},
@@ -242,7 +309,9 @@ def _strides(trajectory, events, points, belt_speed, notes) -> list[dict] | None
     from gaitsam.gait.events import progression_directions
 
     heels = {"r": points["heel_r"], "l": points["heel_l"]}
-    directions, _ = progression_directions(trajectory.t, points["sacrum"], points["heel_r"])
+    directions, _ = progression_directions(
+        trajectory.t, points["sacrum"], points["heel_r"], overground=events.overground
+    )
     if not events.overground and belt_speed is None:
         try:
             belt_speed = strides.estimate_belt_speed(
@@ -284,7 +353,9 @@ def stride_kinematics(trajectory: Trajectory, events: Any, points: dict, toes: d
     from gaitsam.gait.stride_table import StrideKinematics
     from gaitsam.gait.variables import foot_progression_angle, gait_variables_from_coordinates
 
-    directions, _ = progression_directions(trajectory.t, points["sacrum"], points["heel_r"])
+    directions, _ = progression_directions(
+        trajectory.t, points["sacrum"], points["heel_r"], overground=events.overground
+    )
     out = []
     for side in ("r", "l"):
         if side not in toes:
@@ -448,8 +519,11 @@ def write_results(
     """
     folder = Path(folder)
     options = options or RunOptions()
-    checksums = folder_checksums(session_folder) if session_folder is not None else {}
-    key = input_key(checksums, method, config=config, overrides=overrides, options=options.as_dict())
+    checksums = session_input_checksums(session_folder) if session_folder is not None else {}
+    dependencies = dependency_checksums(method, config, gait=options.gait)
+    key = input_key(
+        checksums, method, config=config, overrides=overrides, options=options.as_dict(), dependencies=dependencies
+    )
     gait = (
         analyse_gait(trajectory, session.subject, belt_speed=session.belt_speed, session_name=session.name)
         if options.gait
@@ -464,6 +538,10 @@ def write_results(
     diag["has_covariance"] = trajectory.q_cov is not None
     diag["gait_notes"] = gait["notes"]
     diag.update(diagnostics or {})
+    # Plausibility before certification: a failing estimate is written, but flagged.
+    output_checks = check_outputs(trajectory, session)
+    diag["output_checks"] = output_checks.as_dict()
+    flagged = output_checks.problems
 
     metrics = None
     if getattr(session, "truth", None) is not None and len(trajectory) >= 2:
@@ -496,11 +574,12 @@ def write_results(
             "session_folder": str(Path(session_folder).resolve()) if session_folder is not None else None,
             "session_name": getattr(session, "name", ""),
             "files_sha256": checksums,
+            "dependencies_sha256": dependencies,
         },
         "input_key": key,
     }
 
-    with atomic_directory(folder) as tmp:
+    with atomic_directory(folder, replaceable=REPLACEABLE_RESULTS) as tmp:
         write_coordinates(tmp / COORDINATES_FILE, trajectory.t, trajectory.q, name=f"gaitsam {method}")
         trajectory.save(tmp / TRAJECTORY_FILE)
         _write_json(tmp / DIAGNOSTICS_FILE, diag)
@@ -513,8 +592,12 @@ def write_results(
         if gait["gdi"] is not None:
             _write_json(tmp / GDI_FILE, gait["gdi"])
         _write_json(tmp / PROVENANCE_FILE, provenance)
+        if flagged:
+            _write_json(tmp / FLAGGED_FILE, {"reasons": flagged})
         # The manifest last: a folder without it (or with a mismatching one) is not done.
-        manifest = {"input_key": key, "method": method, "files": folder_checksums(tmp)}
+        manifest = {"input_key": key, "method": method, "files": folder_checksums(tmp, hidden=True)}
+        if flagged:
+            manifest["flagged"] = flagged
         _write_json(tmp / MANIFEST_FILE, manifest)
     return folder
 
@@ -554,11 +637,13 @@ def _write_strides(path: Path, rows: list[dict]) -> Path:
 
 
 # =========================================================================== reading
-def verify_results(folder: str | Path, *, expected_key: str | None = None) -> str | None:
-    """Why ``folder`` is not a complete, intact results folder, or None when it is.
+def verify_results(folder: str | Path, *, expected_key: str | None = None, allow_flagged: bool = False) -> str | None:
+    """Why ``folder`` is not a complete, intact, certified results folder, or None when it is.
 
     Checks the manifest exists, lists every file, that every checksum matches and,
     when ``expected_key`` is given, that the folder was produced from those inputs.
+    A folder whose estimate failed the output checks (``FLAGGED``) is not certified:
+    its reasons are returned, unless ``allow_flagged`` (intact is then enough).
     """
     folder = Path(folder)
     manifest_path = folder / MANIFEST_FILE
@@ -571,14 +656,28 @@ def verify_results(folder: str | Path, *, expected_key: str | None = None) -> st
         return f"{manifest_path}: unreadable manifest ({e})"
     if expected_key is not None and manifest.get("input_key") != expected_key:
         return f"{folder}: produced from other inputs (input key differs); rerun"
-    actual = folder_checksums(folder)
+    actual = folder_checksums(folder, hidden=True)
     actual.pop(MANIFEST_FILE, None)
     if set(actual) != set(files):
         return f"{folder}: files {sorted(set(actual) ^ set(files))} differ from the manifest"
     for name, digest in files.items():
         if actual[name] != digest:
             return f"{folder}/{name}: checksum differs from the manifest (file altered or truncated)"
+    flagged = manifest.get("flagged") if isinstance(manifest, dict) else None
+    if flagged and not allow_flagged:
+        more = f" (and {len(flagged) - 1} more)" if len(flagged) > 1 else ""
+        return f"{folder}: flagged, not certified: {flagged[0]}{more}; see its {FLAGGED_FILE}"
     return None
+
+
+def flag_reasons(folder: str | Path) -> list[str]:
+    """Why the results folder's estimate is flagged (its manifest's ``flagged``), empty when it is not."""
+    try:
+        manifest = json.loads((Path(folder) / MANIFEST_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []
+    flagged = manifest.get("flagged") if isinstance(manifest, dict) else None
+    return [str(r) for r in flagged] if isinstance(flagged, list) else []
 
 
 @dataclass
@@ -610,11 +709,17 @@ class RunResults:
     def method(self) -> str:
         return str(self.provenance.get("method", self.trajectory.method))
 
+    @property
+    def flagged(self) -> list[str]:
+        """Why the estimate failed the output checks (empty when it is certified)."""
+        return list(self.manifest.get("flagged") or [])
+
     @classmethod
     def load(cls, folder: str | Path, *, verify: bool = True) -> RunResults:
+        """Read a results folder; ``verify`` checks it is complete and intact (a flagged one loads)."""
         folder = Path(folder)
         if verify:
-            problem = verify_results(folder)
+            problem = verify_results(folder, allow_flagged=True)
             if problem is not None:
                 raise ResultsError(problem)
 
@@ -659,7 +764,12 @@ def pair_input_key(
     """The input key :func:`run_session` would record, computed without running."""
     options = options or RunOptions()
     return input_key(
-        folder_checksums(session_folder), method, config=config, overrides=overrides, options=options.as_dict()
+        session_input_checksums(session_folder),
+        method,
+        config=config,
+        overrides=overrides,
+        options=options.as_dict(),
+        dependencies=dependency_checksums(method, config, gait=options.gait),
     )
 
 
@@ -676,14 +786,25 @@ def run_session(
 
     This is ``gaitsam run`` without the command line, and what every study pair does.
     """
+    # One writer per results folder, refused before any work when it is not gaitsam's.
+    with output_lock(out, what="results folder"):
+        check_results_destination(out)
+        return _run_session(session_folder, method, out, config=config, overrides=overrides, options=options)
+
+
+def _run_session(session_folder, method, out, *, config, overrides, options) -> Path:
     from gaitsam.estimators.registry import make_estimator
     from gaitsam.session import Session
 
     session = Session.load(session_folder)
+    input_checks = require_estimable(session)  # refuses impossible inputs before any estimation
     estimator = make_estimator(method, config, overrides)
     wall = time.perf_counter()
     cpu = time.process_time()
-    trajectory = estimator.estimate(session)
+    try:
+        trajectory = estimator.estimate(session)
+    except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError, IndexError, KeyError) as e:
+        raise estimation_failed(session_folder, method, e) from e  # e.g. GTSAM's RuntimeError from a solve
     timings = {
         "wall_time_s": time.perf_counter() - wall,
         "cpu_time_s": time.process_time() - cpu,
@@ -702,17 +823,22 @@ def run_session(
         overrides=overrides,
         estimator_config=estimator_config_dict(estimator),
         options=options,
-        diagnostics={"timings": timings},
+        diagnostics={"timings": timings, "input_checks": input_checks.as_dict()},
     )
 
 
 __all__ = [
+    "FLAGGED_FILE",
     "MANIFEST_FILE",
+    "EstimationError",
     "ResultsError",
     "RunOptions",
     "RunResults",
     "analyse_gait",
+    "check_results_destination",
+    "dependency_checksums",
     "file_sha256",
+    "flag_reasons",
     "folder_checksums",
     "input_key",
     "pair_input_key",

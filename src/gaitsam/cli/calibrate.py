@@ -19,7 +19,6 @@ Each writes TOML with its quality figures; a refused input writes nothing.
 from __future__ import annotations
 
 import argparse
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +40,7 @@ from gaitsam.calibration.chain import (
 from gaitsam.calibration.imu_intrinsics import ImuIntrinsicCalibration, ImuIntrinsics, load_imu_intrinsics
 from gaitsam.calibration.landmarks import WAND_COLUMNS, Pointing, WandRows, pointings_from_wand, wand_rows
 from gaitsam.cli import CliError
+from gaitsam.config import read_toml
 from gaitsam.conventions import (
     COORDINATE_NAMES,
     ROTATION_INDICES,
@@ -48,7 +48,7 @@ from gaitsam.conventions import (
     pose_from_position_quat,
     pose_to_position_quat,
 )
-from gaitsam.io.atomic import atomic_write_text
+from gaitsam.io.atomic import add_overwrite_argument, atomic_write_text, check_new_file
 from gaitsam.io.tables import read_csv
 from gaitsam.session import Session
 from gaitsam.subject import Subject
@@ -65,6 +65,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     imu.add_argument("--unit", choices=UNIT_NAMES, help="the unit this IMU belongs to (for calibrate apply)")
     imu.add_argument("--out", type=Path, default=Path("imu_calibration.toml"))
     imu.add_argument("--initial-static", type=float, default=2.0, help="seconds of stillness at the start")
+    add_overwrite_argument(imu)
     imu.set_defaults(func=run_imu)
 
     unit = sub.add_parser("unit", help="IMU-to-marker rotation, clock offset and bracelet transforms of one unit")
@@ -73,11 +74,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     unit.add_argument("--static", type=Path, required=True, help="session folder: static poses, all markers in view")
     unit.add_argument("--imu", type=Path, help="the unit's IMU intrinsics (calibrate imu), applied to --dynamic")
     unit.add_argument("--out", type=Path, default=None, help="TOML to write (default: unit_<name>.toml)")
+    add_overwrite_argument(unit)
     unit.set_defaults(func=run_unit)
 
     wand = sub.add_parser("wand", help="the wand's tip from a pivot recording (tip held in a dimple, wand turned)")
     wand.add_argument("recording", type=Path, help="CSV of wand marker poses: " + ",".join(WAND_COLUMNS))
     wand.add_argument("--out", type=Path, default=Path("wand.toml"))
+    add_overwrite_argument(wand)
     wand.set_defaults(func=run_wand)
 
     subject = sub.add_parser("subject", help="anatomical calibration: landmarks + static posture -> subject.toml")
@@ -100,6 +103,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     subject.add_argument("--template", type=Path, help="subject TOML giving the units' internal geometry")
     subject.add_argument("--name", default=None, help="subject name (default: the static session's name)")
     subject.add_argument("--out", type=Path, default=Path("subject.toml"))
+    add_overwrite_argument(subject)
     subject.set_defaults(func=run_subject)
 
     apply = sub.add_parser("apply", help="write a trial with the calibrated subject, clock offset and IMU intrinsics")
@@ -142,6 +146,7 @@ def read_imu_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def run_imu(args: argparse.Namespace) -> int:
+    check_new_file(args.out, overwrite=args.overwrite)
     t, acc, gyro = read_imu_csv(args.recording)
     try:
         cal = ImuIntrinsicCalibration(initial_static_s=args.initial_static).calibrate(t, acc, gyro)
@@ -176,6 +181,7 @@ def _pose_from_table(table: dict, where: str, path: Path) -> np.ndarray:
 
 
 def run_unit(args: argparse.Namespace) -> int:
+    out = check_new_file(args.out or Path(f"unit_{args.unit}.toml"), overwrite=args.overwrite)
     dynamic = _load_session(args.dynamic)
     static = _load_session(args.static)
     intrinsics = load_imu_intrinsics(args.imu) if args.imu else None
@@ -183,7 +189,6 @@ def run_unit(args: argparse.Namespace) -> int:
         cal = calibrate_unit(args.unit, dynamic, static, intrinsics=intrinsics)
     except CalibrationError as e:
         raise CliError(f"{args.dynamic} / {args.static}: {e}") from None
-    out = args.out or Path(f"unit_{args.unit}.toml")
     save_unit_calibration(out, cal)
     angle = np.rad2deg(Rotation.from_matrix(cal.unit_T_imu[:3, :3]).magnitude())
     a, b = cal.quality["alignment"], cal.quality["bracelet"]
@@ -209,12 +214,7 @@ def save_unit_calibration(path: Path, cal: UnitCalibration) -> Path:
 
 
 def load_unit_calibration(path: Path) -> UnitCalibration:
-    try:
-        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CliError(f"{path}: unit calibration not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise CliError(f"{path}: not valid TOML ({e})") from None
+    doc = read_toml(path, what="unit calibration")
     if doc.get("unit") not in UNIT_NAMES:
         raise CliError(f"{path}: unit = {doc.get('unit')!r} must be one of {UNIT_NAMES}; write it with calibrate unit")
     if "imu_to_camera_offset_s" not in doc:
@@ -249,6 +249,7 @@ def read_wand_csv(path: Path) -> WandRows:
 
 
 def run_wand(args: argparse.Namespace) -> int:
+    check_new_file(args.out, overwrite=args.overwrite)
     rows = read_wand_csv(args.recording)
     try:
         pivot = calibrate_wand(rows)
@@ -273,10 +274,7 @@ def run_wand(args: argparse.Namespace) -> int:
 
 
 def load_wand_tip(path: Path) -> np.ndarray:
-    try:
-        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CliError(f"{path}: wand calibration not found") from None
+    doc = read_toml(path, what="wand calibration")
     tip = np.asarray(doc.get("tip", []), dtype=float)
     if tip.shape != (3,):
         raise CliError(f"{path}: tip must be [x, y, z] (m); write it with calibrate wand")
@@ -289,14 +287,18 @@ def read_landmarks(path: Path, *, tip: np.ndarray | None = None) -> list[Pointin
     if not path.exists():
         raise CliError(f"{path}: landmark file not found")
     if path.suffix.lower() == ".toml":
-        try:
-            doc = tomllib.loads(path.read_text(encoding="utf-8"))
-        except tomllib.TOMLDecodeError as e:
-            raise CliError(f"{path}: not valid TOML ({e})") from None
+        doc = read_toml(path, what="landmark file")
         table = doc.get("landmarks", doc)
-        return [
-            Pointing(k, 0, np.nan, np.asarray(v, dtype=float), 1, 0.0) for k, v in table.items() if isinstance(v, list)
-        ]
+        if not isinstance(table, dict):
+            raise CliError(f"{path}: landmarks must be a table NAME = [x, y, z] (metres, R0)")
+        out = []
+        for name, value in table.items():
+            if isinstance(value, list):
+                try:
+                    out.append(Pointing(name, 0, np.nan, np.asarray(value, dtype=float).reshape(3), 1, 0.0))
+                except (TypeError, ValueError):
+                    raise CliError(f"{path}: landmark {name} = {value!r}; give [x, y, z] in metres") from None
+        return out
     table = read_csv(path)
     if "px" in table.header and "name" in table.header:
         if tip is None:
@@ -326,6 +328,7 @@ def read_landmarks(path: Path, *, tip: np.ndarray | None = None) -> list[Pointin
 
 
 def run_subject(args: argparse.Namespace) -> int:
+    check_new_file(args.out, overwrite=args.overwrite)
     if len(args.landmarks) != len(args.static):
         raise CliError(
             f"{len(args.static)} --static posture(s) but {len(args.landmarks)} --landmarks file(s): give one "

@@ -18,7 +18,6 @@ p99, max) and the real-time factor; they are also stored in ``diagnostics.json``
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 import time
 from pathlib import Path
@@ -55,9 +54,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="override one config field (Python literal value), repeatable",
+        help="override one config field, parsed by its type (true/false, numbers, [lists]); SECTION.FIELD for "
+        "nested sections; repeatable",
     )
-    p.add_argument("--out", type=Path, default=None, help="results folder (default results/<session>/<method>)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="results folder (default results/<session>/<method>); an existing one is replaced only when it is a "
+        "gaitsam results folder, or empty",
+    )
     p.add_argument("--skip", type=float, default=None, help="seconds skipped before comparing with the truth")
     p.add_argument("--no-gait", action="store_true", help="skip gait events, strides and GDI")
     p.add_argument("--follow", action="store_true", help="process the session as if live (online estimator)")
@@ -70,18 +76,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``["q_theta=0.1", "joseph=False"]`` → ``{"q_theta": 0.1, "joseph": False}``."""
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise CliError(f"--set {item!r}: expected FIELD=VALUE, e.g. --set n_harmonics=4")
-        key, value = item.split("=", 1)
-        try:
-            out[key.strip()] = ast.literal_eval(value.strip())
-        except (ValueError, SyntaxError):
-            out[key.strip()] = value.strip()
-    return out
+def parse_overrides(items: list[str], method: str | None = None) -> dict[str, Any]:
+    """``--set`` items typed by ``method``'s config fields: ``["use_imu=no"]`` → ``{"use_imu": False}``.
+
+    Without a method the values stay command-line text, typed later by the config.
+    """
+    from gaitsam.config import parse_assignments
+
+    assignments = parse_assignments(items)
+    if method is None:
+        return assignments
+    from gaitsam.estimators.registry import method_overrides
+
+    return method_overrides(method, assignments)
 
 
 def latency_statistics(latencies_s: np.ndarray) -> dict:
@@ -170,10 +177,14 @@ def follow(session: Any, estimator: Any, *, paced: bool, out=None, quiet: bool =
 
 
 def main(args: argparse.Namespace) -> int:
+    from gaitsam.checks import require_estimable
     from gaitsam.estimators.registry import make_estimator
+    from gaitsam.io.atomic import output_lock
     from gaitsam.results import (
         DEFAULT_SKIP_S,
         RunOptions,
+        check_results_destination,
+        estimation_failed,
         estimator_config_dict,
         run_session,
         write_results,
@@ -182,13 +193,15 @@ def main(args: argparse.Namespace) -> int:
 
     if args.as_fast_as_possible and not args.follow:
         raise CliError("--as-fast-as-possible only applies with --follow")
-    overrides = parse_overrides(args.overrides)
+    overrides = parse_overrides(args.overrides, args.method)  # typed: recorded as the run used them
     session_folder = args.session
     options = RunOptions(
         skip_s=DEFAULT_SKIP_S if args.skip is None else args.skip, online=args.follow, gait=not args.no_gait
     )
     if args.out is None:
         args.out = Path("results") / session_folder.resolve().name / args.method
+    # Before any work: an --out that is not a gaitsam results folder is never replaced.
+    check_results_destination(args.out)
     if not args.follow:
         if not args.quiet:
             print(f"gaitsam run: {args.method} on {session_folder} ...", flush=True)
@@ -199,32 +212,38 @@ def main(args: argparse.Namespace) -> int:
         if not args.quiet:
             _print_summary(out, time.perf_counter() - start)
         print(out)
-        return 0
+        return _report_checks(out)
 
-    session = Session.load(session_folder)
-    estimator = make_estimator(args.method, args.config, overrides)
-    try:
-        estimator.online(session)
-    except NotImplementedError as e:
-        raise CliError(f"{args.method} has no online form ({e}); use isam2, fixed-lag, ekf-ca or ekf-fs") from None
-    if not args.quiet:
-        mode = "as fast as possible" if args.as_fast_as_possible else "paced to the timestamps"
-        print(f"gaitsam run --follow: {args.method} on {session_folder}, {mode} (Ctrl-C stops)", flush=True)
-    trajectory, diag = follow(session, estimator, paced=not args.as_fast_as_possible, quiet=args.quiet)
-    if not trajectory.method:
-        trajectory.method = args.method
-    out = write_results(
-        args.out,
-        trajectory,
-        session,
-        method=args.method,
-        session_folder=session_folder,
-        config=args.config,
-        overrides=overrides,
-        estimator_config=estimator_config_dict(estimator),
-        options=options,
-        diagnostics=diag,
-    )
+    with output_lock(args.out, what="results folder"):
+        session = Session.load(session_folder)
+        input_checks = require_estimable(session)
+        estimator = make_estimator(args.method, args.config, overrides)
+        try:
+            estimator.online(session)
+        except NotImplementedError as e:
+            raise CliError(f"{args.method} has no online form ({e}); use isam2, fixed-lag, ekf-ca or ekf-fs") from None
+        if not args.quiet:
+            mode = "as fast as possible" if args.as_fast_as_possible else "paced to the timestamps"
+            print(f"gaitsam run --follow: {args.method} on {session_folder}, {mode} (Ctrl-C stops)", flush=True)
+        try:
+            trajectory, diag = follow(session, estimator, paced=not args.as_fast_as_possible, quiet=args.quiet)
+        except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError, IndexError, KeyError) as e:
+            raise estimation_failed(session_folder, args.method, e) from e
+        diag["input_checks"] = input_checks.as_dict()
+        if not trajectory.method:
+            trajectory.method = args.method
+        out = write_results(
+            args.out,
+            trajectory,
+            session,
+            method=args.method,
+            session_folder=session_folder,
+            config=args.config,
+            overrides=overrides,
+            estimator_config=estimator_config_dict(estimator),
+            options=options,
+            diagnostics=diag,
+        )
     online = diag["online"]
     for what, key in (("per measurement", "latency"), ("per estimate", "estimate_latency")):
         lat = online[key]
@@ -240,6 +259,25 @@ def main(args: argparse.Namespace) -> int:
     if not args.quiet:
         _print_summary(out, diag["online"]["wall_time_s"])
     print(out)
+    return _report_checks(out)
+
+
+def _report_checks(out: Path) -> int:
+    """Print the input warnings and the output flags of a results folder; 1 when it is flagged."""
+    from gaitsam.results import FLAGGED_FILE, RunResults
+
+    res = RunResults.load(out)
+    for checks in ("input_checks", "output_checks"):
+        for warning in (res.diagnostics.get(checks) or {}).get("warnings", []):
+            print(f"gaitsam run: warning: {warning}", file=sys.stderr)
+    if res.flagged:
+        for reason in res.flagged:
+            print(f"gaitsam run: FLAGGED: {reason}", file=sys.stderr)
+        print(
+            f"gaitsam run: {out} is written but not certified (see {out / FLAGGED_FILE}); check the inputs above",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

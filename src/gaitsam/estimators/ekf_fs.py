@@ -3,7 +3,8 @@
 Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C "case 2" and Sec. II.D.
 Each joint follows ``θ_i(t) = a_i0 + Σ_n a_in cos(nωt) + b_in sin(nωt)`` (Eq. 6),
 with t the time since the first sample (the paper's k·T_s).  The state is
-``x = [a_0 (18), a_1..a_NH (N_H×18), b_1..b_NH (N_H×18), ω, b_a (9)]``, so
+``x = [a_0 (18), a_1 (18), b_1 (18), …, a_NH (18), b_NH (18), ω, b_a (9)]`` (the
+coefficients in the order of :mod:`gaitsam.series`, the project's one Fourier basis), so
 ``N_x = (1 + 2N_H)·18 + 1 + 9`` (172 for N_H = 4), and F = I (Eq. 7): the
 coefficients are random walks that converge to pseudo-constant values on a
 treadmill.  The series' analytic θ̇ and θ̈ feed the IMU predictions; the
@@ -14,9 +15,10 @@ A-priori tuning (Sec. II.D): Q = 0.01·I, R = 0.1 for every measurement row,
 R_θ = [1 1 1 10 1 10] for c1 and 1e-3 for c2; variances, SI, Q per 1/60 s step.
 
 ω_0: the paper does not say how ω is initialised.  By default it is estimated
-from the first seconds of the heel gyroscopes (the stride is their fundamental
-period), falling back on ``stride_frequency_hz``; the online form uses
-``stride_frequency_hz`` (it has no look-ahead).
+from the first ``omega_window_s`` seconds of the heel gyroscopes (the stride is their
+fundamental period), falling back on ``stride_frequency_hz``; online, the filter holds
+the measurements of that window, then filters them at once (the same estimate as
+offline).  ``omega_from_imu = false`` starts at once from ``stride_frequency_hz``.
 """
 
 from __future__ import annotations
@@ -27,17 +29,12 @@ import numpy as np
 
 from gaitsam.conventions import N_DOF, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, check_positive
-from gaitsam.estimators.ekf_common import (
-    N_BIAS,
-    EkfCommonConfig,
-    EkfEstimator,
-    EkfRun,
-    ProcessModel,
-    Rows,
-    RowVariances,
-    leg_variances,
-    wrap_angle,
-)
+from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
+from gaitsam.estimators.ekf_estimator import EkfEstimator
+from gaitsam.estimators.ekf_process import ProcessModel
+from gaitsam.estimators.ekf_rows import Rows, RowVariances
+from gaitsam.estimators.ekf_stepping import EkfRun
+from gaitsam.series import basis_size, fourier_basis_derivatives
 
 STRIDE_PERIOD_RANGE_S = (0.6, 2.0)
 """Plausible stride periods (s) when estimating ω_0 from the heel gyroscopes."""
@@ -86,27 +83,30 @@ class EkfFsConfig(EkfCommonConfig):
             raise ConfigError(f"omega_from_imu must be true or false, got {self.omega_from_imu!r}")
 
 
-def fourier_basis(omega: float, t: float, n_harmonics: int) -> np.ndarray:
-    """Basis values and derivatives at t, shape (6, 1 + 2N_H).
+def series_time_basis(omega: float, tau: float, n_harmonics: int) -> np.ndarray:
+    """Basis values and derivatives at time τ, shape (6, 1 + 2N_H).
 
-    Rows: φ, dφ/dt, d²φ/dt², ∂φ/∂ω, ∂(dφ/dt)/∂ω, ∂(d²φ/dt²)/∂ω; columns: 1,
-    cos(nωt) for n = 1..N_H, then sin(nωt) (Eq. 6).
+    Rows: φ, dφ/dt, d²φ/dt², ∂φ/∂ω, ∂(dφ/dt)/∂ω, ∂(d²φ/dt²)/∂ω of the basis of
+    :func:`gaitsam.series.fourier_basis` (columns 1, cos ψ, sin ψ, …, cos N_Hψ,
+    sin N_Hψ) at the phase ψ = ωτ (Eq. 6), by the chain rule: ∂/∂t = ω ∂/∂ψ and
+    ∂/∂ω = τ ∂/∂ψ.
     """
-    n = np.arange(1, n_harmonics + 1, dtype=float)
-    w = n * omega
-    c, s = np.cos(w * t), np.sin(w * t)
-    out = np.zeros((6, 1 + 2 * n_harmonics))
-    C, S = slice(1, 1 + n_harmonics), slice(1 + n_harmonics, None)
-    out[0, 0] = 1.0
-    out[0, C], out[0, S] = c, s
-    out[1, C], out[1, S] = -w * s, w * c
-    out[2, C], out[2, S] = -(w**2) * c, -(w**2) * s
-    out[3, C], out[3, S] = -n * t * s, n * t * c
-    out[4, C] = -n * s - w * n * t * c
-    out[4, S] = n * c - w * n * t * s
-    out[5, C] = -2.0 * n * w * c + w**2 * n * t * s
-    out[5, S] = -2.0 * n * w * s - w**2 * n * t * c
-    return out
+    d = np.empty((4, basis_size(n_harmonics)))
+    d[:2] = fourier_basis_derivatives(omega * tau, n_harmonics, 1)
+    # d²/dψ² of cos nψ and sin nψ is −n² times themselves (and 0 for the constant).
+    n2 = np.repeat(np.arange(n_harmonics + 1, dtype=float) ** 2, 2)[1:]
+    d[2:] = -n2 * d[:2]
+    d[2:, 0] = 0.0
+    return np.stack(
+        [
+            d[0],
+            omega * d[1],
+            omega**2 * d[2],
+            tau * d[1],
+            d[1] + omega * tau * d[2],
+            2.0 * omega * d[2] + omega**2 * tau * d[3],
+        ]
+    )
 
 
 class FourierSeries(ProcessModel):
@@ -115,19 +115,21 @@ class FourierSeries(ProcessModel):
     def __init__(self, config: EkfFsConfig, omega0: float) -> None:
         self.cfg = config
         self.n_h = config.n_harmonics
-        self.k = 1 + 2 * self.n_h
+        self.k = basis_size(self.n_h)
         self.n_coef = self.k * N_DOF
         self.i_omega = self.n_coef
         self.n = self.n_coef + 1 + N_BIAS
         self.omega0 = omega0
         self.t0 = 0.0
         self._q_rate = config.q / config.reference_step_s
+        self._cache: tuple = (None, None)
 
     def _tau(self, t: float) -> float:
         return t - self.t0
 
     def initial_state(self, q0: np.ndarray, t0: float) -> tuple[np.ndarray, np.ndarray]:
         self.t0 = t0
+        self._cache = (None, None)
         x = np.zeros(self.n)
         x[:N_DOF] = q0  # a_0 from inverse geometry, a_n = b_n = 0
         x[self.i_omega] = self.omega0
@@ -138,67 +140,95 @@ class FourierSeries(ProcessModel):
             P[np.diag_indices_from(P)] += self._q_rate * dt  # F = I (Eq. 7)
 
     def coefficients(self, x: np.ndarray) -> np.ndarray:
-        """(1 + 2N_H, 18): row 0 a_0, rows 1..N_H a_n, then b_n."""
+        """(1 + 2N_H, 18) in :mod:`gaitsam.series` order: a_0, a_1, b_1, …, a_NH, b_NH."""
         return x[: self.n_coef].reshape(self.k, N_DOF)
 
     def joint_state(self, x: np.ndarray, t: float):
-        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
+        B = self._basis(x[self.i_omega], t)
         C = self.coefficients(x)
         q, v, a = B[:3] @ C
         return q, v, a, x[self.i_omega + 1 :].copy()
 
+    def _basis(self, omega: float, t: float) -> np.ndarray:
+        """:func:`series_time_basis` at (ω, t), kept for the next calls of the same step."""
+        key = (float(omega), float(t))
+        if self._cache[0] != key:
+            self._cache = (key, series_time_basis(omega, self._tau(t), self.n_h))
+        return self._cache[1]
+
+    def _chain(self, x: np.ndarray, t: float, orders: int) -> tuple[np.ndarray, np.ndarray]:
+        """The basis rows of θ, θ̇, θ̈ (first ``orders``) and their ω-derivatives (orders × 18)."""
+        B = self._basis(x[self.i_omega], t)
+        return B[:orders], B[3 : 3 + orders] @ self.coefficients(x)
+
+    def _times_joint_jacobian_t(self, M: np.ndarray, basis: np.ndarray, d_omega: np.ndarray, bias: bool) -> np.ndarray:
+        """``M J_zᵀ`` for M (r × n), with J_z = ∂(θ, θ̇, θ̈ [, b_a])/∂x of the series.
+
+        J_z is sparse (θ_j depends on joint j's 1 + 2N_H coefficients and on ω), so the
+        product is a contraction over the basis instead of an r×n×n multiplication.
+        """
+        r, o = M.shape[0], basis.shape[0]
+        out = np.empty((r, o * N_DOF + (N_BIAS if bias else 0)))
+        cols = np.matmul(basis, M[:, : self.n_coef].reshape(r, self.k, N_DOF)).reshape(r, o * N_DOF)
+        out[:, : o * N_DOF] = cols + M[:, self.i_omega, None] * d_omega.reshape(1, -1)
+        if bias:
+            out[:, o * N_DOF :] = M[:, self.i_omega + 1 :]
+        return out
+
     def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
-        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
-        C = self.coefficients(x)
+        basis, d_omega = self._chain(x, t, 3)
+        Hz = rows.joint_jacobian()
         m = len(rows)
         H = np.zeros((m, self.n))
-        blocks = rows.H_q[:, None, :] * B[0][None, :, None]
-        dq_dw = B[3] @ C
-        col_w = rows.H_q @ dq_dw
-        if rows.H_v is not None:
-            blocks += rows.H_v[:, None, :] * B[1][None, :, None]
-            col_w += rows.H_v @ (B[4] @ C)
-        if rows.H_a is not None:
-            blocks += rows.H_a[:, None, :] * B[2][None, :, None]
-            col_w += rows.H_a @ (B[5] @ C)
-        H[:, : self.n_coef] = blocks.reshape(m, self.n_coef)
-        H[:, self.i_omega] = col_w
-        if rows.H_b is not None:
-            H[:, self.i_omega + 1 :] = rows.H_b
+        H[:, : self.n_coef] = np.einsum("mrj,rk->mkj", Hz[:, : 3 * N_DOF].reshape(m, 3, N_DOF), basis).reshape(m, -1)
+        H[:, self.i_omega] = Hz[:, : 3 * N_DOF] @ d_omega.reshape(-1)
+        H[:, self.i_omega + 1 :] = Hz[:, 3 * N_DOF :]
         return H
+
+    def innovation_terms(self, P: np.ndarray, rows: Rows, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``P Hᵀ`` and ``H P Hᵀ`` through the joint space: H = H_z J_z, with H_z the rows'
+        Jacobian w.r.t. (θ, θ̇, θ̈, b_a) (m × 63), so P Hᵀ = (P J_zᵀ) H_zᵀ and
+        H P Hᵀ = H_z (J_z P J_zᵀ) H_zᵀ: products with 63 columns instead of 172."""
+        basis, d_omega = self._chain(x, t, 3)
+        U = self._times_joint_jacobian_t(P, basis, d_omega, True)  # P J_zᵀ (n × 63)
+        V = self._times_joint_jacobian_t(U.T, basis, d_omega, True)  # J_z P J_zᵀ (63 × 63)
+        Hz = rows.joint_jacobian()
+        return U @ Hz.T, Hz @ V @ Hz.T
 
     def theta_jacobian(self, x: np.ndarray, t: float) -> np.ndarray:
         """∂θ/∂x (18×n)."""
-        B = fourier_basis(x[self.i_omega], self._tau(t), self.n_h)
+        basis, d_omega = self._chain(x, t, 1)
         J = np.zeros((N_DOF, self.n))
-        J[:, : self.n_coef] = np.kron(B[0][None, :], np.eye(N_DOF))
-        J[:, self.i_omega] = B[3] @ self.coefficients(x)
+        J[:, : self.n_coef] = np.kron(basis[0][None, :], np.eye(N_DOF))
+        J[:, self.i_omega] = d_omega[0]
         return J
 
     def normalise(self, x: np.ndarray) -> None:
         x[ROTATION_INDICES] = wrap_angle(x[ROTATION_INDICES])  # θ (CA) or a_0 (FS) of the angles
 
     def q_covariance(self, x: np.ndarray, P: np.ndarray, t: float) -> np.ndarray:
-        J = self.theta_jacobian(x, t)
-        return J @ P @ J.T
+        basis, d_omega = self._chain(x, t, 1)
+        U = self._times_joint_jacobian_t(P, basis, d_omega, False)  # P J_θᵀ
+        return self._times_joint_jacobian_t(U.T, basis, d_omega, False)  # J_θ P J_θᵀ
 
 
-def stride_pulsation_from_gyros(session, window_s: float) -> float | None:
+def stride_pulsation_from_gyros(imu: dict[str, list]) -> float | None:
     """ω (rad/s) from the autocorrelation of the heel gyroscopes over the first seconds.
 
+    ``imu[unit]`` holds a unit's first IMU samples (:class:`gaitsam.session.ImuSample`).
     The stride is the fundamental period of a heel's angular velocity; the first
     autocorrelation peak within :data:`STRIDE_PERIOD_RANGE_S` gives it.  None when
     there is not enough data or no clear peak.
     """
     scores, rate = None, None
     for unit in ("heel_r", "heel_l"):
-        stream = session.imu.get(unit)
-        if stream is None or len(stream) < 10:
+        samples = imu.get(unit, [])
+        if len(samples) < 10:
             continue
-        t = stream.t - stream.t[0]
-        keep = t <= window_s
-        g = stream.gyro[keep] - stream.gyro[keep].mean(axis=0)
-        dt = float(np.median(np.diff(stream.t)))
+        t = np.array([s.t for s in samples])
+        gyro = np.array([s.gyro for s in samples])
+        g = gyro - gyro.mean(axis=0)
+        dt = float(np.median(np.diff(t)))
         if g.shape[0] * dt < 2 * STRIDE_PERIOD_RANGE_S[0]:
             continue
         ac = sum(np.correlate(g[:, j], g[:, j], mode="full")[g.shape[0] - 1 :] for j in range(3))
@@ -245,19 +275,15 @@ class EkfFs(EkfEstimator):
         self.omega0_ = 2.0 * np.pi * self.config.stride_frequency_hz
         self.omega0_source_ = "config"
 
-    def prepare(self, session) -> None:
-        self.omega0_, self.omega0_source_ = 2.0 * np.pi * self.config.stride_frequency_hz, "config"
-        if self.config.omega_from_imu:
-            w = stride_pulsation_from_gyros(session, self.config.omega_window_s)
-            if w is not None:
-                self.omega0_, self.omega0_source_ = float(w), "imu"
+    def warm_up_s(self) -> float | None:
+        """The first ``omega_window_s`` of the heel gyroscopes give ω_0 (None when from the config)."""
+        return self.config.omega_window_s if self.config.omega_from_imu else None
 
-    def online(self, session):
-        """Streaming form; ω_0 comes from ``stride_frequency_hz`` (no look-ahead)."""
-        from gaitsam.estimators.ekf_common import OnlineEkf
-
+    def warm_up(self, imu: dict[str, list]) -> None:
         self.omega0_, self.omega0_source_ = 2.0 * np.pi * self.config.stride_frequency_hz, "config"
-        return OnlineEkf(self, session.subject)
+        w = stride_pulsation_from_gyros(imu)
+        if w is not None:
+            self.omega0_, self.omega0_source_ = float(w), "imu"
 
     def make_process_model(self) -> FourierSeries:
         return FourierSeries(self.config, self.omega0_)
@@ -274,6 +300,6 @@ class EkfFs(EkfEstimator):
             "omega0": float(self.omega0_),
             "omega0_source": self.omega0_source_,
             "omega_final": float(run.x[proc.i_omega]),
-            "fourier_coefficients": proc.coefficients(run.x).copy(),
+            "fourier_coefficients": proc.coefficients(run.x).T.copy(),  # (18, 1 + 2N_H), as the report reads
             "n_harmonics": int(proc.n_h),
         }

@@ -32,6 +32,7 @@ and the fix.
 
 from __future__ import annotations
 
+import os
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -113,17 +114,39 @@ class StudySpec:
     path: Path | None = None
 
 
+def unsafe_output(output: str | Path) -> str | None:
+    """Why ``output`` can never be a study's output folder (None when it can).
+
+    The root folder, a home folder (or a folder holding home folders) are refused:
+    a study writes ``results/``, ``ledger/`` and ``tables/`` there and ``--fresh``
+    removes its own results from them.
+    """
+    folder = Path(os.path.abspath(Path(output).expanduser()))
+    home = Path(os.path.abspath(Path.home()))
+    if folder == Path(folder.anchor):
+        return f"output = {str(output)!r} is the root folder"
+    if home == folder or home.is_relative_to(folder):
+        return f"output = {str(output)!r} is the home folder {home} or holds it"
+    if folder.parent in (Path("/home"), Path("/Users"), Path("/root")) or folder == Path("/root"):
+        return f"output = {str(output)!r} is a home folder"
+    return None
+
+
 def _fail(path: Path, message: str) -> StudyError:
     return StudyError(f"{path}: {message}")
 
 
 def load_study(path: str | Path, *, output: str | Path | None = None) -> StudySpec:
     """Read and validate a study TOML (see the module docstring for the format)."""
+    from gaitsam.io.files import InputFileError, read_text
+
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        doc = tomllib.loads(read_text(path, what="study file"))
     except FileNotFoundError:
         raise StudyError(f"{path}: study file not found") from None
+    except InputFileError as e:
+        raise StudyError(str(e)) from None
     except tomllib.TOMLDecodeError as e:
         raise StudyError(f"{path}: not valid TOML ({e})") from None
     base = path.resolve().parent
@@ -140,7 +163,14 @@ def load_study(path: str | Path, *, output: str | Path | None = None) -> StudySp
             hint = " (put `sessions = [...]` before the first [table])" if key == "sessions" else ""
             raise _fail(path, f"[study] {key}: unknown field{hint}; known: name, output, skip_s, metrics, description")
     name = str(study.get("name", path.stem))
-    out = Path(output) if output is not None else base / str(study.get("output", f"{path.stem}.out"))
+    raw_output = study.get("output", f"{path.stem}.out")
+    if output is None and (not isinstance(raw_output, str) or not raw_output.strip()):
+        raise _fail(path, f"[study] output = {raw_output!r}: give a folder name, e.g. output = '{path.stem}.out'")
+    out = Path(output) if output is not None else base / raw_output
+    unsafe = unsafe_output(out)
+    if unsafe is not None:
+        where = "--out" if output is not None else "[study]"
+        raise _fail(path, f"{where} {unsafe}; give a folder of its own, e.g. output = '{path.stem}.out'")
     skip_s = study.get("skip_s", 0.5)
     if not isinstance(skip_s, int | float) or skip_s < 0:
         raise _fail(path, f"[study] skip_s = {skip_s!r}: give seconds ≥ 0")
@@ -249,6 +279,17 @@ def _parse_method(path: Path, base: Path, i: int, m: Any) -> MethodSpec:
     overrides = m.get("overrides", {})
     if not isinstance(overrides, dict):
         raise _fail(path, f"{where}: overrides must be a table, e.g. overrides = {{ n_harmonics = 4 }}")
+    # Typed now, by the estimator's config fields, so that a bad value stops the study before it starts
+    # and the input keys and provenance hold the values the estimator uses.
+    from gaitsam.config import ConfigError
+    from gaitsam.estimators.registry import make_config, method_overrides
+
+    try:
+        overrides = method_overrides(name, overrides, source=f"{path}: {where} overrides")
+        make_config(name, config, overrides)
+    except ConfigError as e:
+        message = str(e)
+        raise StudyError(message if message.startswith(str(path)) else f"{path}: {where}: {message}") from None
     label = str(m.get("label", name))
     if safe_name(label) != label:
         raise _fail(path, f"{where}: label {label!r} must use only letters, digits and . _ + -")

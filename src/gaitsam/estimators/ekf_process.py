@@ -1,0 +1,137 @@
+"""The EKF's process-model interface and its update (Eq. 4, 8).
+
+Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C.  A :class:`ProcessModel`
+says how a filter's state maps to (q, q̇, q̈, b_a) and evolves (Eq. 4–7); EKF-CA and
+EKF-FS implement it.  :func:`kalman_update` is Eq. 8.
+"""
+
+from __future__ import annotations
+
+import functools
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg.blas
+import scipy.linalg.lapack
+
+from gaitsam.estimators.ekf_rows import Rows
+
+
+# ============================================================================ update (Eq. 8)
+@dataclass
+class UpdateResult:
+    nis: float
+    dof: int
+    ok: bool
+
+
+def kalman_update(
+    x: np.ndarray,
+    P: np.ndarray,
+    PHt: np.ndarray,
+    HPHt: np.ndarray,
+    innovation: np.ndarray,
+    variance: np.ndarray,
+    *,
+    joseph: bool = True,
+) -> UpdateResult:
+    """EKF update of Eq. 8 in place, from ``PHt = P Hᵀ`` (n×m) and ``HPHt = H P Hᵀ`` (m×m).
+
+    S = HPHᵀ + R = L Lᵀ (Cholesky), W = L⁻¹ (PHᵀ)ᵀ, K = PHᵀS⁻¹ = Wᵀ L⁻¹, x += Kν.
+    For this gain, Eq. 8's Joseph form ``KRKᵀ + (I − KH) P (I − KH)ᵀ`` equals
+    ``P − PHᵀS⁻¹HP = P − WᵀW``: a symmetric rank-m downdate (``joseph=True``, one
+    triangular solve and one symmetric product).  ``joseph=False`` takes the standard
+    form ``(I − KH) P`` with its product, then symmetrises.
+
+    Returns the normalised innovation squared ``νᵀ S⁻¹ ν`` (NIS) and its degrees of freedom.
+    A numerically non-positive S leaves the state unchanged (``ok=False``).
+    """
+    n, m = P.shape[0], innovation.size
+    S = HPHt
+    S[np.diag_indices_from(S)] += variance
+    L, info = _dpotrf(S, lower=1, clean=0, overwrite_a=1)
+    if info != 0:
+        return UpdateResult(nis=float("nan"), dof=m, ok=False)
+    Z = np.empty((m, n + 1), order="F")
+    Z[:, :n] = PHt.T
+    Z[:, n] = innovation
+    Z = _dtrsm(1.0, L, Z, lower=1, overwrite_b=1)
+    W, w_nu = Z[:, :n], Z[:, n]
+    x += W.T @ w_nu
+    if joseph:
+        # P − WᵀW (BLAS syrk) on one triangle, in place: P is symmetric, so Pᵀ is a
+        # Fortran-ordered view of the same memory; then mirrored.
+        _dsyrk(-1.0, W, 1.0, P.T, trans=1, lower=1, overwrite_c=1)
+        np.copyto(P, P.T, where=_strictly_lower(n))
+    else:
+        K = _dtrsm(1.0, L, W, lower=1, trans_a=1).T  # (L⁻ᵀ W)ᵀ = PHᵀS⁻¹
+        P -= K @ PHt.T
+        P[:] = 0.5 * (P + P.T)
+    return UpdateResult(nis=float(w_nu @ w_nu), dof=m, ok=True)
+
+
+def kalman_update_literal(
+    x: np.ndarray, P: np.ndarray, H: np.ndarray, innovation: np.ndarray, variance: np.ndarray
+) -> UpdateResult:
+    """Eq. 8 as printed, with dense matrices: the check of :func:`kalman_update`.
+
+    ``K = PHᵀS⁻¹``, ``x += Kν``, ``P = KRKᵀ + (I − KH) P (I − KH)ᵀ``: O(n³) per step
+    (``update_form = "literal"``); the fast path must give the same estimate.
+    """
+    S = H @ P @ H.T + np.diag(variance)
+    try:
+        K = np.linalg.solve(S, H @ P).T
+    except np.linalg.LinAlgError:
+        return UpdateResult(nis=float("nan"), dof=innovation.size, ok=False)
+    x += K @ innovation
+    IKH = np.eye(P.shape[0]) - K @ H
+    P[:] = K @ np.diag(variance) @ K.T + IKH @ P @ IKH.T
+    return UpdateResult(nis=float(innovation @ np.linalg.solve(S, innovation)), dof=innovation.size, ok=True)
+
+
+_dpotrf = scipy.linalg.lapack.dpotrf
+_dtrsm = scipy.linalg.blas.dtrsm
+_dsyrk = scipy.linalg.blas.dsyrk
+
+
+@functools.cache
+def _strictly_lower(n: int) -> np.ndarray:
+    return np.tril(np.ones((n, n), dtype=bool), -1)
+
+
+# ============================================================================ process models
+class ProcessModel(ABC):
+    """How a filter's state maps to (q, q̇, q̈, b_a) and evolves (Eq. 4–7)."""
+
+    n: int
+
+    @abstractmethod
+    def initial_state(self, q0: np.ndarray, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """x̂_0 and P_0 from the inverse-geometry q0 at time t0."""
+
+    @abstractmethod
+    def predict(self, x: np.ndarray, P: np.ndarray, dt: float) -> None:
+        """Eq. 4 in place for an interval dt ≥ 0."""
+
+    @abstractmethod
+    def joint_state(self, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(q, q̇, q̈, b_a) at time t."""
+
+    @abstractmethod
+    def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
+        """H = ∂h/∂x (m×n) from the rows' derivatives w.r.t. q, q̇, q̈ and b_a."""
+
+    def innovation_terms(self, P: np.ndarray, rows: Rows, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``P Hᵀ`` (n×m) and ``H P Hᵀ`` (m×m) for the rows; models with structure override it."""
+        H = self.state_jacobian(rows, x, t)
+        PHt = P @ H.T
+        return PHt, H @ PHt
+
+    @abstractmethod
+    def q_covariance(self, x: np.ndarray, P: np.ndarray, t: float) -> np.ndarray:
+        """Marginal covariance of q (18×18) at t."""
+
+    @abstractmethod
+    def normalise(self, x: np.ndarray) -> None:
+        """Wrap what is an angle modulo 2π in place (a pose cannot tell θ from θ + 2π)."""
