@@ -82,7 +82,8 @@ def calibration_inputs(out: Path) -> None:
     rows += [",".join(f"{v:.6g}" for v in (t, *a, *g)) for t, a, g in zip(rec.t, rec.acc, rec.gyro)]
     (out / "imu_multipose.csv").write_text("\n".join(rows) + "\n")
 
-    # Unit calibration of heel_r: waved in front of cam0 (clock offset 31 ms), then 50 static poses.
+    # Unit calibration of heel_r: waved in front of cam0 (clock offset 31 ms), then 20 static poses,
+    # each held still for 40 frames (2/3 s): calibrate unit refuses static poses that move.
     subject = Subject()
     unit = "heel_r"
     dyn = unit_dynamic_recording(seed=4, time_offset_s=0.031)
@@ -98,8 +99,10 @@ def calibration_inputs(out: Path) -> None:
         out / "unit_heel_r" / "wave"
     )
     left, right = default_bracelet(side_angle_deg=35.0, side_offset=0.033)
-    c, lt, rt = bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=50, seed=1)
-    t_static = np.arange(50) / 60.0
+    c, lt, rt = (
+        np.repeat(x, 40, axis=0) for x in bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=20, seed=1)
+    )
+    t_static = np.arange(c.shape[0]) / 60.0
     static_markers = _observations({"central": c, "left": lt, "right": rt}, t_static, unit, subject)
     Session(
         imu=_still_imu(t_static, subject.units),
@@ -115,7 +118,7 @@ def calibration_inputs(out: Path) -> None:
     }
     (out / "unit_heel_r" / "truth.toml").write_text(tomli_w.dumps(truth))
 
-    # Anatomical calibration: the 11 wand-pointed landmarks and 30 frames of the static posture.
+    # Anatomical calibration: the 11 wand-pointed landmarks and 2.5 s of the static posture.
     rec = landmark_pinpointing(wand_noise_m=0.001, seed=3)
     folder = out / "subject"
     folder.mkdir(parents=True, exist_ok=True)
@@ -123,13 +126,13 @@ def calibration_inputs(out: Path) -> None:
         "name,x,y,z\n" + "\n".join(f"{k},{v[0]:.6f},{v[1]:.6f},{v[2]:.6f}" for k, v in rec.landmarks.items()) + "\n"
     )
     template = Subject()
-    n = 30
+    n = 150
     poses = {u: np.repeat(T[None], n, axis=0) for u, T in rec.unit_poses.items()}
     parts = [_observations({"central": P}, np.arange(n) / 60.0, u, template) for u, P in poses.items()]
     from gaitsam.session import MarkerObservations
 
     Session(
-        imu=_still_imu(np.arange(0.0, 0.5, 0.01), rec.unit_poses),
+        imu=_still_imu(np.arange(0.0, 2.5, 0.01), rec.unit_poses),
         markers=MarkerObservations.concatenate(parts).sorted(),
         subject=template,
         metadata={"name": "static_posture"},
