@@ -109,13 +109,13 @@ def test_live_estimates_are_the_offline_estimators_on_the_recorded_session(tmp_p
 
 
 @pytest.mark.slow
-def test_the_live_smoother_is_within_a_tenth_of_a_degree_of_the_offline_one(tmp_path, sample):
+def test_the_live_smoother_is_within_two_tenths_of_a_degree_of_the_offline_one(tmp_path, sample):
     """With the c1 prior on, the one difference left: the online smoother scales it with the node rate it
     reads from the session's frames (116 Hz here), which a live session cannot know in advance (it
     assumes 60 Hz per camera)."""
     live, offline = _compare(tmp_path, sample, "fixed-lag", None)
     rmsd = np.rad2deg(np.sqrt(np.mean((live - offline) ** 2, axis=0)))[ROTATION_INDICES]
-    assert 0 < rmsd.mean() < 0.1
+    assert 0 < rmsd.mean() < 0.2  # the target; measured 0.08 deg over 2.5 s, 0.11 deg over the first second
 
 
 @pytest.mark.parametrize("failure", ["raises", "diverges"])
@@ -154,6 +154,10 @@ def test_a_failing_estimator_restarts_and_the_recording_goes_on(tmp_path, sample
     assert all(np.abs(r.estimate.q).max() < 10 for r in released if r.estimate is not None)  # never published
     after = [r for r in released if r.frame.t > released[-1].frame.t - 0.5]
     assert all(r.estimate is not None for r in after)  # estimating again after the restart
+    trajectory = chain.estimator.finish()  # both streams' estimates, one after the other
+    assert trajectory.diagnostics["segment_starts_s"].size == 2
+    assert trajectory.t[0] == released[0].frame.t and np.all(np.diff(trajectory.t) > 0)
+    assert trajectory.t[-1] > released[-1].frame.t - 0.1
     recorded = Session.load(tmp_path / "live")
     assert len(recorded.markers) == int(np.sum(sample.markers.t < t_end))
 

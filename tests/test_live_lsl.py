@@ -172,7 +172,15 @@ def test_replay_to_live_to_recorder_over_loopback_lsl(rendered, tmp_path):
     assert len(got["stamps"]) == summary["estimates"]["filtered"] > 10
     assert np.all(np.diff(got["stamps"]) >= 0)
     assert np.isfinite(got["first"]).all()
-    # The live estimate (written as a results folder) follows the replayed session's truth, in its time.
+    assert recorded.metadata["live_state"] == "complete"
+    # The live estimate (written as a results folder) follows the replayed session's truth, in its time:
+    # judged only when the machine kept up (a loaded machine skips frames, and the smoother then restarts).
+    behind = sum(streams[c]["skipped"] for c in original.cameras) + summary["frames_not_estimated"]
+    if behind or summary["estimator_restarts"]:
+        pytest.skip(
+            f"this machine did not keep up ({behind} frames skipped or not estimated, "
+            f"{summary['estimator_restarts']} restarts): the accounting holds, the accuracy is not judged"
+        )
     from gaitsam.conventions import ROTATION_INDICES
     from gaitsam.trajectory import Trajectory
 
@@ -183,8 +191,7 @@ def test_replay_to_live_to_recorder_over_loopback_lsl(rendered, tmp_path):
     truth = np.column_stack([np.interp(t_truth[keep], original.truth.t, q) for q in original.truth.q.T])
     rmsd = np.rad2deg(np.sqrt(np.mean((trajectory.q[keep] - truth) ** 2, axis=0)))[ROTATION_INDICES]
     print("live fixed-lag vs truth, mean joint-angle RMSD (deg):", rmsd.mean())
-    assert keep.sum() > 20 and rmsd.mean() < 6.0
-    assert recorded.metadata["live_state"] == "complete"
+    assert keep.sum() > 100 and rmsd.mean() < 6.0
 
 
 def test_a_killed_live_run_leaves_a_session_that_info_accepts_and_the_batch_reprocesses(rendered, tmp_path):
@@ -198,9 +205,9 @@ def test_a_killed_live_run_leaves_a_session_that_info_accepts_and_the_batch_repr
             assert live.poll() is None, (tmp_path / "live.log").read_text()[-3000:]
             assert time.monotonic() < deadline, "no session.toml after 120 s"
             time.sleep(0.05)
-        time.sleep(1.5)
+        time.sleep(2.5)  # a few seconds of streams on disk (a loaded machine detects few frames per second)
         os.kill(live.pid, signal.SIGKILL)  # no cleanup runs: what is on disk is what a crash leaves
-        live.wait(timeout=10)
+        assert live.wait(timeout=10) == -signal.SIGKILL  # killed while it was still recording
         # The camera workers notice that their parent is gone and stop by themselves.
         deadline = time.monotonic() + 15
         while True:

@@ -110,16 +110,49 @@ class LiveEstimator:
     def finish(self):
         """The trajectory so far (:class:`gaitsam.trajectory.Trajectory`).
 
-        After a restart it is the last stream's; the earlier streams' are in ``previous_``.
+        After restarts, the streams' trajectories one after the other; where each began
+        is in ``diagnostics["segment_starts_s"]``.
         """
-        self.previous_ = list(self._finished)
-        return self.stream.finish()
+        segments = list(self._finished)
+        try:
+            segments.append(self.stream.finish())
+        except ValueError:
+            if not segments:
+                raise  # nothing was estimated at all
+        return _concatenate(segments)
 
     def config_dict(self) -> dict:
         """The estimator's config, for the results' provenance."""
         from gaitsam.results import estimator_config_dict
 
         return estimator_config_dict(self.estimator)
+
+
+def _concatenate(segments: list):
+    """One trajectory from the trajectories of successive online streams (after restarts)."""
+    from gaitsam.trajectory import Trajectory
+
+    if len(segments) == 1:
+        return segments[0]
+
+    def joined(name):
+        parts = [getattr(s, name) for s in segments]
+        return None if any(p is None for p in parts) else np.concatenate(parts)
+
+    diagnostics = {k: v for k, v in segments[-1].diagnostics.items() if not isinstance(v, np.ndarray)}
+    filtered = [s.diagnostics.get("q_filtered") for s in segments]
+    if all(f is not None and len(f) == len(s) for f, s in zip(filtered, segments, strict=True)):
+        diagnostics["q_filtered"] = np.concatenate(filtered)
+    diagnostics["segment_starts_s"] = np.array([float(s.t[0]) for s in segments])
+    return Trajectory(
+        t=np.concatenate([s.t for s in segments]),
+        q=np.concatenate([s.q for s in segments]),
+        v=joined("v"),
+        a=joined("a"),
+        q_cov=joined("q_cov"),
+        method=segments[-1].method,
+        diagnostics=diagnostics,
+    )
 
 
 def _config_online_table(config: str | Path | None) -> dict:
