@@ -80,7 +80,7 @@ def _offline(session: Session, method: str, overrides=None) -> list:
     out = []
     for m in session.measurement_stream():
         e = online.push(m)
-        if e is not None and isinstance(m, CameraFrame):
+        if e is not None:
             out.append(e)
     return out
 
@@ -89,10 +89,11 @@ def _compare(tmp_path, sample, method, overrides):
     released, chain, items = _live(sample, tmp_path / "live", method, np.random.default_rng(11), overrides)
     assert chain.errors == [] and chain.restarts == 0
     frames = [m for m in items if isinstance(m, CameraFrame)]
-    assert [r.frame for r in released] == frames  # every frame, in time order
+    got = [(r.frame.camera, r.frame.t) for r in released if r.frame is not None]
+    assert got == [(f.camera, f.t) for f in frames]  # every frame, in time order
     live = [r.estimate for r in released if r.estimate is not None]
     offline = _offline(Session.load(tmp_path / "live"), method, overrides)
-    assert len(live) == len(offline) > 100
+    assert len(live) == len(offline) > 50  # at least one per capture of the second
     np.testing.assert_allclose([e.t for e in live], [e.t for e in offline], atol=1e-12)
     stds = np.array([e.q_std for e in live])
     assert np.isfinite(stds).all() and (stds > 0).all()  # published beside q
@@ -152,12 +153,12 @@ def test_a_failing_estimator_restarts_and_the_recording_goes_on(tmp_path, sample
     assert chain.restarts == 1
     assert ("simulated" if failure == "raises" else "implausible") in chain.errors[0]
     assert all(np.abs(r.estimate.q).max() < 10 for r in released if r.estimate is not None)  # never published
-    after = [r for r in released if r.frame.t > released[-1].frame.t - 0.5]
-    assert all(r.estimate is not None for r in after)  # estimating again after the restart
+    estimates = [r.estimate for r in released if r.estimate is not None]
+    assert len([e for e in estimates if e.t > estimates[-1].t - 0.5]) > 20  # estimating again after the restart
     trajectory = chain.estimator.finish()  # both streams' estimates, one after the other
     assert trajectory.diagnostics["segment_starts_s"].size == 2
-    assert trajectory.t[0] == released[0].frame.t and np.all(np.diff(trajectory.t) > 0)
-    assert trajectory.t[-1] > released[-1].frame.t - 0.1
+    assert trajectory.t[0] == estimates[0].t and np.all(np.diff(trajectory.t) > 0)
+    assert trajectory.t[-1] > estimates[-1].t - 0.1
     recorded = Session.load(tmp_path / "live")
     assert len(recorded.markers) == int(np.sum(sample.markers.t < t_end))
 
@@ -182,5 +183,6 @@ def test_frames_released_too_late_for_the_estimator_are_recorded_not_estimated(t
     chain.recorder.close({}, {})
     frames = sum(1 for m in sample.markers.frames() if m.t < t_end)
     late = sum(1 for m in sample.markers.frames() if t_end - 0.5 < m.t < t_end)
-    assert chain.not_estimated == late and len(released) == frames - late
+    assert chain.not_estimated == late
+    assert len({r.frame.t for r in released if r.frame is not None}) == frames - late
     assert len(Session.load(tmp_path / "live").markers) == int(np.sum(sample.markers.t < t_end))

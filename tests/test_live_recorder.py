@@ -102,11 +102,15 @@ def test_a_recorded_session_loads_with_the_streams_it_was_given(tmp_path, sample
     assert got.metadata["live_state"] == "complete"
     assert got.cameras.keys() == sample.cameras.keys()
     assert got.imu_to_camera_offset == sample.imu_to_camera_offset
-    # Captures are numbered in time order across cameras: 4 ms apart, the two cameras' frames are two captures.
+    # Captures are numbered in time order across cameras: 4 ms apart, the two cameras' frames are one capture.
     frame_t = {}
     for f, t in zip(got.markers.frame.tolist(), got.markers.t.tolist(), strict=True):
         frame_t.setdefault(f, t)
     assert list(frame_t) == sorted(frame_t) and list(frame_t.values()) == sorted(frame_t.values())
+    # ... grouped as the simulator grouped them (its captures, less those no camera saw).
+    assert np.array_equal(
+        np.unique(got.markers.frame, return_inverse=True)[1], np.unique(want.frame, return_inverse=True)[1]
+    )
 
 
 def test_late_frames_are_kept_and_merged_in_time_order_at_the_end(tmp_path, sample):
@@ -159,6 +163,6 @@ def test_a_live_session_never_overwrites_a_folder(tmp_path, sample):
 
 
 def test_captures_follow_time_across_cameras():
-    index = CaptureIndexer(tolerance_s=0.002)
+    index = CaptureIndexer(tolerance_s=0.002)  # synchronised cameras only
     frames = [("a", 0.000), ("b", 0.001), ("a", 0.0166), ("b", 0.0200), ("b", 0.0201), ("a", 0.0333)]
     assert [index(c, t) for c, t in frames] == [0, 0, 1, 2, 3, 4]

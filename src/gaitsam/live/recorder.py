@@ -55,9 +55,11 @@ LATE_MARKERS_FILE = "markers_late.csv"
 LIVE_FILE = "live.json"
 
 
-CAPTURE_TOLERANCE_S = 0.002
-"""Frames of different cameras closer than this to a capture's first frame share its index
-(the online smoothers' default ``node_merge_tolerance_s``)."""
+CAPTURE_TOLERANCE_S = 0.008
+"""Frames of different cameras closer than this to a capture's first frame share its index:
+half a period of 60 Hz cameras, so that two free-running cameras' frames a few milliseconds
+apart are one capture, as the simulator numbers them (the EKF steps once per capture, and
+the batch smoother puts one node per capture)."""
 
 
 class CaptureIndexer:
@@ -287,18 +289,20 @@ class SessionRecorder:
         else:
             self._imu[unit].append(line)
 
-    def add_frame(self, frame: CameraFrame, *, late: bool = False) -> None:
+    def add_frame(self, frame: CameraFrame, *, late: bool = False) -> CameraFrame:
         """One camera frame: its capture index, and its marker rows to ``markers.csv`` or the late file.
 
         Frames come in time order (as the sequencer releases them), except ``late`` ones,
         whose capture index is provisional until :func:`merge_late_markers` renumbers all.
+        Returns the frame as recorded (its rows' ``frame`` is the capture index), which is
+        what the estimator gets, so that it sees what the recorded session holds.
         """
-        obs = frame.observations
         capture = self._late_index if late else self._indexer(frame.camera, frame.t)
-        if not len(obs):
-            return
-        obs = obs.select(slice(None))
+        if not len(frame.observations):
+            return frame
+        obs = frame.observations.select(slice(None))
         obs.frame = np.full(len(obs), capture, dtype=np.int64)
+        frame = CameraFrame(t=frame.t, camera=frame.camera, observations=obs)
         rows = format_marker_rows(obs)
         if late:
             if self._late is None:
@@ -309,6 +313,7 @@ class SessionRecorder:
         else:
             for row in rows:
                 self._markers.append(row)
+        return frame
 
     # ------------------------------------------------------------------ disk
     @property

@@ -399,9 +399,14 @@ def plausible(q: np.ndarray) -> bool:
 
 @dataclass
 class Released:
-    """What one released camera frame gave: its filtered estimate, smoothed ones that fell due, push time."""
+    """What one released measurement gave: its filtered estimate, smoothed ones that fell due, push time.
 
-    frame: CameraFrame
+    ``frame`` is the camera frame pushed, or None when an IMU sample completed an estimate
+    (the EKF steps once per capture, when the capture is complete: that can be at the
+    next IMU sample).  An estimate's ``t`` is the capture time it estimates.
+    """
+
+    frame: CameraFrame | None
     estimate: object | None
     smoothed: list
     push_s: float
@@ -459,9 +464,12 @@ class LiveChain:
 
     def _process(self, item, now: float | None) -> Released | None:
         if not isinstance(item, CameraFrame):
-            self._push(item)
-            return None
-        self.recorder.add_frame(item)
+            start = time.perf_counter()
+            estimate = self._push(item)
+            if estimate is None:
+                return None
+            return Released(None, estimate, self.estimator.pop_smoothed(), time.perf_counter() - start)
+        item = self.recorder.add_frame(item)
         if not len(item.observations):
             return None  # no marker seen: it numbers a capture, and gives the estimator nothing
         if now is not None and now - item.t > self.max_estimate_age_s:
@@ -592,15 +600,19 @@ class _Loop:
 
     def publish_all(self, released: list[Released]) -> None:
         for r in released:
-            timing = self.frame_timing.pop((r.frame.camera, r.frame.t), {})
-            self.push_s.append(r.push_s)
+            timing = {}
+            if r.frame is not None:
+                timing = self.frame_timing.pop((r.frame.camera, r.frame.t), {})
+                self.push_s.append(r.push_s)
             if r.estimate is not None:
                 self.publish(r.estimate, smoothed=False)
-                published = self.lsl.local_clock() - (self.lsl_t0 + r.frame.t)
-                stages = dict(timing)
-                stages["released"] = published - r.push_s
-                stages["published"] = published
-                self.latency.add(r.frame.t, published, _stage_durations(stages))
+                published = self.lsl.local_clock() - (self.lsl_t0 + r.estimate.t)
+                stages = {}
+                if timing:  # the frame's own stages, when the estimate came with its frame
+                    stages = dict(timing)
+                    stages["released"] = published - r.push_s
+                    stages["published"] = published
+                self.latency.add(r.estimate.t, published, _stage_durations(stages))
             for smoothed in r.smoothed:
                 self.publish(smoothed, smoothed=True)
         if self.chain.restarts > self.reported_restarts:
