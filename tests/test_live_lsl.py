@@ -78,7 +78,7 @@ RECORDER = textwrap.dedent(
     """
     import json, sys, pylsl
     streams = pylsl.resolve_byprop("name", "gaitsam_coordinates", 1, 90.0)
-    inlet = pylsl.StreamInlet(streams[0], processing_flags=pylsl.proc_clocksync)
+    inlet = pylsl.StreamInlet(streams[0])  # one computer, one clock: no clock correction
     labels, ch = [], inlet.info().desc().child("channels").child("channel")
     while not ch.empty():
         labels.append(ch.child_value("label")); ch = ch.next_sibling()
