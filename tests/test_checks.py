@@ -192,3 +192,24 @@ def test_real_estimators_on_malformed_inputs_are_never_certified(case, method, t
     out = write_results(tmp_path / "res", trajectory, session, method=method)
     problem = verify_results(out)
     assert problem is not None and "flagged" in problem, problem
+
+
+@pytest.mark.usefixtures("offset_method")
+def test_compare_reports_a_flagged_pair_and_keeps_its_numbers_with_a_note(tmp_path, capsys):
+    folder = tmp_path / "walk"
+    make_session("walk", duration=3.0).save(folder)
+    study = tmp_path / "study.toml"
+    study.write_text(
+        f'sessions = ["{folder}"]\n[study]\nname = "flags"\noutput = "out"\nmetrics = ["joints"]\n'
+        f'[[methods]]\nname = "{OFFSET}"\nlabel = "ok"\n'
+        f'[[methods]]\nname = "{OFFSET}"\nlabel = "absurd"\noverrides = {{ offset_deg = 200.0 }}\n'
+    )
+    argv = ["compare", str(study), "--threads", "--workers", "1", "--no-report"]
+    assert main(argv) == 1
+    captured = capsys.readouterr()
+    assert "1 flagged" in captured.out and "FLAGGED: walk/absurd: " in captured.err
+    assert "walk/ok" not in captured.err
+    runs = (tmp_path / "out" / "tables" / "runs.md").read_text()
+    assert "walk/absurd: flagged, not certified" in runs
+    assert main(argv) == 1  # resumed: skipped, and still not a success
+    assert "0 run, 2 skipped" in capsys.readouterr().out

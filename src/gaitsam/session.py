@@ -843,7 +843,7 @@ def _read_markers(path: Path, problems: list[str]) -> tuple[MarkerObservations, 
     return obs, table.lines
 
 
-def _pose_from_toml(value, where: str, problems: list[str]) -> np.ndarray | None:
+def _pose_from_toml(value, where: str, problems: list[str], file: str = SESSION_FILE) -> np.ndarray | None:
     try:
         p = np.asarray(value["position"], dtype=float)
         q = np.asarray(value["quaternion"], dtype=float)
@@ -851,7 +851,7 @@ def _pose_from_toml(value, where: str, problems: list[str]) -> np.ndarray | None
             raise ValueError
     except (KeyError, TypeError, ValueError):
         problems.append(
-            f"{SESSION_FILE}: {where} must be {{ position = [x, y, z], quaternion = [w, x, y, z] }} "
+            f"{file}: {where} must be {{ position = [x, y, z], quaternion = [w, x, y, z] }} "
             "(m, unit quaternion) or omitted"
         )
         return None
@@ -929,7 +929,7 @@ def _load(folder: Path) -> Session:
                 "pose is unknown)"
             )
             continue
-        cameras[cam] = None if not value else _pose_from_toml(value, f"[cameras.{cam}]", problems)
+        cameras[cam] = None if not value else _pose_from_toml(value, f"[cameras.{cam}]", problems, where)
     offset = _toml_number(_table(meta, "clock", where, problems), "imu_to_camera_offset", "[clock]", where, problems)
 
     metadata = dict(sess)
