@@ -114,11 +114,21 @@ def test_study_kill_and_resume_loses_no_pair_and_runs_none_twice(sessions, tmp_p
     row = next(line for line in csv if line.startswith("Hip Flex./Ext.,angle,deg,A,"))
     assert float(row.split(",")[5]) == pytest.approx(1.5, abs=1e-9)
     assert float(row.split(",")[6]) == pytest.approx(np.std([1.0, 2.0], ddof=1), abs=1e-9)
-    tex = (spec.output / "tables" / "table_iii.tex").read_text()
+    tex = (spec.output / "tables" / "table_i_tests.tex").read_text()
     assert r"\begin{tabular}" in tex and "A vs B" in tex
-    # Table II: both methods add only an angular offset to a treadmill walk, strides are measured.
+    # Table II (the paper's): per-subject stride errors of the raw markers and both methods, the
+    # reference's GDI column; each session is its own subject.
     t2 = (spec.output / "tables" / "table_ii.md").read_text()
-    assert re.search(r"\| A \| \d+\.\d\d \|", t2)
+    header = next(line for line in t2.splitlines() if line.startswith("|  |"))
+    assert [c.strip() for c in header.strip("|").split("|")] == ["", "raw markers", "A", "B", "reference"]
+    rmsd = next(line for line in t2.splitlines() if line.startswith("| stride RMSD R (cm)"))
+    assert re.search(r"\| \d+\.\d\d ± \d+\.\d\d \| \d+\.\d\d ± \d+\.\d\d \|", rmsd)  # mean ± SD over 2 subjects
+    assert "over the 2 subject(s)" in t2
+    # Table III: with 2 subjects no p-value is printed, and the note says why.
+    t3 = (spec.output / "tables" / "table_iii.md").read_text()
+    row = next(line for line in t3.splitlines() if line.startswith("| A / B"))
+    assert "*" not in t3.split("**")[2].split("_")[0] and "| — |" in row
+    assert "p-values need at least 3 pairs" in t3 and "from 8 pairs on" in t3
 
 
 @pytest.mark.usefixtures("offset_method")

@@ -300,6 +300,10 @@ class ZeniEventDetector:
     progression : (3,) array, optional
         Fixed direction of progression; by default estimated by
         :func:`progression_directions`.
+    require_toe_off : bool
+        A stride needs one toe-off between its heel strikes (the default); False also
+        accepts a stride whose toe-off was not found (raw markers are lost just after
+        toe-off), for its length and time.
 
     Attributes
     ----------
@@ -326,6 +330,7 @@ class ZeniEventDetector:
     min_prominence_m: float = 0.05
     up_axis: int = UP_AXIS
     landing_search_s: float = 0.0
+    require_toe_off: bool = True
     progression: np.ndarray | None = None
     heel_strikes_: np.ndarray = field(init=False, repr=False)
     toe_offs_: np.ndarray = field(init=False, repr=False)
@@ -436,7 +441,7 @@ class ZeniEventDetector:
                 )
                 continue
             n_to = int(np.count_nonzero((to > a) & (to < b)))
-            if n_to != 1:
+            if n_to > 1 or (n_to == 0 and self.require_toe_off):
                 self.rejected_.append(RejectedEvent(float(a), "stride", f"{n_to} toe-offs between the heel strikes"))
                 continue
             self.strides_.append((float(a), float(b)))

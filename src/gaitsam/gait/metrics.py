@@ -118,6 +118,34 @@ def stride_length_errors(est_lengths_m: np.ndarray, ref_lengths_m: np.ndarray) -
     }
 
 
+STRIDE_MATCH_S: Final = 0.2
+"""Two strides are the same stride when both their heel strikes are this close (s)."""
+
+
+def match_strides(estimated: list, reference: list, tolerance_s: float = STRIDE_MATCH_S) -> list[tuple]:
+    """(estimated, reference) pairs of the same strides of one side.
+
+    Strides are anything with ``heel_strike_s`` and ``next_heel_strike_s``
+    (:class:`gaitsam.gait.strides.Stride`).  Each estimated stride is paired with the
+    reference stride whose two heel strikes are both within ``tolerance_s`` (the
+    nearest when several are), and each reference stride is used once; strides without
+    a partner (missed or spurious events) are left out and should be counted apart.
+    """
+    if not estimated or not reference:
+        return []
+    starts = np.array([r.heel_strike_s for r in reference])
+    ends = np.array([r.next_heel_strike_s for r in reference])
+    used: set[int] = set()
+    out = []
+    for e in estimated:
+        gap = np.maximum(np.abs(starts - e.heel_strike_s), np.abs(ends - e.next_heel_strike_s))
+        k = int(np.argmin(gap))
+        if gap[k] <= tolerance_s and k not in used:
+            used.add(k)
+            out.append((e, reference[k]))
+    return out
+
+
 # --------------------------------------------------------------------------- joint errors
 ANGLE_UNIT: Final = "deg"
 TRANSLATION_UNIT: Final = "cm"

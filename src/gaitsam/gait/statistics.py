@@ -32,6 +32,25 @@ MIN_NORMALITY_SAMPLES: Final = 8
 """Below this many samples the χ² normality test has no bins to spare."""
 
 
+MIN_PAIRS_FOR_P_VALUE: Final = 3
+"""Below this many pairs a paired test's p-value is not worth printing (two pairs give a
+t-test with one degree of freedom)."""
+
+MIN_PAIRS_FOR_SIGNIFICANCE: Final = MIN_NORMALITY_SAMPLES
+"""Below this many pairs a p-value is printed without a significance mark: the normality
+of the differences, which the t-test assumes, cannot be checked (χ² test), so "significant"
+would rest on an untested assumption."""
+
+
+def significance_note() -> str:
+    """The sentence a table's note gives about its p-values and marks."""
+    return (
+        f"p-values need at least {MIN_PAIRS_FOR_P_VALUE} pairs (— below); '*' marks p < 0.05 only from "
+        f"{MIN_PAIRS_FOR_SIGNIFICANCE} pairs on, the fewest with which the χ² test can check the normality of the "
+        "differences that the paired t-test assumes"
+    )
+
+
 class StatisticsError(ValueError):
     """A sample that cannot be tested; the message says why."""
 
