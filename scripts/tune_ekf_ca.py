@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import resource
 import time
@@ -83,6 +84,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=RESULTS / "ekf_ca_tuning.json")
     ap.add_argument("--config-out", type=Path, default=RESULTS / "ekf_ca_tuned.toml")
     args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    logging.getLogger("distributed").setLevel(logging.WARNING)
 
     sim_config = load_sim_config(args.preset)
     trials = []

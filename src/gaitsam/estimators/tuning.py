@@ -33,6 +33,7 @@ Estimators never see the truth: the reference is handed to the cost, not the fil
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -44,6 +45,8 @@ from gaitsam.conventions import N_DOF
 from gaitsam.estimators.base import ConfigError
 from gaitsam.estimators.ekf_ca import V_NAMES, V_OPT, EkfCa, EkfCaConfig
 from gaitsam.session import Session
+
+logger = logging.getLogger(__name__)
 
 DIVERGED_PENALTY = 1e3
 """A diverged candidate costs this many times the best complete cost (CMA-ES ranks, so it is last)."""
@@ -311,6 +314,12 @@ class EkfCaTuner:
                         "seconds": time.perf_counter() - wall,
                     }
                 )
+                g = self.generations_[-1]
+                logger.info(
+                    "generation %d: best %.4g (so far %.4g), median %.4g, sigma %.3f, %d runs, %.0f s",
+                    g["generation"], g["best_cost"], g["best_so_far"], g["median_cost"], g["sigma_log10"],
+                    len(self.history_), g["seconds"],
+                )  # fmt: skip
             stop = es.stop()
         finally:
             if own:
