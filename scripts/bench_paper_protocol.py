@@ -1,0 +1,190 @@
+"""The paper's protocol on simulated paper2021 sessions, every method on the same sessions.
+
+For each seed (one subject each), simulate a 60 s treadmill trial, run each method,
+and measure against the simulated truth (put on the camera clock, as every estimate
+is: :func:`gaitsam.study.protocol.truth_times_on_camera_clock`):
+
+- joint angles: mean angle RMSD (deg) and pelvis translation RMSD (cm), first second left out;
+- stride lengths: per-subject RMSD and NRMSD of the matched strides (Table II), and the
+  raw-marker strides beside them;
+- GDI: every stride scored leave one subject out against the truth's strides of the other
+  seeds; |ΔGDI| = |method − truth| of the per-subject means;
+- heel strikes: median |error| of the right heel strikes against the simulator's own
+  (``truth.sensors["right_heel_strikes"]``), and against the same detector on the truth;
+- CPU and wall time of each estimate (``time.process_time``), and the machine's load.
+
+Writes ``scripts/results/bench_paper_protocol.json`` (partial after every seed).
+
+Usage::
+
+    nice -n 10 .venv/bin/python scripts/bench_paper_protocol.py
+    .venv/bin/python scripts/bench_paper_protocol.py --seeds 1 2 --duration 20 --methods ekf-fs batch
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench_common import load_sim_config, provenance
+from gaitsam.estimators.registry import make_estimator
+from gaitsam.gait.gdi import GdiBasis
+from gaitsam.gait.metrics import joint_errors
+from gaitsam.io.atomic import atomic_write_text
+from gaitsam.sim import simulate_session
+from gaitsam.study import protocol as P
+from gaitsam.trajectory import Trajectory
+
+RESULTS = Path(__file__).resolve().parent / "results"
+TUNED = RESULTS / "ekf_ca_tuned.toml"
+
+PAPER = {
+    "ekf-ca": {"mean_angle_rmsd_deg": 3.5, "stride_nrmsd_percent_r": 2.3, "gdi": 98.44},
+    "ekf-fs": {"mean_angle_rmsd_deg": 3.5, "stride_nrmsd_percent_r": 1.9, "gdi": 98.38},
+    "raw markers": {"stride_rmsd_cm": 2.6, "stride_nrmsd_percent": 3.8},
+    "reference": {"gdi": 99.66},
+}
+"""Mallat et al. 2021, Tables I–II (10 subjects, real data against stereophotogrammetry)."""
+
+
+def heel_strike_errors_ms(detected: np.ndarray, reference: np.ndarray) -> dict:
+    e = np.array(
+        [
+            detected[np.argmin(np.abs(detected - r))] - r
+            for r in reference
+            if detected.size and np.min(np.abs(detected - r)) < 0.15
+        ]
+    )
+    return {"n": int(e.size), "median_ms": float(1000 * np.median(e)) if e.size else None,
+            "median_abs_ms": float(1000 * np.median(np.abs(e))) if e.size else None}  # fmt: skip
+
+
+def run_seed(sim_config, seed: int, duration: float, variants: dict) -> tuple[dict, P.SubjectGait]:
+    session = simulate_session(sim_config, duration=duration, seed=seed)
+    t_truth = P.truth_times_on_camera_clock(session)
+    out: dict = {"seed": seed, "duration_s": duration, "methods": {}}
+    trajectories = {}
+    for label, (method, config) in variants.items():
+        est = make_estimator(method, config=config)
+        wall, cpu = time.perf_counter(), time.process_time()
+        traj = est.estimate(session)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        trajectories[label] = Trajectory(t=traj.t, q=traj.q, method=method)
+        err = joint_errors(traj.t, traj.q, t_truth, session.truth.q, skip_s=1.0)
+        out["methods"][label] = {
+            "method": method,
+            "config": str(config) if config else "defaults",
+            "mean_angle_rmsd_deg": err["mean_angle_rmsd_deg"],
+            "mean_translation_rmsd_cm": err["mean_translation_rmsd_cm"],
+            "knee_rmsd_deg": float(np.mean([err[k]["rmsd"] for k in ("knee_angle_r", "knee_angle_l")])),
+            "diverged": bool(traj.diagnostics.get("diverged", False)),
+            "cpu_seconds": cpu,
+            "wall_seconds": wall,
+            "times_real_time_cpu": duration / cpu if cpu > 0 else None,
+        }
+        print(f"seed {seed} {label}: {err['mean_angle_rmsd_deg']:.2f} deg, {cpu:.1f} s CPU", flush=True)
+    gait = P.session_gait(session, trajectories)
+    sens = session.truth.sensors
+    sim_hs = sens["right_heel_strikes"] * (1 + 1e-6 * float(sens["clock_drift_ppm"])) + float(
+        sens["imu_to_camera_offset"]
+    )
+    truth_hs = gait.reference.events.heel_strikes["r"]
+    out["heel_strikes_truth_fk_vs_simulator_ms"] = heel_strike_errors_ms(truth_hs, sim_hs)
+    for label, g in [(P.RAW, gait.raw), *gait.methods.items()]:
+        entry = out["methods"].setdefault(label, {})
+        if g is None:
+            continue
+        entry["heel_strikes_vs_simulator"] = heel_strike_errors_ms(g.events.heel_strikes["r"], sim_hs)
+        entry["heel_strikes_vs_truth_fk"] = heel_strike_errors_ms(g.events.heel_strikes["r"], truth_hs)
+        entry["stride_errors"] = P.stride_errors(g, gait.reference)
+    return out, gait
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="paper2021")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--methods", nargs="+", default=["ekf-ca", "ekf-ca-tuned", "ekf-fs", "batch"])
+    ap.add_argument("--out", type=Path, default=RESULTS / "bench_paper_protocol.json")
+    args = ap.parse_args()
+    variants = {m: (m, None) for m in args.methods if m != "ekf-ca-tuned"}
+    if "ekf-ca-tuned" in args.methods and TUNED.is_file():
+        variants["ekf-ca-tuned"] = ("ekf-ca", TUNED)
+    sim_config = load_sim_config(args.preset)
+    doc = {
+        "what": "Mallat et al. 2021's protocol on simulated sessions (joint RMSD, Table II strides, LOSO GDI, heel strikes)",
+        "preset": args.preset,
+        "seeds": args.seeds,
+        "duration_s": args.duration,
+        "provenance": provenance(args.preset),
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        "paper": PAPER,
+        "trials": [],
+    }
+    gaits = []
+    start = time.perf_counter()
+    for seed in args.seeds:
+        trial, gait = run_seed(sim_config, seed, args.duration, variants)
+        doc["trials"].append(trial)
+        gaits.append(gait)
+        doc["load_average"] = os.getloadavg()
+        doc["total_wall_seconds"] = time.perf_counter() - start
+        atomic_write_text(args.out, json.dumps(doc, indent=1, default=float) + "\n")
+    labels = list(variants)
+    loso = P.leave_one_subject_out_gdi(gaits, labels)
+    ref = loso.subject_means(P.REFERENCE)
+    summary = {}
+    for label in [P.RAW, *labels]:
+        per = P.per_subject_stride_errors(gaits, label)
+        s: dict = {}
+        for side in ("r", "l"):
+            vals = [v[side] for v in per.values() if side in v]
+            s[f"stride_rmsd_cm_{side}"] = float(np.mean([v["rmsd_cm"] for v in vals])) if vals else None
+            s[f"stride_nrmsd_percent_{side}"] = float(np.mean([v["nrmsd_percent"] for v in vals])) if vals else None
+        if label != P.RAW:
+            means = loso.subject_means(label)
+            s["gdi_mean"] = float(np.mean(loso.strides(label)))
+            s["abs_delta_gdi_mean"] = float(np.mean([abs(means[k] - ref[k]) for k in means if k in ref]))
+            rows = [t["methods"][label] for t in doc["trials"]]
+            s["mean_angle_rmsd_deg"] = float(np.mean([r["mean_angle_rmsd_deg"] for r in rows]))
+            s["mean_translation_rmsd_cm"] = float(np.mean([r["mean_translation_rmsd_cm"] for r in rows]))
+            s["times_real_time_cpu"] = float(np.mean([r["times_real_time_cpu"] for r in rows]))
+            s["diverged"] = int(sum(r["diverged"] for r in rows))
+        hs = [
+            t["methods"].get(label, {}).get("heel_strikes_vs_simulator", {}).get("median_abs_ms") for t in doc["trials"]
+        ]
+        hs = [x for x in hs if x is not None]
+        s["heel_strike_median_abs_ms_vs_simulator"] = float(np.median(hs)) if hs else None
+        summary[label] = s
+    # The simulated subjects share one source motion (Fukuchi WBDS01): a basis from their truths
+    # is far narrower than the paper's 9 real subjects, so the shipped basis of 42 real
+    # controls is scored too.
+    shipped = GdiBasis.load()
+    ref_shipped = {g.subject: float(np.mean(shipped.score(g.reference.kinematics))) for g in gaits}
+    for label in labels:
+        per = {
+            g.subject: float(np.mean(shipped.score(g.methods[label].kinematics)))
+            for g in gaits
+            if label in g.methods and g.methods[label].kinematics
+        }
+        summary[label]["gdi_mean_shipped_basis"] = float(np.mean(list(per.values())))
+        summary[label]["abs_delta_gdi_shipped_basis"] = float(np.mean([abs(per[k] - ref_shipped[k]) for k in per]))
+    summary["reference_gdi_mean_shipped_basis"] = float(np.mean(list(ref_shipped.values())))
+    summary["reference_gdi_mean"] = float(np.mean(loso.strides(P.REFERENCE)))
+    summary["gdi_basis"] = loso.basis
+    doc["summary"] = summary
+    doc["total_wall_seconds"] = time.perf_counter() - start
+    doc["load_average"] = os.getloadavg()
+    atomic_write_text(args.out, json.dumps(doc, indent=1, default=float) + "\n")
+    print(json.dumps(summary, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
