@@ -150,3 +150,9 @@ def test_gait_on_a_crashing_c3d_is_one_line_exit_2(tmp_path: Path, capsys) -> No
     assert main(["gait", str(CORPUS / "sigsegv_ezc3d_1.c3d"), "--out", str(tmp_path / "g")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "ezc3d crashed" in err and "sigsegv_ezc3d_1.c3d" in err
+
+
+def test_a_parameter_with_no_value_falls_back_to_its_default() -> None:
+    """Found by the fuzz suite: an empty POINT:UNITS was an IndexError; C3D's default is millimetres."""
+    data = read_c3d(CORPUS / "empty_parameter_value.c3d")
+    assert data.n_frames == 20 and set(data.point_units) == {"m"}

@@ -271,8 +271,11 @@ def _report_checks(out: Path) -> int:
         for warning in (res.diagnostics.get(checks) or {}).get("warnings", []):
             print(f"gaitsam run: warning: {warning}", file=sys.stderr)
     if res.flagged:
-        for reason in res.flagged:
+        shown = 5
+        for reason in res.flagged[:shown]:
             print(f"gaitsam run: FLAGGED: {reason}", file=sys.stderr)
+        if len(res.flagged) > shown:
+            print(f"gaitsam run: FLAGGED: ... and {len(res.flagged) - shown} more", file=sys.stderr)
         print(
             f"gaitsam run: {out} is written but not certified (see {out / FLAGGED_FILE}); check the inputs above",
             file=sys.stderr,

@@ -142,7 +142,11 @@ class C3dData:
 
 
 def _values(group: dict, key: str, default=None):
-    return group[key]["value"] if key in group else default
+    """A parameter's values; ``default`` when it is absent or holds no value (a parameter of 0 elements)."""
+    value = group.get(key, {}).get("value") if isinstance(group, dict) else None
+    if value is None or (hasattr(value, "__len__") and len(value) == 0):
+        return default
+    return value
 
 
 def _labels(group: dict, count: int) -> list[str]:
@@ -414,6 +418,19 @@ def read_c3d(path: str | Path, *, timeout_s: float = READ_TIMEOUT_S) -> C3dData:
     except InputFileError as e:
         raise C3dError(str(e)) from None
     c3d = _READER.read(path, timeout_s)
+    try:
+        return _c3d_data(path, c3d)
+    except C3dError:
+        raise
+    except (IndexError, KeyError, TypeError, ValueError, OverflowError) as e:  # a parameter of the wrong shape
+        raise C3dError(
+            f"{path}: a parameter has an unusable value ({type(e).__name__}: {e}); check POINT, ANALOG and EVENT "
+            "in a C3D editor (Mokka) or export the file again"
+        ) from None
+
+
+def _c3d_data(path: Path, c3d: dict) -> C3dData:
+    """The parts of an ezc3d reading gaitsam uses, in SI for the markers."""
     parameters = c3d["parameters"]
     point = parameters["POINT"]
     raw = np.asarray(c3d["data"]["points"], dtype=float)  # (4, P, N), homogeneous
