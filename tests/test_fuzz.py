@@ -100,6 +100,7 @@ CORPUS_CASES = {
     "study/methods_scalar.toml": (_read_study, "no methods"),
     "study/override_bool_string.toml": (_read_study, "use_imu = 'no' (a string)"),
     "study/sweep_scalar.toml": (_read_study, "[sweep] must be a table"),
+    "study/nul_in_path.toml": (_read_study, "sessions[0] holds a NUL character"),
 }
 
 

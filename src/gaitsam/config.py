@@ -308,6 +308,8 @@ def coerce(value: Any, annotation: Any, name: str, *, source: str = "config", ba
             return value
         raise _fail(name, value, annotation, source)
     if isinstance(annotation, type) and issubclass(annotation, PurePath):
+        if isinstance(value, str) and "\x00" in value:
+            raise _fail(name, value, annotation, source, "a path cannot hold a NUL character")
         if text is not None:
             raw = _strip_quotes(text)
             if raw:  # relative to the working directory, where the command was typed

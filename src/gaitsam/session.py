@@ -708,7 +708,7 @@ def _session_paths(folder: Path, meta: dict, problems: list[str]) -> dict[str, P
     root = folder.resolve()
 
     def inside(name: object, field: str) -> Path | None:
-        if not isinstance(name, str) or not name:
+        if not isinstance(name, str) or not name or "\x00" in name:
             problems.append(f"{where}: {field} = {name!r}; give a file name relative to the session folder")
             return None
         path = folder / name

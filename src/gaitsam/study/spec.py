@@ -132,6 +132,26 @@ def unsafe_output(output: str | Path) -> str | None:
     return None
 
 
+def _nul_field(value: Any, where: str = "") -> str | None:
+    """The dotted name of the first string (key or value) holding a NUL character, if any."""
+    if isinstance(value, str):
+        return where or "a value" if "\x00" in value else None
+    if isinstance(value, dict):
+        for key, item in value.items():
+            name = f"{where}.{key}" if where else str(key)
+            if "\x00" in str(key):
+                return name
+            found = _nul_field(item, name)
+            if found is not None:
+                return found
+    if isinstance(value, list):
+        for i, item in enumerate(value):
+            found = _nul_field(item, f"{where}[{i}]")
+            if found is not None:
+                return found
+    return None
+
+
 def _fail(path: Path, message: str) -> StudyError:
     return StudyError(f"{path}: {message}")
 
@@ -149,6 +169,9 @@ def load_study(path: str | Path, *, output: str | Path | None = None) -> StudySp
         raise StudyError(str(e)) from None
     except tomllib.TOMLDecodeError as e:
         raise StudyError(f"{path}: not valid TOML ({e})") from None
+    nul = _nul_field(doc)
+    if nul is not None:  # TOML allows \u0000, no path or name does
+        raise _fail(path, f"{nul} holds a NUL character (\\u0000); remove it")
     base = path.resolve().parent
     known = {"study", "sessions", "sweep", "methods"}
     unknown = sorted(set(doc) - known)
