@@ -13,6 +13,7 @@ always gives the same session.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +33,7 @@ from gaitsam.sim.motion import (
     nominal_cycle,
     right_heel_strike_phase,
 )
-from gaitsam.sim.sensors import marker_poses, segment_poses, unit_poses, unit_truth
+from gaitsam.sim.sensors import UnitTruth, marker_poses, segment_poses, unit_poses, unit_truth
 from gaitsam.sim.sta import build_artefacts
 
 logger = logging.getLogger(__name__)
@@ -212,123 +213,181 @@ class Simulator:
         self, t: np.ndarray, Q: np.ndarray, V: np.ndarray, A: np.ndarray, sensors: dict[str, np.ndarray]
     ) -> dict[str, ImuStream]:
         """Each unit's true kinematics and IMU streams; the truth goes into ``sensors``."""
-        cfg, seed = self.config, self.seed
-        imu: dict[str, ImuStream] = {}
-        for u, unit in enumerate(UNIT_NAMES):
+        truths = {}
+        for unit in UNIT_NAMES:
             art = None if self.artefacts_ is None else self.artefacts_[unit]
-            truth = unit_truth(self.model_, unit, t, Q, V, A, art)
-            acc = simulate_sensor(truth.specific_force, cfg.imu.rate_hz, cfg.imu.accelerometer, _rng(seed, "imu", u, 0))
-            gyro = simulate_sensor(truth.gyro, cfg.imu.rate_hz, cfg.imu.gyroscope, _rng(seed, "imu", u, 1))
-            if cfg.imu.stream == "raw":
-                imu[unit] = ImuStream(t=t, acc=acc.raw, gyro=gyro.raw)
-            else:
-                imu[unit] = ImuStream(t=t, acc=acc.calibrated, gyro=gyro.calibrated)
-            sensors[f"{unit}__w_T_unit"] = truth.w_T_unit
-            sensors[f"{unit}__w_T_imu"] = truth.w_T_imu
-            sensors[f"{unit}__w_v_imu"] = truth.w_v_imu
-            sensors[f"{unit}__gyro"] = truth.gyro
-            sensors[f"{unit}__acc"] = truth.specific_force
-            for label, out in (("acc", acc), ("gyro", gyro)):
-                sensors[f"{unit}__{label}_raw"] = out.raw
-                sensors[f"{unit}__{label}_calibrated"] = out.calibrated
-                sensors[f"{unit}__{label}_white_noise"] = out.white_noise
-                sensors[f"{unit}__{label}_bias_walk"] = out.bias_walk
-                sensors[f"{unit}__{label}_saturated"] = out.saturated
-                sensors[f"{unit}__{label}_M"] = out.true_intrinsics.M
-                sensors[f"{unit}__{label}_b"] = out.true_intrinsics.b
-                sensors[f"{unit}__{label}_M_calibrated"] = out.estimated_intrinsics.M
-                sensors[f"{unit}__{label}_b_calibrated"] = out.estimated_intrinsics.b
-        return imu
+            truths[unit] = unit_truth(self.model_, unit, t, Q, V, A, art)
+        return imu_streams(self.config, self.seed, t, truths, sensors)
 
     def _marker_observations(
         self, duration: float, sensors: dict[str, np.ndarray]
     ) -> tuple[MarkerObservations, dict[str, np.ndarray], float | None]:
         """Every camera's marker rows, the calibrated camera poses and the reported clock offset."""
-        cfg, seed = self.config, self.seed
-        clock = cfg.clock
-        offset = clock.imu_to_camera_offset
-        rng_clock = _rng(seed, "clock")
-        reported_offset = offset + rng_clock.normal(0.0, clock.offset_calibration_std) if clock.report_offset else None
-        rows: list[dict] = []
-        cameras: dict[str, np.ndarray] = {}
-        for c, cam_cfg in enumerate(cfg.cameras):
-            rng_cam = _rng(seed, "cameras", c)
-            w_T_cam = cam_cfg.w_T_camera()
-            w_T_cam_est = perturbed_extrinsics(w_T_cam, cfg.markers, rng_cam)
-            camera = cam_cfg.camera(w_T_cam)
-            cameras[cam_cfg.name] = w_T_cam_est
-            capture = capture_times(cam_cfg, cfg.markers, duration, offset, rng_cam, clock.drift_ppm)
-            key = f"camera__{cam_cfg.name}__"
-            sensors[key + "w_T_camera"] = w_T_cam
-            sensors[key + "camera_matrix"] = camera.camera_matrix
-            sensors[key + "image_size"] = np.asarray(camera.image_size)
-            sensors[key + "frame"] = capture.frame
-            sensors[key + "t_true"] = capture.t_true
-            sensors[key + "t_recorded"] = capture.t_recorded
-            rows += self._camera_rows(c, camera, w_T_cam, w_T_cam_est, capture)
-        markers, marker_truth = _assemble_markers(rows)
-        sensors.update(marker_truth)
-        return markers, cameras, reported_offset
-
-    def _camera_rows(self, c: int, camera, w_T_cam: np.ndarray, w_T_cam_est: np.ndarray, capture) -> list[dict]:
-        """What camera ``c`` reports of every marker over its kept frames."""
-        cfg, seed, model, gait = self.config, self.seed, self.model_, self.gait_
-        half = 0.5 * cfg.markers.exposure_time
+        model, gait = self.model_, self.gait_
         segments = tuple(self.true_subject_.units[u].segment for u in UNIT_NAMES)
-        # The frame times, then the start and end of each exposure (for motion blur).
-        epochs = [capture.t_true] + ([capture.t_true - half, capture.t_true + half] if half > 0 else [])
-        motion = []
-        for t_epoch in epochs:
-            Qe, Ve, Ae = gait.evaluate(t_epoch)
-            motion.append((t_epoch, Qe, Ve, Ae, segment_poses(model, Qe, segments)))
-        limb_points = {}
-        if cfg.markers.limb_radius > 0:
-            for side in ("r", "l"):
-                for joint in ("hip", "knee", "ankle"):
-                    point = f"{joint}_centre_{side}"
-                    limb_points[point] = model.point_positions_batch(motion[0][1], point)
-        rows = []
-        for u, unit in enumerate(UNIT_NAMES):
-            art = None if self.artefacts_ is None else self.artefacts_[unit]
-            placement = self.true_subject_.units[unit]
-            poses = [
-                marker_poses(
-                    model, unit, unit_poses(model, unit, te, Qe, art, Ve, Ae, w_T_segment=T_seg[placement.segment])
-                )
-                for te, Qe, Ve, Ae, T_seg in motion
-            ]
-            limbs = _occluding_limbs(model, unit, limb_points) if cfg.markers.limb_radius > 0 else []
-            for r, (role, w_T_marker) in enumerate(poses[0].items()):
-                exposure = (poses[1][role], poses[2][role]) if half > 0 else None
-                occluded = None
-                if limbs:
-                    occluded = occluded_by_limbs(w_T_cam[:3, 3], w_T_marker[:, :3, 3], limbs, cfg.markers.limb_radius)
-                got = observe_marker(
-                    camera,
-                    w_T_cam,
-                    w_T_cam_est,
-                    w_T_marker,
-                    placement.marker_size,
-                    cfg.markers,
-                    _rng(seed, "markers", c, u, r),
-                    exposure,
-                    occluded,
-                )
-                rows.append(
-                    {
-                        "camera": camera.name,
-                        "unit": unit,
-                        "role": role,
-                        "marker_id": placement.marker_ids[role],
-                        "t": capture.t_recorded[got.index],
-                        "frame": capture.frame[got.index],
-                        "t_true": capture.t_true[got.index],
-                        "obs": got,
-                        "w_T_true": w_T_marker[got.index],
-                        "blur_px": got.blur_px[got.index],
-                    }
-                )
-        return rows
+
+        def poses_at(t: np.ndarray) -> dict[str, np.ndarray]:
+            Q, V, A = gait.evaluate(t)
+            T_seg = segment_poses(model, Q, segments)
+            out = {}
+            for unit in UNIT_NAMES:
+                art = None if self.artefacts_ is None else self.artefacts_[unit]
+                segment = self.true_subject_.units[unit].segment
+                out[unit] = unit_poses(model, unit, t, Q, art, V, A, w_T_segment=T_seg[segment])
+            return out
+
+        def joint_centres_at(t: np.ndarray) -> dict[str, np.ndarray]:
+            Q = gait.evaluate(t)[0]
+            return {p: model.point_positions_batch(Q, p) for p in LIMB_POINTS}
+
+        return marker_observations(self.config, self.seed, duration, model, poses_at, joint_centres_at, sensors)
+
+
+LIMB_POINTS = tuple(f"{joint}_centre_{side}" for side in ("r", "l") for joint in ("hip", "knee", "ankle"))
+"""The joint centres whose thigh and shank cylinders hide the other leg's markers."""
+
+
+def imu_streams(
+    config: SimConfig, seed: int, t: np.ndarray, truths: dict[str, UnitTruth], sensors: dict[str, np.ndarray]
+) -> dict[str, ImuStream]:
+    """Every unit's IMU stream from its true kinematics ``truths[unit]`` at times ``t``.
+
+    The preset's IMU error model (:func:`gaitsam.sim.imu.simulate_sensor`) draws from the
+    stream ``(seed, "imu", unit index, sensor)``; the truth goes into ``sensors``.
+    """
+    cfg = config
+    imu: dict[str, ImuStream] = {}
+    for u, unit in enumerate(UNIT_NAMES):
+        truth = truths[unit]
+        acc = simulate_sensor(truth.specific_force, cfg.imu.rate_hz, cfg.imu.accelerometer, _rng(seed, "imu", u, 0))
+        gyro = simulate_sensor(truth.gyro, cfg.imu.rate_hz, cfg.imu.gyroscope, _rng(seed, "imu", u, 1))
+        if cfg.imu.stream == "raw":
+            imu[unit] = ImuStream(t=t, acc=acc.raw, gyro=gyro.raw)
+        else:
+            imu[unit] = ImuStream(t=t, acc=acc.calibrated, gyro=gyro.calibrated)
+        sensors[f"{unit}__w_T_unit"] = truth.w_T_unit
+        sensors[f"{unit}__w_T_imu"] = truth.w_T_imu
+        sensors[f"{unit}__w_v_imu"] = truth.w_v_imu
+        sensors[f"{unit}__gyro"] = truth.gyro
+        sensors[f"{unit}__acc"] = truth.specific_force
+        for label, out in (("acc", acc), ("gyro", gyro)):
+            sensors[f"{unit}__{label}_raw"] = out.raw
+            sensors[f"{unit}__{label}_calibrated"] = out.calibrated
+            sensors[f"{unit}__{label}_white_noise"] = out.white_noise
+            sensors[f"{unit}__{label}_bias_walk"] = out.bias_walk
+            sensors[f"{unit}__{label}_saturated"] = out.saturated
+            sensors[f"{unit}__{label}_M"] = out.true_intrinsics.M
+            sensors[f"{unit}__{label}_b"] = out.true_intrinsics.b
+            sensors[f"{unit}__{label}_M_calibrated"] = out.estimated_intrinsics.M
+            sensors[f"{unit}__{label}_b_calibrated"] = out.estimated_intrinsics.b
+    return imu
+
+
+def marker_observations(
+    config: SimConfig,
+    seed: int,
+    duration: float,
+    model: LowerLimbModel,
+    unit_poses_at: Callable[[np.ndarray], dict[str, np.ndarray]],
+    joint_centres_at: Callable[[np.ndarray], dict[str, np.ndarray]],
+    sensors: dict[str, np.ndarray],
+) -> tuple[MarkerObservations, dict[str, np.ndarray], float | None]:
+    """Every camera's marker rows, the calibrated camera poses and the reported clock offset.
+
+    Parameters
+    ----------
+    model : LowerLimbModel
+        Of the true subject: its units give the bracelets' geometry, marker ids and sizes.
+    unit_poses_at : callable
+        ``t (N,) -> {unit: w_T_unit (N, 4, 4)}``, the true unit poses at any times.
+    joint_centres_at : callable
+        ``t (N,) -> {point: (N, 3)}`` for :data:`LIMB_POINTS` (body occlusion).
+    sensors : dict
+        Receives the cameras' and the marker rows' truth.
+    """
+    cfg = config
+    clock = cfg.clock
+    offset = clock.imu_to_camera_offset
+    rng_clock = _rng(seed, "clock")
+    reported_offset = offset + rng_clock.normal(0.0, clock.offset_calibration_std) if clock.report_offset else None
+    rows: list[dict] = []
+    cameras: dict[str, np.ndarray] = {}
+    for c, cam_cfg in enumerate(cfg.cameras):
+        rng_cam = _rng(seed, "cameras", c)
+        w_T_cam = cam_cfg.w_T_camera()
+        w_T_cam_est = perturbed_extrinsics(w_T_cam, cfg.markers, rng_cam)
+        camera = cam_cfg.camera(w_T_cam)
+        cameras[cam_cfg.name] = w_T_cam_est
+        capture = capture_times(cam_cfg, cfg.markers, duration, offset, rng_cam, clock.drift_ppm)
+        key = f"camera__{cam_cfg.name}__"
+        sensors[key + "w_T_camera"] = w_T_cam
+        sensors[key + "camera_matrix"] = camera.camera_matrix
+        sensors[key + "image_size"] = np.asarray(camera.image_size)
+        sensors[key + "frame"] = capture.frame
+        sensors[key + "t_true"] = capture.t_true
+        sensors[key + "t_recorded"] = capture.t_recorded
+        rows += _camera_rows(
+            cfg, seed, c, camera, w_T_cam, w_T_cam_est, capture, model, unit_poses_at, joint_centres_at
+        )
+    markers, marker_truth = _assemble_markers(rows)
+    sensors.update(marker_truth)
+    return markers, cameras, reported_offset
+
+
+def _camera_rows(
+    cfg: SimConfig,
+    seed: int,
+    c: int,
+    camera,
+    w_T_cam: np.ndarray,
+    w_T_cam_est: np.ndarray,
+    capture,
+    model: LowerLimbModel,
+    unit_poses_at: Callable[[np.ndarray], dict[str, np.ndarray]],
+    joint_centres_at: Callable[[np.ndarray], dict[str, np.ndarray]],
+) -> list[dict]:
+    """What camera ``c`` reports of every marker over its kept frames."""
+    half = 0.5 * cfg.markers.exposure_time
+    # The frame times, then the start and end of each exposure (for motion blur).
+    epochs = [capture.t_true] + ([capture.t_true - half, capture.t_true + half] if half > 0 else [])
+    unit_poses_by_epoch = [unit_poses_at(t_epoch) for t_epoch in epochs]
+    limb_points = joint_centres_at(capture.t_true) if cfg.markers.limb_radius > 0 else {}
+    rows = []
+    for u, unit in enumerate(UNIT_NAMES):
+        placement = model.subject.units[unit]
+        poses = [marker_poses(model, unit, by_unit[unit]) for by_unit in unit_poses_by_epoch]
+        limbs = _occluding_limbs(model, unit, limb_points) if cfg.markers.limb_radius > 0 else []
+        for r, (role, w_T_marker) in enumerate(poses[0].items()):
+            exposure = (poses[1][role], poses[2][role]) if half > 0 else None
+            occluded = None
+            if limbs:
+                occluded = occluded_by_limbs(w_T_cam[:3, 3], w_T_marker[:, :3, 3], limbs, cfg.markers.limb_radius)
+            got = observe_marker(
+                camera,
+                w_T_cam,
+                w_T_cam_est,
+                w_T_marker,
+                placement.marker_size,
+                cfg.markers,
+                _rng(seed, "markers", c, u, r),
+                exposure,
+                occluded,
+            )
+            rows.append(
+                {
+                    "camera": camera.name,
+                    "unit": unit,
+                    "role": role,
+                    "marker_id": placement.marker_ids[role],
+                    "t": capture.t_recorded[got.index],
+                    "frame": capture.frame[got.index],
+                    "t_true": capture.t_true[got.index],
+                    "obs": got,
+                    "w_T_true": w_T_marker[got.index],
+                    "blur_px": got.blur_px[got.index],
+                }
+            )
+    return rows
 
 
 def _occluding_limbs(model: LowerLimbModel, unit: str, points: dict[str, np.ndarray]) -> list:
