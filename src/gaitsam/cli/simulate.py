@@ -5,6 +5,7 @@ Examples::
     gaitsam simulate --preset paper2021 --duration 60 --seed 1 --out sessions/sim01
     gaitsam simulate --preset my_lab.toml --motion my_walk_ik.mot --out sessions/mine
     gaitsam simulate --print-preset hard > my_lab.toml     # a preset to copy and edit
+    gaitsam simulate --markers walk.c3d --out sessions/real01   # real motion, the preset's sensors
     gaitsam simulate --preset ideal --duration 5 --video --out sessions/vid   # + synthetic videos
 """
 
@@ -46,6 +47,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "about 0.1 s per frame: 2 minutes per camera for 60 s)",
     )
     p.add_argument("--print-preset", metavar="PRESET", help="print a preset's TOML (to copy and edit) and exit")
+    real = p.add_argument_group(
+        "real motion",
+        "drive the units with a marker trial's own skin markers (the preset gives the sensors); the truth is "
+        "multibody kinematics of the 18-DoF model on all the trial's markers (gaitsam.sim.from_markers)",
+    )
+    real.add_argument(
+        "--markers", type=Path, metavar="TRIAL", help="a C3D or TRC marker trial (its length sets the duration)"
+    )
+    real.add_argument("--static", type=Path, help="a static standing trial of the same subject, to scale the model")
+    real.add_argument("--marker-set", help="the trial's marker set (default: the one whose labels fit)")
+    real.add_argument("--marker-sets", type=Path, metavar="FILE", help="a TOML of your lab's marker sets")
+    real.add_argument("--belt-speed", type=float, help="treadmill trials: the belt speed (m/s); default estimated")
     p.set_defaults(func=run)
 
 
@@ -61,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.out is None:
         raise CliError("give --out DIR, the session folder to write")
+    if args.markers is not None:
+        return _run_markers(args)
     if not args.duration > 0:
         raise CliError(f"--duration {args.duration} must be > 0 seconds")
     config = load_preset(args.preset)
@@ -85,6 +100,49 @@ def run(args: argparse.Namespace) -> int:
         print(f"  not mapped to the 18-DoF model: {', '.join(meta['motion_unmapped'])}")
     if meta["motion_filled"]:
         print(f"  absent from the motion (filled from Gait2392 or held at zero): {', '.join(meta['motion_filled'])}")
+    print(
+        f"  {len(session.markers)} marker observations from {len(session.cameras)} cameras; truth in {args.out / 'truth'}"
+    )
+    return 0
+
+
+def _run_markers(args: argparse.Namespace) -> int:
+    """``--markers TRIAL``: a session driven by a real marker trial."""
+    from gaitsam.mocap.kinematics import MarkerModelError
+    from gaitsam.mocap.marker_sets import MarkerSetError
+    from gaitsam.mocap.trial import MocapTrialError
+    from gaitsam.sim import load_preset
+    from gaitsam.sim.from_markers import MarkerDrivenError, MarkerDrivenSimulator
+
+    if args.motion or args.stride_time is not None or args.video:
+        raise CliError("--markers gives the motion: drop --motion, --stride-time and --video")
+    config = load_preset(args.preset)
+    logging.basicConfig(level=logging.WARNING, format="gaitsam simulate: %(message)s")
+    try:
+        session = MarkerDrivenSimulator(config, seed=args.seed).simulate(
+            args.markers,
+            static=args.static,
+            marker_set=args.marker_set,
+            marker_sets=args.marker_sets,
+            belt_speed=args.belt_speed,
+            name=args.name,
+        )
+    except (MocapTrialError, MarkerSetError, MarkerModelError, MarkerDrivenError) as e:
+        raise CliError(str(e)) from None
+    session.save(args.out)
+    meta = session.metadata
+    walking = "overground, in a frame travelling at" if meta["overground"] else "treadmill, belt"
+    print(f"wrote {args.out}: {meta['duration']:.2f} s of real motion from {args.markers}, preset {meta['preset']}")
+    print(f"  marker set {meta['marker_set']}; {walking} {session.belt_speed:.3f} m/s")
+    for unit, points in meta["units_from"].items():
+        print(f"  {unit} unit on {points}")
+    for note in meta["trial_notes"][1:]:
+        print(f"  {note}")
+    print(
+        f"  truth: multibody kinematics on {meta['reference_markers']} markers, residual RMS "
+        f"{meta['reference_rms_mm']:.1f} mm (max {meta['reference_max_mm']:.1f} mm); scaled from the "
+        f"{meta['scaling']['calibration']}"
+    )
     print(
         f"  {len(session.markers)} marker observations from {len(session.cameras)} cameras; truth in {args.out / 'truth'}"
     )
