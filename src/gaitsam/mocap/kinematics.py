@@ -33,7 +33,8 @@ definitions.  Two steps:
    ``min_q Σ_m ‖x_m − FK_m(q)‖² / σ_m² + Σ_j (q_j − θ_M,j)² / σ_θ²`` over the markers
    present in that frame, by Gauss–Newton with Levenberg–Marquardt damping on
    Pinocchio's analytic Jacobians, each frame warm-started at the previous solution.
-   The weak θ_M pull (30° by default) only keeps a DoF the markers barely see from
+   The weak θ_M pull (σ = 180° by default: it biases a well-seen DoF by hundredths of a
+   degree, 0.75° at σ = 30°) only keeps a DoF the markers barely see from
    wandering; its residuals and the markers' are reported per frame and per marker.
 
 References
@@ -414,7 +415,7 @@ class MultibodyKinematics:
         marker_model: MarkerModel,
         *,
         marker_sigma: float = 0.01,
-        prior_sigma_deg: float = 30.0,
+        prior_sigma_deg: float = 180.0,
         max_iterations: int = 50,
         tolerance: float = 1e-8,
     ) -> None:

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from gaitsam.io.atomic import atomic_write_text
-from gaitsam.study.spec import StudyError, StudySpec, SweepSpec, safe_name
+from gaitsam.study.spec import MotionTrial, StudyError, StudySpec, SweepSpec, safe_name
 
 
 @dataclass(frozen=True)
@@ -84,8 +84,12 @@ class StudyOutcome:
 
 
 # =========================================================================== sessions
-def simulate_sweep_session(sweep: SweepSpec, preset: str, subject: str, seed: int, folder: str) -> str:
-    """Simulate one sweep session into ``folder`` (atomically) unless it is already there."""
+def simulate_sweep_session(sweep: SweepSpec, preset: str, subject: str | MotionTrial, seed: int, folder: str) -> str:
+    """Simulate one sweep session into ``folder`` (atomically) unless it is already there.
+
+    ``subject`` is a subject TOML or ``"default"`` (model-driven motion), or a real marker
+    trial that drives the units (:mod:`gaitsam.sim.from_markers`).
+    """
     from gaitsam.session import Session, SessionError
 
     path = Path(folder)
@@ -95,6 +99,13 @@ def simulate_sweep_session(sweep: SweepSpec, preset: str, subject: str, seed: in
             return folder
     from gaitsam import sim
 
+    if isinstance(subject, MotionTrial):
+        from gaitsam.sim.from_markers import simulate_from_markers
+
+        session = simulate_from_markers(subject.markers, preset, seed=seed, static=subject.static)
+        session.metadata["name"] = path.name
+        session.save(path)
+        return folder
     kwargs: dict[str, Any] = {"duration": sweep.duration, "seed": seed}
     if subject != "default":
         if "subject" not in inspect.signature(sim.simulate_session).parameters:

@@ -15,6 +15,9 @@ A study file::
     seeds = [1, 2, 3]
     subjects = ["default"]           # optional: subject TOML files (relative) or "default"
     duration = 10.0                  # s per simulated session
+    motions = ["trials/walk01.c3d", { markers = "trials/walk02.trc", static = "trials/static02.trc" }]
+                                     # optional: real marker trials drive the units instead of the
+                                     # model (gaitsam.sim.from_markers); each lasts its trial's length
 
     [[methods]]
     name = "ekf-ca"                  # estimator registry name
@@ -65,19 +68,31 @@ class MethodSpec:
 
 
 @dataclass(frozen=True)
+class MotionTrial:
+    """A real marker trial that drives a sweep's sessions (with its static trial, if any)."""
+
+    markers: str
+    static: str | None = None
+
+
+@dataclass(frozen=True)
 class SweepSpec:
-    """A simulator sweep: one session per (preset, subject, seed)."""
+    """A simulator sweep: one session per (preset, subject, seed), or per (preset, motion, seed)."""
 
     presets: tuple[str, ...]
     seeds: tuple[int, ...]
     subjects: tuple[str, ...] = ("default",)
     duration: float = 10.0
+    motions: tuple[MotionTrial, ...] = ()
 
-    def session_names(self) -> list[tuple[str, str, int, str]]:
-        """(preset, subject, seed, session name) of every simulated session, in sweep order."""
+    def session_names(self) -> list[tuple[str, str | MotionTrial, int, str]]:
+        """(preset, subject or motion, seed, session name) of every simulated session, in sweep order."""
         out = []
         for preset in self.presets:
-            for subject in self.subjects:
+            for motion in self.motions:
+                for seed in self.seeds:
+                    out.append((preset, motion, seed, safe_name(f"{preset}_{Path(motion.markers).stem}_s{seed}")))
+            for subject in () if self.motions else self.subjects:
                 for seed in self.seeds:
                     subject_tag = "" if subject == "default" else f"_{safe_name(Path(subject).stem)}"
                     out.append((preset, subject, seed, safe_name(f"{preset}{subject_tag}_s{seed}")))
@@ -192,8 +207,8 @@ def _parse_sweep(path: Path, base: Path, sweep: Any) -> SweepSpec:
     if not isinstance(sweep, dict):
         raise _fail(path, "[sweep] must be a table")
     for key in sweep:
-        if key not in ("presets", "seeds", "subjects", "duration"):
-            raise _fail(path, f"[sweep] {key}: unknown field; known: presets, seeds, subjects, duration")
+        if key not in ("presets", "seeds", "subjects", "duration", "motions"):
+            raise _fail(path, f"[sweep] {key}: unknown field; known: presets, seeds, subjects, duration, motions")
     presets = sweep.get("presets")
     if not isinstance(presets, list) or not presets or any(not isinstance(p, str) for p in presets):
         raise _fail(path, "[sweep] presets must be a non-empty list of simulator preset names")
@@ -226,7 +241,38 @@ def _parse_sweep(path: Path, base: Path, sweep: Any) -> SweepSpec:
     duration = sweep.get("duration", 10.0)
     if not isinstance(duration, int | float) or duration <= 0:
         raise _fail(path, f"[sweep] duration = {duration!r}: give seconds > 0")
-    return SweepSpec(tuple(presets), tuple(seeds), tuple(resolved), float(duration))
+    motions = _parse_motions(path, base, sweep.get("motions", []))
+    if motions and any(s != "default" for s in resolved):
+        raise _fail(path, "[sweep] motions: a marker trial gives its own subject; use subjects = ['default']")
+    return SweepSpec(tuple(presets), tuple(seeds), tuple(resolved), float(duration), motions)
+
+
+def _parse_motions(path: Path, base: Path, motions: Any) -> tuple[MotionTrial, ...]:
+    """``[sweep] motions``: marker trials (a path, or a table with ``markers`` and ``static``)."""
+    if not isinstance(motions, list):
+        raise _fail(path, "[sweep] motions must be a list of marker trials (C3D or TRC paths)")
+    out = []
+    for i, m in enumerate(motions):
+        entry = {"markers": m} if isinstance(m, str) else m
+        if (
+            not isinstance(entry, dict)
+            or not isinstance(entry.get("markers"), str)
+            or set(entry) - {"markers", "static"}
+        ):
+            raise _fail(path, f"[sweep] motions[{i}]: give a path or {{ markers = 'walk.c3d', static = 'static.c3d' }}")
+        files = {}
+        for key in ("markers", "static"):
+            if key in entry:
+                file = (base / str(entry[key])).resolve()
+                if not file.is_file() or file.suffix.lower() not in (".c3d", ".trc"):
+                    raise _fail(path, f"[sweep] motions[{i}].{key} = {entry[key]!r}: {file} is not a C3D or TRC file")
+                files[key] = str(file)
+        out.append(MotionTrial(files["markers"], files.get("static")))
+    stems = [Path(m.markers).stem for m in out]
+    dup = sorted({x for x in stems if stems.count(x) > 1})
+    if dup:
+        raise _fail(path, f"[sweep] motions: several trials are named {dup}; session names need distinct file names")
+    return tuple(out)
 
 
 def _parse_method(path: Path, base: Path, i: int, m: Any) -> MethodSpec:
