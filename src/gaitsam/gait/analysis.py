@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from gaitsam.conventions import ROTATION_INDICES, UP_AXIS
-from gaitsam.gait.events import GaitEvents, ZeniEventDetector
+from gaitsam.gait.events import GaitEvents, ZeniEventDetector, events_of
 from gaitsam.gait.gdi import GdiBasis
 from gaitsam.gait.gps import NormativeData, load_schwartz2008, score_strides, session_overall_gps
 from gaitsam.gait.markers import MarkerTrial, foot_markers, pelvis_marker
@@ -40,7 +40,7 @@ from gaitsam.gait.variables import (
     foot_progression_angle,
     gait_variables_from_coordinates,
 )
-from gaitsam.io.atomic import atomic_directory
+from gaitsam.io.atomic import atomic_directory, only_files
 
 SIDES = ("r", "l")
 
@@ -69,26 +69,22 @@ def _events_from_positions(
     pelvis: np.ndarray,
     up_axis: int,
     detector_options: dict,
+    belt_speed: float | None,
 ) -> tuple[GaitEvents, dict[str, ZeniEventDetector]]:
     detectors = {
-        side: ZeniEventDetector(up_axis=up_axis, **detector_options).detect(t, heels[side], pelvis, toes.get(side))
+        side: ZeniEventDetector(up_axis=up_axis, **detector_options).detect(
+            t, heels[side], pelvis, toes.get(side), belt_speed=belt_speed
+        )
         for side in SIDES
         if side in heels
     }
-    events = GaitEvents(
-        heel_strikes={s: d.heel_strikes_ for s, d in detectors.items()},
-        toe_offs={s: d.toe_offs_ for s, d in detectors.items()},
-        strides={s: d.strides_ for s, d in detectors.items()},
-        rejected={s: d.rejected_ for s, d in detectors.items()},
-        overground=next(iter(detectors.values())).overground_,
-    )
-    return events, detectors
+    return events_of(detectors), detectors
 
 
 def _spatiotemporal(
     t, heels, events, detectors, belt_speed, up_axis, notes
 ) -> tuple[list[Stride], dict, float | None, np.ndarray]:
-    directions = next(iter(detectors.values())).directions_
+    directions = events.directions
     if not events.overground and belt_speed is None:
         speeds = []
         for side, det in detectors.items():
@@ -166,7 +162,8 @@ def analyse_coordinates(
     heels = {s: model.point_positions_batch(q, f"heel_{s}") for s in SIDES}
     toes = {s: model.point_positions_batch(q, f"toe_{s}") for s in SIDES}
     sacrum = model.point_positions_batch(q, "sacrum")
-    events, detectors = _events_from_positions(t, heels, toes, sacrum, UP_AXIS, detector_options or {})
+    events, detectors = _events_from_positions(t, heels, toes, sacrum, UP_AXIS, detector_options or {}, belt_speed)
+    notes.extend(events.notes)
     strides, summary, belt_speed, directions = _spatiotemporal(t, heels, events, detectors, belt_speed, UP_AXIS, notes)
     kinematics = []
     for side in SIDES:
@@ -210,7 +207,10 @@ def analyse_markers(
     for side in SIDES:
         heels[side], toes[side], sources[f"heel_{side}"] = foot_markers(trial, side)
     t = trial.t
-    events, detectors = _events_from_positions(t, heels, toes, pelvis, trial.up_axis, detector_options or {})
+    events, detectors = _events_from_positions(
+        t, heels, toes, pelvis, trial.up_axis, detector_options or {}, belt_speed
+    )
+    notes.extend(events.notes)
     strides, summary, belt_speed, _ = _spatiotemporal(t, heels, events, detectors, belt_speed, trial.up_axis, notes)
     kinematics = []
     axes = {"X": 0, "Y": 1, "Z": 2}
@@ -248,6 +248,10 @@ def _events_json(events: GaitEvents) -> dict:
     }
 
 
+ANALYSIS_FILES = ("strides.csv", "spatiotemporal.json", "kinematics.csv", "gdi.csv", "gps.json")
+"""What :func:`write_analysis` writes; an existing folder holding anything else is never replaced."""
+
+
 def write_analysis(result: GaitAnalysis, out_dir: str | Path) -> Path:
     """Write a trial's results atomically into ``out_dir``.
 
@@ -255,7 +259,7 @@ def write_analysis(result: GaitAnalysis, out_dir: str | Path) -> Path:
     events, rejected strides, notes), ``kinematics.csv`` (cycle-normalised gait
     variables in the stride-table layout), ``gdi.csv`` and ``gps.json``.
     """
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, replaceable=only_files(ANALYSIS_FILES)) as tmp:
         (tmp / "strides.csv").write_text(strides_to_csv(result.strides))
         doc = {
             "session": result.session,

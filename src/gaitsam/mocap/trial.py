@@ -254,6 +254,8 @@ def load_mocap_trial(
         detail = "; ".join(
             f"{k} missing at " + ", ".join(f"{a:.2f}–{b:.2f} s" for a, b in v) for k, v in gaps.items() if v
         )
+        if not detail:
+            raise MocapTrialError(f"{path}: the trial lasts {kept_s:.2f} s, shorter than {min_duration_s:g} s")
         raise MocapTrialError(
             f"{path}: the longest stretch with every required marker is {kept_s:.2f} s, shorter than "
             f"{min_duration_s:g} s ({detail}); fill the gaps in the capture software or lower min_duration_s"

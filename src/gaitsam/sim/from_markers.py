@@ -314,6 +314,7 @@ class MarkerDrivenSimulator:
             cutoff_hz=cutoff_hz,
             lab_rotation=trial.R0_R_lab,
             belt_speed=0.0,
+            min_duration_s=0.2,
         )
         return calibrate_marker_model(
             standing.markers, trial.marker_set, static=True, hjc_method=hjc_method, template=template
