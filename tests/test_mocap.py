@@ -183,8 +183,9 @@ def test_the_reference_returns_the_motion_that_made_the_markers(walking, standin
     assert fit.summary()["max_mm"] < 0.05
 
 
-def test_calibrated_on_the_walk_itself_only_the_inversion_zero_is_a_convention(walking) -> None:
-    """Without a static trial the foot's inversion is zero on average over the calibration frames."""
+def test_calibrated_on_the_walk_itself_only_the_foot_zeros_are_conventions(walking) -> None:
+    """Without a static trial the foot's inversion is zero on average over the calibration frames,
+    and its flexion zero where the foot is level in foot-flat: constant offsets, nothing else."""
     sets = load_marker_sets()
     model = calibrate_marker_model(walking["markers"], sets["opensim-gait2392"])
     fit = MultibodyKinematics(model).fit(walking["t"], walking["markers"]).fit_
@@ -194,9 +195,10 @@ def test_calibrated_on_the_walk_itself_only_the_inversion_zero_is_a_convention(w
         offset = fit.q[:, j] - Q[:, j]
         assert np.rad2deg(np.ptp(offset)) < 0.5
         assert np.rad2deg(abs(offset.mean() + Q[:, j].mean())) < 0.5
-        others = [
-            COORDINATE_INDEX[f"{n}_{side}"] for n in ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
-        ]
+        j = COORDINATE_INDEX[f"ankle_angle_{side}"]
+        offset = np.rad2deg(fit.q[:, j] - Q[:, j])
+        assert np.ptp(offset) < 0.5 and abs(offset.mean()) < 3.0
+        others = [COORDINATE_INDEX[f"{n}_{side}"] for n in ("hip_flexion", "hip_adduction", "knee_angle")]
         assert np.rad2deg(np.abs(fit.q[:, others] - Q[:, others]).max()) < 0.5
 
 

@@ -21,9 +21,11 @@ definitions.  Two steps:
      knee axis (pointing right), as :mod:`gaitsam.calibration.anatomy` builds them;
    - the foot: in a static trial it takes the tibia's orientation (static ankle angles
      are zero, the Conventional Gait Model's "foot flat"); from a walking trial its X
-     axis is the heel-to-toe line (ankle centre to toe without a heel marker) made
-     orthogonal to the knee axis, i.e. flexion is zero when that line is perpendicular
-     to the shank and inversion is zero in the calibration frames on average;
+     axis is the heel-to-toe line (ankle centre to toe without a heel marker), turned
+     about the knee axis so that it is level while the foot is flat on the floor
+     (:func:`foot_flat_pitch`) and made orthogonal to that axis: flexion is zero for a
+     level foot under a vertical shank, and inversion is zero in the calibration frames
+     on average;
    - segment lengths are the mean distances between joint centres, the heel and toe
      points the mean heel and toe markers in the foot frame; the model's posture in
      each calibration frame is fitted to these frames, and every skin marker of the
@@ -198,8 +200,13 @@ def anatomical_frames(
             if toe is None:
                 raise MarkerModelError(f"marker set {marker_set.name!r}: no toe_{side} marker to orient the foot")
             back = heel if heel is not None else ajc
-            foot = _frame(ajc, np.cross(knee_axis, toe - back), knee_axis)
-            report["landmarks"][f"foot_{side}"] = f"X from {heel_src or 'the ankle centre'} to {toe_src}"
+            pitch = foot_flat_pitch(back, toe)
+            forward = _rotate_about(toe - back, knee_axis, -pitch)
+            foot = _frame(ajc, np.cross(knee_axis, forward), knee_axis)
+            report["landmarks"][f"foot_{side}"] = (
+                f"X from {heel_src or 'the ankle centre'} to {toe_src}, turned {np.rad2deg(-pitch):+.1f}° "
+                "to be level in foot-flat"
+            )
         frames[f"foot_{side}"] = foot
         points[f"hip_centre_{side}"], points[f"knee_centre_{side}"], points[f"ankle_centre_{side}"] = hjc, kjc, ajc
     return frames, points, report
@@ -266,6 +273,33 @@ def _functional_joint(
     T1, T2 = (cluster_poses(np.stack([lookup.markers[m] for m in c], axis=1)) for c in clusters)
     centre, axis, _ = functional_joint(T1, T2)
     return centre, axis
+
+
+FOOT_FLAT_HEIGHT = 0.015
+"""m: a foot is flat where both its rear point and its toe are within this of their lowest."""
+
+
+def foot_flat_pitch(back: np.ndarray, toe: np.ndarray) -> float:
+    """Mean elevation (rad) of the ``back`` → ``toe`` line in the frames where the foot is flat.
+
+    A heel and a toe marker stuck at the same height above the sole make it about zero;
+    from the ankle centre (no heel marker) it is the ankle's height over the foot length,
+    about −20°.  Removing it makes ankle flexion zero for a level foot under a vertical
+    shank, the clinical "foot flat" convention.  Zero when no frame has a flat foot.
+    """
+    y_back, y_toe = back[:, 1], toe[:, 1]
+    flat = (y_back < np.nanmin(y_back) + FOOT_FLAT_HEIGHT) & (y_toe < np.nanmin(y_toe) + FOOT_FLAT_HEIGHT)
+    if flat.sum() < 3:
+        return 0.0
+    d = toe[flat] - back[flat]
+    return float(np.mean(np.arctan2(d[:, 1], np.linalg.norm(d[:, [0, 2]], axis=1))))
+
+
+def _rotate_about(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rows of ``v`` turned by ``angle`` about the unit rows of ``axis`` (Rodrigues)."""
+    a = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+    c, s = np.cos(angle), np.sin(angle)
+    return v * c + np.cross(a, v) * s + a * np.sum(a * v, axis=1, keepdims=True) * (1.0 - c)
 
 
 def _local(frames: np.ndarray, world: np.ndarray) -> np.ndarray:
