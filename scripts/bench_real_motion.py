@@ -485,7 +485,7 @@ def markdown(docs: list[dict]) -> str:
         table = summary["per_trial"][variant]
         trials = list(table)
         overall = summary["all_trials"][variant]
-        lines.append(f"{title}, seeds {seeds[0]}–{seeds[-1]} ({len(seeds)}), same-model mean joint-angle RMSD:\n")
+        lines.append(f"{title}, seeds {', '.join(map(str, seeds))}, same-model mean joint-angle RMSD:\n")
         lines.append("| method | " + " | ".join(SHORT.get(t, t) for t in trials) + " | mean | PiG angles |")
         lines.append("|---" * (len(trials) + 3) + "|")
         for label in [*METHODS, *FIT_ROWS]:

@@ -285,7 +285,8 @@ def match_problems(marker_set: MarkerSet, lookup: MarkerLookup) -> list[str]:
     ]
     for unit in UNIT_NAMES:
         if unit_frame(marker_set, lookup, unit) is None:
-            options = "; ".join(", ".join(f.points()) for f in marker_set.units.get(unit, ())) or "none defined"
+            frames = marker_set.units.get(unit, ())
+            options = "; ".join(", ".join(dict.fromkeys(f.points())) for f in frames) or "none defined"
             problems.append(f"no markers for the {unit} unit (needs one of: {options})")
     return problems
 
