@@ -8,6 +8,7 @@ kept small; the formats are in ``docs/file-formats.md``::
     data/calibration/unit_heel_r/static/          gaitsam calibrate unit --static (50 static poses)
     data/calibration/subject/landmarks.csv        gaitsam calibrate subject --landmarks
     data/calibration/subject/static/              gaitsam calibrate subject --static
+    data/calibration/world_frame/                 gaitsam world-frame (floor-marker views, intrinsics-only cameras)
     data/import/                                  gaitsam import-session data/import/session_import.toml
       session_import.toml   the recipe
       imu_columns.toml      the raw logs' column mapping
@@ -81,7 +82,8 @@ def calibration_inputs(out: Path) -> None:
     rows += [",".join(f"{v:.6g}" for v in (t, *a, *g)) for t, a, g in zip(rec.t, rec.acc, rec.gyro)]
     (out / "imu_multipose.csv").write_text("\n".join(rows) + "\n")
 
-    # Unit calibration of heel_r: waved in front of cam0 (clock offset 31 ms), then 50 static poses.
+    # Unit calibration of heel_r: waved in front of cam0 (clock offset 31 ms), then 20 static poses,
+    # each held still for 40 frames (2/3 s): calibrate unit refuses static poses that move.
     subject = Subject()
     unit = "heel_r"
     dyn = unit_dynamic_recording(seed=4, time_offset_s=0.031)
@@ -97,8 +99,10 @@ def calibration_inputs(out: Path) -> None:
         out / "unit_heel_r" / "wave"
     )
     left, right = default_bracelet(side_angle_deg=35.0, side_offset=0.033)
-    c, lt, rt = bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=50, seed=1)
-    t_static = np.arange(50) / 60.0
+    c, lt, rt = (
+        np.repeat(x, 40, axis=0) for x in bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=20, seed=1)
+    )
+    t_static = np.arange(c.shape[0]) / 60.0
     static_markers = _observations({"central": c, "left": lt, "right": rt}, t_static, unit, subject)
     Session(
         imu=_still_imu(t_static, subject.units),
@@ -114,7 +118,7 @@ def calibration_inputs(out: Path) -> None:
     }
     (out / "unit_heel_r" / "truth.toml").write_text(tomli_w.dumps(truth))
 
-    # Anatomical calibration: the 11 wand-pointed landmarks and 30 frames of the static posture.
+    # Anatomical calibration: the 11 wand-pointed landmarks and 2.5 s of the static posture.
     rec = landmark_pinpointing(wand_noise_m=0.001, seed=3)
     folder = out / "subject"
     folder.mkdir(parents=True, exist_ok=True)
@@ -122,13 +126,13 @@ def calibration_inputs(out: Path) -> None:
         "name,x,y,z\n" + "\n".join(f"{k},{v[0]:.6f},{v[1]:.6f},{v[2]:.6f}" for k, v in rec.landmarks.items()) + "\n"
     )
     template = Subject()
-    n = 30
+    n = 150
     poses = {u: np.repeat(T[None], n, axis=0) for u, T in rec.unit_poses.items()}
     parts = [_observations({"central": P}, np.arange(n) / 60.0, u, template) for u, P in poses.items()]
     from gaitsam.session import MarkerObservations
 
     Session(
-        imu=_still_imu(np.arange(0.0, 0.5, 0.01), rec.unit_poses),
+        imu=_still_imu(np.arange(0.0, 2.5, 0.01), rec.unit_poses),
         markers=MarkerObservations.concatenate(parts).sorted(),
         subject=template,
         metadata={"name": "static_posture"},
@@ -138,7 +142,7 @@ def calibration_inputs(out: Path) -> None:
     )
 
 
-def import_inputs(out: Path, *, seconds: float = 1.0) -> None:
+def import_inputs(out: Path, *, seconds: float = 1.0) -> Path:
     from gaitsam.sim.config import load_preset
     from gaitsam.sim.simulate import Simulator
     from gaitsam.sim.video import render_videos
@@ -214,6 +218,42 @@ def import_inputs(out: Path, *, seconds: float = 1.0) -> None:
     (out / "expected.toml").write_text(
         tomli_w.dumps({"imu_to_camera_offset_s": offset, "imu_samples": {u: len(s) for u, s in session.imu.items()}})
     )
+    return out
+
+
+FLOOR_ID, FLOOR_SIZE, FLOOR_POSITION = 20, 0.25, (-0.5, 0.0, 0.0)
+
+
+def world_frame_inputs(out: Path, cameras: Path) -> None:
+    """A view of the floor marker from each sample camera, and the cameras' intrinsics alone:
+    ``gaitsam world-frame`` finds the poses that ``data/import/cam*.yml`` hold."""
+    import cv2
+
+    from gaitsam.conventions import pose_matrix
+    from gaitsam.vision.camera import Camera
+    from gaitsam.vision.render import render_markers
+    from gaitsam.vision.world import R0_R_FLOOR_MARKER
+
+    out.mkdir(parents=True, exist_ok=True)
+    w_T_floor = pose_matrix(R0_R_FLOOR_MARKER, np.array(FLOOR_POSITION))
+    rng = np.random.default_rng(5)
+    for path in sorted(cameras.glob("cam*.yml")):
+        camera = Camera.load(path)
+        image = render_markers(camera, {FLOOR_ID: w_T_floor}, FLOOR_SIZE, "DICT_4X4_50", noise_std=1.0, rng=rng)
+        cv2.imwrite(str(out / f"floor_{camera.name}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        Camera(camera.camera_matrix, camera.dist_coeffs, camera.image_size, name=camera.name).save(
+            out / f"{camera.name}_intrinsics.yml"
+        )
+    (out / "truth.toml").write_text(
+        tomli_w.dumps(
+            {
+                "floor_id": FLOOR_ID,
+                "floor_size_m": FLOOR_SIZE,
+                "floor_position": list(FLOOR_POSITION),
+                "camera_poses": "the w_T_camera of data/import/cam*.yml",
+            }
+        )
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -221,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "data")
     args = parser.parse_args(argv)
     calibration_inputs(args.out / "calibration")
-    import_inputs(args.out / "import")
+    cameras = import_inputs(args.out / "import")
+    world_frame_inputs(args.out / "calibration" / "world_frame", cameras)
     for path in sorted(p for p in (args.out / "calibration").rglob("*") if p.is_file()):
         print(path)
     for path in sorted(p for p in (args.out / "import").rglob("*") if p.is_file()):

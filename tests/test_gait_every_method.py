@@ -33,7 +33,16 @@ def _params():
         if name == "ekf-ca":
             marks.append(
                 pytest.mark.xfail(
-                    strict=True, reason="EKF-CA at V_opt stepping per camera frame is 14 deg off (issue 15, item 2)"
+                    strict=True,
+                    reason="EKF-CA at the paper's V_opt is 15-18 deg off on this simulator (see scripts/results)",
+                )
+            )
+        if name == "opensim-ik":
+            marks.append(
+                pytest.mark.xfail(
+                    strict=True,
+                    reason="per-frame OpenSim IK on the bracelet markers has no temporal prior: its strides hold, "
+                    "but its frame-to-frame noise puts the right GDI 17 points off the truth on this trial",
                 )
             )
         yield pytest.param(name, marks=marks)

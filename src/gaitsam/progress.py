@@ -34,6 +34,8 @@ from typing import TextIO
 
 DEFAULT_INTERVAL_S = 2.0
 """At most one plain line per this many seconds (the first and the last are always written)."""
+HEARTBEAT_S = 30.0
+"""In a log, a line that only says time has passed is written at most this often (:meth:`Progress.refresh`)."""
 TERMINAL_INTERVAL_S = 0.2
 
 
@@ -74,6 +76,9 @@ class Progress:
         ``stream`` is a terminal.
     clock : callable
         Seconds (``time.perf_counter``); tests pass a fake clock.
+    enabled : bool
+        False writes nothing, so that library code can always count and let its caller
+        decide (``Progress("LM iterations", enabled=verbose)``).
 
     Attributes
     ----------
@@ -92,7 +97,9 @@ class Progress:
         interval_s: float | None = None,
         terminal: bool | None = None,
         clock: Callable[[], float] = time.perf_counter,
+        enabled: bool = True,
     ) -> None:
+        self.enabled = enabled
         self.label = label
         self.total = None if total is None else max(0, int(total))
         self.stream = stream if stream is not None else sys.stdout
@@ -106,6 +113,7 @@ class Progress:
         self.lines = 0
         self.detail = ""
         self._last_write: float | None = None
+        self._written: tuple[int, str] | None = None
         self._width = 0
         self._closed = False
 
@@ -123,8 +131,12 @@ class Progress:
         self._write(force=finished or self._last_write is None)
 
     def refresh(self) -> None:
-        """Redraw (on a terminal) or write a line if the interval has passed, so that the
-        elapsed time moves while one long item runs."""
+        """Show that time passes while one long item runs: redrawn on a terminal, a plain
+        line at most every :data:`HEARTBEAT_S` when nothing else changed (and as soon as the
+        interval allows when the detail changed)."""
+        if not self.terminal and self._written == (self.done, self.detail):
+            if self._last_write is not None and self.clock() - self._last_write < HEARTBEAT_S:
+                return
         self._write(force=False)
 
     def close(self, detail: str = "done") -> None:
@@ -167,10 +179,13 @@ class Progress:
         return f"{line}: {self.detail}" if self.detail else line
 
     def _write(self, *, force: bool, final: bool = False) -> None:
+        if not self.enabled:
+            return
         now = self.clock()
         if not force and self._last_write is not None and now - self._last_write < self.interval_s:
             return
         self._last_write = now
+        self._written = (self.done, self.detail)
         line = self.text(final=final)
         if self.terminal:
             pad = " " * max(0, self._width - len(line))
@@ -184,6 +199,8 @@ class Progress:
     def write(self, message: str) -> None:
         """A message line that does not disturb the progress line (on a terminal it is
         printed above the redrawn line)."""
+        if not self.enabled:
+            return
         if self.terminal and self._width:
             self.stream.write("\r" + " " * self._width + "\r")
             self._width = 0

@@ -81,6 +81,9 @@ class StudyOutcome:
         Pair keys (``session/label``) skipped as already complete, run now, failed now.
     errors : dict
         Pair key → error message of the failed pairs.
+    flagged : dict
+        Pair key → why its estimate failed the output checks (:mod:`gaitsam.checks`), for
+        pairs run now or skipped: written, but not certified.
     tables : dict
         Table name → written files (empty when the tables were not written).
     """
@@ -90,6 +93,7 @@ class StudyOutcome:
     done: list[str] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
     errors: dict[str, str] = field(default_factory=dict)
+    flagged: dict[str, list[str]] = field(default_factory=dict)
     tables: dict[str, list[Path]] = field(default_factory=dict)
     wall_time_s: float = 0.0
 
@@ -352,23 +356,42 @@ def run_pair(pair: Pair, _session_ready: Any = None) -> dict:
     with suppress(FileNotFoundError):
         os.unlink(pair.error_file)
     wall = time.perf_counter() - start
-    _ledger(pair, "done", wall_time_s=wall)
-    return {"pair": pair.key, "status": "done", "wall_time_s": wall}
+    from gaitsam.results import flag_reasons
+
+    flagged = flag_reasons(pair.out)
+    _ledger(pair, "done", wall_time_s=wall, **({"flagged": flagged} if flagged else {}))
+    result = {"pair": pair.key, "status": "flagged" if flagged else "done", "wall_time_s": wall}
+    if flagged:
+        result["flagged"] = flagged
+    return result
 
 
 def pair_is_complete(pair: Pair, session_checksums: dict[str, str] | None = None) -> bool:
     """True when the pair's results folder is complete, intact and from the same inputs.
 
-    ``session_checksums`` (from :func:`gaitsam.results.folder_checksums`) saves hashing
-    the session's files again for every method of the session.
+    ``session_checksums`` (from :func:`gaitsam.session.session_input_checksums`) saves
+    hashing the session's files again for every method of the session.
     """
-    from gaitsam.results import folder_checksums, input_key, verify_results
+    from gaitsam.results import dependency_checksums, input_key, verify_results
+    from gaitsam.session import SessionError, session_input_checksums
 
     if not Path(pair.session_folder, "session.toml").is_file() or not Path(pair.out).is_dir():
         return False
-    checksums = session_checksums if session_checksums is not None else folder_checksums(pair.session_folder)
-    key = input_key(checksums, pair.method, config=pair.config, overrides=pair.overrides, options=pair.options)
-    return verify_results(pair.out, expected_key=key) is None
+    try:
+        checksums = session_checksums if session_checksums is not None else session_input_checksums(pair.session_folder)
+    except (SessionError, OSError):
+        return False  # the pair runs, and its failure says what is wrong with the session
+    dependencies = dependency_checksums(pair.method, pair.config, gait=bool(pair.options.get("gait", True)))
+    key = input_key(
+        checksums,
+        pair.method,
+        config=pair.config,
+        overrides=pair.overrides,
+        options=pair.options,
+        dependencies=dependencies,
+    )
+    # A flagged pair is complete (rerunning it would give the same flags); the outcome lists it.
+    return verify_results(pair.out, expected_key=key, allow_flagged=True) is None
 
 
 # =========================================================================== the engine
@@ -504,15 +527,20 @@ def _run_study(spec, *, client, scheduler, n_workers, processes, on_pair_done, w
                 except Exception as e:
                     raise StudyError(f"simulating session {name} failed: {type(e).__name__}: {e}") from e
 
-        from gaitsam.results import folder_checksums
+        from gaitsam.session import SessionError, session_input_checksums
 
         todo = []
         checksums: dict[str, dict[str, str]] = {}
         for pair in pairs:
             if pair.session_folder not in checksums and Path(pair.session_folder).is_dir():
-                checksums[pair.session_folder] = folder_checksums(pair.session_folder)
+                with suppress(SessionError, OSError):
+                    checksums[pair.session_folder] = session_input_checksums(pair.session_folder)
             if pair_is_complete(pair, checksums.get(pair.session_folder)):
                 outcome.skipped.append(pair.key)
+                from gaitsam.results import flag_reasons
+
+                if flag_reasons(pair.out):
+                    outcome.flagged[pair.key] = flag_reasons(pair.out)
             else:
                 todo.append(pair)
         say(f"{len(pairs)} pairs: {len(outcome.skipped)} already complete, {len(todo)} to run")
@@ -549,8 +577,10 @@ def _run_study(spec, *, client, scheduler, n_workers, processes, on_pair_done, w
                 result = future.result()
             except Exception as e:  # the worker itself died: record and go on
                 result = {"pair": "?", "status": "failed", "error": f"{type(e).__name__}: {e}"}
-            if result["status"] == "done":
+            if result["status"] in ("done", "flagged"):
                 outcome.done.append(result["pair"])
+                if result.get("flagged"):
+                    outcome.flagged[result["pair"]] = result["flagged"]
             else:
                 outcome.failed.append(result["pair"])
                 outcome.errors[result["pair"]] = result["error"]
