@@ -53,7 +53,8 @@ Modules, one stage each: :mod:`.motion` (real gait → treadmill walking),
 :mod:`.anthropometry` (true and calibrated subject), :mod:`.sta` (soft-tissue
 artefact), :mod:`.sensors` (true unit, marker and IMU kinematics), :mod:`.imu` (IMU
 errors), :mod:`.cameras` (detection and pose errors), :mod:`.config` (presets),
-:mod:`.simulate` (assembly).
+:mod:`.simulate` (assembly), and :mod:`.from_markers`, where a real marker trial
+replaces the model as the motion and multibody kinematics on its markers is the truth.
 """
 
 from gaitsam.sim.config import PRESETS, SimConfig, SimConfigError, load_config, load_preset
