@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from gaitsam.io.atomic import atomic_write_text, folder_files, output_lock
-from gaitsam.study.spec import StudyError, StudySpec, SweepSpec, safe_name, unsafe_output
+from gaitsam.study.spec import MotionTrial, StudyError, StudySpec, SweepSpec, safe_name, unsafe_output
 
 STUDY_MARKER = "gaitsam-study.json"
 """Written in a study's output folder when the study first writes there: the folder is gaitsam's."""
@@ -99,8 +99,12 @@ class StudyOutcome:
 
 
 # =========================================================================== sessions
-def simulate_sweep_session(sweep: SweepSpec, preset: str, subject: str, seed: int, folder: str) -> str:
-    """Simulate one sweep session into ``folder`` (atomically) unless it is already there."""
+def simulate_sweep_session(sweep: SweepSpec, preset: str, subject: str | MotionTrial, seed: int, folder: str) -> str:
+    """Simulate one sweep session into ``folder`` (atomically) unless it is already there.
+
+    ``subject`` is a subject TOML or ``"default"`` (model-driven motion), or a real marker
+    trial that drives the units (:mod:`gaitsam.sim.from_markers`).
+    """
     from gaitsam.session import Session, SessionError
 
     path = Path(folder)
@@ -110,6 +114,13 @@ def simulate_sweep_session(sweep: SweepSpec, preset: str, subject: str, seed: in
             return folder
     from gaitsam import sim
 
+    if isinstance(subject, MotionTrial):
+        from gaitsam.sim.from_markers import simulate_from_markers
+
+        session = simulate_from_markers(subject.markers, preset, seed=seed, static=subject.static)
+        session.metadata["name"] = path.name
+        session.save(path)
+        return folder
     kwargs: dict[str, Any] = {"duration": sweep.duration, "seed": seed}
     if subject != "default":
         if "subject" not in inspect.signature(sim.simulate_session).parameters:
