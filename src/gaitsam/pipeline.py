@@ -239,10 +239,14 @@ def write(
     The last stage of :func:`run_session`, for an estimate made elsewhere; the
     arguments are those of :func:`gaitsam.results.write_results`.
     """
+    from gaitsam.checks import check_outputs
     from gaitsam.results import RunOptions, write_results
 
     options = options or RunOptions()
     gait, metrics = analyse(trajectory, session, options)
+    # Plausibility before certification: a failing estimate is written, but flagged.
+    output_checks = check_outputs(trajectory, session)
+    diagnostics = {**(diagnostics or {}), "output_checks": output_checks.as_dict()}
     return write_results(
         folder,
         trajectory,
@@ -256,6 +260,7 @@ def write(
         diagnostics=diagnostics,
         gait=gait,
         metrics=metrics,
+        flagged=output_checks.problems,
     )
 
 
@@ -288,18 +293,24 @@ def run_session(
 
 
 def _run_session(session_folder, method, out, config, overrides, options, paced, quiet, stream):
+    from gaitsam.checks import require_estimable
     from gaitsam.estimators.registry import make_estimator
-    from gaitsam.results import RunOptions, estimator_config_dict
+    from gaitsam.results import RunOptions, estimation_failed, estimator_config_dict
     from gaitsam.session import Session
 
     options = options or RunOptions()
     session = Session.load(session_folder)
+    input_checks = require_estimable(session)  # refuses impossible inputs before any estimation
     estimator = make_estimator(method, config, overrides)
     wall, cpu = time.perf_counter(), time.process_time()
-    if options.online:
-        trajectory, diagnostics = follow(session, estimator, paced=paced, out=stream, quiet=quiet)
-    else:
-        trajectory, diagnostics = estimate(session, estimator), {}
+    try:
+        if options.online:
+            trajectory, diagnostics = follow(session, estimator, paced=paced, out=stream, quiet=quiet)
+        else:
+            trajectory, diagnostics = estimate(session, estimator), {}
+    except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError, IndexError, KeyError) as e:
+        raise estimation_failed(session_folder, method, e) from e  # e.g. GTSAM's RuntimeError from a solve
+    diagnostics["input_checks"] = input_checks.as_dict()
     timings = {"wall_time_s": time.perf_counter() - wall, "cpu_time_s": time.process_time() - cpu}
     span = float(trajectory.t[-1] - trajectory.t[0]) if len(trajectory) > 1 else 0.0
     timings["real_time_factor"] = span / timings["wall_time_s"] if timings["wall_time_s"] > 0 else None

@@ -12,6 +12,7 @@ A results folder::
       strides.csv         one row per stride (when gaitsam.gait.strides is installed)
       gdi.json            GDI / GPS per side (when gaitsam.gait.gdi / gps are installed)
       provenance.json     config, package versions, git revision, SHA-256 of every input file
+      FLAGGED             only when the estimate failed the output checks (gaitsam.checks): the reasons
       COMPLETE            the manifest: SHA-256 of every file above and the input key; written last
 
 The folder is built aside with :func:`gaitsam.io.atomic.atomic_directory` and renamed
@@ -54,7 +55,9 @@ from gaitsam.io.atomic import (
     folder_files,
     listed_in_manifest,
 )
+from gaitsam.io.files import file_sha256
 from gaitsam.io.opensim import write_coordinates
+from gaitsam.session import session_input_checksums
 from gaitsam.trajectory import Trajectory
 
 COORDINATES_FILE = "coordinates.mot"
@@ -66,6 +69,9 @@ STRIDES_FILE = "strides.csv"
 GDI_FILE = "gdi.json"
 PROVENANCE_FILE = "provenance.json"
 MANIFEST_FILE = "COMPLETE"
+FLAGGED_FILE = "FLAGGED"
+"""Present (and listed in the manifest, which repeats its reasons) when the estimate failed the
+output checks of :mod:`gaitsam.checks`: the folder is written and intact, but not certified."""
 
 DEFAULT_SKIP_S = 0.5
 """Seconds dropped at the start of a trial before comparing with the truth (filter convergence)."""
@@ -87,6 +93,19 @@ class ResultsError(ValueError):
     """A results folder that is missing, incomplete or altered; the message says which file."""
 
 
+class EstimationError(RuntimeError):
+    """An estimator that failed on a session (a solver's error, a numerical failure); names both."""
+
+
+def estimation_failed(session_folder: str | Path, method: str, error: BaseException) -> EstimationError:
+    """The error to raise when ``method`` fails on ``session_folder`` (the cause is chained)."""
+    message = " ".join(str(error).split()) or type(error).__name__
+    return EstimationError(
+        f"{session_folder}: {method} could not estimate this session ({type(error).__name__}: {message}); "
+        f"check it with `gaitsam info {session_folder}`, try another --method, or rerun with --debug and report it"
+    )
+
+
 REPLACEABLE_RESULTS = listed_in_manifest(MANIFEST_FILE)
 """An existing ``--out`` is replaced only when every file in it is listed in its manifest."""
 
@@ -97,15 +116,6 @@ def check_results_destination(out: str | Path) -> Path:
 
 
 # =========================================================================== checksums
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 hex digest of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def folder_checksums(folder: str | Path, *, hidden: bool = False) -> dict[str, str]:
     """SHA-256 of every regular file under ``folder`` (relative POSIX path → digest), sorted.
 
@@ -133,12 +143,14 @@ def input_key(
     config: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
     options: dict[str, Any] | None = None,
+    dependencies: dict[str, str] | None = None,
 ) -> str:
     """SHA-256 naming one (session, method, configuration) pair's inputs.
 
     The config file enters by its content, not its path, so moving a study folder
     does not invalidate its results; ``options`` holds run options that change the
-    output (``skip_s``, online mode).
+    output (``skip_s``, online mode); ``dependencies`` the checksums of the other files
+    the result depends on (:func:`dependency_checksums`).
     """
     doc = {
         "session": to_plain(session_checksums),
@@ -147,7 +159,36 @@ def input_key(
         "overrides": to_plain(overrides or {}),
         "options": to_plain(options or {}),
     }
+    if dependencies:
+        doc["dependencies"] = to_plain(dependencies)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def dependency_checksums(method: str, config: str | Path | None = None, *, gait: bool = True) -> dict[str, str]:
+    """SHA-256 of the files besides the session and the config file that a result depends on.
+
+    The method's named preset (``batch-fast``, ``fg-ca``, ``fg-fs``) when no config
+    file is given, and, with gait analysis, the GDI basis and the normative data.
+    """
+    out: dict[str, str] = {}
+    if config is None:
+        from gaitsam.estimators.registry import ESTIMATORS
+
+        entry = ESTIMATORS.get(method)
+        if entry is not None and entry.preset is not None:
+            from importlib import resources
+
+            preset = resources.files("gaitsam") / "configs" / f"{entry.preset}.toml"
+            with resources.as_file(preset) as path:
+                out[f"preset/{entry.preset}.toml"] = file_sha256(path)
+    if gait:
+        from gaitsam.gait.gdi import DEFAULT_BASIS_PATH
+        from gaitsam.gait.gps import DEFAULT_NORMATIVE_PATH
+
+        for path in (DEFAULT_BASIS_PATH, DEFAULT_NORMATIVE_PATH):
+            if Path(path).is_file():
+                out[f"data/{Path(path).name}"] = file_sha256(path)
+    return out
 
 
 # =========================================================================== provenance
@@ -214,6 +255,7 @@ def write_results(
     diagnostics: dict | None = None,
     gait: dict | None = None,
     metrics: dict | None = None,
+    flagged: list[str] | None = None,
 ) -> Path:
     """Write one complete results folder atomically and return its path.
 
@@ -240,11 +282,17 @@ def write_results(
         GDI and notes); None when gait analysis was off.
     metrics : dict, optional
         The comparison with the session's truth (``metrics.json``), when it has one.
+    flagged : list of str, optional
+        Why the estimate failed the output checks (:func:`gaitsam.checks.check_outputs`):
+        the folder is then written with a ``FLAGGED`` file and not certified.
     """
     folder = Path(folder)
     options = options or RunOptions()
-    checksums = folder_checksums(session_folder) if session_folder is not None else {}
-    key = input_key(checksums, method, config=config, overrides=overrides, options=options.as_dict())
+    checksums = session_input_checksums(session_folder) if session_folder is not None else {}
+    dependencies = dependency_checksums(method, config, gait=options.gait)
+    key = input_key(
+        checksums, method, config=config, overrides=overrides, options=options.as_dict(), dependencies=dependencies
+    )
     gait = gait or {"events": None, "strides": None, "gdi": None, "notes": ["gait analysis switched off"]}
 
     diag = {k: v for k, v in trajectory.diagnostics.items() if not isinstance(v, np.ndarray)}
@@ -255,6 +303,7 @@ def write_results(
     diag["has_covariance"] = trajectory.q_cov is not None
     diag["gait_notes"] = gait["notes"]
     diag.update(diagnostics or {})
+    flagged = list(flagged or [])
 
     provenance = {
         "gaitsam_version": __version__,
@@ -274,6 +323,7 @@ def write_results(
             "session_folder": str(Path(session_folder).resolve()) if session_folder is not None else None,
             "session_name": session_name,
             "files_sha256": checksums,
+            "dependencies_sha256": dependencies,
         },
         "input_key": key,
     }
@@ -291,8 +341,12 @@ def write_results(
         if gait["gdi"] is not None:
             _write_json(tmp / GDI_FILE, gait["gdi"])
         _write_json(tmp / PROVENANCE_FILE, provenance)
+        if flagged:
+            _write_json(tmp / FLAGGED_FILE, {"reasons": flagged})
         # The manifest last: a folder without it (or with a mismatching one) is not done.
         manifest = {"input_key": key, "method": method, "files": folder_checksums(tmp, hidden=True)}
+        if flagged:
+            manifest["flagged"] = flagged
         _write_json(tmp / MANIFEST_FILE, manifest)
     return folder
 
@@ -332,11 +386,13 @@ def _write_strides(path: Path, rows: list[dict]) -> Path:
 
 
 # =========================================================================== reading
-def verify_results(folder: str | Path, *, expected_key: str | None = None) -> str | None:
-    """Why ``folder`` is not a complete, intact results folder, or None when it is.
+def verify_results(folder: str | Path, *, expected_key: str | None = None, allow_flagged: bool = False) -> str | None:
+    """Why ``folder`` is not a complete, intact, certified results folder, or None when it is.
 
     Checks the manifest exists, lists every file, that every checksum matches and,
     when ``expected_key`` is given, that the folder was produced from those inputs.
+    A folder whose estimate failed the output checks (``FLAGGED``) is not certified:
+    its reasons are returned, unless ``allow_flagged`` (intact is then enough).
     """
     folder = Path(folder)
     manifest_path = folder / MANIFEST_FILE
@@ -356,7 +412,21 @@ def verify_results(folder: str | Path, *, expected_key: str | None = None) -> st
     for name, digest in files.items():
         if actual[name] != digest:
             return f"{folder}/{name}: checksum differs from the manifest (file altered or truncated)"
+    flagged = manifest.get("flagged") if isinstance(manifest, dict) else None
+    if flagged and not allow_flagged:
+        more = f" (and {len(flagged) - 1} more)" if len(flagged) > 1 else ""
+        return f"{folder}: flagged, not certified: {flagged[0]}{more}; see its {FLAGGED_FILE}"
     return None
+
+
+def flag_reasons(folder: str | Path) -> list[str]:
+    """Why the results folder's estimate is flagged (its manifest's ``flagged``), empty when it is not."""
+    try:
+        manifest = json.loads((Path(folder) / MANIFEST_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []
+    flagged = manifest.get("flagged") if isinstance(manifest, dict) else None
+    return [str(r) for r in flagged] if isinstance(flagged, list) else []
 
 
 @dataclass
@@ -388,11 +458,17 @@ class RunResults:
     def method(self) -> str:
         return str(self.provenance.get("method", self.trajectory.method))
 
+    @property
+    def flagged(self) -> list[str]:
+        """Why the estimate failed the output checks (empty when it is certified)."""
+        return list(self.manifest.get("flagged") or [])
+
     @classmethod
     def load(cls, folder: str | Path, *, verify: bool = True) -> RunResults:
+        """Read a results folder; ``verify`` checks it is complete and intact (a flagged one loads)."""
         folder = Path(folder)
         if verify:
-            problem = verify_results(folder)
+            problem = verify_results(folder, allow_flagged=True)
             if problem is not None:
                 raise ResultsError(problem)
 
@@ -437,17 +513,26 @@ def pair_input_key(
     """The input key :func:`gaitsam.pipeline.run_session` would record, computed without running."""
     options = options or RunOptions()
     return input_key(
-        folder_checksums(session_folder), method, config=config, overrides=overrides, options=options.as_dict()
+        session_input_checksums(session_folder),
+        method,
+        config=config,
+        overrides=overrides,
+        options=options.as_dict(),
+        dependencies=dependency_checksums(method, config, gait=options.gait),
     )
 
 
 __all__ = [
+    "FLAGGED_FILE",
     "MANIFEST_FILE",
+    "EstimationError",
     "ResultsError",
     "RunOptions",
     "RunResults",
     "check_results_destination",
+    "dependency_checksums",
     "file_sha256",
+    "flag_reasons",
     "folder_checksums",
     "input_key",
     "pair_input_key",

@@ -54,6 +54,7 @@ from gaitsam.session_files import (
     load_session,
     replaceable_session,
     session_files,
+    session_input_checksums,
     write_markers,
     write_session,
 )
@@ -309,4 +310,5 @@ __all__ = [
     "SessionTruth",
     "replaceable_session",
     "session_files",
+    "session_input_checksums",
 ]

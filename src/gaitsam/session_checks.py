@@ -9,18 +9,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from gaitsam.conventions import ACC_UNITS, GRAVITY_MAGNITUDE, GYRO_UNITS, MARKER_ROLES, UNIT_NAMES
+from gaitsam.checks import (  # noqa: F401  (the unit thresholds, importable from here as before)
+    ACC_IN_G_RANGE,
+    ACC_NO_GRAVITY_MAX,
+    GYRO_DEG_S_THRESHOLD,
+    imu_unit_problems,
+    marker_unit_problems,
+)
+from gaitsam.conventions import MARKER_ROLES, UNIT_NAMES
 from gaitsam.io.tables import describe_rows
 from gaitsam.streams import ImuStream, MarkerObservations
 from gaitsam.subject import Subject
 
-GYRO_DEG_S_THRESHOLD = 35.0
-"""rad/s: a 99th-percentile |gyro| above this (2000 °/s) means the file is in °/s.
-Heel angular rates in gait peak near 10 rad/s."""
-ACC_IN_G_RANGE = (0.5, 2.0)
-"""A median |acc| in this range (instead of ≈ 9.81) means the file is in g."""
-ACC_NO_GRAVITY_MAX = 0.5
-"""A median |acc| below this (m/s²) means gravity was removed ("free acceleration")."""
 QUATERNION_NORM_TOLERANCE = 1e-3
 
 
@@ -64,28 +64,9 @@ def check_imu(file: str, stream: ImuStream, lines: np.ndarray, problems: list[st
                 "every sample needs t and all six channels — delete or fill the rows"
             )
     check_times(file, stream.t, lines, problems)
-    gyro_norm = np.linalg.norm(stream.gyro, axis=1)
-    acc_norm = np.linalg.norm(stream.acc, axis=1)
-    if np.isfinite(gyro_norm).all() and np.percentile(gyro_norm, 99) > GYRO_DEG_S_THRESHOLD:
-        i = int(np.argmax(gyro_norm))
-        problems.append(
-            f"{file}: line {lines[i]}: gyro looks like deg/s, not the declared {GYRO_UNITS}: 99th percentile "
-            f"|gyro| = {np.percentile(gyro_norm, 99):.1f} > {GYRO_DEG_S_THRESHOLD} rad/s (largest here, "
-            f"{gyro_norm[i]:.1f}); multiply gyro_x/y/z by pi/180"
-        )
-    if np.isfinite(acc_norm).all():
-        median = float(np.median(acc_norm))
-        i = int(np.argmin(np.abs(acc_norm - median)))
-        if ACC_IN_G_RANGE[0] <= median <= ACC_IN_G_RANGE[1]:
-            problems.append(
-                f"{file}: line {lines[i]}: acc looks like g, not the declared {ACC_UNITS}: median |acc| = "
-                f"{median:.3f} instead of about {GRAVITY_MAGNITUDE}; multiply acc_x/y/z by {GRAVITY_MAGNITUDE}"
-            )
-        elif median < ACC_NO_GRAVITY_MAX:
-            problems.append(
-                f"{file}: line {lines[i]}: median |acc| = {median:.3f} m/s², so gravity seems removed; the "
-                "accelerometer columns must be the raw specific force (gravity included, about 9.81 at rest)"
-            )
+    # Units any recording must have (m/s², rad/s, seconds): gaitsam.checks.
+    if all(np.isfinite(v).all() for v in (stream.t, stream.acc, stream.gyro)):
+        problems.extend(imu_unit_problems(file, stream.t, stream.acc, stream.gyro, lines))
 
 
 def check_markers(file: str, obs: MarkerObservations, lines: np.ndarray, session, problems: list[str]) -> None:
@@ -137,6 +118,7 @@ def check_markers(file: str, obs: MarkerObservations, lines: np.ndarray, session
                 f"{file}: {describe_rows(lines[bad])}: {name} is empty, NaN or infinite; a row is one seen marker — "
                 "delete rows of unseen markers"
             )
+    problems.extend(marker_unit_problems(file, obs.t, obs.camera, obs.position))
     norm = np.linalg.norm(obs.quaternion, axis=1)
     bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE))
     if bad.size:

@@ -19,7 +19,7 @@ from gaitsam import __version__
 from gaitsam.config import ConfigError, check_toml_value
 from gaitsam.conventions import ACC_UNITS, GYRO_UNITS, UNIT_NAMES, pose_from_position_quat, pose_to_position_quat
 from gaitsam.io.atomic import folder_files
-from gaitsam.io.files import InputFileError, read_text, regular_file
+from gaitsam.io.files import InputFileError, file_sha256, read_text, regular_file
 from gaitsam.io.opensim import MotFileError, read_coordinates, write_coordinates
 from gaitsam.io.tables import CsvTable, format_floats, format_ints, read_csv, write_csv
 from gaitsam.session_checks import QUATERNION_NORM_TOLERANCE, check_imu, check_markers, check_unit_names
@@ -130,7 +130,7 @@ def _session_paths(folder: Path, meta: dict, problems: list[str]) -> dict[str, P
     root = folder.resolve()
 
     def inside(name: object, field: str) -> Path | None:
-        if not isinstance(name, str) or not name:
+        if not isinstance(name, str) or not name or "\x00" in name:
             problems.append(f"{where}: {field} = {name!r}; give a file name relative to the session folder")
             return None
         path = folder / name
@@ -166,6 +166,26 @@ def _session_paths(folder: Path, meta: dict, problems: list[str]) -> dict[str, P
         if path is not None:
             out[role] = path
     return out
+
+
+def session_input_checksums(folder: str | Path) -> dict[str, str]:
+    """SHA-256 of every file the session's results depend on: those its session.toml names.
+
+    Keys are paths relative to the folder, or absolute for a file outside it
+    (``[session] allow_external_files``), so that a change to any of them, inside or
+    out, changes a result's input key; files the session does not read (videos,
+    notes) do not count.  A listed file that is missing is left out (loading the
+    session reports it).
+    """
+    folder = Path(folder)
+    root = folder.resolve()
+    out: dict[str, str] = {}
+    for path in session_files(folder).values():
+        real = path.resolve()
+        if real.is_file():
+            name = real.relative_to(root).as_posix() if real.is_relative_to(root) else str(real)
+            out[name] = file_sha256(real)
+    return dict(sorted(out.items()))
 
 
 def replaceable_session(folder: Path) -> str | None:
@@ -245,7 +265,7 @@ def _read_markers(path: Path, problems: list[str]) -> tuple[MarkerObservations, 
     return obs, table.lines
 
 
-def _pose_from_toml(value, where: str, problems: list[str]) -> np.ndarray | None:
+def _pose_from_toml(value, where: str, problems: list[str], file: str = SESSION_FILE) -> np.ndarray | None:
     try:
         p = np.asarray(value["position"], dtype=float)
         q = np.asarray(value["quaternion"], dtype=float)
@@ -253,7 +273,7 @@ def _pose_from_toml(value, where: str, problems: list[str]) -> np.ndarray | None
             raise ValueError
     except (KeyError, TypeError, ValueError):
         problems.append(
-            f"{SESSION_FILE}: {where} must be {{ position = [x, y, z], quaternion = [w, x, y, z] }} "
+            f"{file}: {where} must be {{ position = [x, y, z], quaternion = [w, x, y, z] }} "
             "(m, unit quaternion) or omitted"
         )
         return None
@@ -336,7 +356,7 @@ def load_session(folder: Path, session_type: type, truth_type: type):
                 "pose is unknown)"
             )
             continue
-        cameras[cam] = None if not value else _pose_from_toml(value, f"[cameras.{cam}]", problems)
+        cameras[cam] = None if not value else _pose_from_toml(value, f"[cameras.{cam}]", problems, where)
     offset = _toml_number(_table(meta, "clock", where, problems), "imu_to_camera_offset", "[clock]", where, problems)
 
     metadata = dict(sess)

@@ -19,6 +19,7 @@ stored in ``diagnostics.json``.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -135,6 +136,28 @@ def main(args: argparse.Namespace) -> int:
     if not args.quiet:
         _print_summary(out, time.perf_counter() - start)
     print(out)
+    return _report_checks(out)
+
+
+def _report_checks(out: Path) -> int:
+    """Print the input warnings and the output flags of a results folder; 1 when it is flagged."""
+    from gaitsam.results import FLAGGED_FILE, RunResults
+
+    res = RunResults.load(out)
+    for checks in ("input_checks", "output_checks"):
+        for warning in (res.diagnostics.get(checks) or {}).get("warnings", []):
+            print(f"gaitsam run: warning: {warning}", file=sys.stderr)
+    if res.flagged:
+        shown = 5
+        for reason in res.flagged[:shown]:
+            print(f"gaitsam run: FLAGGED: {reason}", file=sys.stderr)
+        if len(res.flagged) > shown:
+            print(f"gaitsam run: FLAGGED: ... and {len(res.flagged) - shown} more", file=sys.stderr)
+        print(
+            f"gaitsam run: {out} is written but not certified (see {out / FLAGGED_FILE}); check the inputs above",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

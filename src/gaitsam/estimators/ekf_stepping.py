@@ -1,60 +1,48 @@
-"""EKF stepping: the filter over a session's asynchronous streams, offline and online.
+"""One EKF step: predict, measurement rows, update (Eq. 4, 3, 8), and the run's outputs.
 
-Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C–D, III.A.
+Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.C–D.  :class:`EkfRun` holds the
+filter's state, takes one step at a time (the steps come from
+:mod:`gaitsam.estimators.ekf_schedule`, driven by
+:mod:`gaitsam.estimators.ekf_estimator`) and collects the outputs and diagnostics.
 
-Stepping (how the filter meets asynchronous streams)
-----------------------------------------------------
-``stepping = "event"`` (default): the filter predicts to the time of each
-measurement with that interval's own dt and updates with the rows of the
-measurements stamped at that time only (an IMU sample of a unit: its a and Ω
-rows; a camera frame: the p, q and c2 rows of the markers it saw, plus the c1
-rows once per camera time).  Nothing is resampled and no sample is dropped: IMU
-samples at 100 Hz and camera frames at 60 Hz keep their own clocks (DESIGN.md).
-
-``stepping = "camera"``: the paper's own scheme (Sec. III.A: the C++ reader
-sampled all VIMU data synchronously at 60 Hz): one step per camera time, with the
-latest IMU sample of each unit (each sample used once, so a second camera a few
-ms later does not count it again).  It drops 40 % of the IMU samples and is
-offered to reproduce the paper and for speed.
-
-The paper's Q is a per-step covariance at its 60 Hz step T_s.  With irregular
-steps, Q is scaled by ``dt / reference_step_s`` so that the process noise per unit
-of time is the paper's whatever the step rate (a random walk's variance grows
-linearly with time).  c1 is applied once per camera time, i.e. at the paper's rate.
-
+The paper's Q is a per-step covariance at its 60 Hz step T_s.  With other steps, Q is
+scaled by ``dt / reference_step_s`` so that the process noise per unit of time is the
+paper's whatever the step rate (a random walk's variance grows linearly with time).
+c1 is applied once per step with camera frames (at the paper's rate with
+``stepping = "capture"``).
 """
 
 from __future__ import annotations
 
 import time
-from abc import abstractmethod
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
 import scipy.linalg
 import scipy.stats
-from threadpoolctl import threadpool_limits
 
 from gaitsam.conventions import (
     MARKER_ROLES,
     quat_xyzw_to_wxyz,
 )
-from gaitsam.estimators.base import Estimate, Estimator, OnlineEstimator
-from gaitsam.estimators.ekf_process import ProcessModel, kalman_update
+from gaitsam.estimators.ekf_process import kalman_update, kalman_update_literal
 from gaitsam.estimators.ekf_rows import (
     KIND_NAMES,
     KinematicPredictor,
-    MarkerMeasurement,
+    MarkerSet,
     Rows,
-    RowVariances,
-    align_sign,
     build_rows,
+    compress_marker_rows,
 )
 from gaitsam.model import LowerLimbModel
 from gaitsam.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from gaitsam.estimators.ekf_estimator import EkfEstimator
+
+_ROLE_INDEX = {role: i for i, role in enumerate(MARKER_ROLES)}
 
 
 # ============================================================================ stepping
@@ -73,8 +61,8 @@ class StepLog:
 class EkfRun:
     """The filter's state machine: initialise, then predict/update per step.
 
-    Shared by :meth:`EkfEstimator.estimate` (steps grouped by timestamp) and
-    :class:`OnlineEkf` (one step per pushed measurement).
+    Driven by :class:`OnlineEkf` (which :meth:`EkfEstimator.estimate` also uses) with
+    the steps of :class:`~gaitsam.estimators.ekf_schedule.StepSchedule`.
     """
 
     def __init__(self, estimator: EkfEstimator, subject) -> None:
@@ -111,8 +99,9 @@ class EkfRun:
         self.t: float | None = None
         self.t0: float | None = None
         self._last_c1_t: float | None = None
-        self._last_markers: dict[str, list[MarkerMeasurement]] = {}
-        self._latest_imu: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._last_markers: dict[int, MarkerSet] = {}
+        self._unit_index = {u: i for i, u in enumerate(self.units)}
+        self.stopped = False  # diverged: no further step
         self.log = StepLog()
         # Outputs at camera times.
         self.out_t: list[float] = []
@@ -123,38 +112,54 @@ class EkfRun:
         self.residuals: dict[str, list] = {}
 
     # ------------------------------------------------------------------ helpers
-    def _measurements_of(self, frames: list) -> list[MarkerMeasurement]:
-        out = []
+    def _measurements_of(self, frames: list) -> MarkerSet:
+        """The frames' observations of the model's units as one :class:`MarkerSet`, in frame order."""
+        sets = []
         for frame in frames:
             obs = frame.observations
-            for i in range(len(obs)):
-                unit, role = str(obs.unit[i]), str(obs.role[i])
-                if unit not in self.units or role not in MARKER_ROLES:
-                    continue
-                m = MarkerMeasurement(unit, role, obs.position[i].copy(), obs.quaternion[i].copy())
-                if self.cfg.resolve_flips and np.all(np.isfinite(obs.alt_quaternion[i])):
-                    m.alt_position = obs.alt_position[i].copy()
-                    m.alt_quaternion = obs.alt_quaternion[i].copy()
-                out.append(m)
-        return out
+            unit = np.array([self._unit_index.get(u, -1) for u in obs.unit.tolist()], dtype=int)
+            role = np.array([_ROLE_INDEX.get(r, -1) for r in obs.role.tolist()], dtype=int)
+            keep = (unit >= 0) & (role >= 0)
+            if not keep.any():
+                continue
+            alt_q, alt_p = obs.alt_quaternion[keep], obs.alt_position[keep]
+            if not self.cfg.resolve_flips:
+                alt_q, alt_p = np.full_like(alt_q, np.nan), np.full_like(alt_p, np.nan)
+            else:
+                bad = ~np.all(np.isfinite(alt_q), axis=1)
+                alt_q, alt_p = alt_q.copy(), alt_p.copy()
+                alt_q[bad], alt_p[bad] = np.nan, np.nan
+            sets.append(
+                MarkerSet(
+                    unit[keep],
+                    role[keep],
+                    obs.position[keep],
+                    obs.quaternion[keep],
+                    np.zeros(int(keep.sum()), dtype=bool),
+                    alt_p,
+                    alt_q,
+                )
+            )
+        return MarkerSet.concatenate(sets)
 
-    def unit_pose_from_marker(self, m: MarkerMeasurement) -> np.ndarray:
+    def unit_pose_from_marker(self, unit: int, role: int, position: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
         """``w_T_unit`` implied by one marker observation (through the bracelet calibration)."""
         T = np.eye(4)
-        T[:3, :3] = pin.Quaternion(m.quaternion[0], *m.quaternion[1:]).toRotationMatrix()
-        T[:3, 3] = m.position
-        return T @ self._side_T_unit[(m.unit, m.role)]
+        T[:3, :3] = pin.Quaternion(quaternion[0], *quaternion[1:]).toRotationMatrix()
+        T[:3, 3] = position
+        return T @ self._side_T_unit[(self.units[unit], MARKER_ROLES[role])]
 
     def initialise(self, t: float, frames: list) -> bool:
         """x̂_0 from inverse geometry on the first frame(s) that see a unit (Sec. II.D)."""
-        measurements = self._measurements_of(frames)
-        if not measurements:
+        ms = self._measurements_of(frames)
+        if not len(ms):
             return False
         poses: dict[str, np.ndarray] = {}
-        for role in MARKER_ROLES:  # central markers first, side markers stand in
-            for m in measurements:
-                if m.role == role and m.unit not in poses:
-                    poses[m.unit] = self.unit_pose_from_marker(m)
+        for role in range(len(MARKER_ROLES)):  # central markers first, side markers stand in
+            for i in np.flatnonzero(ms.role == role):
+                unit = self.units[ms.unit[i]]
+                if unit not in poses:
+                    poses[unit] = self.unit_pose_from_marker(ms.unit[i], role, ms.position[i], ms.quaternion[i])
         q0 = self.model.inverse_geometry(poses)
         self.x, self.P = self.process.initial_state(q0, t)
         self.t = self.t0 = t
@@ -175,14 +180,20 @@ class EkfRun:
         self.t = max(t, self.t)
         markers = self._measurements_of(frames)
         if frames:
-            seen = {m.unit for m in markers}
-            for u in self.units:
-                if u in seen:
-                    self._last_markers[u] = [m for m in markers if m.unit == u]
-                elif cfg.occlusion == "hold" and u in self._last_markers:
+            seen = set(markers.unit.tolist())
+            held = []
+            for ui in range(len(self.units)):
+                if ui in seen:
+                    self._last_markers[ui] = markers  # the unit's markers of this step, selected if needed
+                elif cfg.occlusion == "hold" and ui in self._last_markers:
                     # Paper Sec. II.D: all three markers lost → previous values, R = 1e3.
-                    for m in self._last_markers[u]:
-                        markers.append(MarkerMeasurement(m.unit, m.role, m.position, m.quaternion, held=True))
+                    last = self._last_markers[ui]
+                    last = last.select((last.unit == ui) & ~last.held)
+                    nan = np.full_like(last.alt_quaternion, np.nan)
+                    held.append(
+                        replace(last, held=np.ones(len(last), bool), alt_quaternion=nan, alt_position=nan[:, :3])
+                    )
+            markers = MarkerSet.concatenate([markers, *held])
         with_c1 = bool(frames) and (self._last_c1_t is None or t > self._last_c1_t)
         if with_c1:
             self._last_c1_t = t
@@ -203,16 +214,24 @@ class EkfRun:
             knee_limit=self.knee_limit,
         )
         nis, dof = float("nan"), 0
-        innov = np.full(len(KIND_NAMES), np.nan)
-        for kind in np.unique(rows.kind):
-            innov[kind] = np.sqrt(np.mean(rows.innovation[rows.kind == kind] ** 2))
-        self.log.innovation_rms.append(innov)
+        counts = np.bincount(rows.kind, minlength=len(KIND_NAMES))
+        sums = np.bincount(rows.kind, weights=rows.innovation**2, minlength=len(KIND_NAMES))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.log.innovation_rms.append(np.sqrt(sums / counts))
         if len(rows) and self.gate is not None:
             rows = self._gated(rows)
-        if len(rows):
+        if len(rows) and cfg.update_form == "literal":
             H = self.process.state_jacobian(rows, self.x, self.t)
-            res = kalman_update(self.x, self.P, H, rows.innovation, rows.variance, joseph=cfg.update_form == "joseph")
+            res = kalman_update_literal(self.x, self.P, H, rows.innovation, rows.variance)
             nis, dof = res.nis, res.dof
+            self.process.normalise(self.x)
+        elif len(rows):
+            rows = compress_marker_rows(rows)
+            PHt, HPHt = self.process.innovation_terms(self.P, rows, self.x, self.t)
+            res = kalman_update(
+                self.x, self.P, PHt, HPHt, rows.innovation, rows.variance, joseph=cfg.update_form == "joseph"
+            )
+            nis, dof = res.nis + rows.nis_offset, rows.n_measurements
             self.process.normalise(self.x)
         self.log.t.append(self.t)
         self.log.nis.append(nis)
@@ -242,23 +261,33 @@ class EkfRun:
         self.n_gated += int(np.count_nonzero(~keep))
         return rows if keep.all() else rows.select(keep)
 
-    def _track(self, markers: list[MarkerMeasurement], imu: list) -> None:
-        """Posterior tracking residuals (measured − predicted) per unit: paper Fig. 6."""
+    def _track(self, markers: MarkerSet, imu: list) -> None:
+        """Posterior tracking residuals (measured − predicted) per unit: paper Fig. 6.
+
+        From the posterior's forward kinematics (an update is not small enough for its
+        linearisation to give them): p and q of the seen (not held) central markers, a
+        and Ω of every IMU sample.
+        """
         q, v, a, b = self.process.joint_state(self.x, self.t)
-        central = [m for m in markers if m.role == "central" and not m.held]
-        imu_units = [s[0] for s in imu]
-        poses, imus = self.predictor.evaluate(q, v, a, [m.unit for m in central], imu_units, jacobians=False)
-        for m in central:
-            k = poses[m.unit]
-            self.residuals.setdefault(f"residual_p_{m.unit}", []).append((self.t, *(m.position - k.p)))
-            dq = align_sign(m.quaternion, k.quat) - k.quat
-            self.residuals.setdefault(f"residual_q_{m.unit}", []).append((self.t, *dq))
+        central = markers.select((markers.role == 0) & ~markers.held)
+        pose_units = [self.units[i] for i in np.unique(central.unit)]
+        poses, imus = self.predictor.evaluate(q, v, a, pose_units, [s[0] for s in imu], jacobians=False)
+        for unit in pose_units:
+            k, sel = poses[unit], central.unit == self._unit_index[unit]
+            t = np.full((int(sel.sum()), 1), self.t)
+            quat = central.quaternion[sel]
+            dq = quat * np.where(quat @ k.quat < 0.0, -1.0, 1.0)[:, None] - k.quat
+            self.residuals.setdefault(f"residual_p_{unit}", []).append(np.hstack([t, central.position[sel] - k.p]))
+            self.residuals.setdefault(f"residual_q_{unit}", []).append(np.hstack([t, dq]))
         for unit, acc, gyro in imu:
-            ui = self.units.index(unit)
+            ui = self._unit_index[unit]
             pred = imus[unit]
-            r_acc = acc - pred.acc - b[3 * ui : 3 * ui + 3]
-            self.residuals.setdefault(f"residual_acc_{unit}", []).append((self.t, *r_acc))
-            self.residuals.setdefault(f"residual_gyro_{unit}", []).append((self.t, *(gyro - pred.gyro)))
+            r = np.empty((2, 4))
+            r[:, 0] = self.t
+            r[0, 1:] = acc - pred.acc - b[3 * ui : 3 * ui + 3]
+            r[1, 1:] = gyro - pred.gyro
+            self.residuals.setdefault(f"residual_acc_{unit}", []).append(r[:1])
+            self.residuals.setdefault(f"residual_gyro_{unit}", []).append(r[1:])
 
     def _output(self) -> None:
         q, v, a, _ = self.process.joint_state(self.x, self.t)
@@ -300,7 +329,7 @@ class EkfRun:
             "gated_rows": int(self.n_gated),
         }
         for key, rows in self.residuals.items():
-            arr = np.asarray(rows, dtype=float)
+            arr = np.concatenate(rows)
             diagnostics[key] = arr
             diagnostics[f"{key}_rms"] = float(np.sqrt(np.mean(np.sum(arr[:, 1:] ** 2, axis=1))))
         diagnostics.update(self.est.extra_diagnostics(self))
@@ -313,142 +342,3 @@ class EkfRun:
             method=method,
             diagnostics=diagnostics,
         )
-
-
-def grouped_by_time(items: Iterable) -> Iterator[tuple[float, list, list]]:
-    """Consecutive measurements sharing one timestamp: ``(t, imu_samples, camera_frames)``."""
-    t_cur, imu, frames = None, [], []
-    for item in items:
-        t = float(item.t)
-        if t_cur is not None and t != t_cur:
-            yield t_cur, imu, frames
-            imu, frames = [], []
-        t_cur = t
-        (frames if hasattr(item, "observations") else imu).append(item)
-    if t_cur is not None:
-        yield t_cur, imu, frames
-
-
-Monitor = Callable[[float, np.ndarray], bool]
-"""Called with (t, q) at each output; returning True stops the run (tuning's early stop)."""
-
-
-class EkfEstimator(Estimator):
-    """Offline and online EKF over a session (shared by EKF-CA and EKF-FS)."""
-
-    config: Any
-
-    @abstractmethod
-    def make_process_model(self) -> ProcessModel: ...
-
-    @abstractmethod
-    def row_variances(self) -> RowVariances: ...
-
-    def extra_diagnostics(self, run: EkfRun) -> dict:
-        return {}
-
-    def prepare(self, session) -> None:
-        """Hook to look at the session's streams before filtering (e.g. EKF-FS's ω_0)."""
-
-    def estimate(self, session, *, monitor: Monitor | None = None) -> Trajectory:
-        """Filter the whole trial; returns the estimates at the camera frame times.
-
-        ``monitor(t, q)`` is called at each camera time and may stop the run early by
-        returning True (used by the tuning); the trajectory then ends there and
-        ``diagnostics["stopped_early"]`` is True.
-        """
-        self.prepare(session)
-        run = EkfRun(self, session.subject)
-        stopped = False
-        with threadpool_limits(limits=self.config.blas_threads, user_api="blas"):
-            for t, imu, frames in grouped_by_time(self._stream(session)):
-                if self.config.stepping == "camera":
-                    for s in imu:
-                        run._latest_imu[s.unit] = s
-                    if not frames:
-                        continue
-                    # Each held sample is used once: two cameras a few ms apart must not
-                    # count the same IMU sample twice.
-                    imu = list(run._latest_imu.values())
-                    run._latest_imu.clear()
-                if not run.initialised:
-                    if not frames or not run.initialise(t, frames):
-                        continue
-                run.step(t, imu, frames)
-                if run.diverged():
-                    stopped = True
-                    break
-                if monitor is not None and frames and monitor(run.t, run.out_q[-1]):
-                    stopped = True
-                    break
-        traj = run.trajectory(self.name or type(self).__name__.lower())
-        traj.diagnostics["stopped_early"] = stopped
-        traj.diagnostics["diverged"] = run.diverged()
-        return traj
-
-    def _stream(self, session) -> Iterator:
-        offset = session.imu_to_camera_offset if self.config.apply_clock_offset else None
-        if not offset:
-            yield from session.measurement_stream()
-            return
-        # IMU times on the camera clock (Session.imu_to_camera_offset), merged again in time order.
-        from gaitsam.session import ImuSample
-
-        items = []
-        for item in session.measurement_stream():
-            if hasattr(item, "observations"):
-                items.append((item.t, 1, item))
-            else:
-                items.append((item.t + offset, 0, ImuSample(item.t + offset, item.unit, item.acc, item.gyro)))
-        items.sort(key=lambda x: (x[0], x[1]))
-        for _, _, item in items:
-            yield item
-
-    def online(self, session) -> OnlineEkf:
-        """Streaming form for the subject of ``session``: push measurements in time order."""
-        self.prepare(session)
-        return OnlineEkf(self, session.subject)
-
-
-class OnlineEkf(OnlineEstimator):
-    """Streaming EKF: ``push(ImuSample | CameraFrame) -> Estimate | None``.
-
-    Each push is one filter step (``stepping="event"``): predict to the
-    measurement's time, update with its rows.  With ``stepping="camera"``, IMU
-    samples are held and the step happens at the next camera frame.  Nothing is
-    returned before the first camera frame that sees a unit (x̂_0 needs it).
-    """
-
-    def __init__(self, estimator: EkfEstimator, subject) -> None:
-        self.run = EkfRun(estimator, subject)
-        self.name = estimator.name or type(estimator).__name__.lower()
-        self._limits = threadpool_limits(limits=estimator.config.blas_threads, user_api="blas")
-
-    def push(self, measurement) -> Estimate | None:
-        wall = time.perf_counter()
-        run = self.run
-        is_frame = hasattr(measurement, "observations")
-        imu, frames = ([], [measurement]) if is_frame else ([measurement], [])
-        if run.cfg.stepping == "camera":
-            if not is_frame:
-                run._latest_imu[measurement.unit] = measurement
-                return None
-            imu = list(run._latest_imu.values())
-            run._latest_imu.clear()
-        if not run.initialised:
-            if not is_frame or not run.initialise(float(measurement.t), frames):
-                return None
-        run.step(float(measurement.t), imu, frames)
-        q, v, _, _ = run.process.joint_state(run.x, run.t)
-        cov = run.process.q_covariance(run.x, run.P, run.t)
-        return Estimate(
-            t=run.t,
-            q=q,
-            v=v,
-            q_std=np.sqrt(np.clip(np.diag(cov), 0.0, None)),
-            latency_s=time.perf_counter() - wall,
-        )
-
-    def finish(self) -> Trajectory:
-        self._limits.restore_original_limits()
-        return self.run.trajectory(self.name)
