@@ -287,9 +287,6 @@ class ImuFamily(Family):
         ``(unit, k, t0, t1) → PreintegratedImuMeasurements or None``: the unit's
         samples between nodes k and k+1 (:class:`ImuSegments` offline, the stream's
         :class:`StreamingPreintegrator` online).
-    node_period_s : float, optional
-        Nominal node spacing: a bias block lasts ``bias_interval`` of them (default:
-        the spacing of the transition where the block changes).
     """
 
     name = "imu"
@@ -300,10 +297,8 @@ class ImuFamily(Family):
         units: Sequence[str],
         times,
         preintegrated: Callable,
-        node_period_s: float | None = None,
     ) -> None:
         self.config = config
-        self.node_period_s = node_period_s
         self.units = tuple(units)
         self.times = times
         self.preintegrated = preintegrated
@@ -329,8 +324,9 @@ class ImuFamily(Family):
                     gtsam.ImuFactor(keys.X(u, k), keys.W(u, k), keys.X(u, k + 1), keys.W(u, k + 1), keys.B(u, j0), pim)
                 )
             if j1 != j0:
-                # The walk over one block's length.
-                dt = self.config.bias_interval * (self.node_period_s or (t1 - t0))
+                # The walk over the block's real span, from its first node to the next block's
+                # (not a mean node period: a live stream cannot know it in advance).
+                dt = t1 - float(self.times[j0 * self.config.bias_interval])
                 noise = gtsam.noiseModel.Diagonal.Sigmas(self.config.bias_walk_sigmas(dt))
                 out.factors.append(
                     gtsam.BetweenFactorConstantBias(keys.B(u, j0), keys.B(u, j1), gtsam.imuBias.ConstantBias(), noise)

@@ -198,13 +198,13 @@ def profile(session: Path, frames: int) -> dict:
             }
     # The fixed-lag smoother, one push per measurement of the first 30 s, as the live loop does: as
     # published (with the standard deviations), without them, and with the two cameras' frames merged
-    # into one node (they are 4 ms apart: a looser node_merge_tolerance_s).
+    # into one node (they are 4 ms apart: a looser nodes.merge_tolerance_s).
     from gaitsam.live.estimation import LiveEstimator
 
     variants = {
         "as_published": (None, True),
         "without_std": (None, False),
-        "cameras_merged": ({"online": {"filtered_std": True, "node_merge_tolerance_s": 0.009}}, True),
+        "cameras_merged": ({"online.filtered_std": True, "nodes.merge_tolerance_s": 0.009}, True),
     }
     out["fixed_lag"] = {}
     for label, (overrides, std) in variants.items():
@@ -447,7 +447,7 @@ def main() -> None:
     p.add_argument(
         "--merge-cameras",
         action="store_true",
-        help="one smoother node for the two cameras' frames 4 ms apart (online.node_merge_tolerance_s = 0.009)",
+        help="one smoother node for the two cameras' frames 4 ms apart (nodes.merge_tolerance_s = 0.009)",
     )
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -463,7 +463,7 @@ def main() -> None:
         result["load_average_before"] = start_load
         write_result(args.results, f"profile_seed{args.seed}", result)
     else:
-        overrides = {"online": {"filtered_std": True, "node_merge_tolerance_s": 0.009}} if args.merge_cameras else None
+        overrides = {"online.filtered_std": True, "nodes.merge_tolerance_s": 0.009} if args.merge_cameras else None
         result = {"machine": machine(), **run(session, args.duration, args.work, keep=args.keep, overrides=overrides)}
         write_result(args.results, args.label or f"run_seed{args.seed}_{args.duration:g}s", result)
     print(

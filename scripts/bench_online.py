@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override one SmootherConfig field (TOML value), e.g. --set motion_angular_density=50.0",
+        help="override one SmootherConfig field (TOML value), e.g. --set motion.angular_density=50.0",
     )
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_online.json")
     args = parser.parse_args(argv)

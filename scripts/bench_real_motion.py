@@ -185,7 +185,7 @@ def run_estimator(method: str, session) -> tuple[np.ndarray, np.ndarray, dict, o
     if method == "ekf-ca-retuned":
         name, config = "ekf-ca", EKF_CA_RETUNED
     elif method.endswith("-no-c1"):
-        name, overrides = method.removesuffix("-no-c1"), {"use_mean_angle_prior": False}
+        name, overrides = method.removesuffix("-no-c1"), {"mean_angle.enabled": False}
     with threadpool_limits(1):
         estimator = make_estimator(name, config=config, overrides=overrides)
         wall, cpu = time.perf_counter(), time.process_time()

@@ -169,7 +169,7 @@ def estimate_issue_cases(methods: tuple[str, ...] = ("ekf-fs", "batch")) -> dict
             edit(session)
             key = f"{name}/{method}"
             try:
-                overrides = {"compute_covariance": False} if method.startswith("batch") else None
+                overrides = {"batch.compute_covariance": False} if method.startswith("batch") else None
                 trajectory = make_estimator(method, None, overrides).estimate(session)
             except Exception as e:  # the estimator gave up: nothing certified
                 out[key] = {"estimated": False, "error": f"{type(e).__name__}: {e}"[:300]}

@@ -100,7 +100,8 @@ def calibration_inputs(out: Path) -> None:
     )
     left, right = default_bracelet(side_angle_deg=35.0, side_offset=0.033)
     c, lt, rt = (
-        np.repeat(x, 40, axis=0) for x in bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=20, seed=1)
+        np.repeat(x, 40, axis=0)
+        for x in bracelet_static_poses(unit_T_left=left, unit_T_right=right, n_poses=20, seed=1)
     )
     t_static = np.arange(c.shape[0]) / 60.0
     static_markers = _observations({"central": c, "left": lt, "right": rt}, t_static, unit, subject)

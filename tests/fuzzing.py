@@ -412,7 +412,19 @@ def _study(case: tuple[list, list], folder: Path) -> tuple[Any, tuple[str, ...]]
 SESSION_CSV_FILES = ("imu_sacrum.csv", "imu_heel_r.csv", "markers.csv")
 assignment = st.builds(
     lambda k, v: f"{k}={v}",
-    st.sampled_from(["use_imu", "n_harmonics", "workers", "online.lag", "window_s", "nope", "marker_kernel", "q"]),
+    st.sampled_from(
+        [
+            "imu.enabled",
+            "use_imu",
+            "n_harmonics",
+            "batch.workers",
+            "online.lag",
+            "window_s",
+            "nope",
+            "marker.kernel",
+            "q",
+        ]
+    ),
     st.sampled_from(NASTY) | st.text(max_size=12),
 )
 

@@ -185,7 +185,7 @@ def test_real_estimators_on_malformed_inputs_are_never_certified(case, method, t
         session.imu = {u: dataclasses.replace(s, acc=s.acc * 1000.0 / 9.81) for u, s in sample.imu.items()}
     else:
         session.markers = dataclasses.replace(sample.markers, quaternion=sample.markers.quaternion[:, [1, 2, 3, 0]])
-    overrides = {"compute_covariance": False} if method == "batch" else None
+    overrides = {"batch.compute_covariance": False} if method == "batch" else None
     try:
         trajectory = make_estimator(method, None, overrides).estimate(session)
     except Exception as e:  # an estimator may also give up: then nothing is certified either

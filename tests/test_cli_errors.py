@@ -128,10 +128,10 @@ def test_a_nan_in_a_motion_file_names_the_column_and_time(tmp_path, capsys):
 def test_ctrl_c_is_exit_130_without_a_traceback(capsys, monkeypatch):
     from gaitsam import session as session_module
 
-    def interrupted(folder):
+    def interrupted(*args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(session_module, "_load", interrupted)
+    monkeypatch.setattr(session_module, "load_session", interrupted)
     assert main(["info", str(SAMPLE)]) == 130
     err = capsys.readouterr().err
     assert "stopped (Ctrl-C)" in err and "Traceback" not in err

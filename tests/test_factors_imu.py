@@ -81,7 +81,7 @@ def test_imu_factor_is_zero_on_the_true_states():
     pim = segments.preintegrate(imu.ImuConfig().preintegration_params(), gtsam.imuBias.ConstantBias(), 0.2, 0.3)
     config = imu.ImuConfig(bias_interval=5)
     times = np.arange(0.0, 1.0, 0.05)
-    family = imu.ImuFamily(config, ["heel_l"], times, lambda u, k, t0, t1: pim, node_period_s=0.1)
+    family = imu.ImuFamily(config, ["heel_l"], times, lambda u, k, t0, t1: pim)
     (factor,) = family.transition(3, None).factors  # nodes 3 and 4 share bias block 0
     assert isinstance(factor, gtsam.ImuFactor)
     assert list(factor.keys())[:4] == [
@@ -97,11 +97,11 @@ def test_imu_factor_is_zero_on_the_true_states():
     values.insert(keys.W("heel_l", 4), np.zeros(3))
     values.insert(keys.B("heel_l", 0), gtsam.imuBias.ConstantBias())
     assert factor.error(values) < 1e-12
-    # Node 5 starts bias block 1: a random walk over one block (5 nodes of 0.1 s).
+    # Node 5 starts bias block 1: a random walk over block 0's span (nodes 0 to 5, 0.25 s).
     _, walk = family.transition(4, None).factors
     assert isinstance(walk, gtsam.BetweenFactorConstantBias)
     assert family.variables(5, None) and not family.variables(6, None)
-    values.insert(keys.B("heel_l", 1), gtsam.imuBias.ConstantBias(np.full(3, 1e-3 * np.sqrt(0.5)), np.zeros(3)))
+    values.insert(keys.B("heel_l", 1), gtsam.imuBias.ConstantBias(np.full(3, 1e-3 * np.sqrt(0.25)), np.zeros(3)))
     assert walk.error(values) == pytest.approx(1.5, rel=1e-9)
 
 

@@ -102,7 +102,7 @@ def _compare(tmp_path, sample, method, overrides):
 
 @pytest.mark.parametrize(
     ("method", "overrides"),
-    [("ekf-ca", None), ("fixed-lag", {"use_mean_angle_prior": False})],
+    [("ekf-ca", None), ("fixed-lag", {"mean_angle.enabled": False})],
 )
 def test_live_estimates_are_the_offline_estimators_on_the_recorded_session(tmp_path, sample, method, overrides):
     live, offline = _compare(tmp_path, sample, method, overrides)

@@ -72,7 +72,9 @@ def test_the_input_key_covers_the_files_read_and_only_those(session_folder):
 def test_a_preset_and_the_reference_data_are_dependencies():
     deps = dependency_checksums("batch-fast", None, gait=True)
     assert set(deps) == {"preset/batch-fast.toml", "data/gdi_basis_fukuchi2018.json", "data/Schwartz2008.json"}
-    assert dependency_checksums("batch", None, gait=False) == {}
+    # Every named method reads its preset; a config file given replaces it.
+    assert set(dependency_checksums("batch", None, gait=False)) == {"preset/batch.toml"}
+    assert dependency_checksums("batch", Path(__file__), gait=False) == {}
 
 
 @pytest.mark.usefixtures("offset_method")

@@ -2,9 +2,9 @@
 
 A configuration is a dataclass whose fields carry type annotations; this module turns
 TOML values and command-line text into those types, and refuses anything else with
-the field's name, the value and the fix.  A ``--set refine_camera_extrinsics=false``
+the field's name, the value and the fix.  A ``--set camera.refine=false``
 is the boolean ``False``, never the (truthy) string ``'false'``; a TOML
-``use_imu = "no"`` is refused, not taken as true.
+``[imu] enabled = "no"`` is refused, not taken as true.
 
 Types understood (``from __future__ import annotations`` is fine: annotations are
 resolved with :func:`typing.get_type_hints`):
@@ -384,6 +384,19 @@ def _field_types(cls: type) -> dict[str, Any]:
         return {f.name: f.type for f in dataclasses.fields(cls)}
 
 
+def _unknown_field(cls: type, key: object, prefix: str, fields) -> str:
+    """``key`` with a hint: its new place when ``cls.renamed_fields`` knows it, else the closest field."""
+    renamed_fields = getattr(cls, "renamed_fields", {})
+    renamed = renamed_fields.get(str(key))
+    if renamed is not None:
+        section, _, name = renamed.rpartition(".")
+        where = f"[{prefix}{section}] {name}" if section else f"{prefix}{name}"
+        return f"{prefix}{key} (renamed {prefix}{renamed}: write {where} = ... in the file, or --set {prefix}{renamed}=...)"
+    close = difflib.get_close_matches(str(key), sorted(fields) + sorted(renamed_fields), n=1)
+    close = [renamed_fields.get(c, c) for c in close]  # an old name's close match: its new place
+    return f"{prefix}{key}" + (f" (did you mean {prefix}{close[0]}?)" if close else "")
+
+
 def build_config(
     cls: type[C], values: Mapping[str, Any], *, source: str = "config", base: Path | None = None, prefix: str = ""
 ) -> C:
@@ -399,10 +412,7 @@ def build_config(
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     unknown = sorted(set(values) - set(fields))
     if unknown:
-        hints = []
-        for key in unknown:
-            close = difflib.get_close_matches(str(key), list(fields), n=1)
-            hints.append(f"{prefix}{key}" + (f" (did you mean {prefix}{close[0]}?)" if close else ""))
+        hints = [_unknown_field(cls, key, prefix, fields) for key in unknown]
         raise ConfigError(
             f"{source}: unknown field(s) {', '.join(hints)} for {cls.__name__}; known: {', '.join(sorted(fields))}"
         )
@@ -459,11 +469,9 @@ def _typed_tree(cls: type, values: Mapping[str, Any], *, source: str, prefix: st
     out: dict[str, Any] = {}
     for key, value in values.items():
         if key not in fields:
-            close = difflib.get_close_matches(str(key), sorted(fields), n=1)
             raise ConfigError(
-                f"{source}: unknown field {prefix}{key}"
-                + (f" (did you mean {prefix}{close[0]}?)" if close else "")
-                + f" for {cls.__name__}; known: {', '.join(sorted(fields))}"
+                f"{source}: unknown field {_unknown_field(cls, key, prefix, fields)} for {cls.__name__}; "
+                f"known: {', '.join(sorted(fields))}"
             )
         annotation = types_.get(key, Any)
         if dataclasses.is_dataclass(annotation) and isinstance(value, Mapping):
@@ -476,8 +484,8 @@ def _typed_tree(cls: type, values: Mapping[str, Any], *, source: str, prefix: st
 def typed_overrides(cls: type, overrides: Mapping[str, Any] | None, *, source: str | None = None) -> dict[str, Any]:
     """The overrides as typed, JSON-able values (nested tables for dotted keys).
 
-    This is what provenance and input keys record: ``{"use_imu": CommandLineText("no")}``
-    becomes ``{"use_imu": False}``.  Unknown fields and ill-typed values are refused.
+    This is what provenance and input keys record: ``{"imu.enabled": CommandLineText("no")}``
+    becomes ``{"imu.enabled": False}``.  Unknown fields and ill-typed values are refused.
     """
     if not overrides:
         return {}

@@ -69,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def parse_overrides(items: list[str], method: str | None = None) -> dict[str, Any]:
-    """``--set`` items typed by ``method``'s config fields: ``["use_imu=no"]`` → ``{"use_imu": False}``.
+    """``--set`` items typed by ``method``'s config fields: ``["imu.enabled=no"]`` → ``{"imu.enabled": False}``.
 
     Without a method the values stay command-line text, typed later by the config.
     """

@@ -20,6 +20,7 @@ each section converts its values to SI and GTSAM noise once.  The shipped preset
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from gaitsam.config import ConfigError, check_bool, check_count, check_positive, check_positive_fields
 from gaitsam.estimators.nodes import NodeConfig
@@ -165,6 +166,73 @@ class OnlineConfig:
             check_positive("online.knee_branch_margin_deg", self.knee_branch_margin_deg, allow_zero=True)
 
 
+RENAMED_FIELDS: dict[str, str] = {
+    "marker_rotation_sigma_deg": "marker.rotation_sigma_deg",
+    "marker_position_sigma_m": "marker.position_sigma_m",
+    "marker_reference_reproj_px": "marker.reference_reproj_px",
+    "marker_depth_factor": "marker.depth_factor",
+    "marker_kernel": "marker.kernel",
+    "marker_kernel_threshold": "marker.kernel_threshold",
+    "resolve_flips": "marker.resolve_flips",
+    "flip_passes": "marker.flip_passes",
+    "refine_camera_extrinsics": "camera.refine",
+    "camera_rotation_sigma_deg": "camera.rotation_sigma_deg",
+    "camera_position_sigma_m": "camera.position_sigma_m",
+    "bracelet_variables": "bracelet.variables",
+    "bracelet_rotation_sigma_deg": "bracelet.rotation_sigma_deg",
+    "bracelet_position_sigma_m": "bracelet.position_sigma_m",
+    "link_rotation_sigma_deg": "link.rotation_sigma_deg",
+    "link_position_sigma_m": "link.position_sigma_m",
+    "link_velocity_sigma_mps": "link.velocity_sigma_mps",
+    "use_imu": "imu.enabled",
+    "acc_noise_density": "imu.acc_noise_density",
+    "gyro_noise_density": "imu.gyro_noise_density",
+    "acc_bias_random_walk": "imu.acc_bias_random_walk",
+    "gyro_bias_random_walk": "imu.gyro_bias_random_walk",
+    "integration_sigma": "imu.integration_sigma",
+    "imu_max_gap_s": "imu.max_gap_s",
+    "node_merge_tolerance_s": "nodes.merge_tolerance_s",
+    "shift_observations_to_nodes": "nodes.shift_observations",
+    "bias_interval": "imu.bias_interval",
+    "acc_bias_prior_sigma": "imu.acc_bias_prior_sigma",
+    "gyro_bias_prior_sigma": "imu.gyro_bias_prior_sigma",
+    "use_mean_angle_prior": "mean_angle.enabled",
+    "mean_angle_sigma_deg": "mean_angle.sigma_deg",
+    "mean_angle_rate_hz": "mean_angle.rate_hz",
+    "mean_angle_relative_variances": "mean_angle.relative_variances",
+    "use_knee_limit": "knee_limit.enabled",
+    "knee_limit_deg": "knee_limit.limit_deg",
+    "knee_limit_sigma_deg": "knee_limit.sigma_deg",
+    "use_motion_prior": "motion.enabled",
+    "motion_angular_density": "motion.angular_density",
+    "motion_translation_density": "motion.translation_density",
+    "use_fourier": "fourier.enabled",
+    "fourier_harmonics": "fourier.harmonics",
+    "fourier_node_spacing_s": "fourier.node_spacing_s",
+    "fourier_angle_sigma_deg": "fourier.angle_sigma_deg",
+    "fourier_translation_sigma_m": "fourier.translation_sigma_m",
+    "fourier_velocity_factor": "fourier.velocity_factor",
+    "fourier_coefficient_walk_sigma": "fourier.coefficient_walk_sigma",
+    "phase_sigma": "fourier.phase_sigma",
+    "frequency_walk_sigma": "fourier.frequency_walk_sigma",
+    "fourier_rounds": "fourier.rounds",
+    "max_iterations": "batch.max_iterations",
+    "lambda_initial": "batch.lambda_initial",
+    "lambda_max": "batch.lambda_max",
+    "relative_tolerance": "batch.relative_tolerance",
+    "window_s": "batch.window_s",
+    "window_overlap_s": "batch.window_overlap_s",
+    "workers": "batch.workers",
+    "min_parallel_window_s": "batch.min_parallel_window_s",
+    "compute_covariance": "batch.compute_covariance",
+    "lag_s": "online.lag_s",
+    "relinearize_threshold": "online.relinearize_threshold",
+    "relinearize_skip": "online.relinearize_skip",
+}
+"""The flat fields of SmootherConfig before its sections (gaitsam 0.1 configs) and where each lives now (``section.field``),
+so that an old config file or ``--set`` gets the new spelling in its error."""
+
+
 @dataclass
 class SmootherConfig:
     """Every switch and weight of the factor-graph smoothers (batch and online).
@@ -202,6 +270,9 @@ class SmootherConfig:
     stance: StanceConfig = field(default_factory=StanceConfig)
     batch: BatchConfig = field(default_factory=BatchConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
+
+    # Read by gaitsam.config: an old flat field's error names its new place.
+    renamed_fields: ClassVar[dict[str, str]] = RENAMED_FIELDS
 
     def __post_init__(self) -> None:
         if not (self.motion.enabled or self.fourier.enabled):

@@ -69,7 +69,7 @@ class OnlineSmootherStream(OnlineEstimator):
         self.fixed_lag = fixed_lag
         self.method = method
         self.session = session
-        self.units, self.imu_units = session_units(session)
+        self.units, self.imu_units = session_units(session, streaming=True)
         if not self.units:
             raise ConfigError(
                 f"session {session.name!r} has no unit known to its subject ({sorted(session.subject.units)}); "
@@ -185,7 +185,6 @@ class OnlineSmootherStream(OnlineEstimator):
                 data.samples,
                 self.session.belt_speed,
                 node_rate_hz=data.node_rate_hz,
-                node_period_s=1.0 / data.node_rate_hz,
                 origin_s=t,
             )
         group = data.attach(k, *rows) if rows is not None else None

@@ -76,8 +76,8 @@ class Problem:
         ``(unit, t0, t1) → (acc, gyro)``: a unit's IMU samples in a time span.
     belt_speed : float or None
         The treadmill's belt speed (m/s); None overground.
-    node_rate_hz, node_period_s : float
-        Mean node rate (scales c1) and nominal spacing (bias walk).
+    node_rate_hz : float
+        Mean node rate (scales c1).
     origin_s : float
         Time of block 0 of the slowly varying variables.
     model : LowerLimbModel, optional
@@ -103,7 +103,6 @@ class Problem:
         belt_speed: float | None,
         *,
         node_rate_hz: float,
-        node_period_s: float | None,
         origin_s: float,
         model: LowerLimbModel | None = None,
     ) -> None:
@@ -128,7 +127,7 @@ class Problem:
             camera=self.camera,
             angular_velocity=self.unit_angular_velocity,
         )
-        self.imu = ImuFamily(cfg.imu, self.imu_units, times, preintegrated, node_period_s) if self.imu_units else None
+        self.imu = ImuFamily(cfg.imu, self.imu_units, times, preintegrated) if self.imu_units else None
         self.fourier = FourierFamily(cfg.fourier, times, origin_s) if cfg.fourier.enabled else None
         families = [
             self.marker,
@@ -212,10 +211,14 @@ class Problem:
         return chr(gtsam.Symbol(key).chr()) in "pc"
 
 
-def session_units(session) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """Units with a placement (in :data:`UNIT_NAMES` order) and those of them with IMU samples."""
+def session_units(session, *, streaming: bool = False) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Units with a placement (in :data:`UNIT_NAMES` order) and those of them with an IMU.
+
+    Offline, a unit has an IMU when its stream holds samples; ``streaming``, when the
+    session declares its stream (a live session's header has no samples yet).
+    """
     units = tuple(u for u in UNIT_NAMES if u in session.subject.units)
-    imu_units = tuple(u for u in units if u in session.imu and len(session.imu[u]) > 1)
+    imu_units = tuple(u for u in units if u in session.imu and (streaming or len(session.imu[u]) > 1))
     return units, imu_units
 
 
@@ -293,7 +296,6 @@ def offline_problem(
         data.samples,
         session.belt_speed,
         node_rate_hz=data.nodes.rate_hz(),
-        node_period_s=data.nodes.period_s(),
         origin_s=float(data.nodes.t[0]),
         model=model,
     )

@@ -123,8 +123,8 @@ def config_class(method: str) -> type:
 def method_overrides(method: str, overrides: dict[str, Any] | None, *, source: str | None = None) -> dict[str, Any]:
     """``overrides`` typed by the fields of ``method``'s config (``--set`` text or TOML values).
 
-    What runs, provenance and input keys use, e.g. ``{"use_imu": "no"}`` typed on the
-    command line → ``{"use_imu": False}``; an unknown field or ill-typed value is a
+    What runs, provenance and input keys use, e.g. ``{"imu.enabled": "no"}`` typed on the
+    command line → ``{"imu.enabled": False}``; an unknown field or ill-typed value is a
     :class:`ConfigError` naming it.
     """
     return typed_overrides(config_class(method), overrides, source=source)
