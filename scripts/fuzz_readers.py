@@ -90,7 +90,8 @@ def estimate_cases(reader, n: int, stats: dict, absurd_examples: list[str]) -> N
     from hypothesis import HealthCheck, Phase, given, settings
 
     from gaitsam.checks import InputCheckError
-    from gaitsam.results import RunResults, run_session, verify_results
+    from gaitsam.pipeline import run_session
+    from gaitsam.results import RunResults, verify_results
 
     @settings(
         max_examples=40 * n,
@@ -136,7 +137,7 @@ def estimate_issue_cases(methods: tuple[str, ...] = ("ekf-fs", "batch")) -> dict
 
     The sample's markers in millimetres, accelerations in milli-g and scalar-last
     quaternions gave 76 508°, 969° and 243° certified; here each is estimated in memory
-    (never through Session.load, which refuses them) and written with write_results.
+    (never through Session.load, which refuses them) and written with gaitsam.pipeline.write.
     """
     import dataclasses
     import tempfile
@@ -144,7 +145,8 @@ def estimate_issue_cases(methods: tuple[str, ...] = ("ekf-fs", "batch")) -> dict
     import numpy as np
 
     from gaitsam.estimators.registry import make_estimator
-    from gaitsam.results import RunResults, verify_results, write_results
+    from gaitsam.pipeline import write
+    from gaitsam.results import RunResults, verify_results
     from gaitsam.session import Session
 
     sample = Session.load(ROOT / "data" / "sample" / "walk")
@@ -167,13 +169,13 @@ def estimate_issue_cases(methods: tuple[str, ...] = ("ekf-fs", "batch")) -> dict
             edit(session)
             key = f"{name}/{method}"
             try:
-                overrides = {"compute_covariance": False} if method.startswith("batch") else None
+                overrides = {"batch.compute_covariance": False} if method.startswith("batch") else None
                 trajectory = make_estimator(method, None, overrides).estimate(session)
             except Exception as e:  # the estimator gave up: nothing certified
                 out[key] = {"estimated": False, "error": f"{type(e).__name__}: {e}"[:300]}
                 continue
             folder = Path(tempfile.mkdtemp(prefix="fuzz-issue-")) / "res"
-            write_results(folder, trajectory, session, method=method)
+            write(folder, trajectory, session, method=method)
             res = RunResults.load(folder)
             q = np.degrees(np.abs(res.trajectory.q[:, 6:]))
             rmsd = (res.metrics or {}).get("joint_errors", {}).get("mean_angle_rmsd_deg")

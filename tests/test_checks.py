@@ -17,7 +17,8 @@ import pytest
 from gaitsam.checks import InputCheckError, check_inputs, check_outputs, require_estimable
 from gaitsam.cli import main
 from gaitsam.conventions import COORDINATE_INDEX
-from gaitsam.results import FLAGGED_FILE, MANIFEST_FILE, RunResults, verify_results, write_results
+from gaitsam.pipeline import write
+from gaitsam.results import FLAGGED_FILE, MANIFEST_FILE, RunResults, verify_results
 from gaitsam.session import Session, SessionError
 from gaitsam.trajectory import Trajectory
 from malformed import CASES, copy_session
@@ -159,10 +160,10 @@ def test_a_flagged_result_is_written_but_not_certified(tmp_path, capsys):
     assert "differ from the manifest" in verify_results(out)
 
 
-def test_write_results_flags_an_estimate_that_misses_its_markers(sample, tmp_path):
+def test_write_flags_an_estimate_that_misses_its_markers(sample, tmp_path):
     q = sample.truth.q.copy()
     q[:, COORDINATE_INDEX["pelvis_ty"]] += 1.2  # floating above the markers
-    out = write_results(tmp_path / "res", Trajectory(t=sample.truth.t, q=q, method="x"), sample, method="x")
+    out = write(tmp_path / "res", Trajectory(t=sample.truth.t, q=q, method="x"), sample, method="x")
     assert "misses unit sacrum's central marker" in verify_results(out)
 
 
@@ -184,12 +185,12 @@ def test_real_estimators_on_malformed_inputs_are_never_certified(case, method, t
         session.imu = {u: dataclasses.replace(s, acc=s.acc * 1000.0 / 9.81) for u, s in sample.imu.items()}
     else:
         session.markers = dataclasses.replace(sample.markers, quaternion=sample.markers.quaternion[:, [1, 2, 3, 0]])
-    overrides = {"compute_covariance": False} if method == "batch" else None
+    overrides = {"batch.compute_covariance": False} if method == "batch" else None
     try:
         trajectory = make_estimator(method, None, overrides).estimate(session)
     except Exception as e:  # an estimator may also give up: then nothing is certified either
         pytest.skip(f"{method} refused to estimate {case}: {type(e).__name__}: {e}")
-    out = write_results(tmp_path / "res", trajectory, session, method=method)
+    out = write(tmp_path / "res", trajectory, session, method=method)
     problem = verify_results(out)
     assert problem is not None and "flagged" in problem, problem
 

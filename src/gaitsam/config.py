@@ -2,9 +2,9 @@
 
 A configuration is a dataclass whose fields carry type annotations; this module turns
 TOML values and command-line text into those types, and refuses anything else with
-the field's name, the value and the fix.  A ``--set refine_camera_extrinsics=false``
+the field's name, the value and the fix.  A ``--set camera.refine=false``
 is the boolean ``False``, never the (truthy) string ``'false'``; a TOML
-``use_imu = "no"`` is refused, not taken as true.
+``[imu] enabled = "no"`` is refused, not taken as true.
 
 Types understood (``from __future__ import annotations`` is fine: annotations are
 resolved with :func:`typing.get_type_hints`):
@@ -384,6 +384,19 @@ def _field_types(cls: type) -> dict[str, Any]:
         return {f.name: f.type for f in dataclasses.fields(cls)}
 
 
+def _unknown_field(cls: type, key: object, prefix: str, fields) -> str:
+    """``key`` with a hint: its new place when ``cls.renamed_fields`` knows it, else the closest field."""
+    renamed_fields = getattr(cls, "renamed_fields", {})
+    renamed = renamed_fields.get(str(key))
+    if renamed is not None:
+        section, _, name = renamed.rpartition(".")
+        where = f"[{prefix}{section}] {name}" if section else f"{prefix}{name}"
+        return f"{prefix}{key} (renamed {prefix}{renamed}: write {where} = ... in the file, or --set {prefix}{renamed}=...)"
+    close = difflib.get_close_matches(str(key), sorted(fields) + sorted(renamed_fields), n=1)
+    close = [renamed_fields.get(c, c) for c in close]  # an old name's close match: its new place
+    return f"{prefix}{key}" + (f" (did you mean {prefix}{close[0]}?)" if close else "")
+
+
 def build_config(
     cls: type[C], values: Mapping[str, Any], *, source: str = "config", base: Path | None = None, prefix: str = ""
 ) -> C:
@@ -399,10 +412,7 @@ def build_config(
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     unknown = sorted(set(values) - set(fields))
     if unknown:
-        hints = []
-        for key in unknown:
-            close = difflib.get_close_matches(str(key), list(fields), n=1)
-            hints.append(f"{prefix}{key}" + (f" (did you mean {prefix}{close[0]}?)" if close else ""))
+        hints = [_unknown_field(cls, key, prefix, fields) for key in unknown]
         raise ConfigError(
             f"{source}: unknown field(s) {', '.join(hints)} for {cls.__name__}; known: {', '.join(sorted(fields))}"
         )
@@ -459,11 +469,9 @@ def _typed_tree(cls: type, values: Mapping[str, Any], *, source: str, prefix: st
     out: dict[str, Any] = {}
     for key, value in values.items():
         if key not in fields:
-            close = difflib.get_close_matches(str(key), sorted(fields), n=1)
             raise ConfigError(
-                f"{source}: unknown field {prefix}{key}"
-                + (f" (did you mean {prefix}{close[0]}?)" if close else "")
-                + f" for {cls.__name__}; known: {', '.join(sorted(fields))}"
+                f"{source}: unknown field {_unknown_field(cls, key, prefix, fields)} for {cls.__name__}; "
+                f"known: {', '.join(sorted(fields))}"
             )
         annotation = types_.get(key, Any)
         if dataclasses.is_dataclass(annotation) and isinstance(value, Mapping):
@@ -476,8 +484,8 @@ def _typed_tree(cls: type, values: Mapping[str, Any], *, source: str, prefix: st
 def typed_overrides(cls: type, overrides: Mapping[str, Any] | None, *, source: str | None = None) -> dict[str, Any]:
     """The overrides as typed, JSON-able values (nested tables for dotted keys).
 
-    This is what provenance and input keys record: ``{"use_imu": CommandLineText("no")}``
-    becomes ``{"use_imu": False}``.  Unknown fields and ill-typed values are refused.
+    This is what provenance and input keys record: ``{"imu.enabled": CommandLineText("no")}``
+    becomes ``{"imu.enabled": False}``.  Unknown fields and ill-typed values are refused.
     """
     if not overrides:
         return {}
@@ -524,10 +532,56 @@ def config_to_dict(config: Any) -> dict:
     return to_plain(config)
 
 
+# =========================================================================== checks
+# What config sections validate in ``__post_init__`` (ranges, counts, choices), beyond
+# the types :func:`coerce` already enforces; each message names the dotted field.
+def check_positive(name: str, value: Any, *, length: int | None = None, allow_zero: bool = False) -> np.ndarray:
+    """Validate a variance-like scalar or vector; return it as a float array."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a number, got {value!r}") from None
+    if length is not None and arr.size != length:
+        raise ConfigError(f"{name} must have {length} values, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
+    bad = arr < 0 if allow_zero else arr <= 0
+    if np.any(bad):
+        raise ConfigError(f"{name} must be {'non-negative' if allow_zero else 'positive'}, got {value!r}")
+    return arr
+
+
+def check_positive_fields(section: Any, names: tuple[str, ...], prefix: str = "", *, allow_zero: bool = False) -> None:
+    """:func:`check_positive` on each named field of ``section``."""
+    for name in names:
+        check_positive(prefix + name, getattr(section, name), allow_zero=allow_zero)
+
+
+def check_bool(name: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+
+
+def check_count(name: str, value: Any, *, minimum: int = 1) -> None:
+    """An integer of at least ``minimum`` (a bool is not a count)."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ConfigError(f"{name} must be an integer of at least {minimum}, got {value!r}")
+
+
+def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"{name} must be one of {choices}, got {value!r}")
+
+
 __all__ = [
     "CommandLineText",
     "ConfigError",
     "build_config",
+    "check_bool",
+    "check_choice",
+    "check_count",
+    "check_positive",
+    "check_positive_fields",
     "check_toml_value",
     "coerce",
     "config_to_dict",

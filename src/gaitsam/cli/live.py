@@ -105,14 +105,15 @@ def _print_summary(summary: dict, folder: Path) -> None:
 
 
 def _write_results(out: Path, run, lab) -> Path:
-    from gaitsam.results import RunOptions, write_results
+    from gaitsam.pipeline import write
+    from gaitsam.results import RunOptions
     from gaitsam.session import Session
 
     session = Session.load(lab.session_folder)
     trajectory = run.trajectory_
     if not trajectory.method:
         trajectory.method = lab.method
-    return write_results(
+    return write(
         out,
         trajectory,
         session,

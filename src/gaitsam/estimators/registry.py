@@ -45,7 +45,7 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
         "gaitsam.estimators.smoother",
         "BatchSmoother",
         "SmootherConfig",
-        None,
+        "batch",
         "factor-graph batch smoother (Levenberg-Marquardt), offline",
     ),
     "batch-fast": EstimatorEntry(
@@ -73,15 +73,15 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
         "gaitsam.estimators.incremental",
         "Isam2Smoother",
         "SmootherConfig",
-        None,
-        "online incremental smoother (iSAM2)",
+        "isam2",
+        "online incremental smoother (iSAM2 over the whole history)",
     ),
     "fixed-lag": EstimatorEntry(
         "gaitsam.estimators.incremental",
         "FixedLagSmoother",
         "SmootherConfig",
-        None,
-        "online fixed-lag smoother (IncrementalFixedLagSmoother)",
+        "fixed-lag",
+        "online fixed-lag smoother (IncrementalFixedLagSmoother), bounded cost",
     ),
     "opensim-ik": EstimatorEntry(
         "gaitsam.estimators.opensim_ik",
@@ -123,8 +123,8 @@ def config_class(method: str) -> type:
 def method_overrides(method: str, overrides: dict[str, Any] | None, *, source: str | None = None) -> dict[str, Any]:
     """``overrides`` typed by the fields of ``method``'s config (``--set`` text or TOML values).
 
-    What runs, provenance and input keys use, e.g. ``{"use_imu": "no"}`` typed on the
-    command line → ``{"use_imu": False}``; an unknown field or ill-typed value is a
+    What runs, provenance and input keys use, e.g. ``{"imu.enabled": "no"}`` typed on the
+    command line → ``{"imu.enabled": False}``; an unknown field or ill-typed value is a
     :class:`ConfigError` naming it.
     """
     return typed_overrides(config_class(method), overrides, source=source)
