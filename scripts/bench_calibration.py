@@ -143,6 +143,27 @@ def calibration_errors(subject, truth, offset: float | None, true_offset: float)
     return out
 
 
+def uncertainty_check(path: Path, subject, truth) -> dict | None:
+    """How often the calibration's own standard deviations (``calibrate subject``'s Monte Carlo)
+    cover its actual errors: |error| ≤ 1.96 σ, over every calibrated component."""
+    import tomllib
+
+    unc = tomllib.loads(path.read_text(encoding="utf-8")).get("calibration", {}).get("uncertainty")
+    if not unc or "sacrum" not in unc:
+        return None
+    err = calibration_errors(subject, truth, None, 0.0)
+    z = []
+    for unit in subject.units:
+        z += list(np.abs(err[f"{unit}_segment_rotation_deg"]) / np.asarray(unc[unit]["rotation_std_deg"]))
+        z += list(np.abs(err[f"{unit}_segment_position_mm"]) / np.asarray(unc[unit]["position_std_mm"]))
+    for side in ("r", "l"):
+        z += list(np.abs(err[f"hip_centre_{side}_mm"]) / np.asarray(unc[f"hip_centre_{side}_std_mm"]))
+        for seg in ("femur", "tibia"):
+            z.append(abs(err[f"{seg}_length_{side}_mm"]) / unc[f"{seg}_length_{side}_std_mm"])
+    z = np.asarray(z)
+    return {"components": int(z.size), "within_1.96_sigma": float(np.mean(z <= 1.96)), "median_z": float(np.median(z))}
+
+
 # ============================================================================ the chain
 class Chain:
     """One seed: the trial, its calibration recordings and the outputs of ``gaitsam calibrate``."""
@@ -448,7 +469,9 @@ def run_seed(task: dict) -> dict:
                 # The real command for these two; the others through the same library calls.
                 from gaitsam.subject import Subject
 
-                subject = Subject.load(chain.cli_subject(procedure))
+                path = chain.cli_subject(procedure)
+                subject = Subject.load(path)
+                reports[procedure] = {"uncertainty_check": uncertainty_check(path, subject, chain.truth_subject)}
             else:
                 subject, reports[procedure] = chain.subject(procedure)
             session = chain.trial(subject)

@@ -238,3 +238,30 @@ def test_band_coverage_of_gaussian_errors():
     assert c["per_dof"]["pelvis_tilt"] == pytest.approx(0.95, abs=0.015)
     assert c["per_dof"]["knee_angle_r"] == pytest.approx(0.68, abs=0.02)  # P(|z| < 0.98)
     assert c["groups"]["knee"] == pytest.approx((0.68 + 0.95) / 2, abs=0.02)
+
+
+def test_results_and_report_carry_the_measured_coverage():
+    """truth_metrics measures the coverage of the trajectory's bands on the camera clock, and the
+    report's table says which groups are overconfident."""
+    from types import SimpleNamespace
+
+    from gaitsam.report.coverage import coverage_table
+    from gaitsam.results import truth_metrics
+    from gaitsam.trajectory import Trajectory
+
+    rng = np.random.default_rng(7)
+    offset = 0.015
+    t_truth = np.arange(0, 20, 0.01)
+    truth = SimpleNamespace(t=t_truth, q=np.sin(t_truth)[:, None] * np.ones(18))
+    t = t_truth + offset  # the estimate on the camera clock
+    sigma = np.full(18, 0.02)
+    sigma[9:12] = 0.005  # knee and ankle right claim a quarter of their error
+    cov = np.tile(np.diag(sigma**2), (t.size, 1, 1))
+    traj = Trajectory(t=t, q=truth.q + rng.normal(0.0, 0.02, truth.q.shape), q_cov=cov, method="batch")
+    m = truth_metrics(traj, truth, skip_s=1.0, imu_to_camera_offset=offset)
+    groups = m["band_coverage"]["groups"]
+    assert groups["pelvis"] == pytest.approx(0.95, abs=0.02)
+    assert groups["knee"] < 0.7
+    html = coverage_table({"batch": SimpleNamespace(metrics=m)})
+    assert "knee" in html and "overconfident" in html and "95 %" in html
+    assert coverage_table({"ekf": SimpleNamespace(metrics={})}) == ""

@@ -422,12 +422,25 @@ def _gdi(trajectory, events, points, toes, session_name, notes) -> dict | None:
 
 
 # =========================================================================== metrics
-def truth_metrics(trajectory: Trajectory, truth: Any, *, skip_s: float = DEFAULT_SKIP_S) -> dict:
-    """Per-DoF RMSD and CC against the session truth (cm, deg), and Table I's rows."""
+def truth_metrics(
+    trajectory: Trajectory, truth: Any, *, skip_s: float = DEFAULT_SKIP_S, imu_to_camera_offset: float | None = None
+) -> dict:
+    """Per-DoF RMSD and CC against the session truth (cm, deg), Table I's rows, and the
+    measured coverage of the covariance's 95 % bands when the trajectory has one.
+
+    The estimate is on the camera clock and a simulated truth on the IMU clock: the
+    session's ``imu_to_camera_offset`` puts the truth on the camera clock first.
+    """
+    from gaitsam.gait.coverage import band_coverage
     from gaitsam.gait.metrics import joint_errors, paper_table_rows
 
-    errors = joint_errors(trajectory.t, trajectory.q, truth.t, truth.q, skip_s=skip_s)
-    return {"skip_s": skip_s, "joint_errors": errors, "table_i_rows": paper_table_rows(errors)}
+    t_ref = np.asarray(truth.t, dtype=float) + (imu_to_camera_offset or 0.0)
+    errors = joint_errors(trajectory.t, trajectory.q, t_ref, truth.q, skip_s=skip_s)
+    out = {"skip_s": skip_s, "joint_errors": errors, "table_i_rows": paper_table_rows(errors)}
+    std = trajectory.q_std()
+    if std is not None and np.isfinite(std).any():
+        out["band_coverage"] = band_coverage(trajectory.t, trajectory.q, std, t_ref, truth.q, skip_s=skip_s)
+    return out
 
 
 STRIDE_MATCH_TOLERANCE_S = 0.2
@@ -545,7 +558,9 @@ def write_results(
 
     metrics = None
     if getattr(session, "truth", None) is not None and len(trajectory) >= 2:
-        metrics = truth_metrics(trajectory, session.truth, skip_s=options.skip_s)
+        metrics = truth_metrics(
+            trajectory, session.truth, skip_s=options.skip_s, imu_to_camera_offset=session.imu_to_camera_offset
+        )
         if options.gait:
             truth_traj = Trajectory(t=session.truth.t, q=session.truth.q, method="truth")
             truth_subject = session.truth.subject if session.truth.subject is not None else session.subject

@@ -214,12 +214,15 @@ def calibrate_subject(
     feet_flat: bool = False,
     hip_sessions: dict[str, Session] | None = None,
     hip_centres_unit: dict[str, np.ndarray] | None = None,
+    uncertainty_samples: int = 0,
+    seed: int = 0,
 ) -> tuple[Subject, dict]:
     """A :class:`Subject` from one or more static postures (averaged), with its report.
 
     ``hip_sessions`` (``{"r": ..., "l": ...}``) give the functional hip centres
     (``hjc_method="functional"``); ``hip_centres_unit`` gives them directly (in the sacrum
-    unit's frame).
+    unit's frame).  With ``uncertainty_samples`` the report's ``uncertainty`` holds the
+    standard deviation of every calibrated quantity (:func:`calibration_uncertainty`).
     """
     if not postures:
         raise CalibrationError("no static posture given")
@@ -228,7 +231,7 @@ def calibrate_subject(
         if not hip_sessions or set(hip_sessions) != {"r", "l"}:
             raise CalibrationError("the functional hip joint centres need a hip movement of each leg (r and l)")
         hip_centres_unit, report["functional_hjc"] = functional_hip_centres(hip_sessions, template)
-    cals = []
+    cals, inputs = [], []
     for posture in postures:
         unit_poses, series = static_unit_poses(posture.session, template, what=f"static posture {posture.source}")
         if posture.unit_poses is not None:
@@ -244,11 +247,132 @@ def calibrate_subject(
             landmarks, unit_poses, hip_centres_unit=hip_centres_unit
         )
         cals.append(cal)
+        inputs.append((landmarks, spread, unit_poses))
         report["postures"].append({"source": posture.source, "landmarks": spread, **cal.report_})
     subject, combined = combine_postures(cals)
     report["combined"] = combined
     report["static_joint_angles_deg"] = [np.rad2deg(c.q_static_).tolist() for c in cals]
+    if uncertainty_samples > 0:
+        report["uncertainty"] = calibration_uncertainty(
+            subject,
+            inputs,
+            template,
+            hjc_method=hjc_method,
+            feet_flat=feet_flat,
+            hip_centres_unit=hip_centres_unit,
+            samples=uncertainty_samples,
+            seed=seed,
+        )
     return subject, report
+
+
+PALPATION_BIAS_STD_M = 0.005
+"""Prior of the examiner's fixed placement error per landmark and axis, which repeated pointing
+cannot see (two examiners' marks differ by 12–25 mm: Simpson et al. 1993; Della Croce et al. 1999)."""
+POINTING_STD_M = 0.004
+"""Prior of one pointing's error per axis when a landmark was pointed once (one examiner's repeated
+marks fall 8 mm apart)."""
+HJC_STD_M = {"bell": 0.010, "harrington": 0.007, "functional": 0.006}
+"""Per axis: the regressions' miss of the true centre (Harrington against CT: 12.3 ± 5.9 mm,
+Mantovani et al. 2016; Bell's larger), and the functional fit's with the sacrum's soft tissue and
+marker noise (``scripts/bench_calibration.py``)."""
+STATIC_POSE_STD = (np.deg2rad(0.3), 0.001)
+"""Rotation (rad) and position (m) of a unit's mean static pose: the soft tissue's state when standing."""
+
+
+def calibration_uncertainty(
+    subject: Subject,
+    inputs: list[tuple[dict, dict, dict]],
+    template: Subject,
+    *,
+    hjc_method: str,
+    feet_flat: bool,
+    hip_centres_unit: dict[str, np.ndarray] | None,
+    samples: int = 50,
+    seed: int = 0,
+) -> dict:
+    """Standard deviations of the calibrated quantities, by Monte Carlo through the calibration.
+
+    Each sample perturbs the inputs by what is known of their errors and calibrates again:
+    every landmark by the palpation prior (:data:`PALPATION_BIAS_STD_M`, the same in every
+    posture) and by its pointings' standard error (from their spread when pointed more than
+    once, else :data:`POINTING_STD_M`), the hip centres by :data:`HJC_STD_M`, the units' static
+    poses by :data:`STATIC_POSE_STD`.  The spread of the results about ``subject`` is the
+    calibration's uncertainty: what the priors of calibration variables in an estimator need.
+
+    Returns per unit ``rotation_std_deg`` (about the segment's axes) and ``position_std_mm``,
+    per side ``femur_length_std_mm``, ``tibia_length_std_mm`` and ``hip_centre_std_mm`` (in the
+    sacrum unit's frame, where the estimator uses it), and the samples used.
+    """
+    from gaitsam.calibration.anatomy import AnatomicalCalibration
+
+    rng = np.random.default_rng([seed, 16])
+    names = list(inputs[0][0])
+    method = "functional" if hip_centres_unit is not None else hjc_method
+    results = []
+    for _ in range(samples):
+        bias = {n: rng.normal(0.0, PALPATION_BIAS_STD_M, 3) for n in names}
+        hjc = None
+        if hip_centres_unit is not None:
+            hjc = {s: np.asarray(c) + rng.normal(0.0, HJC_STD_M["functional"], 3) for s, c in hip_centres_unit.items()}
+        cals = []
+        try:
+            for landmarks, spread, unit_poses in inputs:
+                lm = {}
+                for n, x in landmarks.items():
+                    se = (spread.get(n) or {}).get("standard_error_mm")
+                    se = POINTING_STD_M * np.sqrt(3.0) if se is None else 1e-3 * se
+                    lm[n] = x + bias[n] + rng.normal(0.0, se / np.sqrt(3.0), 3)
+                poses = {}
+                for u, T in unit_poses.items():
+                    d = np.eye(4)
+                    d[:3, :3] = Rotation.from_rotvec(rng.normal(0.0, STATIC_POSE_STD[0], 3)).as_matrix()
+                    d[:3, 3] = rng.normal(0.0, STATIC_POSE_STD[1], 3)
+                    poses[u] = T @ d
+                cal = AnatomicalCalibration(hjc_method=hjc_method, template=template, feet_flat=feet_flat)
+                cals.append(cal.calibrate(lm, poses, hip_centres_unit=hjc))
+            sample, _ = combine_postures(cals)
+        except CalibrationError:
+            continue  # a perturbation the calibration refuses (a foot beyond 25°) is not a sample
+        if hip_centres_unit is None:
+            # The regression's own miss, on top of the landmarks' effect on it.
+            for side in ("r", "l"):
+                d = rng.normal(0.0, HJC_STD_M[method], 3)
+                setattr(sample, f"hip_centre_{side}", sample.hip_centre(side) + d)
+                setattr(sample, f"femur_length_{side}", sample.femur_length(side) + d[1])
+        results.append(sample)
+    if len(results) < max(5, samples // 2):
+        return {"samples": len(results), "note": "too few samples were accepted to estimate the spread"}
+    out: dict = {
+        "samples": len(results),
+        "method": "Monte Carlo through the calibration (priors in gaitsam.calibration.chain)",
+    }
+    for unit, ref in subject.units.items():
+        R_seg = ref.segment_T_unit[:3, :3]
+        rot = [
+            Rotation.from_matrix(
+                R_seg @ (ref.segment_T_unit[:3, :3].T @ r.units[unit].segment_T_unit[:3, :3]) @ R_seg.T
+            ).as_rotvec()
+            for r in results
+        ]
+        pos = [r.units[unit].segment_T_unit[:3, 3] - ref.segment_T_unit[:3, 3] for r in results]
+        out[unit] = {
+            "rotation_std_deg": np.rad2deg(np.sqrt(np.mean(np.square(rot), axis=0))).tolist(),
+            "position_std_mm": (1000 * np.sqrt(np.mean(np.square(pos), axis=0))).tolist(),
+        }
+    for side in ("r", "l"):
+
+        def in_sacrum(s, side=side):
+            return (np.linalg.inv(s.units["sacrum"].segment_T_unit) @ np.r_[s.hip_centre(side), 1.0])[:3]
+
+        h = np.array([in_sacrum(r) - in_sacrum(subject) for r in results])
+        out[f"hip_centre_{side}_std_mm"] = (1000 * np.sqrt(np.mean(h**2, axis=0))).tolist()
+        for seg in ("femur", "tibia"):
+            d = np.array(
+                [getattr(r, f"{seg}_length_{side}") - getattr(subject, f"{seg}_length_{side}") for r in results]
+            )
+            out[f"{seg}_length_{side}_std_mm"] = float(1000 * np.sqrt(np.mean(d**2)))
+    return out
 
 
 def combine_postures(cals: list[AnatomicalCalibration]) -> tuple[Subject, dict]:

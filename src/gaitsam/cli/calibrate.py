@@ -100,6 +100,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--hip-motion", type=Path, nargs=2, metavar=("RIGHT", "LEFT"), help="hip movement sessions (--hjc functional)"
     )
     subject.add_argument("--feet-flat", action="store_true", help="both feet stood flat on the floor when static")
+    subject.add_argument(
+        "--uncertainty-samples",
+        type=int,
+        default=50,
+        help="Monte Carlo samples for the calibration's standard deviations (0: none)",
+    )
     subject.add_argument("--template", type=Path, help="subject TOML giving the units' internal geometry")
     subject.add_argument("--name", default=None, help="subject name (default: the static session's name)")
     subject.add_argument("--out", type=Path, default=Path("subject.toml"))
@@ -349,7 +355,12 @@ def run_subject(args: argparse.Namespace) -> int:
         hip = {"r": _load_session(args.hip_motion[0]), "l": _load_session(args.hip_motion[1])}
     try:
         subject, report = calibrate_subject(
-            postures, template, hjc_method=args.hjc, feet_flat=args.feet_flat, hip_sessions=hip
+            postures,
+            template,
+            hjc_method=args.hjc,
+            feet_flat=args.feet_flat,
+            hip_sessions=hip,
+            uncertainty_samples=max(0, args.uncertainty_samples),
         )
     except CalibrationError as e:
         raise CliError(f"{args.landmarks[0]}: {e}") from None

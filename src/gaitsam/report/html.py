@@ -194,6 +194,9 @@ def _figures_for_session(
                 f"{label}: clinical kinematics (left red, right blue; grey: Schwartz 2008 normal ±1 SD; "
                 f"dashed: toe-off{shaded}).",
             )
+        from gaitsam.report.coverage import coverage_table
+
+        parts.append(coverage_table(results))
     trajectories = {label: res.trajectory for label, res in results.items()}
     parts.append("<h2>Joint coordinates against the reference</h2>")
     emit(F.pelvis_vs_reference(trajectories, truth), "fig7_pelvis", "Pelvis coordinates per method (paper Fig. 7).")
