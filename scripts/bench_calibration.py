@@ -9,7 +9,7 @@ commands, in process), the trial gets the result (subject, clock offset, IMU int
 - **procedures**: the paper's (one static posture, each landmark pointed once, Bell's hip
   centres, the foot frame from the tibia) and better ones, each adding one change: both
   feet flat on the floor, the functional hip centres, three pointings per landmark, three
-  static postures (``best``: all of them);
+  static postures, and (``best``) the heel and toe pointed for the feet's heading;
 - **budget**: for ``paper`` and ``best``, one calibration step at a time replaced by its
   truth (landmarks, hip joint centres, the units' static poses, bracelet transforms,
   IMU-to-marker rotation, clock offset, IMU intrinsics, camera extrinsics, and all of
@@ -58,14 +58,25 @@ SKIP_S = 1.0
 POINTINGS = 3
 POSTURES = 3
 
+_PAPER = {"postures": [0], "pointings": [0], "hjc": "bell", "feet_flat": False, "foot_landmarks": False}
 PROCEDURES: dict[str, dict] = {
-    "paper": {"postures": [0], "pointings": [0], "hjc": "bell", "feet_flat": False},
-    "feet_flat": {"postures": [0], "pointings": [0], "hjc": "bell", "feet_flat": True},
-    "functional_hjc": {"postures": [0], "pointings": [0], "hjc": "functional", "feet_flat": True},
-    "repeated_pointing": {"postures": [0], "pointings": [0, 1, 2], "hjc": "functional", "feet_flat": True},
-    "best": {"postures": [0, 1, 2], "pointings": [0, 1, 2], "hjc": "functional", "feet_flat": True},
-}
-"""Each procedure adds one change to the one above it."""
+    "paper": _PAPER,
+    "feet_flat": {**_PAPER, "feet_flat": True},
+    "functional_hjc": {**_PAPER, "feet_flat": True, "hjc": "functional"},
+    "repeated_pointing": {**_PAPER, "feet_flat": True, "hjc": "functional", "pointings": [0, 1, 2]},
+    "several_postures": {
+        **_PAPER, "feet_flat": True, "hjc": "functional", "pointings": [0, 1, 2], "postures": [0, 1, 2]
+    },
+    "best": {
+        **_PAPER,
+        "feet_flat": True,
+        "hjc": "functional",
+        "pointings": [0, 1, 2],
+        "postures": [0, 1, 2],
+        "foot_landmarks": True,
+    },
+}  # fmt: skip
+"""Each procedure adds one change to the one above it (``best``: heel and toe pointed too)."""
 
 STEPS = (
     "landmarks",
@@ -176,7 +187,7 @@ class Chain:
         cfg = copy.deepcopy(load_sim_config(PRESET))
         cfg.imu.stream = "raw"
         cfg.calibration_protocol = dataclasses.replace(
-            cfg.calibration_protocol, pointings=POINTINGS, static_postures=POSTURES
+            cfg.calibration_protocol, pointings=POINTINGS, static_postures=POSTURES, foot_landmarks=True
         )
         if exact_cameras:
             cfg.markers.extrinsic_position_std = 0.0
@@ -228,7 +239,7 @@ class Chain:
         landmarks = []
         for k in spec["postures"]:
             path = out / f"{procedure}_landmarks_{k}.csv"
-            _select_pointings(rec.landmarks[k], path, spec["pointings"])
+            _select_pointings(rec.landmarks[k], path, spec["pointings"], _names(spec))
             landmarks.append(str(path))
         argv = ["calibrate", "subject", "--landmarks", *landmarks]
         argv += ["--static", *[str(rec.static[k]) for k in spec["postures"]], "--wand", str(out / "wand.toml")]
@@ -257,7 +268,10 @@ class Chain:
         for k in spec["postures"]:
             session = Session.load(rec.static[k])
             rows = read_wand_csv(rec.landmarks[k])
-            pointings = [p for p in pointings_from_wand(rows, self.tip) if p.index in spec["pointings"]]
+            names = _names(spec)
+            pointings = [
+                p for p in pointings_from_wand(rows, self.tip) if p.index in spec["pointings"] and p.name in names
+            ]
             if "landmarks" in exact or "all" in exact:
                 # The true landmark at each pointing's instant, in the cameras' R0 as measured ones are.
                 R0 = self.r0_est
@@ -372,12 +386,20 @@ def _mean_pose(T: np.ndarray) -> np.ndarray:
     return mean_pose(T)[0]
 
 
-def _select_pointings(src: Path, dst: Path, pointings: list[int]) -> None:
-    """A copy of a wand landmark file with only the listed pointings."""
+def _names(spec: dict) -> tuple[str, ...]:
+    from gaitsam.calibration.anatomy import FOOT_LANDMARK_NAMES, LANDMARK_NAMES
+
+    return LANDMARK_NAMES + (FOOT_LANDMARK_NAMES if spec["foot_landmarks"] else ())
+
+
+def _select_pointings(src: Path, dst: Path, pointings: list[int], names: tuple[str, ...]) -> None:
+    """A copy of a wand landmark file with only the listed pointings of the listed landmarks."""
     lines = src.read_text(encoding="utf-8").splitlines()
     header = lines[0].split(",")
-    col = header.index("pointing")
-    keep = [lines[0]] + [line for line in lines[1:] if int(line.split(",")[col]) in pointings]
+    col, name = header.index("pointing"), header.index("name")
+    keep = [lines[0]] + [
+        line for line in lines[1:] if int(line.split(",")[col]) in pointings and line.split(",")[name] in names
+    ]
     dst.write_text("\n".join(keep) + "\n", encoding="utf-8")
 
 

@@ -265,3 +265,29 @@ def test_results_and_report_carry_the_measured_coverage():
     html = coverage_table({"batch": SimpleNamespace(metrics=m)})
     assert "knee" in html and "overconfident" in html and "95 %" in html
     assert coverage_table({"ekf": SimpleNamespace(metrics={})}) == ""
+
+
+def test_heel_and_toe_landmarks_fix_the_foot_heading():
+    """Malleoli palpated 6 mm fore and aft of where they are turn the ankle axis by 10° about
+    the vertical; the heel unit's heading follows it, unless the calcaneus and the second
+    metatarsal head (20 cm apart) are pointed too."""
+    rec0 = landmark_pinpointing(wand_noise_m=0.0)
+    model = LowerLimbModel(rec0.subject)
+    q = _standing_flat(model)
+    rec = landmark_pinpointing(subject=rec0.subject, q_static=q, wand_noise_m=0.0)
+    lm = dict(rec.landmarks)
+    lm["lateral_malleolus_r"] = lm["lateral_malleolus_r"] + [0.006, 0.0, 0.0]
+    lm["medial_malleolus_r"] = lm["medial_malleolus_r"] - [0.006, 0.0, 0.0]
+    truth = rec.subject.units["heel_r"].segment_T_unit
+    without = AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses).subject_
+    for side in ("r", "l"):
+        lm[f"posterior_calcaneus_{side}"] = model.point_position(q, f"heel_{side}")
+        lm[f"second_metatarsal_head_{side}"] = model.point_position(q, f"toe_{side}")
+    cal = AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses)
+    err_without = rotation_error_deg(without.units["heel_r"].segment_T_unit[:3, :3], truth[:3, :3])
+    err_with = rotation_error_deg(cal.subject_.units["heel_r"].segment_T_unit[:3, :3], truth[:3, :3])
+    assert err_without > 2.0 and err_with < 0.5 * err_without
+    assert "calcaneus" in cal.report_["foot_heading"]
+    del lm["second_metatarsal_head_l"]
+    with pytest.raises(CalibrationError, match="point all four"):
+        AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses)

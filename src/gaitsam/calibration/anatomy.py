@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from gaitsam.calibration import CalibrationError
 from gaitsam.conventions import N_DOF, UNIT_NAMES
@@ -65,6 +66,19 @@ LANDMARK_NAMES = (
     "medial_malleolus_l",
 )
 """The 11 landmarks of the paper, in R0 (m)."""
+
+FOOT_LANDMARK_NAMES = (
+    "posterior_calcaneus_r",
+    "second_metatarsal_head_r",
+    "posterior_calcaneus_l",
+    "second_metatarsal_head_l",
+)
+"""Optional landmarks (the model's heel and toe points): with the feet flat, they give each foot's
+heading, which otherwise comes from the knee and ankle axes (epicondyles and malleoli 7–10 cm
+apart, so 5 mm of palpation error turns them by several degrees; heel to toe is 20 cm)."""
+FOOT_HEADING_WEIGHT = 3.0
+"""Weight of the measured foot heading against the segment frames of the landmarks in the
+static posture's fit (1 for those)."""
 
 HJC_METHODS = ("bell", "harrington", "functional")
 
@@ -199,6 +213,7 @@ class AnatomicalCalibration:
             hjc_local = hip_joint_centres(pelvis_width, pelvis_depth, self.hjc_method)
 
         frames = {"pelvis": w_T_pelvis}
+        foot_weight: dict[str, float] = {}
         lengths = {}
         for side in ("r", "l"):
             lat_e, med_e = lm[f"lateral_epicondyle_{side}"], lm[f"medial_epicondyle_{side}"]
@@ -219,6 +234,11 @@ class AnatomicalCalibration:
             frames[f"femur_{side}"] = _frame(hjc, hjc - kjc, z_knee)
             frames[f"tibia_{side}"] = _frame(kjc, kjc - ajc, z_ankle)
             foot = frames[f"tibia_{side}"].copy()
+            if self.feet_flat and f"posterior_calcaneus_{side}" in lm:
+                foot[:3, :3] = self._flat_foot_heading(
+                    template, side, lm[f"posterior_calcaneus_{side}"], lm[f"second_metatarsal_head_{side}"], foot
+                )
+                foot_weight[f"foot_{side}"] = FOOT_HEADING_WEIGHT
             foot[:3, 3] = ajc
             frames[f"foot_{side}"] = foot
             lengths[f"femur_length_{side}"] = float(np.linalg.norm(hjc - kjc))
@@ -236,7 +256,7 @@ class AnatomicalCalibration:
         d["skeleton"].update(lengths)
         subject = Subject.from_dict(d, source="anatomical calibration")
         model = LowerLimbModel(subject)
-        q_static, fit_rms = self._fit_posture(model, frames)
+        q_static, fit_rms = self._fit_posture(model, frames, foot_weight)
         if self.feet_flat:
             q_static = self._feet_flat(model, q_static)
         for unit in UNIT_NAMES:
@@ -260,10 +280,38 @@ class AnatomicalCalibration:
                 if self.feet_flat
                 else "tibia orientation in the static posture (no toe landmark): static ankle angles are zero"
             ),
+            "foot_heading": (
+                "posterior calcaneus to second metatarsal head" if foot_weight else "tibia (knee and ankle axes)"
+            ),
             "hip_centre_r": hjc_local["r"].tolist(),
             "hip_centre_l": hjc_local["l"].tolist(),
         }
         return self
+
+    @staticmethod
+    def _flat_foot_heading(
+        template: Subject, side: str, heel: np.ndarray, toe: np.ndarray, start: np.ndarray
+    ) -> np.ndarray:
+        """The rotation of a flat foot (:data:`FOOT_FLAT_DEFINITION`) whose heel-to-toe line
+        points along the pointed calcaneus-to-metatarsal line, seen from above."""
+        h = np.asarray(toe, dtype=float) - np.asarray(heel, dtype=float)
+        length = float(np.linalg.norm(h))
+        if not 0.10 <= length <= 0.35:
+            raise CalibrationError(
+                f"the {side} posterior calcaneus and second metatarsal head are {100 * length:.0f} cm apart (a foot "
+                "is 10–35 cm from heel to toe): a landmark is wrong or in millimetres; point them again"
+            )
+        h[1] = 0.0
+        h /= np.linalg.norm(h)
+        d = template.toe_point(side) - template.heel_point(side)
+        d /= np.linalg.norm(d)
+
+        def fun(x: np.ndarray) -> np.ndarray:
+            R = Rotation.from_rotvec(x).as_matrix()
+            return np.r_[R @ d - h, R[1, 2]]
+
+        x0 = Rotation.from_matrix(start[:3, :3]).as_rotvec()
+        return Rotation.from_rotvec(least_squares(fun, x0, xtol=1e-14, ftol=1e-14).x).as_matrix()
 
     @staticmethod
     def _feet_flat(model: LowerLimbModel, q: np.ndarray) -> np.ndarray:
@@ -298,7 +346,13 @@ class AnatomicalCalibration:
                 f"landmark(s) {missing} missing; the anatomical calibration needs all of {list(LANDMARK_NAMES)}"
             )
         out = {}
-        for name in LANDMARK_NAMES:
+        present = [n for n in FOOT_LANDMARK_NAMES if n in landmarks]
+        if present and len(present) != len(FOOT_LANDMARK_NAMES):
+            missing = sorted(set(FOOT_LANDMARK_NAMES) - set(present))
+            raise CalibrationError(
+                f"foot landmark(s) {missing} missing: point all four {list(FOOT_LANDMARK_NAMES)}, or none"
+            )
+        for name in (*LANDMARK_NAMES, *present):
             p = np.asarray(landmarks[name], dtype=float).reshape(-1)
             if p.shape != (3,) or not np.all(np.isfinite(p)):
                 raise CalibrationError(f"landmark {name} must be a finite [x, y, z] in metres, got {landmarks[name]!r}")
@@ -308,16 +362,20 @@ class AnatomicalCalibration:
         return out
 
     @staticmethod
-    def _fit_posture(model: LowerLimbModel, frames: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
-        """q whose segment frames best match the landmark frames (pose log-map residuals)."""
+    def _fit_posture(
+        model: LowerLimbModel, frames: dict[str, np.ndarray], rotation_weight: dict[str, float] | None = None
+    ) -> tuple[np.ndarray, float]:
+        """q whose segment frames best match the landmark frames (pose log-map residuals;
+        ``rotation_weight`` weighs some frames' orientation more)."""
         names = list(frames)
         targets = {n: pin.SE3(frames[n]).inverse() for n in names}
+        weights = {n: np.array([10.0, 10.0, 10.0, *([(rotation_weight or {}).get(n, 1.0)] * 3)]) for n in names}
 
         def fun(q: np.ndarray) -> np.ndarray:
             res = []
             for n in names:
                 T = model.frame_pose(q, n)
-                res.append(pin.log6(targets[n] * pin.SE3(T)).vector * np.array([10.0, 10.0, 10.0, 1.0, 1.0, 1.0]))
+                res.append(pin.log6(targets[n] * pin.SE3(T)).vector * weights[n])
             return np.concatenate(res)
 
         q0 = np.zeros(N_DOF)

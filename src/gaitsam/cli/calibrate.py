@@ -26,7 +26,7 @@ import tomli_w
 from scipy.spatial.transform import Rotation
 
 from gaitsam.calibration import CalibrationError
-from gaitsam.calibration.anatomy import HJC_METHODS, LANDMARK_NAMES
+from gaitsam.calibration.anatomy import FOOT_LANDMARK_NAMES, HJC_METHODS, LANDMARK_NAMES
 from gaitsam.calibration.chain import (
     StaticPosture,
     UnitCalibration,
@@ -322,9 +322,12 @@ def read_landmarks(path: Path, *, tip: np.ndarray | None = None) -> list[Pointin
     if problems:
         raise CliError("\n".join(problems))
     names = table.text_column("name")
-    unknown = sorted(set(names.tolist()) - set(LANDMARK_NAMES))
+    unknown = sorted(set(names.tolist()) - set(LANDMARK_NAMES) - set(FOOT_LANDMARK_NAMES))
     if unknown:
-        raise CliError(f"{path}: unknown landmark name(s) {unknown}; expected {list(LANDMARK_NAMES)}")
+        raise CliError(
+            f"{path}: unknown landmark name(s) {unknown}; expected {list(LANDMARK_NAMES)} and optionally "
+            f"{list(FOOT_LANDMARK_NAMES)}"
+        )
     count: dict[str, int] = {}
     out = []
     for i, n in enumerate(names):

@@ -50,6 +50,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="also render one video per camera into OUT/videos (ArUco textures on a plain background, "
         "about 0.1 s per frame: 2 minutes per camera for 60 s)",
     )
+    p.add_argument(
+        "--calibration",
+        type=Path,
+        metavar="DIR",
+        help="also write the subject's calibration recordings into DIR (must not exist): IMU multi-pose, unit "
+        "wave and static poses, wand pivot and pointings, static postures, hip movements (docs/calibration.md)",
+    )
     p.add_argument("--print-preset", metavar="PRESET", help="print a preset's TOML (to copy and edit) and exit")
     p.set_defaults(func=run)
 
@@ -70,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
     from gaitsam.session import replaceable_session
 
     check_replaceable(args.out, replaceable=replaceable_session, overwrite=args.overwrite)
+    if args.calibration is not None and args.calibration.exists():
+        raise CliError(f"{args.calibration}: exists; give a new folder for the calibration recordings")
     if not args.duration > 0:
         raise CliError(f"--duration {args.duration} must be > 0 seconds")
     config = load_preset(args.preset)
@@ -97,6 +106,11 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"  {len(session.markers)} marker observations from {len(session.cameras)} cameras; truth in {args.out / 'truth'}"
     )
+    if args.calibration is not None:
+        from gaitsam.sim.calibration_chain import record_calibration
+
+        record_calibration(simulator, session, args.calibration)
+        print(f"  calibration recordings in {args.calibration} (gaitsam calibrate: docs/calibration.md)")
     if args.video:
         from gaitsam.sim.video import write_session_videos
 

@@ -40,7 +40,7 @@ import tomli_w
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from gaitsam.calibration.anatomy import FOOT_FLAT_DEFINITION, LANDMARK_NAMES, foot_flat_residual
+from gaitsam.calibration.anatomy import FOOT_FLAT_DEFINITION, FOOT_LANDMARK_NAMES, LANDMARK_NAMES, foot_flat_residual
 from gaitsam.calibration.landmarks import WAND_COLUMNS
 from gaitsam.conventions import (
     COORDINATE_INDEX,
@@ -52,7 +52,7 @@ from gaitsam.conventions import (
     pose_matrix,
     pose_to_position_quat,
 )
-from gaitsam.io.atomic import atomic_write_text
+from gaitsam.io.atomic import atomic_directory, atomic_write_text
 from gaitsam.io.tables import format_floats, format_ints, write_csv
 from gaitsam.model import LowerLimbModel
 from gaitsam.session import IMU_COLUMNS, ImuStream, MarkerObservations, Session
@@ -94,6 +94,9 @@ class CalibrationProtocolConfig:
         averaged by repeated pointing.
     pointings : int
         Pointings of each landmark per static posture.
+    foot_landmarks : bool
+        Also point the posterior calcaneus and the second metatarsal head of each foot
+        (:data:`gaitsam.calibration.anatomy.FOOT_LANDMARK_NAMES`).
     pointing_hold_s, pointing_gap_s : float
         The tip held on the landmark, then moved to the next one.
     static_postures : int
@@ -131,6 +134,7 @@ class CalibrationProtocolConfig:
     palpation_bias_std: float = 0.0
     pointing_std: float = 0.0
     pointings: int = 1
+    foot_landmarks: bool = False
     pointing_hold_s: float = 0.5
     pointing_gap_s: float = 1.0
     static_postures: int = 1
@@ -385,9 +389,17 @@ class CalibrationRecorder:
 
     # ------------------------------------------------------------------ entry point
     def record(self, folder: str | Path) -> CalibrationRecordings:
-        """Write all recordings into ``folder`` (created; an existing folder is refused)."""
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=False)
+        """Write all recordings into ``folder``, which must not exist.  The folder is built aside
+        and renamed into place when complete: an interrupted run leaves nothing that looks done."""
+        target = Path(folder)
+        if target.exists():
+            raise FileExistsError(f"{target}: exists; give a new folder for the calibration recordings")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_directory(target, overwrite=False) as folder:
+            self._record_into(folder)
+        return CalibrationRecordings.load(target)
+
+    def _record_into(self, folder: Path) -> None:
         self.template.save(folder / "template.toml")
         truth: dict = {"seed": self.seed, "preset": self.cfg.name, "static_postures": self.protocol.static_postures}
         arrays: dict[str, np.ndarray] = {}
@@ -427,7 +439,6 @@ class CalibrationRecorder:
         atomic_write_text(folder / "truth.toml", tomli_w.dumps(_plain(truth)))
         with open(folder / "truth.npz", "wb") as f:
             np.savez_compressed(f, **arrays)
-        return CalibrationRecordings.load(folder)
 
     # ------------------------------------------------------------------ camera observations
     def _observe(
@@ -622,9 +633,13 @@ class CalibrationRecorder:
         return path
 
     # ------------------------------------------------------------------ the subject standing
+    @property
+    def landmark_names(self) -> tuple[str, ...]:
+        return LANDMARK_NAMES + (FOOT_LANDMARK_NAMES if self.protocol.foot_landmarks else ())
+
     def _palpation_bias(self) -> dict[str, np.ndarray]:
         rng = self._rng("palpation")
-        return {name: rng.normal(0.0, self.protocol.palpation_bias_std, 3) for name in LANDMARK_NAMES}
+        return {name: rng.normal(0.0, self.protocol.palpation_bias_std, 3) for name in self.landmark_names}
 
     def _landmark_local(self) -> dict[str, tuple[str, np.ndarray]]:
         """Each landmark's segment and position in it (the true subject's anatomy)."""
@@ -643,6 +658,8 @@ class CalibrationRecorder:
             out[f"medial_epicondyle_{side}"] = (f"femur_{side}", np.array([0.0, -lf, -lateral * knee_w / 2]))
             out[f"lateral_malleolus_{side}"] = (f"tibia_{side}", np.array([0.0, -lt, lateral * ankle_w / 2]))
             out[f"medial_malleolus_{side}"] = (f"tibia_{side}", np.array([0.0, -lt, -lateral * ankle_w / 2]))
+            out[f"posterior_calcaneus_{side}"] = (f"foot_{side}", self.truth_subject.heel_point(side))
+            out[f"second_metatarsal_head_{side}"] = (f"foot_{side}", self.truth_subject.toe_point(side))
         return out
 
     def standing_posture(self, k: int) -> np.ndarray:
@@ -707,7 +724,7 @@ class CalibrationRecorder:
         q0 = self.standing_posture(k)
         motion = PostureMotion(q0=q0, noise=self._sway(k, q0))
         local = self._landmark_local()
-        schedule = [(name, i) for name in LANDMARK_NAMES for i in range(p.pointings)]
+        schedule = [(name, i) for name in self.landmark_names for i in range(p.pointings)]
         starts = p.static_lead_s + np.arange(len(schedule)) * (p.pointing_hold_s + p.pointing_gap_s)
         duration = float(starts[-1] + p.pointing_hold_s + p.static_lead_s)
         artefacts = self.sim.artefacts_
@@ -717,7 +734,7 @@ class CalibrationRecorder:
         # The wand on each landmark: palpation bias (fixed per landmark) + pointing error.
         rng_point, rng_wand = self._rng("pointing", k), self._rng("wand", 1, k)
         targets: dict[tuple[str, int], np.ndarray] = {}
-        true_at: dict[str, list] = {name: [] for name in LANDMARK_NAMES}
+        true_at: dict[str, list] = {name: [] for name in self.landmark_names}
         for (name, i), t_start in zip(schedule, starts):
             segment, point = local[name]
             t_mid = t_start + 0.5 * p.pointing_hold_s
