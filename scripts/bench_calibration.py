@@ -503,7 +503,7 @@ def run_seed(task: dict) -> dict:
             methods = ["batch"]
             if procedure in ("paper", "best"):
                 methods += ["ekf-fs"]
-            if procedure == "best" and not light:
+            if procedure == "best":
                 methods += ["fixed-lag"]
             estimate(procedure, session, methods, procedure=procedure)
         if not light:
@@ -656,7 +656,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--light", action="store_true", help="paper and best procedures only, batch and EKF-FS, no budget")
+    ap.add_argument("--light", action="store_true", help="paper and best procedures only, no budget")
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_calibration.json")
     args = ap.parse_args(argv)
     tasks = [{"seed": s, "duration": args.duration, "light": args.light} for s in args.seeds]
