@@ -9,7 +9,7 @@ commands, in process), the trial gets the result (subject, clock offset, IMU int
 - **procedures**: the paper's (one static posture, each landmark pointed once, Bell's hip
   centres, the foot frame from the tibia) and better ones, each adding one change: both
   feet flat on the floor, the functional hip centres, three pointings per landmark, three
-  static postures (``best``: all of them);
+  static postures, and (``best``) the heel and toe pointed for the feet's heading;
 - **budget**: for ``paper`` and ``best``, one calibration step at a time replaced by its
   truth (landmarks, hip joint centres, the units' static poses, bracelet transforms,
   IMU-to-marker rotation, clock offset, IMU intrinsics, camera extrinsics, and all of
@@ -58,14 +58,25 @@ SKIP_S = 1.0
 POINTINGS = 3
 POSTURES = 3
 
+_PAPER = {"postures": [0], "pointings": [0], "hjc": "bell", "feet_flat": False, "foot_landmarks": False}
 PROCEDURES: dict[str, dict] = {
-    "paper": {"postures": [0], "pointings": [0], "hjc": "bell", "feet_flat": False},
-    "feet_flat": {"postures": [0], "pointings": [0], "hjc": "bell", "feet_flat": True},
-    "functional_hjc": {"postures": [0], "pointings": [0], "hjc": "functional", "feet_flat": True},
-    "repeated_pointing": {"postures": [0], "pointings": [0, 1, 2], "hjc": "functional", "feet_flat": True},
-    "best": {"postures": [0, 1, 2], "pointings": [0, 1, 2], "hjc": "functional", "feet_flat": True},
-}
-"""Each procedure adds one change to the one above it."""
+    "paper": _PAPER,
+    "feet_flat": {**_PAPER, "feet_flat": True},
+    "functional_hjc": {**_PAPER, "feet_flat": True, "hjc": "functional"},
+    "repeated_pointing": {**_PAPER, "feet_flat": True, "hjc": "functional", "pointings": [0, 1, 2]},
+    "several_postures": {
+        **_PAPER, "feet_flat": True, "hjc": "functional", "pointings": [0, 1, 2], "postures": [0, 1, 2]
+    },
+    "best": {
+        **_PAPER,
+        "feet_flat": True,
+        "hjc": "functional",
+        "pointings": [0, 1, 2],
+        "postures": [0, 1, 2],
+        "foot_landmarks": True,
+    },
+}  # fmt: skip
+"""Each procedure adds one change to the one above it (``best``: heel and toe pointed too)."""
 
 STEPS = (
     "landmarks",
@@ -143,6 +154,27 @@ def calibration_errors(subject, truth, offset: float | None, true_offset: float)
     return out
 
 
+def uncertainty_check(path: Path, subject, truth) -> dict | None:
+    """How often the calibration's own standard deviations (``calibrate subject``'s Monte Carlo)
+    cover its actual errors: |error| ≤ 1.96 σ, over every calibrated component."""
+    import tomllib
+
+    unc = tomllib.loads(path.read_text(encoding="utf-8")).get("calibration", {}).get("uncertainty")
+    if not unc or "sacrum" not in unc:
+        return None
+    err = calibration_errors(subject, truth, None, 0.0)
+    z = []
+    for unit in subject.units:
+        z += list(np.abs(err[f"{unit}_segment_rotation_deg"]) / np.asarray(unc[unit]["rotation_std_deg"]))
+        z += list(np.abs(err[f"{unit}_segment_position_mm"]) / np.asarray(unc[unit]["position_std_mm"]))
+    for side in ("r", "l"):
+        z += list(np.abs(err[f"hip_centre_{side}_mm"]) / np.asarray(unc[f"hip_centre_{side}_std_mm"]))
+        for seg in ("femur", "tibia"):
+            z.append(abs(err[f"{seg}_length_{side}_mm"]) / unc[f"{seg}_length_{side}_std_mm"])
+    z = np.asarray(z)
+    return {"components": int(z.size), "within_1.96_sigma": float(np.mean(z <= 1.96)), "median_z": float(np.median(z))}
+
+
 # ============================================================================ the chain
 class Chain:
     """One seed: the trial, its calibration recordings and the outputs of ``gaitsam calibrate``."""
@@ -155,7 +187,7 @@ class Chain:
         cfg = copy.deepcopy(load_sim_config(PRESET))
         cfg.imu.stream = "raw"
         cfg.calibration_protocol = dataclasses.replace(
-            cfg.calibration_protocol, pointings=POINTINGS, static_postures=POSTURES
+            cfg.calibration_protocol, pointings=POINTINGS, static_postures=POSTURES, foot_landmarks=True
         )
         if exact_cameras:
             cfg.markers.extrinsic_position_std = 0.0
@@ -207,7 +239,7 @@ class Chain:
         landmarks = []
         for k in spec["postures"]:
             path = out / f"{procedure}_landmarks_{k}.csv"
-            _select_pointings(rec.landmarks[k], path, spec["pointings"])
+            _select_pointings(rec.landmarks[k], path, spec["pointings"], _names(spec))
             landmarks.append(str(path))
         argv = ["calibrate", "subject", "--landmarks", *landmarks]
         argv += ["--static", *[str(rec.static[k]) for k in spec["postures"]], "--wand", str(out / "wand.toml")]
@@ -236,7 +268,10 @@ class Chain:
         for k in spec["postures"]:
             session = Session.load(rec.static[k])
             rows = read_wand_csv(rec.landmarks[k])
-            pointings = [p for p in pointings_from_wand(rows, self.tip) if p.index in spec["pointings"]]
+            names = _names(spec)
+            pointings = [
+                p for p in pointings_from_wand(rows, self.tip) if p.index in spec["pointings"] and p.name in names
+            ]
             if "landmarks" in exact or "all" in exact:
                 # The true landmark at each pointing's instant, in the cameras' R0 as measured ones are.
                 R0 = self.r0_est
@@ -351,12 +386,20 @@ def _mean_pose(T: np.ndarray) -> np.ndarray:
     return mean_pose(T)[0]
 
 
-def _select_pointings(src: Path, dst: Path, pointings: list[int]) -> None:
-    """A copy of a wand landmark file with only the listed pointings."""
+def _names(spec: dict) -> tuple[str, ...]:
+    from gaitsam.calibration.anatomy import FOOT_LANDMARK_NAMES, LANDMARK_NAMES
+
+    return LANDMARK_NAMES + (FOOT_LANDMARK_NAMES if spec["foot_landmarks"] else ())
+
+
+def _select_pointings(src: Path, dst: Path, pointings: list[int], names: tuple[str, ...]) -> None:
+    """A copy of a wand landmark file with only the listed pointings of the listed landmarks."""
     lines = src.read_text(encoding="utf-8").splitlines()
     header = lines[0].split(",")
-    col = header.index("pointing")
-    keep = [lines[0]] + [line for line in lines[1:] if int(line.split(",")[col]) in pointings]
+    col, name = header.index("pointing"), header.index("name")
+    keep = [lines[0]] + [
+        line for line in lines[1:] if int(line.split(",")[col]) in pointings and line.split(",")[name] in names
+    ]
     dst.write_text("\n".join(keep) + "\n", encoding="utf-8")
 
 
@@ -448,7 +491,9 @@ def run_seed(task: dict) -> dict:
                 # The real command for these two; the others through the same library calls.
                 from gaitsam.subject import Subject
 
-                subject = Subject.load(chain.cli_subject(procedure))
+                path = chain.cli_subject(procedure)
+                subject = Subject.load(path)
+                reports[procedure] = {"uncertainty_check": uncertainty_check(path, subject, chain.truth_subject)}
             else:
                 subject, reports[procedure] = chain.subject(procedure)
             session = chain.trial(subject)
@@ -458,7 +503,7 @@ def run_seed(task: dict) -> dict:
             methods = ["batch"]
             if procedure in ("paper", "best"):
                 methods += ["ekf-fs"]
-            if procedure == "best" and not light:
+            if procedure == "best":
                 methods += ["fixed-lag"]
             estimate(procedure, session, methods, procedure=procedure)
         if not light:
@@ -611,7 +656,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--light", action="store_true", help="paper and best procedures only, batch and EKF-FS, no budget")
+    ap.add_argument("--light", action="store_true", help="paper and best procedures only, no budget")
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_calibration.json")
     args = ap.parse_args(argv)
     tasks = [{"seed": s, "duration": args.duration, "light": args.light} for s in args.seeds]

@@ -238,3 +238,57 @@ def test_band_coverage_of_gaussian_errors():
     assert c["per_dof"]["pelvis_tilt"] == pytest.approx(0.95, abs=0.015)
     assert c["per_dof"]["knee_angle_r"] == pytest.approx(0.68, abs=0.02)  # P(|z| < 0.98)
     assert c["groups"]["knee"] == pytest.approx((0.68 + 0.95) / 2, abs=0.02)
+
+
+def test_results_and_report_carry_the_measured_coverage():
+    """truth_metrics measures the coverage of the trajectory's bands on the camera clock, and the
+    report's table says which groups are overconfident."""
+    from types import SimpleNamespace
+
+    from gaitsam.gait.trial import truth_metrics
+    from gaitsam.report.coverage import coverage_table
+    from gaitsam.session import SessionTruth
+    from gaitsam.trajectory import Trajectory
+
+    rng = np.random.default_rng(7)
+    offset = 0.015
+    t_truth = np.arange(0, 20, 0.01)
+    truth = SessionTruth(t=t_truth, q=np.sin(t_truth)[:, None] * np.ones(18), sensors={"imu_to_camera_offset": offset})
+    t = t_truth + offset  # the estimate on the camera clock
+    sigma = np.full(18, 0.02)
+    sigma[9:12] = 0.005  # knee and ankle right claim a quarter of their error
+    cov = np.tile(np.diag(sigma**2), (t.size, 1, 1))
+    traj = Trajectory(t=t, q=truth.q + rng.normal(0.0, 0.02, truth.q.shape), q_cov=cov, method="batch")
+    m = truth_metrics(traj, truth, skip_s=1.0)
+    groups = m["band_coverage"]["groups"]
+    assert groups["pelvis"] == pytest.approx(0.95, abs=0.02)
+    assert groups["knee"] < 0.7
+    html = coverage_table({"batch": SimpleNamespace(metrics=m)})
+    assert "knee" in html and "overconfident" in html and "95 %" in html
+    assert coverage_table({"ekf": SimpleNamespace(metrics={})}) == ""
+
+
+def test_heel_and_toe_landmarks_fix_the_foot_heading():
+    """Malleoli palpated 6 mm fore and aft of where they are turn the ankle axis by 10° about
+    the vertical; the heel unit's heading follows it, unless the calcaneus and the second
+    metatarsal head (20 cm apart) are pointed too."""
+    rec0 = landmark_pinpointing(wand_noise_m=0.0)
+    model = LowerLimbModel(rec0.subject)
+    q = _standing_flat(model)
+    rec = landmark_pinpointing(subject=rec0.subject, q_static=q, wand_noise_m=0.0)
+    lm = dict(rec.landmarks)
+    lm["lateral_malleolus_r"] = lm["lateral_malleolus_r"] + [0.006, 0.0, 0.0]
+    lm["medial_malleolus_r"] = lm["medial_malleolus_r"] - [0.006, 0.0, 0.0]
+    truth = rec.subject.units["heel_r"].segment_T_unit
+    without = AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses).subject_
+    for side in ("r", "l"):
+        lm[f"posterior_calcaneus_{side}"] = model.point_position(q, f"heel_{side}")
+        lm[f"second_metatarsal_head_{side}"] = model.point_position(q, f"toe_{side}")
+    cal = AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses)
+    err_without = rotation_error_deg(without.units["heel_r"].segment_T_unit[:3, :3], truth[:3, :3])
+    err_with = rotation_error_deg(cal.subject_.units["heel_r"].segment_T_unit[:3, :3], truth[:3, :3])
+    assert err_without > 2.0 and err_with < 0.5 * err_without
+    assert "calcaneus" in cal.report_["foot_heading"]
+    del lm["second_metatarsal_head_l"]
+    with pytest.raises(CalibrationError, match="point all four"):
+        AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses)

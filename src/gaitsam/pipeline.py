@@ -211,8 +211,9 @@ def analyse(trajectory, session, options) -> tuple[dict | None, dict | None]:
     if truth is not None and len(trajectory) >= 2:
         metrics = trial.truth_metrics(trajectory, truth, skip_s=options.skip_s)
         if options.gait:
+            # A simulated truth is on the IMU clock, the estimate (and its events) on the camera clock.
             truth_gait = gait_of(
-                Trajectory(t=truth.t, q=truth.q, method="truth"),
+                Trajectory(t=truth.times_on_camera_clock(), q=truth.q, method="truth"),
                 truth.subject if truth.subject is not None else session.subject,
             )
             metrics["stride_lengths"] = trial.stride_errors(gait["strides"], truth_gait["strides"])

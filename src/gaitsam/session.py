@@ -87,6 +87,18 @@ class SessionTruth:
     subject: Subject | None = None
     sensors: dict[str, np.ndarray] = field(default_factory=dict)
 
+    def times_on_camera_clock(self) -> np.ndarray:
+        """The truth's times on the camera clock, the clock of every estimate.
+
+        A simulated truth is on the IMU clock (the reference); the cameras run
+        ``imu_to_camera_offset`` later and ``clock_drift_ppm`` faster (the simulator
+        records both among the sensors), and the estimators put the IMU samples on the
+        camera clock.  Without those records the truth's own times are returned.
+        """
+        offset = float(np.asarray(self.sensors.get("imu_to_camera_offset", 0.0)))
+        drift = float(np.asarray(self.sensors.get("clock_drift_ppm", 0.0)))
+        return np.asarray(self.t, dtype=float) * (1.0 + 1e-6 * drift) + offset
+
 
 # ============================================================================ session
 @dataclass

@@ -51,6 +51,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="also render one video per camera into OUT/videos (ArUco textures on a plain background, "
         "about 0.1 s per frame: 2 minutes per camera for 60 s)",
     )
+    p.add_argument(
+        "--calibration",
+        type=Path,
+        metavar="DIR",
+        help="also write the subject's calibration recordings into DIR (must not exist): IMU multi-pose, unit "
+        "wave and static poses, wand pivot and pointings, static postures, hip movements (docs/calibration.md)",
+    )
     p.add_argument("--print-preset", metavar="PRESET", help="print a preset's TOML (to copy and edit) and exit")
     real = p.add_argument_group(
         "real motion",
@@ -84,7 +91,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.markers is not None and (args.motion or args.stride_time is not None or args.video):
         raise CliError("--markers gives the motion: drop --motion, --stride-time and --video")
+    if args.markers is not None and args.calibration is not None:
+        raise CliError("--calibration records a simulated subject's calibration; drop it with --markers")
     check_replaceable(args.out, replaceable=replaceable_session, overwrite=args.overwrite)
+    if args.calibration is not None and args.calibration.exists():
+        raise CliError(f"{args.calibration}: exists; give a new folder for the calibration recordings")
     if args.markers is not None:
         return _run_markers(args)
     if not args.duration > 0:
@@ -114,6 +125,11 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"  {len(session.markers)} marker observations from {len(session.cameras)} cameras; truth in {args.out / 'truth'}"
     )
+    if args.calibration is not None:
+        from gaitsam.sim.calibration_chain import record_calibration
+
+        record_calibration(simulator, session, args.calibration)
+        print(f"  calibration recordings in {args.calibration} (gaitsam calibrate: docs/calibration.md)")
     if args.video:
         from gaitsam.sim.video import write_session_videos
 

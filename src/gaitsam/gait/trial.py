@@ -203,11 +203,22 @@ def _gdi(trajectory, events, points, toes, session_name, notes) -> dict | None:
 
 
 def truth_metrics(trajectory: Trajectory, truth: Any, *, skip_s: float) -> dict:
-    """Per-DoF RMSD and CC against the session truth (cm, deg), and Table I's rows."""
+    """Per-DoF RMSD and CC against the session truth (cm, deg), Table I's rows, and the
+    measured coverage of the covariance's 95 % bands when the trajectory has one.
+
+    The estimate is on the camera clock and a simulated truth on the IMU clock: the
+    truth is compared at its times on the camera clock (``truth.times_on_camera_clock``).
+    """
+    from gaitsam.gait.coverage import band_coverage
     from gaitsam.gait.metrics import joint_errors, paper_table_rows
 
-    errors = joint_errors(trajectory.t, trajectory.q, truth.t, truth.q, skip_s=skip_s)
-    return {"skip_s": skip_s, "joint_errors": errors, "table_i_rows": paper_table_rows(errors)}
+    t_ref = truth.times_on_camera_clock()
+    errors = joint_errors(trajectory.t, trajectory.q, t_ref, truth.q, skip_s=skip_s)
+    out = {"skip_s": skip_s, "joint_errors": errors, "table_i_rows": paper_table_rows(errors)}
+    std = trajectory.q_std()
+    if std is not None and np.isfinite(std).any():
+        out["band_coverage"] = band_coverage(trajectory.t, trajectory.q, std, t_ref, truth.q, skip_s=skip_s)
+    return out
 
 
 STRIDE_MATCH_TOLERANCE_S = 0.2

@@ -54,17 +54,8 @@ def subject_of(session: Any) -> str:
 
 
 def truth_times_on_camera_clock(session: Any) -> np.ndarray:
-    """The truth's times on the camera clock, the clock of every estimate.
-
-    A simulated truth is on the IMU clock (the reference); the cameras run ``offset``
-    later and ``drift_ppm`` faster (the simulator records both among the truth's
-    sensors), and the estimators put the IMU samples on the camera clock.  Without
-    those records the truth's own times are returned.
-    """
-    sensors = session.truth.sensors or {}
-    offset = float(np.asarray(sensors.get("imu_to_camera_offset", 0.0)))
-    drift = float(np.asarray(sensors.get("clock_drift_ppm", 0.0)))
-    return session.truth.t * (1.0 + 1e-6 * drift) + offset
+    """The truth's times on the camera clock (:meth:`gaitsam.session.SessionTruth.times_on_camera_clock`)."""
+    return session.truth.times_on_camera_clock()
 
 
 def session_gait(session: Any, trajectories: dict[str, Any], *, raw: bool = True) -> SubjectGait:
