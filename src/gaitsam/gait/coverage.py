@@ -66,15 +66,24 @@ def band_coverage(
     err = np.abs(q_i - q_ref[keep])
     ok = np.isfinite(s_i) & (s_i > 0)
     inside = (err <= z * s_i) & ok
-    per_dof = {name: float(inside[:, j].sum() / max(ok[:, j].sum(), 1)) for j, name in enumerate(COORDINATE_NAMES)}
-    groups = {g: float(np.mean([per_dof[n] for n in names])) for g, names in DOF_GROUPS.items()}
+    n_ok = ok.sum(axis=0)
+    # A coordinate without a band (no finite, positive std) has no coverage: NaN, not 0 %.
+    per_dof = {
+        name: float(inside[:, j].sum() / n_ok[j]) if n_ok[j] else math.nan for j, name in enumerate(COORDINATE_NAMES)
+    }
+
+    def mean_of(values) -> float:
+        values = [v for v in values if not math.isnan(v)]
+        return float(np.mean(values)) if values else math.nan
+
+    groups = {g: mean_of(per_dof[n] for n in names) for g, names in DOF_GROUPS.items()}
     return {
         "per_dof": per_dof,
         "groups": groups,
-        "overall": float(np.mean(list(per_dof.values()))),
+        "overall": mean_of(per_dof.values()),
         "nominal": math.erf(z / math.sqrt(2.0)),
         "median_std": {
-            name: float(np.nanmedian(np.where(ok[:, j], s_i[:, j], np.nan))) for j, name in enumerate(COORDINATE_NAMES)
+            name: float(np.median(s_i[ok[:, j], j])) if n_ok[j] else math.nan for j, name in enumerate(COORDINATE_NAMES)
         },
         "samples": int(keep.sum()),
     }

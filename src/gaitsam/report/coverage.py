@@ -40,7 +40,7 @@ def coverage_table(results: dict[str, Any]) -> str:
         cells = []
         for g in DOF_GROUPS:
             c = groups.get(g)
-            if c is None:
+            if c is None or c != c:  # no band for this group (null in JSON, NaN in memory)
                 cells.append("<td>—</td>")
                 continue
             verdict = "" if lo <= c <= hi else (" (overconfident)" if c < lo else " (too wide)")
