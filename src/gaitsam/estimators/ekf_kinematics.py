@@ -50,39 +50,57 @@ class ImuPrediction:
     acc_da: np.ndarray | None = None
 
 
+@dataclass
+class UnitArrays:
+    """FK of every unit at once, stacked in :attr:`KinematicPredictor.units` order.
+
+    Attributes
+    ----------
+    R, p, quat : (U, 3, 3), (U, 3), (U, 4)
+        Central-marker frame pose (quaternion (w, x, y, z), sign as Pinocchio returns it).
+    J_local : (U, 6, 18) or None
+        LOCAL Jacobians (Pinocchio rows [v; ω], gaitsam columns).
+    gyro, acc : (U, 3) or None
+        Predicted gyroscope and specific force (without b_a), when the IMUs were evaluated.
+    imu_jacobian : (U, 6, 54) or None
+        Rows [a (3); Ω (3)], columns (q, q̇, q̈), gaitsam order.
+    """
+
+    R: np.ndarray
+    p: np.ndarray
+    quat: np.ndarray
+    J_local: np.ndarray | None = None
+    gyro: np.ndarray | None = None
+    acc: np.ndarray | None = None
+    imu_jacobian: np.ndarray | None = None
+
+
 class KinematicPredictor:
     """Batched Pinocchio evaluation of the units' poses and IMU signals (paper Eq. 1).
 
-    One call does one forward pass for all units that need it.  The IMU formulas are
-    those of :meth:`LowerLimbModel.imu_measurement_jacobians` (LOCAL velocity ν, ω and
-    spatial acceleration α of the IMU frame; specific force ``α_lin + ω × ν − Rᵀ g``).
+    One call does one forward pass for all units.  The IMU formulas are those of
+    :meth:`LowerLimbModel.imu_measurement_jacobians` (LOCAL velocity ν, ω and spatial
+    acceleration α of the IMU frame; specific force ``α_lin + ω × ν − Rᵀ g``).
     """
 
     def __init__(self, model: LowerLimbModel) -> None:
         self.model = model
         self._pm, self._pd = model.model, model.data
         self.units = tuple(u for u in UNIT_NAMES if u in model.subject.units)
-        self._fid_unit = {u: model.frame_id(u) for u in self.units}
-        self._fid_imu = {u: model.frame_id(f"{u}_imu") for u in self.units}
+        self._fid_unit = [model.frame_id(u) for u in self.units]
+        self._fid_imu = [model.frame_id(f"{u}_imu") for u in self.units]
         # The model's own permutations, read through its public converters.
         self._perm = model.jacobian_to_gaitsam(np.arange(N_DOF)[None, :]).ravel().astype(int)
+        self._perm3 = np.concatenate([self._perm, self._perm + N_DOF, self._perm + 2 * N_DOF])
         self._to_pin = model.to_pin(np.arange(N_DOF)).astype(int)
 
-    def evaluate(
-        self,
-        q: np.ndarray,
-        v: np.ndarray,
-        a: np.ndarray,
-        pose_units: Iterable[str],
-        imu_units: Iterable[str],
-        *,
-        jacobians: bool = True,
-    ) -> tuple[dict[str, UnitKinematics], dict[str, ImuPrediction]]:
-        """Poses (and LOCAL Jacobians) of ``pose_units``, IMU predictions of ``imu_units``."""
+    def evaluate_units(
+        self, q: np.ndarray, v: np.ndarray, a: np.ndarray, *, imu: bool = True, jacobians: bool = True
+    ) -> UnitArrays:
+        """Poses (and LOCAL Jacobians) of every unit, and their IMU predictions when ``imu``."""
         pm, pd = self._pm, self._pd
-        pose_units, imu_units = list(pose_units), list(imu_units)
         qp = q[self._to_pin]
-        if imu_units:
+        if imu:
             vp, ap = v[self._to_pin], a[self._to_pin]
             if jacobians:
                 # Fills placements, velocities, accelerations, data.J and the derivative terms.
@@ -94,51 +112,73 @@ class KinematicPredictor:
         else:
             pin.forwardKinematics(pm, pd, qp)
         pin.updateFramePlacements(pm, pd)
-        poses: dict[str, UnitKinematics] = {}
-        for u in pose_units:
-            fid = self._fid_unit[u]
-            M = pd.oMf[fid]
-            R = M.rotation.copy()
-            quat = quat_xyzw_to_wxyz(pin.Quaternion(R).coeffs())
-            J = pin.getFrameJacobian(pm, pd, fid, _LOCAL)[:, self._perm] if jacobians else None
-            poses[u] = UnitKinematics(R=R, p=M.translation.copy(), quat=quat, J_local=J)
-        imus: dict[str, ImuPrediction] = {}
-        if not imu_units:
-            return poses, imus
-        k = len(imu_units)
-        lin, ang, alpha, g_local = (np.empty((k, 3)) for _ in range(4))
-        for i, u in enumerate(imu_units):
-            fid = self._fid_imu[u]
-            nu = pin.getFrameVelocity(pm, pd, fid, _LOCAL)
-            lin[i], ang[i] = nu.linear, nu.angular
-            g_local[i] = pd.oMf[fid].rotation.T @ GRAVITY
-            alpha[i] = pin.getFrameAcceleration(pm, pd, fid, _LOCAL).linear
-        # Classical acceleration = spatial α_lin + ω × ν (ENGINEERING-NOTES).
-        acc = alpha + _cross_rows(ang, lin) - g_local
+        k = len(self.units)
+        oMf = pd.oMf
+        frames = [oMf[f] for f in self._fid_unit]
+        R = np.array([M.rotation for M in frames])
+        out = UnitArrays(
+            R=R,
+            p=np.array([M.translation for M in frames]),
+            quat=quat_xyzw_to_wxyz(np.array([pin.Quaternion(r).coeffs() for r in R])),
+        )
         if jacobians:
-            # Derivatives of all units at once: (k, 6, 18) each, Pinocchio columns.
-            d = [pin.getFrameAccelerationDerivatives(pm, pd, self._fid_imu[u], _LOCAL) for u in imu_units]
-            v_dq, a_dq, a_dv, a_da = (np.stack([x[j] for x in d]) for j in range(4))
-            v_dv = a_da
+            J = np.array([pin.getFrameJacobian(pm, pd, f, _LOCAL) for f in self._fid_unit])
+            out.J_local = J[:, :, self._perm]
+        if not imu:
+            return out
+        nus = [pin.getFrameVelocity(pm, pd, f, _LOCAL) for f in self._fid_imu]
+        lin = np.array([nu.linear for nu in nus])
+        ang = np.array([nu.angular for nu in nus])
+        R_imu = np.array([oMf[f].rotation for f in self._fid_imu])
+        g_local = R_imu.transpose(0, 2, 1) @ GRAVITY
+        alpha = np.array([pin.getFrameAcceleration(pm, pd, f, _LOCAL).linear for f in self._fid_imu])
+        # Classical acceleration = spatial α_lin + ω × ν (ENGINEERING-NOTES).
+        out.acc = alpha + _cross_rows(ang, lin) - g_local
+        out.gyro = ang
+        if jacobians:
+            # (U, 4, 6, 18): v_dq, a_dq, a_dv, a_da of every IMU frame, Pinocchio columns; v_dv = a_da.
+            d = np.array([pin.getFrameAccelerationDerivatives(pm, pd, f, _LOCAL) for f in self._fid_imu])
+            v_dq, a_dq, a_dv, a_da = d[:, 0], d[:, 1], d[:, 2], d[:, 3]
             S_w, S_v, S_g = _skew_rows(ang), _skew_rows(lin), _skew_rows(g_local)
-            blocks = np.empty((k, 15, N_DOF))
-            blocks[:, 0:3] = v_dq[:, 3:]
-            blocks[:, 3:6] = v_dv[:, 3:]
-            blocks[:, 6:9] = a_dq[:, :3] + S_w @ v_dq[:, :3] - S_v @ v_dq[:, 3:] - S_g @ v_dv[:, 3:]
-            blocks[:, 9:12] = a_dv[:, :3] + S_w @ v_dv[:, :3] - S_v @ v_dv[:, 3:]
-            blocks[:, 12:15] = a_da[:, :3]
-            blocks = blocks[:, :, self._perm]  # one permutation to gaitsam's column order
-        for i, u in enumerate(imu_units):
-            pred = ImuPrediction(gyro=ang[i], acc=acc[i])
+            jac = np.zeros((k, 6, 3 * N_DOF))
+            jac[:, :3, :N_DOF] = a_dq[:, :3] + S_w @ v_dq[:, :3] - S_v @ v_dq[:, 3:] - S_g @ a_da[:, 3:]
+            jac[:, :3, N_DOF : 2 * N_DOF] = a_dv[:, :3] + S_w @ a_da[:, :3] - S_v @ a_da[:, 3:]
+            jac[:, :3, 2 * N_DOF :] = a_da[:, :3]
+            jac[:, 3:, :N_DOF] = v_dq[:, 3:]
+            jac[:, 3:, N_DOF : 2 * N_DOF] = a_da[:, 3:]
+            out.imu_jacobian = jac[:, :, self._perm3]  # one permutation to gaitsam's column order
+        return out
+
+    def evaluate(
+        self,
+        q: np.ndarray,
+        v: np.ndarray,
+        a: np.ndarray,
+        pose_units: Iterable[str],
+        imu_units: Iterable[str],
+        *,
+        jacobians: bool = True,
+    ) -> tuple[dict[str, UnitKinematics], dict[str, ImuPrediction]]:
+        """Poses (and LOCAL Jacobians) of ``pose_units``, IMU predictions of ``imu_units``, by name."""
+        pose_units, imu_units = list(pose_units), list(imu_units)
+        k = self.evaluate_units(q, v, a, imu=bool(imu_units), jacobians=jacobians)
+        poses = {}
+        for u in pose_units:
+            i = self.units.index(u)
+            J = None if k.J_local is None else k.J_local[i]
+            poses[u] = UnitKinematics(R=k.R[i], p=k.p[i], quat=k.quat[i], J_local=J)
+        imus = {}
+        for u in imu_units:
+            i = self.units.index(u)
+            pred = ImuPrediction(gyro=k.gyro[i], acc=k.acc[i])
             if jacobians:
-                b = blocks[i]
-                pred.gyro_dq, pred.gyro_dv, pred.acc_dq, pred.acc_dv, pred.acc_da = (
-                    b[0:3],
-                    b[3:6],
-                    b[6:9],
-                    b[9:12],
-                    b[12:15],
+                jac = k.imu_jacobian[i]
+                pred.acc_dq, pred.acc_dv, pred.acc_da = (
+                    jac[:3, :N_DOF],
+                    jac[:3, N_DOF : 2 * N_DOF],
+                    jac[:3, 2 * N_DOF :],
                 )
+                pred.gyro_dq, pred.gyro_dv = jac[3:, :N_DOF], jac[3:, N_DOF : 2 * N_DOF]
             imus[u] = pred
         return poses, imus
 

@@ -22,7 +22,7 @@ from gaitsam.conventions import (
     THETA_M,
 )
 from gaitsam.estimators.ekf_common import N_BIAS
-from gaitsam.estimators.ekf_kinematics import KinematicPredictor, UnitKinematics
+from gaitsam.estimators.ekf_kinematics import KinematicPredictor, UnitArrays
 
 # Row kinds, for diagnostics.
 KIND_P, KIND_Q, KIND_ACC, KIND_GYRO, KIND_C1, KIND_C2, KIND_KNEE = range(7)
@@ -183,55 +183,74 @@ def compress_marker_rows(rows: Rows) -> Rows:
     if not marker.any():
         return rows
     other = ~marker
-    idx = np.flatnonzero(marker)
-    idx = idx[np.argsort(rows.unit[idx], kind="stable")]  # each unit's rows together
-    unit = rows.unit[idx]
-    starts = np.flatnonzero(np.r_[True, unit[1:] != unit[:-1]])
-    units = unit[starts]
-    w = 1.0 / rows.variance[idx]
-    A, nu = rows.A[idx], rows.innovation[idx]
-    try:
-        N = np.add.reduceat(A[:, :, None] * (w[:, None] * A)[:, None, :], starts)  # Aᵀ R⁻¹ A per unit
-        g = np.add.reduceat(A * (w * nu)[:, None], starts)  # Aᵀ R⁻¹ ν
-        L = np.linalg.cholesky(N)
-        T = np.swapaxes(L, 1, 2)
-        z = np.linalg.solve(L, g[:, :, None])[:, :, 0]
-        offset = float(np.sum(w * nu * nu) - np.sum(z * z))
-    except np.linalg.LinAlgError:
-        # A unit whose rows do not fix its 6-DoF pose (e.g. one side marker at the optimum of
-        # the squared c2, whose Jacobian vanishes): the thin QR of the whitened rows instead.
-        T, z, offset = _qr_factors(A * np.sqrt(w)[:, None], nu * np.sqrt(w), np.r_[starts, unit.size])
-    k = 6 * units.size
-    m_other = int(np.count_nonzero(other))
-    H = np.zeros((k + m_other, rows.H_other.shape[1]))
-    H[:k, :N_DOF] = (T @ rows.J_local[units]).reshape(k, N_DOF)
-    H[k:] = rows.H_other[other]
+    H_marker, z, units, offset = _compress(rows.A[marker], rows.innovation[marker], rows.variance[marker],
+                                           rows.unit[marker], rows.J_local)  # fmt: skip
+    return _compressed(
+        H_marker, z, units, rows.H_other[other], rows.innovation[other], rows.variance[other], rows.kind[other],
+        rows.unit[other], rows.J_local, rows.n_measurements, rows.nis_offset + offset,
+    )  # fmt: skip
+
+
+def _compressed(H_marker, z, units, H_other, innovation, variance, kind, unit, J_local, n_measurements, nis_offset):
+    """Rows of the compressed marker information (unit variance) followed by the other rows."""
+    k, m_other = z.size, innovation.size
+    H = np.empty((k + m_other, N_JOINT_STATE))
+    H[:k, :N_DOF], H[:k, N_DOF:] = H_marker, 0.0
+    H[k:] = H_other
     return Rows(
-        np.concatenate([z.ravel(), rows.innovation[other]]),
-        np.concatenate([np.ones(k), rows.variance[other]]),
-        np.concatenate([np.full(k, -1), rows.kind[other]]),
-        np.concatenate([np.repeat(units, 6), rows.unit[other]]),
+        np.concatenate([z, innovation]),
+        np.concatenate([np.ones(k), variance]),
+        np.concatenate([np.full(k, -1), kind]),
+        np.concatenate([np.repeat(units, 6), unit]),
         np.full(k + m_other, -1),
         np.zeros(k + m_other, bool),
         np.zeros((k + m_other, 6)),
         H,
-        rows.J_local,
-        n_measurements=rows.n_measurements,
-        nis_offset=rows.nis_offset + max(offset, 0.0),
+        J_local,
+        n_measurements=n_measurements,
+        nis_offset=nis_offset,
     )
 
 
-def _qr_factors(A: np.ndarray, nu: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Per block ``bounds[i]:bounds[i+1]`` of whitened rows: T (6×6, zero-padded), Qᵀν, and
-    the residual ``‖ν − QQᵀν‖²`` summed over blocks."""
-    n = bounds.size - 1
+def _compress(
+    A: np.ndarray, nu: np.ndarray, variance: np.ndarray, unit: np.ndarray, J_local: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Per unit, marker rows ``ν ≈ A δξ`` (M × 6, variances) → 6 whitened rows ``Lᵀ J_local``.
+
+    Returns the rows' Jacobian w.r.t. q (6·U' × 18), their innovation ``L⁻¹AᵀR⁻¹ν`` (6·U'),
+    the units U' (in increasing order) and the NIS part the poses cannot explain.
+    """
+    units = np.unique(unit)
+    w = 1.0 / variance
+    onehot = (unit[None, :] == units[:, None]) * w  # (U', M): each unit's rows, weighted
+    N = (onehot @ (A[:, :, None] * A[:, None, :]).reshape(-1, 36)).reshape(-1, 6, 6)  # Aᵀ R⁻¹ A per unit
+    g = onehot @ (A * nu[:, None])  # Aᵀ R⁻¹ ν
+    try:
+        L = np.linalg.cholesky(N)
+        T = L.transpose(0, 2, 1)
+        z = np.linalg.solve(L, g[:, :, None])[:, :, 0]
+        offset = float(w @ (nu * nu) - np.sum(z * z))
+    except np.linalg.LinAlgError:
+        # A unit whose rows do not fix its 6-DoF pose (e.g. one side marker at the optimum of
+        # the squared c2, whose Jacobian vanishes): the thin QR of the whitened rows instead.
+        T, z, offset = _qr_factors(A * np.sqrt(w)[:, None], nu * np.sqrt(w), unit, units)
+    H = (T @ J_local[units]).reshape(-1, N_DOF)
+    return H, z.ravel(), units, max(offset, 0.0)
+
+
+def _qr_factors(
+    A: np.ndarray, nu: np.ndarray, unit: np.ndarray, units: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per unit's whitened rows: T (6×6, zero-padded), Qᵀν, and the residual ``‖ν − QQᵀν‖²``
+    summed over units."""
+    n = units.size
     T, z, offset = np.zeros((n, 6, 6)), np.zeros((n, 6)), 0.0
-    for i in range(n):
-        a, b = bounds[i], bounds[i + 1]
-        Q, R = np.linalg.qr(A[a:b])
+    for i, u in enumerate(units):
+        sel = unit == u
+        Q, R = np.linalg.qr(A[sel])
         r = R.shape[0]
-        T[i, :r], z[i, :r] = R, Q.T @ nu[a:b]
-        offset += float(np.sum((nu[a:b] - Q @ z[i, :r]) ** 2))
+        T[i, :r], z[i, :r] = R, Q.T @ nu[sel]
+        offset += float(np.sum((nu[sel] - Q @ z[i, :r]) ** 2))
     return T, z, offset
 
 
@@ -252,6 +271,167 @@ _P_Q_KINDS = np.array([KIND_P] * 3 + [KIND_Q] * 4)
 _IMU_KINDS = np.array([KIND_ACC] * 3 + [KIND_GYRO] * 3)
 
 
+def bracelet_table(bracelet: dict[str, dict[str, np.ndarray]], units: tuple[str, ...]) -> np.ndarray:
+    """``(units, roles, 7)``: each side marker's calibrated pose (r_c, q_c) in its central frame
+    (zeros for the central role and for missing markers), for :func:`marker_blocks`."""
+    ref = np.zeros((len(units), len(MARKER_ROLES), 7))
+    for ui, unit in enumerate(units):
+        for ri, role in enumerate(MARKER_ROLES):
+            if ri and role in bracelet.get(unit, {}):
+                ref[ui, ri] = bracelet[unit][role]
+    return ref
+
+
+@dataclass
+class MarkerBlocks:
+    """The 7 rows of each marker of a :class:`MarkerSet`, in its order.
+
+    ``innovation`` and ``variance`` are (k, 7), ``A`` (k, 7, 6) the rows' Jacobian w.r.t.
+    the unit's LOCAL twist [v; ω] (None without Jacobians), ``central`` marks the p/q
+    rows (the others are c2).
+    """
+
+    innovation: np.ndarray
+    variance: np.ndarray
+    A: np.ndarray | None
+    central: np.ndarray
+
+
+def marker_blocks(
+    ms: MarkerSet,
+    kin: UnitArrays,
+    ref_table: np.ndarray,
+    variances: RowVariances,
+    squared: bool,
+    jacobians: bool,
+) -> MarkerBlocks:
+    """The rows of every marker at once (Eq. 3: p and q of central markers, c2 of side ones)."""
+    u = ms.unit
+    Rs, ps, quats = kin.R[u], kin.p[u], kin.quat[u]
+    ref = ref_table[u, ms.role]
+    position, quaternion = ms.position, ms.quaternion
+    central = ms.role == 0
+    alt = np.isfinite(ms.alt_quaternion[:, 0])
+    if alt.any():
+        # The pose solution (primary or IPPE alternative) closest in orientation to the prediction.
+        side_pred = np.einsum("kij,kj->ki", _quat_left_rows(quats), ref[:, 3:])
+        predicted = np.where(central[:, None], quats, side_pred)
+        use = alt & (np.abs(np.sum(ms.alt_quaternion * predicted, 1)) > np.abs(np.sum(quaternion * predicted, 1)))
+        position = np.where(use[:, None], ms.alt_position, position)
+        quaternion = np.where(use[:, None], ms.alt_quaternion, quaternion)
+    k = len(ms)
+    innov = np.empty((k, 7))
+    var = np.empty((k, 7))
+    A = np.zeros((k, 7, 6)) if jacobians else None
+    held = ms.held
+    c = np.flatnonzero(central)
+    if c.size:
+        # p = FK(θ): d p_world = R · J_v,local dθ;  q = f(R): q(θ + dθ) = q ⊗ [1, ½ J_ω dθ].
+        qc, kq = quaternion[c], quats[c]
+        innov[c, :3] = position[c] - ps[c]
+        innov[c, 3:] = qc * np.where(np.sum(qc * kq, 1) < 0.0, -1.0, 1.0)[:, None] - kq
+        var[c, :3] = np.where(held[c], variances.occluded, variances.p)[:, None]
+        var[c, 3:] = np.where(held[c], variances.occluded, variances.q)[:, None]
+        if jacobians:
+            # w.r.t. the LOCAL twist [v; ω]: d p = R v,  d q = ½ L(q)[:, 1:] ω.
+            block = np.zeros((c.size, 7, 6))
+            block[:, :3, :3] = Rs[c]
+            block[:, 3:, 3:] = 0.5 * _quat_left_rows(kq)[:, :, 1:]
+            A[c] = block
+    s = np.flatnonzero(~central)
+    if s.size:
+        # c2 (PAPER.md reading): the side marker in the predicted central frame.
+        r_rel = np.einsum("ki,kij->kj", position[s] - ps[s], Rs[s])
+        kq = quats[s] * np.array([1.0, -1.0, -1.0, -1.0])
+        q_rel = np.einsum("kij,kj->ki", _quat_left_rows(kq), quaternion[s])
+        ref_s = ref[s]
+        q_rel *= np.where(np.sum(q_rel * ref_s[:, 3:], 1) < 0.0, -1.0, 1.0)[:, None]
+        d = np.hstack([r_rel, q_rel]) - ref_s
+        innov[s] = -(d**2) if squared else -d
+        var[s] = np.where(held[s], variances.occluded, variances.c2)[:, None]
+        if jacobians:
+            # R_v → R_v Exp(δ) and p_v → p_v + R_v v for the LOCAL twist [v; δ]:
+            # d r = [r]× δ − v;  q_rel → [1, −δ/2] ⊗ q_rel:  d q = −½ R(q_rel)[:, 1:] δ.
+            Hc = np.zeros((s.size, 7, 6))
+            x, y, z = r_rel[:, 0], r_rel[:, 1], r_rel[:, 2]
+            Hc[:, 0, 0] = Hc[:, 1, 1] = Hc[:, 2, 2] = -1.0
+            Hc[:, 0, 4], Hc[:, 0, 5] = -z, y
+            Hc[:, 1, 3], Hc[:, 1, 5] = z, -x
+            Hc[:, 2, 3], Hc[:, 2, 4] = -y, x
+            Hc[:, 3:, 3:] = -0.5 * _quat_right_vector_part(q_rel)
+            if squared:
+                Hc *= 2.0 * d[:, :, None]
+            A[s] = Hc
+    return MarkerBlocks(innov, var, A, central)
+
+
+@dataclass
+class ImuRows:
+    """The a and Ω rows of a step's IMU samples (6 per sample: a then Ω), Jacobian w.r.t. (q, q̇, q̈, b_a)."""
+
+    innovation: np.ndarray
+    variance: np.ndarray
+    H: np.ndarray | None
+    unit: np.ndarray
+
+
+def imu_rows(
+    kin: UnitArrays,
+    unit: np.ndarray,
+    acc: np.ndarray,
+    gyro: np.ndarray,
+    bias: np.ndarray,
+    variances: RowVariances,
+    jacobians: bool,
+) -> ImuRows:
+    """Rows of IMU samples ``(unit[i], acc[i], gyro[i])`` (Eq. 1: a = … + b_a, Ω = Rᵀ J_R θ̇)."""
+    n = unit.size
+    if not n:
+        return ImuRows(np.zeros(0), np.zeros(0), np.zeros((0, N_JOINT_STATE)) if jacobians else None, np.zeros(0, int))
+    innov = np.empty((n, 6))
+    innov[:, :3] = acc - kin.acc[unit] - bias.reshape(-1, 3)[unit]
+    innov[:, 3:] = gyro - kin.gyro[unit]
+    var = np.empty((n, 6))
+    var[:, :3], var[:, 3:] = variances.acc, variances.gyro
+    H = None
+    if jacobians:
+        H = np.zeros((n, 6, N_JOINT_STATE))
+        H[:, :, : 3 * N_DOF] = kin.imu_jacobian[unit]
+        H[np.arange(n)[:, None], np.arange(3)[None, :], 3 * N_DOF + 3 * unit[:, None] + np.arange(3)] = 1.0
+        H = H.reshape(6 * n, N_JOINT_STATE)
+    return ImuRows(innov.ravel(), var.ravel(), H, np.repeat(unit, 6))
+
+
+def _imu_arrays(imu: list[tuple[str, np.ndarray, np.ndarray]], units: tuple[str, ...]):
+    if not imu:
+        return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3))
+    return (
+        np.array([units.index(s[0]) for s in imu]),
+        np.array([s[1] for s in imu], dtype=float),
+        np.array([s[2] for s in imu], dtype=float),
+    )
+
+
+def _constraint_rows(
+    q: np.ndarray, with_c1: bool, variances: RowVariances, squared: bool, knee_limit: tuple[float, float] | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """c1 rows of joints 7..18 (when ``with_c1``) and the active knee-limit rows:
+    innovation, variance, kind and their Jacobian w.r.t. q (m × 18)."""
+    knee = [] if knee_limit is None else [j for j in KNEE_INDICES if q[j] > knee_limit[0]]
+    n1 = LEG_INDICES.size if with_c1 else 0
+    m = n1 + len(knee)
+    innov, var, kind, Hq = np.empty(m), np.empty(m), np.empty(m, int), np.zeros((m, N_DOF))
+    if with_c1:
+        d = q[LEG_INDICES] - THETA_M[LEG_INDICES]
+        innov[:n1] = -(d**2) if squared else -d
+        var[:n1], kind[:n1] = variances.theta_legs, KIND_C1
+        Hq[np.arange(n1), LEG_INDICES] = 2.0 * d if squared else 1.0
+    for r, j in enumerate(knee, start=n1):
+        limit, v = knee_limit
+        innov[r], var[r], kind[r], Hq[r, j] = limit - q[j], v, KIND_KNEE, 1.0
+    return innov, var, kind, Hq
+
+
 def build_rows(
     predictor: KinematicPredictor,
     q: np.ndarray,
@@ -268,7 +448,7 @@ def build_rows(
     knee_limit: tuple[float, float] | None = None,
     jacobians: bool = True,
 ) -> Rows:
-    """Measurement rows of Eq. 3 for one step.
+    """Measurement rows of Eq. 3 for one step, every row (the gated and literal updates use them).
 
     Parameters
     ----------
@@ -277,7 +457,7 @@ def build_rows(
         the unit's c2 rows (7 per marker).  PAPER.md's reading of c2: the side marker's
         measured pose expressed in the FK-predicted central frame,
         ``r_l^v(θ) = R_v(θ)ᵀ (r_l,measured − p_v(θ))``, against its calibrated value.
-        Rows come in the markers' order, 7 per marker.
+        Central markers' rows come first, then the side markers', each by unit, 7 per marker.
     imu : list of (unit, acc, gyro)
         One IMU sample per entry: a (3 rows, with the unit's b_a) and Ω (3 rows).
     with_c1 : bool
@@ -292,135 +472,96 @@ def build_rows(
     ms = markers if isinstance(markers, MarkerSet) else MarkerSet.from_measurements(markers, units)
     if len(ms) > 1:  # central markers first, then side markers (each by unit): two blocks of rows
         ms = ms.select(np.lexsort((ms.unit, ms.role > 0)))
-    marker_units = np.unique(ms.unit)
-    imu_units = sorted({s[0] for s in imu}, key=units.index)
-    poses, imus = predictor.evaluate(q, v, a, [units[i] for i in marker_units], imu_units, jacobians=jacobians)
-    knee = [] if knee_limit is None else [j for j in KNEE_INDICES if q[j] > knee_limit[0]]
+    imu_unit, acc, gyro = _imu_arrays(imu, units)
+    kin = predictor.evaluate_units(q, v, a, imu=bool(imu), jacobians=jacobians)
     n_mk = len(ms)
-    m = 7 * n_mk + 6 * len(imu) + (LEG_INDICES.size if with_c1 else 0) + len(knee)
-    J_local = np.zeros((len(units), 6, N_DOF))
+    mk = marker_blocks(ms, kin, bracelet_table(bracelet, units), variances, constraint_form == "squared", jacobians)
+    im = imu_rows(kin, imu_unit, acc, gyro, bias, variances, jacobians)
+    c_innov, c_var, c_kind, c_Hq = _constraint_rows(q, with_c1, variances, constraint_form == "squared", knee_limit)
+    kinds = np.where(mk.central[:, None], _P_Q_KINDS, KIND_C2)
+    H = np.zeros((7 * n_mk + im.innovation.size + c_innov.size, N_JOINT_STATE))
+    r = 7 * n_mk + im.innovation.size
     if jacobians:
-        for unit, k in poses.items():
-            J_local[units.index(unit)] = k.J_local
-    out = Rows(np.empty(m), np.empty(m), np.empty(m, int), np.empty(m, int), np.full(m, -1), np.zeros(m, bool),
-               np.zeros((m, 6)), np.zeros((m, N_JOINT_STATE)), J_local)  # fmt: skip
-    squared = constraint_form == "squared"
-    if n_mk:
-        _marker_rows(out, ms, [poses.get(u) for u in units], [bracelet.get(u, {}) for u in units], variances,
-                     squared, jacobians)  # fmt: skip
-        out.unit[: 7 * n_mk] = np.repeat(ms.unit, 7)
-        out.group[: 7 * n_mk] = np.repeat(np.arange(n_mk), 7)
-        out.held[: 7 * n_mk] = np.repeat(ms.held, 7)
-    r = 7 * n_mk
-    for unit, acc, gyro in imu:
-        pred, ui = imus[unit], units.index(unit)
-        rows = slice(r, r + 6)
-        out.innovation[r : r + 3] = acc - pred.acc - bias[3 * ui : 3 * ui + 3]
-        out.innovation[r + 3 : r + 6] = gyro - pred.gyro
-        out.variance[r : r + 3], out.variance[r + 3 : r + 6] = variances.acc, variances.gyro
-        out.kind[rows], out.unit[rows] = _IMU_KINDS, ui
-        if jacobians:
-            H = out.H_other
-            H[r : r + 3, :N_DOF], H[r : r + 3, N_DOF : 2 * N_DOF] = pred.acc_dq, pred.acc_dv
-            H[r : r + 3, 2 * N_DOF : 3 * N_DOF] = pred.acc_da
-            H[r : r + 3, 3 * N_DOF + 3 * ui : 3 * N_DOF + 3 * ui + 3] = np.eye(3)
-            H[r + 3 : r + 6, :N_DOF], H[r + 3 : r + 6, N_DOF : 2 * N_DOF] = pred.gyro_dq, pred.gyro_dv
-        r += 6
-    if with_c1:
-        d = q[LEG_INDICES] - THETA_M[LEG_INDICES]
-        rows = slice(r, r + LEG_INDICES.size)
-        out.innovation[rows] = -(d**2) if squared else -d
-        out.variance[rows], out.kind[rows], out.unit[rows] = variances.theta_legs, KIND_C1, -1
-        out.H_other[r + np.arange(LEG_INDICES.size), LEG_INDICES] = 2.0 * d if squared else 1.0
-        r += LEG_INDICES.size
-    for j in knee:
-        limit, var = knee_limit
-        out.innovation[r], out.variance[r], out.kind[r], out.unit[r] = limit - q[j], var, KIND_KNEE, -1
-        out.H_other[r, j] = 1.0
-        r += 1
-    return out
+        H[7 * n_mk : r] = im.H
+        H[r:, :N_DOF] = c_Hq
+    J_local = kin.J_local if jacobians else np.zeros((len(units), 6, N_DOF))
+    return Rows(
+        np.concatenate([mk.innovation.ravel(), im.innovation, c_innov]),
+        np.concatenate([mk.variance.ravel(), im.variance, c_var]),
+        np.concatenate([kinds.ravel(), np.tile(_IMU_KINDS, imu_unit.size), c_kind]),
+        np.concatenate([np.repeat(ms.unit, 7), im.unit, np.full(c_innov.size, -1)]),
+        np.concatenate([np.repeat(np.arange(n_mk), 7), np.full(H.shape[0] - 7 * n_mk, -1)]),
+        np.concatenate([np.repeat(ms.held, 7), np.zeros(H.shape[0] - 7 * n_mk, bool)]),
+        np.concatenate(
+            [mk.A.reshape(-1, 6) if jacobians else np.zeros((7 * n_mk, 6)), np.zeros((H.shape[0] - 7 * n_mk, 6))]
+        ),
+        H,
+        J_local,
+    )
 
 
-def _marker_rows(
-    out: Rows,
-    ms: MarkerSet,
-    poses: list[UnitKinematics | None],
-    bracelet: list[dict[str, np.ndarray]],
+@dataclass
+class StepRows:
+    """What one filter step updates with: the compressed rows and the prior innovations' sums by kind."""
+
+    rows: Rows
+    kind_sum_squares: np.ndarray  # (len(KIND_NAMES),): Σ ν² of the original rows, per kind
+    kind_counts: np.ndarray
+
+
+def step_rows(
+    predictor: KinematicPredictor,
+    q: np.ndarray,
+    v: np.ndarray,
+    a: np.ndarray,
+    bias: np.ndarray,
+    *,
+    markers: MarkerSet,
+    imu_unit: np.ndarray,
+    imu_acc: np.ndarray,
+    imu_gyro: np.ndarray,
+    with_c1: bool,
     variances: RowVariances,
+    ref_table: np.ndarray,
     squared: bool,
-    jacobians: bool,
-) -> None:
-    """Fill the 7 rows of every marker (central markers first, as ``ms`` is sorted), all
-    markers at once: each row gathers its unit's FK pose."""
-    seen = [k for k in poses if k is not None]
-    i = np.cumsum([k is not None for k in poses]) - 1  # unit index → row of the stacked poses
-    u = i[ms.unit]
-    Rs = np.stack([k.R for k in seen])[u]
-    ps = np.stack([k.p for k in seen])[u]
-    quats = np.stack([k.quat for k in seen])[u]
-    ref = np.zeros((len(poses), len(MARKER_ROLES), 7))  # the side markers' calibrated pose in the central frame
-    for ui, roles in enumerate(bracelet):
-        for ri, role in enumerate(MARKER_ROLES[1:], start=1):
-            if role in roles:
-                ref[ui, ri] = roles[role]
-    ref = ref[ms.unit, ms.role]
-    position, quaternion = ms.position, ms.quaternion
-    central = ms.role == 0
-    alt = np.isfinite(ms.alt_quaternion[:, 0])
-    if alt.any():
-        # The pose solution (primary or IPPE alternative) closest in orientation to the prediction.
-        side_pred = np.einsum("kij,kj->ki", _quat_left_rows(quats), ref[:, 3:])
-        predicted = np.where(central[:, None], quats, side_pred)
-        use = alt & (np.abs(np.sum(ms.alt_quaternion * predicted, 1)) > np.abs(np.sum(quaternion * predicted, 1)))
-        position = np.where(use[:, None], ms.alt_position, position)
-        quaternion = np.where(use[:, None], ms.alt_quaternion, quaternion)
-    held = ms.held
+    knee_limit: tuple[float, float] | None,
+) -> StepRows:
+    """The rows of :func:`build_rows`, with each unit's marker rows already compressed
+    (:func:`compress_marker_rows`): the same update, built without the ~100 marker rows."""
+    kin = predictor.evaluate_units(q, v, a, imu=bool(imu_unit.size), jacobians=True)
+    mk = marker_blocks(markers, kin, ref_table, variances, squared, True)
+    im = imu_rows(kin, imu_unit, imu_acc, imu_gyro, bias, variances, True)
+    c_innov, c_var, c_kind, c_Hq = _constraint_rows(q, with_c1, variances, squared, knee_limit)
+    sq = mk.innovation**2
+    central = mk.central
+    sums = np.zeros(len(KIND_NAMES))
+    counts = np.zeros(len(KIND_NAMES))
     n_c = int(np.count_nonzero(central))
-    if n_c:
-        c = slice(0, 7 * n_c)
-        # p = FK(θ): d p_world = R · J_v,local dθ;  q = f(R): q(θ + dθ) = q ⊗ [1, ½ J_ω dθ].
-        qc, kq = quaternion[:n_c], quats[:n_c]
-        innov = np.empty((n_c, 7))
-        innov[:, :3] = position[:n_c] - ps[:n_c]
-        innov[:, 3:] = qc * np.where(np.sum(qc * kq, 1) < 0.0, -1.0, 1.0)[:, None] - kq
-        out.innovation[c] = innov.ravel()
-        var = np.empty((n_c, 7))
-        var[:, :3] = np.where(held[:n_c], variances.occluded, variances.p)[:, None]
-        var[:, 3:] = np.where(held[:n_c], variances.occluded, variances.q)[:, None]
-        out.variance[c] = var.ravel()
-        out.kind[c] = np.tile(_P_Q_KINDS, n_c)
-        if jacobians:
-            # w.r.t. the LOCAL twist [v; ω]: d p = R v,  d q = ½ L(q)[:, 1:] ω.
-            block = np.zeros((n_c, 7, 6))
-            block[:, :3, :3] = Rs[:n_c]
-            block[:, 3:, 3:] = 0.5 * _quat_left_rows(kq)[:, :, 1:]
-            out.A[c] = block.reshape(-1, 6)
-    n_s = len(ms) - n_c
-    if n_s:
-        c = slice(7 * n_c, 7 * len(ms))
-        # c2 (PAPER.md reading): the side marker in the predicted central frame.
-        r_rel = np.einsum("ki,kij->kj", position[n_c:] - ps[n_c:], Rs[n_c:])
-        kq = quats[n_c:] * np.array([1.0, -1.0, -1.0, -1.0])
-        q_rel = np.einsum("kij,kj->ki", _quat_left_rows(kq), quaternion[n_c:])
-        ref_s = ref[n_c:]
-        q_rel *= np.where(np.sum(q_rel * ref_s[:, 3:], 1) < 0.0, -1.0, 1.0)[:, None]
-        d = np.hstack([r_rel, q_rel]) - ref_s
-        out.innovation[c] = (-(d**2) if squared else -d).ravel()
-        out.variance[c] = np.repeat(np.where(held[n_c:], variances.occluded, variances.c2), 7)
-        out.kind[c] = KIND_C2
-        if jacobians:
-            # R_v → R_v Exp(δ) and p_v → p_v + R_v v for the LOCAL twist [v; δ]:
-            # d r = [r]× δ − v;  q_rel → [1, −δ/2] ⊗ q_rel:  d q = −½ R(q_rel)[:, 1:] δ.
-            Hc = np.zeros((n_s, 7, 6))
-            x, y, z = r_rel[:, 0], r_rel[:, 1], r_rel[:, 2]
-            Hc[:, 0, 0] = Hc[:, 1, 1] = Hc[:, 2, 2] = -1.0
-            Hc[:, 0, 4], Hc[:, 0, 5] = -z, y
-            Hc[:, 1, 3], Hc[:, 1, 5] = z, -x
-            Hc[:, 2, 3], Hc[:, 2, 4] = -y, x
-            Hc[:, 3:, 3:] = -0.5 * _quat_right_vector_part(q_rel)
-            if squared:
-                Hc *= 2.0 * d[:, :, None]
-            out.A[c] = Hc.reshape(-1, 6)
+    sums[KIND_P], sums[KIND_Q] = sq[central, :3].sum(), sq[central, 3:].sum()
+    sums[KIND_C2] = sq[~central].sum()
+    counts[KIND_P], counts[KIND_Q], counts[KIND_C2] = 3 * n_c, 4 * n_c, 7 * (central.size - n_c)
+    n_imu = imu_unit.size
+    isq = (im.innovation**2).reshape(-1, 6)
+    sums[KIND_ACC], sums[KIND_GYRO] = isq[:, :3].sum(), isq[:, 3:].sum()
+    counts[KIND_ACC] = counts[KIND_GYRO] = 3 * n_imu
+    np.add.at(sums, c_kind, c_innov**2)
+    np.add.at(counts, c_kind, 1)
+    m_other = im.innovation.size + c_innov.size
+    H_other = np.zeros((m_other, N_JOINT_STATE))
+    H_other[: im.innovation.size] = im.H
+    H_other[im.innovation.size :, :N_DOF] = c_Hq
+    n_rows = 7 * len(markers) + m_other
+    kind = np.concatenate([np.tile(_IMU_KINDS, n_imu), c_kind])
+    if len(markers):
+        H_m, z, units, offset = _compress(mk.A.reshape(-1, 6), mk.innovation.ravel(), mk.variance.ravel(),
+                                          np.repeat(markers.unit, 7), kin.J_local)  # fmt: skip
+    else:
+        H_m, z, units, offset = np.zeros((0, N_DOF)), np.zeros(0), np.zeros(0, int), 0.0
+    rows = _compressed(
+        H_m, z, units, H_other, np.concatenate([im.innovation, c_innov]), np.concatenate([im.variance, c_var]),
+        kind, np.concatenate([im.unit, np.full(c_innov.size, -1)]), kin.J_local, n_rows, offset,
+    )  # fmt: skip
+    return StepRows(rows, sums, counts)
 
 
 def _quat_left_rows(q: np.ndarray) -> np.ndarray:

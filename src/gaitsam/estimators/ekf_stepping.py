@@ -33,8 +33,10 @@ from gaitsam.estimators.ekf_rows import (
     KinematicPredictor,
     MarkerSet,
     Rows,
+    bracelet_table,
     build_rows,
     compress_marker_rows,
+    step_rows,
 )
 from gaitsam.model import LowerLimbModel
 from gaitsam.trajectory import Trajectory
@@ -94,6 +96,7 @@ class EkfRun:
         self._side_T_unit = {
             (u, role): np.linalg.inv(subject.units[u].unit_T_marker(role)) for u in self.units for role in MARKER_ROLES
         }
+        self._ref_table = bracelet_table(self.bracelet, self.units)
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self.t: float | None = None
@@ -112,6 +115,17 @@ class EkfRun:
         self.residuals: dict[str, list] = {}
 
     # ------------------------------------------------------------------ helpers
+    def _imu_arrays(self, samples: list) -> dict[str, np.ndarray]:
+        """The step's IMU samples of the model's units as arrays (unit index, acc, gyro)."""
+        samples = [s for s in samples if s.unit in self._unit_index]
+        if not samples:
+            return {"imu_unit": np.zeros(0, int), "imu_acc": np.zeros((0, 3)), "imu_gyro": np.zeros((0, 3))}
+        return {
+            "imu_unit": np.array([self._unit_index[s.unit] for s in samples]),
+            "imu_acc": np.array([s.acc for s in samples], dtype=float),
+            "imu_gyro": np.array([s.gyro for s in samples], dtype=float),
+        }
+
     def _measurements_of(self, frames: list) -> MarkerSet:
         """The frames' observations of the model's units as one :class:`MarkerSet`, in frame order."""
         sets = []
@@ -197,29 +211,31 @@ class EkfRun:
         with_c1 = bool(frames) and (self._last_c1_t is None or t > self._last_c1_t)
         if with_c1:
             self._last_c1_t = t
-        imu = [(s.unit, s.acc, s.gyro) for s in imu_samples if s.unit in self.units]
         q, v, a, b = self.process.joint_state(self.x, self.t)
-        rows = build_rows(
-            self.predictor,
-            q,
-            v,
-            a,
-            b,
-            markers=markers,
-            imu=imu,
-            with_c1=with_c1,
-            variances=self.variances,
-            bracelet=self.bracelet,
-            constraint_form=cfg.constraint_form,
-            knee_limit=self.knee_limit,
-        )
         nis, dof = float("nan"), 0
-        counts = np.bincount(rows.kind, minlength=len(KIND_NAMES))
-        sums = np.bincount(rows.kind, weights=rows.innovation**2, minlength=len(KIND_NAMES))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            self.log.innovation_rms.append(np.sqrt(sums / counts))
-        if len(rows) and self.gate is not None:
-            rows = self._gated(rows)
+        if self.gate is None and cfg.update_form != "literal":
+            # The default path: marker rows compressed as they are built.
+            step = step_rows(
+                self.predictor, q, v, a, b, markers=markers, **self._imu_arrays(imu_samples), with_c1=with_c1,
+                variances=self.variances, ref_table=self._ref_table, squared=cfg.constraint_form == "squared",
+                knee_limit=self.knee_limit,
+            )  # fmt: skip
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self.log.innovation_rms.append(np.sqrt(step.kind_sum_squares / step.kind_counts))
+            rows = step.rows
+        else:
+            rows = build_rows(
+                self.predictor, q, v, a, b, markers=markers,
+                imu=[(s.unit, s.acc, s.gyro) for s in imu_samples if s.unit in self._unit_index], with_c1=with_c1,
+                variances=self.variances, bracelet=self.bracelet, constraint_form=cfg.constraint_form,
+                knee_limit=self.knee_limit,
+            )  # fmt: skip
+            counts = np.bincount(rows.kind, minlength=len(KIND_NAMES))
+            sums = np.bincount(rows.kind, weights=rows.innovation**2, minlength=len(KIND_NAMES))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self.log.innovation_rms.append(np.sqrt(sums / counts))
+            if len(rows) and self.gate is not None:
+                rows = self._gated(rows)
         if len(rows) and cfg.update_form == "literal":
             H = self.process.state_jacobian(rows, self.x, self.t)
             res = kalman_update_literal(self.x, self.P, H, rows.innovation, rows.variance)
@@ -238,7 +254,7 @@ class EkfRun:
         self.log.dof.append(dof)
         self.log.camera.append(bool(frames))
         if cfg.track_residuals:
-            self._track(markers, imu)
+            self._track(markers, [(s.unit, s.acc, s.gyro) for s in imu_samples if s.unit in self._unit_index])
         self.log.seconds.append(time.perf_counter() - wall)
         if frames:
             self._output()
