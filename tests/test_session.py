@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from hypothesis import strategies as st
 
 from gaitsam import session_files
 from gaitsam.conventions import MARKER_ROLES, UNIT_NAMES, matrix_to_quat
-from gaitsam.io.tables import CsvTable, format_floats
+from gaitsam.io.tables import format_floats, read_csv, write_csv
 from gaitsam.session import (
     CameraFrame,
     ImuSample,
@@ -534,11 +535,13 @@ def test_bad_session_toml(saved: Path) -> None:
 @given(st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=1, max_size=30))
 def test_csv_float_text_reads_back_bit_identical(values: list[float]) -> None:
     # The session CSVs print floats with Python's shortest round-trip repr.
+    # Read as text or as numbers while reading (number_columns), the same values come back.
     x = np.array(values)
-    text = format_floats(x)
-    table = CsvTable(Path("x.csv"), ["v"], [[s] for s in text], np.arange(2, len(text) + 2))
-    problems: list[str] = []
-    back = table.float_column("v", required=True, problems=problems)
-    assert problems == []
-    np.testing.assert_array_equal(back, x)
-    assert (np.signbit(back) == np.signbit(x)).all()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_csv(Path(tmp) / "x.csv", ["v"], [format_floats(x)])
+        for number_columns in ((), ("v",)):
+            problems: list[str] = []
+            back = read_csv(path, number_columns=number_columns).float_column("v", required=True, problems=problems)
+            assert problems == []
+            np.testing.assert_array_equal(back, x)
+            assert (np.signbit(back) == np.signbit(x)).all()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import tomllib
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -207,9 +208,14 @@ def replaceable_session(folder: Path) -> str | None:
 
 
 # ============================================================================ reading
-def _read_table(path: Path, columns: tuple[str, ...], problems: list[str]) -> CsvTable | None:
+def _read_table(
+    path: Path, columns: tuple[str, ...], problems: list[str], text: tuple[str, ...] = ()
+) -> CsvTable | None:
+    """The table at ``path`` with every column of ``columns`` (read as numbers unless in
+    ``text``: a long session's streams cost the memory of their numbers), or None with
+    the problems recorded."""
     try:
-        table = read_csv(path)
+        table = read_csv(path, number_columns=[c for c in columns if c not in text])
     except FileNotFoundError:
         problems.append(f"{path}: file not found; it is listed (or expected) in {SESSION_FILE} [streams]")
         return None
@@ -242,27 +248,35 @@ def _read_imu(path: Path, problems: list[str]) -> tuple[ImuStream, np.ndarray] |
 
 
 def _read_markers(path: Path, problems: list[str]) -> tuple[MarkerObservations, np.ndarray] | None:
-    table = _read_table(path, MARKER_COLUMNS, problems)
+    table = _read_table(path, MARKER_COLUMNS, problems, text=("camera", "unit", "role"))
     if table is None:
         return None
-    f = {c: table.float_column(c, required=False, problems=problems) for c in _MARKER_REQUIRED_FLOATS}
-    g = {c: table.float_column(c, required=False, problems=problems) for c in _MARKER_OPTIONAL_FLOATS}
+    cols = {c: table.float_column(c, required=False, problems=problems) for c in _MARKER_REQUIRED_FLOATS}
+    cols.update({c: table.float_column(c, required=False, problems=problems) for c in _MARKER_OPTIONAL_FLOATS})
+    frame, marker_id = table.int_column("frame", problems), table.int_column("marker_id", problems)
+    camera, unit, role = (table.text_column(c) for c in ("camera", "unit", "role"))
+    lines = table.lines
+    del table  # its columns are in cols: each is freed once stacked below (a long session's markers are large)
+
+    def stack(*names: str) -> np.ndarray:
+        return np.column_stack([cols.pop(c) for c in names])
+
     obs = MarkerObservations(
-        t=f["t"],
-        frame=table.int_column("frame", problems),
-        camera=table.text_column("camera"),
-        unit=table.text_column("unit"),
-        role=table.text_column("role"),
-        marker_id=table.int_column("marker_id", problems),
-        position=np.column_stack([f["px"], f["py"], f["pz"]]),
-        quaternion=np.column_stack([f["qw"], f["qx"], f["qy"], f["qz"]]),
-        reproj_error=g["reproj_error"],
-        alt_position=np.column_stack([g["alt_px"], g["alt_py"], g["alt_pz"]]),
-        alt_quaternion=np.column_stack([g["alt_qw"], g["alt_qx"], g["alt_qy"], g["alt_qz"]]),
-        alt_reproj_error=g["alt_reproj_error"],
-        corners=np.column_stack([g[f"c{k}{a}"] for k in range(4) for a in "xy"]).reshape(-1, 4, 2),
+        t=cols.pop("t"),
+        frame=frame,
+        camera=camera,
+        unit=unit,
+        role=role,
+        marker_id=marker_id,
+        position=stack("px", "py", "pz"),
+        quaternion=stack("qw", "qx", "qy", "qz"),
+        reproj_error=cols.pop("reproj_error"),
+        alt_position=stack("alt_px", "alt_py", "alt_pz"),
+        alt_quaternion=stack("alt_qw", "alt_qx", "alt_qy", "alt_qz"),
+        alt_reproj_error=cols.pop("alt_reproj_error"),
+        corners=stack(*(f"c{k}{a}" for k in range(4) for a in "xy")).reshape(-1, 4, 2),
     )
-    return obs, table.lines
+    return obs, lines
 
 
 def _pose_from_toml(value, where: str, problems: list[str], file: str = SESSION_FILE) -> np.ndarray | None:
@@ -415,15 +429,55 @@ def _read_truth(files: dict[str, Path], problems: list[str], truth_type: type):
             subject = Subject.load(regular_file(files["truth/subject"], what="true subject file"))
         except (SubjectError, InputFileError, FileNotFoundError) as e:
             problems.append(_subject_problem(files["truth/subject"], e))
-    sensors: dict[str, np.ndarray] = {}
+    sensors: Mapping[str, np.ndarray] = {}
     if "truth/sensors" in files:
         path = files["truth/sensors"]
         try:
-            with np.load(regular_file(path, what="sensor truth"), allow_pickle=False) as npz:
-                sensors = {k: npz[k] for k in npz.files}
+            sensors = SensorTruthFile(path)
         except (OSError, ValueError, EOFError) as e:
             problems.append(f"{path}: cannot read the sensor truth ({e}); it must be a numpy .npz")
     return truth_type(t=t, q=q, subject=subject, sensors=sensors)
+
+
+class SensorTruthFile(Mapping):
+    """The arrays of ``truth/sensors.npz``, each read from the file when first used.
+
+    A 10-minute simulation records about 140 MB of sensor truth (poses, IMU signals and
+    their noise per sample) that an estimation never reads: only its small entries
+    (clock offset, drift, belt speed...) are kept from the start.  Every array is read
+    once at load, so that a damaged file is a problem of the load, not of a later use.
+    """
+
+    KEEP_BYTES = 1 << 16
+    """Arrays up to this size are kept in memory from the load."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._arrays: dict[str, np.ndarray | None] = {}
+        with np.load(regular_file(path, what="sensor truth"), allow_pickle=False) as npz:
+            for key in npz.files:
+                value = npz[key]
+                self._arrays[key] = value if value.nbytes <= self.KEEP_BYTES else None
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        value = self._arrays[key]
+        if value is None:
+            try:
+                with np.load(regular_file(self.path, what="sensor truth"), allow_pickle=False) as npz:
+                    value = npz[key]
+            except (OSError, ValueError, EOFError, KeyError) as e:
+                raise InputFileError(
+                    f"{self.path}: cannot read {key} of the sensor truth ({e}); was the file changed since the "
+                    "session was loaded?"
+                ) from None
+            self._arrays[key] = value
+        return value
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._arrays)
+
+    def __len__(self) -> int:
+        return len(self._arrays)
 
 
 # ============================================================================ writing
