@@ -67,3 +67,53 @@ def test_load_rejects_foreign_files(tmp_path):
         Trajectory.load(path)
     with pytest.raises(TrajectoryError, match="not found"):
         Trajectory.load(tmp_path / "missing.npz")
+
+
+def test_covariance_stored_as_upper_triangle_round_trips(tmp_path):
+    # The matrices come back symmetric and equal to what was saved, their uncertainty bands identical;
+    # float32 keeps the bands to 7 digits at about half the size again.
+    traj = make(n=200)
+    full = tmp_path / "full.npz"
+    np.savez_compressed(full, q_cov=traj.q_cov)
+    back = Trajectory.load(traj.save(tmp_path / "trajectory.npz"))
+    np.testing.assert_array_equal(back.q_cov, traj.q_cov)
+    np.testing.assert_array_equal(back.q_std(), traj.q_std())
+    small = Trajectory.load(traj.save(tmp_path / "float32.npz", covariance_dtype="float32"))
+    np.testing.assert_array_equal(small.q_cov, np.swapaxes(small.q_cov, 1, 2))
+    np.testing.assert_allclose(small.q_std(), traj.q_std(), rtol=1e-7)
+    np.testing.assert_allclose(small.q_cov, traj.q_cov, rtol=1e-6, atol=1e-6 * np.abs(traj.q_cov).max())
+    traj.q_cov, cov = None, traj.q_cov
+    rest = traj.save(tmp_path / "without.npz").stat().st_size
+    traj.q_cov = cov
+    size = {name: (tmp_path / f"{name}.npz").stat().st_size - rest for name in ("trajectory", "float32")}
+    assert size["trajectory"] < 0.9 * full.stat().st_size
+    assert size["float32"] < 0.5 * full.stat().st_size
+    with pytest.raises(ValueError, match="covariance dtype"):
+        traj.save(tmp_path / "x.npz", covariance_dtype="float16")
+
+
+def test_trajectory_with_full_covariance_matrices_still_loads(tmp_path):
+    # trajectory.npz as gaitsam wrote it before the upper triangle: the full (N, 18, 18) q_cov.
+    import json
+
+    traj = make()
+    meta = {"method": "batch", "coordinates": list(traj.coordinate_names), "diagnostics": {"iterations": 3}}
+    path = tmp_path / "trajectory.npz"
+    np.savez_compressed(
+        path, t=traj.t, q=traj.q, v=traj.v, q_cov=traj.q_cov,
+        meta_json=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+    )  # fmt: skip
+    back = Trajectory.load(path)
+    np.testing.assert_array_equal(back.q_cov, traj.q_cov)
+    assert back.method == "batch" and back.diagnostics["iterations"] == 3
+
+
+def test_damaged_upper_triangle_is_named(tmp_path):
+    traj = make()
+    path = traj.save(tmp_path / "trajectory.npz")
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["q_cov_upper"] = arrays["q_cov_upper"][:, :170]
+    np.savez_compressed(path, **arrays)
+    with pytest.raises(TrajectoryError, match=r"trajectory.npz: q_cov_upper has shape \(50, 170\)"):
+        Trajectory.load(path)

@@ -6,7 +6,10 @@ diagnostics (innovations, NIS, per-unit tracking residuals...).
 
 On disk a trajectory is one ``trajectory.npz`` (arrays, lossless) plus a JSON
 side-car for the diagnostics that are not arrays; ``.mot`` export for OpenSim
-lives in :mod:`gaitsam.io.opensim`.
+lives in :mod:`gaitsam.io.opensim`.  The per-sample covariance is stored as its upper
+triangle (171 of the 324 numbers; float64 by default, float32 on request), which is
+about half the size of the full matrices; files that hold the full matrices
+(``q_cov``, as gaitsam wrote them before) still load.
 """
 
 from __future__ import annotations
@@ -25,6 +28,36 @@ from gaitsam.io.files import regular_file
 
 class TrajectoryError(ValueError):
     """A trajectory whose arrays do not fit together; the message says which."""
+
+
+_UPPER = np.triu_indices(N_DOF)
+"""Row and column of each entry of an 18 × 18 matrix's upper triangle, row by row."""
+
+COVARIANCE_DTYPES = ("float64", "float32")
+"""How ``trajectory.npz`` may store the covariance's upper triangle."""
+
+
+def pack_covariance(q_cov: np.ndarray, dtype: str = "float64") -> np.ndarray:
+    """The upper triangles (N, 171) of symmetric covariances (N, 18, 18), row by row.
+
+    The lower triangle is the upper's mirror (the rounding asymmetry of a computed
+    covariance, about 1e-16 relative, is not kept); ``float32`` keeps 7 significant
+    digits, enough for uncertainty bands, at half the size again.
+    """
+    if dtype not in COVARIANCE_DTYPES:
+        raise ValueError(f"covariance dtype must be one of {COVARIANCE_DTYPES}, got {dtype!r}")
+    return np.ascontiguousarray(q_cov[:, _UPPER[0], _UPPER[1]], dtype=dtype)
+
+
+def unpack_covariance(packed: np.ndarray) -> np.ndarray:
+    """Symmetric covariances (N, 18, 18), float64, from their upper triangles (N, 171)."""
+    packed = np.asarray(packed)
+    if packed.ndim != 2 or packed.shape[1] != _UPPER[0].size:
+        raise TrajectoryError(f"q_cov_upper has shape {packed.shape}; expected (N, {_UPPER[0].size})")
+    q_cov = np.empty((packed.shape[0], N_DOF, N_DOF))
+    q_cov[:, _UPPER[0], _UPPER[1]] = packed
+    q_cov[:, _UPPER[1], _UPPER[0]] = packed
+    return q_cov
 
 
 @dataclass
@@ -95,13 +128,19 @@ class Trajectory:
         return np.stack([np.interp(t, self.t, self.q[:, j]) for j in range(N_DOF)], axis=1)
 
     # ------------------------------------------------------------------ files
-    def save(self, path: str | Path) -> Path:
-        """Write ``trajectory.npz`` (arrays and JSON diagnostics inside), atomically."""
+    def save(self, path: str | Path, *, covariance_dtype: str = "float64") -> Path:
+        """Write ``trajectory.npz`` (arrays and JSON diagnostics inside), atomically.
+
+        The covariance is stored as its upper triangle (``q_cov_upper``, in
+        ``covariance_dtype``: ``float64`` keeps every value, ``float32`` halves the size).
+        """
         path = Path(path)
         arrays: dict[str, np.ndarray] = {"t": self.t, "q": self.q}
-        for name in ("v", "a", "q_cov"):
+        for name in ("v", "a"):
             if getattr(self, name) is not None:
                 arrays[name] = getattr(self, name)
+        if self.q_cov is not None:
+            arrays["q_cov_upper"] = pack_covariance(self.q_cov, covariance_dtype)
         scalars = {}
         for key, value in self.diagnostics.items():
             if isinstance(value, np.ndarray):
@@ -112,7 +151,7 @@ class Trajectory:
         arrays["meta_json"] = np.frombuffer(json.dumps(meta, default=_json_default).encode(), dtype=np.uint8)
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)
-        return atomic_write_bytes(path, buf.getvalue())
+        return atomic_write_bytes(path, buf.getbuffer())  # no copy of a long trial's file
 
     @classmethod
     def load(cls, path: str | Path) -> Trajectory:
@@ -132,12 +171,18 @@ class Trajectory:
         diagnostics = dict(meta.get("diagnostics", {}))
         for key in [k for k in arrays if k.startswith("diag__")]:
             diagnostics[key[len("diag__") :]] = arrays.pop(key)
+        q_cov = arrays.get("q_cov")  # the full matrices, as files written before the upper triangle hold them
+        if "q_cov_upper" in arrays:
+            try:
+                q_cov = unpack_covariance(arrays["q_cov_upper"])
+            except TrajectoryError as e:
+                raise TrajectoryError(f"{path}: {e}") from None
         return cls(
             t=arrays["t"],
             q=arrays["q"],
             v=arrays.get("v"),
             a=arrays.get("a"),
-            q_cov=arrays.get("q_cov"),
+            q_cov=q_cov,
             method=str(meta.get("method", "")),
             diagnostics=diagnostics,
         )
