@@ -417,3 +417,18 @@ def test_bracelet_and_camera_variables_offline(ideal_session, ideal_trajectory):
     ).estimate(ideal_session)
     diff = np.rad2deg(np.abs(traj.q - ideal_trajectory.q))[:, ROTATION_INDICES]
     assert np.sqrt(np.mean(diff**2)) < 0.2
+
+
+def test_marker_rows_prepared_per_block_give_the_same_estimate(ideal_session, monkeypatch):
+    """Marker rows are prepared a block of nodes at a time (memory bounded by the window):
+    blocks of a few nodes, evicted as soon as no window holds them, change nothing."""
+    from gaitsam.estimators.problem import OfflineData
+
+    options = dict(batch__window_s=1.6, batch__window_overlap_s=0.5, batch__min_parallel_window_s=1.2, batch__workers=1)
+    monkeypatch.setattr(OfflineData, "ROWS_BLOCK_NODES", 10**9)
+    whole = BatchSmoother(config(**options)).estimate(ideal_session)
+    monkeypatch.setattr(OfflineData, "ROWS_BLOCK_NODES", 7)
+    monkeypatch.setattr(OfflineData, "KEPT_BLOCKS", 1)
+    blocks = BatchSmoother(config(**options)).estimate(ideal_session)
+    np.testing.assert_array_equal(blocks.q, whole.q)
+    np.testing.assert_array_equal(blocks.q_cov, whole.q_cov)

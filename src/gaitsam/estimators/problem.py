@@ -21,6 +21,8 @@ the stream.
 
 from __future__ import annotations
 
+import weakref
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 
 import gtsam
@@ -235,8 +237,21 @@ class OfflineData:
     Attributes
     ----------
     nodes : NodeTable
-    rows : MarkerRows
+
+    Notes
+    -----
+    The marker rows are prepared (:class:`~gaitsam.factors.marker.MarkerRows`: poses,
+    alternatives and covariances, about 2 kB a row) a block of nodes at a time, when a
+    window first asks for them, and freed with the windows that use them: a long
+    trial's memory is bounded by its windows, not by its length.
     """
+
+    ROWS_BLOCK_NODES = 512
+    """Nodes whose marker rows are prepared together."""
+
+    KEPT_BLOCKS = 4
+    """Blocks kept prepared after their last use by a window (a block stays prepared as
+    long as a window's factors hold it, whatever this number)."""
 
     def __init__(self, session, config: SmootherConfig) -> None:
         self.units, self.imu_units = session_units(session)
@@ -255,8 +270,11 @@ class OfflineData:
             stream = session.imu[u]
             for axis in range(3):
                 gyro[rows, axis] = np.interp(markers.t[rows], stream.t + offset, stream.gyro[:, axis])
-        geometry = MarkerGeometry(session.subject.units, self.units)
-        self.rows = MarkerRows(markers, geometry, config.marker.noise(), session.cameras or {}, gyro)
+        self._markers, self._gyro, self._cameras = markers, gyro, session.cameras or {}
+        self._geometry, self._noise = MarkerGeometry(session.subject.units, self.units), config.marker.noise()
+        self._recent: OrderedDict[int, MarkerRows] = OrderedDict()
+        self._blocks: weakref.WeakValueDictionary[int, MarkerRows] = weakref.WeakValueDictionary()
+        self._first_row: dict[int, int] = {}
         self._segments = {
             u: ImuSegments(session.imu[u].t + offset, session.imu[u].acc, session.imu[u].gyro, config.imu.max_gap_s)
             for u in self.imu_units
@@ -264,11 +282,36 @@ class OfflineData:
         self._params = config.imu.preintegration_params()
         self._bias = gtsam.imuBias.ConstantBias()
 
+    @property
+    def rows(self) -> MarkerRows:
+        """Every marker row of the session prepared at once (the whole trial's memory)."""
+        return self._prepare(0, len(self._markers))
+
+    def _prepare(self, r0: int, r1: int) -> MarkerRows:
+        index = slice(r0, r1)
+        return MarkerRows(self._markers.select(index), self._geometry, self._noise, self._cameras, self._gyro[index])
+
+    def _block(self, b: int) -> tuple[MarkerRows, int]:
+        """The prepared marker rows of node block ``b`` and the index of its first row."""
+        table = self._blocks.get(b)
+        if table is None:
+            rows = [r for r in self.nodes.rows[b * self.ROWS_BLOCK_NODES : (b + 1) * self.ROWS_BLOCK_NODES] if r.size]
+            r0, r1 = min(int(r.min()) for r in rows), max(int(r.max()) for r in rows) + 1
+            table = self._blocks[b] = self._prepare(r0, r1)
+            self._first_row[b] = r0
+        self._recent[b] = table
+        self._recent.move_to_end(b)
+        if len(self._recent) > self.KEPT_BLOCKS:
+            self._recent.popitem(last=False)
+        return table, self._first_row[b]
+
     def observations_at(self, k: int) -> list:
         rows = self.nodes.rows[k]
         if rows.size == 0:
             return []
-        return [(self.rows, rows, self.nodes.t[k] - self.rows.t[rows])]
+        table, r0 = self._block(k // self.ROWS_BLOCK_NODES)
+        local = rows - r0
+        return [(table, local, self.nodes.t[k] - table.t[local])]
 
     def preintegrated(self, unit: str, k: int, t0: float, t1: float):
         return self._segments[unit].preintegrate(self._params, self._bias, t0, t1)
