@@ -395,7 +395,24 @@ def load_session(folder: Path, session_type: type, truth_type: type):
     if problems:
         raise SessionError(problems)
     session.source_files = files
+    release_freed_memory()
     return session
+
+
+def release_freed_memory() -> None:
+    """Hand the memory freed by reading back to the system (glibc only; elsewhere nothing).
+
+    Reading a long session frees far more than it keeps (each block's text), and glibc
+    keeps freed pieces between live ones in the process; the batch smoother's workers,
+    forked after the load, would each count them.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _toml_number(table: dict, key: str, section: str, where: str, problems: list[str]) -> float | None:

@@ -302,15 +302,18 @@ class BatchSmoother(Estimator):
         spans = window_layout(
             nodes.t, cfg.batch.window_s, cfg.batch.window_overlap_s, workers, cfg.batch.min_parallel_window_s
         )
-        solutions, processes = solve_windows(solve_window, problem, spans, workers)
         q = np.empty((n, N_DOF))
         v = np.empty((n, N_DOF))
         q_cov = np.full((n, N_DOF, N_DOF), np.nan) if cfg.batch.compute_covariance else None
-        for sol in solutions:
+
+        def place(sol: WindowSolution) -> None:
             q[sol.keep0 : sol.keep1] = sol.q
             v[sol.keep0 : sol.keep1] = sol.v
             if q_cov is not None:
                 q_cov[sol.keep0 : sol.keep1] = sol.q_cov
+            sol.q_cov = None  # placed: not held a second time while the other windows arrive
+
+        solutions, processes = solve_windows(solve_window, problem, spans, workers, place)
         self.windows_ = [sol.diagnostics for sol in solutions]
         flips = problem.marker.flips_resolved + (sum(s.flips_resolved for s in solutions) if processes > 1 else 0)
         wall = time.perf_counter() - t_start

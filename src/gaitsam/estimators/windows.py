@@ -123,14 +123,21 @@ def _solve_forked(span: tuple[int, int, int, int]) -> WindowSolution:
         return solve(problem, *span)
 
 
-def solve_windows(solve: Callable, problem, spans: list, processes: int) -> tuple[list[WindowSolution], int]:
+def solve_windows(
+    solve: Callable, problem, spans: list, processes: int, consume: Callable[[WindowSolution], None] | None = None
+) -> tuple[list[WindowSolution], int]:
     """``solve(problem, *span)`` for every span, in ``processes`` forked workers when possible.
 
-    Returns the solutions in span order and the number of processes used.  Where
-    workers cannot be started or die (no memory to fork, a killed worker) the windows
-    are solved serially in the same layout, with a warning; an exception raised by a
-    window's solve propagates unchanged.
+    Returns the solutions in span order and the number of processes used.  ``consume``,
+    when given, is called with each solution as soon as it is solved (in the order the
+    windows finish), so that the caller can take its arrays (e.g. the covariances, by far
+    the largest) before the next window arrives rather than hold every window's at once.
+    Where workers cannot be started or die (no memory to fork, a killed worker) the
+    windows are solved serially in the same layout, with a warning (``consume`` then
+    sees those windows again); an exception raised by a window's solve propagates
+    unchanged.
     """
+    consume = consume if consume is not None else (lambda solution: None)
     processes = min(processes, len(spans)) if can_fork() else 1
     if processes > 1:
         import concurrent.futures
@@ -146,12 +153,22 @@ def solve_windows(solve: Callable, problem, spans: list, processes: int) -> tupl
         try:
             context = multiprocessing.get_context("fork")
             with concurrent.futures.ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
-                futures = {i: pool.submit(_solve_forked, spans[i]) for i in order}
-                return [futures[i].result() for i in range(len(spans))], processes
+                index = {pool.submit(_solve_forked, spans[i]): i for i in order}
+                solutions: list[WindowSolution | None] = [None] * len(spans)
+                for future in concurrent.futures.as_completed(index):
+                    i = index.pop(future)
+                    solutions[i] = future.result()
+                    del future  # the future holds the solution too
+                    consume(solutions[i])
+                return solutions, processes
         except (BrokenProcessPool, OSError) as e:
             warnings.warn(
                 f"batch smoother: worker processes failed ({e!r}); solving the windows serially", stacklevel=3
             )
         finally:
             _FORKED = None
-    return [solve(problem, *span) for span in spans], 1
+    solutions = []
+    for span in spans:
+        solutions.append(solve(problem, *span))
+        consume(solutions[-1])
+    return solutions, 1
