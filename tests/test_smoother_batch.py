@@ -419,12 +419,42 @@ def test_bracelet_and_camera_variables_offline(ideal_session, ideal_trajectory):
     assert np.sqrt(np.mean(diff**2)) < 0.2
 
 
-def test_marker_rows_prepared_per_block_give_the_same_estimate(ideal_session, monkeypatch):
+def test_marker_rows_prepared_per_block_are_the_rows_of_the_whole_trial(ideal_session, monkeypatch):
     """Marker rows are prepared a block of nodes at a time (memory bounded by the window):
-    blocks of a few nodes, evicted as soon as no window holds them, change nothing."""
+    every node sees the same prepared observations as from the whole trial's table."""
     from gaitsam.estimators.problem import OfflineData
 
-    options = dict(batch__window_s=1.6, batch__window_overlap_s=0.5, batch__min_parallel_window_s=1.2, batch__workers=1)
+    monkeypatch.setattr(OfflineData, "ROWS_BLOCK_NODES", 7)
+    monkeypatch.setattr(OfflineData, "KEPT_BLOCKS", 1)
+    data = OfflineData(ideal_session, config())
+    whole = data.rows
+    for k in range(len(data.nodes)):
+        for table, rows, dt in data.observations_at(k):
+            every = data.nodes.rows[k]
+            np.testing.assert_array_equal(table.t[rows], whole.t[every])
+            np.testing.assert_array_equal(dt, data.nodes.t[k] - whole.t[every])
+            for name in (
+                "usable",
+                "unit",
+                "pose",
+                "alt",
+                "cov",
+                "cov_alt",
+                "info",
+                "imu",
+                "imu_alt",
+                "cov_imu",
+                "gyro",
+            ):
+                np.testing.assert_array_equal(getattr(table, name)[rows], getattr(whole, name)[every], err_msg=name)
+
+
+@pytest.mark.slow
+def test_marker_rows_prepared_per_block_give_the_same_estimate(ideal_session, monkeypatch):
+    """Blocks of a few nodes, evicted as soon as no window holds them, change no estimate."""
+    from gaitsam.estimators.problem import OfflineData
+
+    options = dict(batch__workers=1, batch__max_iterations=4)
     monkeypatch.setattr(OfflineData, "ROWS_BLOCK_NODES", 10**9)
     whole = BatchSmoother(config(**options)).estimate(ideal_session)
     monkeypatch.setattr(OfflineData, "ROWS_BLOCK_NODES", 7)
