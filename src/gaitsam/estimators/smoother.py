@@ -304,16 +304,19 @@ class BatchSmoother(Estimator):
         )
         q = np.empty((n, N_DOF))
         v = np.empty((n, N_DOF))
-        q_cov = np.full((n, N_DOF, N_DOF), np.nan) if cfg.batch.compute_covariance else None
+        covariances: list[np.ndarray] = []  # allocated at the first window, after the workers forked
 
         def place(sol: WindowSolution) -> None:
             q[sol.keep0 : sol.keep1] = sol.q
             v[sol.keep0 : sol.keep1] = sol.v
-            if q_cov is not None:
-                q_cov[sol.keep0 : sol.keep1] = sol.q_cov
+            if cfg.batch.compute_covariance:
+                if not covariances:
+                    covariances.append(np.full((n, N_DOF, N_DOF), np.nan))
+                covariances[0][sol.keep0 : sol.keep1] = sol.q_cov
             sol.q_cov = None  # placed: not held a second time while the other windows arrive
 
         solutions, processes = solve_windows(solve_window, problem, spans, workers, place)
+        q_cov = covariances[0] if covariances else None
         self.windows_ = [sol.diagnostics for sol in solutions]
         flips = problem.marker.flips_resolved + (sum(s.flips_resolved for s in solutions) if processes > 1 else 0)
         wall = time.perf_counter() - t_start
