@@ -12,10 +12,15 @@ fresh child process:
   worker it forks (``/proc/PID/smaps_rollup``, sampled every 0.2 s), the size of
   ``trajectory.npz``, and the mean angle RMSD against the truth (``metrics.json``).
 
+Each invocation is one run, stored under ``--label`` in the JSON (other labels kept), so
+that runs of different commits or settings sit side by side.
+
 Usage::
 
-    nice -n 10 .venv/bin/python scripts/bench_memory.py            # writes scripts/results/bench_memory.json
-    nice -n 10 .venv/bin/python scripts/bench_memory.py --durations 60 --methods batch-fast
+    nice -n 10 .venv/bin/python scripts/bench_memory.py --label after   # into scripts/results/bench_memory.json
+    nice -n 10 .venv/bin/python scripts/bench_memory.py --label "window 35 s" --methods batch \
+        --set batch.window_s=35
+    # an older commit: PYTHONPATH=<its checkout>/src nice -n 10 .venv/bin/python scripts/bench_memory.py --label before
 """
 
 from __future__ import annotations
@@ -118,9 +123,10 @@ def child_load(folder: str) -> None:
     print(json.dumps(out))
 
 
-def child_run(folder: str, method: str, out: str) -> None:
+def child_run(folder: str, method: str, out: str, *overrides: str) -> None:
     """In a fresh process: ``gaitsam run`` as its only child, so that RUSAGE_CHILDREN is that run's."""
     cmd = [str(GAITSAM), "run", folder, "--method", method, "--out", out, "--quiet", "--no-gait"]
+    cmd += [arg for field in overrides for arg in ("--set", field)]
     wall0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     sampler = PssSampler(proc.pid)
@@ -182,6 +188,9 @@ def main() -> int:
     parser.add_argument("--methods", nargs="+", default=["batch", "batch-fast"])
     parser.add_argument("--preset", default="paper2021")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                        help="config override passed to gaitsam run (repeatable)")  # fmt: skip
+    parser.add_argument("--label", default="run", help="name of this run in the JSON (default 'run')")
     parser.add_argument("--out", type=Path, default=REPO / "scripts" / "results" / "bench_memory.json")
     parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -194,6 +203,11 @@ def main() -> int:
     report: dict = {
         "commit": git("rev-parse", "HEAD"),
         "uncommitted": git("status", "--short", "src").splitlines(),
+        # PYTHONPATH set: another checkout's gaitsam is measured (its path says which).
+        "gaitsam_imported_from": subprocess.run(
+            [sys.executable, "-c", "import gaitsam; print(gaitsam.__file__)"], capture_output=True, text=True
+        ).stdout.strip(),
+        "overrides": args.overrides,
         "preset": args.preset,
         "seed": args.seed,
         "load_average_before": os.getloadavg(),
@@ -206,7 +220,7 @@ def main() -> int:
             print(f"{duration:g} s load: peak {trial['load']['peak_rss_mib']:.0f} MiB", flush=True)
             for method in args.methods:
                 out = Path(tmp) / f"{duration:g}_{method}"
-                run = in_child("run", str(folder), method, str(out))
+                run = in_child("run", str(folder), method, str(out), *args.overrides)
                 npz = out / "trajectory.npz"
                 run["trajectory_npz_mib"] = npz.stat().st_size / MIB if npz.is_file() else None
                 run["mean_angle_rmsd_deg"] = mean_angle_rmsd(out)
@@ -232,9 +246,11 @@ def main() -> int:
     report["wall_s"] = time.perf_counter() - wall0
     report["cpu_s_driver"] = time.process_time() - cpu0
     report["cpu_s_children"] = sum(os.times()[2:4])
+    doc = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    doc.setdefault("runs", {})[args.label] = report
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    args.out.write_text(json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {args.label!r} into {args.out}")
     return 0
 
 
