@@ -22,7 +22,7 @@ Jacobians (right perturbations everywhere):
 - ``∂e_pose/∂X = Jr⁻¹(e)``; ``∂e_pose/∂q = −Jr⁻¹(e) · Ad(E⁻¹) · J_local`` with
   ``E = T⁻¹X`` and ``J_local`` the frame's LOCAL Jacobian in [ω; v] rows;
 - ``∂e_vel/∂W = I``; ``∂e_vel/∂q̇ = −R J_lin``;
-  ``∂e_vel/∂q = −R (∂ν/∂q − [ν]× J_ω)`` (ENGINEERING-NOTES: the LOCAL_WORLD_ALIGNED
+  ``∂e_vel/∂q = −R (∂ν/∂q − [ν]× J_ω)`` (docs/engineering-notes.md: the LOCAL_WORLD_ALIGNED
   velocity derivative of Pinocchio is not the derivative of the world velocity).
 """
 

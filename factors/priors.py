@@ -140,7 +140,7 @@ def linear_factor(
     Notes
     -----
     The Python ``JacobianFactor`` constructor takes at most three keys, so the
-    pre-whitened blocks go through ``GaussianConditional`` (ENGINEERING-NOTES).
+    pre-whitened blocks go through ``GaussianConditional`` (docs/engineering-notes.md).
     """
     L = np.asarray(sqrt_information, dtype=float)
     if L.ndim == 1:

@@ -15,7 +15,7 @@ the session through ``push`` as a live system would, and the script reports:
   the machine's load average during the run.
 
 Each (seed, method) runs in its own process, one after the other.  BLAS is pinned to
-one thread (ENGINEERING-NOTES).  Writes ``scripts/results/bench_online.json``
+one thread (docs/engineering-notes.md).  Writes ``scripts/results/bench_online.json``
 atomically.
 
 Usage::

@@ -232,7 +232,7 @@ def raw_unit_positions(session: Session, unit: str, t_grid: np.ndarray) -> np.nd
     central = np.empty((len(obs), 3))
     for role in MARKER_ROLES:
         rows = obs.role == role
-        # The c2 route (PAPER.md): a side marker stands for the central one through the bracelet.
+        # The c2 route (the paper's): a side marker stands for the central one through the bracelet.
         central[rows] = (W[rows] @ np.linalg.inv(placement.unit_T_marker(role)))[:, :3, 3]
     t = obs.t - (session.imu_to_camera_offset or 0.0)
     half = 0.5 * (t_grid[1] - t_grid[0])

@@ -1,7 +1,7 @@
 """The one source of truth for frames, units, names, orders and signs.
 
 Every other module imports its constants and conversions from here; no module
-converts units or quaternion orders on its own (DESIGN.md, "Conventions").
+converts units or quaternion orders on its own (docs/architecture.md, "Conventions").
 
 Frames
 ------
@@ -354,7 +354,7 @@ def quat_align_sign(q_wxyz: np.ndarray, reference_wxyz: np.ndarray) -> np.ndarra
     """Return ``±q`` whichever is closer to ``reference`` (both w, x, y, z).
 
     Quaternions double-cover SO(3); a difference of quaternions is only meaningful
-    once the measured sign is chosen closest to the prediction (PAPER.md, EKF).
+    once the measured sign is chosen closest to the prediction (the paper's EKF).
     """
     q = np.asarray(q_wxyz, dtype=float)
     ref = np.asarray(reference_wxyz, dtype=float)

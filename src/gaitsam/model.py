@@ -9,7 +9,7 @@ rotation and subtalar axes mirrored so that the same sign means the same
 clinical motion on both sides (see :mod:`gaitsam.conventions`).
 
 The three prismatic + three revolute base keeps q and v as plain 18-vectors
-(a free-flyer would make nq = 19 ≠ nv = 18, ENGINEERING-NOTES).
+(a free-flyer would make nq = 19 ≠ nv = 18, docs/engineering-notes.md).
 
 Public API uses gaitsam's coordinate order (:data:`COORDINATE_NAMES`), SI units
 and 4×4 numpy poses.  Pinocchio's own q order differs (translations are the
@@ -59,7 +59,7 @@ _MASS_FRACTION = {"pelvis": 0.142, "femur": 0.100, "tibia": 0.0465, "foot": 0.01
 
 KNEE_FLEXION_LIMIT_RAD = np.deg2rad(-5.0)
 """Soft limit on knee_angle (OpenSim sign: flexion negative).  Pelvis and heel poses
-admit a hyperextended-knee branch (ENGINEERING-NOTES); the inverse geometry keeps the
+admit a hyperextended-knee branch (docs/engineering-notes.md); the inverse geometry keeps the
 knee at or below this extension."""
 
 

@@ -1,7 +1,7 @@
 """IMU-to-central-marker rotation and IMU–camera time offset (paper Sec. II.B.1).
 
 The paper aligned the IMU with its central marker from centripetal accelerations;
-aligning angular velocities is the equivalent, simpler route (PAPER.md).  A unit is
+aligning angular velocities is the equivalent, simpler route (the paper aligns them).  A unit is
 waved in view of a camera:
 
 1. the marker-derived body angular velocity is ``ω_v(t) = Log(R_kᵀ R_k+1) / Δt``;

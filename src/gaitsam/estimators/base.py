@@ -1,4 +1,4 @@
-"""The interface every estimator shares (STYLE.md, "For gaitsam, concretely").
+"""The interface every estimator shares (docs/architecture.md, "Rules that keep it simple").
 
 - A small config dataclass per estimator, loadable from TOML and ``--set``
   overrides by each field's declared type (:func:`gaitsam.config.load_config`,

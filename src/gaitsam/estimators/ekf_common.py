@@ -88,12 +88,12 @@ class EkfCommonConfig:
         method (:func:`gaitsam.report.figures.tracking_residuals`).
     blas_threads : int
         BLAS threads during estimation; 1 is fastest for EKF-sized matrices
-        (ENGINEERING-NOTES).
+        (docs/engineering-notes.md).
     knee_extension_limit_deg : float or None
         Extension (not in the paper; None = off): a one-sided soft limit on each knee's
         extension (OpenSim knee_angle, flexion negative), a row ``y = limit, h = θ_knee``
         active only beyond it.  Pelvis and heel poses admit a hyperextended-knee branch
-        that the squared c1 pull cannot always undo (ENGINEERING-NOTES).
+        that the squared c1 pull cannot always undo (docs/engineering-notes.md).
     knee_limit_std_deg : float
         Standard deviation of that row (deg).
     apply_clock_offset : bool
@@ -102,7 +102,7 @@ class EkfCommonConfig:
     resolve_flips : bool
         Ours, on by default (the paper is silent on the planar-pose ambiguity): when a marker row carries the second solution of
         its planar pose problem (IPPE ``alt_*``), use whichever solution's orientation is
-        closer to the prediction (DESIGN.md: an ArUco flip is resolved against the
+        closer to the prediction (docs/architecture.md: an ArUco flip is resolved against the
         prediction).
     marker_gate_probability : float or None
         Extension (not in the paper; None = off): reject a marker measurement (its 7 p/q

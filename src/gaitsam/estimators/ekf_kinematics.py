@@ -132,7 +132,7 @@ class KinematicPredictor:
         R_imu = np.array([oMf[f].rotation for f in self._fid_imu])
         g_local = R_imu.transpose(0, 2, 1) @ GRAVITY
         alpha = np.array([pin.getFrameAcceleration(pm, pd, f, _LOCAL).linear for f in self._fid_imu])
-        # Classical acceleration = spatial α_lin + ω × ν (ENGINEERING-NOTES).
+        # Classical acceleration = spatial α_lin + ω × ν (docs/engineering-notes.md).
         out.acc = alpha + _cross_rows(ang, lin) - g_local
         out.gyro = ang
         if jacobians:

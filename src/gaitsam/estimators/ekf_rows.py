@@ -340,7 +340,7 @@ def marker_blocks(
             A[c] = block
     s = np.flatnonzero(~central)
     if s.size:
-        # c2 (PAPER.md reading): the side marker in the predicted central frame.
+        # c2 (our reading of the paper): the side marker in the predicted central frame.
         r_rel = np.einsum("ki,kij->kj", position[s] - ps[s], Rs[s])
         kq = quats[s] * np.array([1.0, -1.0, -1.0, -1.0])
         q_rel = np.einsum("kij,kj->ki", _quat_left_rows(kq), quaternion[s])
@@ -454,7 +454,7 @@ def build_rows(
     ----------
     markers : MarkerSet or list of MarkerMeasurement
         Central markers give p (3 rows) and q (4 rows) of their unit; side markers give
-        the unit's c2 rows (7 per marker).  PAPER.md's reading of c2: the side marker's
+        the unit's c2 rows (7 per marker).  Our reading of the paper's c2: the side marker's
         measured pose expressed in the FK-predicted central frame,
         ``r_l^v(θ) = R_v(θ)ᵀ (r_l,measured − p_v(θ))``, against its calibrated value.
         Central markers' rows come first, then the side markers', each by unit, 7 per marker.

@@ -46,7 +46,7 @@ def levenberg_marquardt(
     relative_tolerance: float = 1e-5,
     batches: Sequence[ResidualBatch] = (),
 ) -> tuple[gtsam.Values, gtsam.GaussianFactorGraph, LevenbergMarquardtReport]:
-    """Levenberg–Marquardt on a Python-owned ``Values`` (ENGINEERING-NOTES).
+    """Levenberg–Marquardt on a Python-owned ``Values`` (docs/engineering-notes.md).
 
     Each iteration linearises once; trial steps solve the linearised graph plus
     ``√λ·I`` damping rows on every variable, accepted when the nonlinear error

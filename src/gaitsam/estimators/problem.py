@@ -1,7 +1,7 @@
 """The one factor-graph problem every solver assembles: nodes, variables, factor bundles.
 
 From a truth-free session input, its subject and a :class:`SmootherConfig`, a
-:class:`Problem` answers, for any node k (DESIGN.md, "The factor graph"):
+:class:`Problem` answers, for any node k (docs/architecture.md, "The factor graph"):
 
 - :meth:`Problem.node_values`: the problem's own variables at k, q_k, q̇_k and each
   unit's IMU NavState ``(X, W)`` (by forward kinematics of a guess);

@@ -1,7 +1,7 @@
 """Figures of the paper and of a clinical gait report, drawn from results folders (matplotlib).
 
 Each function returns a :class:`matplotlib.figure.Figure` (or None when its data are
-absent) and draws nothing during estimation (DESIGN.md: ``report`` reads results).
+absent) and draws nothing during estimation (docs/architecture.md: ``report`` reads results).
 :func:`save_figure` writes it as PNG and SVG.
 
 - :func:`inputs_vs_tracked`: measured IMU signals and marker positions against what

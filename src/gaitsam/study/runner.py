@@ -431,7 +431,7 @@ def connect(scheduler: str | None = None, *, n_workers: int | None = None, proce
 
     The local cluster runs one single-threaded worker per core (each pair is
     single-threaded work: BLAS is pinned to one thread per worker, see
-    ENGINEERING-NOTES).
+    docs/engineering-notes.md).
     """
     from distributed import Client, LocalCluster
 

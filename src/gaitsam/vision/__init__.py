@@ -1,4 +1,4 @@
-"""From camera videos to marker pose observations (DESIGN.md, stage ``vision``).
+"""From camera videos to marker pose observations (docs/architecture.md, stage ``vision``).
 
 - :mod:`~gaitsam.vision.camera`: intrinsics, ChArUco calibration, OpenCV YAML files;
 - :mod:`~gaitsam.vision.world`: the floor marker defines R0; camera extrinsics with uncertainty;

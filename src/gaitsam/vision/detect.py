@@ -6,7 +6,7 @@ Each detected marker gives its id, its four corners, and the two poses
 109:252): the best and the alternative, with their reprojection errors.  A small
 marker seen nearly face-on has two poses that explain its corners almost equally
 well, mirrored about the line of sight (the "flip"); the estimators resolve it
-against their prediction (DESIGN.md, marker factor), so both are kept.
+against their prediction (docs/architecture.md, marker factor), so both are kept.
 
 Marker frame (gaitsam.conventions): origin at the marker centre, X to the right of
 the printed image, Y up it, Z out of the face.  ArUco's corner order is top-left,

@@ -3,7 +3,7 @@
 One row per (camera, marker, frame): the marker pose in R0,
 ``w_T_marker = w_T_camera · c_T_marker``, for both IPPE solutions, with the
 reprojection errors and the four pixel corners.  Cameras are **not** averaged:
-each observation becomes its own factor in the estimators (DESIGN.md, marker
+each observation becomes its own factor in the estimators (docs/architecture.md, marker
 factor), which weighs it by its own quality and resolves its flip against the
 prediction.  A marker not detected in a frame has no row; ids that belong to no
 bracelet are counted in :attr:`MarkerStreamFusion.unknown_ids_` and dropped.
