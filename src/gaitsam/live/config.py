@@ -321,7 +321,7 @@ class _Reader:
         method_config = self.file(method.get("config"), "[method] config", required=False)
         overrides = method.get("overrides", {})
         if not isinstance(overrides, dict):
-            self.problem("[method] overrides", "must be a table, e.g. overrides = { "online.lag_s" = 1.0 }")
+            self.problem("[method] overrides", "must be a table, e.g. overrides = { online.lag_s = 1.0 }")
             overrides = {}
 
         lsl = self.table(doc, "lsl")
