@@ -31,6 +31,85 @@ MPU6050_ACC_NOISE_DENSITY = 400e-6 * 9.81  # m/s²/√Hz
 MPU6050_GYRO_NOISE_DENSITY = np.deg2rad(0.005)  # rad/s/√Hz
 
 
+@dataclass
+class CalibrationProtocolConfig:
+    """The lab's calibration protocol and the errors of what it measures (preset ``[calibration_protocol]``).
+
+    Attributes
+    ----------
+    palpation_bias_std : float
+        Per landmark and per axis (m): where the examiner places the tip relative to the
+        bony landmark, the same every time in one session (the inter-examiner part of
+        palpation error).  Repeated pointing does not average it.
+    pointing_std : float
+        Per pointing and per axis (m): re-palpation and tip placement (intra-examiner),
+        averaged by repeated pointing.
+    pointings : int
+        Pointings of each landmark per static posture.
+    foot_landmarks : bool
+        Also point the posterior calcaneus and the second metatarsal head of each foot
+        (:data:`gaitsam.calibration.anatomy.FOOT_LANDMARK_NAMES`).
+    pointing_hold_s, pointing_gap_s : float
+        The tip held on the landmark, then moved to the next one.
+    static_postures : int
+        Static postures recorded (landmarks pointed again in each).
+    static_lead_s : float
+        Still standing before the first pointing.
+    sway_rotation_std_deg : float
+        Postural sway while standing: the body's forward lean about the ankles (deg RMS;
+        sideways half of it; 0.05–0.5 Hz).  0.3° moves the pelvis by about 5 mm.
+    posture_angle_std_deg : float
+        Spread of the standing posture's hip and knee angles between subjects and postures.
+    wand_marker_size, wand_tip_length : float
+        The wand's marker side and the tip's distance from the marker centre (m).
+    pivot_s : float
+        Duration of the pivot recording.
+    bracelet_poses, bracelet_hold_s, bracelet_move_s : float
+        Static poses of each unit for its bracelet transforms (paper: 50).
+    wave_s : float
+        Duration of each unit's wave recording.
+    multipose_poses : int
+        Static orientations of the IMU intrinsic recording (Tedaldi: at least 9).
+    hip_motion_s : float
+        Duration of each functional hip recording.
+    hip_flexion_amplitude_deg, hip_abduction_amplitude_deg : float
+        Range of the hip movement (± about the standing posture).
+    hip_knee_flexion_deg : float
+        Knee flexion held during the hip movement, on top of which the knee flexes by
+        ``hip_knee_coupling`` × the hip flexion (a "straight" knee is never quite straight).
+    hip_knee_coupling : float
+    hip_knee_wobble_deg, hip_ankle_wobble_deg : float
+        RMS of the knee's and of the ankle's (flexion and subtalar) wobble during the hip
+        movement (deg).  The knee's matters most: the heel unit is 0.8 m from it.
+    """
+
+    palpation_bias_std: float = 0.0
+    pointing_std: float = 0.0
+    pointings: int = 1
+    foot_landmarks: bool = False
+    pointing_hold_s: float = 0.5
+    pointing_gap_s: float = 1.0
+    static_postures: int = 1
+    static_lead_s: float = 2.0
+    sway_rotation_std_deg: float = 0.0
+    posture_angle_std_deg: float = 2.0
+    wand_marker_size: float = 0.08
+    wand_tip_length: float = 0.25
+    pivot_s: float = 6.0
+    bracelet_poses: int = 50
+    bracelet_hold_s: float = 0.8
+    bracelet_move_s: float = 0.6
+    wave_s: float = 20.0
+    multipose_poses: int = 12
+    hip_motion_s: float = 20.0
+    hip_flexion_amplitude_deg: float = 25.0
+    hip_abduction_amplitude_deg: float = 15.0
+    hip_knee_flexion_deg: float = 0.0
+    hip_knee_coupling: float = 0.0
+    hip_knee_wobble_deg: float = 0.0
+    hip_ankle_wobble_deg: float = 0.0
+
+
 def white_noise_std(density: float, rate_hz: float) -> float:
     """Per-sample standard deviation of white noise of a given density, sampled at rate_hz
     (bandwidth = Nyquist)."""

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from gaitsam.conventions import GAIT2392_PELVIS_TO_ISB_TILT_DEG
 from gaitsam.sim.anthropometry import AnthropometryConfig, CalibrationErrorConfig
-from gaitsam.sim.calibration_chain import CalibrationProtocolConfig
+from gaitsam.sim.calibration_recordings import CalibrationProtocolConfig
 from gaitsam.sim.cameras import CameraConfig, MarkerObservationConfig, default_cameras
 from gaitsam.sim.imu import ImuConfig, SensorErrorConfig
 from gaitsam.sim.motion import VariabilityConfig
@@ -85,7 +85,7 @@ class ClockConfig:
 class SimConfig:
     """Everything that defines a simulated session (see the module docstrings of
     :mod:`gaitsam.sim.motion`, ``anthropometry``, ``sta``, ``imu``, ``cameras`` and
-    ``calibration_chain``)."""
+    ``calibration_recordings``)."""
 
     name: str = "custom"
     description: str = ""
