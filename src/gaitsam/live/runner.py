@@ -34,6 +34,7 @@ import numpy as np
 
 from gaitsam import __version__
 from gaitsam.live.config import LabConfig, load_cameras, session_header
+from gaitsam.pipeline import latency_statistics
 from gaitsam.session import CameraFrame, ImuSample
 
 SHOWN = (
@@ -50,20 +51,6 @@ SOURCES_ENDED_SILENCE_S = 1.0
 
 class LiveError(RuntimeError):
     """The live session cannot start or go on (a stream or camera is missing, a worker failed)."""
-
-
-def percentiles_ms(values_s) -> dict:
-    """Median, p95, p99 and max of durations given in seconds, in milliseconds."""
-    x = np.asarray(values_s, dtype=float) * 1e3
-    if x.size == 0:
-        return {"n": 0}
-    return {
-        "n": int(x.size),
-        "median_ms": float(np.median(x)),
-        "p95_ms": float(np.percentile(x, 95)),
-        "p99_ms": float(np.percentile(x, 99)),
-        "max_ms": float(x.max()),
-    }
 
 
 @dataclass
@@ -88,10 +75,10 @@ class LatencyLog:
         if t.size:
             edges = np.arange(t.min(), t.max() + block_s, block_s)
             for a, b in itertools.pairwise(edges):
-                blocks[f"{a - t.min():.0f}-{b - t.min():.0f} s"] = percentiles_ms(total[(t >= a) & (t < b)])
+                blocks[f"{a - t.min():.0f}-{b - t.min():.0f} s"] = latency_statistics(total[(t >= a) & (t < b)])
         return {
-            "capture_to_publish": percentiles_ms(self.total),
-            "stages": {name: percentiles_ms(v) for name, v in self.stages.items()},
+            "capture_to_publish": latency_statistics(self.total),
+            "stages": {name: latency_statistics(v) for name, v in self.stages.items()},
             "per_block": blocks,
         }
 
@@ -644,7 +631,7 @@ class _Loop:
         self.next_print = estimate.t + interval
         shown = coordinates_to_display(opensim_to_clinical(estimate.q))
         parts = [f"{label} {shown[COORDINATE_INDEX[c]]:6.1f}°" for c, label in SHOWN]
-        recent = percentiles_ms(self.latency.total[-200:])
+        recent = latency_statistics(self.latency.total[-200:])
         latency = f"  | latency p95 {recent['p95_ms']:.0f} ms" if recent["n"] else ""
         self.run_.say(f"t = {estimate.t:7.2f} s  " + "  ".join(parts) + latency)
 
@@ -672,7 +659,7 @@ class _Loop:
             "load_average_now": list(os.getloadavg()),
             "estimates": {"filtered": self.n_filtered, "smoothed": self.n_smoothed},
             "latency": self.latency.summary(),
-            "estimator_push": percentiles_ms(self.push_s),
+            "estimator_push": latency_statistics(self.push_s),
             "estimator_restarts": self.chain.restarts,
             "frames_not_estimated": self.chain.not_estimated,
             "sequencer": self.sequencer.summary(),
