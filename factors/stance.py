@@ -12,7 +12,15 @@ so the test is the same on a treadmill and overground).  The window ends at the 
 so that offline and online detect the same stance.
 
 The factor is GTSAM's built-in ``PriorFactorVector`` on the unit's velocity ``W(u, k)``;
-where the heel is not detected in stance it adds nothing.  Between a camera outage's
+where the heel is not detected in stance it adds nothing.
+
+On a treadmill the family also keeps the subject over the belt: the pelvis unit's
+velocity in R0 is zero on average (``pelvis_velocity_sigma_mps`` per node, the spread
+of a walking pelvis's velocity about its mean, ~0.11–0.15 m/s per axis in the
+simulated ``paper2021`` trials).  The IMUs alone observe neither the absolute position
+nor the absolute velocity: without cameras (or through a long outage) the pelvis
+would drift as the integral of the initial velocity's error, and its covariance would
+be unbounded.  Between a camera outage's
 edges it is what keeps the heel from drifting: the IMU alone integrates its velocity
 error, the kinematic chain only ties it to the leg.
 """
@@ -48,6 +56,9 @@ class StanceConfig:
     gyro_threshold_rad_s, acc_tolerance_mps2, window_s
         The zero-velocity detector: largest angular rate, largest deviation of the
         specific force's magnitude from gravity, over the window before the node.
+    pelvis_unit, pelvis_velocity_sigma_mps
+        On a treadmill (belt speed set): the unit whose velocity in R0 is held near zero
+        on every node, and how far from it (per axis, per node).
     """
 
     enabled: bool = False
@@ -56,13 +67,24 @@ class StanceConfig:
     gyro_threshold_rad_s: float = 0.8
     acc_tolerance_mps2: float = 1.5
     window_s: float = 0.06
+    pelvis_unit: str = "sacrum"
+    pelvis_velocity_sigma_mps: float = 0.15
 
     def __post_init__(self) -> None:
         check_bool("stance.enabled", self.enabled)
         check_positive_fields(
-            self, ("velocity_sigma_mps", "gyro_threshold_rad_s", "acc_tolerance_mps2", "window_s"), "stance."
+            self,
+            (
+                "velocity_sigma_mps",
+                "gyro_threshold_rad_s",
+                "acc_tolerance_mps2",
+                "window_s",
+                "pelvis_velocity_sigma_mps",
+            ),
+            "stance.",
         )
         self.units = [str(u) for u in self.units]
+        self.pelvis_unit = str(self.pelvis_unit)
 
 
 def in_stance(acc: np.ndarray, gyro: np.ndarray, config: StanceConfig) -> bool:
@@ -82,6 +104,9 @@ class StanceFamily(Family):
     config : StanceConfig
     units : sequence of str
         The problem's units with an IMU (those of ``config.units`` among them are used).
+    pelvis_units : sequence of str
+        The problem's units with a velocity variable (all placed units): on a treadmill
+        ``config.pelvis_unit`` among them is held over the belt.
     times : indexable of float
         Node times (camera clock).
     samples : callable
@@ -93,18 +118,32 @@ class StanceFamily(Family):
     ----------
     stance_nodes : int
         (node, unit) pairs found in stance so far.
+    pelvis_nodes : int
+        Nodes whose pelvis velocity was held over the belt so far.
     """
 
     name = "stance"
 
-    def __init__(self, config: StanceConfig, units: Sequence[str], times, samples: Callable, belt_speed) -> None:
+    def __init__(
+        self,
+        config: StanceConfig,
+        units: Sequence[str],
+        times,
+        samples: Callable,
+        belt_speed,
+        pelvis_units: Sequence[str] = (),
+    ) -> None:
         self.config = config
         self.units = [u for u in units if u in config.units]
         self.times = times
         self.samples = samples
         self.velocity = np.array([-(belt_speed or 0.0), 0.0, 0.0])
         self.noise = gtsam.noiseModel.Isotropic.Sigma(3, config.velocity_sigma_mps)
+        on_treadmill = belt_speed is not None and belt_speed > 0
+        self.pelvis = config.pelvis_unit if on_treadmill and config.pelvis_unit in pelvis_units else None
+        self.pelvis_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.pelvis_velocity_sigma_mps)
         self.stance_nodes = 0
+        self.pelvis_nodes = 0
 
     def node(self, k: int, values) -> Bundle:
         t = float(self.times[k])
@@ -114,4 +153,7 @@ class StanceFamily(Family):
             if in_stance(acc, gyro, self.config):
                 out.factors.append(gtsam.PriorFactorVector(keys.W(u, k), self.velocity, self.noise))
                 self.stance_nodes += 1
+        if self.pelvis is not None:
+            out.factors.append(gtsam.PriorFactorVector(keys.W(self.pelvis, k), np.zeros(3), self.pelvis_noise))
+            self.pelvis_nodes += 1
         return out

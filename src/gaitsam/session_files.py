@@ -152,7 +152,10 @@ def _session_paths(folder: Path, meta: dict, problems: list[str]) -> dict[str, P
     imu_files = imu_files if isinstance(imu_files, dict) else {}
     for unit in units:
         candidates.append((f"imu/{unit}", imu_files.get(unit, f"imu_{unit}.csv"), f"[streams.imu] {unit}"))
-    candidates.append(("markers", streams.get("markers", MARKERS_FILE), "[streams] markers"))
+    # A session without cameras (IMU only) has no markers.csv: accepted when session.toml
+    # names none; a marker file it names must exist.
+    if "markers" in streams or (folder / MARKERS_FILE).exists():
+        candidates.append(("markers", streams.get("markers", MARKERS_FILE), "[streams] markers"))
     if "truth" in meta:
         truth = _table(meta, "truth", where, problems)
         candidates.append(

@@ -6,7 +6,7 @@ q by a few damped Gauss–Newton steps warm-started from the previous node
 the one closest to the previous node's prediction is used, so that an ArUco flip
 does not derail the start.  The frame-wise answer is then smoothed
 (:func:`smooth_trajectory`), which also gives q̇.  Nodes before the first seen one
-hold its estimate; a window without any observation starts from the mean angles.
+hold its estimate; a window without any observation starts standing (:func:`standing_q`).
 """
 
 from __future__ import annotations
@@ -37,6 +37,18 @@ def _pose_distances(T: np.ndarray) -> np.ndarray:
     trace = np.einsum("aji,bji->ab", T[:, :3, :3], T[:, :3, :3])
     angle = np.arccos(np.clip(0.5 * (trace - 1.0), -1.0, 1.0))
     return angle + np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=2) / 0.05
+
+
+def standing_q(model) -> np.ndarray:
+    """The mean angles θ_M with the pelvis raised until the heels touch the floor (R0's y = 0).
+
+    The start of a window that no camera sees: the IMUs observe neither the height of
+    the pelvis nor where it is, and a pelvis left at the floor is a metre off.
+    """
+    q = THETA_M.copy()
+    heels = [model.point_position(q, name)[1] for name in ("heel_r", "heel_l")]
+    q[COORDINATE_INDEX["pelvis_ty"]] = -min(heels)
+    return q
 
 
 def smooth_trajectory(t: np.ndarray, Q: np.ndarray, window_s: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
@@ -90,7 +102,7 @@ class InitialTrajectory:
         for i, k in enumerate(range(k0, k1)):
             observed = self._unit_observations(k)
             if not observed:
-                Q[i] = q_prev if q_prev is not None else THETA_M
+                Q[i] = q_prev if q_prev is not None else standing_q(self.model)
                 continue
             poses = {u: self._consensus_pose(u, candidates, q_prev) for u, candidates in observed.items()}
             if q_prev is None:

@@ -20,6 +20,7 @@ import numpy as np
 from gaitsam.conventions import N_DOF
 from gaitsam.estimators.base import ConfigError, Estimate, OnlineEstimator
 from gaitsam.estimators.config import SmootherConfig
+from gaitsam.estimators.initial import standing_q
 from gaitsam.estimators.problem import Problem, session_units
 from gaitsam.estimators.relinearization import PythonFactors
 from gaitsam.estimators.streaming import StreamData
@@ -81,7 +82,12 @@ class OnlineSmootherStream(OnlineEstimator):
         self._python = PythonFactors(
             self._relinearize_here, self.settings.relinearize_threshold, self.settings.relinearize_horizon_s
         )
-        self._no_markers = len(session.markers) == 0 and not session.cameras
+        # No camera will send a marker: a live session without cameras, or a recorded one
+        # (its IMU streams hold samples) without marker rows.  The graph then starts on the
+        # first IMU sample, at the mean pose, instead of waiting for a frame.  A live header
+        # with cameras has empty streams: it waits for the first frame.
+        recorded = any(len(getattr(stream, "t", ())) for stream in (session.imu or {}).values())
+        self._no_markers = len(session.markers) == 0 and (not session.cameras or recorded)
         self._backend = self._make_backend()
         self._nodes: list[_Node] = []
         self._pending_factors = gtsam.NonlinearFactorGraph()
@@ -266,10 +272,8 @@ class OnlineSmootherStream(OnlineEstimator):
 
     def _first_q(self, group) -> np.ndarray:
         """q of node 0: inverse geometry of the first frame's unit poses (paper Sec. II.D, x̂₀)."""
-        from gaitsam.conventions import THETA_M
-
         if group is None:
-            return THETA_M.copy()
+            return standing_q(self.problem.model)  # no camera yet: standing, heels on the floor
         rows, usable, _ = group
         unit_poses = {}
         for r in usable:

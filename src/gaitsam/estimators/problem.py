@@ -139,7 +139,11 @@ class Problem:
             KneeLimitFamily(cfg.knee_limit) if cfg.knee_limit.enabled else None,
             MotionFamily(cfg.motion, times) if cfg.motion.enabled else None,
             self.fourier,
-            StanceFamily(cfg.stance, self.imu_units, times, samples, belt_speed) if cfg.stance.enabled else None,
+            (
+                StanceFamily(cfg.stance, self.imu_units, times, samples, belt_speed, self.units)
+                if cfg.stance.enabled
+                else None
+            ),
         ]
         self.families = [f for f in families if f is not None]
         self.initial = InitialTrajectory(self.model, self.units, placements, observations_at, cfg.knee_limit.limit_deg)
