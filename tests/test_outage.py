@@ -16,7 +16,7 @@ from gaitsam.factors import keys
 from gaitsam.factors.stance import StanceConfig, StanceFamily
 
 from gaitsam.estimators.registry import make_estimator
-from gaitsam.session import MarkerObservations, Session, SessionError
+from gaitsam.session import ImuStream, MarkerObservations, Session, SessionError
 from gaitsam.sim import simulate_session
 
 
@@ -96,3 +96,17 @@ def test_without_cameras_the_treadmill_prior_gives_the_batch_a_finite_wider_cova
     t_ref = session.truth.times_on_camera_clock()
     height = np.interp(t_ref, traj.t, traj.q[:, 4])
     assert np.max(np.abs(height - session.truth.q[:, 4])) < 0.1
+
+
+def test_the_checks_before_estimation_accept_a_trial_without_cameras_with_a_warning(ideal_session, tmp_path):
+    from gaitsam.checks import check_inputs
+
+    _without_marker_file(ideal_session, tmp_path / "s", unname=True)
+    report = check_inputs(Session.load(tmp_path / "s"))
+    assert report.problems == []
+    assert any("no camera frame; estimated from the IMUs alone" in w for w in report.warnings)
+    short = copy.copy(ideal_session)
+    short.markers = MarkerObservations.empty()
+    keep = {u: s.t < s.t[0] + 0.5 for u, s in short.imu.items()}
+    short.imu = {u: ImuStream(s.t[keep[u]], s.acc[keep[u]], s.gyro[keep[u]]) for u, s in short.imu.items()}
+    assert any("IMU streams last under" in p for p in check_inputs(short).problems)

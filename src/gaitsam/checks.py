@@ -244,6 +244,9 @@ def check_inputs(session: Any) -> CheckReport:
     markers_file = _file(session, "markers", "markers.csv")
     frame_times = np.unique(markers.t[np.isfinite(markers.t)]) if len(markers) else np.zeros(0)
     captures = np.unique(markers.frame).size if len(markers) else 0
+    if captures == 0 and session.imu:
+        _check_imu_only(session, markers_file, report)
+        return report
     if captures < MIN_CAMERA_FRAMES:
         report.problems.append(
             f"{markers_file}: {captures} camera frame(s); a trial needs at least {MIN_CAMERA_FRAMES} "
@@ -270,6 +273,26 @@ def check_inputs(session: Any) -> CheckReport:
         _check_gravity(session, unit, report)
     _check_frozen_cameras(markers, markers_file, report)
     return report
+
+
+def _check_imu_only(session: Any, markers_file: str, report: CheckReport) -> None:
+    """A trial without any camera frame (no markers.csv, or cameras that saw nothing): the
+    IMUs, the kinematic chain and the gait priors alone (docs/live-lab.md, "Without cameras")."""
+    spans = [(float(s.t[0]), float(s.t[-1])) for s in session.imu.values() if len(s.t) > 1]
+    if not spans or max(b - a for a, b in spans) < MIN_TRIAL_S:
+        report.problems.append(
+            f"{markers_file}: no camera frame, and the IMU streams last under {MIN_TRIAL_S:g} s; nothing to estimate"
+        )
+        return
+    start, end = min(a for a, _ in spans), max(b for _, b in spans)
+    report.measured["camera_span_s"] = 0.0
+    report.warnings.append(
+        f"{markers_file}: no camera frame; estimated from the IMUs alone: joint angles about 3 times less accurate "
+        "and the pelvis's position in R0 unobserved (docs/live-lab.md, Without cameras)"
+    )
+    for unit, stream in session.imu.items():
+        _check_imu_stream(session, unit, stream, start, end, report)  # each stream against the others' span
+        _check_gravity(session, unit, report)
 
 
 def _check_units_seen(session: Any, markers_file: str, report: CheckReport) -> None:
