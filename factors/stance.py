@@ -3,8 +3,10 @@
 On a treadmill the foot in mid-stance rests on the belt, which runs backwards along
 R0's X (the walking direction) at the session's belt speed: the heel unit's velocity
 is then ``(−v_belt, 0, 0)``, with no vertical and no sideways motion.  Overground
-(no belt speed) it is zero, the zero-velocity update of foot-mounted inertial
-navigation.  Contact is detected from the unit's own signals, as a zero-velocity
+(no belt speed) it would be zero, the zero-velocity update of foot-mounted inertial
+navigation; that is off unless ``overground = true`` (not measured: the simulated trials
+are all on a treadmill), so that the family, on by default, leaves overground sessions
+exactly as they were.  Contact is detected from the unit's own signals, as a zero-velocity
 detector does: over the last ``window_s`` before the node, the gyroscope stays below
 ``gyro_threshold_rad_s`` and the specific force's magnitude within
 ``acc_tolerance_mps2`` of gravity (the belt's constant velocity is an inertial frame,
@@ -48,8 +50,16 @@ class StanceConfig:
     Attributes
     ----------
     enabled
+        On by default: it acts on treadmill sessions (belt speed set) only, unless
+        ``overground``.  Measured by ``scripts/bench_outage.py``: with both cameras the
+        batch is unchanged (within 0.01° on seeds 1–5), through a 5 s outage of both
+        cameras the fixed-lag smoother's pelvis stays within ~1 cm instead of drifting
+        ~10 cm, and without cameras it is what keeps the IMU-only estimate from drifting
+        away (and the batch's marginals from being singular).
     units
         The units on a foot.
+    overground
+        Also the zero-velocity update of the heels on sessions without a belt speed.
     velocity_sigma_mps
         How far the unit's velocity may be from the belt's in stance (per axis): the
         foot rolls over heel and toe, and soft tissue moves the unit on the heel.
@@ -61,7 +71,8 @@ class StanceConfig:
         on every node, and how far from it (per axis, per node).
     """
 
-    enabled: bool = False
+    enabled: bool = True
+    overground: bool = False
     units: list = field(default_factory=lambda: ["heel_r", "heel_l"])
     velocity_sigma_mps: float = 0.05
     gyro_threshold_rad_s: float = 0.8
@@ -72,6 +83,7 @@ class StanceConfig:
 
     def __post_init__(self) -> None:
         check_bool("stance.enabled", self.enabled)
+        check_bool("stance.overground", self.overground)
         check_positive_fields(
             self,
             (
@@ -134,12 +146,12 @@ class StanceFamily(Family):
         pelvis_units: Sequence[str] = (),
     ) -> None:
         self.config = config
-        self.units = [u for u in units if u in config.units]
+        on_treadmill = belt_speed is not None and belt_speed > 0
+        self.units = [u for u in units if u in config.units] if on_treadmill or config.overground else []
         self.times = times
         self.samples = samples
         self.velocity = np.array([-(belt_speed or 0.0), 0.0, 0.0])
         self.noise = gtsam.noiseModel.Isotropic.Sigma(3, config.velocity_sigma_mps)
-        on_treadmill = belt_speed is not None and belt_speed > 0
         self.pelvis = config.pelvis_unit if on_treadmill and config.pelvis_unit in pelvis_units else None
         self.pelvis_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.pelvis_velocity_sigma_mps)
         self.stance_nodes = 0

@@ -20,7 +20,10 @@ Writes ``scripts/results/bench_outage.json`` (or ``--out``) atomically.
 
 Usage::
 
-    nice -n 10 python scripts/bench_outage.py --seeds 1 2 3 4 5 --duration 20
+    nice -n 10 python scripts/bench_outage.py --seeds 1 2 3 4 5 --duration 30
+    nice -n 10 python scripts/bench_outage.py --seeds 21 22 23 --duration 30 --quick \
+        --out scripts/results/bench_outage_heldout.json
+    python scripts/bench_outage.py --merge A.json B.json   # seeds run separately, one report
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ ALL_RUNS = (
     ("fixed-lag", "outage", False),
     ("fixed-lag", "outage", True),
     ("fixed-lag", "imu", True),
+    ("fixed-lag", "imu", False),
 )
 QUICK_RUNS = tuple(r for r in ALL_RUNS if r[1] != "folder" and not (r[0] == "fixed-lag" and r[1] == "imu"))
 """``--quick`` (held-out seeds): what the stance decision rests on."""
@@ -248,7 +252,12 @@ def main(argv=None) -> int:
     parser.add_argument("--outage", type=float, default=OUTAGE_S, help="outage length (s), mid-trial")
     parser.add_argument("--quick", action="store_true", help="only the runs the stance decision rests on")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_outage.json")
+    parser.add_argument(
+        "--merge", type=Path, nargs="+", help="only merge these result files (runs of the same settings on other seeds)"
+    )
     args = parser.parse_args(argv)
+    if args.merge:
+        return merge(args)
 
     from gaitsam.sim import simulate_session
 
@@ -275,6 +284,31 @@ def main(argv=None) -> int:
                 print(f"seed {seed} {method:9s} {variant:6s} stance={stance!s:5s} {shown}", flush=True)
         # After every seed, so that an interrupted run keeps what it measured (marked partial).
         write(args, results, t0, t1, start, cpu, partial=seed != args.seeds[-1])
+    print(f"wrote {args.out}")
+    return 0
+
+
+def merge(args) -> int:
+    """One report from several runs of this script (same preset, duration and outage)."""
+    reports = [json.loads(path.read_text()) for path in args.merge]
+    for key in ("preset", "duration_s", "outage"):
+        if any(r[key] != reports[0][key] for r in reports):
+            raise SystemExit(f"--merge: the files differ in {key}; merge runs of the same settings only")
+    if any(r.get("partial") for r in reports):
+        print("note: a merged file is partial; only its finished seeds are merged")
+    out = dict(reports[0])
+    out["results"] = [row for r in reports for row in r["results"] if row["seed"] in r["seeds_done"]]
+    out["seeds"] = out["seeds_done"] = sorted({row["seed"] for row in out["results"]})
+    out["partial"] = False
+    out["merged_from"] = [
+        {"file": str(path), "commit": r["commit"], "date": r["date"], "seeds": r["seeds_done"], "wall_s": r["wall_s"]}
+        for path, r in zip(args.merge, reports)
+    ]
+    out["summary"] = summary(out["results"])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(out, indent=1, default=float))
+    os.replace(tmp, args.out)
     print(f"wrote {args.out}")
     return 0
 

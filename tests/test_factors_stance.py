@@ -50,9 +50,14 @@ def test_stance_puts_the_belt_velocity_on_the_heel_and_nothing_in_swing():
     values.update(keys.W("heel_r", 4), np.array([-1.2, 0.05, 0.0]))  # rising by 5 cm/s: one σ
     assert factor.error(values) == pytest.approx(0.5, rel=1e-9)
     assert family.stance_nodes == 1
-    # Overground there is no belt: a heel at rest has zero velocity.
-    overground = StanceFamily(StanceConfig(enabled=True), ["heel_r"], times, lambda u, t0, t1: (acc, gyro), None)
+    # Overground there is no belt: the family adds nothing, unless asked for the heels'
+    # zero-velocity update (a heel at rest has zero velocity).
+    still = lambda u, t0, t1: (acc, gyro)  # noqa: E731
+    assert StanceFamily(StanceConfig(enabled=True), ["heel_r"], times, still, None).node(4, None).factors == []
+    overground = StanceFamily(StanceConfig(enabled=True, overground=True), ["heel_r"], times, still, None)
     np.testing.assert_array_equal(overground.velocity, 0.0)
+    (zupt,) = overground.node(4, None).factors
+    assert list(zupt.keys()) == [keys.W("heel_r", 4)]
 
 
 def test_stance_config_is_validated():
