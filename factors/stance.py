@@ -51,11 +51,12 @@ class StanceConfig:
     ----------
     enabled
         On by default: it acts on treadmill sessions (belt speed set) only, unless
-        ``overground``.  Measured by ``scripts/bench_outage.py``: with both cameras the
-        batch is unchanged (within 0.01° on seeds 1–5), through a 5 s outage of both
-        cameras the fixed-lag smoother's pelvis stays within ~1 cm instead of drifting
-        ~10 cm, and without cameras it is what keeps the IMU-only estimate from drifting
-        away (and the batch's marginals from being singular).
+        ``overground``.  Measured by ``scripts/bench_outage.py`` (seeds 1–5, held out
+        21–23): with both cameras the batch is unchanged (within 0.003°), through a 5 s
+        outage of both cameras the fixed-lag smoother's pelvis stays within ~1 cm instead
+        of drifting ~10 cm, and without cameras it keeps the fixed-lag estimate from
+        drifting away (~100 m in 30 s) and the batch's marginals from being singular, at
+        0.4–0.55° of the batch's IMU-only angles.
     units
         The units on a foot.
     overground
