@@ -366,6 +366,15 @@ class Results:
         self.doc["parts"][part] = entry
         return entry
 
+    def part(self, name: str) -> dict:
+        """Part ``name`` of this document, or else of the default JSON (when ``--out`` differs), or {}."""
+        if name in self.doc["parts"]:
+            return self.doc["parts"][name]
+        default = RESULTS / "bench_problem.json"
+        if default.resolve() != self.path.resolve() and default.is_file():
+            return json.loads(default.read_text()).get("parts", {}).get(name, {})
+        return {}
+
     def write(self) -> None:
         from gaitsam.io.atomic import atomic_write_text
 
@@ -474,7 +483,7 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
     entry = results.start(
         "online",
         {
-            "duration_s": args.duration,
+            "duration_s": args.online_duration or args.duration,
             "sessions": [[p, Path(m).name if m else None, s] for p, m, s in sessions],
             "motions_folder": str(SHARED / "motion" / "fukuchi_treadmill"),
             "motions_found": len(motions),
@@ -483,8 +492,9 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
         },
     )
     comparisons = []
+    duration = args.online_duration or args.duration
     for preset, motion, seed in sessions:
-        folder = session_folder(cache, preset, motion, seed, args.duration)
+        folder = session_folder(cache, preset, motion, seed, duration)
         pair = {}
         for label in ("batch", "fixed-lag"):
             key = (preset, motion, seed, label)
@@ -513,7 +523,7 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
         results.write()
     paper = [
         {"preset": "paper2021", "motion": None, **c}
-        for c in results.doc["parts"].get("accuracy", {}).get("online_vs_batch", [])
+        for c in results.part("accuracy").get("online_vs_batch", [])
         if c["online"] == "fixed-lag"
     ]
     comparisons = paper + comparisons
@@ -616,38 +626,106 @@ def part_throughput(results: Results, args, cache: Path, kept: dict) -> None:
     results.write()
 
 
+def stance_census(folder: str) -> dict:
+    """How often the stance detector fires on the session's heel units, and how often the truth is in stance.
+
+    The detector (:func:`gaitsam.factors.stance.in_stance`, the shipped ``[stance]``
+    settings) is evaluated at every camera frame; the truth's heel-unit velocity (finite
+    differences of its forward kinematics) is compared with the belt's, and its angular
+    rate with the detector's threshold: a session whose true heels never rest gives the
+    family nothing to do, whatever its detector.
+    """
+    import pinocchio as pin
+    from gaitsam.factors.stance import StanceConfig, in_stance
+
+    from gaitsam.model import LowerLimbModel
+    from gaitsam.session import Session
+
+    session = Session.load(folder)
+    config = StanceConfig(enabled=True)
+    frames = np.unique(session.markers.t)
+    truth = session.truth
+    model = LowerLimbModel(truth.subject)
+    t_true = truth.times_on_camera_clock()
+    belt = np.array([-(session.belt_speed or 0.0), 0.0, 0.0])
+    out = {"belt_speed_mps": session.belt_speed, "camera_frames": int(frames.size), "units": {}}
+    for unit in config.units:
+        imu = session.imu[unit]
+        t_imu = imu.t + float(session.imu_to_camera_offset or 0.0)
+        hits = 0
+        for t in frames:
+            inside = (t_imu >= t - config.window_s) & (t_imu <= t)
+            hits += in_stance(imu.acc[inside], imu.gyro[inside], config)
+        fid = model.frame_id(f"{unit}_imu")
+        position, rotation = [], []
+        for q in truth.q:
+            pin.framesForwardKinematics(model.model, model.data, model.to_pin(q))
+            position.append(model.data.oMf[fid].translation.copy())
+            rotation.append(model.data.oMf[fid].rotation.copy())
+        dt = np.diff(t_true)
+        velocity = np.diff(np.asarray(position), axis=0) / dt[:, None]
+        rate = np.array([np.linalg.norm(pin.log3(rotation[i].T @ rotation[i + 1])) for i in range(len(dt))]) / dt
+        off_belt = np.linalg.norm(velocity - belt, axis=1)
+        out["units"][unit] = {
+            "detected_fraction_of_frames": hits / frames.size,
+            "gyro_norm_min_rad_s": float(np.linalg.norm(imu.gyro, axis=1).min()),
+            "true_angular_rate_min_rad_s": float(rate.min()),
+            "true_angular_rate_p10_rad_s": float(np.percentile(rate, 10)),
+            "true_velocity_minus_belt_min_mps": float(off_belt.min()),
+            "true_velocity_minus_belt_p10_mps": float(np.percentile(off_belt, 10)),
+            "true_fraction_within_2_sigma_of_belt": float(np.mean(off_belt < 2 * config.velocity_sigma_mps)),
+        }
+    return out
+
+
 def part_stance(results: Results, args, cache: Path, kept: dict) -> None:
     entry = results.start(
         "stance",
         {
             "preset": "paper2021",
             "seeds": args.seeds,
+            "methods": args.stance_methods,
             "occlusion_seeds": args.stance_occlusion_seeds,
             "duration_s": args.duration,
             "occluded_unit": OCCLUDED_UNIT,
+            "note": "the stance-off nominal runs are the accuracy part's when it ran with the same seeds and duration",
         },
     )
-    pairs = (("batch", "batch+stance"), ("fixed-lag", "fixed-lag+stance"))
+    accuracy_part = results.part("accuracy")
+    earlier = {}
+    if accuracy_part.get("settings", {}).get("duration_s") == args.duration:
+        earlier = {(r["seed"], r["label"]): r for r in accuracy_part.get("runs", []) if "error" not in r}
     rows = []
     for seed in args.seeds:
         folder = session_folder(cache, "paper2021", None, seed, args.duration)
+        census = {"seed": seed, **stance_census(folder)}
+        entry.setdefault("census", []).append(census)
+        print(
+            f"  seed {seed} stance detected in "
+            + ", ".join(f"{u} {100 * c['detected_fraction_of_frames']:.1f} %" for u, c in census["units"].items())
+            + " of frames",
+            flush=True,
+        )
         variants = [None] + (["occlusion"] if seed in args.stance_occlusion_seeds else [])
         for variant in variants:
-            for off, on in pairs:
+            for off in args.stance_methods:
+                on = f"{off}+stance"
                 got = {}
                 for label in (off, on):
                     key = ("paper2021", None, seed, label, variant)
                     if variant is None and ("paper2021", None, seed, label) in kept:
                         got[label] = kept[("paper2021", None, seed, label)]
-                        continue
-                    if key not in kept:
-                        from gaitsam.session import Session
+                    elif variant is None and (seed, label) in earlier:
+                        got[label] = earlier[(seed, label)]
+                    else:
+                        if key not in kept:
+                            from gaitsam.session import Session
 
-                        interval = _mid_interval(Session.load(folder)) if variant else None
-                        kept[key] = {"seed": seed, **_in_process(run_offline, folder, label, interval)}
-                        entry["runs"].append({"variant": variant or "nominal", **_strip(kept[key])})
-                        _say(f"seed {seed} {variant or 'nominal'} {label}", kept[key])
-                    got[label] = kept[key]
+                            interval = _mid_interval(Session.load(folder)) if variant else None
+                            kept[key] = {"seed": seed, **_in_process(run_offline, folder, label, interval)}
+                            entry["runs"].append({"variant": variant or "nominal", **_strip(kept[key])})
+                            _say(f"seed {seed} {variant or 'nominal'} {label}", kept[key])
+                        got[label] = kept[key]
                 if any("error" in r for r in got.values()):
                     continue
                 row = {"seed": seed, "variant": variant or "nominal", "method": off}
@@ -664,8 +742,15 @@ def part_stance(results: Results, args, cache: Path, kept: dict) -> None:
                 rows.append(row)
                 entry["comparisons"] = rows
                 results.write()
-    summary = {}
-    for off, _ in pairs:
+    summary = {
+        "detected_fraction_of_frames_max": float(
+            max(u["detected_fraction_of_frames"] for c in entry["census"] for u in c["units"].values())
+        ),
+        "true_fraction_within_2_sigma_of_belt_max": float(
+            max(u["true_fraction_within_2_sigma_of_belt"] for c in entry["census"] for u in c["units"].values())
+        ),
+    }
+    for off in args.stance_methods:
         for variant in ("nominal", "occlusion"):
             sel = [r for r in rows if r["method"] == off and r["variant"] == variant]
             if sel:
@@ -675,6 +760,7 @@ def part_stance(results: Results, args, cache: Path, kept: dict) -> None:
                     "on_minus_off_interval_rmsd_deg": _mean(sel, "accuracy_interval_on_minus_off_deg"),
                     "on_minus_off_translation_cm": _mean(sel, "translation_on_minus_off_cm"),
                     "worst_seed_on_minus_off_deg": float(max(r["accuracy_on_minus_off_deg"] for r in sel)),
+                    "stance_nodes": [r["stance_nodes"] for r in sel],
                 }
     entry["summary"] = summary
     entry["complete"] = True
@@ -691,7 +777,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--motion-seeds", type=int, nargs="*", default=[1], help="seeds of each Fukuchi motion")
     parser.add_argument("--latency-duration", type=float, default=300.0, help="fixed-lag latency trial (s)")
     parser.add_argument("--isam2-duration", type=float, default=300.0, help="full-history iSAM2 trial (s)")
+    parser.add_argument("--stance-methods", nargs="+", default=["batch"], choices=["batch", "fixed-lag"])
     parser.add_argument("--stance-occlusion-seeds", type=int, nargs="*", default=[1, 2, 3, 4, 5])
+    parser.add_argument(
+        "--online-duration", type=float, default=None, help="hard and motion sessions (default --duration)"
+    )
     parser.add_argument("--cache", type=Path, default=None, help="simulated sessions kept here (default: a temp dir)")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_problem.json")
     args = parser.parse_args(argv)
