@@ -548,7 +548,9 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
 
 
 def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
-    runs = [("fixed-lag+all", args.latency_duration), ("isam2+all", args.isam2_duration)]
+    runs = [("fixed-lag", args.default_latency_duration)] if args.default_latency_duration > 0 else []
+    runs += [("fixed-lag+all", args.latency_duration), ("isam2+all", args.isam2_duration)]
+    runs = [(label, duration) for label, duration in runs if duration > 0]
     entry = results.start(
         "latency",
         {"preset": "paper2021", "seed": args.seeds[0], "families_added_to_defaults": ALL_FAMILIES, "runs": runs},
@@ -580,6 +582,7 @@ def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
             "last_over_first_minute_p95": minutes[-1]["p95"] / minutes[0]["p95"] if minutes else None,
             "peak_rss_mb": r["peak_rss_mb"],
         }
+        s["families"] = r["overrides"]
         if r["label"].startswith("fixed-lag"):
             s["p95_met"] = s["cpu_p95_ms"] <= TARGETS["fixed_lag_cpu_p95_ms"]
             s["p99_met"] = s["cpu_p99_ms"] <= TARGETS["fixed_lag_cpu_p99_ms"]
@@ -776,6 +779,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--motions", nargs="*", default=None, help="Fukuchi file names (default: every one)")
     parser.add_argument("--motion-seeds", type=int, nargs="*", default=[1], help="seeds of each Fukuchi motion")
     parser.add_argument("--latency-duration", type=float, default=300.0, help="fixed-lag latency trial (s)")
+    parser.add_argument(
+        "--default-latency-duration", type=float, default=60.0, help="fixed-lag, shipped config (s; 0: skip)"
+    )
     parser.add_argument("--isam2-duration", type=float, default=300.0, help="full-history iSAM2 trial (s)")
     parser.add_argument("--stance-methods", nargs="+", default=["batch"], choices=["batch", "fixed-lag"])
     parser.add_argument("--stance-occlusion-seeds", type=int, nargs="*", default=[1, 2, 3, 4, 5])
