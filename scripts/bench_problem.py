@@ -106,6 +106,7 @@ METHODS = {
     "fixed-lag+stance": ("fixed-lag", None, STANCE_ON),
     "fixed-lag+all": ("fixed-lag", None, ALL_FAMILIES),
     "isam2+all": ("isam2", None, ALL_FAMILIES),
+    **{f"fixed-lag+{field.split('.')[0]}": ("fixed-lag", None, {field: True}) for field in ALL_FAMILIES},
 }
 
 
@@ -549,6 +550,8 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
 
 def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
     runs = [("fixed-lag", args.default_latency_duration)] if args.default_latency_duration > 0 else []
+    # What each family adds to the shipped fixed-lag's cost, one at a time.
+    runs += [(f"fixed-lag+{field.split('.')[0]}", args.breakdown_duration) for field in ALL_FAMILIES]
     runs += [("fixed-lag+all", args.latency_duration), ("isam2+all", args.isam2_duration)]
     runs = [(label, duration) for label, duration in runs if duration > 0]
     entry = results.start(
@@ -781,6 +784,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--latency-duration", type=float, default=300.0, help="fixed-lag latency trial (s)")
     parser.add_argument(
         "--default-latency-duration", type=float, default=60.0, help="fixed-lag, shipped config (s; 0: skip)"
+    )
+    parser.add_argument(
+        "--breakdown-duration", type=float, default=0.0, help="fixed-lag plus one family at a time (s; 0: skip)"
     )
     parser.add_argument("--isam2-duration", type=float, default=300.0, help="full-history iSAM2 trial (s)")
     parser.add_argument("--stance-methods", nargs="+", default=["batch"], choices=["batch", "fixed-lag"])
