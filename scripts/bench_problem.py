@@ -428,7 +428,8 @@ def _mean(rows: list[dict], *path: str) -> float:
 def part_accuracy(results: Results, args, cache: Path, kept: dict) -> None:
     from gaitsam.estimators.registry import make_config
 
-    labels = ["batch", "fg-fs", "fixed-lag", "fg-fs-online"]
+    labels = args.accuracy_methods
+    previous = results.doc["parts"].get("accuracy") if args.resume else None
     entry = results.start(
         "accuracy",
         {
@@ -439,10 +440,19 @@ def part_accuracy(results: Results, args, cache: Path, kept: dict) -> None:
             "fg_ca_config_equals_batch_config": make_config("fg-ca") == make_config("batch"),
         },
     )
+    if previous and previous["settings"]["duration_s"] == args.duration:
+        # --resume: the earlier invocation's seeds that this one does not rerun stay (same sessions: seeded).
+        entry["runs"] = [r for r in previous["runs"] if r["seed"] not in args.seeds]
+        entry["online_vs_batch"] = [c for c in previous.get("online_vs_batch", []) if c["seed"] not in args.seeds]
+        entry["settings"]["earlier_invocation"] = {
+            "seeds": sorted({r["seed"] for r in entry["runs"]}),
+            "methods": previous["settings"]["methods"],
+            "provenance": previous["provenance"],
+        }
     for seed in args.seeds:
         folder = session_folder(cache, "paper2021", None, seed, args.duration)
         for label in labels:
-            r = {"seed": seed, **_in_process(run_offline, folder, label, None)}
+            r = {"seed": seed, "label": label, **_in_process(run_offline, folder, label, None)}
             _say(f"seed {seed} {label}", r)
             kept[("paper2021", None, seed, label)] = r
             entry["runs"].append(_strip(r))
@@ -454,7 +464,7 @@ def part_accuracy(results: Results, args, cache: Path, kept: dict) -> None:
                     {"seed": seed, "online": online, "batch": batch, **online_vs_batch(a, b)}
                 )
     summary = {}
-    for label in labels:
+    for label in dict.fromkeys([r["label"] for r in entry["runs"]]):
         rows = [r for r in entry["runs"] if r["label"] == label and "error" not in r]
         if rows:
             summary[label] = {
@@ -500,7 +510,7 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
         for label in ("batch", "fixed-lag"):
             key = (preset, motion, seed, label)
             if key not in kept:
-                kept[key] = {"seed": seed, **_in_process(run_offline, folder, label, None)}
+                kept[key] = {"seed": seed, "label": label, **_in_process(run_offline, folder, label, None)}
                 entry["runs"].append({"preset": preset, "motion": motion and Path(motion).name, **_strip(kept[key])})
                 _say(f"{preset} {motion and Path(motion).name} seed {seed} {label}", kept[key])
             pair[label] = kept[key]
@@ -560,7 +570,7 @@ def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
     )
     for label, duration in runs:
         folder = session_folder(cache, "paper2021", None, args.seeds[0], duration)
-        r = _in_process(run_latency, folder, label)
+        r = {"label": label, **_in_process(run_latency, folder, label)}
         entry["runs"].append(r)
         results.write()
         if "error" in r:
@@ -728,7 +738,11 @@ def part_stance(results: Results, args, cache: Path, kept: dict) -> None:
                             from gaitsam.session import Session
 
                             interval = _mid_interval(Session.load(folder)) if variant else None
-                            kept[key] = {"seed": seed, **_in_process(run_offline, folder, label, interval)}
+                            kept[key] = {
+                                "seed": seed,
+                                "label": label,
+                                **_in_process(run_offline, folder, label, interval),
+                            }
                             entry["runs"].append({"variant": variant or "nominal", **_strip(kept[key])})
                             _say(f"seed {seed} {variant or 'nominal'} {label}", kept[key])
                         got[label] = kept[key]
@@ -778,6 +792,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     parser.add_argument("--duration", type=float, default=60.0, help="session length (s)")
+    parser.add_argument(
+        "--accuracy-methods", nargs="+", default=["batch", "fg-fs", "fixed-lag", "fg-fs-online"], choices=list(METHODS)
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="accuracy: keep the JSON's runs of seeds not rerun in this invocation"
+    )
     parser.add_argument("--online-seeds", type=int, nargs="*", default=[1, 2, 3, 4, 5], help="hard preset seeds")
     parser.add_argument("--motions", nargs="*", default=None, help="Fukuchi file names (default: every one)")
     parser.add_argument("--motion-seeds", type=int, nargs="*", default=[1], help="seeds of each Fukuchi motion")
