@@ -243,6 +243,11 @@ def run_latency(folder: str, label: str) -> dict:
         if np.count_nonzero(inside) < 100:
             continue
         minutes.append({"t0_s": float(m0 - frame_t[0]), "frames": int(inside.sum()), **_percentiles(cpu_ms[inside])})
+    blocks = []  # p95 per 10 s: the growth of a trial shorter than two minutes
+    for b0 in np.arange(frame_t[0], frame_t[-1], 10.0):
+        inside = (frame_t >= b0) & (frame_t < b0 + 10.0)
+        if np.count_nonzero(inside) >= 100:
+            blocks.append(float(np.percentile(cpu_ms[inside], 95)))
     parts = {name: _percentiles(1e3 * np.asarray(v)) for name, v in stream.timings_.items() if len(v)}
     return {
         "label": label,
@@ -253,6 +258,7 @@ def run_latency(folder: str, label: str) -> dict:
         "nodes": len(traj),
         "cpu_ms": _percentiles(cpu_ms),
         "cpu_ms_per_minute": minutes,
+        "cpu_p95_ms_per_10s": blocks,
         "estimator_push_wall_ms": _percentiles(push_ms),
         "estimator_timings_wall_ms": parts,
         "stream_wall_s": wall,
@@ -491,6 +497,7 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
     sessions = [("hard", None, s) for s in args.online_seeds]
     motions = [m for m in fukuchi_motions() if args.motions is None or m.name in args.motions]
     sessions += [("paper2021", str(m), s) for m in motions for s in args.motion_seeds]
+    previous = results.doc["parts"].get("online") if args.resume else None
     entry = results.start(
         "online",
         {
@@ -504,6 +511,19 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
     )
     comparisons = []
     duration = args.online_duration or args.duration
+    if previous:
+        # --resume: the earlier invocation's sessions that this one does not rerun stay.
+        rerun = {(p, m and Path(m).name, s) for p, m, s in sessions}
+        comparisons = [
+            {"duration_s": previous["settings"]["duration_s"], **c}
+            for c in previous.get("comparisons", [])
+            if (c["preset"], c["motion"], c["seed"]) not in rerun
+        ]
+        entry["runs"] = [r for r in previous["runs"] if (r["preset"], r["motion"], r["seed"]) not in rerun]
+        entry["settings"]["earlier_invocation"] = {
+            "sessions": [[c["preset"], c["motion"], c["seed"], c["duration_s"]] for c in comparisons],
+            "provenance": previous["provenance"],
+        }
     for preset, motion, seed in sessions:
         folder = session_folder(cache, preset, motion, seed, duration)
         pair = {}
@@ -516,6 +536,7 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
             pair[label] = kept[key]
         if all("error" not in r for r in pair.values()):
             c = {
+                "duration_s": duration,
                 "preset": preset,
                 "motion": motion and Path(motion).name,
                 "seed": seed,
@@ -564,10 +585,18 @@ def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
     runs += [(f"fixed-lag+{field.split('.')[0]}", args.breakdown_duration) for field in ALL_FAMILIES]
     runs += [("fixed-lag+all", args.latency_duration), ("isam2+all", args.isam2_duration)]
     runs = [(label, duration) for label, duration in runs if duration > 0]
+    previous = results.doc["parts"].get("latency") if args.resume else None
     entry = results.start(
         "latency",
         {"preset": "paper2021", "seed": args.seeds[0], "families_added_to_defaults": ALL_FAMILIES, "runs": runs},
     )
+    if previous:
+        # --resume: the earlier invocation's trials of other labels stay.
+        entry["runs"] = [r for r in previous["runs"] if r.get("label") not in {label for label, _ in runs}]
+        entry["settings"]["earlier_invocation"] = {
+            "labels": [r.get("label") for r in entry["runs"]],
+            "provenance": previous["provenance"],
+        }
     for label, duration in runs:
         folder = session_folder(cache, "paper2021", None, args.seeds[0], duration)
         r = {"label": label, **_in_process(run_latency, folder, label)}
@@ -592,7 +621,14 @@ def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
             "cpu_p95_ms": r["cpu_ms"]["p95"],
             "cpu_p99_ms": r["cpu_ms"]["p99"],
             "minute_p95_ms": [m["p95"] for m in minutes],
-            "last_over_first_minute_p95": minutes[-1]["p95"] / minutes[0]["p95"] if minutes else None,
+            "last_over_first_minute_p95": minutes[-1]["p95"] / minutes[0]["p95"] if len(minutes) > 1 else None,
+            "p95_per_10s_ms": r.get("cpu_p95_ms_per_10s"),
+            # The first 10 s hold the start-up; growth is read from the second block on.
+            "last_over_second_10s_p95": (
+                r["cpu_p95_ms_per_10s"][-1] / r["cpu_p95_ms_per_10s"][1]
+                if len(r.get("cpu_p95_ms_per_10s", [])) > 2
+                else None
+            ),
             "peak_rss_mb": r["peak_rss_mb"],
         }
         s["families"] = r["overrides"]
@@ -600,9 +636,8 @@ def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
             s["p95_met"] = s["cpu_p95_ms"] <= TARGETS["fixed_lag_cpu_p95_ms"]
             s["p99_met"] = s["cpu_p99_ms"] <= TARGETS["fixed_lag_cpu_p99_ms"]
         else:
-            s["growth_met"] = s["last_over_first_minute_p95"] is not None and (
-                s["last_over_first_minute_p95"] <= TARGETS["isam2_last_over_first_minute_p95"]
-            )
+            growth = s["last_over_first_minute_p95"]
+            s["growth_met"] = None if growth is None else growth <= TARGETS["isam2_last_over_first_minute_p95"]
             s["memory_met"] = s["peak_rss_mb"] < TARGETS["isam2_peak_rss_mb"]
         summary[r["label"]] = s
     entry["summary"] = summary
@@ -796,7 +831,9 @@ def main(argv: list[str] | None = None) -> int:
         "--accuracy-methods", nargs="+", default=["batch", "fg-fs", "fixed-lag", "fg-fs-online"], choices=list(METHODS)
     )
     parser.add_argument(
-        "--resume", action="store_true", help="accuracy: keep the JSON's runs of seeds not rerun in this invocation"
+        "--resume",
+        action="store_true",
+        help="keep the JSON's accuracy seeds, online sessions and latency trials that this invocation does not rerun",
     )
     parser.add_argument("--online-seeds", type=int, nargs="*", default=[1, 2, 3, 4, 5], help="hard preset seeds")
     parser.add_argument("--motions", nargs="*", default=None, help="Fukuchi file names (default: every one)")
