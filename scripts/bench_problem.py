@@ -464,11 +464,29 @@ def part_accuracy(results: Results, args, cache: Path, kept: dict) -> None:
             entry["runs"].append(_strip(r))
             results.write()
         for online, batch in (("fixed-lag", "batch"), ("fg-fs-online", "fg-fs")):
+            if online not in labels or batch not in labels:
+                continue
             a, b = kept[("paper2021", None, seed, online)], kept[("paper2021", None, seed, batch)]
             if "error" not in a and "error" not in b:
                 entry.setdefault("online_vs_batch", []).append(
                     {"seed": seed, "online": online, "batch": batch, **online_vs_batch(a, b)}
                 )
+    # Seeds of an earlier invocation whose comparison was not written: the RMSD differences from their runs.
+    compared = {(c["seed"], c["online"]) for c in entry.get("online_vs_batch", [])}
+    by_run = {(r["seed"], r["label"]): r for r in entry["runs"] if "error" not in r}
+    for (seed, label), r in sorted(by_run.items()):
+        batch = {"fixed-lag": "batch", "fg-fs-online": "fg-fs"}.get(label)
+        if batch is None or (seed, label) in compared or (seed, batch) not in by_run:
+            continue
+        b = by_run[(seed, batch)]["accuracy"]["mean_angle_rmsd_deg"]
+        row = {"seed": seed, "online": label, "batch": batch, "trajectories": "not kept (earlier invocation)"}
+        for name, acc, limit in (
+            ("final", "accuracy", TARGETS["online_final_within_deg"]),
+            ("filtered", "accuracy_filtered", TARGETS["online_filtered_within_deg"]),
+        ):
+            diff = r[acc]["mean_angle_rmsd_deg"] - b
+            row[name] = {"mean_angle_rmsd_minus_batch_deg": diff, "within_target": bool(abs(diff) <= limit)}
+        entry.setdefault("online_vs_batch", []).append(row)
     summary = {}
     for label in dict.fromkeys([r["label"] for r in entry["runs"]]):
         rows = [r for r in entry["runs"] if r["label"] == label and "error" not in r]
