@@ -105,3 +105,25 @@ def test_in_a_log_time_alone_is_written_every_30_s():
     clock.now += 2.0
     progress.refresh()
     assert out.getvalue().splitlines()[-1].endswith("running batch, isam2")
+
+
+def test_estimators_report_their_progress_when_asked_and_are_silent_otherwise(capsys):
+    """The EKF counts the trial's seconds filtered and the batch its windows, into the stream the pipeline gives."""
+    from pathlib import Path
+
+    from gaitsam.estimators.registry import make_estimator
+    from gaitsam.session import Session
+
+    session = Session.load(Path(__file__).resolve().parents[1] / "data" / "sample" / "walk").input()
+    make_estimator("ekf-fs").estimate(session)  # no stream: nothing written anywhere
+    assert capsys.readouterr() == ("", "")
+    for method, overrides, phrase in (
+        ("ekf-fs", None, "ekf-fs: trial seconds filtered"),
+        ("batch", {"batch.compute_covariance": False, "camera.refine": False}, "batch: windows solved: 1/1"),
+    ):
+        estimator = make_estimator(method, None, overrides)
+        estimator.progress_stream = stream = io.StringIO()
+        estimator.estimate(session)
+        lines = stream.getvalue().splitlines()
+        assert lines and all(line.startswith(method) for line in lines), lines
+        assert any(phrase in line for line in lines) and lines[-1].endswith("done"), lines

@@ -303,6 +303,8 @@ def _run_session(session_folder, method, out, config, overrides, options, paced,
     session = Session.load(session_folder)
     input_checks = require_estimable(session)  # refuses impossible inputs before any estimation
     estimator = make_estimator(method, config, overrides)
+    if not quiet and not options.online:
+        estimator.progress_stream = stream if stream is not None else sys.stdout  # windows, trial seconds
     wall, cpu = time.perf_counter(), time.process_time()
     try:
         if options.online:

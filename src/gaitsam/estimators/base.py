@@ -72,6 +72,10 @@ class Estimator(ABC):
     """Offline estimator: one action method, ``estimate``."""
 
     name: str = ""
+    progress_stream: Any = None
+    """Where ``estimate`` writes its progress (:class:`gaitsam.progress.Progress` lines:
+    windows of the batch, trial seconds of the filters); None, the default, is silent.
+    Set by :mod:`gaitsam.pipeline` for ``gaitsam run``."""
 
     @abstractmethod
     def estimate(self, session: Any) -> Trajectory:

@@ -39,6 +39,7 @@ from gaitsam.estimators.marginals import q_marginal_covariances
 from gaitsam.estimators.problem import Problem, offline_problem
 from gaitsam.estimators.windows import WindowSolution, resolve_workers, solve_windows, window_layout
 from gaitsam.factors import adapter, keys
+from gaitsam.progress import Progress
 from gaitsam.trajectory import Trajectory
 
 
@@ -306,7 +307,15 @@ class BatchSmoother(Estimator):
         v = np.empty((n, N_DOF))
         covariances: list[np.ndarray] = []  # allocated at the first window, after the workers forked
 
+        progress = Progress(
+            f"{self.name or 'batch'}: windows solved",
+            total=len(spans),
+            stream=self.progress_stream,
+            enabled=self.progress_stream is not None,
+        )
+
         def place(sol: WindowSolution) -> None:
+            progress.set(min(progress.done + 1, len(spans)), detail=f"{sol.diagnostics['iterations']} LM iterations")
             q[sol.keep0 : sol.keep1] = sol.q
             v[sol.keep0 : sol.keep1] = sol.v
             if cfg.batch.compute_covariance:
@@ -316,6 +325,7 @@ class BatchSmoother(Estimator):
             sol.q_cov = None  # placed: not held a second time while the other windows arrive
 
         solutions, processes = solve_windows(solve_window, problem, spans, workers, place)
+        progress.close()
         q_cov = covariances[0] if covariances else None
         self.windows_ = [sol.diagnostics for sol in solutions]
         flips = problem.marker.flips_resolved + (sum(s.flips_resolved for s in solutions) if processes > 1 else 0)
