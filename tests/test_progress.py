@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from gaitsam.progress import Progress, format_duration, iterate, stage
+from gaitsam.progress import Progress, TrialProgress, format_duration, iterate, stage
 
 
 class FakeClock:
@@ -108,7 +108,8 @@ def test_in_a_log_time_alone_is_written_every_30_s():
 
 
 def test_estimators_report_their_progress_when_asked_and_are_silent_otherwise(capsys):
-    """The EKF counts the trial's seconds filtered and the batch its windows, into the stream the pipeline gives."""
+    """The filters count the trial's seconds (as the online smoothers do offline), the batch its windows, into the
+    stream the pipeline gives."""
     from pathlib import Path
 
     from gaitsam.estimators.registry import make_estimator
@@ -127,3 +128,24 @@ def test_estimators_report_their_progress_when_asked_and_are_silent_otherwise(ca
         lines = stream.getvalue().splitlines()
         assert lines and all(line.startswith(method) for line in lines), lines
         assert any(phrase in line for line in lines) and lines[-1].endswith("done"), lines
+
+
+def test_trial_progress_counts_whole_seconds_of_the_measurements_seen():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    t = np.arange(10.0, 14.5, 0.01)
+    session = SimpleNamespace(imu={"sacrum": SimpleNamespace(t=t)})
+    session.markers = type("Markers", (), {"t": t[::2], "__len__": lambda self: t[::2].size})()
+    out = io.StringIO()
+    progress = TrialProgress.of_session("x: trial seconds", session, out)
+    assert progress.total == 5  # 4.49 s of measurements: 5 seconds begun
+    for ti in t:
+        progress.at(ti)
+    assert progress.done == 4
+    progress.close()
+    assert out.getvalue().splitlines()[-1].endswith("done")
+    silent = TrialProgress.of_session("x", session, None)
+    silent.at(13.0)
+    assert not silent.enabled and silent.lines == 0

@@ -211,6 +211,35 @@ class Progress:
             self._write(force=True)
 
 
+class TrialProgress(Progress):
+    """Seconds of a trial processed so far, from the times of its measurements.
+
+    For estimators that go through a session's measurement stream: :meth:`at` with
+    each measurement's time.  :meth:`of_session` spans the session's IMU and marker
+    streams (duck-typed: ``imu`` of streams with ``t``, ``markers`` with ``t``).
+    """
+
+    def __init__(self, label: str, t0: float, t1: float, **kwargs) -> None:
+        super().__init__(label, total=max(0, int(t1 - t0 + 0.999)), **kwargs)
+        self.t0 = float(t0)
+
+    @classmethod
+    def of_session(cls, label: str, session, stream: TextIO | None) -> TrialProgress:
+        """Over ``session``'s measurements, written to ``stream`` (None: silent)."""
+        times = [s.t for s in session.imu.values() if len(s.t)]
+        if len(session.markers):
+            times.append(session.markers.t)
+        t0 = min((float(t[0]) for t in times), default=0.0)
+        t1 = max((float(t[-1]) for t in times), default=0.0)
+        return cls(label, t0, t1, stream=stream, enabled=stream is not None)
+
+    def at(self, t: float) -> None:
+        """The measurement at time ``t`` (s) was processed."""
+        seconds = min(int(t - self.t0), self.total or 0)
+        if self.enabled and seconds > self.done:
+            self.set(seconds)
+
+
 def iterate(items, label: str, total: int | None = None, **kwargs) -> Iterator:
     """Yield ``items`` while counting them with a :class:`Progress`."""
     if total is None and hasattr(items, "__len__"):

@@ -24,7 +24,7 @@ from gaitsam.estimators.ekf_rows import (
 )
 from gaitsam.estimators.ekf_schedule import ClockAlignment, Step, StepSchedule, is_frame
 from gaitsam.estimators.ekf_stepping import EkfRun
-from gaitsam.progress import Progress
+from gaitsam.progress import TrialProgress
 from gaitsam.trajectory import Trajectory
 
 Monitor = Callable[[float, np.ndarray], bool]
@@ -66,18 +66,13 @@ class EkfEstimator(Estimator):
         online = self.online(session)
         stopped = False
         n_out = 0
-        t0, t1 = _span(session)
-        progress = Progress(
-            f"{self.name or 'ekf'}: trial seconds filtered",
-            total=int(np.ceil(t1 - t0)),
-            stream=self.progress_stream,
-            enabled=self.progress_stream is not None,
+        progress = TrialProgress.of_session(
+            f"{self.name or 'ekf'}: trial seconds filtered", session, self.progress_stream
         )
         for item in session.measurement_stream():
             online.feed(item)
             run = online.run
-            if progress.enabled and int(item.t - t0) > progress.done:
-                progress.set(min(int(item.t - t0), progress.total))
+            progress.at(item.t)
             if run is None:
                 continue
             if run.stopped:
@@ -237,11 +232,3 @@ class WarmUp:
             if not is_frame(item) and item.t - self._first[item.unit] <= self.window_s:
                 out.setdefault(item.unit, []).append(item)
         return out
-
-
-def _span(session) -> tuple[float, float]:
-    """First and last measurement time of ``session`` (for progress; 0 s when it has none)."""
-    times = [s.t for s in session.imu.values() if len(s.t)] + ([session.markers.t] if len(session.markers) else [])
-    if not times:
-        return 0.0, 0.0
-    return float(min(t[0] for t in times)), float(max(t[-1] for t in times))

@@ -40,6 +40,7 @@ from __future__ import annotations
 from gaitsam.estimators.base import ConfigError, Estimator
 from gaitsam.estimators.config import SmootherConfig
 from gaitsam.estimators.online import OnlineSmootherStream
+from gaitsam.progress import TrialProgress
 from gaitsam.trajectory import Trajectory
 
 __all__ = ["FixedLagSmoother", "Isam2Smoother", "OnlineSmootherStream"]
@@ -90,10 +91,13 @@ class Isam2Smoother(Estimator):
     def estimate(self, session) -> Trajectory:
         """Run the whole measurement stream through the online form; return the smoothed trajectory."""
         stream = self.online(session)
+        progress = TrialProgress.of_session(f"{self.name}: trial seconds smoothed", session, self.progress_stream)
         for measurement in session.measurement_stream():
             stream.push(measurement)
+            progress.at(measurement.t)
         self.stream_ = stream
         self.trajectory_ = stream.finish()
+        progress.close()
         return self.trajectory_
 
 
