@@ -70,15 +70,23 @@ def test_demo_as_the_user_runs_it(tmp_path, monkeypatch, capsys):
     expected = [m for m in demo_cli.DEMO_METHODS if m in available_methods()]
     assert sorted(cells) == sorted(expected)
     assert all(re.fullmatch(r"\d+\.\d\d", v) for v in cells.values()), cells
-    t2 = (out / "tables" / "table_ii.md").read_text()
+    # Table II has one column per method (and the raw markers, the reference); every method has its
+    # strides matched to the truth's and a GDI.
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table_ii_lines(out)]
+    header = rows[0]
+    by_name = {r[0]: r for r in rows[2:]}
     for m in expected:
-        # Every method has a GDI per side; stride-length errors need strides matched to the truth's
-        # (a method whose events are off shows "—" there, and its matched/true counts say why).
-        row = next(line for line in t2.splitlines() if line.startswith(f"| {m} |"))
-        cells = [c.strip() for c in row.strip("|").split("|")]
-        assert all(re.fullmatch(r"\d+\.\d\d", c) for c in cells[-2:]), row
-        assert re.fullmatch(r"\d+/\d+ / \d+/\d+", cells[5]), row
+        j = header.index(m)
+        assert re.fullmatch(r"\d+ / \d+", by_name["strides matched R / L"][j]), by_name["strides matched R / L"]
+        assert re.fullmatch(r"-?\d+\.\d\d ± \d+\.\d\d", by_name["GDI"][j]), by_name["GDI"]
+        assert re.fullmatch(r"\d+\.\d\d", by_name["stride NRMSD R (%)"][j]), by_name["stride NRMSD R (%)"]
     assert "report:" in capsys.readouterr().out
     # A second demo reuses the complete results.
     assert main(["demo"]) == code
     assert f"{len(expected)} already complete, 0 to run" in capsys.readouterr().out
+
+
+def table_ii_lines(out) -> list[str]:
+    """The table rows of the demo's Table II (Markdown), header first."""
+    text = (out / "tables" / "table_ii.md").read_text()
+    return [line for line in text.splitlines() if line.startswith("|")]
