@@ -205,7 +205,13 @@ def test_a_killed_live_run_leaves_a_session_that_info_accepts_and_the_batch_repr
             assert live.poll() is None, (tmp_path / "live.log").read_text()[-3000:]
             assert time.monotonic() < deadline, "no session.toml after 120 s"
             time.sleep(0.05)
-        time.sleep(2.5)  # a few seconds of streams on disk (a loaded machine detects few frames per second)
+        # A few seconds of streams on disk: waited for by what is written, not by the clock (on a loaded
+        # machine the streams start late and few frames per second are detected).
+        deadline = time.monotonic() + 120
+        while not _recorded_enough(folder, imu_rows=60, marker_span_s=1.5):
+            assert live.poll() is None, (tmp_path / "live.log").read_text()[-3000:]
+            assert time.monotonic() < deadline, "fewer than 60 IMU rows per unit or 1.5 s of camera frames after 120 s"
+            time.sleep(0.2)
         os.kill(live.pid, signal.SIGKILL)  # no cleanup runs: what is on disk is what a crash leaves
         assert live.wait(timeout=10) == -signal.SIGKILL  # killed while it was still recording
         # The camera workers notice that their parent is gone and stop by themselves.
@@ -233,3 +239,26 @@ def test_a_killed_live_run_leaves_a_session_that_info_accepts_and_the_batch_repr
     )
     assert run.returncode == 0, run.stdout + run.stderr
     assert (tmp_path / "batch" / "COMPLETE").is_file()
+
+
+def _recorded_enough(folder: Path, *, imu_rows: int, marker_span_s: float) -> bool:
+    """Whether the recorder has flushed this many rows of every IMU stream, and camera frames over this span."""
+
+    def lines(path: Path) -> list[str]:
+        try:
+            return path.read_text(encoding="utf-8").splitlines()
+        except OSError:
+            return []
+
+    imu = sorted(folder.glob("imu_*.csv"))
+    if not imu or any(len(lines(p)) - 1 < imu_rows for p in imu):
+        return False
+    markers = [line for line in lines(folder / "markers.csv") if line.strip()]
+    if len(markers) < 3:
+        return False
+    column = markers[0].split(",").index("t")
+    try:
+        span = float(markers[-2].split(",")[column]) - float(markers[1].split(",")[column])
+    except (ValueError, IndexError):  # the last line may be half written
+        return False
+    return span >= marker_span_s

@@ -44,9 +44,10 @@ def test_sweep_simulates_once_and_fills_tables(tmp_path):
         assert (spec.output / "sessions" / name / "session.toml").is_file()
     table = (spec.output / "tables" / "table_i.md").read_text()
     mean = next(line for line in table.splitlines() if line.startswith("| Mean (angle)"))
-    # Two sessions per method: mean ± SD in both RMSD columns, and a p-value of EKF-FS against EKF-CA.
+    # Two sessions per method: mean ± SD in both RMSD columns; two pairs are too few for a p-value
+    # (MIN_PAIRS_FOR_P_VALUE), so the comparison's cell says so with a dash rather than a number.
     assert len(re.findall(r"\d+\.\d\d ± \d+\.\d\d", mean)) == 4
-    assert re.search(r"\| (< 0\.001|\d\.\d{3}) \|$", mean)
+    assert mean.endswith("| — |"), mean
     # Resuming simulates nothing and runs nothing.
     again = run_study(spec, n_workers=2)
     assert len(again.skipped) == 4 and not again.done
