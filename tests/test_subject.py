@@ -58,3 +58,18 @@ def test_missing_unit_and_bad_quaternion(tmp_path):
     path.write_text(tomli_w.dumps(d))
     with pytest.raises(SubjectError, match=r"units\.sacrum\.unit_T_imu\.quaternion"):
         Subject.load(path)
+
+
+def test_a_number_too_large_for_a_float_is_a_clear_error(tmp_path):
+    """The fuzz suite found an OverflowError traceback for a 400-digit integer in subject.toml."""
+    import re
+    from pathlib import Path
+
+    from gaitsam.subject import Subject, SubjectError
+
+    text = (Path(__file__).resolve().parents[1] / "data" / "sample" / "walk" / "subject.toml").read_text()
+    field = re.search(r"^(\w+)\s*=\s*[-0-9.eE]+\s*$", text, re.M)
+    path = tmp_path / "subject.toml"
+    path.write_text(text.replace(field.group(0), f"{field.group(1)} = {'1' * 400}", 1))
+    with pytest.raises(SubjectError, match="OverflowError"):
+        Subject.load(path)

@@ -359,7 +359,7 @@ class Subject:
             return cls.from_dict(d, source=str(path))
         except SubjectError:
             raise
-        except (AttributeError, TypeError, ValueError, KeyError) as e:  # a table where a number belongs, etc.
+        except (AttributeError, TypeError, ValueError, KeyError, OverflowError) as e:  # a table for a number, 1e400...
             raise SubjectError(
                 f"{path}: a field has the wrong type ({type(e).__name__}: {e}); see the Subject file format in "
                 "gaitsam.subject (numbers in metres, [x, y, z] lists, one [units.NAME] table per unit)"
