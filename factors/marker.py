@@ -215,12 +215,12 @@ def choose_ippe_solutions(
         info = np.asarray(information, dtype=float)[usable]
         P = predicted[usable]
 
-        def distance(Z: np.ndarray) -> np.ndarray:
-            e = pose_logmap(relative_poses(Z, P))
-            return np.einsum("ni,nij,nj->n", e, info, e)
-
-        d_main = distance(main[usable])
-        d_alt = distance(alternative[usable])
+        # Both solutions in one vectorised pass: online, N is a frame's few markers and the
+        # cost is numpy's per-call overhead, not arithmetic.
+        m = int(np.count_nonzero(usable))
+        e = pose_logmap(relative_poses(np.concatenate([main[usable], alternative[usable]]), np.concatenate([P, P])))
+        d = np.einsum("ni,nij,nj->n", e, np.concatenate([info, info]), e)
+        d_main, d_alt = d[:m], d[m:]
         flipped[usable] = (d_main > gate) & (margin * d_alt < d_main)
     return np.where(flipped[:, None, None], alternative, main), flipped
 
