@@ -119,6 +119,18 @@ class OnlineConfig:
         When a variable has moved far enough from its linearisation point to be
         linearised again (per component, rad or m), how often it is checked, and how
         far back (the swapped residuals).
+    relinearize_recent_threshold
+        The Python residuals' threshold inside the horizon; a node leaving it is
+        checked once more against ``relinearize_threshold``.  Most of a node's moves
+        happen while it is recent, and each swap costs a linearisation and an update
+        that re-eliminates the tree down to that node: a coarse threshold there and a
+        fine one at the end keeps the final estimate and saves most of the swaps
+        (seed 1, 20 s: 5860 → 2044 nodes linearised again, CPU 22.6 → 18.2 s run
+        alternately).  Final / filtered RMSD, 30 s, against 0.01 throughout: seeds 1–3
+        2.848/3.753/2.982° / 3.013/3.839/3.181° against 2.854/3.742/2.972° /
+        3.075/3.870/3.233°; held out 21–23 2.956/3.078/2.863° / 3.110/3.200/2.950°
+        against 2.945/3.074/2.857° / 3.135/3.246/2.959°.  0.05 throughout saved 35 %
+        but lost 0.03–0.05° of the final estimate (0.21° on an ideal session).
     newest_iterations, newest_threshold
         Gauss-Newton steps on a new node before its filtered estimate is read: after the
         first, its Python residuals are linearised again (when it moved further than
@@ -150,6 +162,7 @@ class OnlineConfig:
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     relinearize_horizon_s: float = 0.25
+    relinearize_recent_threshold: float = 0.05
     newest_iterations: int = 2
     newest_threshold: float = 0.05
     relinearize_builtin: bool = False
@@ -166,6 +179,7 @@ class OnlineConfig:
                 "marginalize_every_s",
                 "relinearize_threshold",
                 "relinearize_horizon_s",
+                "relinearize_recent_threshold",
                 "newest_threshold",
                 "wildfire_threshold",
             ),

@@ -96,6 +96,7 @@ class OnlineSmootherStream(OnlineEstimator):
         self._nodes: list[_Node] = []
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._frames_since_check = 0
+        self._horizon_checked = 0  # nodes before this one had their last check
         self._released = 0
         self._ready: list[Estimate] = []
         self._final: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -486,13 +487,22 @@ class OnlineSmootherStream(OnlineEstimator):
         horizon = self._nodes[k].t - self.settings.relinearize_horizon_s
         # A node whose block may leave the window in the next update keeps its factors.
         leaving = self._stamp(self._nodes[k].t + 0.1) - self._smoother_lag() if self.fixed_lag else -np.inf
-        nodes = []
+        recent, last_check = [], []
         for j in range(k, -1, -1):
             node = self._nodes[j]
-            if node.t < horizon or j in self._final or node.stamp < leaving:
+            if j in self._final or node.stamp < leaving or (node.t < horizon and j < self._horizon_checked):
                 break
-            nodes.append(j)
-        self._python.swap_stale(nodes, self._q_estimate, self._point_of, self._pending_factors)
+            (recent if node.t >= horizon else last_check).append(j)
+        # Inside the horizon a node is linearised again when it moved by more than the
+        # coarse ``relinearize_recent_threshold``; as it leaves the horizon, once more
+        # by the fine ``relinearize_threshold``, so that what it ends with is linearised
+        # as finely as if every step had used the fine threshold.
+        self._python.swap_stale(
+            recent, self._q_estimate, self._point_of, self._pending_factors, self.settings.relinearize_recent_threshold
+        )
+        self._python.swap_stale(last_check, self._q_estimate, self._point_of, self._pending_factors)
+        if last_check:
+            self._horizon_checked = last_check[0] + 1
 
     def _point_of(self, residuals) -> gtsam.Values:
         out = gtsam.Values()
