@@ -289,7 +289,9 @@ def _wait(process: subprocess.Popen, timeout: float) -> tuple[int, dict]:
         time.sleep(0.2)
 
 
-def run(session: Path, duration: float, work: Path, *, keep: bool, overrides: dict | None = None) -> dict:
+def run(
+    session: Path, duration: float, work: Path, *, keep: bool, overrides: dict | None = None, record_calls: bool = False
+) -> dict:
     from gaitsam.live.lsl import decode_estimate
     from gaitsam.session import Session
 
@@ -322,8 +324,9 @@ def run(session: Path, duration: float, work: Path, *, keep: bool, overrides: di
         stdout=open(tmp / "recorder.log", "w"), stderr=subprocess.STDOUT, env=lsl_env,
     )  # fmt: skip
     wall0 = time.perf_counter()
+    calls = ["--record-calls", str(tmp / "calls.pickle")] if record_calls else []
     live = subprocess.Popen(
-        [*GAITSAM, "live", str(lab), "--no-view", "--quiet", "--duration", str(duration)],
+        [*GAITSAM, "live", str(lab), "--no-view", "--quiet", "--duration", str(duration), *calls],
         stdout=open(tmp / "live.log", "w"), stderr=subprocess.STDOUT, env=env,
     )  # fmt: skip
     code_live, cpu_live = _wait(live, duration + 600)
@@ -419,13 +422,37 @@ def run(session: Path, duration: float, work: Path, *, keep: bool, overrides: di
             "offline_fixed_lag_final": rmsd_deg(off_final.q[keep_final], truth_final),
         },
         "exit_codes": {"live": code_live, "replay": code_replay, "recorder": code_rec},
-        "work_folder": str(tmp) if keep else None,
+        "work_folder": str(tmp) if keep or record_calls else None,
     }
-    if not keep:
+    if record_calls:
+        result["replayed_calls"] = replayed_calls(tmp / "calls.pickle")
+    if not keep and not record_calls:
         import shutil
 
         shutil.rmtree(tmp, ignore_errors=True)
     return result
+
+
+def replayed_calls(path: Path) -> dict:
+    """The live run's estimator calls made again on a fresh estimator: do its restarts reproduce?"""
+    from gaitsam.live.calls import read_calls, replay_calls
+
+    header, records, complete = read_calls(path)
+    c0 = time.process_time()
+    replayed = replay_calls(header, records)
+    return {
+        "file": str(path),
+        "complete": complete,
+        "records": len(records),
+        "pushes": replayed.pushes,
+        "skips": sum(r[0] == "skip" for r in records),
+        "live_restarts": [{"record": i, "now_s": now} for i, now in replayed.live_restarts],
+        "replay_implausible": [{"record": i, "t_s": t, "now_s": now} for i, t, now in replayed.implausible],
+        "replay_errors": [{"record": i, "t_s": t, "now_s": now} for i, t, now in replayed.errors],
+        "max_difference_live_vs_replay_rad": replayed.max_difference_rad,
+        "first_difference_record": replayed.first_difference,
+        "cpu_s": time.process_time() - c0,
+    }
 
 
 def main() -> None:
@@ -443,6 +470,11 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--duration", type=float, default=300.0)
     p.add_argument("--keep", action="store_true", help="keep the recorded live session")
+    p.add_argument(
+        "--record-calls",
+        action="store_true",
+        help="record the estimator calls of the live run and replay them offline on a fresh estimator (keeps the folder)",
+    )
     p.add_argument("--label", default=None, help="key of this run in the JSON (default run_seed<seed>_<duration>s)")
     p.add_argument(
         "--merge-cameras",
@@ -464,14 +496,31 @@ def main() -> None:
         write_result(args.results, f"profile_seed{args.seed}", result)
     else:
         overrides = {"online.filtered_std": True, "nodes.merge_tolerance_s": 0.009} if args.merge_cameras else None
-        result = {"machine": machine(), **run(session, args.duration, args.work, keep=args.keep, overrides=overrides)}
+        result = {
+            "machine": machine(),
+            **run(
+                session,
+                args.duration,
+                args.work,
+                keep=args.keep,
+                overrides=overrides,
+                record_calls=args.record_calls,
+            ),
+        }
         write_result(args.results, args.label or f"run_seed{args.seed}_{args.duration:g}s", result)
     print(
         json.dumps(
             {
                 k: v
                 for k, v in result.items()
-                if k in ("latency_capture_to_publish_ms", "cores_needed", "live_vs_offline_fixed_lag_filtered")
+                if k
+                in (
+                    "latency_capture_to_publish_ms",
+                    "cores_needed",
+                    "live_vs_offline_fixed_lag_filtered",
+                    "estimator_restarts",
+                    "replayed_calls",
+                )
             },
             indent=1,
         )[:3000]

@@ -183,13 +183,19 @@ def test_frames_released_too_late_for_the_estimator_are_recorded_not_estimated(t
         released += chain.release(m.t + (0.3 if m.t > t_end - 0.5 else 0.0))
     chain.recorder.close({}, {})
     frames = sum(1 for m in sample.markers.frames() if m.t < t_end)
-    late = sum(1 for m in sample.markers.frames() if t_end - 0.5 < m.t < t_end)
+    # Decided per capture, at its first frame: a capture across the stall's start is estimated whole.
+    first_t: dict[int, float] = {}
+    for m in sample.markers.frames():
+        first_t.setdefault(int(m.observations.frame[0]), m.t)
+    late = sum(
+        1 for m in sample.markers.frames() if m.t < t_end and first_t[int(m.observations.frame[0])] > t_end - 0.5
+    )
     assert chain.not_estimated == late
     assert len({r.frame.t for r in released if r.frame is not None}) == frames - late
     assert len(Session.load(tmp_path / "live").markers) == int(np.sum(sample.markers.t < t_end))
-    if method == "fixed-lag":
-        # The skipped frames are no camera outage: the IMU samples that still reach the
-        # smoother open no IMU-only node over them (each would cost a full update, and a
-        # loop that fell behind would never catch up).
-        trajectory = chain.estimator.finish()
-        assert trajectory.t[-1] < t_end - 0.45
+    # A loop that far behind restarts its estimator once and estimates nothing until it is back near
+    # the present: the IMU samples that still reach the new stream open no node (an IMU-only node
+    # costs a full update, and a loop that fell behind would never catch up).
+    assert chain.catch_up_restarts == 1 and chain.restarts == 0
+    trajectory = chain.estimator.finish()
+    assert trajectory.t[-1] < t_end - 0.45

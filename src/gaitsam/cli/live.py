@@ -40,6 +40,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--view-port", type=int, default=None, help="port of the browser view (0: any free port)")
     p.add_argument("--results", type=Path, default=None, help="also write the live estimate as a results folder here")
     p.add_argument("--quiet", "-q", action="store_true", help="print only the start and the summary")
+    p.add_argument(
+        "--record-calls",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="debugging: write every call made on the estimator to FILE (a new file), to replay offline",
+    )
     p.set_defaults(func=main)
 
 
@@ -64,7 +71,7 @@ def main(args: argparse.Namespace) -> int:
         raise CliError(
             f"{lab.session_folder} exists; give a new session folder with --out (a live run never overwrites)"
         )
-    run = LiveRun(lab, duration_s=args.duration, quiet=args.quiet)
+    run = LiveRun(lab, duration_s=args.duration, quiet=args.quiet, record_calls=args.record_calls)
     try:
         summary = run.run()
     except (LiveError, LslError, LabConfigError) as e:

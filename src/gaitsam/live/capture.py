@@ -275,10 +275,15 @@ class FrameSource:
             capture.release()
 
 
-def camera_worker(spec: CameraWorkerSpec, queue, stop) -> None:
-    """Read, stamp and detect one camera's frames until ``stop`` is set or the source ends."""
+def camera_worker(spec: CameraWorkerSpec, queue, stop, *, nice: int = 0) -> None:
+    """Read, stamp and detect one camera's frames until ``stop`` is set or the source ends.
+
+    ``nice`` is added to the niceness of the calling process (give it in a worker process only).
+    """
     name = spec.config.name
     try:
+        if nice:
+            os.nice(nice)
         _run_worker(spec, queue, stop)
     except BaseException as e:  # the live loop must hear of it, whatever it was
         queue.put(("error", name, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=4)}"))

@@ -127,6 +127,10 @@ class DetectionConfig:
     corner_refinement: str = "edges"
     processes: bool = True
     """One process per camera (the corner refinement is numpy code holding the GIL); false: threads."""
+    nice: int = 5
+    """Added to the worker processes' niceness: on a saturated computer the estimator, which can only
+    be late, comes first; a worker behind skips frames before detecting them (cheaper than frames
+    detected and then not estimated).  0 leaves the priorities alone."""
 
 
 @dataclass
@@ -148,9 +152,16 @@ class TimingConfig:
         A worker skips the detection of a frame already this old when it is decoded
         (counted per camera as ``skipped``), so a slow machine falls behind by frames,
         not by ever-growing latency.
+    decimate_after_s : float
+        A capture released this long after it was taken (the estimator is behind) is
+        recorded but not estimated when the capture before it was estimated: the
+        estimator goes on at half the camera rate until it has caught up
+        (``frames_not_estimated_by_reason.decimated``).
     max_estimate_age_s : float
-        Likewise for the estimator: a frame released this long after its capture is
-        recorded but not estimated (``frames_not_estimated``).
+        A capture released this long after it was taken restarts the estimator, and
+        captures are recorded but not estimated until one is released within
+        ``decimate_after_s`` (``frames_not_estimated_by_reason.dropped``,
+        ``estimator_catch_up_restarts``): the last resort of a loop far behind.
     flush_interval_s, fsync_interval_s : float
         The session files are appended every ``flush_interval_s`` and forced to disk
         every ``fsync_interval_s``.
@@ -160,7 +171,8 @@ class TimingConfig:
     imu_wait_s: float = 0.05
     frame_wait_s: float = 0.25
     max_frame_age_s: float = 0.5
-    max_estimate_age_s: float = 0.25
+    decimate_after_s: float = 0.1
+    max_estimate_age_s: float = 1.0
     flush_interval_s: float = 0.25
     fsync_interval_s: float = 1.0
 
@@ -447,7 +459,15 @@ class _Reader:
             downscale=self.number(table, "downscale", default.downscale, where, minimum=1.0),
             corner_refinement=refinement,
             processes=self.flag(table, "processes", default.processes, where),
+            nice=self.niceness(table, default.nice, where),
         )
+
+    def niceness(self, table: dict, default: int, where: str) -> int:
+        value = table.get("nice", default)
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 19:
+            self.problem(f"{where} nice", f"{value!r}: give a whole number from 0 (no change) to 19")
+            return default
+        return value
 
     def timing(self, table: dict) -> TimingConfig:
         where = "[timing]"

@@ -102,11 +102,11 @@ class LiveEstimator:
         return None if estimate is None else _as_live(estimate)
 
     def skip(self, frame: Any) -> None:
-        """A camera frame the live loop records but does not estimate (it is behind).
+        """A camera frame recorded but not estimated: the smoothers open no IMU-only node over its time.
 
-        The smoothers then open no IMU-only node over its time, as they would through a
-        camera outage: such nodes cost a full update each, so a loop that fell behind
-        would never catch up.  The filters need nothing.
+        The live chain no longer calls it (it made the smoother re-start the node after
+        each gap from one frame's unit poses, and diverge: :class:`gaitsam.live.runner.LiveChain`);
+        :func:`gaitsam.live.calls.replay_calls` does, to replay calls recorded before.
         """
         skip = getattr(self.stream, "skip", None)
         if skip is not None:

@@ -96,6 +96,9 @@ class LiveRun:
         Where the angles and messages are printed.
     quiet : bool
         Print only the start, warnings and the final summary.
+    record_calls : path, optional
+        Write every call made on the estimator to this new file (:mod:`gaitsam.live.calls`),
+        to replay them offline.
 
     Attributes (after :meth:`run`)
     -------------------------------
@@ -105,8 +108,17 @@ class LiveRun:
         The estimator's trajectory (``finish()``).
     """
 
-    def __init__(self, lab: LabConfig, *, duration_s: float | None = None, out=None, quiet: bool = False) -> None:
+    def __init__(
+        self,
+        lab: LabConfig,
+        *,
+        duration_s: float | None = None,
+        out=None,
+        quiet: bool = False,
+        record_calls: str | os.PathLike | None = None,
+    ) -> None:
         self.lab = lab
+        self.record_calls = record_calls
         self.duration_s = duration_s
         self.out = out or sys.stdout
         self.quiet = quiet
@@ -184,9 +196,23 @@ class LiveRun:
                 flush_interval_s=lab.timing.flush_interval_s,
                 fsync_interval_s=lab.timing.fsync_interval_s,
             )
-            estimator = LiveEstimator(
-                lab.method, lab.method_config, lab.method_overrides, recorder.header_as_recorded()
-            )
+            estimator_header = recorder.header_as_recorded()
+            estimator = LiveEstimator(lab.method, lab.method_config, lab.method_overrides, estimator_header)
+            if self.record_calls is not None:
+                from gaitsam.live.calls import CallRecorder, RecordingEstimator
+
+                calls = CallRecorder(
+                    self.record_calls,
+                    {
+                        "method": lab.method,
+                        "config": lab.method_config,
+                        "overrides": lab.method_overrides,
+                        "filtered_std": True,
+                        "session": estimator_header,
+                    },
+                    clock=lambda: lsl.local_clock() - lsl_t0,
+                )
+                estimator = RecordingEstimator(estimator, calls)
             sequencer = MeasurementSequencer(
                 list(header.imu),
                 list(cameras),
@@ -298,6 +324,7 @@ class _CameraWorkers:
                 process = context.Process(
                     target=camera_worker,
                     args=(spec, self.queue, self.stop_event),
+                    kwargs={"nice": self.lab.detection.nice},
                     name=f"gaitsam-camera-{spec.config.name}",
                 )
                 process.daemon = True
@@ -408,21 +435,55 @@ class LiveChain:
     frame (from that frame's unit poses, as at the start), and so is one whose estimate
     is implausible (:func:`plausible`, a diverged filter): the recording goes on.
 
+    A loop that is behind (a capture released more than ``decimate_after_s`` after it
+    was taken) estimates every other capture: a capture is left out when the one before
+    it was estimated, so the estimator sees a camera at half its rate, with no gap long
+    enough to open an IMU-only node, and needs half the CPU.  A loop more than
+    ``max_estimate_age_s`` behind restarts the estimator and leaves every capture out
+    until one is released within ``decimate_after_s``, where the new stream starts.
+    (Telling the smoother which frames it skips, :meth:`LiveEstimator.skip`, made it
+    re-start the node after each gap from one frame's unit poses, between IMU-only
+    nodes: it diverged within seconds, the restarts of issue 17.)
+    The decision is taken once per capture, at its first frame, and its other cameras'
+    frames follow it: a capture half estimated would let the smoother merge one
+    camera's frame with the other camera's next one (10 ms apart) into one node.
+
     Parameters
     ----------
     recorder : SessionRecorder
     sequencer : MeasurementSequencer
     estimator : LiveEstimator
+    decimate_after_s, max_estimate_age_s : float
+        See :class:`gaitsam.live.config.TimingConfig`.
+    capture_period_s : float
+        The cameras' frame period: a capture is left out only when the last one
+        estimated is at most 1.5 periods before it.
     """
 
-    def __init__(self, recorder, sequencer, estimator, *, max_estimate_age_s: float = np.inf) -> None:
+    def __init__(
+        self,
+        recorder,
+        sequencer,
+        estimator,
+        *,
+        decimate_after_s: float = np.inf,
+        max_estimate_age_s: float = np.inf,
+        capture_period_s: float = 1.0 / 60.0,
+    ) -> None:
         self.recorder = recorder
         self.sequencer = sequencer
         self.estimator = estimator
+        self.decimate_after_s = float(decimate_after_s)
         self.max_estimate_age_s = float(max_estimate_age_s)
+        self.capture_period_s = float(capture_period_s)
         self.errors: list[str] = []
         self.restarts = 0
         self.not_estimated = 0
+        self.not_estimated_by_reason = {"decimated": 0, "dropped": 0}
+        self.catch_up_restarts = 0
+        self._catching_up = False
+        self._capture: tuple[int, str] | None = None  # (capture index, decision) of the newest capture
+        self._last_estimated_t = -np.inf
 
     def imu(self, sample: ImuSample) -> str:
         status = self.sequencer.add_imu(sample)
@@ -459,16 +520,39 @@ class LiveChain:
         item = self.recorder.add_frame(item)
         if not len(item.observations):
             return None  # no marker seen: it numbers a capture, and gives the estimator nothing
-        if now is not None and now - item.t > self.max_estimate_age_s:
+        decision = self._decide(int(item.observations.frame[0]), item.t, now)
+        if decision != "estimate":
             # The estimator is behind: this frame is recorded, not estimated, so that the
             # estimates catch up with the present instead of falling further behind.
             self.not_estimated += 1
-            self.estimator.skip(item)
+            self.not_estimated_by_reason[decision] += 1
             return None
+        self._last_estimated_t = item.t
         start = time.perf_counter()
         estimate = self._push(item)
         push_s = time.perf_counter() - start
         return Released(item, estimate, self.estimator.pop_smoothed(), push_s)
+
+    def _decide(self, capture: int, t: float, now: float | None) -> str:
+        """``estimate``, ``decimated`` or ``dropped``: what becomes of capture ``capture`` (class docstring)."""
+        if self._capture is not None and self._capture[0] == capture:
+            return self._capture[1]  # the capture's first frame decided
+        age = 0.0 if now is None else now - t
+        if self._catching_up and age > min(self.decimate_after_s, self.max_estimate_age_s):
+            decision = "dropped"
+        elif age > self.max_estimate_age_s:
+            # Far behind: a new stream, cheap to feed IMU samples to until the loop has caught up.
+            decision = "dropped"
+            self._catching_up = True
+            self.catch_up_restarts += 1
+            self.estimator.restart()
+        elif age > self.decimate_after_s and t - self._last_estimated_t <= 1.5 * self.capture_period_s:
+            decision = "decimated"
+        else:
+            decision = "estimate"
+            self._catching_up = False
+        self._capture = (capture, decision)
+        return decision
 
     def _push(self, item):
         try:
@@ -503,7 +587,15 @@ class _Loop:
         self.workers = workers
         self.recorder = recorder
         self.sequencer = sequencer
-        self.chain = LiveChain(recorder, sequencer, estimator, max_estimate_age_s=run.lab.timing.max_estimate_age_s)
+        timing = run.lab.timing
+        self.chain = LiveChain(
+            recorder,
+            sequencer,
+            estimator,
+            decimate_after_s=timing.decimate_after_s,
+            max_estimate_age_s=timing.max_estimate_age_s,
+            capture_period_s=1.0 / max([f or 60.0 for f in workers.fps.values()] or [60.0]),
+        )
         self.outlets = outlets
         self.view = view
         self.latency = LatencyLog()
@@ -663,6 +755,8 @@ class _Loop:
             "estimator_push": latency_statistics(self.push_s),
             "estimator_restarts": self.chain.restarts,
             "frames_not_estimated": self.chain.not_estimated,
+            "frames_not_estimated_by_reason": dict(self.chain.not_estimated_by_reason),
+            "estimator_catch_up_restarts": self.chain.catch_up_restarts,
             "sequencer": self.sequencer.summary(),
             "workers": dict(self.workers.ended),
             "rows_written": self.recorder.rows_written(),
