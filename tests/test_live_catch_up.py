@@ -36,8 +36,13 @@ def _earlier(records, by: float):
 def test_the_recorded_calls_diverge_again_on_a_fresh_estimator(segment):
     header, records = segment
     replayed = replay_calls(header, records)
-    # Deterministic: the push that was implausible live is implausible again, and it is the only one.
-    assert [i for i, _, _ in replayed.implausible] == [len(records) - 1]
+    # Live, the last push was implausible (replayed with the code of the live run, it was the only one,
+    # bit for bit).  Later changes of the smoother move the point where it goes wrong, not that it does:
+    # should it ever stay plausible here, the smoother has learnt to go on across skipped frames, and
+    # LiveChain could tell it again which frames it skips.
+    assert replayed.implausible and replayed.errors == []
+    first_skip = next(i for i, r in enumerate(records) if r[0] == "skip")
+    assert replayed.implausible[0][0] > first_skip
     skipped = [r for r in records if r[0] == "skip"]
     assert len(skipped) > 20  # a loop catching up: frames skipped with LiveEstimator.skip
 

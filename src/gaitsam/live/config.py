@@ -127,10 +127,11 @@ class DetectionConfig:
     corner_refinement: str = "edges"
     processes: bool = True
     """One process per camera (the corner refinement is numpy code holding the GIL); false: threads."""
-    nice: int = 5
-    """Added to the worker processes' niceness: on a saturated computer the estimator, which can only
-    be late, comes first; a worker behind skips frames before detecting them (cheaper than frames
-    detected and then not estimated).  0 leaves the priorities alone."""
+    nice: int = 0
+    """Added to the worker processes' niceness (0: unchanged).  On a computer that runs nothing else,
+    a few steps let the estimator, which can only be late, come first, and a worker behind passes over
+    frames before detecting them; beside other busy programs the workers starve (measured: at +5 under
+    a load of 9 on 2 cores, a sixth of the frames were detected)."""
 
 
 @dataclass

@@ -12,7 +12,8 @@ Everything they deliver goes through one event queue to the loop, which
 
 The latency of an estimate is measured from its frame's capture time to the moment
 it is pushed to the outlet, both on the LSL clock, and split into its stages (frame
-delivery, decoding, detection, waiting for order, estimation).  The run's counts and
+delivery, decoding, detection, waiting for order, waiting behind the
+estimator's earlier pushes of the batch, estimation).  The run's counts and
 timings go to ``live.json`` in the session folder.
 """
 
@@ -28,6 +29,7 @@ import sys
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -424,6 +426,8 @@ class Released:
     estimate: object | None
     smoothed: list
     push_s: float
+    queued_s: float = 0.0
+    """From the sequencer's release to the start of this push: the pushes (and publications) before it."""
 
 
 class LiveChain:
@@ -502,21 +506,36 @@ class LiveChain:
             self.recorder.add_frame(frame, late=True)
         return status
 
-    def release(self, now: float) -> list[Released]:
-        """Process what the sequencer releases at ``now``; the frames' results, in time order."""
-        return [r for r in (self._process(m, now) for m in self.sequencer.release(now)) if r is not None]
+    def release(self, now: float) -> Iterator[Released]:
+        """Process what the sequencer releases at ``now``; the frames' results, in time order.
 
-    def flush(self) -> list[Released]:
-        """Process everything still held (end of the session)."""
-        return [r for r in (self._process(m, None) for m in self.sequencer.flush()) if r is not None]
+        A generator: each result is yielded as soon as its push returns, so that it can be
+        published before the next measurement of the batch is pushed (a batch of a loop
+        that was busy holds many; its first estimate need not wait for its last).
+        """
+        released = time.perf_counter()
+        for m in self.sequencer.release(now):
+            result = self._process(m, now, released)
+            if result is not None:
+                yield result
 
-    def _process(self, item, now: float | None) -> Released | None:
+    def flush(self, now: float | None = None) -> Iterator[Released]:
+        """Process everything still held (end of the session); ``now`` as in :meth:`release` (None: all estimated)."""
+        released = time.perf_counter()
+        for m in self.sequencer.flush():
+            result = self._process(m, now, released)
+            if result is not None:
+                yield result
+
+    def _process(self, item, now: float | None, released: float) -> Released | None:
         if not isinstance(item, CameraFrame):
             start = time.perf_counter()
             estimate = self._push(item)
             if estimate is None:
                 return None
-            return Released(None, estimate, self.estimator.pop_smoothed(), time.perf_counter() - start)
+            return Released(
+                None, estimate, self.estimator.pop_smoothed(), time.perf_counter() - start, start - released
+            )
         item = self.recorder.add_frame(item)
         if not len(item.observations):
             return None  # no marker seen: it numbers a capture, and gives the estimator nothing
@@ -531,7 +550,7 @@ class LiveChain:
         start = time.perf_counter()
         estimate = self._push(item)
         push_s = time.perf_counter() - start
-        return Released(item, estimate, self.estimator.pop_smoothed(), push_s)
+        return Released(item, estimate, self.estimator.pop_smoothed(), push_s, start - released)
 
     def _decide(self, capture: int, t: float, now: float | None) -> str:
         """``estimate``, ``decimated`` or ``dropped``: what becomes of capture ``capture`` (class docstring)."""
@@ -690,7 +709,8 @@ class _Loop:
                 stages = {}
                 if timing:  # the frame's own stages, when the estimate came with its frame
                     stages = dict(timing)
-                    stages["released"] = published - r.push_s
+                    stages["released"] = published - r.push_s - r.queued_s
+                    stages["queued"] = published - r.push_s
                     stages["published"] = published
                 self.latency.add(r.estimate.t, published, _stage_durations(stages))
             for smoothed in r.smoothed:
@@ -736,7 +756,7 @@ class _Loop:
                 self.handle(self.events.get(timeout=0.2))
         except queue_module.Empty:
             pass
-        self.publish_all(self.chain.flush())
+        self.publish_all(self.chain.flush(self.now()))  # what is too old by then is recorded, not estimated
 
     def summary(self, *, final: bool) -> dict:
         wall = time.perf_counter() - self.wall0
@@ -786,13 +806,14 @@ class _Loop:
 
 def _stage_durations(stages: dict[str, float]) -> dict[str, float]:
     """Cumulative stage times since capture → the time spent in each stage."""
-    order = ["arrival", "decoded", "detected", "received", "released", "published"]
+    order = ["arrival", "decoded", "detected", "received", "released", "queued", "published"]
     names = {
         "arrival": "frame_delivery",
         "decoded": "decode",
         "detected": "detect",
         "received": "to_loop",
         "released": "ordering",
+        "queued": "behind_earlier_pushes",
         "published": "estimate_and_publish",
     }
     out = {}
