@@ -160,8 +160,8 @@ class TimingConfig:
         (``frames_not_estimated_by_reason.decimated``).
     max_estimate_age_s : float
         A capture released this long after it was taken restarts the estimator, and
-        captures are recorded but not estimated until one is released within
-        ``decimate_after_s`` (``frames_not_estimated_by_reason.dropped``,
+        captures are recorded but not estimated until one is released within half of
+        it (``frames_not_estimated_by_reason.dropped``,
         ``estimator_catch_up_restarts``): the last resort of a loop far behind.
     flush_interval_s, fsync_interval_s : float
         The session files are appended every ``flush_interval_s`` and forced to disk

@@ -444,7 +444,8 @@ class LiveChain:
     it was estimated, so the estimator sees a camera at half its rate, with no gap long
     enough to open an IMU-only node, and needs half the CPU.  A loop more than
     ``max_estimate_age_s`` behind restarts the estimator and leaves every capture out
-    until one is released within ``decimate_after_s``, where the new stream starts.
+    until one is released within half of it, where the new stream starts (and goes on
+    decimated until the loop is back within ``decimate_after_s``).
     (Telling the smoother which frames it skips, :meth:`LiveEstimator.skip`, made it
     re-start the node after each gap from one frame's unit poses, between IMU-only
     nodes: it diverged within seconds, the restarts of issue 17.)
@@ -557,7 +558,7 @@ class LiveChain:
         if self._capture is not None and self._capture[0] == capture:
             return self._capture[1]  # the capture's first frame decided
         age = 0.0 if now is None else now - t
-        if self._catching_up and age > min(self.decimate_after_s, self.max_estimate_age_s):
+        if self._catching_up and age > 0.5 * self.max_estimate_age_s:
             decision = "dropped"
         elif age > self.max_estimate_age_s:
             # Far behind: a new stream, cheap to feed IMU samples to until the loop has caught up.
