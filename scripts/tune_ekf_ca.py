@@ -2,9 +2,11 @@
 
 The paper tuned on one subject's trial against stereophotogrammetry and used the result
 for all subjects (Sec. II.D).  Here the training trials are several paper2021 sessions
-(seeds 11–14 by default), the reference is the simulated truth, the search is CMA-ES on
-the Dask study engine (:class:`gaitsam.estimators.tuning.EkfCaTuner`) and stops on
-convergence.  The tuned filter is then run on held-out seeds (21–30 by default) beside
+(seeds 11–14 by default), the reference is the simulated truth on the camera clock (the
+estimate's clock), the search is CMA-ES on the Dask study engine
+(:class:`gaitsam.estimators.tuning.EkfCaTuner`) and stops on convergence or stagnation.
+It starts from the variances the training references themselves imply
+(:func:`gaitsam.estimators.tuning.reference_start`; ``--start v_opt``: the paper's V_opt).  The tuned filter is then run on held-out seeds (21–30 by default) beside
 EKF-FS and EKF-CA with the paper's V_opt, on the same sessions.  Writes:
 
 - ``scripts/results/ekf_ca_tuning.json``: settings, every evaluation and generation, the
@@ -36,7 +38,7 @@ import tomli_w
 from bench_common import load_sim_config, provenance
 from gaitsam.estimators.ekf_ca import V_NAMES, V_OPT, EkfCaConfig
 from gaitsam.estimators.registry import make_estimator
-from gaitsam.estimators.tuning import EkfCaTuner, TuningSettings
+from gaitsam.estimators.tuning import EkfCaTuner, TuningSettings, reference_start
 from gaitsam.gait.metrics import joint_errors
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session
@@ -46,18 +48,17 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def held_out_trial(item: tuple) -> dict:
-    """Mean angle RMSD of EKF-FS, EKF-CA (V_opt) and the tuned EKF-CA on one held-out seed."""
-    sim_config, seed, duration, tuned, skip_s = item
+    """Mean angle RMSD of EKF-FS, EKF-CA (V_opt, the search's start, tuned) on one held-out seed."""
+    sim_config, seed, duration, vectors, skip_s = item
     session = simulate_session(sim_config, duration=duration, seed=seed)
     out = {"seed": seed}
-    for label, method, overrides in (
-        ("ekf-fs", "ekf-fs", {}),
-        ("ekf-ca V_opt", "ekf-ca", {}),
-        ("ekf-ca tuned", "ekf-ca", tuned),
-    ):
+    variants = [("ekf-fs", "ekf-fs", {}), ("ekf-ca V_opt", "ekf-ca", {})]
+    variants += [(label, "ekf-ca", overrides) for label, overrides in vectors.items()]
+    for label, method, overrides in variants:
         cpu = time.process_time()
         traj = make_estimator(method, overrides=overrides).estimate(session)
-        errors = joint_errors(traj.t, traj.q, session.truth.t, session.truth.q, skip_s=skip_s)
+        t_truth = session.truth.times_on_camera_clock()
+        errors = joint_errors(traj.t, traj.q, t_truth, session.truth.q, skip_s=skip_s)
         out[label] = {
             "mean_angle_rmsd_deg": errors["mean_angle_rmsd_deg"],
             "mean_translation_rmsd_cm": errors["mean_translation_rmsd_cm"],
@@ -74,8 +75,21 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=10.0, help="training trial length (s)")
     ap.add_argument("--held-out", type=int, nargs="+", default=list(range(21, 31)))
     ap.add_argument("--held-out-duration", type=float, default=60.0)
-    ap.add_argument("--bound-factor", type=float, default=1e3, help="bounds = V_opt ×/÷ this")
-    ap.add_argument("--initial-step", type=float, default=1.0, help="CMA-ES σ₀ in log10(V)")
+    ap.add_argument(
+        "--start",
+        choices=("reference", "v_opt"),
+        default="reference",
+        help="start vector: the training references' own variances, or the paper's V_opt",
+    )
+    ap.add_argument("--bound-factor", type=float, default=1e3, help="bounds = start ×/÷ this")
+    ap.add_argument("--initial-step", type=float, default=0.5, help="CMA-ES σ₀ in log10(V)")
+    ap.add_argument(
+        "--stall-generations",
+        type=int,
+        default=8,
+        help="stop when the best cost improved by < --tol-rel-improvement over this many generations",
+    )
+    ap.add_argument("--tol-rel-improvement", type=float, default=0.01)
     ap.add_argument("--tol-x", type=float, default=0.05)
     ap.add_argument("--tol-rel-cost", type=float, default=1e-3)
     ap.add_argument("--max-evaluations", type=int, default=3000)
@@ -91,15 +105,18 @@ def main() -> None:
     trials = []
     for seed in args.train_seeds:
         s = simulate_session(sim_config, duration=args.duration, seed=seed)
-        trials.append((s, s.truth.t, s.truth.q))
+        trials.append((s, s.truth.times_on_camera_clock(), s.truth.q))
+    start = reference_start(trials) if args.start == "reference" else V_OPT.copy()
     settings = TuningSettings(
-        start=V_OPT.copy(),
-        lower=V_OPT / args.bound_factor,
-        upper=V_OPT * args.bound_factor,
+        start=start,
+        lower=start / args.bound_factor,
+        upper=start * args.bound_factor,
         initial_step_log10=args.initial_step,
         tol_x_log10=args.tol_x,
         tol_rel_cost=args.tol_rel_cost,
         max_evaluations=args.max_evaluations,
+        stall_generations=args.stall_generations,
+        tol_rel_improvement=args.tol_rel_improvement,
     )
     client = connect(args.scheduler, n_workers=args.workers)
     try:
@@ -112,9 +129,10 @@ def main() -> None:
             f"stop: {tuner.stop_reason_}",
             flush=True,
         )
-        tuned = dict(zip(V_NAMES[:7], tuner.best_vector_[:7].tolist()))
-        tuned["r_theta"] = tuner.best_vector_[7:].tolist()
-        items = [(sim_config, seed, args.held_out_duration, tuned, 1.0) for seed in args.held_out]
+        vectors = {"ekf-ca tuned": _overrides(tuner.best_vector_)}
+        if args.start != "v_opt":
+            vectors["ekf-ca start"] = _overrides(start)
+        items = [(sim_config, seed, args.held_out_duration, vectors, 1.0) for seed in args.held_out]
         held_wall = time.perf_counter()
         held = evaluate_on_cluster(held_out_trial, items, client=client)
         held_wall = time.perf_counter() - held_wall
@@ -124,7 +142,7 @@ def main() -> None:
         if cluster is not None:
             cluster.close()
     summary = {}
-    for label in ("ekf-fs", "ekf-ca V_opt", "ekf-ca tuned"):
+    for label in ("ekf-fs", "ekf-ca V_opt", *vectors):
         x = np.array([h[label]["mean_angle_rmsd_deg"] for h in held])
         summary[label] = {
             "mean_angle_rmsd_deg_mean": float(x.mean()),
@@ -132,6 +150,9 @@ def main() -> None:
         }
     gap = np.array([h["ekf-ca tuned"]["mean_angle_rmsd_deg"] - h["ekf-fs"]["mean_angle_rmsd_deg"] for h in held])
     summary["tuned_minus_fs_deg"] = {"mean": float(gap.mean()), "max": float(gap.max())}
+    if "ekf-ca start" in vectors:
+        gap = np.array([h["ekf-ca start"]["mean_angle_rmsd_deg"] - h["ekf-fs"]["mean_angle_rmsd_deg"] for h in held])
+        summary["start_minus_fs_deg"] = {"mean": float(gap.mean()), "max": float(gap.max())}
     result = {
         "what": "EKF-CA tuning (Mallat et al. 2021, Eq. 9) by CMA-ES in log10(V) on Dask; held-out check",
         "preset": args.preset,
@@ -142,7 +163,9 @@ def main() -> None:
         "held_out_duration_s": args.held_out_duration,
         "settings": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(settings).items()},
         "parameter_names": list(V_NAMES),
-        "start_V_opt_paper": V_OPT.tolist(),
+        "start": args.start,
+        "start_vector": start.tolist(),
+        "V_opt_paper": V_OPT.tolist(),
         "best_vector": tuner.best_vector_.tolist(),
         "best": dict(zip(V_NAMES, tuner.best_vector_.tolist())),
         "best_cost": tuner.best_cost_,
@@ -176,6 +199,13 @@ def main() -> None:
     for label, v in summary.items():
         print(label, v)
     print(f"wrote {args.out} and {args.config_out}")
+
+
+def _overrides(V: np.ndarray) -> dict:
+    """EKF-CA config overrides for a tuning vector V (13 values, V_NAMES order)."""
+    out = dict(zip(V_NAMES[:7], V[:7].tolist()))
+    out["r_theta"] = V[7:].tolist()
+    return out
 
 
 def _cpu() -> float:

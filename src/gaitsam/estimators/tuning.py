@@ -28,6 +28,16 @@ Here:
   so far is stopped; its cost is extrapolated to the whole trial (it ranks last in its
   generation either way).  A diverging filter gets ``DIVERGED_PENALTY`` × that best.
 
+- **A start from the reference** (:func:`reference_start`): the variances that the training
+  references themselves imply — the process noise from the reference's own one-step
+  constant-acceleration prediction errors at the filter step, the measurement noise from
+  the sensors' residuals against the reference's forward kinematics, R_θ from the spread
+  of the reference about θ_M — so the search starts within a factor of a few of its
+  optimum instead of orders of magnitude away.
+- **A stop on stagnation** as well: the search ends when the best cost found has not
+  improved by ``tol_rel_improvement`` over ``stall_generations`` generations (the cost of
+  a filter is rugged: CMA-ES's own criteria, built for smooth costs, may never trigger).
+
 Estimators never see the truth: the reference is handed to the cost, not the filter.
 """
 
@@ -151,6 +161,11 @@ class TuningSettings:
         CMA-ES's random seed (the search is reproducible).
     free : tuple of str, optional
         Names (V_NAMES) to tune; the others stay at ``start``.  None: all 13.
+    stall_generations : int or None
+        Stop on stagnation: when the best cost found has improved by less than
+        ``tol_rel_improvement`` (relative) over this many generations.  None: off.
+    tol_rel_improvement : float
+        See ``stall_generations``.
     """
 
     start: np.ndarray = field(default_factory=lambda: V_OPT.copy())
@@ -165,6 +180,8 @@ class TuningSettings:
     skip_s: float = 1.0
     seed: int = 1
     free: tuple[str, ...] | None = None
+    stall_generations: int | None = None
+    tol_rel_improvement: float = 0.01
 
     def __post_init__(self) -> None:
         if self.free is not None:
@@ -190,6 +207,94 @@ class TuningSettings:
             raise ConfigError(
                 f"abort_factor must be above 1 (a candidate is stopped above it × the best), got {self.abort_factor}"
             )
+        if self.stall_generations is not None and (
+            not isinstance(self.stall_generations, int) or self.stall_generations < 1
+        ):
+            raise ConfigError(f"stall_generations must be a positive integer or None, got {self.stall_generations!r}")
+        if not 0.0 <= self.tol_rel_improvement < 1.0:
+            raise ConfigError(f"tol_rel_improvement must be in [0, 1), got {self.tol_rel_improvement!r}")
+
+
+def reference_start(
+    trials: list[tuple[Session, np.ndarray, np.ndarray]], base_config: EkfCaConfig | None = None, *, stride: int = 5
+) -> np.ndarray:
+    """The 13 variances of V that the training references imply (a start for Eq. 9).
+
+    - Q_θ, Q_θ̇, Q_θ̈: the variance, per filter step (``reference_step_s``), of the
+      reference's own constant-acceleration prediction error (Eq. 5 applied to the
+      reference resampled at that step, θ̇ and θ̈ by central differences), averaged over
+      the 15 angles;
+    - R_p, R_q: the central markers' positions and quaternion components against the
+      forward kinematics of the reference at their times (sign-aligned);
+    - R_a, R_Ω: the IMU samples against the reference's predicted specific force and
+      angular rate (b_a = 0) at their times (on the camera clock when
+      ``apply_clock_offset``);
+    - R_θ: the reference's spread about θ_M per leg joint, both legs: the mean of
+      (θ − θ_M)⁴ (``constraint_form = "squared"``, whose measurement is (θ − θ_M)²) or of
+      (θ − θ_M)² (``"linear"``).
+
+    The reference is interpolated linearly at each measurement's own time (θ̇ and θ̈ by
+    central differences on the reference's grid); every ``stride``-th sample is used.
+    ``t_ref`` must be on the estimate's clock (the camera clock).
+    """
+    from gaitsam.conventions import LEG_INDICES, ROTATION_INDICES, THETA_M
+    from gaitsam.estimators.ekf_kinematics import KinematicPredictor
+    from gaitsam.model import LowerLimbModel
+
+    cfg = base_config if base_config is not None else EkfCaConfig()
+    dt = cfg.reference_step_s
+    sums: dict[str, list] = {k: [] for k in ("th", "thd", "thdd", "p", "q", "a", "w", "c1")}
+    for session, t_ref, q_ref in _truth_free(trials):
+        # Derivatives on the reference's own (finer) grid, then interpolated where needed.
+        v_ref = np.gradient(q_ref, t_ref, axis=0)
+        a_ref = np.gradient(v_ref, t_ref, axis=0)
+
+        grid = np.arange(t_ref[0], t_ref[-1], dt)
+        ref = (t_ref, q_ref, v_ref, a_ref)
+        q, v, a = _reference_at(ref, grid)
+        rot = ROTATION_INDICES
+        # Eq. 5's one-step prediction error of the reference itself, per block.
+        sums["th"].append(np.var((q[1:] - q[:-1] - dt * v[:-1] - 0.5 * dt * dt * a[:-1])[:, rot], axis=0))
+        sums["thd"].append(np.var((v[1:] - v[:-1] - dt * a[:-1])[:, rot], axis=0))
+        sums["thdd"].append(np.var((a[1:] - a[:-1])[:, rot], axis=0))
+        d = q[:, LEG_INDICES] - THETA_M[LEG_INDICES]
+        sums["c1"].append(np.mean(d**4 if cfg.constraint_form == "squared" else d**2, axis=0))
+        predictor = KinematicPredictor(LowerLimbModel(session.subject))
+        offset = (session.imu_to_camera_offset or 0.0) if cfg.apply_clock_offset else 0.0
+        for ui, unit in enumerate(predictor.units):
+            stream = session.imu.get(unit)
+            if stream is not None:
+                t_imu = stream.t + offset
+                keep = np.flatnonzero((t_imu >= t_ref[0]) & (t_imu <= t_ref[-1]))[::stride]
+                qs, vs, as_ = _reference_at(ref, t_imu[keep])
+                for k, i in enumerate(keep):
+                    kin = predictor.evaluate_units(qs[k], vs[k], as_[k], imu=True, jacobians=False)
+                    sums["a"].append((stream.acc[i] - kin.acc[ui]) ** 2)
+                    sums["w"].append((stream.gyro[i] - kin.gyro[ui]) ** 2)
+            obs = session.markers.for_unit(unit)
+            central = np.flatnonzero((obs.role == "central") & (obs.t >= t_ref[0]) & (obs.t <= t_ref[-1]))[::stride]
+            qs, vs, as_ = _reference_at(ref, obs.t[central])
+            for k, i in enumerate(central):
+                kin = predictor.evaluate_units(qs[k], vs[k], as_[k], imu=False, jacobians=False)
+                z = obs.quaternion[i] * (1.0 if obs.quaternion[i] @ kin.quat[ui] >= 0 else -1.0)
+                sums["p"].append((obs.position[i] - kin.p[ui]) ** 2)
+                sums["q"].append((z - kin.quat[ui]) ** 2)
+
+    def mean(key: str) -> float:
+        return float(np.mean(np.concatenate([np.ravel(x) for x in sums[key]]))) if sums[key] else float("nan")
+
+    c1 = np.mean(np.stack(sums["c1"]), axis=0)
+    r_theta = 0.5 * (c1[:6] + c1[6:])
+    V = np.array([mean("th"), mean("thd"), mean("thdd"), mean("p"), mean("q"), mean("a"), mean("w"), *r_theta])
+    if not np.all(np.isfinite(V)) or np.any(V <= 0):
+        raise ValueError(f"the training references do not determine every variance of V: {dict(zip(V_NAMES, V))}")
+    return V
+
+
+def _reference_at(ref: tuple, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, q̇, q̈) of ``ref = (t_ref, q_ref, v_ref, a_ref)`` linearly interpolated at times ``t``."""
+    t_ref = ref[0]
+    return tuple(np.stack([np.interp(t, t_ref, x[:, j]) for j in range(N_DOF)], axis=1) for x in ref[1:])
 
 
 class EkfCaTuner:
@@ -285,7 +390,8 @@ class EkfCaTuner:
                 options["popsize"] = st.population
             es = cma.CMAEvolutionStrategy(x_start[free].tolist(), st.initial_step_log10, options)
             best = (math.inf, 10.0**x_start)
-            while not es.stop():
+            stalled = False
+            while not es.stop() and not stalled:
                 X = es.ask()
                 vectors = []
                 for x in X:
@@ -320,7 +426,10 @@ class EkfCaTuner:
                     g["generation"], g["best_cost"], g["best_so_far"], g["median_cost"], g["sigma_log10"],
                     len(self.history_), g["seconds"],
                 )  # fmt: skip
-            stop = es.stop()
+                stalled = self._stalled()
+            stop = dict(es.stop())
+            if stalled:
+                stop["stagnation"] = st.stall_generations
         finally:
             if own:
                 cluster = getattr(client, "cluster", None)
@@ -334,6 +443,16 @@ class EkfCaTuner:
         self.n_evaluations_ = len(self.history_)
         self.seconds_ = time.perf_counter() - wall
         return self
+
+    def _stalled(self) -> bool:
+        """Whether the best cost so far has improved by less than ``tol_rel_improvement`` over
+        the last ``stall_generations`` generations (the filter's cost is rugged: CMA-ES's own
+        criteria, built for smooth costs, may not trigger for long)."""
+        k = self.settings.stall_generations
+        if k is None or len(self.generations_) <= k:
+            return False
+        now, then = self.generations_[-1]["best_so_far"], self.generations_[-1 - k]["best_so_far"]
+        return bool(np.isfinite(then) and now > (1.0 - self.settings.tol_rel_improvement) * then)
 
     def _record(self, r: CandidateResult, generation: int) -> None:
         self.history_.append(
