@@ -50,6 +50,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 
 from gaitsam.conventions import N_DOF
 from gaitsam.estimators.base import ConfigError
@@ -233,8 +234,8 @@ def reference_start(
       (θ − θ_M)⁴ (``constraint_form = "squared"``, whose measurement is (θ − θ_M)²) or of
       (θ − θ_M)² (``"linear"``).
 
-    The reference is interpolated linearly at each measurement's own time (θ̇ and θ̈ by
-    central differences on the reference's grid); every ``stride``-th sample is used.
+    The reference is evaluated at each measurement's own time through its cubic spline
+    (θ̇ and θ̈ as the spline's derivatives); every ``stride``-th sample is used.
     ``t_ref`` must be on the estimate's clock (the camera clock).
     """
     from gaitsam.conventions import LEG_INDICES, ROTATION_INDICES, THETA_M
@@ -245,12 +246,10 @@ def reference_start(
     dt = cfg.reference_step_s
     sums: dict[str, list] = {k: [] for k in ("th", "thd", "thdd", "p", "q", "a", "w", "c1")}
     for session, t_ref, q_ref in _truth_free(trials):
-        # Derivatives on the reference's own (finer) grid, then interpolated where needed.
-        v_ref = np.gradient(q_ref, t_ref, axis=0)
-        a_ref = np.gradient(v_ref, t_ref, axis=0)
-
+        # θ, θ̇, θ̈ of the reference at any time from its cubic spline (central differences of a
+        # 100 Hz reference miss the heels' angular rate by ~0.02 rad/s).
+        ref = CubicSpline(t_ref, q_ref, axis=0)
         grid = np.arange(t_ref[0], t_ref[-1], dt)
-        ref = (t_ref, q_ref, v_ref, a_ref)
         q, v, a = _reference_at(ref, grid)
         rot = ROTATION_INDICES
         # Eq. 5's one-step prediction error of the reference itself, per block.
@@ -291,10 +290,9 @@ def reference_start(
     return V
 
 
-def _reference_at(ref: tuple, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(q, q̇, q̈) of ``ref = (t_ref, q_ref, v_ref, a_ref)`` linearly interpolated at times ``t``."""
-    t_ref = ref[0]
-    return tuple(np.stack([np.interp(t, t_ref, x[:, j]) for j in range(N_DOF)], axis=1) for x in ref[1:])
+def _reference_at(ref: CubicSpline, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, q̇, q̈) of the reference's spline at times ``t``."""
+    return ref(t), ref(t, 1), ref(t, 2)
 
 
 class EkfCaTuner:
