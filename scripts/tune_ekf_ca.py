@@ -90,6 +90,11 @@ def main() -> None:
         help="stop when the best cost improved by < --tol-rel-improvement over this many generations",
     )
     ap.add_argument("--tol-rel-improvement", type=float, default=0.01)
+    ap.add_argument(
+        "--tie-r-theta",
+        action="store_true",
+        help="search the six R_θ as one coordinate, at the start's ratios (8 coordinates instead of 13)",
+    )
     ap.add_argument("--tol-x", type=float, default=0.05)
     ap.add_argument("--tol-rel-cost", type=float, default=1e-3)
     ap.add_argument("--max-evaluations", type=int, default=3000)
@@ -117,6 +122,7 @@ def main() -> None:
         max_evaluations=args.max_evaluations,
         stall_generations=args.stall_generations,
         tol_rel_improvement=args.tol_rel_improvement,
+        tied=(V_NAMES[7:],) if args.tie_r_theta else (),
     )
     client = connect(args.scheduler, n_workers=args.workers)
     try:

@@ -10,7 +10,13 @@ import pytest
 from gaitsam.conventions import LEG_INDICES, ROTATION_INDICES, THETA_M
 from gaitsam.estimators.base import ConfigError
 from gaitsam.estimators.ekf_ca import V_NAMES, V_OPT, EkfCaConfig
-from gaitsam.estimators.tuning import EkfCaTuner, TuningSettings, evaluate_candidate, reference_start
+from gaitsam.estimators.tuning import (
+    EkfCaTuner,
+    TuningSettings,
+    _coordinates,
+    evaluate_candidate,
+    reference_start,
+)
 from gaitsam.sim import simulate_session
 from gaitsam.streams import ImuStream
 
@@ -149,14 +155,29 @@ def test_stagnation_is_a_stop_on_the_best_cost_so_far():
     assert not EkfCaTuner(TuningSettings())._stalled()  # off by default
 
 
-def test_a_stalled_search_stops_and_says_so(trials):
+@pytest.mark.slow
+def test_a_stalled_search_stops_and_says_so_and_tied_variances_keep_their_ratio(trials):
     settings = TuningSettings(
-        population=4, max_evaluations=200, skip_s=0.2, free=("q_theta", "r_p"), stall_generations=2,
-        tol_rel_improvement=0.999999,  # no candidate can gain a factor 10⁶: stalls after two generations
+        population=4, max_evaluations=200, skip_s=0.2, free=("q_theta", "r_p", "r_q"), tied=(("r_p", "r_q"),),
+        stall_generations=2, tol_rel_improvement=0.999999,  # no candidate gains a factor 10⁶: stalls after 2
     )  # fmt: skip
     tuner = EkfCaTuner(settings, n_workers=2).tune(trials[:1])
     assert "stagnation" in tuner.stop_reason_ and tuner.converged_
     assert len(tuner.generations_) == 3 and tuner.n_evaluations_ == 12
+    V = np.array([h["vector"] for h in tuner.history_])
+    p, q = V_NAMES.index("r_p"), V_NAMES.index("r_q")
+    np.testing.assert_allclose(V[:, p] / V[:, q], V_OPT[p] / V_OPT[q], rtol=1e-12)  # one coordinate
+    assert np.unique(V[:, p]).size == 12 and np.unique(V[:, V_NAMES.index("q_theta")]).size == 12
+
+
+def test_tied_groups_are_one_coordinate_within_every_members_bounds():
+    st = TuningSettings(tied=(("r_p", "r_q"),), lower=V_OPT / 10, upper=V_OPT * 10)
+    coords = _coordinates(st)
+    assert len(coords) == 12 and [V_NAMES[i] for i in coords[3]] == ["r_p", "r_q"]
+    with pytest.raises(ConfigError, match="tied names must be free"):
+        TuningSettings(free=("q_theta", "r_p"), tied=(("r_p", "r_q"),))
+    with pytest.raises(ConfigError, match="disjoint groups"):
+        TuningSettings(tied=(("r_p", "r_q"), ("r_q", "r_a")))
 
 
 def test_bad_stagnation_settings_are_refused():

@@ -162,6 +162,10 @@ class TuningSettings:
         CMA-ES's random seed (the search is reproducible).
     free : tuple of str, optional
         Names (V_NAMES) to tune; the others stay at ``start``.  None: all 13.
+    tied : tuple of tuples of str
+        Groups of names (within ``free``) searched as one coordinate: the group's variances
+        keep their ratios at ``start`` and move together (e.g. the six R_θ, whose ratios
+        the reference's spread about θ_M gives).  Fewer coordinates: fewer generations.
     stall_generations : int or None
         Stop on stagnation: when the best cost found has improved by less than
         ``tol_rel_improvement`` (relative) over this many generations.  None: off.
@@ -181,6 +185,7 @@ class TuningSettings:
     skip_s: float = 1.0
     seed: int = 1
     free: tuple[str, ...] | None = None
+    tied: tuple[tuple[str, ...], ...] = ()
     stall_generations: int | None = None
     tol_rel_improvement: float = 0.01
 
@@ -190,6 +195,13 @@ class TuningSettings:
             if unknown or not self.free:
                 raise ConfigError(f"free must name some of {list(V_NAMES)}; unknown: {unknown}")
             self.free = tuple(self.free)
+        self.tied = tuple(tuple(g) for g in self.tied)
+        named = [n for g in self.tied for n in g]
+        if any(len(g) < 2 for g in self.tied) or len(set(named)) != len(named):
+            raise ConfigError(f"tied must be disjoint groups of at least two names, got {self.tied}")
+        outside = sorted(set(named) - set(self.free if self.free is not None else V_NAMES))
+        if outside:
+            raise ConfigError(f"tied names must be free (and among {list(V_NAMES)}); not: {outside}")
         for name in ("start", "lower", "upper"):
             arr = np.asarray(getattr(self, name), dtype=float)
             if arr.shape != (13,):
@@ -364,9 +376,13 @@ class EkfCaTuner:
 
         trials = _truth_free(trials)
         st = self.settings
-        free = np.arange(13) if st.free is None else np.array([V_NAMES.index(n) for n in st.free])
-        lo, hi = np.log10(st.lower[free]), np.log10(st.upper[free])
         x_start = np.log10(st.start)
+        coords = _coordinates(st)
+        # One search coordinate per group: log10 of its first member; the others follow at
+        # their start ratios, so a group's bounds are the tightest of its members'.
+        lo = np.array([np.max(np.log10(st.lower[c]) - x_start[c] + x_start[c[0]]) for c in coords])
+        hi = np.array([np.min(np.log10(st.upper[c]) - x_start[c] + x_start[c[0]]) for c in coords])
+        x0 = np.array([x_start[c[0]] for c in coords])
         own = self.client is None
         client = connect(self.scheduler, n_workers=self.n_workers) if own else self.client
         wall = time.perf_counter()
@@ -386,7 +402,7 @@ class EkfCaTuner:
             }
             if st.population is not None:
                 options["popsize"] = st.population
-            es = cma.CMAEvolutionStrategy(x_start[free].tolist(), st.initial_step_log10, options)
+            es = cma.CMAEvolutionStrategy(x0.tolist(), st.initial_step_log10, options)
             best = (math.inf, 10.0**x_start)
             stalled = False
             while not es.stop() and not stalled:
@@ -394,7 +410,8 @@ class EkfCaTuner:
                 vectors = []
                 for x in X:
                     full = x_start.copy()
-                    full[free] = x
+                    for c, xi in zip(coords, x):
+                        full[c] = x_start[c] - x_start[c[0]] + xi
                     vectors.append(10.0**full)
                 abort = st.abort_factor * best[0]
                 items = [(self._base_dict(), v, shared, st.skip_s, abort) for v in vectors]
@@ -464,6 +481,20 @@ class EkfCaTuner:
                 "cpu_seconds": r.cpu_seconds,
             }
         )
+
+
+def _coordinates(settings: TuningSettings) -> list[np.ndarray]:
+    """The search's coordinates: index arrays into V, one per free name or tied group."""
+    free = V_NAMES if settings.free is None else settings.free
+    group_of = {n: g for g in settings.tied for n in g}
+    out, seen = [], set()
+    for name in V_NAMES:
+        if name not in free or name in seen:
+            continue
+        group = group_of.get(name, (name,))
+        seen.update(group)
+        out.append(np.array([V_NAMES.index(n) for n in group]))
+    return out
 
 
 def _truth_free(trials: list) -> list[tuple[Session, np.ndarray, np.ndarray]]:
