@@ -15,13 +15,17 @@ step) at the paper's step, on simulated sessions against their truth (on the cam
 - **the trace** of V_opt on seed 1 of each preset at 0.25 … 16 s: the pelvis's vertical
   velocity and acceleration errors, the sacrum accelerometer bias estimate against its
   own 1σ, and the angles' error against the filter's 1σ;
-- **the variances the references imply** beside V_opt (ratio per parameter).
+- **the variances the references imply** beside V_opt (ratio per parameter);
+- ``--parts chaos``: how far a relative change of 4.4·10⁻¹⁶ in P_0 moves the estimate over a
+  60 s trial, at V_opt and with the project's tuning (``scripts/results/ekf_ca_tuned.toml``).
 
-Writes ``scripts/results/bench_ekf_ca_vopt.json``.
+Writes ``scripts/results/bench_ekf_ca_vopt.json`` (``--parts chaos``:
+``scripts/results/bench_ekf_ca_vopt_chaos.json``).
 
 Usage::
 
     nice -n 10 .venv/bin/python scripts/bench_ekf_ca_vopt.py
+    nice -n 10 .venv/bin/python scripts/bench_ekf_ca_vopt.py --parts chaos --seeds 1 2 3 --duration 60
     .venv/bin/python scripts/bench_ekf_ca_vopt.py --seeds 1 --duration 10 --presets ideal
 """
 
@@ -47,6 +51,9 @@ from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session
 
 RESULTS = Path(__file__).resolve().parent / "results"
+TUNED = RESULTS / "ekf_ca_tuned.toml"
+P0_NUDGE = 4.4e-16
+"""Relative change of P_0 for the chaos part (two ulps of 1)."""
 OFF = 1e10
 """A variance that removes a row kind from the update."""
 
@@ -134,6 +141,26 @@ def trace(session, t_truth, config: EkfCaConfig) -> list[dict]:
     return out
 
 
+def chaos(args) -> dict:
+    """max |Δq| between runs whose P_0 differs by P0_NUDGE, at V_opt and with the tuned config."""
+    sim = load_sim_config(args.presets[-1])
+    out: dict = {"p0_relative_change": P0_NUDGE, "preset": args.presets[-1], "tuned_config": str(TUNED), "seeds": {}}
+    for seed in args.seeds:
+        session = simulate_session(sim, duration=args.duration, seed=seed)
+        row = {}
+        for label, config in (("V_opt", None), ("tuned", TUNED)):
+            a, b = (make_estimator("ekf-ca", config=config, overrides={"p0": p0}).estimate(session)
+                    for p0 in (1.0, 1.0 + P0_NUDGE))  # fmt: skip
+            n = min(a.t.size, b.t.size)
+            row[label] = {
+                "max_abs_dq_rad": float(np.max(np.abs(a.q[:n] - b.q[:n]))),
+                "same_length": a.t.size == b.t.size,
+            }
+            print(f"seed {seed} {label}: max |Δq| {row[label]['max_abs_dq_rad']:.3g} rad", flush=True)
+        out["seeds"][str(seed)] = row
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", nargs="+", default=["ideal", "paper2021"])
@@ -142,8 +169,18 @@ def main() -> None:
     ap.add_argument("--train-seeds", type=int, nargs="+", default=[11, 12, 13, 14],
                     help="seeds whose references give the implied variances (never the test seeds)")  # fmt: skip
     ap.add_argument("--train-duration", type=float, default=10.0)
-    ap.add_argument("--out", type=Path, default=RESULTS / "bench_ekf_ca_vopt.json")
+    ap.add_argument("--parts", nargs="+", choices=("ablations", "chaos"), default=["ablations"])
+    ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
+    if "chaos" in args.parts:
+        wall = time.perf_counter()
+        doc = {"what": "EKF-CA's sensitivity to the last bit of P_0, at V_opt and tuned",
+               "provenance": provenance(args.presets[-1]), "machine": platform.node(), "duration_s": args.duration,
+               **chaos(args), "wall_seconds": time.perf_counter() - wall, "load_average_end": os.getloadavg()}  # fmt: skip
+        atomic_write_text(args.out or RESULTS / "bench_ekf_ca_vopt_chaos.json", json.dumps(doc, indent=1) + "\n")
+        if "ablations" not in args.parts:
+            return
+    args.out = args.out or RESULTS / "bench_ekf_ca_vopt.json"
     if set(args.seeds) & set(args.train_seeds):
         ap.error("--seeds and --train-seeds must not overlap")
     result: dict = {
