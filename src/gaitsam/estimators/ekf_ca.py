@@ -30,8 +30,8 @@ the units of each block do matter, and the paper does not state them: expect to
 re-tune (:mod:`gaitsam.estimators.tuning`) rather than to reproduce its numbers.
 
 Measured (``scripts/bench_ekf_ca_vopt.py``, README "The paper's protocol"): read this
-way, V_opt fails on noise-free simulated sessions too.  Its Q_θ is about 10⁹ times and its
-Q_θ̈ about 1/570 of the true motion's own Eq. 5 one-step errors, so θ̈ cannot follow gait
+way, V_opt fails on noise-free simulated sessions too.  Its Q_θ is about 7·10⁸ times and its
+Q_θ̈ about 1/670 of the true motion's own Eq. 5 one-step errors, so θ̈ cannot follow gait
 accelerations.  The accelerometer's innovations then go into segment tilts (through
 gravity) and into the sacrum's b_a, which runs away with the pelvis's vertical θ̇ and θ̈,
 a direction the accelerometer cannot see and Q_θ keeps the markers from correcting.

@@ -235,8 +235,8 @@ def reference_start(
 
     - Q_θ, Q_θ̇, Q_θ̈: the variance, per filter step (``reference_step_s``), of the
       reference's own constant-acceleration prediction error (Eq. 5 applied to the
-      reference resampled at that step, θ̇ and θ̈ by central differences), averaged over
-      the 15 angles;
+      reference sampled at that step), averaged over the 15 angles (the pelvis
+      translations share Q_θ, as in the paper);
     - R_p, R_q: the central markers' positions and quaternion components against the
       forward kinematics of the reference at their times (sign-aligned);
     - R_a, R_Ω: the IMU samples against the reference's predicted specific force and
@@ -247,8 +247,22 @@ def reference_start(
       (θ − θ_M)² (``"linear"``).
 
     The reference is evaluated at each measurement's own time through its cubic spline
-    (θ̇ and θ̈ as the spline's derivatives); every ``stride``-th sample is used.
-    ``t_ref`` must be on the estimate's clock (the camera clock).
+    (θ̇ and θ̈ as the spline's derivatives).  On noise-free sessions the R entries come out
+    near zero, which makes a degenerate filter: the start is meant for measured data.
+
+    Parameters
+    ----------
+    trials : list of (session, t_ref, q_ref)
+        As for :meth:`EkfCaTuner.tune`; ``t_ref`` on the estimate's clock (the camera clock).
+    base_config : EkfCaConfig, optional
+        Its ``reference_step_s``, ``constraint_form`` and ``apply_clock_offset`` are used.
+    stride : int
+        Every ``stride``-th IMU sample and marker observation is compared (speed).
+
+    Returns
+    -------
+    (13,) array
+        V in the order of :data:`gaitsam.estimators.ekf_ca.V_NAMES`.
     """
     from gaitsam.conventions import LEG_INDICES, ROTATION_INDICES, THETA_M
     from gaitsam.estimators.ekf_kinematics import KinematicPredictor
