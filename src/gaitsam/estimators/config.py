@@ -142,9 +142,19 @@ class OnlineConfig:
         3.075/3.870/3.233° against 3.081/3.861/3.228° and 3.130/3.956/3.303° with one
         step; held out 21–23: 3.135/3.246/2.959° against 3.130/3.241/2.941° and
         3.204/3.320/3.048°).
-    relinearize_builtin
-        Let iSAM2 relinearise the built-in factors (markers, IMU) too, with
-        ``relinearize_threshold`` every ``relinearize_skip`` updates.
+    relinearize_builtin, relinearize_builtin_threshold
+        Let iSAM2 relinearise the built-in factors (marker poses, IMU preintegration)
+        too, when a unit pose, velocity, bias, bracelet or camera variable moved by more
+        than ``relinearize_builtin_threshold`` (checked every ``relinearize_skip``
+        updates).  Without it they stay linearised where each node was predicted: on a
+        real-motion trial (the Motion Analysis C3D, seeds 1–5), where the c1 prior
+        pulls q and with it the unit poses away from the markers' poses, the fixed-lag
+        smoother's final RMSD was 5.89° against the batch's 4.74°; with it, 4.95°.  On
+        paper2021 (30 s, seeds 1–3) the final estimate is unchanged (2.853/3.758/2.979°
+        against 2.848/3.753/2.982°), the filtered one better (2.953/3.841/3.078°
+        against 3.013/3.839/3.181°), at no more CPU; held out 21–23: 2.942/3.081/2.860°
+        final, 3.098/3.202/2.949° filtered, against 2.956/3.078/2.863° and
+        3.110/3.200/2.950°.
     wildfire_threshold
         iSAM2's back-substitution stops where the update falls below this.
     filtered_std
@@ -165,7 +175,8 @@ class OnlineConfig:
     relinearize_recent_threshold: float = 0.05
     newest_iterations: int = 2
     newest_threshold: float = 0.05
-    relinearize_builtin: bool = False
+    relinearize_builtin: bool = True
+    relinearize_builtin_threshold: float = 0.05
     wildfire_threshold: float = 0.01
     filtered_std: bool = False
     knee_branch_margin_deg: float | None = 2.0
@@ -180,6 +191,7 @@ class OnlineConfig:
                 "relinearize_threshold",
                 "relinearize_horizon_s",
                 "relinearize_recent_threshold",
+                "relinearize_builtin_threshold",
                 "newest_threshold",
                 "wildfire_threshold",
             ),

@@ -111,17 +111,18 @@ class OnlineSmootherStream(OnlineEstimator):
         thresholds = gtsam.ISAM2ThresholdMap()
         # q, q̇, phase and coefficients enter only linear factors and the residuals linearised here.
         frozen = NEVER if self._relinearize_here else c.relinearize_threshold
+        builtin = c.relinearize_builtin_threshold if self._relinearize_here else c.relinearize_threshold
         fourier_dim = 18 * (1 + 2 * self.config.fourier.harmonics)
         for letter, dim, threshold in (
             ("q", N_DOF, frozen),
             ("v", N_DOF, frozen),
             ("p", 2, frozen),
             ("c", fourier_dim, frozen),
-            ("x", 6, c.relinearize_threshold),
-            ("w", 3, c.relinearize_threshold),
-            ("b", 6, c.relinearize_threshold),
-            ("m", 6, c.relinearize_threshold),
-            ("e", 6, c.relinearize_threshold),
+            ("x", 6, builtin),
+            ("w", 3, builtin),
+            ("b", 6, builtin),
+            ("m", 6, builtin),
+            ("e", 6, builtin),
         ):
             thresholds.insert((letter, np.full(dim, threshold)))
         params.setRelinearizeThreshold(thresholds)
