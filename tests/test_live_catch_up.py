@@ -1,9 +1,11 @@
 """A live loop behind the present: the estimator calls recorded live, replayed; the catch-up that does not diverge.
 
-``tests/corpus/live/catch_up_divergence`` is one second of a live replay of paper2021 seed 1
-(``scripts/bench_live.py run --record-calls``, a loaded machine), cut from a restart of the
-estimator to the push whose estimate was implausible: the measurements in the order the
-live loop pushed them, the frames it skipped to catch up, and when it did each.
+``tests/corpus/live/catch_up_divergence`` is 1.7 s of a live replay of paper2021 seed 1
+(``scripts/bench_live.py run --record-calls``, key ``h30_calls_120s``, a loaded machine), cut
+from a restart of the estimator to the push whose estimate was implausible: the measurements
+in the order the live loop pushed them, the 94 frames it skipped to catch up, and when it did
+each.  (The first cut, 1 s at 100.2 s, stopped diverging with main's ebfcb0a, the built-in
+factors relinearised; this one, and the whole 120 s, still diverge with it.)
 """
 
 from __future__ import annotations
@@ -28,9 +30,10 @@ def segment():
     return load_segment(SEGMENT)
 
 
-def _earlier(records, by: float):
-    """The records as a loop ``by`` seconds less behind would have released them."""
-    return [(r[0], r[1] - by, *r[2:]) for r in records]
+def _less_behind(records, most: float = 0.9):
+    """The records as a loop behind by at most ``most`` seconds would have released them (ages scaled)."""
+    scale = most / max(r[1] - r[2].t for r in records)
+    return [(r[0], r[2].t + scale * (r[1] - r[2].t), *r[2:]) for r in records]
 
 
 def test_the_recorded_calls_diverge_again_on_a_fresh_estimator(segment):
@@ -77,8 +80,8 @@ def _chain_run(tmp_path, header, records, **timing):
 
 def test_decimation_catches_up_without_skips_and_stays_plausible(tmp_path, segment):
     header, records = segment
-    # Live, the loop was 0.6-1.1 s behind; 0.5 s less, it is behind by 0.1-0.6 s throughout.
-    records = _earlier(records, 0.5)
+    # Live, the loop was 0.75-1.9 s behind; scaled to 0.9 s at most, it is behind by 0.35-0.9 s throughout.
+    records = _less_behind(records)
     chain, released, calls = _chain_run(tmp_path / "new", header, records, decimate_after_s=0.1, max_estimate_age_s=1.0)
     assert chain.restarts == 0 and chain.errors == [] and chain.catch_up_restarts == 0
     assert chain.not_estimated_by_reason == {"decimated": chain.not_estimated, "dropped": 0}
@@ -99,7 +102,7 @@ def test_decimation_catches_up_without_skips_and_stays_plausible(tmp_path, segme
 
 def test_a_capture_is_estimated_whole_or_left_out_whole(tmp_path, segment):
     header, records = segment
-    records = _earlier(records, 0.5)
+    records = _less_behind(records)
     _, _, calls = _chain_run(tmp_path / "whole", header, records, decimate_after_s=0.1, max_estimate_age_s=1.0)
     recorded = {}
     for c in calls:
@@ -117,7 +120,7 @@ def test_a_capture_is_estimated_whole_or_left_out_whole(tmp_path, segment):
 
 def test_a_loop_far_behind_restarts_the_estimator_once_and_starts_again_at_the_present(tmp_path, segment):
     header, records = segment
-    records = _earlier(records, 0.5)
+    records = _less_behind(records)
     # The loop falls 1.5 s further behind after a tenth of a second: for good, or for half a second, after
     # which it keeps pace (releasing each measurement 30 ms after its time).
     t0 = records[0][1]
