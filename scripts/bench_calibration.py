@@ -415,6 +415,20 @@ def _cli(main, argv: list[str]) -> None:
 
 
 # ============================================================================ estimation
+def with_calibration(subject, t, q, std, t_ref, q_ref) -> tuple[dict | None, dict]:
+    """Coverage once the calibration's uncertainty is added (:mod:`gaitsam.calibration.uncertainty`,
+    the pipeline's stage): σ² = σ_est² + σ_cal² per DoF and sample; and the stage's report."""
+    from gaitsam.calibration.uncertainty import calibration_coordinate_covariance
+
+    if std is None:
+        return None, {"applied": False, "reason": "the estimator gives no covariance"}
+    cov, report = calibration_coordinate_covariance(subject, t, q)
+    if cov is None:
+        return None, report
+    total = np.sqrt(np.square(std) + np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
+    return coverage(t, q, total, t_ref, q_ref), report
+
+
 def run_method(method: str, session, t_ref, q_ref) -> dict:
     from threadpoolctl import threadpool_limits
 
@@ -437,6 +451,9 @@ def run_method(method: str, session, t_ref, q_ref) -> dict:
             order = np.unique(t, return_index=True)[1]
             filtered = {"accuracy": accuracy(t[order], q[order], t_ref, q_ref)}
             filtered["coverage"] = coverage(t[order], q[order], std[order], t_ref, q_ref)
+            filtered["coverage_calibrated"], filtered["calibration_stage"] = with_calibration(
+                session.subject, t[order], q[order], std[order], t_ref, q_ref
+            )
             return {
                 "wall_s": wall,
                 "cpu_s": cpu,
@@ -447,11 +464,14 @@ def run_method(method: str, session, t_ref, q_ref) -> dict:
         wall, cpu = time.perf_counter(), time.process_time()
         traj = est.estimate(session)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        calibrated, stage = with_calibration(session.subject, traj.t, traj.q, traj.q_std(), t_ref, q_ref)
     return {
         "wall_s": wall,
         "cpu_s": cpu,
         "accuracy": accuracy(traj.t, traj.q, t_ref, q_ref),
         "coverage": coverage(traj.t, traj.q, traj.q_std(), t_ref, q_ref),
+        "coverage_calibrated": calibrated,
+        "calibration_stage": stage,
     }
 
 
@@ -580,10 +600,10 @@ def summarise(seeds: list[dict]) -> dict:
                     "mean_angle_rmsd_deg": float(
                         np.mean([r["filtered"]["accuracy"]["mean_angle_rmsd_deg"] for r in rs])
                     ),
-                    "coverage_groups": _mean_groups([r["filtered"]["coverage"] for r in rs]),
+                    **_coverage_summary([r["filtered"] for r in rs]),
                 }
             elif cov_key:
-                entry["coverage_groups"] = _mean_groups([r["coverage"] for r in rs])
+                entry.update(_coverage_summary(rs))
             out["variants"].setdefault(variant, {})[method] = entry
     v = out["variants"]
     budget: dict = {}
@@ -611,12 +631,40 @@ def summarise(seeds: list[dict]) -> dict:
         if "ekf-fs" in best:
             targets["batch_over_ekf_fs"] = best["batch"]["mean_angle_rmsd_deg"] / best["ekf-fs"]["mean_angle_rmsd_deg"]
         for method in ("batch", "fixed-lag"):
-            groups = best.get(method, {}).get("coverage_groups") or best.get(method, {}).get("filtered", {}).get(
-                "coverage_groups"
-            )
-            if groups:
-                targets[f"{method}_coverage_in_90_98_every_group"] = all(0.90 <= c <= 0.98 for c in groups.values())
+            entry = best.get(method, {})
+            entry = entry.get("filtered", entry)
+            for key, label in (("coverage_groups", "estimator_alone"), ("coverage_groups_calibrated", "calibrated")):
+                groups = entry.get(key)
+                if groups:
+                    targets[f"{method}_coverage_in_90_98_every_group_{label}"] = all(
+                        0.90 <= c <= 0.98 for c in groups.values()
+                    )
         out["targets"] = targets
+    return out
+
+
+def _coverage_summary(rs: list[dict]) -> dict:
+    """Mean coverage per group without and with the calibration's uncertainty, the stage's cost
+    and what σ_cal it added (median over samples, mean over seeds)."""
+    out: dict = {
+        "coverage_groups": _mean_groups([r["coverage"] for r in rs]),
+        "coverage_groups_calibrated": _mean_groups([r.get("coverage_calibrated") for r in rs]),
+    }
+    stages = [r.get("calibration_stage") or {} for r in rs]
+    applied = [s for s in stages if s.get("applied")]
+    if applied:
+        out["calibration_stage"] = {
+            "seeds_applied": len(applied),
+            "cpu_s": float(np.mean([s["cpu_s"] for s in applied])),
+            "frames_propagated": float(np.mean([s["frames_propagated"] for s in applied])),
+            "median_std_cal": {
+                n: float(np.mean([s["median_std"][n] for s in applied])) for n in applied[0]["median_std"]
+            },
+            "median_std_units": applied[0]["median_std_units"],
+            "source": sorted({s["source"] for s in applied}),
+        }
+    else:
+        out["calibration_stage"] = {"seeds_applied": 0, "reasons": sorted({str(s.get("reason")) for s in stages})}
     return out
 
 

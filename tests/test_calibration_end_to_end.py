@@ -74,3 +74,9 @@ def test_noise_free_recordings_give_the_true_subject(tmp_path):
     truth_acc = trial.truth.sensors["heel_r__acc"]
     assert np.sqrt(np.mean((applied.imu["heel_r"].acc - truth_acc) ** 2)) < 0.02
     assert main([*argv, "--out", str(tmp_path / "calibrated")]) == 2  # never over what exists
+    # The calibration's covariance travels with the subject into the calibrated trial, for its bands.
+    from gaitsam.calibration.uncertainty import calibration_covariance, parameter_names
+
+    C, source = calibration_covariance(applied.subject)
+    assert "Monte Carlo" in source and C.shape == (len(parameter_names()),) * 2
+    assert np.all(np.linalg.eigvalsh(C) > -1e-12)

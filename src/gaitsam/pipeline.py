@@ -6,7 +6,9 @@ What ``gaitsam run``, the ``--follow`` loop, studies and the demo share:
   before estimating it (today: the cross-camera refinement of the extrinsics,
   :class:`CameraRefinementStage`);
 - :func:`estimate`: the stages, then the estimator, on the session's truth-free
-  input; the stages' reports go into the trajectory's diagnostics;
+  input, then the calibration's uncertainty added to the estimate's covariance
+  (:mod:`gaitsam.calibration.uncertainty`); the stages' reports go into the
+  trajectory's diagnostics;
 - :func:`follow`: the online form fed one measurement at a time, as if live;
 - :func:`run_session`: load, estimate (offline or online), analyse the gait, compare
   with the truth when the session has one, and write the results folder
@@ -100,6 +102,8 @@ def estimate(session, estimator, *, in_place: bool = False) -> Any:
     the estimate and put them back afterwards, bit for bit, rather than hold a
     second copy beside them (the camera refinement: 41 MB for a 10-minute trial).
     """
+    from gaitsam.calibration.uncertainty import add_calibration_uncertainty
+
     data = session.input() if hasattr(session, "input") else session
     config = getattr(estimator, "config", None)
     reports = skipped_stages(config)
@@ -112,6 +116,8 @@ def estimate(session, estimator, *, in_place: bool = False) -> Any:
     trajectory.diagnostics.update(reports)
     if reports:
         trajectory.diagnostics["preprocessing"] = preprocessing
+    trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject)
+    trajectory.diagnostics["calibration_uncertainty"] = calibration
     return trajectory
 
 
@@ -146,6 +152,7 @@ def follow(session, estimator, *, paced: bool, out=None, quiet: bool = False) ->
     finished trajectory and the run diagnostics (latencies, lateness).  Ctrl-C stops
     the feed; what was estimated until then is finished and returned.
     """
+    from gaitsam.calibration.uncertainty import add_calibration_uncertainty
     from gaitsam.conventions import COORDINATE_INDEX, coordinates_to_display, opensim_to_clinical
 
     out = out or sys.stdout
@@ -193,6 +200,7 @@ def follow(session, estimator, *, paced: bool, out=None, quiet: bool = False) ->
         print("stopped by Ctrl-C: finishing with the measurements received so far", file=out, flush=True)
     wall = time.perf_counter() - wall0
     trajectory = online.finish()
+    trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject)
     span = float(trajectory.t[-1] - trajectory.t[0]) if len(trajectory) > 1 else 0.0
     diag = {
         "online": {
@@ -206,7 +214,8 @@ def follow(session, estimator, *, paced: bool, out=None, quiet: bool = False) ->
             "max_lateness_ms": float(max(lateness) * 1e3) if lateness else 0.0,
             "wall_time_s": wall,
             "real_time_factor": span / wall if wall > 0 else None,
-        }
+        },
+        "calibration_uncertainty": calibration,
     }
     return trajectory, diag
 

@@ -160,6 +160,9 @@ class Subject:
         One entry per VIMU name in :data:`gaitsam.conventions.UNIT_NAMES`.
     height, mass : float
         Optional anthropometrics (m, kg); used for segment inertias only.
+    calibration_uncertainty : dict or None
+        The calibration's uncertainty as ``gaitsam calibrate subject`` recorded it (the
+        file's ``[calibration.uncertainty]``; :mod:`gaitsam.calibration.uncertainty`), or None.
     """
 
     name: str = "default"
@@ -176,6 +179,7 @@ class Subject:
     units: dict[str, UnitPlacement] = field(default_factory=lambda: default_units())
     height: float = 1.75
     mass: float = 72.0
+    calibration_uncertainty: dict | None = None
 
     def __post_init__(self) -> None:
         self._coerce()
@@ -248,7 +252,7 @@ class Subject:
             p, q = pose_to_position_quat(T)
             return {"position": p.tolist(), "quaternion": q.tolist()}
 
-        return {
+        doc = {
             "name": self.name,
             "height": float(self.height),
             "mass": float(self.mass),
@@ -277,6 +281,9 @@ class Subject:
                 for name, u in self.units.items()
             },
         }
+        if self.calibration_uncertainty:
+            doc["calibration"] = {"uncertainty": self.calibration_uncertainty}
+        return doc
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "subject") -> Subject:
@@ -335,6 +342,8 @@ class Subject:
         for k, v in kwargs.items():
             setattr(subject, k, np.asarray(v, dtype=float) if isinstance(v, list) else float(v))
         subject.units = units
+        calibration = d.get("calibration", {})
+        subject.calibration_uncertainty = calibration.get("uncertainty") if isinstance(calibration, dict) else None
         subject._coerce()
         subject.validate(source)
         return subject

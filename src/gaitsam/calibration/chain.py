@@ -30,6 +30,7 @@ from gaitsam.calibration.bracelet import BraceletCalibration
 from gaitsam.calibration.functional_hjc import FunctionalHipCentre
 from gaitsam.calibration.imu_intrinsics import ImuIntrinsics
 from gaitsam.calibration.landmarks import Pointing, WandRows, average_pointings
+from gaitsam.calibration.uncertainty import calibration_parameters, parameter_names
 from gaitsam.calibration.unit_alignment import ImuMarkerAlignment
 from gaitsam.calibration.unit_poses import mean_pose, require_imu_still, require_still, unit_pose_series
 from gaitsam.conventions import UNIT_NAMES
@@ -263,6 +264,8 @@ def calibrate_subject(
             samples=uncertainty_samples,
             seed=seed,
         )
+        if "covariance" in report["uncertainty"]:
+            subject.calibration_uncertainty = report["uncertainty"]
     return subject, report
 
 
@@ -302,7 +305,11 @@ def calibration_uncertainty(
 
     Returns per unit ``rotation_std_deg`` (about the segment's axes) and ``position_std_mm``,
     per side ``femur_length_std_mm``, ``tibia_length_std_mm`` and ``hip_centre_std_mm`` (in the
-    sacrum unit's frame, where the estimator uses it), and the samples used.
+    sacrum unit's frame, where the estimator uses it), the samples used, and ``covariance``:
+    the samples' full covariance about ``subject`` (``parameters``: the names of
+    :func:`gaitsam.calibration.uncertainty.parameter_names`, in rad and m; ``matrix``), which
+    carries the correlations (a hip centre and its femur length) the estimate's bands need
+    (:mod:`gaitsam.calibration.uncertainty`).
     """
     from gaitsam.calibration.anatomy import AnatomicalCalibration
 
@@ -372,6 +379,12 @@ def calibration_uncertainty(
                 [getattr(r, f"{seg}_length_{side}") - getattr(subject, f"{seg}_length_{side}") for r in results]
             )
             out[f"{seg}_length_{side}_std_mm"] = float(1000 * np.sqrt(np.mean(d**2)))
+    theta = np.array([calibration_parameters(r, subject) for r in results])
+    out["covariance"] = {
+        "parameters": parameter_names(tuple(subject.units)),
+        "units": "rad for rotations, m for positions and lengths",
+        "matrix": (theta.T @ theta / len(results)).tolist(),
+    }
     return out
 
 
