@@ -28,6 +28,14 @@ Usage::
     nice -n 10 .venv/bin/python scripts/bench_calibration.py --seeds 1 2 3 4 5 --workers 2
     nice -n 10 .venv/bin/python scripts/bench_calibration.py --seeds 21 22 23 24 25 --light \\
         --out scripts/results/bench_calibration_heldout.json
+
+**coverage** is measured twice: with the estimator's σ alone and with the calibration's
+uncertainty added (:mod:`gaitsam.calibration.uncertainty`, the stage ``gaitsam run`` applies:
+σ² = σ_est² + σ_cal², from the covariance ``calibrate subject`` writes); ``--light --coverage``
+runs only what the bands need::
+
+    nice -n 10 .venv/bin/python scripts/bench_calibration.py --seeds 1 2 3 4 5 --light --coverage \\
+        --out scripts/results/bench_calibration_coverage.json
 """
 
 from __future__ import annotations
@@ -503,7 +511,8 @@ def run_seed(task: dict) -> dict:
         out["calibration_errors"] = {
             "statistical": calibration_errors(stat.subject, chain.truth_subject, stat.imu_to_camera_offset, true_offset)
         }
-        estimate("statistical", stat, ["batch"] if light else ["batch", "ekf-fs"], procedure="statistical")
+        if not task.get("coverage"):
+            estimate("statistical", stat, ["batch"] if light else ["batch", "ekf-fs"], procedure="statistical")
         procedures = ["paper", "best"] if light else list(PROCEDURES)
         reports = {}
         for procedure in procedures:
@@ -521,7 +530,7 @@ def run_seed(task: dict) -> dict:
                 subject, chain.truth_subject, session.imu_to_camera_offset, true_offset
             )
             methods = ["batch"]
-            if procedure in ("paper", "best"):
+            if procedure == "best" or (procedure == "paper" and not task.get("coverage")):
                 methods += ["ekf-fs"]
             if procedure == "best":
                 methods += ["fixed-lag"]
@@ -689,6 +698,7 @@ def write(path: Path, args, seeds: list[dict], complete: bool) -> None:
         "seeds": args.seeds,
         "skip_s": SKIP_S,
         "light": args.light,
+        "coverage_only": args.coverage,
         "procedures": PROCEDURES,
         "steps": list(STEPS),
         "calibration_protocol": dataclasses.asdict(load_sim_config(PRESET).calibration_protocol),
@@ -705,9 +715,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--light", action="store_true", help="paper and best procedures only, no budget")
+    ap.add_argument(
+        "--coverage",
+        action="store_true",
+        help="with --light: the bands only (paper: batch; best: batch, EKF-FS, fixed-lag; no statistical run)",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_calibration.json")
     args = ap.parse_args(argv)
-    tasks = [{"seed": s, "duration": args.duration, "light": args.light} for s in args.seeds]
+    args.light = args.light or args.coverage
+    tasks = [{"seed": s, "duration": args.duration, "light": args.light, "coverage": args.coverage} for s in args.seeds]
     seeds: list[dict] = []
     if args.workers <= 1:
         for t in tasks:

@@ -265,6 +265,11 @@ def test_results_and_report_carry_the_measured_coverage():
     assert groups["knee"] < 0.7
     html = coverage_table({"batch": SimpleNamespace(metrics=m)})
     assert "knee" in html and "overconfident" in html and "95 %" in html
+    assert "not recorded" in html  # a run without the calibration stage's report
+    applied = {"calibration_uncertainty": {"applied": True}}
+    assert "<td>yes</td>" in coverage_table({"batch": SimpleNamespace(metrics=m, diagnostics=applied)})
+    refused = {"calibration_uncertainty": {"applied": False, "reason": "no uncertainty recorded"}}
+    assert "no: no uncertainty recorded" in coverage_table({"batch": SimpleNamespace(metrics=m, diagnostics=refused)})
     assert coverage_table({"ekf": SimpleNamespace(metrics={})}) == ""
 
 

@@ -58,7 +58,7 @@ ROTATION_SIGMA_RAD = np.deg2rad(3.0)
 KNEE_LIMIT_SIGMA_RAD = np.deg2rad(1.0)
 """The soft knee-extension limit of the inverse geometry (beyond ``KNEE_FLEXION_LIMIT_RAD``)."""
 GN_ITERATIONS = 3
-STEP_TOLERANCE = 1e-7
+STEP_TOLERANCE = 1e-4
 DAMPING = 1e-6
 """Gauss-Newton steps of the re-solve (at most; it stops when a step moves q by less than
 STEP_TOLERANCE, rad or m), and their Levenberg-Marquardt damping (relative)."""
