@@ -184,3 +184,28 @@ def test_sampled_frames_and_interpolation():
     np.testing.assert_allclose(out[idx], cov)
     mid = np.searchsorted(t, 0.125 - 1e-9)
     assert out[mid, 0, 0] == pytest.approx(0.5, abs=0.05)
+
+
+def test_the_pipeline_adds_it_for_a_method_and_leaves_q_unchanged():
+    """``pipeline.estimate`` on a simulated trial: without a recorded uncertainty (the preset's
+    statistical calibration) the bands are the estimator's and the diagnostics say why; with one,
+    q is the same to the bit and σ(pelvis_tx)² gains exactly the recorded sacrum-position variance."""
+    from gaitsam.estimators.registry import make_estimator
+    from gaitsam.pipeline import estimate
+    from gaitsam.sim.config import load_preset
+    from gaitsam.sim.simulate import Simulator
+
+    session = Simulator(load_preset("paper2021"), seed=1).simulate(1.5)
+    plain = estimate(session, make_estimator("ekf-fs"))
+    assert not plain.diagnostics["calibration_uncertainty"]["applied"]
+    C = np.zeros((len(NAMES), len(NAMES)))
+    C[NAMES.index("sacrum.position_x"), NAMES.index("sacrum.position_x")] = 0.004**2
+    session.subject.calibration_uncertainty = {"covariance": {"parameters": NAMES, "matrix": C.tolist()}}
+    calibrated = estimate(session, make_estimator("ekf-fs"))
+    assert calibrated.diagnostics["calibration_uncertainty"]["applied"]
+    np.testing.assert_array_equal(calibrated.q, plain.q)
+    # The pelvis tilts and turns while walking: its X is not the world's, but the 4 mm offset in
+    # its frame moves its origin by 4 mm in the world, spread over the three translations.
+    j = [CI["pelvis_tx"], CI["pelvis_ty"], CI["pelvis_tz"]]
+    added = calibrated.q_cov[:, j, j].sum(axis=1) - plain.q_cov[:, j, j].sum(axis=1)
+    np.testing.assert_allclose(added, 0.004**2, rtol=1e-3)

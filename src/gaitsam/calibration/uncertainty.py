@@ -188,6 +188,9 @@ def resolve(model, unit_poses_inv: list, fids: list[int], q0: np.ndarray, *, ite
     in a few steps from a start that is a degree or a few millimetres away."""
     w = np.tile(_weights(), len(fids))
     q = np.array(q0, dtype=float)
+    # The limit as the model has it, or where the estimate already is beyond it: the re-solve
+    # measures the calibration's effect, not the estimate's distance to the limit.
+    limit = np.maximum(KNEE_FLEXION_LIMIT_RAD, q[_KNEES])
     for _ in range(iterations):
         pin.computeJointJacobians(model.model, model.data, model.to_pin(q))
         pin.updateFramePlacements(model.model, model.data)
@@ -199,7 +202,7 @@ def resolve(model, unit_poses_inv: list, fids: list[int], q0: np.ndarray, *, ite
                 model.jacobian_to_gaitsam(pin.Jlog6(err) @ pin.getFrameJacobian(model.model, model.data, f, pin.LOCAL))
             )
         r, J = w * np.concatenate(res), w[:, None] * np.vstack(jac)
-        over = np.maximum(q[_KNEES] - KNEE_FLEXION_LIMIT_RAD, 0.0) / KNEE_LIMIT_SIGMA_RAD
+        over = np.maximum(q[_KNEES] - limit, 0.0) / KNEE_LIMIT_SIGMA_RAD
         H, g = J.T @ J, J.T @ r
         H[_KNEES, _KNEES] += np.where(over > 0, 1.0 / KNEE_LIMIT_SIGMA_RAD**2, 0.0)
         g[_KNEES] += over / KNEE_LIMIT_SIGMA_RAD
