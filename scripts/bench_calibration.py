@@ -495,6 +495,7 @@ def run_seed(task: dict) -> dict:
         out["record_cpu_s"], out["calibrate_cli_cpu_s"] = chain.record_cpu_s, chain.cli_cpu_s
         true_offset = chain.cfg.clock.imu_to_camera_offset
         runs: list[dict] = []
+        out["runs"] = runs  # filled as the runs finish: a later failure keeps the earlier ones
 
         def estimate(label: str, session, methods, **meta) -> None:
             for m in methods:
@@ -520,7 +521,12 @@ def run_seed(task: dict) -> dict:
                 # The real command for these two; the others through the same library calls.
                 from gaitsam.subject import Subject
 
-                path = chain.cli_subject(procedure)
+                try:
+                    path = chain.cli_subject(procedure)
+                except RuntimeError as e:  # the calibration refused a recording: the seed's other procedures go on
+                    out.setdefault("refused", {})[procedure] = str(e)
+                    print(f"[seed {seed}] {procedure}: refused: {e}", flush=True)
+                    continue
                 subject = Subject.load(path)
                 reports[procedure] = {"uncertainty_check": uncertainty_check(path, subject, chain.truth_subject)}
             else:
@@ -555,7 +561,6 @@ def run_seed(task: dict) -> dict:
                 estimate(
                     f"{procedure}/camera_extrinsics", session, ["batch"], procedure=procedure, exact="camera_extrinsics"
                 )
-        out["runs"] = runs
         out["calibration_reports"] = _jsonable_report(reports)
     finally:
         shutil.rmtree(work, ignore_errors=True)
