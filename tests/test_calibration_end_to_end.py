@@ -80,3 +80,10 @@ def test_noise_free_recordings_give_the_true_subject(tmp_path):
     C, source = calibration_covariance(applied.subject)
     assert "Monte Carlo" in source and C.shape == (len(parameter_names()),) * 2
     assert np.all(np.linalg.eigvalsh(C) > -1e-12)
+    # Its diagonal is the standard deviations the file states beside it (rad and m against deg and mm).
+    unc, names = applied.subject.calibration_uncertainty, parameter_names()
+    for unit in ("sacrum", "heel_r", "heel_l"):
+        rot = [np.sqrt(C[names.index(f"{unit}.rotation_{a}")][names.index(f"{unit}.rotation_{a}")]) for a in "xyz"]
+        np.testing.assert_allclose(np.rad2deg(rot), unc[unit]["rotation_std_deg"], rtol=1e-6)
+    k = names.index("femur_length_l")
+    assert 1000 * np.sqrt(C[k, k]) == pytest.approx(unc["femur_length_l_std_mm"], rel=1e-6)
