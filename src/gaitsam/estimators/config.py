@@ -119,6 +119,18 @@ class OnlineConfig:
         When a variable has moved far enough from its linearisation point to be
         linearised again (per component, rad or m), how often it is checked, and how
         far back (the swapped residuals).
+    relinearize_recent_threshold
+        The Python residuals' threshold inside the horizon; a node leaving it is
+        checked once more against ``relinearize_threshold``.  Most of a node's moves
+        happen while it is recent, and each swap costs a linearisation and an update
+        that re-eliminates the tree down to that node: a coarse threshold there and a
+        fine one at the end keeps the final estimate and saves most of the swaps
+        (seed 1, 20 s: 5860 → 2044 nodes linearised again, CPU 22.6 → 18.2 s run
+        alternately).  Final / filtered RMSD, 30 s, against 0.01 throughout: seeds 1–3
+        2.848/3.753/2.982° / 3.013/3.839/3.181° against 2.854/3.742/2.972° /
+        3.075/3.870/3.233°; held out 21–23 2.956/3.078/2.863° / 3.110/3.200/2.950°
+        against 2.945/3.074/2.857° / 3.135/3.246/2.959°.  0.05 throughout saved 35 %
+        but lost 0.03–0.05° of the final estimate (0.21° on an ideal session).
     newest_iterations, newest_threshold
         Gauss-Newton steps on a new node before its filtered estimate is read: after the
         first, its Python residuals are linearised again (when it moved further than
@@ -130,9 +142,19 @@ class OnlineConfig:
         3.075/3.870/3.233° against 3.081/3.861/3.228° and 3.130/3.956/3.303° with one
         step; held out 21–23: 3.135/3.246/2.959° against 3.130/3.241/2.941° and
         3.204/3.320/3.048°).
-    relinearize_builtin
-        Let iSAM2 relinearise the built-in factors (markers, IMU) too, with
-        ``relinearize_threshold`` every ``relinearize_skip`` updates.
+    relinearize_builtin, relinearize_builtin_threshold
+        Let iSAM2 relinearise the built-in factors (marker poses, IMU preintegration)
+        too, when a unit pose, velocity, bias, bracelet or camera variable moved by more
+        than ``relinearize_builtin_threshold`` (checked every ``relinearize_skip``
+        updates).  Without it they stay linearised where each node was predicted: on a
+        real-motion trial (the Motion Analysis C3D, seeds 1–5), where the c1 prior
+        pulls q and with it the unit poses away from the markers' poses, the fixed-lag
+        smoother's final RMSD was 5.89° against the batch's 4.74°; with it, 4.95°.  On
+        paper2021 (30 s, seeds 1–3) the final estimate is unchanged (2.853/3.758/2.979°
+        against 2.848/3.753/2.982°), the filtered one better (2.953/3.841/3.078°
+        against 3.013/3.839/3.181°), at no more CPU; held out 21–23: 2.942/3.081/2.860°
+        final, 3.098/3.202/2.949° filtered, against 2.956/3.078/2.863° and
+        3.110/3.200/2.950°.
     wildfire_threshold
         iSAM2's back-substitution stops where the update falls below this.
     filtered_std
@@ -150,9 +172,11 @@ class OnlineConfig:
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     relinearize_horizon_s: float = 0.25
+    relinearize_recent_threshold: float = 0.05
     newest_iterations: int = 2
     newest_threshold: float = 0.05
-    relinearize_builtin: bool = False
+    relinearize_builtin: bool = True
+    relinearize_builtin_threshold: float = 0.05
     wildfire_threshold: float = 0.01
     filtered_std: bool = False
     knee_branch_margin_deg: float | None = 2.0
@@ -166,6 +190,8 @@ class OnlineConfig:
                 "marginalize_every_s",
                 "relinearize_threshold",
                 "relinearize_horizon_s",
+                "relinearize_recent_threshold",
+                "relinearize_builtin_threshold",
                 "newest_threshold",
                 "wildfire_threshold",
             ),
