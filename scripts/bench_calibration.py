@@ -28,6 +28,14 @@ Usage::
     nice -n 10 .venv/bin/python scripts/bench_calibration.py --seeds 1 2 3 4 5 --workers 2
     nice -n 10 .venv/bin/python scripts/bench_calibration.py --seeds 21 22 23 24 25 --light \\
         --out scripts/results/bench_calibration_heldout.json
+
+**coverage** is measured twice: with the estimator's σ alone and with the calibration's
+uncertainty added (:mod:`gaitsam.calibration.uncertainty`, the stage ``gaitsam run`` applies:
+σ² = σ_est² + σ_cal², from the covariance ``calibrate subject`` writes); ``--light --coverage``
+runs only what the bands need::
+
+    nice -n 10 .venv/bin/python scripts/bench_calibration.py --seeds 1 2 3 4 5 --light --coverage \\
+        --out scripts/results/bench_calibration_coverage.json
 """
 
 from __future__ import annotations
@@ -415,6 +423,20 @@ def _cli(main, argv: list[str]) -> None:
 
 
 # ============================================================================ estimation
+def with_calibration(subject, t, q, std, t_ref, q_ref) -> tuple[dict | None, dict]:
+    """Coverage once the calibration's uncertainty is added (:mod:`gaitsam.calibration.uncertainty`,
+    the pipeline's stage): σ² = σ_est² + σ_cal² per DoF and sample; and the stage's report."""
+    from gaitsam.calibration.uncertainty import calibration_coordinate_covariance
+
+    if std is None:
+        return None, {"applied": False, "reason": "the estimator gives no covariance"}
+    cov, report = calibration_coordinate_covariance(subject, t, q)
+    if cov is None:
+        return None, report
+    total = np.sqrt(np.square(std) + np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
+    return coverage(t, q, total, t_ref, q_ref), report
+
+
 def run_method(method: str, session, t_ref, q_ref) -> dict:
     from threadpoolctl import threadpool_limits
 
@@ -437,6 +459,9 @@ def run_method(method: str, session, t_ref, q_ref) -> dict:
             order = np.unique(t, return_index=True)[1]
             filtered = {"accuracy": accuracy(t[order], q[order], t_ref, q_ref)}
             filtered["coverage"] = coverage(t[order], q[order], std[order], t_ref, q_ref)
+            filtered["coverage_calibrated"], filtered["calibration_stage"] = with_calibration(
+                session.subject, t[order], q[order], std[order], t_ref, q_ref
+            )
             return {
                 "wall_s": wall,
                 "cpu_s": cpu,
@@ -447,11 +472,14 @@ def run_method(method: str, session, t_ref, q_ref) -> dict:
         wall, cpu = time.perf_counter(), time.process_time()
         traj = est.estimate(session)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        calibrated, stage = with_calibration(session.subject, traj.t, traj.q, traj.q_std(), t_ref, q_ref)
     return {
         "wall_s": wall,
         "cpu_s": cpu,
         "accuracy": accuracy(traj.t, traj.q, t_ref, q_ref),
         "coverage": coverage(traj.t, traj.q, traj.q_std(), t_ref, q_ref),
+        "coverage_calibrated": calibrated,
+        "calibration_stage": stage,
     }
 
 
@@ -467,6 +495,7 @@ def run_seed(task: dict) -> dict:
         out["record_cpu_s"], out["calibrate_cli_cpu_s"] = chain.record_cpu_s, chain.cli_cpu_s
         true_offset = chain.cfg.clock.imu_to_camera_offset
         runs: list[dict] = []
+        out["runs"] = runs  # filled as the runs finish: a later failure keeps the earlier ones
 
         def estimate(label: str, session, methods, **meta) -> None:
             for m in methods:
@@ -483,7 +512,8 @@ def run_seed(task: dict) -> dict:
         out["calibration_errors"] = {
             "statistical": calibration_errors(stat.subject, chain.truth_subject, stat.imu_to_camera_offset, true_offset)
         }
-        estimate("statistical", stat, ["batch"] if light else ["batch", "ekf-fs"], procedure="statistical")
+        if not task.get("coverage"):
+            estimate("statistical", stat, ["batch"] if light else ["batch", "ekf-fs"], procedure="statistical")
         procedures = ["paper", "best"] if light else list(PROCEDURES)
         reports = {}
         for procedure in procedures:
@@ -491,7 +521,12 @@ def run_seed(task: dict) -> dict:
                 # The real command for these two; the others through the same library calls.
                 from gaitsam.subject import Subject
 
-                path = chain.cli_subject(procedure)
+                try:
+                    path = chain.cli_subject(procedure)
+                except RuntimeError as e:  # the calibration refused a recording: the seed's other procedures go on
+                    out.setdefault("refused", {})[procedure] = str(e)
+                    print(f"[seed {seed}] {procedure}: refused: {e}", flush=True)
+                    continue
                 subject = Subject.load(path)
                 reports[procedure] = {"uncertainty_check": uncertainty_check(path, subject, chain.truth_subject)}
             else:
@@ -501,7 +536,7 @@ def run_seed(task: dict) -> dict:
                 subject, chain.truth_subject, session.imu_to_camera_offset, true_offset
             )
             methods = ["batch"]
-            if procedure in ("paper", "best"):
+            if procedure == "best" or (procedure == "paper" and not task.get("coverage")):
                 methods += ["ekf-fs"]
             if procedure == "best":
                 methods += ["fixed-lag"]
@@ -526,7 +561,6 @@ def run_seed(task: dict) -> dict:
                 estimate(
                     f"{procedure}/camera_extrinsics", session, ["batch"], procedure=procedure, exact="camera_extrinsics"
                 )
-        out["runs"] = runs
         out["calibration_reports"] = _jsonable_report(reports)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -580,10 +614,10 @@ def summarise(seeds: list[dict]) -> dict:
                     "mean_angle_rmsd_deg": float(
                         np.mean([r["filtered"]["accuracy"]["mean_angle_rmsd_deg"] for r in rs])
                     ),
-                    "coverage_groups": _mean_groups([r["filtered"]["coverage"] for r in rs]),
+                    **_coverage_summary([r["filtered"] for r in rs]),
                 }
             elif cov_key:
-                entry["coverage_groups"] = _mean_groups([r["coverage"] for r in rs])
+                entry.update(_coverage_summary(rs))
             out["variants"].setdefault(variant, {})[method] = entry
     v = out["variants"]
     budget: dict = {}
@@ -611,12 +645,40 @@ def summarise(seeds: list[dict]) -> dict:
         if "ekf-fs" in best:
             targets["batch_over_ekf_fs"] = best["batch"]["mean_angle_rmsd_deg"] / best["ekf-fs"]["mean_angle_rmsd_deg"]
         for method in ("batch", "fixed-lag"):
-            groups = best.get(method, {}).get("coverage_groups") or best.get(method, {}).get("filtered", {}).get(
-                "coverage_groups"
-            )
-            if groups:
-                targets[f"{method}_coverage_in_90_98_every_group"] = all(0.90 <= c <= 0.98 for c in groups.values())
+            entry = best.get(method, {})
+            entry = entry.get("filtered", entry)
+            for key, label in (("coverage_groups", "estimator_alone"), ("coverage_groups_calibrated", "calibrated")):
+                groups = entry.get(key)
+                if groups:
+                    targets[f"{method}_coverage_in_90_98_every_group_{label}"] = all(
+                        0.90 <= c <= 0.98 for c in groups.values()
+                    )
         out["targets"] = targets
+    return out
+
+
+def _coverage_summary(rs: list[dict]) -> dict:
+    """Mean coverage per group without and with the calibration's uncertainty, the stage's cost
+    and what σ_cal it added (median over samples, mean over seeds)."""
+    out: dict = {
+        "coverage_groups": _mean_groups([r["coverage"] for r in rs]),
+        "coverage_groups_calibrated": _mean_groups([r.get("coverage_calibrated") for r in rs]),
+    }
+    stages = [r.get("calibration_stage") or {} for r in rs]
+    applied = [s for s in stages if s.get("applied")]
+    if applied:
+        out["calibration_stage"] = {
+            "seeds_applied": len(applied),
+            "cpu_s": float(np.mean([s["cpu_s"] for s in applied])),
+            "frames_propagated": float(np.mean([s["frames_propagated"] for s in applied])),
+            "median_std_cal": {
+                n: float(np.mean([s["median_std"][n] for s in applied])) for n in applied[0]["median_std"]
+            },
+            "median_std_units": applied[0]["median_std_units"],
+            "source": sorted({s["source"] for s in applied}),
+        }
+    else:
+        out["calibration_stage"] = {"seeds_applied": 0, "reasons": sorted({str(s.get("reason")) for s in stages})}
     return out
 
 
@@ -641,6 +703,7 @@ def write(path: Path, args, seeds: list[dict], complete: bool) -> None:
         "seeds": args.seeds,
         "skip_s": SKIP_S,
         "light": args.light,
+        "coverage_only": args.coverage,
         "procedures": PROCEDURES,
         "steps": list(STEPS),
         "calibration_protocol": dataclasses.asdict(load_sim_config(PRESET).calibration_protocol),
@@ -657,9 +720,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--light", action="store_true", help="paper and best procedures only, no budget")
+    ap.add_argument(
+        "--coverage",
+        action="store_true",
+        help="with --light: the bands only (paper: batch; best: batch, EKF-FS, fixed-lag; no statistical run)",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_calibration.json")
     args = ap.parse_args(argv)
-    tasks = [{"seed": s, "duration": args.duration, "light": args.light} for s in args.seeds]
+    args.light = args.light or args.coverage
+    tasks = [{"seed": s, "duration": args.duration, "light": args.light, "coverage": args.coverage} for s in args.seeds]
     seeds: list[dict] = []
     if args.workers <= 1:
         for t in tasks:
