@@ -1,6 +1,6 @@
 """A live loop behind the present: the estimator calls recorded live, replayed; the catch-up that does not diverge.
 
-``tests/corpus/live/catch_up_divergence`` is 1.7 s of a live replay of paper2021 seed 1
+``tests/fixtures/live/catch_up_divergence`` is 1.7 s of a live replay of paper2021 seed 1
 (``scripts/bench_live.py run --record-calls``, key ``h30_calls_120s``, a loaded machine), cut
 from a restart of the estimator to the push whose estimate was implausible: the measurements
 in the order the live loop pushed them, the 94 frames it skipped to catch up, and when it did
@@ -22,7 +22,7 @@ from gaitsam.live.runner import LiveChain, plausible
 from gaitsam.live.sequencer import MeasurementSequencer
 from gaitsam.session import CameraFrame
 
-SEGMENT = Path(__file__).resolve().parent / "corpus" / "live" / "catch_up_divergence"
+SEGMENT = Path(__file__).resolve().parent / "fixtures" / "live" / "catch_up_divergence"
 
 
 @pytest.fixture(scope="module")
