@@ -410,8 +410,9 @@ def main() -> None:
                 print(f"control seed {seed}: done")
             else:
                 runs.append(result)
-                batch = next(r for r in result["paper2021"] if r["method"] == "batch")
-                print(f"{result['trial']} seed {seed}: batch {batch.get('same_model', {}).get('mean_angle_rmsd_deg')}")
+                first = result["paper2021"][0]  # the progress line names the first method run
+                rmsd = first.get("same_model", {}).get("mean_angle_rmsd_deg")
+                print(f"{result['trial']} seed {seed}: {first['method']} {rmsd}")
     runs.sort(key=lambda r: (r["trial"], r["seed"]))
     controls.sort(key=lambda r: r["seed"])
     doc = {
