@@ -209,3 +209,7 @@ def test_the_pipeline_adds_it_for_a_method_and_leaves_q_unchanged():
     j = [CI["pelvis_tx"], CI["pelvis_ty"], CI["pelvis_tz"]]
     added = calibrated.q_cov[:, j, j].sum(axis=1) - plain.q_cov[:, j, j].sum(axis=1)
     np.testing.assert_allclose(added, 0.004**2, rtol=1e-3)
+    # Turned off (gaitsam run --no-calibration-bands), the bands are the estimator's alone.
+    off = estimate(session, make_estimator("ekf-fs"), calibration_bands=False)
+    assert not off.diagnostics["calibration_uncertainty"]["applied"]
+    np.testing.assert_array_equal(off.q_cov, plain.q_cov)

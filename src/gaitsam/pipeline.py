@@ -93,7 +93,7 @@ def skipped_stages(config: Any) -> dict:
 
 
 # =========================================================================== estimation
-def estimate(session, estimator, *, in_place: bool = False) -> Any:
+def estimate(session, estimator, *, in_place: bool = False, calibration_bands: bool = True) -> Any:
     """Preprocess ``session`` for ``estimator`` and estimate it offline; returns the `Trajectory`.
 
     ``session`` is a :class:`gaitsam.session.Session` (its truth is not passed on)
@@ -116,7 +116,10 @@ def estimate(session, estimator, *, in_place: bool = False) -> Any:
     trajectory.diagnostics.update(reports)
     if reports:
         trajectory.diagnostics["preprocessing"] = preprocessing
-    trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject)
+    if calibration_bands:
+        trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject)
+    else:
+        calibration = {"applied": False, "reason": "turned off (calibration_bands = False)"}
     trajectory.diagnostics["calibration_uncertainty"] = calibration
     return trajectory
 
@@ -145,7 +148,9 @@ SHOWN_COORDINATES: tuple[tuple[str, str], ...] = (
 """What :func:`follow` prints live, in clinical signs (knee flexion positive)."""
 
 
-def follow(session, estimator, *, paced: bool, out=None, quiet: bool = False) -> tuple[Any, dict]:
+def follow(
+    session, estimator, *, paced: bool, out=None, quiet: bool = False, calibration_bands: bool = True
+) -> tuple[Any, dict]:
     """Feed ``session`` to ``estimator.online`` one measurement at a time, as if live.
 
     Prints the current estimate about once per second of session time.  Returns the
@@ -200,7 +205,10 @@ def follow(session, estimator, *, paced: bool, out=None, quiet: bool = False) ->
         print("stopped by Ctrl-C: finishing with the measurements received so far", file=out, flush=True)
     wall = time.perf_counter() - wall0
     trajectory = online.finish()
-    trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject)
+    if calibration_bands:
+        trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject)
+    else:
+        calibration = {"applied": False, "reason": "turned off (calibration_bands = False)"}
     span = float(trajectory.t[-1] - trajectory.t[0]) if len(trajectory) > 1 else 0.0
     diag = {
         "online": {
@@ -332,10 +340,13 @@ def _run_session(session_folder, method, out, config, overrides, options, paced,
     wall, cpu = time.perf_counter(), time.process_time()
     try:
         if options.online:
-            trajectory, diagnostics = follow(session, estimator, paced=paced, out=stream, quiet=quiet)
+            trajectory, diagnostics = follow(
+                session, estimator, paced=paced, out=stream, quiet=quiet, calibration_bands=options.calibration_bands
+            )
         else:
             # The session is this run's own: its markers are refined in place, then restored for the checks.
-            trajectory, diagnostics = estimate(session, estimator, in_place=True), {}
+            trajectory = estimate(session, estimator, in_place=True, calibration_bands=options.calibration_bands)
+            diagnostics = {}
     except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError, IndexError, KeyError) as e:
         raise estimation_failed(session_folder, method, e) from e  # e.g. GTSAM's RuntimeError from a solve
     diagnostics["input_checks"] = input_checks.as_dict()

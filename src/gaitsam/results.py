@@ -236,6 +236,7 @@ class RunOptions:
     skip_s: float = DEFAULT_SKIP_S
     online: bool = False
     gait: bool = True
+    calibration_bands: bool = True  # the calibration's uncertainty added to the covariance
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -58,6 +58,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--skip", type=float, default=None, help="seconds skipped before comparing with the truth")
     p.add_argument("--no-gait", action="store_true", help="skip gait events, strides and GDI")
+    p.add_argument(
+        "--no-calibration-bands",
+        action="store_true",
+        help="bands from the estimator alone: do not add the calibration's uncertainty to the covariance (it costs "
+        "about as much CPU as a batch estimate, for a subject whose calibration recorded one)",
+    )
     p.add_argument("--follow", action="store_true", help="process the session as if live (online estimator)")
     p.add_argument(
         "--as-fast-as-possible",
@@ -93,7 +99,10 @@ def main(args: argparse.Namespace) -> int:
     overrides = parse_overrides(args.overrides, args.method)  # typed: recorded as the run used them
     session_folder = args.session
     options = RunOptions(
-        skip_s=DEFAULT_SKIP_S if args.skip is None else args.skip, online=args.follow, gait=not args.no_gait
+        skip_s=DEFAULT_SKIP_S if args.skip is None else args.skip,
+        online=args.follow,
+        gait=not args.no_gait,
+        calibration_bands=not args.no_calibration_bands,
     )
     if args.out is None:
         args.out = Path("results") / session_folder.resolve().name / args.method
