@@ -116,10 +116,7 @@ def estimate(session, estimator, *, in_place: bool = False, calibration_bands: b
     trajectory.diagnostics.update(reports)
     if reports:
         trajectory.diagnostics["preprocessing"] = preprocessing
-    if calibration_bands:
-        trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject)
-    else:
-        calibration = {"applied": False, "reason": "turned off (calibration_bands = False)"}
+    trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject, enabled=calibration_bands)
     trajectory.diagnostics["calibration_uncertainty"] = calibration
     return trajectory
 
@@ -205,10 +202,7 @@ def follow(
         print("stopped by Ctrl-C: finishing with the measurements received so far", file=out, flush=True)
     wall = time.perf_counter() - wall0
     trajectory = online.finish()
-    if calibration_bands:
-        trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject)
-    else:
-        calibration = {"applied": False, "reason": "turned off (calibration_bands = False)"}
+    trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject, enabled=calibration_bands)
     span = float(trajectory.t[-1] - trajectory.t[0]) if len(trajectory) > 1 else 0.0
     diag = {
         "online": {

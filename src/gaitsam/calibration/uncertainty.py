@@ -284,12 +284,15 @@ def calibration_coordinate_covariance(
     return cov, report
 
 
-def add_calibration_uncertainty(trajectory, subject: Subject, *, step_s: float = STEP_S):
+def add_calibration_uncertainty(trajectory, subject: Subject, *, step_s: float = STEP_S, enabled: bool = True):
     """The calibration stage of the pipeline: ``trajectory`` with ``Σ_cal`` added to its
     ``q_cov`` (in place; ``q`` unchanged), and the stage's report.
 
-    A trajectory without a covariance keeps none (there is no band to widen): the report says so.
+    A trajectory without a covariance keeps none (there is no band to widen), and ``enabled``
+    False (``gaitsam run --no-calibration-bands``) leaves it as it is: the report says so.
     """
+    if not enabled:
+        return trajectory, {"applied": False, "reason": "turned off (calibration_bands = False)"}
     if trajectory.q_cov is None:
         return trajectory, {"applied": False, "reason": "the estimator gives no covariance"}
     if len(trajectory) == 0:
