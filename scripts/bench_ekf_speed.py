@@ -11,7 +11,14 @@ trajectories q(t) of the code as it is (``scripts/results/ekf_speed_reference.np
 with its commit); every later run compares its estimate with them at the same step
 times and records max |Δq| (rad; the target is ≤ 1e-9).  The reference is refused when
 the simulated session differs from the one it was made on (the preset's SHA-1 and a
-checksum of the simulated measurements are stored with it).
+checksum of the simulated measurements are stored with it, and the SHA-1 of the config file
+for ``ekf-ca-tuned``).
+
+``ekf-ca-tuned`` is EKF-CA with the project's tuning (``scripts/results/ekf_ca_tuned.toml``).  At
+the paper's V_opt (``ekf-ca``) a relative change of 4.4e-16 in P_0 moves EKF-CA's estimate by
+radians (``scripts/bench_ekf_ca_vopt_chaos.py``), so at V_opt "the same estimate" means bit for bit;
+with the tuning the same change moves it by 3e-13 rad, so the tuned filter is where a change of
+EKF-CA's arithmetic is checked to 1e-9 rad.
 
 Usage::
 
@@ -45,9 +52,20 @@ from gaitsam.sim import simulate_session
 
 RESULTS = Path(__file__).resolve().parent / "results"
 REFERENCE = RESULTS / "ekf_speed_reference.npz"
-TARGET_REAL_TIME = {"ekf-fs": 20.0, "ekf-ca": 40.0}
+TUNED_CA = RESULTS / "ekf_ca_tuned.toml"
+METHODS = {"ekf-fs": ("ekf-fs", None), "ekf-ca": ("ekf-ca", None), "ekf-ca-tuned": ("ekf-ca", TUNED_CA)}
+"""Benchmarked filters: (registered method, config).  ``ekf-ca-tuned`` is EKF-CA with the project's
+tuning: at the paper's V_opt EKF-CA's estimate is chaotic in the last bit (README, "EKF speed"), so
+a change of its arithmetic is checked to 1e-9 rad on the tuned filter, the same code path."""
+TARGET_REAL_TIME = {"ekf-fs": 20.0, "ekf-ca": 40.0, "ekf-ca-tuned": 40.0}
 """Issue 15's targets: times real time on CPU."""
 TOLERANCE_RAD = 1e-9
+
+
+def config_sha1(method: str) -> str:
+    """SHA-1 of the method's config file ("" for the registered defaults): the reference's other input."""
+    config = METHODS[method][1]
+    return hashlib.sha1(config.read_bytes()).hexdigest() if config is not None else ""
 
 
 def session_checksum(session) -> str:
@@ -98,7 +116,7 @@ def run_seed(sim_config, seed: int, duration: float, methods: list[str], referen
         key = f"seed{seed}/{method}"
         runs = []
         for _ in range(repeats):
-            est = make_estimator(method)
+            est = make_estimator(*METHODS[method])
             load_before = os.getloadavg()
             wall, cpu = time.perf_counter(), time.process_time()
             traj = est.estimate(session)
@@ -120,12 +138,14 @@ def run_seed(sim_config, seed: int, duration: float, methods: list[str], referen
         if reference and reference.get(f"{key}/session_sha1") is not None:
             if str(reference[f"{key}/session_sha1"]) != checksum:
                 entry["estimate_vs_reference"] = {"reference": "different simulated session: not compared"}
+            elif str(reference.get(f"{key}/config_sha1", "")) != config_sha1(method):
+                entry["estimate_vs_reference"] = {"reference": "different config file: not compared"}
             else:
                 entry["estimate_vs_reference"] = compare(traj, reference, key)
         else:
             entry["estimate_vs_reference"] = {"reference": None}
         out["methods"][method] = entry
-        trajectories[key] = (traj.t, traj.q, checksum)
+        trajectories[key] = (traj.t, traj.q, checksum, config_sha1(method))
         cmp = entry["estimate_vs_reference"]
         print(
             f"seed {seed} {method}: {cpu:.2f} s CPU ({duration / cpu:.1f}x real time), "
@@ -140,7 +160,7 @@ def main() -> None:
     ap.add_argument("--preset", default="paper2021")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--methods", nargs="+", default=["ekf-fs", "ekf-ca"])
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--repeats", type=int, default=1, help="runs per trial and method; the fastest CPU time counts")
     ap.add_argument("--save-reference", action="store_true", help="store this code's estimates as the reference")
     ap.add_argument("--reference", type=Path, default=REFERENCE)
@@ -167,8 +187,9 @@ def main() -> None:
     for seed in args.seeds:
         out, trajectories = run_seed(sim_config, seed, args.duration, args.methods, reference, args.repeats)
         report["trials"].append(out)
-        for key, (t, q, checksum) in trajectories.items():
+        for key, (t, q, checksum, config) in trajectories.items():
             saved[f"{key}/t"], saved[f"{key}/q"], saved[f"{key}/session_sha1"] = t, q, np.array(checksum)
+            saved[f"{key}/config_sha1"] = np.array(config)
     report["machine"]["load_end"] = os.getloadavg()
     report["summary"] = {}
     for method in args.methods:
