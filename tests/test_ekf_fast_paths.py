@@ -15,9 +15,17 @@ import pytest
 
 from gaitsam.conventions import MARKER_ROLES, THETA_M, UNIT_NAMES, pose_to_position_quat
 from gaitsam.estimators.ekf_fs import series_time_basis
+from gaitsam.estimators.ekf_kernels import compressed_marker_rows, unit_kinematics
 from gaitsam.estimators.ekf_kinematics import KinematicPredictor, _skew_rows
 from gaitsam.estimators.ekf_process import kalman_update
 from gaitsam.estimators.ekf_rows import (
+    KIND_ACC,
+    KIND_C1,
+    KIND_C2,
+    KIND_GYRO,
+    KIND_KNEE,
+    KIND_P,
+    KIND_Q,
     MarkerMeasurement,
     MarkerSet,
     RowVariances,
@@ -95,10 +103,12 @@ def test_inverse_factor_update_is_the_linear_gaussian_posterior(joseph):
     assert out[1] == pytest.approx(out[0], rel=1e-10)
 
 
-def test_step_rows_are_the_compressed_full_rows():
-    """The hot path (rows compressed as they are built, Jacobian written in place) gives the
-    rows of build_rows followed by compress_marker_rows: two cameras, a held marker, both
-    pose solutions of a flipped marker, IMU samples of every unit, c1 and the knee limit."""
+@pytest.mark.parametrize("form", ["squared", "linear"])
+def test_step_rows_are_the_compressed_full_rows(form):
+    """The hot path (marker rows built and compressed by the compiled kernel, Jacobian written in
+    place) gives the rows of build_rows followed by compress_marker_rows: two cameras, a held
+    marker, both pose solutions of a flipped marker, IMU samples of every unit, c1 and the knee
+    limit."""
     model = LowerLimbModel(Subject())
     predictor = KinematicPredictor(model)
     rng = np.random.default_rng(5)
@@ -126,12 +136,15 @@ def test_step_rows_are_the_compressed_full_rows():
     }
     imu = [(u, rng.normal(size=3) + [0.0, 9.8, 0.0], rng.normal(size=3)) for u in UNIT_NAMES]
     common = dict(with_c1=True, variances=VARIANCES, knee_limit=(np.deg2rad(5.0), 1e-4))
-    full = compress_marker_rows(build_rows(predictor, q, v, a, b, markers=ms, imu=imu, bracelet=bracelet, **common))
-    fast = step_rows(
+    full = compress_marker_rows(
+        build_rows(predictor, q, v, a, b, markers=ms, imu=imu, bracelet=bracelet, constraint_form=form, **common)
+    )
+    fast_step = step_rows(
         predictor, q, v, a, b, markers=ms, imu_unit=np.array([predictor.units.index(s[0]) for s in imu]),
         imu_acc=np.array([s[1] for s in imu]), imu_gyro=np.array([s[2] for s in imu]),
-        ref_table=bracelet_table(bracelet, predictor.units), squared=True, **common,
-    ).rows  # fmt: skip
+        ref_table=bracelet_table(bracelet, predictor.units), squared=form == "squared", **common,
+    )  # fmt: skip
+    fast = fast_step.rows
     assert len(fast) == len(full) == 6 * 3 + 6 * 3 + 12 + 2
     assert fast.n_measurements == full.n_measurements
     # build_rows sorts the markers (central first), so the per-unit sums add in another order.
@@ -141,3 +154,69 @@ def test_step_rows_are_the_compressed_full_rows():
     np.testing.assert_array_equal(fast.kind, full.kind)
     np.testing.assert_array_equal(fast.unit, full.unit)
     assert fast.nis_offset == pytest.approx(full.nis_offset, rel=1e-8, abs=1e-9)
+    # The diagnostics' Σν² per kind are those of the original rows.
+    original = build_rows(predictor, q, v, a, b, markers=ms, imu=imu, bracelet=bracelet, constraint_form=form, **common)
+    for kind in (KIND_P, KIND_Q, KIND_C2, KIND_ACC, KIND_GYRO, KIND_C1, KIND_KNEE):
+        sel = original.kind == kind
+        assert fast_step.kind_counts[kind] == np.count_nonzero(sel)
+        assert fast_step.kind_sum_squares[kind] == pytest.approx(
+            float(np.sum(original.innovation[sel] ** 2)), rel=1e-12
+        )
+
+
+def test_a_unit_whose_rows_do_not_fix_its_pose_takes_the_qr_path():
+    """A unit seen only through held markers whose variance is infinite: its Aᵀ R⁻¹ A is zero, the
+    compiled kernel declines (ok False) and the rows are those of the QR compression."""
+    model = LowerLimbModel(Subject())
+    predictor = KinematicPredictor(model)
+    q = THETA_M.copy()
+    q[4] = 0.93
+    v, a, b = np.zeros(18), np.zeros(18), np.zeros(9)
+    bracelet = {
+        u: {
+            r: np.concatenate(pose_to_position_quat(model.subject.units[u].unit_T_marker(r))) for r in ("left", "right")
+        }
+        for u in UNIT_NAMES
+    }
+    markers = []
+    for u in UNIT_NAMES:
+        for role in MARKER_ROLES:
+            p, quat = pose_to_position_quat(model.marker_pose(q + 0.01, u, role))
+            markers.append(MarkerMeasurement(u, role, p, quat, held=u == "heel_r"))
+    ms = MarkerSet.from_measurements(markers, predictor.units)
+    ref_table = bracelet_table(bracelet, predictor.units)
+    variances = RowVariances(p=0.1, q=0.1, acc=0.2, gyro=0.3, theta_legs=np.ones(12), c2=1e-3, occluded=np.inf)
+    kin = predictor.evaluate_units(q, v, a, imu=False)
+    n = len(predictor.units)
+    H, z, units, sums = np.empty((6 * n, 18)), np.empty(6 * n), np.empty(n, dtype=np.int64), np.empty(3)
+    *_, ok = compressed_marker_rows(
+        ms.unit, ms.role, ms.position, ms.quaternion, ms.held, ms.alt_position, ms.alt_quaternion,
+        kin.R, kin.p, kin.quat, kin.J_local, ref_table, 0.1, 0.1, 1e-3, np.inf, True, H, z, units, sums,
+    )  # fmt: skip
+    assert not ok
+    common = dict(with_c1=False, variances=variances, knee_limit=None)
+    full = compress_marker_rows(build_rows(predictor, q, v, a, b, markers=ms, imu=[], bracelet=bracelet, **common))
+    fast = step_rows(
+        predictor, q, v, a, b, markers=ms, imu_unit=np.zeros(0, int), imu_acc=np.zeros((0, 3)),
+        imu_gyro=np.zeros((0, 3)), ref_table=ref_table, squared=True, **common,
+    ).rows  # fmt: skip
+    assert len(fast) == len(full) == 18
+    np.testing.assert_allclose(fast.Hz, full.Hz, atol=1e-9)
+    np.testing.assert_allclose(fast.innovation, full.innovation, atol=1e-9)
+    heel_r = np.flatnonzero(fast.unit == predictor.units.index("heel_r"))
+    assert heel_r.size == 6 and not fast.Hz[heel_r].any()  # no information on heel_r's pose
+    assert np.abs(fast.Hz[fast.unit != predictor.units.index("heel_r")]).max() > 1.0
+
+
+def test_compiled_unit_quaternions_are_pinocchios():
+    """Every branch of the rotation → quaternion conversion (positive trace, and each largest
+    diagonal) gives Pinocchio's (Eigen's) quaternion, sign included."""
+    rng = np.random.default_rng(7)
+    rotations = [pin.exp3(rng.normal(size=3)) for _ in range(20)]
+    rotations += [pin.exp3(np.pi * 0.97 * axis) for axis in np.eye(3)]  # trace < 0, each axis largest
+    R = np.array(rotations)
+    quat, J = np.empty((len(R), 4)), np.empty((len(R), 6, 18))
+    unit_kinematics(R, np.zeros((len(R), 6, 18)), np.arange(18), quat, J)
+    for Ri, qi in zip(R, quat):
+        xyzw = pin.Quaternion(Ri).coeffs()
+        np.testing.assert_allclose(qi, [xyzw[3], *xyzw[:3]], atol=1e-15)

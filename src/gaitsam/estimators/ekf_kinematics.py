@@ -19,11 +19,12 @@ from gaitsam.conventions import (
     GRAVITY,
     N_DOF,
     UNIT_NAMES,
-    quat_xyzw_to_wxyz,
 )
+from gaitsam.estimators.ekf_kernels import imu_kinematics, unit_kinematics
 from gaitsam.model import LowerLimbModel
 
 _LOCAL = pin.ReferenceFrame.LOCAL
+_GRAVITY = np.ascontiguousarray(GRAVITY, dtype=float)
 
 
 # ============================================================================ kinematics
@@ -116,47 +117,40 @@ class KinematicPredictor:
         oMf = pd.oMf
         R = np.empty((k, 3, 3))
         p = np.empty((k, 3))
-        quat = np.empty((k, 4))
+        J = np.empty((k, 6, N_DOF))
         for i, f in enumerate(self._fid_unit):
             M = oMf[f]
             R[i], p[i] = M.rotation, M.translation
-            quat[i] = pin.Quaternion(R[i]).coeffs()
-        out = UnitArrays(R=R, p=p, quat=quat_xyzw_to_wxyz(quat))
-        if jacobians:
-            J = np.empty((k, 6, N_DOF))
-            for i, f in enumerate(self._fid_unit):
+            if jacobians:
                 J[i] = pin.getFrameJacobian(pm, pd, f, _LOCAL)
-            out.J_local = J[:, :, self._perm]
+        # The quaternions (Eigen's algorithm, Pinocchio's sign) and J in gaitsam's columns, compiled.
+        quat = np.empty((k, 4))
+        J_local = np.empty((k, 6, N_DOF))
+        unit_kinematics(R, J, self._perm, quat, J_local)
+        out = UnitArrays(R=R, p=p, quat=quat, J_local=J_local if jacobians else None)
         if not imu:
             return out
         lin = np.empty((k, 3))
         ang = np.empty((k, 3))
         alpha = np.empty((k, 3))
         R_imu = np.empty((k, 3, 3))
+        # (U, 4, 6, 18): v_dq, a_dq, a_dv, a_da of every IMU frame, Pinocchio columns; v_dv = a_da.
+        d = np.zeros((k, 4, 6, N_DOF))
         for i, f in enumerate(self._fid_imu):
             nu = pin.getFrameVelocity(pm, pd, f, _LOCAL)
             lin[i], ang[i] = nu.linear, nu.angular
             alpha[i] = pin.getFrameAcceleration(pm, pd, f, _LOCAL).linear
             R_imu[i] = oMf[f].rotation
-        g_local = R_imu.transpose(0, 2, 1) @ GRAVITY
-        # Classical acceleration = spatial α_lin + ω × ν (docs/engineering-notes.md).
-        out.acc = alpha + _cross_rows(ang, lin) - g_local
-        out.gyro = ang
-        if jacobians:
-            # (U, 4, 6, 18): v_dq, a_dq, a_dv, a_da of every IMU frame, Pinocchio columns; v_dv = a_da.
-            d = np.empty((k, 4, 6, N_DOF))
-            for i, f in enumerate(self._fid_imu):
+            if jacobians:
                 d[i, 0], d[i, 1], d[i, 2], d[i, 3] = pin.getFrameAccelerationDerivatives(pm, pd, f, _LOCAL)
-            v_dq, a_dq, a_dv, a_da = d[:, 0], d[:, 1], d[:, 2], d[:, 3]
-            S = _skew_rows(np.concatenate([ang, lin, g_local]))  # [ω]×, [ν]×, [g]× of every unit
-            S_w, S_v, S_g = S[:k], S[k : 2 * k], S[2 * k :]
-            jac = np.zeros((k, 6, 3 * N_DOF))
-            jac[:, :3, :N_DOF] = a_dq[:, :3] + S_w @ v_dq[:, :3] - S_v @ v_dq[:, 3:] - S_g @ a_da[:, 3:]
-            jac[:, :3, N_DOF : 2 * N_DOF] = a_dv[:, :3] + S_w @ a_da[:, :3] - S_v @ a_da[:, 3:]
-            jac[:, :3, 2 * N_DOF :] = a_da[:, :3]
-            jac[:, 3:, :N_DOF] = v_dq[:, 3:]
-            jac[:, 3:, N_DOF : 2 * N_DOF] = a_da[:, 3:]
-            out.imu_jacobian = jac[:, :, self._perm3]  # one permutation to gaitsam's column order
+        # Classical acceleration = spatial α_lin + ω × ν − Rᵀ g (docs/engineering-notes.md), and its
+        # derivatives, compiled (ekf_kernels.imu_kinematics); the Jacobian in gaitsam's column order.
+        out.acc = np.empty((k, 3))
+        out.gyro = ang
+        jac = np.empty((k, 6, 3 * N_DOF))
+        imu_kinematics(R_imu, lin, ang, alpha, d, _GRAVITY, self._perm3, out.acc, jac)
+        if jacobians:
+            out.imu_jacobian = jac
         return out
 
     def evaluate(
@@ -191,15 +185,6 @@ class KinematicPredictor:
                 pred.gyro_dq, pred.gyro_dv = jac[3:, :N_DOF], jac[3:, N_DOF : 2 * N_DOF]
             imus[u] = pred
         return poses, imus
-
-
-def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a × b of (k, 3) arrays (``np.cross`` spends most of its time on argument handling)."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
 
 
 _SKEW_INDEX = np.array([[3, 2, 1], [2, 3, 0], [1, 0, 3]])  # into (x, y, z, 0)

@@ -23,6 +23,7 @@ from gaitsam.conventions import (
     THETA_M,
 )
 from gaitsam.estimators.ekf_common import N_BIAS
+from gaitsam.estimators.ekf_kernels import compressed_marker_rows
 from gaitsam.estimators.ekf_kinematics import KinematicPredictor, UnitArrays, _skew_rows
 
 # Row kinds, for diagnostics.
@@ -550,30 +551,22 @@ def step_rows(
     :func:`build_rows` followed by :func:`compress_marker_rows`.
     """
     kin = predictor.evaluate_units(q, v, a, imu=bool(imu_unit.size), jacobians=True)
-    mk = marker_blocks(markers, kin, ref_table, variances, squared, True)
+    H_m, z, units, offset, marker_sums = _compressed_markers(markers, kin, ref_table, variances, squared)
     im = imu_rows(kin, imu_unit, imu_acc, imu_gyro, bias, variances, False)
     c_innov, c_var, c_kind, c_Hq = _constraint_rows(q, with_c1, variances, squared, knee_limit)
     n_imu, n_c = imu_unit.size, c_innov.size
     # Diagnostics: Σ ν² and counts per row kind of the original (uncompressed) rows.
-    sq = mk.innovation**2
-    central = mk.central
     sums = np.zeros(len(KIND_NAMES))
     counts = np.zeros(len(KIND_NAMES))
-    n_central = int(np.count_nonzero(central))
-    sums[KIND_P], sums[KIND_Q] = _sum(sq[central, :3], None), _sum(sq[central, 3:], None)
-    sums[KIND_C2] = _sum(sq[~central], None)
-    counts[KIND_P], counts[KIND_Q], counts[KIND_C2] = 3 * n_central, 4 * n_central, 7 * (central.size - n_central)
+    n_central = int(np.count_nonzero(markers.role == 0))
+    sums[[KIND_P, KIND_Q, KIND_C2]] = marker_sums
+    counts[KIND_P], counts[KIND_Q], counts[KIND_C2] = 3 * n_central, 4 * n_central, 7 * (len(markers) - n_central)
     isq = (im.innovation**2).reshape(-1, 6)
     sums[KIND_ACC], sums[KIND_GYRO] = _sum(isq[:, :3], None), _sum(isq[:, 3:], None)
     counts[KIND_ACC] = counts[KIND_GYRO] = 3 * n_imu
     for kind, nu in zip(c_kind.tolist(), c_innov.tolist()):
         sums[kind] += nu * nu
         counts[kind] += 1
-    if len(markers):
-        H_m, z, units, offset = _compress(mk.A.reshape(-1, 6), mk.innovation.ravel(), mk.variance.ravel(),
-                                          np.repeat(markers.unit, 7), kin.J_local)  # fmt: skip
-    else:
-        H_m, z, units, offset = np.zeros((0, N_DOF)), np.zeros(0), np.zeros(0, int), 0.0
     k = z.size
     m = k + 6 * n_imu + n_c
     H = np.zeros((m, N_JOINT_STATE))
@@ -595,6 +588,38 @@ def step_rows(
         nis_offset=offset,
     )
     return StepRows(rows, sums, counts)
+
+
+def _compressed_markers(
+    ms: MarkerSet, kin: UnitArrays, ref_table: np.ndarray, variances: RowVariances, squared: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
+    """:func:`marker_blocks` then :func:`_compress` of a step's markers, and Σν² of their p, q and c2 rows.
+
+    Compiled (:func:`gaitsam.estimators.ekf_kernels.compressed_marker_rows`: one call instead of
+    some eighty numpy calls on arrays of a few elements); a unit whose rows do not fix its pose
+    takes the numpy path, whose thin QR handles it.
+    """
+    n_units = kin.R.shape[0]
+    if not len(ms):
+        return np.zeros((0, N_DOF)), np.zeros(0), np.zeros(0, int), 0.0, np.zeros(3)
+    H = np.empty((6 * n_units, N_DOF))
+    z = np.empty(6 * n_units)
+    units = np.empty(n_units, dtype=np.int64)
+    sums = np.empty(3)
+    k, offset, ok = compressed_marker_rows(
+        ms.unit, ms.role, ms.position, ms.quaternion, ms.held, ms.alt_position, ms.alt_quaternion,
+        kin.R, kin.p, kin.quat, kin.J_local, ref_table,
+        variances.p, variances.q, variances.c2, variances.occluded, squared, H, z, units, sums,
+    )  # fmt: skip
+    if ok:
+        return H[: 6 * k], z[: 6 * k], units[:k], offset, sums
+    mk = marker_blocks(ms, kin, ref_table, variances, squared, True)
+    sq = mk.innovation**2
+    central = mk.central
+    sums = np.array([_sum(sq[central, :3], None), _sum(sq[central, 3:], None), _sum(sq[~central], None)])
+    H, z, units, offset = _compress(mk.A.reshape(-1, 6), mk.innovation.ravel(), mk.variance.ravel(),
+                                    np.repeat(ms.unit, 7), kin.J_local)  # fmt: skip
+    return H, z, units, offset, sums
 
 
 # Quaternion product matrices as signed gathers of (w, x, y, z): one indexing and one
