@@ -7,12 +7,13 @@ problem reaches the solvers).  A camera frame opens a node (or joins the newest 
 motion model for q, each unit's IMU preintegration for its NavState), the families'
 bundles for it are asked from the problem with that prediction, and one update adds
 them; the Python residuals go through :class:`~gaitsam.estimators.relinearization.PythonFactors`.
+The solver and its window are set up by :mod:`gaitsam.estimators.online_backend`, the
+prediction by :mod:`gaitsam.estimators.online_prediction`.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -20,29 +21,13 @@ import numpy as np
 from gaitsam.conventions import N_DOF
 from gaitsam.estimators.base import ConfigError, Estimate, OnlineEstimator
 from gaitsam.estimators.config import SmootherConfig
-from gaitsam.estimators.initial import standing_q
+from gaitsam.estimators.online_backend import block_stamp, make_backend, smoother_lag
+from gaitsam.estimators.online_prediction import NodeState, predict_node
 from gaitsam.estimators.problem import Problem, session_units
 from gaitsam.estimators.relinearization import PythonFactors
 from gaitsam.estimators.streaming import StreamData
 from gaitsam.factors import adapter, keys
-from gaitsam.factors.priors import KNEE_INDICES
 from gaitsam.trajectory import Trajectory
-
-NEVER = 1e12
-"""A relinearisation threshold iSAM2 never reaches."""
-
-
-@dataclass
-class _Node:
-    """What the stream keeps of one node: its estimate after the latest update."""
-
-    t: float
-    stamp: float
-    q: np.ndarray
-    v: np.ndarray
-    poses: dict
-    velocities: dict
-    biases: dict
 
 
 class OnlineSmootherStream(OnlineEstimator):
@@ -89,11 +74,13 @@ class OnlineSmootherStream(OnlineEstimator):
         # with cameras has empty streams: it waits for the first frame.
         recorded = any(len(getattr(stream, "t", ())) for stream in (session.imu or {}).values())
         self._no_markers = len(session.markers) == 0 and (not session.cameras or recorded)
-        self._backend = self._make_backend()
+        self._backend = make_backend(
+            config, relinearize_here=self._relinearize_here, no_markers=self._no_markers, fixed_lag=fixed_lag
+        )
         self._merge_tolerance = config.nodes.merge_tolerance_s
         self._n_cameras = max(1, len(self.data.cameras))
         self._held: list[tuple] = []  # (t, camera, rows) of the capture waiting for its other cameras
-        self._nodes: list[_Node] = []
+        self._nodes: list[NodeState] = []
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._frames_since_check = 0
         self._horizon_checked = 0  # nodes before this one had their last check
@@ -104,40 +91,6 @@ class OnlineSmootherStream(OnlineEstimator):
         self.smoothed_: list[Estimate] = []
         self.timings_: dict[str, list[float]] = {k: [] for k in ("push", "build", "update", "read", "relinearize")}
         self.counts_ = {"marker_factors": 0, "imu_factors": 0, "imu_gaps": 0, "frames": 0, "newest_iterations": 0}
-
-    def _make_backend(self):
-        c = self.settings
-        params = gtsam.ISAM2Params()  # no keyword arguments
-        thresholds = gtsam.ISAM2ThresholdMap()
-        # q, q̇, phase and coefficients enter only linear factors and the residuals linearised here.
-        frozen = NEVER if self._relinearize_here else c.relinearize_threshold
-        builtin = c.relinearize_builtin_threshold if self._relinearize_here else c.relinearize_threshold
-        fourier_dim = 18 * (1 + 2 * self.config.fourier.harmonics)
-        for letter, dim, threshold in (
-            ("q", N_DOF, frozen),
-            ("v", N_DOF, frozen),
-            ("p", 2, frozen),
-            ("c", fourier_dim, frozen),
-            ("x", 6, builtin),
-            ("w", 3, builtin),
-            ("b", 6, builtin),
-            ("m", 6, builtin),
-            ("e", 6, builtin),
-        ):
-            thresholds.insert((letter, np.full(dim, threshold)))
-        params.setRelinearizeThreshold(thresholds)
-        params.relinearizeSkip = c.relinearize_skip
-        params.enableRelinearization = c.relinearize_builtin or not self._relinearize_here
-        if self._no_markers:
-            # Nothing but priors holds heading and position: Cholesky fails on the
-            # ill-conditioned system, QR does not.
-            params.setFactorization("QR")
-        gauss_newton = gtsam.ISAM2GaussNewtonParams()
-        gauss_newton.setWildfireThreshold(c.wildfire_threshold)
-        params.setOptimizationParams(gauss_newton)
-        if self.fixed_lag:
-            return gtsam.IncrementalFixedLagSmoother(self._smoother_lag(), params)
-        return gtsam.ISAM2(params)
 
     # ------------------------------------------------------------------ streaming
     def push(self, measurement) -> Estimate | None:
@@ -175,7 +128,7 @@ class OnlineSmootherStream(OnlineEstimator):
         Its time counts as covered by the cameras: no outage node is opened over it, so
         catching up costs nothing per skipped frame.  The next node follows the last one
         across the gap (IMU preintegration and the motion prior span it) and starts from
-        its own frame's unit poses (:meth:`_predict`).
+        its own frame's unit poses (:func:`~gaitsam.estimators.online_prediction.predict_node`).
         """
         self.data.covered_to = max(self.data.covered_to, float(frame.t))
 
@@ -210,10 +163,6 @@ class OnlineSmootherStream(OnlineEstimator):
         return self._new_node(t, rows)
 
     # ------------------------------------------------------------------ nodes
-    def _stamp(self, t: float) -> float:
-        block = self.settings.marginalize_every_s
-        return t if block <= 0 else (np.floor(t / block) + 1.0) * block
-
     def _new_node(self, t: float, rows: list) -> Estimate:
         start = time.perf_counter()
         data = self.data
@@ -234,7 +183,16 @@ class OnlineSmootherStream(OnlineEstimator):
                 origin_s=t,
             )
         groups = [data.attach(k, *r) for r in rows]
-        q, v, poses, velocities, biases = self._predict(k, groups[0] if groups else None)
+        q, v, poses, velocities, biases = predict_node(
+            self.problem,
+            data,
+            self._nodes[-1] if self._nodes else None,
+            k,
+            groups[0] if groups else None,
+            self.units,
+            self.imu_units,
+            self.settings.knee_branch_margin_deg,
+        )
         # The context the families read: the current estimate and the new node's prediction.
         ctx = self._context()
         new_values = gtsam.Values()
@@ -259,8 +217,8 @@ class OnlineSmootherStream(OnlineEstimator):
         self.counts_["imu_factors"] += sum(isinstance(f, gtsam.ImuFactor) for f in bundle.factors)
         if k > 0 and self.imu_units and not any(isinstance(f, gtsam.ImuFactor) for f in bundle.factors):
             self.counts_["imu_gaps"] += 1
-        stamp = self._stamp(t)
-        self._nodes.append(_Node(t, stamp, q, v, poses, velocities, biases))
+        stamp = block_stamp(t, self.settings)
+        self._nodes.append(NodeState(t, stamp, q, v, poses, velocities, biases))
         return self._update(k, bundle, ctx, new_values, start, new_node=True)
 
     def _merge(self, k: int, rows: list) -> Estimate:
@@ -271,63 +229,6 @@ class OnlineSmootherStream(OnlineEstimator):
         for r in rows:
             bundle.extend(self.problem.marker.group_factors(k, self.data.attach(k, *r), ctx))
         return self._update(k, bundle, ctx, gtsam.Values(), start, new_node=False)
-
-    def _predict(self, k: int, group):
-        """(q, q̇) and the units' NavStates predicted for node k."""
-        problem = self.problem
-        if k == 0:
-            q = self._first_q(group)
-            v = np.zeros(N_DOF)
-            fk = problem.node_values(0, q, v)
-            poses = {u: fk[keys.X(u, 0)] for u in self.units}
-            velocities = {u: np.zeros(3) for u in self.units}
-            biases = {u: gtsam.imuBias.ConstantBias() for u in self.imu_units}
-            return q, v, poses, velocities, biases
-        prev = self._nodes[-1]
-        dt = self.data.times[k] - prev.t
-        # Motion model (white noise on acceleration): constant-velocity prediction.
-        q = prev.q + dt * prev.v
-        v = prev.v.copy()
-        if group is not None and self.data.covered_to > prev.t:
-            # Frames were skipped since the previous node (a live loop catching up): over
-            # that gap the motion model predicts nothing useful, so the new node starts
-            # from its own frame's unit poses, as the first node does.
-            q = self._first_q(group)
-            v = (q - prev.q) / dt if dt > 0 else np.zeros(N_DOF)
-        margin = self.settings.knee_branch_margin_deg
-        if margin is not None:
-            # Pelvis and heel poses admit a hyperextended-knee branch, the mirror image of
-            # the flexed one about the straight leg.  The Python factors are first
-            # linearised at this prediction, so a prediction that crosses the straight
-            # leg could drag the estimate onto the mirror branch: keep the knee flexed.
-            guard = -np.deg2rad(margin)
-            crossed = KNEE_INDICES[q[KNEE_INDICES] > guard]
-            q[crossed] = guard
-            v[crossed] = np.minimum(v[crossed], 0.0)
-        fk = None
-        poses, velocities = {}, {}
-        for u in self.units:
-            pim = self.data.preintegrated(u, k - 1, prev.t, self.data.times[k]) if u in self.imu_units else None
-            if pim is not None:
-                state = pim.predict(gtsam.NavState(prev.poses[u], prev.velocities[u]), prev.biases[u])
-                poses[u], velocities[u] = state.pose(), np.asarray(state.velocity())
-            else:
-                if fk is None:
-                    fk = self.problem.node_values(k, q, v)
-                poses[u], velocities[u] = fk[keys.X(u, k)], np.asarray(fk[keys.W(u, k)])
-        return q, v, poses, velocities, dict(prev.biases)
-
-    def _first_q(self, group) -> np.ndarray:
-        """q of node 0: inverse geometry of the first frame's unit poses (paper Sec. II.D, x̂₀)."""
-        if group is None:
-            return standing_q(self.problem.model)  # no camera yet: standing, heels on the floor
-        rows, usable, _ = group
-        unit_poses = {}
-        for r in usable:
-            u = self.units[rows.unit[r]]
-            if u not in unit_poses or rows.role[r] == "central":
-                unit_poses[u] = rows.imu[r] @ np.linalg.inv(rows.unit_T_imu[r])
-        return self.problem.model.inverse_geometry(unit_poses)
 
     # ------------------------------------------------------------------ assembling and updating
     def _add(self, k: int, bundle: adapter.Bundle, ctx: gtsam.Values) -> None:
@@ -487,7 +388,11 @@ class OnlineSmootherStream(OnlineEstimator):
         self._frames_since_check = 0
         horizon = self._nodes[k].t - self.settings.relinearize_horizon_s
         # A node whose block may leave the window in the next update keeps its factors.
-        leaving = self._stamp(self._nodes[k].t + 0.1) - self._smoother_lag() if self.fixed_lag else -np.inf
+        leaving = (
+            block_stamp(self._nodes[k].t + 0.1, self.settings) - smoother_lag(self.settings)
+            if self.fixed_lag
+            else -np.inf
+        )
         recent, last_check = [], []
         for j in range(k, -1, -1):
             node = self._nodes[j]
@@ -512,17 +417,9 @@ class OnlineSmootherStream(OnlineEstimator):
         return out
 
     # ------------------------------------------------------------------ fixed lag
-    def _smoother_lag(self) -> float:
-        """The lag handed to GTSAM: ``lag_s`` rounded up to whole stamp blocks, so that the
-        window always holds at least ``lag_s`` of history."""
-        block = self.settings.marginalize_every_s
-        if block <= 0:
-            return self.settings.lag_s
-        return float(np.ceil(self.settings.lag_s / block - 1e-9) * block)
-
     def _record_leaving(self, k: int, stamp: float) -> None:
         """Nodes whose block leaves the window in this update: keep their last estimate."""
-        cutoff = stamp - self._smoother_lag()
+        cutoff = stamp - smoother_lag(self.settings)
         for j in range(len(self._final), len(self._nodes)):
             if self._nodes[j].stamp >= cutoff or j == k:
                 break
@@ -583,7 +480,7 @@ class OnlineSmootherStream(OnlineEstimator):
             "push_ms_p95": float(np.percentile(push_ms, 95)),
             "push_ms_p99": float(np.percentile(push_ms, 99)),
             "smoothed_lag_s": self.settings.smoothed_lag_s,
-            "fixed_lag_s": self._smoother_lag() if self.fixed_lag else None,
+            "fixed_lag_s": smoother_lag(self.settings) if self.fixed_lag else None,
             "flips_resolved": self.problem.marker.flips_resolved,
             "nodes": n,
             "relinearized_nodes": self._python.relinearized,
