@@ -7,7 +7,7 @@ step) at the paper's step, on simulated sessions against their truth (on the cam
   occlusion or flip; ``paper2021``) and seed: the paper's V_opt, then one change at a
   time (cameras only, IMU only, without c1, c2, the accelerometer or the gyroscope, the
   linear constraint form, occlusions dropped, Q in reverse order), beside EKF-CA with the
-  variances the training references imply (:func:`gaitsam.estimators.tuning.reference_start`
+  variances the training references imply (:func:`gaitsam.estimators.tuning_start.reference_start`
   on seeds 11–14, never on these seeds) and EKF-FS.  Each row: mean joint-angle and
   pelvis-translation RMSD (first second left out), the same over 1–5 s, 5–10 s and after
   10 s (when it leaves the truth), the filter's own mean 1σ of the angles, the median
@@ -45,7 +45,7 @@ from bench_common import load_sim_config, provenance
 from gaitsam.conventions import ROTATION_INDICES, TRANSLATION_INDICES, UNIT_NAMES
 from gaitsam.estimators.ekf_ca import V_NAMES, V_OPT, EkfCa, EkfCaConfig
 from gaitsam.estimators.registry import make_estimator
-from gaitsam.estimators.tuning import reference_start
+from gaitsam.estimators.tuning_start import reference_start
 from gaitsam.gait.metrics import joint_errors
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session

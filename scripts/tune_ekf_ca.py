@@ -6,7 +6,7 @@ for all subjects (Sec. II.D).  Here the training trials are several paper2021 se
 estimate's clock), the search is CMA-ES on the Dask study engine
 (:class:`gaitsam.estimators.tuning.EkfCaTuner`) and stops on convergence or stagnation.
 It starts from the variances the training references themselves imply
-(:func:`gaitsam.estimators.tuning.reference_start`; ``--start v_opt``: the paper's V_opt).  The tuned filter is then run on held-out seeds (21–30 by default) beside
+(:func:`gaitsam.estimators.tuning_start.reference_start`; ``--start v_opt``: the paper's V_opt).  The tuned filter is then run on held-out seeds (21–30 by default) beside
 EKF-FS and EKF-CA with the paper's V_opt, on the same sessions.  Writes:
 
 - ``scripts/results/ekf_ca_tuning.json``: settings, every evaluation and generation, the
@@ -38,7 +38,8 @@ import tomli_w
 from bench_common import load_sim_config, provenance
 from gaitsam.estimators.ekf_ca import V_NAMES, V_OPT, EkfCaConfig
 from gaitsam.estimators.registry import make_estimator
-from gaitsam.estimators.tuning import EkfCaTuner, TuningSettings, reference_start
+from gaitsam.estimators.tuning import EkfCaTuner, TuningSettings
+from gaitsam.estimators.tuning_start import reference_start
 from gaitsam.gait.metrics import joint_errors
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session

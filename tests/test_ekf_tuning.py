@@ -15,8 +15,8 @@ from gaitsam.estimators.tuning import (
     TuningSettings,
     _coordinates,
     evaluate_candidate,
-    reference_start,
 )
+from gaitsam.estimators.tuning_start import reference_start
 from gaitsam.sim import simulate_session
 from gaitsam.streams import ImuStream
 

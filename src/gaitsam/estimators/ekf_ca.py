@@ -36,7 +36,7 @@ accelerations.  The accelerometer's innovations then go into segment tilts (thro
 gravity) and into the sacrum's b_a, which runs away with the pelvis's vertical θ̇ and θ̈,
 a direction the accelerometer cannot see and Q_θ keeps the markers from correcting.
 The variances the training references imply
-(:func:`gaitsam.estimators.tuning.reference_start`) already beat EKF-FS.
+(:func:`gaitsam.estimators.tuning_start.reference_start`) already beat EKF-FS.
 """
 
 from __future__ import annotations
