@@ -14,6 +14,7 @@ import pinocchio as pin
 import pytest
 
 from gaitsam.conventions import MARKER_ROLES, THETA_M, UNIT_NAMES, pose_to_position_quat
+from gaitsam.estimators.ekf_ca import ConstantAcceleration, EkfCaConfig
 from gaitsam.estimators.ekf_fs import series_time_basis
 from gaitsam.estimators.ekf_kernels import compressed_marker_rows, unit_kinematics
 from gaitsam.estimators.ekf_kinematics import KinematicPredictor, _skew_rows
@@ -220,3 +221,22 @@ def test_compiled_unit_quaternions_are_pinocchios():
     for Ri, qi in zip(R, quat):
         xyzw = pin.Quaternion(Ri).coeffs()
         np.testing.assert_allclose(qi, [xyzw[3], *xyzw[:3]], atol=1e-15)
+
+
+def test_constant_acceleration_predict_is_eq5():
+    """EKF-CA's compiled predict is x ← F x, P ← F P Fᵀ + Q dt with Eq. 5's F written out."""
+    config = EkfCaConfig()
+    model = ConstantAcceleration(config)
+    rng = np.random.default_rng(11)
+    n, dt = model.n, 1.0 / 60.0
+    A = rng.normal(size=(n, n))
+    P0 = A @ A.T / n + np.eye(n)
+    x0 = rng.normal(size=n)
+    F = np.eye(n)
+    for i in range(18):
+        F[i, 18 + i], F[i, 36 + i], F[18 + i, 36 + i] = dt, 0.5 * dt * dt, dt
+    x, P = x0.copy(), P0.copy()
+    model.predict(x, P, dt)
+    np.testing.assert_allclose(x, F @ x0, atol=1e-14)
+    np.testing.assert_allclose(P, F @ P0 @ F.T + np.diag(model._q_rate * dt), atol=1e-12)
+    np.testing.assert_allclose(P, P.T, atol=1e-14)

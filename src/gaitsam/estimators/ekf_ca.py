@@ -49,6 +49,7 @@ from gaitsam.conventions import N_DOF, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, check_positive
 from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
 from gaitsam.estimators.ekf_estimator import EkfEstimator
+from gaitsam.estimators.ekf_kernels import constant_acceleration_covariance
 from gaitsam.estimators.ekf_process import ProcessModel
 from gaitsam.estimators.ekf_rows import Rows, RowVariances
 
@@ -141,7 +142,6 @@ class ConstantAcceleration(ProcessModel):
                 np.full(N_BIAS, config.q_bias),
             ]
         ) / float(config.reference_step_s)
-        self._diagonal = np.diag_indices(self.n)
 
     def initial_state(self, q0: np.ndarray, t0: float) -> tuple[np.ndarray, np.ndarray]:
         x = np.zeros(self.n)
@@ -154,15 +154,9 @@ class ConstantAcceleration(ProcessModel):
         n = N_DOF
         x[:n] += dt * x[n : 2 * n] + 0.5 * dt * dt * x[2 * n : 3 * n]
         x[n : 2 * n] += dt * x[2 * n : 3 * n]
-        # P = F P Fᵀ with Eq. 5's F = I + dt N₁ + ½dt² N₂, applied as block row and column
-        # operations (O(n²) instead of two n³ products).
-        h = 0.5 * dt * dt
-        th, thd, thdd = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
-        P[th] += dt * P[thd] + h * P[thdd]
-        P[thd] += dt * P[thdd]
-        P[:, th] += dt * P[:, thd] + h * P[:, thdd]
-        P[:, thd] += dt * P[:, thdd]
-        P[self._diagonal] += self._q_rate * dt
+        # P = F P Fᵀ + Q dt with Eq. 5's F = I + dt N₁ + ½dt² N₂, as block row and column
+        # operations (O(n²) instead of two n³ products), compiled.
+        constant_acceleration_covariance(P, dt, self._q_rate, n)
 
     def joint_state(self, x: np.ndarray, t: float):
         n = N_DOF

@@ -300,3 +300,102 @@ def compressed_marker_rows(
         units_out[n_out] = u
         n_out += 1
     return n_out, max(weighted_sq - z_sq, 0.0), True
+
+
+@_jit
+def assemble_step_rows(
+    H_marker, z_marker, marker_units,
+    imu_unit, imu_acc, imu_gyro, kin_acc, kin_gyro, imu_jacobian, bias, var_acc, var_gyro,
+    q, with_c1, leg_indices, theta_m, theta_variances, squared,
+    knee_indices, knee_limit, knee_variance, knee_on,
+    kinds, H, innovation, variance, kind, unit, sums, counts,
+):  # fmt: skip  # pragma: no cover - compiled
+    """A step's rows after the compressed marker rows: a and Ω of each IMU sample, c1, the knee limit.
+
+    The numbers of ``ekf_rows.imu_rows``, ``_imu_jacobian_into`` and ``_constraint_rows``, written
+    in place into H (m × 63, zeros beyond what is set), innovation, variance, kind and unit (the
+    marker rows first: unit variance, kind −1).  ``kinds`` = (acc, gyro, c1, knee limit) kind codes;
+    ``sums``/``counts`` get Σν² and the number of rows of those kinds.  Returns m.
+
+    Eq. 1: a = … + b_a (∂a/∂b_a = I on the unit's bias), Ω; Eq. 3's c1: h = (θ − θ_M)² with y = 0
+    (``squared``) or h = θ with y = θ_M; knee limit: y = limit, h = θ_knee when θ_knee > limit.
+    """
+    n = N_DOF
+    k = z_marker.size
+    n_cols = H.shape[1]
+    for r in range(k):
+        for c in range(n_cols):
+            H[r, c] = 0.0
+        for c in range(n):
+            H[r, c] = H_marker[r, c]
+        innovation[r], variance[r], kind[r], unit[r] = z_marker[r], 1.0, -1, marker_units[r // 6]
+    row = k
+    k_acc, k_gyro, k_c1, k_knee = kinds[0], kinds[1], kinds[2], kinds[3]
+    for s in range(imu_unit.size):
+        u = imu_unit[s]
+        for r in range(6):
+            for c in range(n_cols):
+                H[row + r, c] = 0.0
+            for c in range(3 * n):
+                H[row + r, c] = imu_jacobian[u, r, c]
+            unit[row + r] = u
+        for r in range(3):
+            H[row + r, 3 * n + 3 * u + r] = 1.0
+            nu_a = imu_acc[s, r] - kin_acc[u, r] - bias[3 * u + r]
+            nu_g = imu_gyro[s, r] - kin_gyro[u, r]
+            innovation[row + r], variance[row + r], kind[row + r] = nu_a, var_acc, k_acc
+            innovation[row + 3 + r], variance[row + 3 + r], kind[row + 3 + r] = nu_g, var_gyro, k_gyro
+            sums[k_acc] += nu_a * nu_a
+            sums[k_gyro] += nu_g * nu_g
+        counts[k_acc] += 3
+        counts[k_gyro] += 3
+        row += 6
+    if with_c1:
+        for i in range(leg_indices.size):
+            j = leg_indices[i]
+            for c in range(n_cols):
+                H[row, c] = 0.0
+            d = q[j] - theta_m[j]
+            nu = -(d * d) if squared else -d
+            H[row, j] = 2.0 * d if squared else 1.0
+            innovation[row], variance[row], kind[row], unit[row] = nu, theta_variances[i], k_c1, -1
+            sums[k_c1] += nu * nu
+            counts[k_c1] += 1
+            row += 1
+    if knee_on:
+        for i in range(knee_indices.size):
+            j = knee_indices[i]
+            if q[j] > knee_limit:
+                for c in range(n_cols):
+                    H[row, c] = 0.0
+                nu = knee_limit - q[j]
+                H[row, j] = 1.0
+                innovation[row], variance[row], kind[row], unit[row] = nu, knee_variance, k_knee, -1
+                sums[k_knee] += nu * nu
+                counts[k_knee] += 1
+                row += 1
+    return row
+
+
+@_jit
+def constant_acceleration_covariance(P, dt, q_rate, n):  # pragma: no cover - compiled
+    """P = F P Fᵀ + Q dt in place for Eq. 5's F = I + dt N₁ + ½dt² N₂ (blocks θ, θ̇, θ̈ of n joints).
+
+    As block row operations then block column operations, element by element in the order of
+    the numpy form (``P[θ] += dt P[θ̇] + ½dt² P[θ̈]; P[θ̇] += dt P[θ̈]``, then the same on columns).
+    """
+    h = 0.5 * dt * dt
+    m = P.shape[0]
+    for i in range(n):
+        for j in range(m):
+            P[i, j] += dt * P[n + i, j] + h * P[2 * n + i, j]
+    for i in range(n):
+        for j in range(m):
+            P[n + i, j] += dt * P[2 * n + i, j]
+    for i in range(m):
+        for j in range(n):
+            P[i, j] += dt * P[i, n + j] + h * P[i, 2 * n + j]
+        for j in range(n):
+            P[i, n + j] += dt * P[i, 2 * n + j]
+    for i in range(m):
+        P[i, i] += q_rate[i] * dt

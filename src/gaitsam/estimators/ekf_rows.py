@@ -10,7 +10,6 @@ Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.A, II.C.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,13 +22,16 @@ from gaitsam.conventions import (
     THETA_M,
 )
 from gaitsam.estimators.ekf_common import N_BIAS
-from gaitsam.estimators.ekf_kernels import compressed_marker_rows
+from gaitsam.estimators.ekf_kernels import assemble_step_rows, compressed_marker_rows
 from gaitsam.estimators.ekf_kinematics import KinematicPredictor, UnitArrays, _skew_rows
 
 # Row kinds, for diagnostics.
 KIND_P, KIND_Q, KIND_ACC, KIND_GYRO, KIND_C1, KIND_C2, KIND_KNEE = range(7)
 KIND_NAMES = ("p", "q", "acc", "gyro", "c1", "c2", "knee_limit")
 KNEE_INDICES = (COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"])
+_KNEE_INDEX_ARRAY = np.array(KNEE_INDICES, dtype=np.int64)
+_STEP_KINDS = np.array([KIND_ACC, KIND_GYRO, KIND_C1, KIND_KNEE], dtype=np.int64)
+_NO_VECTORS, _NO_IMU_JACOBIAN = np.zeros((0, 3)), np.zeros((0, 6, 3 * N_DOF))
 
 # ============================================================================ measurement rows
 N_JOINT_STATE = 3 * N_DOF + N_BIAS
@@ -405,14 +407,6 @@ def imu_rows(
     return ImuRows(innov.ravel(), var.ravel(), H, np.repeat(unit, 6))
 
 
-@functools.cache
-def _imu_kinds(n_samples: int) -> np.ndarray:
-    """The row kinds of ``n_samples`` IMU samples (a, a, a, Ω, Ω, Ω each), read-only."""
-    kinds = np.tile(_IMU_KINDS, n_samples)
-    kinds.flags.writeable = False
-    return kinds
-
-
 def _imu_jacobian_into(H: np.ndarray, kin: UnitArrays, unit: np.ndarray) -> None:
     """The a and Ω rows' Jacobian w.r.t. (q, q̇, q̈, b_a) into ``H`` (n, 6, 63), zeros elsewhere."""
     H[:, :, : 3 * N_DOF] = kin.imu_jacobian[unit]
@@ -546,47 +540,37 @@ def step_rows(
     """The rows of :func:`build_rows`, with each unit's marker rows already compressed
     (:func:`compress_marker_rows`): the same update, built without the ~100 marker rows.
 
-    The filter's hot path: the rows' Jacobian is written once, in place (compressed
-    marker rows, then IMU rows, then c1 and knee-limit rows), with the numbers of
-    :func:`build_rows` followed by :func:`compress_marker_rows`.
+    The filter's hot path, compiled (:mod:`gaitsam.estimators.ekf_kernels`): the marker rows
+    built and compressed per unit in one call, then the rows' Jacobian written once, in place
+    (compressed marker rows, then IMU rows, then c1 and knee-limit rows), with the numbers of
+    :func:`build_rows` followed by :func:`compress_marker_rows` up to the order of sums.
     """
     kin = predictor.evaluate_units(q, v, a, imu=bool(imu_unit.size), jacobians=True)
     H_m, z, units, offset, marker_sums = _compressed_markers(markers, kin, ref_table, variances, squared)
-    im = imu_rows(kin, imu_unit, imu_acc, imu_gyro, bias, variances, False)
-    c_innov, c_var, c_kind, c_Hq = _constraint_rows(q, with_c1, variances, squared, knee_limit)
-    n_imu, n_c = imu_unit.size, c_innov.size
+    n_imu = imu_unit.size
     # Diagnostics: Σ ν² and counts per row kind of the original (uncompressed) rows.
     sums = np.zeros(len(KIND_NAMES))
     counts = np.zeros(len(KIND_NAMES))
     n_central = int(np.count_nonzero(markers.role == 0))
     sums[[KIND_P, KIND_Q, KIND_C2]] = marker_sums
     counts[KIND_P], counts[KIND_Q], counts[KIND_C2] = 3 * n_central, 4 * n_central, 7 * (len(markers) - n_central)
-    isq = (im.innovation**2).reshape(-1, 6)
-    sums[KIND_ACC], sums[KIND_GYRO] = _sum(isq[:, :3], None), _sum(isq[:, 3:], None)
-    counts[KIND_ACC] = counts[KIND_GYRO] = 3 * n_imu
-    for kind, nu in zip(c_kind.tolist(), c_innov.tolist()):
-        sums[kind] += nu * nu
-        counts[kind] += 1
-    k = z.size
-    m = k + 6 * n_imu + n_c
-    H = np.zeros((m, N_JOINT_STATE))
-    H[:k, :N_DOF] = H_m
-    if n_imu:
-        _imu_jacobian_into(H[k : k + 6 * n_imu].reshape(n_imu, 6, N_JOINT_STATE), kin, imu_unit)
-    H[k + 6 * n_imu :, :N_DOF] = c_Hq
+    m_max = z.size + 6 * n_imu + LEG_INDICES.size + len(KNEE_INDICES)
+    H = np.empty((m_max, N_JOINT_STATE))
+    innovation, variance = np.empty(m_max), np.empty(m_max)
+    kind, unit = np.empty(m_max, dtype=np.int64), np.empty(m_max, dtype=np.int64)
+    limit, limit_variance = knee_limit if knee_limit is not None else (0.0, 1.0)
+    no_imu = kin.acc is None  # no IMU sample this step: the kinematics have no IMU part
+    m = assemble_step_rows(
+        H_m, z, units, imu_unit, imu_acc, imu_gyro, _NO_VECTORS if no_imu else kin.acc,
+        _NO_VECTORS if no_imu else kin.gyro, _NO_IMU_JACOBIAN if no_imu else kin.imu_jacobian, bias,
+        variances.acc, variances.gyro, q, with_c1, LEG_INDICES, THETA_M, variances.theta_legs, squared,
+        _KNEE_INDEX_ARRAY, limit, limit_variance, knee_limit is not None,
+        _STEP_KINDS, H, innovation, variance, kind, unit, sums, counts,
+    )  # fmt: skip
     rows = Rows(
-        np.concatenate([z, im.innovation, c_innov]),
-        np.concatenate([np.ones(k), im.variance, c_var]),
-        np.concatenate([np.full(k, -1), _imu_kinds(n_imu), c_kind]),
-        np.concatenate([np.repeat(units, 6), im.unit, np.full(n_c, -1)]),
-        np.full(m, -1),
-        np.zeros(m, bool),
-        np.zeros((m, 6)),
-        H,
-        kin.J_local,
-        n_measurements=7 * len(markers) + 6 * n_imu + n_c,
-        nis_offset=offset,
-    )
+        innovation[:m], variance[:m], kind[:m], unit[:m], np.full(m, -1), np.zeros(m, bool), np.zeros((m, 6)),
+        H[:m], kin.J_local, n_measurements=7 * len(markers) + m - z.size, nis_offset=offset,
+    )  # fmt: skip
     return StepRows(rows, sums, counts)
 
 
