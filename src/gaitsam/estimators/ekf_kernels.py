@@ -399,3 +399,11 @@ def constant_acceleration_covariance(P, dt, q_rate, n):  # pragma: no cover - co
             P[i, n + j] += dt * P[i, 2 * n + j]
     for i in range(m):
         P[i, i] += q_rate[i] * dt
+
+
+@_jit
+def mirror_upper_triangle(P):  # pragma: no cover - compiled
+    """P's strictly lower triangle ← its upper triangle's transpose (after a one-triangle BLAS update)."""
+    for i in range(P.shape[0]):
+        for j in range(i):
+            P[i, j] = P[j, i]

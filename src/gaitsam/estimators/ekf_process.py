@@ -15,6 +15,7 @@ import numpy as np
 import scipy.linalg.blas
 import scipy.linalg.lapack
 
+from gaitsam.estimators.ekf_kernels import mirror_upper_triangle
 from gaitsam.estimators.ekf_rows import Rows
 
 
@@ -46,10 +47,9 @@ def kalman_update(
     form ``(I − KH) P`` with its product, then symmetrises.
 
     ``inverse_factor=True`` forms W = L⁻¹ (PHᵀ)ᵀ as (L⁻¹)(PHᵀ)ᵀ, with L⁻¹ from one
-    triangular inversion (LAPACK dtrtri, m×m), and the downdate as one matrix product
-    ``P − WᵀW``: for EKF-FS's n = 172 the two general products are faster than the
-    triangular solve with n right-hand sides and the rank-m update (about 30 µs of a
-    step, OpenBLAS on one thread).  The same numbers up to rounding; the default keeps the solve, whose
+    triangular inversion (LAPACK dtrtri, m×m): for EKF-FS's n = 172 the general product is
+    faster than the triangular solve with n right-hand sides (OpenBLAS on one thread).  Both
+    forms downdate one triangle of P with syrk and mirror it.  The same numbers up to rounding; the default keeps the solve, whose
     rounding EKF-CA's estimate depends on (README, "EKF speed": a change in the last bit of
     one step changes EKF-CA's estimate by up to radians over a trial).
 
@@ -70,7 +70,7 @@ def kalman_update(
         W, w_nu = L_inv @ PHt.T, L_inv @ innovation
         x += W.T @ w_nu
         if joseph:
-            P -= W.T @ W
+            _downdate(P, W)
         else:
             P -= (W.T @ L_inv) @ PHt.T  # K = PHᵀS⁻¹ = Wᵀ L⁻¹
             P[:] = 0.5 * (P + P.T)
@@ -82,10 +82,7 @@ def kalman_update(
     W, w_nu = Z[:, :n], Z[:, n]
     x += W.T @ w_nu
     if joseph:
-        # P − WᵀW (BLAS syrk) on one triangle, in place: P is symmetric, so Pᵀ is a
-        # Fortran-ordered view of the same memory; then mirrored.
-        _dsyrk(-1.0, W, 1.0, P.T, trans=1, lower=1, overwrite_c=1)
-        np.copyto(P, P.T, where=_strictly_lower(n))
+        _downdate(P, W)
     else:
         K = _dtrsm(1.0, L, W, lower=1, trans_a=1).T  # (L⁻ᵀ W)ᵀ = PHᵀS⁻¹
         P -= K @ PHt.T
@@ -123,9 +120,14 @@ def _diagonal(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.diag_indices(n)
 
 
-@functools.cache
-def _strictly_lower(n: int) -> np.ndarray:
-    return np.tril(np.ones((n, n), dtype=bool), -1)
+def _downdate(P: np.ndarray, W: np.ndarray) -> None:
+    """P ← P − WᵀW in place, on one triangle (BLAS syrk: half the products of a general one).
+
+    P is symmetric, so Pᵀ is a Fortran-ordered view of the same memory that syrk updates in
+    place; the other triangle is then mirrored (compiled).
+    """
+    _dsyrk(-1.0, W, 1.0, P.T, trans=1, lower=1, overwrite_c=1)
+    mirror_upper_triangle(P)
 
 
 # ============================================================================ process models
