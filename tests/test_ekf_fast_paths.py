@@ -240,3 +240,32 @@ def test_constant_acceleration_predict_is_eq5():
     np.testing.assert_allclose(x, F @ x0, atol=1e-14)
     np.testing.assert_allclose(P, F @ P0 @ F.T + np.diag(model._q_rate * dt), atol=1e-12)
     np.testing.assert_allclose(P, P.T, atol=1e-14)
+
+
+def test_a_capture_keeps_the_models_markers_in_frame_order_and_the_cache_answers_alike():
+    """Two cameras' frames, one row of a unit and one of a role the model does not have: the
+    MarkerSet holds the others in frame order, and a later capture with the same names (read
+    from the per-name-sequence cache) gets its own positions."""
+    from gaitsam.estimators.ekf_fs import EkfFs
+    from gaitsam.estimators.ekf_stepping import EkfRun
+    from gaitsam.session import CameraFrame, MarkerObservations
+
+    run = EkfRun(EkfFs(), Subject())
+
+    def frame(camera, names, shift):
+        n = len(names)
+        obs = MarkerObservations(
+            t=np.zeros(n), frame=np.zeros(n, int), camera=np.full(n, camera), unit=np.array([u for u, _ in names]),
+            role=np.array([r for _, r in names]), marker_id=np.arange(n), position=shift + np.arange(3 * n).reshape(n, 3),
+            quaternion=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+        )  # fmt: skip
+        return CameraFrame(t=0.0, camera=camera, observations=obs)
+
+    cam0 = [("heel_l", "left"), ("wrist", "central"), ("sacrum", "central")]
+    cam1 = [("heel_r", "top"), ("heel_r", "central")]
+    for shift in (0.0, 100.0):  # the second capture is answered from the cache
+        ms = run._measurements_of([frame("cam0", cam0, shift), frame("cam1", cam1, shift)])
+        assert [run.units[u] for u in ms.unit] == ["heel_l", "sacrum", "heel_r"]
+        assert [MARKER_ROLES[r] for r in ms.role] == ["left", "central", "central"]
+        np.testing.assert_array_equal(ms.position[:, 0], shift + np.array([0.0, 6.0, 3.0]))
+    assert len(run._index_cache) == 1

@@ -31,6 +31,7 @@ from gaitsam.conventions import N_DOF, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, check_positive
 from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
 from gaitsam.estimators.ekf_estimator import EkfEstimator
+from gaitsam.estimators.ekf_kernels import series_time_basis_into
 from gaitsam.estimators.ekf_process import ProcessModel
 from gaitsam.estimators.ekf_rows import Rows, RowVariances
 from gaitsam.estimators.ekf_stepping import EkfRun
@@ -98,7 +99,8 @@ class _TimeBasis:
     """:func:`series_time_basis` for one N_H, with its constants computed once.
 
     It runs twice per filter step (prior and posterior ω), so it evaluates the cosines
-    and sines of both orders in one call each.  The arithmetic is that of
+    and sines of both orders in one numpy call each and the rest in one compiled call
+    (:func:`gaitsam.estimators.ekf_kernels.series_time_basis_into`).  The arithmetic is that of
     :func:`gaitsam.series.fourier_basis` (``nʳ cos(nψ + rπ/2)``), element by element,
     so the values are the same to the bit (``tests/test_ekf_fast_paths.py``).
     """
@@ -112,20 +114,8 @@ class _TimeBasis:
 
     def __call__(self, omega: float, tau: float) -> np.ndarray:
         arg = np.multiply.outer(np.array([omega * tau]), self.n) + self.shift  # (2, N_H): orders 0, 1
-        cos, sin = np.cos(arg), np.sin(arg)
-        d = np.empty((4, self.k))
-        d[0, 0], d[1, 0] = 1.0, 0.0
-        d[0, 1::2], d[0, 2::2] = cos[0], sin[0]
-        d[1, 1::2], d[1, 2::2] = self.n * cos[1], self.n * sin[1]
-        d[2:] = self.minus_n2 * d[:2]
-        d[2:, 0] = 0.0
         out = np.empty((6, self.k))
-        out[0] = d[0]
-        out[1] = omega * d[1]
-        out[2] = omega**2 * d[2]
-        out[3] = tau * d[1]
-        out[4] = d[1] + omega * tau * d[2]
-        out[5] = 2.0 * omega * d[2] + omega**2 * tau * d[3]
+        series_time_basis_into(np.cos(arg), np.sin(arg), self.n, self.minus_n2, omega, tau, out)  # compiled
         return out
 
 

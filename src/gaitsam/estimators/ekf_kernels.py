@@ -407,3 +407,33 @@ def mirror_upper_triangle(P):  # pragma: no cover - compiled
     for i in range(P.shape[0]):
         for j in range(i):
             P[i, j] = P[j, i]
+
+
+@_jit
+def series_time_basis_into(cos, sin, n, minus_n2, omega, tau, out):  # pragma: no cover - compiled
+    """EKF-FS's basis rows at phase ψ = ωτ from ``cos``/``sin`` (2, N_H) of nψ + rπ/2 (orders r = 0, 1).
+
+    Rows of ``out`` (6, 1 + 2N_H): φ, dφ/dt, d²φ/dt², ∂φ/∂ω, ∂(dφ/dt)/∂ω, ∂(d²φ/dt²)/∂ω, with
+    ∂/∂t = ω ∂/∂ψ and ∂/∂ω = τ ∂/∂ψ; each element by the operations, in the order, of the numpy form
+    (``ekf_fs._TimeBasis``), so the numbers are the same to the bit.
+    """
+    k = out.shape[1]
+    d = np.empty((4, k))
+    d[0, 0], d[1, 0] = 1.0, 0.0
+    for h in range(n.size):
+        d[0, 1 + 2 * h], d[0, 2 + 2 * h] = cos[0, h], sin[0, h]
+        d[1, 1 + 2 * h], d[1, 2 + 2 * h] = n[h] * cos[1, h], n[h] * sin[1, h]
+    for r in range(2):
+        for c in range(k):
+            d[2 + r, c] = minus_n2[c] * d[r, c] if c else 0.0
+    omega2 = omega * omega
+    omega_tau = omega * tau
+    two_omega = 2.0 * omega
+    omega2_tau = omega2 * tau
+    for c in range(k):
+        out[0, c] = d[0, c]
+        out[1, c] = omega * d[1, c]
+        out[2, c] = omega2 * d[2, c]
+        out[3, c] = tau * d[1, c]
+        out[4, c] = d[1, c] + omega_tau * d[2, c]
+        out[5, c] = two_omega * d[2, c] + omega2_tau * d[3, c]

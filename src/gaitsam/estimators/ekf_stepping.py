@@ -45,6 +45,7 @@ if TYPE_CHECKING:
     from gaitsam.estimators.ekf_estimator import EkfEstimator
 
 _ROLE_INDEX = {role: i for i, role in enumerate(MARKER_ROLES)}
+_INDEX_CACHE_SIZE = 256
 
 
 # ============================================================================ stepping
@@ -57,7 +58,15 @@ class StepLog:
     dof: list[int] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
     camera: list[bool] = field(default_factory=list)
-    innovation_rms: list[np.ndarray] = field(default_factory=list)  # per row kind, prior, before gating
+    # Σν² and the number of rows per row kind (prior, before gating); their RMS is taken at the end.
+    kind_sum_squares: list[np.ndarray] = field(default_factory=list)
+    kind_counts: list[np.ndarray] = field(default_factory=list)
+
+    def innovation_rms(self) -> np.ndarray:
+        """(steps, kinds): RMS prior innovation per row kind, NaN for a kind without rows."""
+        sums = np.asarray(self.kind_sum_squares).reshape(-1, len(KIND_NAMES))
+        counts = np.asarray(self.kind_counts).reshape(-1, len(KIND_NAMES))
+        return np.sqrt(sums / np.where(counts > 0, counts, np.nan))
 
 
 class EkfRun:
@@ -104,6 +113,7 @@ class EkfRun:
         self._last_c1_t: float | None = None
         self._last_markers: dict[int, MarkerSet] = {}
         self._unit_index = {u: i for i, u in enumerate(self.units)}
+        self._index_cache: dict[tuple, tuple] = {}
         self.stopped = False  # diverged: no further step
         self.log = StepLog()
         # Outputs at camera times.
@@ -134,24 +144,16 @@ class EkfRun:
         # The frames' rows stacked first (a capture has one frame per camera), then filtered once.
         if len(parts) == 1:
             (obs,) = parts
-            units, roles = obs.unit.tolist(), obs.role.tolist()
             position, quaternion, alt_q, alt_p = obs.position, obs.quaternion, obs.alt_quaternion, obs.alt_position
         else:
-            units = [u for o in parts for u in o.unit.tolist()]
-            roles = [r for o in parts for r in o.role.tolist()]
             position = np.concatenate([o.position for o in parts])
             quaternion = np.concatenate([o.quaternion for o in parts])
             alt_q = np.concatenate([o.alt_quaternion for o in parts])
             alt_p = np.concatenate([o.alt_position for o in parts])
-        index = self._unit_index
-        unit = np.array([index.get(u, -1) for u in units], dtype=int)
-        role = np.array([_ROLE_INDEX.get(r, -1) for r in roles], dtype=int)
-        keep = (unit >= 0) & (role >= 0)
-        n = int(np.count_nonzero(keep))
+        unit, role, keep = self._unit_role_indices(parts)
+        n = unit.size
         if not n:
             return MarkerSet.empty()
-        if n == keep.size:
-            keep = slice(None)
         alt_q, alt_p = alt_q[keep], alt_p[keep]
         if not self.cfg.resolve_flips:
             alt_q, alt_p = np.full_like(alt_q, np.nan), np.full_like(alt_p, np.nan)
@@ -160,9 +162,31 @@ class EkfRun:
             if bad.any():
                 alt_q, alt_p = alt_q.copy(), alt_p.copy()
                 alt_q[bad], alt_p[bad] = np.nan, np.nan
-        return MarkerSet(
-            unit[keep], role[keep], position[keep], quaternion[keep], np.zeros(n, dtype=bool), alt_p, alt_q
-        )
+        return MarkerSet(unit, role, position[keep], quaternion[keep], np.zeros(n, dtype=bool), alt_p, alt_q)
+
+    def _unit_role_indices(self, parts: list) -> tuple[np.ndarray, np.ndarray, np.ndarray | slice]:
+        """Unit and role indices of the stacked rows of ``parts`` that are the model's markers,
+        and which rows those are (a mask, or all rows).
+
+        Captures mostly see the same markers in the same order, so the answer is kept per
+        sequence of (unit, role) names (at most :data:`_INDEX_CACHE_SIZE` sequences; read-only).
+        """
+        key = tuple((o.unit.tobytes(), o.role.tobytes(), o.unit.dtype.itemsize, o.role.dtype.itemsize) for o in parts)
+        hit = self._index_cache.get(key)
+        if hit is not None:
+            return hit
+        index = self._unit_index
+        unit = np.array([index.get(u, -1) for o in parts for u in o.unit.tolist()], dtype=int)
+        role = np.array([_ROLE_INDEX.get(r, -1) for o in parts for r in o.role.tolist()], dtype=int)
+        keep = (unit >= 0) & (role >= 0)
+        if keep.all():
+            keep = slice(None)
+        unit, role = unit[keep], role[keep]
+        unit.flags.writeable = role.flags.writeable = False
+        if len(self._index_cache) >= _INDEX_CACHE_SIZE:
+            self._index_cache.clear()
+        self._index_cache[key] = unit, role, keep
+        return unit, role, keep
 
     def unit_pose_from_marker(self, unit: int, role: int, position: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
         """``w_T_unit`` implied by one marker observation (through the bracelet calibration)."""
@@ -228,9 +252,9 @@ class EkfRun:
                 variances=self.variances, ref_table=self._ref_table, squared=cfg.constraint_form == "squared",
                 knee_limit=self.knee_limit,
             )  # fmt: skip
-            counts = step.kind_counts
-            self.log.innovation_rms.append(np.sqrt(step.kind_sum_squares / np.where(counts > 0, counts, np.nan)))
-            rows = step.rows
+            self.log.kind_sum_squares.append(step.kind_sum_squares)
+            self.log.kind_counts.append(step.kind_counts)
+            rows = step.rows  # compressed as built
         else:
             rows = build_rows(
                 self.predictor, q, v, a, b, markers=markers,
@@ -238,19 +262,20 @@ class EkfRun:
                 variances=self.variances, bracelet=self.bracelet, constraint_form=cfg.constraint_form,
                 knee_limit=self.knee_limit,
             )  # fmt: skip
-            counts = np.bincount(rows.kind, minlength=len(KIND_NAMES))
-            sums = np.bincount(rows.kind, weights=rows.innovation**2, minlength=len(KIND_NAMES))
-            with np.errstate(invalid="ignore", divide="ignore"):
-                self.log.innovation_rms.append(np.sqrt(sums / counts))
+            self.log.kind_counts.append(np.bincount(rows.kind, minlength=len(KIND_NAMES)))
+            self.log.kind_sum_squares.append(
+                np.bincount(rows.kind, weights=rows.innovation**2, minlength=len(KIND_NAMES))
+            )
             if len(rows) and self.gate is not None:
                 rows = self._gated(rows)
+            if cfg.update_form != "literal":
+                rows = compress_marker_rows(rows)
         if len(rows) and cfg.update_form == "literal":
             H = self.process.state_jacobian(rows, self.x, self.t)
             res = kalman_update_literal(self.x, self.P, H, rows.innovation, rows.variance)
             nis, dof = res.nis, res.dof
             self.process.normalise(self.x)
         elif len(rows):
-            rows = compress_marker_rows(rows)
             PHt, HPHt = self.process.innovation_terms(self.P, rows, self.x, self.t)
             res = kalman_update(
                 self.x, self.P, PHt, HPHt, rows.innovation, rows.variance, joseph=cfg.update_form == "joseph",
@@ -341,7 +366,7 @@ class EkfRun:
             "nis_dof": np.asarray(self.log.dof),
             "step_seconds": seconds,
             "step_is_camera": np.asarray(self.log.camera),
-            "innovation_rms_by_kind": np.asarray(self.log.innovation_rms).reshape(-1, len(KIND_NAMES)),
+            "innovation_rms_by_kind": self.log.innovation_rms(),
             "innovation_kinds": list(KIND_NAMES),
             "n_steps": int(seconds.size),
             "step_time_median_ms": float(np.median(seconds) * 1e3) if seconds.size else float("nan"),
