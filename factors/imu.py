@@ -209,6 +209,11 @@ class StreamingPreintegrator:
         self._integrated_to: float | None = None  # None: before the first node
         self._period = 0.01
 
+    @property
+    def period(self) -> float:
+        """The stream's sample period (s), a running mean of the intervals received."""
+        return self._period
+
     def add_sample(self, t: float, acc: np.ndarray, gyro: np.ndarray) -> None:
         """Take one sample (t on the camera clock, after the previous sample)."""
         t = float(t)

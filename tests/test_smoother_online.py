@@ -6,6 +6,7 @@ Behaviour, not speed: latency is measured by ``scripts/bench_online.py``.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 
 import numpy as np
@@ -393,3 +394,27 @@ def test_a_stream_without_cameras_starts_on_the_imu_and_runs(ideal_session):
     traj = FixedLagSmoother(config()).estimate(session)
     assert len(traj) > 100 and np.all(np.isfinite(traj.q))
     assert traj.t[0] == pytest.approx(session.imu["sacrum"].t[0], abs=0.02)
+
+
+@pytest.mark.parametrize("offset", [0.03, -0.03])
+def test_a_clock_offset_only_relabels_the_imu_times(ideal_session, offset):
+    """The same data with the IMU stamped ``offset`` earlier on its own clock (and the offset
+    known) is the same problem: node times stay increasing through a camera outage, and the
+    estimate is the zero-offset one.  Streams merge on their own clocks, so with a positive
+    offset each IMU sample arrives ahead of the frames of its camera time; an outage node
+    opened on the sample's camera time landed before a held capture (a negative interval)."""
+    m = ideal_session.markers
+    base = copy.copy(ideal_session)
+    base.markers = m.select(~((m.t >= 1.2) & (m.t < 1.8)))
+    shifted = copy.copy(base)
+    shifted.imu = {u: dataclasses.replace(s, t=s.t - offset) for u, s in base.imu.items()}
+    shifted.imu_to_camera_offset = float(base.imu_to_camera_offset or 0.0) + offset
+    ref = FixedLagSmoother(config()).estimate(base)
+    traj = FixedLagSmoother(config()).estimate(shifted)
+    assert np.all(np.diff(traj.t) > 0)
+    assert len(traj) == len(ref)
+    np.testing.assert_allclose(traj.t, ref.t, atol=1e-9)
+    assert traj.diagnostics["imu_gaps"] == ref.diagnostics["imu_gaps"] == 0
+    e_ref = _errors(base, ref.t, ref.q)["mean_angle_rmsd_deg"]
+    e = _errors(base, traj.t, traj.q)["mean_angle_rmsd_deg"]
+    assert e == pytest.approx(e_ref, abs=0.05)

@@ -14,6 +14,7 @@ prediction by :mod:`gaitsam.estimators.online_prediction`.
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import gtsam
 import numpy as np
@@ -28,6 +29,9 @@ from gaitsam.estimators.relinearization import PythonFactors
 from gaitsam.estimators.streaming import StreamData
 from gaitsam.factors import adapter, keys
 from gaitsam.trajectory import Trajectory
+
+IMU_WAIT_MARGIN_S = 0.02
+"""How much longer than the IMU's known lag behind the cameras a frame waits for its samples (s)."""
 
 
 class OnlineSmootherStream(OnlineEstimator):
@@ -80,6 +84,8 @@ class OnlineSmootherStream(OnlineEstimator):
         self._merge_tolerance = config.nodes.merge_tolerance_s
         self._n_cameras = max(1, len(self.data.cameras))
         self._held: list[tuple] = []  # (t, camera, rows) of the capture waiting for its other cameras
+        self._waiting: deque = deque()  # frames waiting for the IMU to reach their time
+        self._wait_for_imu = bool(self.config.imu.enabled and self.imu_units)
         self._nodes: list[NodeState] = []
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._frames_since_check = 0
@@ -102,21 +108,30 @@ class OnlineSmootherStream(OnlineEstimator):
         capture's frames then go into one update.  The push that completes a capture
         returns its filtered estimate; every other push returns None.
         """
+        # Streams arrive in the order of their own clocks: when a measurement stamped t
+        # arrives, every frame stamped before t has arrived, but the IMU samples only up to
+        # t + offset on the camera clock.  With a negative offset the IMU lags the frames,
+        # and a frame waits (``_waiting``) until the IMU has reached it, so that the
+        # interval to its node is preintegrated from samples rather than held over.
         if hasattr(measurement, "observations"):
-            return self._push_frame(measurement)
+            if not self._wait_for_imu:
+                return self._push_frame(measurement)
+            self._waiting.append(measurement)
+            return self._release_waiting(float(measurement.t))
         if hasattr(measurement, "acc") and hasattr(measurement, "gyro"):
             if self.config.imu.enabled:
                 self.data.add_imu(measurement)
-            estimate = None
-            # Streams arrive in the order of their own clocks: a sample stamped past the
-            # tolerance says that no frame of the held capture is still coming.
-            if self._held and float(measurement.t) - self._held[0][0] > self._merge_tolerance:
-                estimate = self._flush()
+            t = float(measurement.t)
+            estimate = self._release_waiting(t)
+            if self._held and t - self._held[0][0] > self._merge_tolerance:
+                estimate = self._flush() or estimate  # no frame of the held capture is still coming
             if not self._nodes and self._no_markers and measurement.unit in self.imu_units:
-                self._new_node(float(measurement.t) + self.data.offset, [])
-            else:
-                for t in self.data.outage_nodes_due(self.data.last_imu_t):
-                    self._new_node(t, [])
+                self._new_node(t + self.data.offset, [])
+            elif not self._held and not self._waiting:
+                # An outage node needs the IMU up to its time, and no frame before it still
+                # to come (a node must not open before a capture that is on its way).
+                for t_outage in self.data.outage_nodes_due(t + min(self.data.offset, 0.0)):
+                    self._new_node(t_outage, [])
             return estimate
         raise TypeError(
             f"push() takes an ImuSample or a CameraFrame of gaitsam.session, got {type(measurement).__name__}"
@@ -131,6 +146,18 @@ class OnlineSmootherStream(OnlineEstimator):
         its own frame's unit poses (:func:`~gaitsam.estimators.online_prediction.predict_node`).
         """
         self.data.covered_to = max(self.data.covered_to, float(frame.t))
+
+    def _release_waiting(self, now: float) -> Estimate | None:
+        """Push the waiting frames that the IMU now covers, or that waited past the IMU's lag
+        (a silent unit must not stall the cameras); the newest estimate they completed."""
+        estimate = None
+        patience = max(0.0, -self.data.offset) + IMU_WAIT_MARGIN_S
+        while self._waiting:
+            t = float(self._waiting[0].t)
+            if not (self.data.imu_covers(t) or now - t > patience):
+                break
+            estimate = self._push_frame(self._waiting.popleft()) or estimate
+        return estimate
 
     def pop_smoothed(self) -> list[Estimate]:
         """The smoothed estimates released since the last call (oldest first)."""
@@ -455,6 +482,8 @@ class OnlineSmootherStream(OnlineEstimator):
 
     def finish(self) -> Trajectory:
         """The trajectory so far: iSAM2's full smoothed solution, or the fixed-lag estimates."""
+        while self._waiting:
+            self._push_frame(self._waiting.popleft())
         if self._held:
             self._flush()
         n = len(self._nodes)

@@ -58,8 +58,8 @@ class StreamData:
         # The last second of each unit's samples (t, acc, gyro), for the stance detector.
         self._recent = {u: deque(maxlen=64) for u in self.imu_units}
         self._closed: dict = {}
-        self.last_imu_t = -np.inf
         self.covered_to = -np.inf  # latest frame skipped on purpose (OnlineSmootherStream.skip)
+        self.imu_reached = {u: -np.inf for u in self.preintegrators}  # newest sample per unit, camera clock
         self.node_rate_hz = NOMINAL_NODE_RATE_HZ
         if len(session.markers):
             from gaitsam.estimators.nodes import node_table
@@ -101,8 +101,13 @@ class StreamData:
             return
         t = float(sample.t) + self.offset
         integrator.add_sample(t, sample.acc, sample.gyro)
+        self.imu_reached[sample.unit] = max(self.imu_reached[sample.unit], t)
         self._recent[sample.unit].append((t, np.asarray(sample.acc, dtype=float), np.asarray(sample.gyro, dtype=float)))
-        self.last_imu_t = max(self.last_imu_t, t)
+
+    def imu_covers(self, t: float) -> bool:
+        """Every IMU unit has delivered samples up to ``t`` (camera clock), within one
+        sample period: the interval to a node at ``t`` can be preintegrated."""
+        return all(self.imu_reached[u] >= t - p.period for u, p in self.preintegrators.items())
 
     def frame_rows(self, frame) -> tuple | None:
         """The frame's observations of placed units as a :class:`MarkerRows`, or None."""
