@@ -189,6 +189,8 @@ def mean_angle_prior(k: int, sigmas: np.ndarray, theta_m: np.ndarray = THETA_M) 
 
 def motion_prior_sqrt_information(dt: float, spectral_density: np.ndarray) -> np.ndarray:
     """``L`` (36×36) of the white-noise-on-acceleration residual for one interval."""
+    if not dt > 0:
+        raise ValueError(f"the motion prior needs a positive interval between nodes, got dt = {dt!r} s")
     S = np.asarray(spectral_density, dtype=float).reshape(-1)
     n = S.size
     Qc = np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])

@@ -418,3 +418,26 @@ def test_a_clock_offset_only_relabels_the_imu_times(ideal_session, offset):
     e_ref = _errors(base, ref.t, ref.q)["mean_angle_rmsd_deg"]
     e = _errors(base, traj.t, traj.q)["mean_angle_rmsd_deg"]
     assert e == pytest.approx(e_ref, abs=0.05)
+
+
+def test_a_capture_older_than_the_newest_node_is_counted_late_and_not_estimated(ideal_session):
+    stream = FixedLagSmoother(config()).online(ideal_session)
+    items = list(ideal_session.measurement_stream())
+    first_frame = next(item for item in items if isinstance(item, CameraFrame))
+    cut = next(i for i, item in enumerate(items) if item.t > 0.5)
+    for item in items[:cut]:
+        stream.push(item)
+    n_filtered = len(stream.filtered_)
+    assert stream.push(first_frame) is None
+    for item in items[cut : cut + 100]:  # a later IMU sample flushes it, if it were held
+        stream.push(item)
+    traj = stream.finish()
+    assert traj.diagnostics["late_captures"] == 1
+    assert np.all(np.diff(traj.t) > 0) and len(stream.filtered_) > n_filtered
+
+
+def test_the_motion_prior_refuses_a_non_positive_interval():
+    from gaitsam.factors.priors import motion_prior_sqrt_information
+
+    with pytest.raises(ValueError, match="positive interval"):
+        motion_prior_sqrt_information(-0.01, np.ones(18))

@@ -96,7 +96,14 @@ class OnlineSmootherStream(OnlineEstimator):
         self.filtered_: list[Estimate] = []
         self.smoothed_: list[Estimate] = []
         self.timings_: dict[str, list[float]] = {k: [] for k in ("push", "build", "update", "read", "relinearize")}
-        self.counts_ = {"marker_factors": 0, "imu_factors": 0, "imu_gaps": 0, "frames": 0, "newest_iterations": 0}
+        self.counts_ = {
+            "marker_factors": 0,
+            "imu_factors": 0,
+            "imu_gaps": 0,
+            "frames": 0,
+            "newest_iterations": 0,
+            "late_captures": 0,
+        }
 
     # ------------------------------------------------------------------ streaming
     def push(self, measurement) -> Estimate | None:
@@ -181,6 +188,11 @@ class OnlineSmootherStream(OnlineEstimator):
         rows = [r for _, _, r in held if r is not None]
         if not self._nodes and not rows:
             return None  # nothing to start from yet
+        if self._nodes and t < self._nodes[-1].t - self._merge_tolerance:
+            # Older than the newest node (its IMU interval is closed): a late capture,
+            # counted and not estimated; nodes follow one another in time.
+            self.counts_["late_captures"] += 1
+            return None
         for t_outage in self.data.outage_nodes_due(t, frame=True):
             self._new_node(t_outage, [])
         if self._nodes and abs(t - self._nodes[-1].t) <= self._merge_tolerance:
