@@ -4,7 +4,9 @@ For each seed, simulate a treadmill trial (``gaitsam.sim.simulate_session``, not
 then run each filter's offline estimate (``Estimator.estimate``: the measurement stream,
 the step schedule and every filter step) and record CPU time (``time.process_time``),
 wall time, the machine's load average and the real-time factor (trial duration / CPU
-time, and / wall time).
+time, and / wall time).  Before the timed runs, one untimed estimate per method on a 2 s trial
+loads the filters' compiled kernels (numba's on-disk cache; a fresh checkout compiles them first):
+its CPU time is recorded as ``warm_up_cpu_seconds``, a one-off cost per process.
 
 The speed-up must not change the estimate: ``--save-reference`` stores the joint
 trajectories q(t) of the code as it is (``scripts/results/ekf_speed_reference.npz``,
@@ -107,6 +109,22 @@ def compare(traj, reference: dict, key: str) -> dict:
     }
 
 
+def warm_up(sim_config, methods: list[str], seed: int, duration: float = 2.0) -> dict:
+    """CPU seconds of one untimed estimate per method on a short trial, before the timed ones.
+
+    The first estimate in a process loads the filters' compiled kernels from numba's on-disk cache
+    (or compiles them, in a fresh checkout): a one-off cost per process, recorded here rather than
+    charged to the first timed trial.
+    """
+    session = simulate_session(sim_config, duration=duration, seed=seed)
+    out = {"trial_duration_s": duration}
+    for method in methods:
+        cpu = time.process_time()
+        make_estimator(*METHODS[method]).estimate(session)
+        out[method] = time.process_time() - cpu
+    return out
+
+
 def run_seed(sim_config, seed: int, duration: float, methods: list[str], reference: dict, repeats: int) -> tuple:
     session = simulate_session(sim_config, duration=duration, seed=seed)
     checksum = session_checksum(session)
@@ -165,6 +183,7 @@ def main() -> None:
     ap.add_argument("--save-reference", action="store_true", help="store this code's estimates as the reference")
     ap.add_argument("--reference", type=Path, default=REFERENCE)
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_ekf_speed.json")
+    ap.add_argument("--no-warm-up", action="store_true", help="time the first estimate with the kernels' loading")
     ap.add_argument("--note", default=None, help="what this run is (e.g. the code before a change, through PYTHONPATH)")
     args = ap.parse_args()
     sim_config = load_sim_config(args.preset)
@@ -183,6 +202,8 @@ def main() -> None:
         "preset": args.preset,
         "trials": [],
     }
+    if not args.no_warm_up:
+        report["warm_up_cpu_seconds"] = warm_up(sim_config, args.methods, args.seeds[0])
     saved: dict[str, np.ndarray] = {}
     for seed in args.seeds:
         out, trajectories = run_seed(sim_config, seed, args.duration, args.methods, reference, args.repeats)

@@ -175,18 +175,20 @@ class FourierSeries(ProcessModel):
         B = self._basis(x[self.i_omega], t)
         return B[:orders], B[3 : 3 + orders] @ self.coefficients(x)
 
-    def _times_joint_jacobian_t(self, M: np.ndarray, basis: np.ndarray, d_omega: np.ndarray, bias: bool) -> np.ndarray:
-        """``M J_zᵀ`` for M (r × n), with J_z = ∂(θ, θ̇, θ̈ [, b_a])/∂x of the series.
+    def _jacobian_times(self, M: np.ndarray, basis: np.ndarray, d_omega: np.ndarray, bias: bool) -> np.ndarray:
+        """``J_z M`` for M (n × c, C-ordered), with J_z = ∂(θ, θ̇, θ̈ [, b_a])/∂x of the series.
 
-        J_z is sparse (θ_j depends on joint j's 1 + 2N_H coefficients and on ω), so the
-        product is a contraction over the basis instead of an r×n×n multiplication.
+        J_z is sparse: derivative r of θ_j is Σ_k basis[r, k] x[18k + j] plus its ω term.  M's
+        coefficient rows, read as (1 + 2N_H) × (18·c), make the basis part one matrix product
+        ``basis @ M`` (no copy, no batch of small products); the ω and b_a rows are added.
         """
-        r, o = M.shape[0], basis.shape[0]
-        out = np.empty((r, o * N_DOF + (N_BIAS if bias else 0)))
-        cols = np.matmul(basis, M[:, : self.n_coef].reshape(r, self.k, N_DOF)).reshape(r, o * N_DOF)
-        out[:, : o * N_DOF] = cols + M[:, self.i_omega, None] * d_omega.reshape(1, -1)
+        o, c = basis.shape[0], M.shape[1]
+        out = np.empty((o * N_DOF + (N_BIAS if bias else 0), c))
+        theta = out[: o * N_DOF]
+        np.matmul(basis, M[: self.n_coef].reshape(self.k, N_DOF * c), out=theta.reshape(o, N_DOF * c))
+        theta += d_omega.reshape(-1, 1) * M[self.i_omega]
         if bias:
-            out[:, o * N_DOF :] = M[:, self.i_omega + 1 :]
+            out[o * N_DOF :] = M[self.i_omega + 1 :]
         return out
 
     def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
@@ -202,10 +204,11 @@ class FourierSeries(ProcessModel):
     def innovation_terms(self, P: np.ndarray, rows: Rows, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``P Hᵀ`` and ``H P Hᵀ`` through the joint space: H = H_z J_z, with H_z the rows'
         Jacobian w.r.t. (θ, θ̇, θ̈, b_a) (m × 63), so P Hᵀ = (P J_zᵀ) H_zᵀ and
-        H P Hᵀ = H_z (J_z P J_zᵀ) H_zᵀ: products with 63 columns instead of 172."""
+        H P Hᵀ = H_z (J_z P J_zᵀ) H_zᵀ: products with 63 columns instead of 172.  P J_zᵀ is
+        taken as (J_z P)ᵀ: P is symmetric (the update keeps it so to the bit, ``kalman_update``)."""
         basis, d_omega = self._chain(x, t, 3)
-        U = self._times_joint_jacobian_t(P, basis, d_omega, True)  # P J_zᵀ (n × 63)
-        V = self._times_joint_jacobian_t(U.T, basis, d_omega, True)  # J_z P J_zᵀ (63 × 63)
+        U = np.ascontiguousarray(self._jacobian_times(P, basis, d_omega, True).T)  # P J_zᵀ = (J_z P)ᵀ, P symmetric
+        V = self._jacobian_times(U, basis, d_omega, True)  # J_z P J_zᵀ (63 × 63)
         Hz = rows.joint_jacobian()
         return U @ Hz.T, Hz @ V @ Hz.T
 
@@ -222,8 +225,8 @@ class FourierSeries(ProcessModel):
 
     def q_covariance(self, x: np.ndarray, P: np.ndarray, t: float) -> np.ndarray:
         basis, d_omega = self._chain(x, t, 1)
-        U = self._times_joint_jacobian_t(P, basis, d_omega, False)  # P J_θᵀ
-        return self._times_joint_jacobian_t(U.T, basis, d_omega, False)  # J_θ P J_θᵀ
+        U = np.ascontiguousarray(self._jacobian_times(P, basis, d_omega, False).T)  # P J_θᵀ, P symmetric
+        return self._jacobian_times(U, basis, d_omega, False)  # J_θ P J_θᵀ
 
 
 def stride_pulsation_from_gyros(imu: dict[str, list]) -> float | None:
