@@ -4,7 +4,7 @@ For each seed, simulate a treadmill trial (``gaitsam.sim.simulate_session``, not
 then run each filter's offline estimate (``Estimator.estimate``: the measurement stream,
 the step schedule and every filter step) and record CPU time (``time.process_time``),
 wall time, the machine's load average and the real-time factor (trial duration / CPU
-time, and / wall time).  Before the timed runs, one untimed estimate per method on a 2 s trial
+time, and / wall time), and each estimate's mean angle RMSD against the simulated truth.  Before the timed runs, one untimed estimate per method on a 2 s trial
 loads the filters' compiled kernels (numba's on-disk cache; a fresh checkout compiles them first):
 its CPU time is recorded as ``warm_up_cpu_seconds``, a one-off cost per process.
 
@@ -49,6 +49,7 @@ import numpy as np
 import gaitsam
 from bench_common import load_sim_config, provenance
 from gaitsam.estimators.registry import make_estimator
+from gaitsam.gait.metrics import joint_errors
 from gaitsam.io.atomic import atomic_write_bytes, atomic_write_text
 from gaitsam.sim import simulate_session
 
@@ -125,6 +126,14 @@ def warm_up(sim_config, methods: list[str], seed: int, duration: float = 2.0) ->
     return out
 
 
+def accuracy(traj, session) -> dict:
+    """Mean RMSD of the 15 angles (deg) and of the pelvis translations (cm) against the simulated
+    truth, after the first second: the check of a chaotic filter's estimate (EKF-CA at V_opt), which
+    "the same estimate" cannot be for any change of arithmetic."""
+    e = joint_errors(traj.t, traj.q, session.truth.times_on_camera_clock(), session.truth.q, skip_s=1.0)
+    return {"mean_angle_rmsd_deg": e["mean_angle_rmsd_deg"], "mean_translation_rmsd_cm": e["mean_translation_rmsd_cm"]}
+
+
 def run_seed(sim_config, seed: int, duration: float, methods: list[str], reference: dict, repeats: int) -> tuple:
     session = simulate_session(sim_config, duration=duration, seed=seed)
     checksum = session_checksum(session)
@@ -152,6 +161,7 @@ def run_seed(sim_config, seed: int, duration: float, methods: list[str], referen
             "n_steps": int(traj.diagnostics["n_steps"]),
             "step_time_median_ms": traj.diagnostics["step_time_median_ms"],
             "diverged": bool(traj.diagnostics["diverged"]),
+            "vs_truth": accuracy(traj, session),
         }
         if reference and reference.get(f"{key}/session_sha1") is not None:
             if str(reference[f"{key}/session_sha1"]) != checksum:
@@ -167,7 +177,7 @@ def run_seed(sim_config, seed: int, duration: float, methods: list[str], referen
         cmp = entry["estimate_vs_reference"]
         print(
             f"seed {seed} {method}: {cpu:.2f} s CPU ({duration / cpu:.1f}x real time), "
-            f"max |dq| {cmp.get('max_abs_dq')}",
+            f"max |dq| {cmp.get('max_abs_dq')}, {entry['vs_truth']['mean_angle_rmsd_deg']:.2f} deg from the truth",
             flush=True,
         )
     return out, trajectories
@@ -224,6 +234,7 @@ def main() -> None:
             "target_times_real_time": TARGET_REAL_TIME.get(method),
             "meets_speed_target": bool(args.duration / cpu >= TARGET_REAL_TIME.get(method, np.inf)),
             "max_abs_dq_over_trials": None if None in dqs else float(max(dqs)),
+            "mean_angle_rmsd_deg_vs_truth": [e["vs_truth"]["mean_angle_rmsd_deg"] for e in entries],
             "same_estimate": None if None in dqs else bool(max(dqs) <= TOLERANCE_RAD),
         }
     if args.save_reference:
