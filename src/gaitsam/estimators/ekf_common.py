@@ -12,6 +12,9 @@ state maps to (q, q̇, q̈) and in the process model.  The filter is spread over
   forward kinematics, with their analytic derivatives (Eq. 1);
 - :mod:`gaitsam.estimators.ekf_rows`: the measurement rows of Eq. 3 with their
   Jacobians, and their exact compression for the update;
+- :mod:`gaitsam.estimators.ekf_kernels`: the step's small-array arithmetic (marker rows
+  and their compression, IMU kinematics, EKF-CA's predict, EKF-FS's time basis),
+  compiled with numba;
 - :mod:`gaitsam.estimators.ekf_process`: the process-model interface and the update
   of Eq. 8;
 - :mod:`gaitsam.estimators.ekf_schedule`: when the filter steps (the paper's

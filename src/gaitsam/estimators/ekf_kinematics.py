@@ -4,7 +4,8 @@ Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Eq. 1: p = FKM(θ), q = f(R),
 Ω = Rᵀ J_R θ̇, a = Rᵀ (J_P θ̈ + J̇_P θ̇) + b_a (gravity subtracted).
 :class:`KinematicPredictor` does one Pinocchio pass per step for all units, and gives
 the LOCAL Jacobians and IMU predictions with their analytic derivatives (the formulas
-of :meth:`LowerLimbModel.imu_measurement_jacobians`, batched over the units).
+of :meth:`LowerLimbModel.imu_measurement_jacobians`, batched over the units; the
+arithmetic after Pinocchio's calls is compiled, :mod:`gaitsam.estimators.ekf_kernels`).
 """
 
 from __future__ import annotations
