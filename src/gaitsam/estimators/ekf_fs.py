@@ -203,14 +203,14 @@ class FourierSeries(ProcessModel):
 
     def innovation_terms(self, P: np.ndarray, rows: Rows, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``P Hᵀ`` and ``H P Hᵀ`` through the joint space: H = H_z J_z, with H_z the rows'
-        Jacobian w.r.t. (θ, θ̇, θ̈, b_a) (m × 63), so P Hᵀ = (P J_zᵀ) H_zᵀ and
-        H P Hᵀ = H_z (J_z P J_zᵀ) H_zᵀ: products with 63 columns instead of 172.  P J_zᵀ is
-        taken as (J_z P)ᵀ: P is symmetric (the update keeps it so to the bit, ``kalman_update``)."""
+        Jacobian w.r.t. (θ, θ̇, θ̈, b_a) (m × 63), so H P = H_z (J_z P) and
+        H P Hᵀ = H_z J_z (P Hᵀ): products through 63 columns instead of 172.  P Hᵀ is taken
+        as (H P)ᵀ: P is symmetric (the update keeps it so to the bit, ``kalman_update``)."""
         basis, d_omega = self._chain(x, t, 3)
-        U = np.ascontiguousarray(self._jacobian_times(P, basis, d_omega, True).T)  # P J_zᵀ = (J_z P)ᵀ, P symmetric
-        V = self._jacobian_times(U, basis, d_omega, True)  # J_z P J_zᵀ (63 × 63)
         Hz = rows.joint_jacobian()
-        return U @ Hz.T, Hz @ V @ Hz.T
+        HP = Hz @ self._jacobian_times(P, basis, d_omega, True)  # H P = H_z (J_z P) (m × n)
+        HPHt = Hz @ self._jacobian_times(np.ascontiguousarray(HP.T), basis, d_omega, True)  # H_z J_z (P Hᵀ)
+        return HP.T, HPHt
 
     def theta_jacobian(self, x: np.ndarray, t: float) -> np.ndarray:
         """∂θ/∂x (18×n)."""
