@@ -48,10 +48,11 @@ def kalman_update(
 
     ``inverse_factor=True`` forms W = L⁻¹ (PHᵀ)ᵀ as (L⁻¹)(PHᵀ)ᵀ, with L⁻¹ from one
     triangular inversion (LAPACK dtrtri, m×m): for EKF-FS's n = 172 the general product is
-    faster than the triangular solve with n right-hand sides (OpenBLAS on one thread).  Both
-    forms downdate one triangle of P with syrk and mirror it.  The same numbers up to rounding; the default keeps the solve, whose
-    rounding EKF-CA's estimate depends on (README, "EKF speed": a change in the last bit of
-    one step changes EKF-CA's estimate by up to radians over a trial).
+    faster than the triangular solve with n right-hand sides (OpenBLAS on one thread); for
+    EKF-CA's n = 63 the two cost the same, and EKF-CA keeps the solve.  Both forms downdate
+    one triangle of P with syrk and mirror it, so P stays symmetric to the bit (EKF-FS's
+    innovation terms rely on it).  The same numbers up to rounding (at the paper's V_opt,
+    EKF-CA's estimate is chaotic in that rounding: README, "EKF speed").
 
     Returns the normalised innovation squared ``νᵀ S⁻¹ ν`` (NIS) and its degrees of freedom.
     A numerically non-positive S leaves the state unchanged (``ok=False``).
