@@ -22,9 +22,19 @@ as ``bench_smoother``), so that the reader sees the accuracy of both.
 
 Writes ``scripts/results/bench_batch_speed.json`` atomically.
 
+``--optimizer-trap`` instead measures GTSAM's own ``LevenbergMarquardtOptimizer``
+against the batch smoother's Python-driven loop (:mod:`gaitsam.estimators.lm`) on the
+same windows (the first ``--trap-windows`` seconds of seed ``--seeds[0]``): the Python
+residuals (kinematic link, knee limit) enter GTSAM's optimiser as ``CustomFactor``\\ s,
+which it hands a copy of the whole ``Values`` at every call.  Per window: wall and CPU
+time, iterations and final error of both, and the 60 s trial's two 32 s windows
+extrapolated from the per-iteration cost's growth (quadratic in the window for the
+copies).  Writes ``scripts/results/bench_batch_speed_optimizer.json``.
+
 Usage::
 
     python scripts/bench_batch_speed.py --seeds 1 2 3 --duration 60
+    python scripts/bench_batch_speed.py --optimizer-trap --seeds 1 --trap-windows 1 2 4
 """
 
 from __future__ import annotations
@@ -136,6 +146,118 @@ def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
     }
 
 
+def optimizer_trap(folder: str, window_s: float) -> dict:
+    """GTSAM's ``LevenbergMarquardtOptimizer`` and the own loop on the first ``window_s`` of a session."""
+    import gtsam
+    import scipy.signal  # noqa: F401
+    from gaitsam.factors import adapter
+    from threadpoolctl import threadpool_limits
+
+    from gaitsam.estimators.problem import offline_problem
+    from gaitsam.estimators.registry import make_estimator
+    from gaitsam.estimators.smoother import build_window, solve
+    from gaitsam.pipeline import preprocessing_stages
+    from gaitsam.session import Session
+
+    data = Session.load(folder).input()
+    cfg = make_estimator("batch", overrides={"batch.workers": 1}).config
+    for stage in preprocessing_stages(cfg):
+        data, _ = stage.apply(data, None)
+    with threadpool_limits(1):
+        problem, nodes = offline_problem(data, cfg)
+        k0, k1 = nodes.nodes.index_range(float(nodes.nodes.t[0]), float(nodes.nodes.t[0]) + window_s)
+        times = np.asarray([problem.times[k] for k in range(k0, k1)])
+        Q0, V0 = problem.initial.trajectory(times, k0, k1)
+        window = build_window(problem, k0, k1, Q0, V0)
+        start, cpu = time.perf_counter(), time.process_time()
+        _, _, report = solve(window, cfg, cfg.batch.max_iterations)
+        own = {
+            "wall_s": time.perf_counter() - start,
+            "cpu_s": time.process_time() - cpu,
+            "iterations": report.iterations,
+            "final_error": report.final_error,
+        }
+        graph = gtsam.NonlinearFactorGraph(window.graph)
+        for r in window.residuals:
+            graph.add(adapter.custom_factor(r))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(cfg.batch.max_iterations)
+        params.setRelativeErrorTol(cfg.batch.relative_tolerance)
+        params.setlambdaInitial(cfg.batch.lambda_initial)
+        params.setlambdaUpperBound(cfg.batch.lambda_max)
+        start, cpu = time.perf_counter(), time.process_time()
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, window.values, params)
+        result = optimizer.optimize()
+        gtsam_run = {
+            "wall_s": time.perf_counter() - start,
+            "cpu_s": time.process_time() - cpu,
+            "iterations": int(optimizer.iterations()),
+            "final_error": float(graph.error(result)),
+        }
+    return {
+        "window_s": window_s,
+        "nodes": k1 - k0,
+        "variables": int(window.values.size()),
+        "python_residuals": len(window.residuals),
+        "own_lm": own,
+        "gtsam_lm": gtsam_run,
+        "cpu_ratio_gtsam_over_own": gtsam_run["cpu_s"] / own["cpu_s"],
+        "cpu_per_iteration_s": {
+            "own_lm": own["cpu_s"] / max(own["iterations"], 1),
+            "gtsam_lm": gtsam_run["cpu_s"] / max(gtsam_run["iterations"], 1),
+        },
+    }
+
+
+def _trap_main(args) -> int:
+    from bench_common import provenance
+    from gaitsam.io.atomic import atomic_write_text
+    from gaitsam.sim.simulate import simulate_session
+
+    runs = []
+    ctx = mp.get_context("spawn")
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = str(Path(tmp) / f"seed{args.seeds[0]}")
+        simulate_session("paper2021", duration=max(args.trap_windows) + 2.0, seed=args.seeds[0]).save(folder)
+        for window_s in args.trap_windows:
+            with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+                r = pool.submit(optimizer_trap, folder, window_s).result()
+            r["load_average_1min_after"] = os.getloadavg()[0]
+            runs.append(r)
+            print(
+                f"{window_s:g} s ({r['nodes']} nodes): own LM {r['own_lm']['cpu_s']:.2f} s cpu "
+                f"({r['own_lm']['iterations']} it), GTSAM LM {r['gtsam_lm']['cpu_s']:.2f} s cpu "
+                f"({r['gtsam_lm']['iterations']} it), ratio {r['cpu_ratio_gtsam_over_own']:.1f}",
+                flush=True,
+            )
+    # Per-iteration CPU of GTSAM's optimiser grows with the window squared (a Values copy per
+    # Python factor call): fit a·n + b·n² over the windows and extrapolate to a 32 s window.
+    n = np.array([r["nodes"] for r in runs], dtype=float)
+    per_it = np.array([r["cpu_per_iteration_s"]["gtsam_lm"] for r in runs])
+    coef, *_ = np.linalg.lstsq(np.column_stack([n, n**2]), per_it, rcond=None)
+    n32 = 32.0 * n[-1] / runs[-1]["window_s"]
+    summary = {
+        "gtsam_cpu_per_iteration_fit_s": {"per_node": float(coef[0]), "per_node_squared": float(coef[1])},
+        "gtsam_cpu_per_iteration_32s_window_extrapolated_s": float(coef[0] * n32 + coef[1] * n32**2),
+        "own_cpu_per_iteration_largest_window_s": runs[-1]["cpu_per_iteration_s"]["own_lm"],
+        "final_error_gtsam_over_own": [r["gtsam_lm"]["final_error"] / r["own_lm"]["final_error"] for r in runs],
+    }
+    document = {
+        "benchmark": "GTSAM's LevenbergMarquardtOptimizer against the own LM loop (Python residuals as CustomFactor)",
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "preset": "paper2021",
+        "seed": args.seeds[0],
+        "load_average_1min_before": load_before,
+        "provenance": provenance("paper2021"),
+        "summary": summary,
+        "runs": runs,
+    }
+    atomic_write_text(args.trap_output, json.dumps(document, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def _summary(runs: list[dict]) -> dict:
     out: dict = {}
     for mode in ("serial", "parallel"):
@@ -188,7 +310,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=0, help="parallel worker count (0: every available CPU)")
     parser.add_argument("--modes", nargs="+", default=["serial", "parallel"], choices=["serial", "parallel"])
     parser.add_argument("--output", type=Path, default=RESULTS / "bench_batch_speed.json")
+    parser.add_argument("--optimizer-trap", action="store_true", help="GTSAM's LM against the own loop instead")
+    parser.add_argument("--trap-windows", type=float, nargs="+", default=[1.0, 2.0, 4.0], help="window lengths (s)")
+    parser.add_argument("--trap-output", type=Path, default=RESULTS / "bench_batch_speed_optimizer.json")
     args = parser.parse_args(argv)
+    if args.optimizer_trap:
+        return _trap_main(args)
     parallel_workers = args.workers or available_cpus()
 
     runs: list[dict] = []
