@@ -36,7 +36,7 @@ from gaitsam.conventions import (
 )
 
 from . import keys
-from .adapter import Bundle, Residual
+from .adapter import Bundle, Residual, ResidualBatch, jacobian_factor
 from .family import Family
 
 KNEE_INDICES = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"]])
@@ -247,6 +247,50 @@ class KneeLimitResidual(Residual):
     def evaluate(self, values, jacobians=False):
         e, H = knee_limit_error(values.atVector(self.keys[0]), self.limit, jacobians)
         return e, None if H is None else [H]
+
+    @classmethod
+    def batch(cls, residuals):
+        return KneeLimitBatch(residuals)
+
+
+class KneeLimitBatch(ResidualBatch):
+    """Every knee hinge of a window at once: one gather of the knees, the hinge vectorised.
+
+    An inactive hinge (both knees flexed) has a zero error and a zero Jacobian: its
+    linearisation adds nothing to the normal equations, so no factor is built for it
+    (most nodes of a gait trial; one Python factor less per node and iteration).
+    Every residual of a batch has the same isotropic noise (the family's).
+    """
+
+    def __init__(self, residuals) -> None:
+        super().__init__(residuals)
+        self._keys = np.array([r.keys[0] for r in self.residuals], dtype=np.int64)
+        self._limit = np.array([r.limit for r in self.residuals])
+        self._inv_sigma = np.array([1.0 / r.noise.sigmas()[0] for r in self.residuals])
+
+    def _over(self, values: gtsam.Values) -> np.ndarray:
+        """``q_knee − limit`` (n, 2)."""
+        knees = np.array([values.atVector(int(key))[KNEE_INDICES] for key in self._keys]).reshape(-1, 2)
+        return knees - self._limit[:, None]
+
+    def error(self, values: gtsam.Values) -> float:
+        if not self.residuals:
+            return 0.0
+        e = np.maximum(self._over(values), 0.0) * self._inv_sigma[:, None]
+        return 0.5 * float(np.sum(e**2))
+
+    def jacobian_factors(self, values: gtsam.Values) -> list[list[gtsam.JacobianFactor]]:
+        out: list[list[gtsam.JacobianFactor]] = [[] for _ in self.residuals]
+        if not self.residuals:
+            return out
+        over = self._over(values)
+        active = over > 0
+        for i in np.flatnonzero(active.any(axis=1)):
+            w = self._inv_sigma[i]
+            H = np.zeros((2, N_DOF))
+            H[np.arange(2), KNEE_INDICES] = w * active[i]
+            out[i] = [jacobian_factor([int(self._keys[i])], [H], -w * np.where(active[i], over[i], 0.0))]
+        return out
 
 
 # ============================================================================ families
