@@ -65,8 +65,12 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
-    """Smooth the session in ``folder`` once (in this fresh process) and measure it."""
+def run_one(folder: str, seed: int, mode: str, workers: int, overrides: dict | None = None) -> dict:
+    """Smooth the session in ``folder`` once (in this fresh process) and measure it.
+
+    ``overrides`` (config fields, e.g. ``{"batch.relative_tolerance": 3e-3}``) go to the
+    batch smoother beside the worker count.
+    """
     # Module imports are not smoothing work: scipy.signal (0.3–0.7 s, the initial
     # trajectory's filter) is imported here as gtsam and pinocchio already are; a gaitsam
     # pipeline imports it anyway for the gait events.
@@ -83,7 +87,7 @@ def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
     load_before = os.getloadavg()[0]
     # One BLAS thread per process, as bench_smoother: the parallelism under test is the windows'.
     with threadpool_limits(1):
-        smoother = make_estimator("batch", overrides={"batch.workers": workers})
+        smoother = make_estimator("batch", overrides={**(overrides or {}), "batch.workers": workers})
         start, cpu_start, children_start = time.perf_counter(), time.process_time(), _children_cpu()
         traj = pipeline.estimate(session, smoother)
         wall = time.perf_counter() - start
@@ -101,6 +105,7 @@ def run_one(folder: str, seed: int, mode: str, workers: int) -> dict:
         "seed": seed,
         "mode": mode,
         "workers_requested": workers,
+        "overrides": dict(overrides or {}),
         "workers_used": int(traj.diagnostics["workers"]),
         "windows": [(w["k0"], w["k1"]) for w in windows],
         "iterations": [w["iterations"] for w in windows],

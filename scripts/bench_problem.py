@@ -290,12 +290,22 @@ def run_latency(folder: str, label: str) -> dict:
     }
 
 
-def _run_throughput(folder: str, seed: int) -> dict:
+def _run_throughput(folder: str, seed: int, overrides: dict | None = None) -> dict:
     from bench_batch_speed import run_one
 
-    result = run_one(folder, seed, "parallel", 0)
+    result = run_one(folder, seed, "parallel", 0, overrides)
     del result["q"]
     return result
+
+
+def _override(text: str) -> tuple[str, object]:
+    """``section.field=value`` (value parsed as TOML: ``3e-3``, ``true``, ``"cauchy"``)."""
+    import tomllib
+
+    field, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected section.field=value, got {text!r}")
+    return field.strip(), tomllib.loads(f"v = {value.strip()}")["v"]
 
 
 # ============================================================================ sessions
@@ -690,11 +700,17 @@ def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
 def part_throughput(results: Results, args, cache: Path, kept: dict) -> None:
     entry = results.start(
         "throughput",
-        {"preset": "paper2021", "seeds": args.seeds, "duration_s": args.duration, "method": "batch, every CPU"},
+        {
+            "preset": "paper2021",
+            "seeds": args.seeds,
+            "duration_s": args.duration,
+            "method": "batch, every CPU",
+            "overrides": args.throughput_overrides,
+        },
     )
     for seed in args.seeds:
         folder = session_folder(cache, "paper2021", None, seed, args.duration)
-        r = _in_process(_run_throughput, folder, seed)
+        r = _in_process(_run_throughput, folder, seed, args.throughput_overrides)
         entry["runs"].append(r)
         results.write()
         if "error" not in r:
@@ -710,6 +726,8 @@ def part_throughput(results: Results, args, cache: Path, kept: dict) -> None:
             "wall_s_mean": _mean(rows, "wall_s"),
             "wall_s_max": float(max(r["wall_s"] for r in rows)),
             "cpu_s_mean": _mean(rows, "cpu_s"),
+            "mean_angle_rmsd_deg_mean": _mean(rows, "mean_angle_rmsd_deg"),
+            "iterations": [r["iterations"] for r in rows],
             "projected_unloaded_wall_s_max": float(max(r["projected_unloaded_wall_s"] for r in rows)),
             "load_average_max": float(max(r["load_average_1min_after"] for r in rows)),
             "covariance_finite_everywhere": all(r["covariance_finite"] for r in rows),
@@ -893,9 +911,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--online-duration", type=float, default=None, help="hard and motion sessions (default --duration)"
     )
+    parser.add_argument(
+        "--throughput-overrides",
+        type=_override,
+        nargs="*",
+        default=[],
+        help="config overrides of the throughput part's batch smoother, e.g. batch.relative_tolerance=3e-3",
+    )
     parser.add_argument("--cache", type=Path, default=None, help="simulated sessions kept here (default: a temp dir)")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_problem.json")
     args = parser.parse_args(argv)
+    args.throughput_overrides = dict(args.throughput_overrides)
 
     results = Results(args.out, args)
     kept: dict = {}  # runs of this invocation, by (preset, motion, seed, label[, variant]), shared by the parts
