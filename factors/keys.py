@@ -105,12 +105,6 @@ def unit_of(key: int) -> str:
     return UNIT_NAMES[gtsam.Symbol(key).index() // UNIT_STRIDE]
 
 
-def node_of(key: int) -> int | None:
-    """The node of a per-node key (``Q``, ``V``, ``X``, ``W``), None for any other key."""
-    s = gtsam.Symbol(key)
-    return s.index() % UNIT_STRIDE if chr(s.chr()) in "qvxw" else None
-
-
 def describe(key: int) -> str:
     """Readable name of a key, e.g. ``x(heel_r, 12)`` or ``q(12)``."""
     s = gtsam.Symbol(key)

@@ -12,13 +12,13 @@ residuals in their batch form, solves the damped system, retracts, and adjusts �
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
-from gaitsam.factors.adapter import ResidualBatch, jacobian_factor
+from gaitsam.factors.adapter import ResidualBatch
 
 
 @dataclass
@@ -45,7 +45,6 @@ def levenberg_marquardt(
     lambda_max: float = 1e6,
     relative_tolerance: float = 1e-5,
     batches: Sequence[ResidualBatch] = (),
-    damping_group: Callable[[int], Hashable | None] | None = None,
 ) -> tuple[gtsam.Values, gtsam.GaussianFactorGraph, LevenbergMarquardtReport]:
     """Levenberg–Marquardt on a Python-owned ``Values`` (docs/engineering-notes.md).
 
@@ -58,11 +57,6 @@ def levenberg_marquardt(
     residuals, kept outside ``graph`` and linearised by Python on the ``Values`` it
     owns: their error is added to the graph's and their Jacobian factors to every
     linearisation.
-
-    ``damping_group`` (key → group or None) puts the damping rows of the variables of
-    one group into one factor (block diagonal): keys that share a clique anyway, such
-    as one node's, so that the elimination's structure is unchanged, and the rows,
-    rebuilt for every λ, cost a third of the Python factor constructions.
 
     Returns the solution, the undamped linearisation at it (for marginals) and a
     report.
@@ -87,31 +81,15 @@ def levenberg_marquardt(
     key_dims = [(key, zero.at(key).size) for key in values.keys()]
     damping_rows: dict[float, gtsam.GaussianFactorGraph] = {}
 
-    groups: dict = {}
-    for key, dim in key_dims:
-        group = damping_group(key) if damping_group is not None else None
-        groups.setdefault(("key", key) if group is None else ("group", group), []).append((key, dim))
-    # Per distinct layout of dimensions, the block-diagonal pattern of the group's rows.
-    patterns: dict[tuple[int, ...], list[np.ndarray]] = {}
-    for members in groups.values():
-        dims = tuple(d for _, d in members)
-        if dims not in patterns:
-            offsets = np.cumsum((0,) + dims)
-            blocks = []
-            for i, d in enumerate(dims):
-                block = np.zeros((offsets[-1], d))
-                block[offsets[i] : offsets[i + 1]] = np.eye(d)
-                blocks.append(block)
-            patterns[dims] = blocks
+    unit_noise = {dim: gtsam.noiseModel.Unit.Create(dim) for dim in {d for _, d in key_dims}}
 
     def damping(lam: float) -> gtsam.GaussianFactorGraph:
         if lam not in damping_rows:
             rows = gtsam.GaussianFactorGraph()
-            # One set of blocks per layout, shared by every group of it (the factors copy them).
-            scaled = {dims: [np.sqrt(lam) * b for b in blocks] for dims, blocks in patterns.items()}
-            for members in groups.values():
-                dims = tuple(d for _, d in members)
-                rows.push_back(jacobian_factor([key for key, _ in members], scaled[dims], np.zeros(sum(dims))))
+            # One matrix per dimension, shared by every key of it (the factors copy it).
+            blocks = {dim: (np.sqrt(lam) * np.eye(dim), np.zeros(dim), noise) for dim, noise in unit_noise.items()}
+            for key, dim in key_dims:
+                rows.add(key, *blocks[dim])
             damping_rows[lam] = rows
         return damping_rows[lam]
 

@@ -151,7 +151,6 @@ def solve(window: Window, cfg: SmootherConfig, max_iterations: int):
         lambda_initial=cfg.batch.lambda_initial,
         lambda_max=cfg.batch.lambda_max,
         relative_tolerance=cfg.batch.relative_tolerance,
-        damping_group=keys.node_of,
     )
 
 
