@@ -62,20 +62,14 @@ def bayes_tree_covariances(bayes_tree: gtsam.GaussianBayesTree, dims: dict[int, 
     roots: list[int] = []
     clique_of: dict[int, int] = {}
     for key in dims:
-        if key in clique_of:
-            continue  # a frontal key of a clique already read: one tree lookup per clique, not per key
         clique = bayes_tree[key]
         conditional = clique.conditional()
         cid = conditional.firstFrontalKey()
-        clique_keys = list(conditional.keys())
-        frontal_dim, acc = conditional.rows(), 0
-        for k in clique_keys:
-            if acc >= frontal_dim:
-                break
-            clique_of[k] = cid
-            acc += dims[k]
+        clique_of[key] = cid
+        if cid in cliques:
+            continue
         parent = None if clique.isRoot() else clique.parent().conditional().firstFrontalKey()
-        cliques[cid] = (conditional, clique_keys, parent)
+        cliques[cid] = (conditional, list(conditional.keys()), parent)
         if parent is None:
             roots.append(cid)
         else:
