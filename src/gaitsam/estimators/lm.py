@@ -3,8 +3,11 @@
 GTSAM's own ``LevenbergMarquardtOptimizer`` would hand every Python factor a copy of
 the whole ``Values`` at every call (pybind11 copies what Python does not own): 255 µs
 per call at 1000 variables and 1160 µs at 4000 with gtsam 4.3, so a 60 s trial
-(29 000 variables, 11 000 kinematic links) would spend minutes per iteration
-(``scripts/bench_batch_speed.py --optimizer-trap``).  Driven from Python, each
+(29 000 variables, 11 000 kinematic links) would spend minutes per iteration.
+Measured against this loop on the same windows (``scripts/bench_batch_speed.py
+--optimizer-trap``, ``bench_batch_speed_optimizer.json``): the same final error, at
+2.4× the CPU for a 1 s window and 16× for 8 s (19.5 s against 1.2 s); its cost per
+iteration grows with the window squared, about 80 s for a 32 s window against 1.3 s.  Driven from Python, each
 iteration linearises the C++ factors with ``graph.linearize`` and the Python
 residuals in their batch form, solves the damped system, retracts, and adjusts λ.
 """
