@@ -443,6 +443,33 @@ def main() -> None:
     print(report(doc["summary"]))
 
 
+def write_results(args, what: str, summary: dict, runs: list, start: tuple[float, float], **fields) -> dict:
+    """A run's JSON, written atomically to ``args.out``: what it is, its seeds and ``fields``, the
+    provenance, machine, date and CPU/wall totals (``start``: wall and CPU clocks at the start),
+    then ``summary`` and ``runs``."""
+    from bench_common import provenance
+    from gaitsam.io.atomic import atomic_write_text
+
+    start_wall, start_cpu = start
+    doc = {
+        "what": what,
+        "preset": args.preset,
+        "seeds": args.seeds,
+        "skip_s": args.skip,
+        **fields,
+        "provenance": provenance(args.preset),
+        "machine": {"node": platform.node(), "cpus": os.cpu_count(), "load_average_end": os.getloadavg()},
+        "date": dt.datetime.now().isoformat(timespec="seconds"),
+        "total_wall_s": time.perf_counter() - start_wall,
+        "total_cpu_s": time.process_time() - start_cpu,
+        "summary": summary,
+        "runs": runs,
+    }
+    atomic_write_text(args.out, json.dumps(doc, indent=1, default=_json_default) + "\n")
+    print(f"wrote {args.out}")
+    return doc
+
+
 def _json_default(obj):
     if isinstance(obj, np.ndarray):
         return obj.tolist()
