@@ -42,6 +42,10 @@ from .family import Family
 KNEE_INDICES = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"]])
 
 
+SMOOTHER_C1_RELATIVE_VARIANCES = C1_RELATIVE_VARIANCES * np.array([2.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+"""The smoothers' c1 variances per leg joint: the paper's R_θ, hip flexion doubled (:class:`MeanAngleConfig`)."""
+
+
 # ============================================================================ configs
 @dataclass
 class MeanAngleConfig:
@@ -57,12 +61,22 @@ class MeanAngleConfig:
         per capture on seeds 11–18: 10.6°, 15° and 20° gave 3.09°, 3.10° and 3.26°
         mean RMSD (worst seed 4.12°, 5.03°, 5.29°); on 11–13 alone 8° and 30° gave
         2.84° and 2.96° against 2.74° for 10.6°.
+        ``relative_variances`` is the paper's R_θ (:data:`C1_RELATIVE_VARIANCES`, which
+        the EKFs keep) with the hip-flexion variance doubled (σ 15° instead of 10.6°).
+        Near knee extension the units' poses hardly separate hip flexion from knee and
+        ankle flexion, and the pull of a subject's hip flexion towards θ_M's 13° biases
+        all three in stance (``scripts/bench_real_motion_ablation.py``: on a real trial
+        with a 28° mean hip flexion, hip −8 to −11°, knee 10–16° too extended).  Doubled
+        (``scripts/bench_real_motion_sweep.py``): simulated paper2021 60 s, seeds 1–5,
+        2.916° → 2.506° (×4: 2.463°); real-motion trials with calibration errors, seeds
+        1–3, 3.94° → 3.79° (×4: 3.86°, the CGM trial 0.58° worse, 0.24° at ×2); held
+        out, simulated 60 s, seeds 21–25: 2.740° → 2.243°, every seed better.
     """
 
     enabled: bool = True
     sigma_deg: float = 10.6
     rate_hz: float = 60.0
-    relative_variances: list = field(default_factory=lambda: list(C1_RELATIVE_VARIANCES))
+    relative_variances: list = field(default_factory=lambda: list(SMOOTHER_C1_RELATIVE_VARIANCES))
 
     def __post_init__(self) -> None:
         check_bool("mean_angle.enabled", self.enabled)
