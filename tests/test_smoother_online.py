@@ -25,6 +25,11 @@ from gaitsam.sim import simulate_session
 # at its former weight (15° per node at 60 nodes/s, the ideal cameras sharing nodes).
 IDEAL_CONFIG = {
     "mean_angle.sigma_deg": 15.0,
+    # The paper's R_θ: with the smoothers' default (hip flexion's variance doubled) the fixed-lag
+    # smoother ends 0.16° from the batch on this 3 s ideal session (0.28° against 0.44°, the batch
+    # converged), beyond the 0.1° that test_online_estimate_equals_the_batch_estimate_on_an_ideal_session
+    # asks; with the paper's R_θ they agree.
+    "mean_angle.relative_variances": [1.0, 1.0, 1.0, 10.0, 1.0, 10.0],
     "motion.angular_density": 50.0,
     "motion.translation_density": 2.0,
     "link.rotation_sigma_deg": 0.5,
