@@ -31,6 +31,7 @@ from gaitsam.conventions import N_DOF, ROTATION_INDICES
 from gaitsam.estimators.base import ConfigError, check_positive
 from gaitsam.estimators.ekf_common import N_BIAS, EkfCommonConfig, leg_variances, wrap_angle
 from gaitsam.estimators.ekf_estimator import EkfEstimator
+from gaitsam.estimators.ekf_kernels import series_time_basis_into
 from gaitsam.estimators.ekf_process import ProcessModel
 from gaitsam.estimators.ekf_rows import Rows, RowVariances
 from gaitsam.estimators.ekf_stepping import EkfRun
@@ -98,7 +99,8 @@ class _TimeBasis:
     """:func:`series_time_basis` for one N_H, with its constants computed once.
 
     It runs twice per filter step (prior and posterior ω), so it evaluates the cosines
-    and sines of both orders in one call each.  The arithmetic is that of
+    and sines of both orders in one numpy call each and the rest in one compiled call
+    (:func:`gaitsam.estimators.ekf_kernels.series_time_basis_into`).  The arithmetic is that of
     :func:`gaitsam.series.fourier_basis` (``nʳ cos(nψ + rπ/2)``), element by element,
     so the values are the same to the bit (``tests/test_ekf_fast_paths.py``).
     """
@@ -112,20 +114,8 @@ class _TimeBasis:
 
     def __call__(self, omega: float, tau: float) -> np.ndarray:
         arg = np.multiply.outer(np.array([omega * tau]), self.n) + self.shift  # (2, N_H): orders 0, 1
-        cos, sin = np.cos(arg), np.sin(arg)
-        d = np.empty((4, self.k))
-        d[0, 0], d[1, 0] = 1.0, 0.0
-        d[0, 1::2], d[0, 2::2] = cos[0], sin[0]
-        d[1, 1::2], d[1, 2::2] = self.n * cos[1], self.n * sin[1]
-        d[2:] = self.minus_n2 * d[:2]
-        d[2:, 0] = 0.0
         out = np.empty((6, self.k))
-        out[0] = d[0]
-        out[1] = omega * d[1]
-        out[2] = omega**2 * d[2]
-        out[3] = tau * d[1]
-        out[4] = d[1] + omega * tau * d[2]
-        out[5] = 2.0 * omega * d[2] + omega**2 * tau * d[3]
+        series_time_basis_into(np.cos(arg), np.sin(arg), self.n, self.minus_n2, omega, tau, out)  # compiled
         return out
 
 
@@ -185,18 +175,20 @@ class FourierSeries(ProcessModel):
         B = self._basis(x[self.i_omega], t)
         return B[:orders], B[3 : 3 + orders] @ self.coefficients(x)
 
-    def _times_joint_jacobian_t(self, M: np.ndarray, basis: np.ndarray, d_omega: np.ndarray, bias: bool) -> np.ndarray:
-        """``M J_zᵀ`` for M (r × n), with J_z = ∂(θ, θ̇, θ̈ [, b_a])/∂x of the series.
+    def _jacobian_times(self, M: np.ndarray, basis: np.ndarray, d_omega: np.ndarray, bias: bool) -> np.ndarray:
+        """``J_z M`` for M (n × c, C-ordered), with J_z = ∂(θ, θ̇, θ̈ [, b_a])/∂x of the series.
 
-        J_z is sparse (θ_j depends on joint j's 1 + 2N_H coefficients and on ω), so the
-        product is a contraction over the basis instead of an r×n×n multiplication.
+        J_z is sparse: derivative r of θ_j is Σ_k basis[r, k] x[18k + j] plus its ω term.  M's
+        coefficient rows, read as (1 + 2N_H) × (18·c), make the basis part one matrix product
+        ``basis @ M`` (no copy, no batch of small products); the ω and b_a rows are added.
         """
-        r, o = M.shape[0], basis.shape[0]
-        out = np.empty((r, o * N_DOF + (N_BIAS if bias else 0)))
-        cols = np.matmul(basis, M[:, : self.n_coef].reshape(r, self.k, N_DOF)).reshape(r, o * N_DOF)
-        out[:, : o * N_DOF] = cols + M[:, self.i_omega, None] * d_omega.reshape(1, -1)
+        o, c = basis.shape[0], M.shape[1]
+        out = np.empty((o * N_DOF + (N_BIAS if bias else 0), c))
+        theta = out[: o * N_DOF]
+        np.matmul(basis, M[: self.n_coef].reshape(self.k, N_DOF * c), out=theta.reshape(o, N_DOF * c))
+        theta += d_omega.reshape(-1, 1) * M[self.i_omega]
         if bias:
-            out[:, o * N_DOF :] = M[:, self.i_omega + 1 :]
+            out[o * N_DOF :] = M[self.i_omega + 1 :]
         return out
 
     def state_jacobian(self, rows: Rows, x: np.ndarray, t: float) -> np.ndarray:
@@ -211,13 +203,14 @@ class FourierSeries(ProcessModel):
 
     def innovation_terms(self, P: np.ndarray, rows: Rows, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``P Hᵀ`` and ``H P Hᵀ`` through the joint space: H = H_z J_z, with H_z the rows'
-        Jacobian w.r.t. (θ, θ̇, θ̈, b_a) (m × 63), so P Hᵀ = (P J_zᵀ) H_zᵀ and
-        H P Hᵀ = H_z (J_z P J_zᵀ) H_zᵀ: products with 63 columns instead of 172."""
+        Jacobian w.r.t. (θ, θ̇, θ̈, b_a) (m × 63), so H P = H_z (J_z P) and
+        H P Hᵀ = H_z J_z (P Hᵀ): products through 63 columns instead of 172.  P Hᵀ is taken
+        as (H P)ᵀ: P is symmetric (the update keeps it so to the bit, ``kalman_update``)."""
         basis, d_omega = self._chain(x, t, 3)
-        U = self._times_joint_jacobian_t(P, basis, d_omega, True)  # P J_zᵀ (n × 63)
-        V = self._times_joint_jacobian_t(U.T, basis, d_omega, True)  # J_z P J_zᵀ (63 × 63)
         Hz = rows.joint_jacobian()
-        return U @ Hz.T, Hz @ V @ Hz.T
+        HP = Hz @ self._jacobian_times(P, basis, d_omega, True)  # H P = H_z (J_z P) (m × n)
+        HPHt = Hz @ self._jacobian_times(np.ascontiguousarray(HP.T), basis, d_omega, True)  # H_z J_z (P Hᵀ)
+        return HP.T, HPHt
 
     def theta_jacobian(self, x: np.ndarray, t: float) -> np.ndarray:
         """∂θ/∂x (18×n)."""
@@ -232,8 +225,8 @@ class FourierSeries(ProcessModel):
 
     def q_covariance(self, x: np.ndarray, P: np.ndarray, t: float) -> np.ndarray:
         basis, d_omega = self._chain(x, t, 1)
-        U = self._times_joint_jacobian_t(P, basis, d_omega, False)  # P J_θᵀ
-        return self._times_joint_jacobian_t(U.T, basis, d_omega, False)  # J_θ P J_θᵀ
+        U = np.ascontiguousarray(self._jacobian_times(P, basis, d_omega, False).T)  # P J_θᵀ, P symmetric
+        return self._jacobian_times(U, basis, d_omega, False)  # J_θ P J_θᵀ
 
 
 def stride_pulsation_from_gyros(imu: dict[str, list]) -> float | None:
