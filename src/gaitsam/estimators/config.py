@@ -63,7 +63,7 @@ class BatchConfig:
     max_iterations: int = 30
     lambda_initial: float = 1e-3
     lambda_max: float = 1e6
-    relative_tolerance: float = 3e-3
+    relative_tolerance: float = 1e-3
     window_s: float = 32.0
     window_overlap_s: float = 4.0
     workers: int = 0
