@@ -238,8 +238,9 @@ class Chain:
         self.cli_cpu_s = time.process_time() - cpu
         return {"cpu_s": self.cli_cpu_s}
 
-    def cli_subject(self, procedure: str) -> Path:
-        """``gaitsam calibrate subject`` for one procedure, on landmark files holding its pointings."""
+    def cli_subject(self, procedure: str, *, uncertainty_samples: int | None = None) -> Path:
+        """``gaitsam calibrate subject`` for one procedure, on landmark files holding its pointings
+        (``uncertainty_samples``: the Monte Carlo's, else the command's default)."""
         from gaitsam.cli import main
 
         spec = PROCEDURES[procedure]
@@ -256,6 +257,8 @@ class Chain:
             argv += ["--hip-motion", str(rec.hip["r"]), str(rec.hip["l"])]
         if spec["feet_flat"]:
             argv.append("--feet-flat")
+        if uncertainty_samples is not None:
+            argv += ["--uncertainty-samples", str(uncertainty_samples)]
         path = out / f"subject_{procedure}.toml"
         _cli(main, [*argv, "--out", str(path)])
         return path
@@ -689,11 +692,10 @@ def _mean_groups(covs: list[dict | None]) -> dict | None:
     return {g: float(np.mean([c["groups"][g] for c in covs])) for g in covs[0]["groups"]}
 
 
-def write(path: Path, args, seeds: list[dict], complete: bool) -> None:
-    from gaitsam.io.atomic import atomic_write_text
-
-    doc = {
-        "script": "scripts/bench_calibration.py",
+def header(script: str, args, complete: bool) -> dict:
+    """What every calibration benchmark's JSON starts with: the run, the machine, the code."""
+    return {
+        "script": script,
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "complete": complete,
         "machine": {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": mp.cpu_count()},
@@ -701,6 +703,30 @@ def write(path: Path, args, seeds: list[dict], complete: bool) -> None:
         "preset": PRESET,
         "duration_s": args.duration,
         "seeds": args.seeds,
+    }
+
+
+def run_tasks(tasks: list[dict], workers: int, guarded, on_result) -> list[dict]:
+    """``guarded(task)`` for every task, in ``workers`` spawned processes (or in this one);
+    ``on_result(results so far)`` after each, so that a partial run is written."""
+    results: list[dict] = []
+    if workers <= 1:
+        for t in tasks:
+            results.append(guarded(t))
+            on_result(results)
+        return results
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        for fut in cf.as_completed([pool.submit(guarded, t) for t in tasks]):
+            results.append(fut.result())
+            on_result(results)
+    return results
+
+
+def write(path: Path, args, seeds: list[dict], complete: bool) -> None:
+    from gaitsam.io.atomic import atomic_write_text
+
+    doc = {
+        **header("scripts/bench_calibration.py", args, complete),
         "skip_s": SKIP_S,
         "light": args.light,
         "coverage_only": args.coverage,
@@ -729,17 +755,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     args.light = args.light or args.coverage
     tasks = [{"seed": s, "duration": args.duration, "light": args.light, "coverage": args.coverage} for s in args.seeds]
-    seeds: list[dict] = []
-    if args.workers <= 1:
-        for t in tasks:
-            seeds.append(_guarded(t))
-            write(args.out, args, seeds, complete=False)
-    else:
-        ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx) as pool:
-            for fut in cf.as_completed([pool.submit(_guarded, t) for t in tasks]):
-                seeds.append(fut.result())
-                write(args.out, args, seeds, complete=False)
+    seeds = run_tasks(tasks, args.workers, _guarded, lambda done: write(args.out, args, done, complete=False))
     write(args.out, args, seeds, complete=True)
     print(json.dumps(summarise(seeds).get("targets", {}), indent=1))
     return 0

@@ -8,10 +8,19 @@ from scipy.spatial.transform import Rotation
 
 from gaitsam.calibration import CalibrationError
 from gaitsam.calibration.anatomy import AnatomicalCalibration, foot_flat_residual
-from gaitsam.calibration.chain import apply_calibration, calibrate_unit, static_unit_poses
+from gaitsam.calibration.chain import (
+    PALPATION_BIAS_STD_M,
+    POINTING_STD_M,
+    apply_calibration,
+    calibrate_unit,
+    calibration_uncertainty,
+    flat_foot_angles,
+    static_unit_poses,
+)
 from gaitsam.calibration.functional_hjc import FunctionalHipCentre, fit_sphere
 from gaitsam.calibration.imu_intrinsics import AccelerometerModel, GyroscopeModel, ImuIntrinsics
 from gaitsam.calibration.landmarks import Pointing, WandRows, average_pointings, pointings_from_wand
+from gaitsam.calibration.uncertainty import calibration_parameters, parameter_names
 from gaitsam.calibration.unit_alignment import ImuMarkerAlignment
 from gaitsam.conventions import COORDINATE_INDEX
 from gaitsam.gait.coverage import band_coverage
@@ -205,6 +214,78 @@ def test_feet_that_were_not_flat_are_refused():
         lm[name] = lm[name] + np.array([-0.15, 0.0, 0.0])
     with pytest.raises(CalibrationError, match="the feet were not flat"):
         AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses)
+
+
+# ---------------------------------------------------------------------------- the Monte Carlo's spread
+# The covariance calibrate subject writes is only as good as what its Monte Carlo perturbs: with
+# noise-free landmarks and unit poses, the spread each prior alone gives is known analytically, and
+# the paper's procedure errs by a known amount (the static ankle angles it assumes zero).
+NAMES = parameter_names()
+
+
+@pytest.fixture(scope="module")
+def standing():
+    rec0 = landmark_pinpointing(wand_noise_m=0.0)
+    q = _standing_flat(LowerLimbModel(rec0.subject))
+    rec = landmark_pinpointing(subject=rec0.subject, q_static=q, wand_noise_m=0.0)
+    return rec, q
+
+
+def _monte_carlo(rec, *, feet_flat: bool, samples: int):
+    cal = AnatomicalCalibration(feet_flat=feet_flat).calibrate(rec.landmarks, rec.unit_poses)
+    unc = calibration_uncertainty(
+        cal.subject_,
+        [(rec.landmarks, {}, rec.unit_poses)],
+        None,
+        hjc_method="bell",
+        feet_flat=feet_flat,
+        hip_centres_unit=None,
+        samples=samples,
+        seed=3,
+    )
+    return cal, np.asarray(unc["covariance"]["matrix"]), unc
+
+
+def test_tibia_length_spread_is_the_landmarks_own(standing):
+    """The tibia length is |KJC − AJC|, each centre the midpoint of two landmarks whose errors
+    are the palpation bias and one pointing (independent, per axis): along the tibia the
+    length's error has variance 2 · (σ_b² + σ_p²) / 2 = σ_b² + σ_p², 6.4 mm for 5 and 4 mm."""
+    rec, _ = standing
+    _, C, _ = _monte_carlo(rec, feet_flat=True, samples=160)
+    expected = np.hypot(PALPATION_BIAS_STD_M, POINTING_STD_M)
+    for side in ("r", "l"):
+        sigma = np.sqrt(C[NAMES.index(f"tibia_length_{side}"), NAMES.index(f"tibia_length_{side}")])
+        # 160 samples: the spread is known to 1/sqrt(320) = 6 %.
+        assert sigma == pytest.approx(expected, rel=0.15)
+
+
+def test_the_papers_zero_ankle_assumption_is_in_the_covariance(standing):
+    """Standing flat at a few degrees of dorsiflexion, the paper's procedure (the foot frame
+    the tibia's) errs on each heel unit's rotation by the static ankle angles, and the
+    landmarks' spread does not show it.  The Monte Carlo must: along the actual error's
+    direction its σ is at least that error (the error is a bias it draws as ±a)."""
+    rec, q = standing
+    cal, C, unc = _monte_carlo(rec, feet_flat=False, samples=60)
+    error = calibration_parameters(cal.subject_, rec.subject)
+    a = flat_foot_angles(cal)
+    for side in ("r", "l"):
+        true_angles = q[[COORDINATE_INDEX[f"ankle_angle_{side}"], COORDINATE_INDEX[f"subtalar_angle_{side}"]]]
+        # The assumption's error is known from the calibration itself, within the landmarks' effect.
+        assert np.rad2deg(a[side]) == pytest.approx(np.rad2deg(true_angles), abs=0.5)
+        assert np.rad2deg(np.linalg.norm(true_angles)) > 3.0
+        idx = [NAMES.index(f"heel_{side}.rotation_{ax}") for ax in "xyz"]
+        e = error[idx]
+        u = e / np.linalg.norm(e)
+        sigma_along = np.sqrt(u @ C[np.ix_(idx, idx)] @ u)
+        assert np.linalg.norm(e) > np.deg2rad(3.0)
+        assert 0.8 * np.linalg.norm(e) < sigma_along < 2.0 * np.linalg.norm(e)
+        assert unc["assumed_zero_ankle_angles_error_deg"][side] == pytest.approx(np.rad2deg(a[side]).tolist())
+    # With the feet declared flat there is no such assumption: the heel rotation's σ is the
+    # static pose's and the landmarks' only, well below the static ankle angles.
+    _, C_flat, unc_flat = _monte_carlo(rec, feet_flat=True, samples=60)
+    assert "assumed_zero_ankle_angles_error_deg" not in unc_flat
+    i = NAMES.index("heel_r.rotation_z")
+    assert np.sqrt(C_flat[i, i]) < 0.3 * np.sqrt(C[i, i])
 
 
 # ---------------------------------------------------------------------------- applying to a trial

@@ -283,6 +283,39 @@ STATIC_POSE_STD = (np.deg2rad(0.3), 0.001)
 """Rotation (rad) and position (m) of a unit's mean static pose: the soft tissue's state when standing."""
 
 
+def flat_foot_angles(cal: AnatomicalCalibration) -> dict[str, np.ndarray]:
+    """Per side, the (ankle, subtalar) angles (rad) that would put the foot flat on the floor in
+    ``cal``'s static posture: how far the paper's assumption (static ankle angles zero, the foot
+    frame the tibia's) is from a foot standing flat.  NaN where no flat foot is within reach."""
+    from gaitsam.conventions import COORDINATE_INDEX
+    from gaitsam.model import LowerLimbModel
+
+    try:
+        q_flat = AnatomicalCalibration._feet_flat(LowerLimbModel(cal.subject_), cal.q_static_)
+    except CalibrationError:
+        return {s: np.full(2, np.nan) for s in ("r", "l")}
+    return {
+        s: (q_flat - cal.q_static_)[[COORDINATE_INDEX[f"ankle_angle_{s}"], COORDINATE_INDEX[f"subtalar_angle_{s}"]]]
+        for s in ("r", "l")
+    }
+
+
+def _assume_ankle_angles(cal: AnatomicalCalibration, unit_poses: dict, angles: dict[str, np.ndarray]) -> None:
+    """``cal``'s heel units placed on feet whose static (ankle, subtalar) angles were ``angles``
+    instead of the zero the paper's procedure assumes (in place)."""
+    from gaitsam.conventions import COORDINATE_INDEX
+    from gaitsam.model import LowerLimbModel
+
+    model = LowerLimbModel(cal.subject_)
+    for side, a in angles.items():
+        q = np.array(cal.q_static_, dtype=float)
+        q[[COORDINATE_INDEX[f"ankle_angle_{side}"], COORDINATE_INDEX[f"subtalar_angle_{side}"]]] += a
+        placement = cal.subject_.units[f"heel_{side}"]
+        placement.segment_T_unit = np.linalg.inv(model.segment_pose(q, placement.segment)) @ np.asarray(
+            unit_poses[f"heel_{side}"], dtype=float
+        )
+
+
 def calibration_uncertainty(
     subject: Subject,
     inputs: list[tuple[dict, dict, dict]],
@@ -300,8 +333,12 @@ def calibration_uncertainty(
     every landmark by the palpation prior (:data:`PALPATION_BIAS_STD_M`, the same in every
     posture) and by its pointings' standard error (from their spread when pointed more than
     once, else :data:`POINTING_STD_M`), the hip centres by :data:`HJC_STD_M`, the units' static
-    poses by :data:`STATIC_POSE_STD`.  The spread of the results about ``subject`` is the
-    calibration's uncertainty: what the priors of calibration variables in an estimator need.
+    poses by :data:`STATIC_POSE_STD`.  Without ``feet_flat`` (the paper's foot frame, the tibia's)
+    each sample also places the heel units on feet at ``±a`` static (ankle, subtalar) angles, ``a``
+    those of a foot standing flat (:func:`flat_foot_angles`): the paper assumes them zero, a bias
+    no perturbation of the landmarks shows (``scripts/bench_calibration_consistency.py``: the
+    heel rotations' errors were 4-11 σ without it).  The spread of the results about ``subject``
+    is the calibration's uncertainty: what the priors of calibration variables in an estimator need.
 
     Returns per unit ``rotation_std_deg`` (about the segment's axes) and ``position_std_mm``,
     per side ``femur_length_std_mm``, ``tibia_length_std_mm`` and ``hip_centre_std_mm`` (in the
@@ -316,8 +353,22 @@ def calibration_uncertainty(
     rng = np.random.default_rng([seed, 16])
     names = list(inputs[0][0])
     method = "functional" if hip_centres_unit is not None else hjc_method
+    assumption = None
+    if not feet_flat:
+        # The paper's foot frame is the tibia's: the standing ankle angles are taken as zero.  A
+        # subject standing on the floor has the feet flat, at the angles flat_foot_angles finds;
+        # the assumption errs by those (a bias the spread of the landmarks does not show), drawn
+        # as ±a per side so that its second moment about the estimate is a aᵀ.
+        nominal = [
+            AnatomicalCalibration(hjc_method=hjc_method, template=template).calibrate(
+                lm, poses, hip_centres_unit=hip_centres_unit
+            )
+            for lm, _, poses in inputs
+        ]
+        assumption = [flat_foot_angles(c) for c in nominal]
     results = []
     for _ in range(samples):
+        sign = {s: rng.normal() for s in ("r", "l")}
         bias = {n: rng.normal(0.0, PALPATION_BIAS_STD_M, 3) for n in names}
         hjc = None
         if hip_centres_unit is not None:
@@ -337,7 +388,11 @@ def calibration_uncertainty(
                     d[:3, 3] = rng.normal(0.0, STATIC_POSE_STD[1], 3)
                     poses[u] = T @ d
                 cal = AnatomicalCalibration(hjc_method=hjc_method, template=template, feet_flat=feet_flat)
-                cals.append(cal.calibrate(lm, poses, hip_centres_unit=hjc))
+                cal.calibrate(lm, poses, hip_centres_unit=hjc)
+                if assumption is not None:
+                    a = assumption[len(cals)]
+                    _assume_ankle_angles(cal, poses, {s: sign[s] * np.nan_to_num(a[s]) for s in a})
+                cals.append(cal)
             sample, _ = combine_postures(cals)
         except CalibrationError:
             continue  # a perturbation the calibration refuses (a foot beyond 25°) is not a sample
@@ -354,6 +409,10 @@ def calibration_uncertainty(
         "samples": len(results),
         "method": "Monte Carlo through the calibration (priors in gaitsam.calibration.chain)",
     }
+    if assumption is not None:
+        out["assumed_zero_ankle_angles_error_deg"] = {
+            s: np.rad2deg(np.mean([a[s] for a in assumption], axis=0)).tolist() for s in ("r", "l")
+        }
     for unit, ref in subject.units.items():
         R_seg = ref.segment_T_unit[:3, :3]
         rot = [
