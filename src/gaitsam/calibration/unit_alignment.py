@@ -31,6 +31,11 @@ from gaitsam.calibration import CalibrationError
 
 MAX_RELATIVE_RESIDUAL = 0.25
 """Refuse when the RMS angular-velocity residual exceeds this fraction of the RMS motion."""
+MAX_OUTLIER_FRACTION = 0.2
+"""Refuse when more than this share of the rate pairs are outliers.  A marker pose left flipped
+spoils both pairs it ends (as their first and as their last frame): 10 % of flipped frames make
+20 % of outlier pairs.  At 10 % the simulated waves of half the seeds of ``paper2021`` were refused
+(10-11 % of outlier pairs, residual 11-14 % of the motion, well inside MAX_RELATIVE_RESIDUAL)."""
 
 
 @dataclass
@@ -135,7 +140,7 @@ class ImuMarkerAlignment:
             "pairs": int(res.shape[0]),
             "outlier_pairs": int((~inliers).sum()),
         }
-        if self.residual_rms_ > MAX_RELATIVE_RESIDUAL * rms or (~inliers).mean() > 0.1:
+        if self.residual_rms_ > MAX_RELATIVE_RESIDUAL * rms or (~inliers).mean() > MAX_OUTLIER_FRACTION:
             raise CalibrationError(
                 f"the IMU's and the marker's angular velocities disagree (residual {self.residual_rms_:.2f} rad/s "
                 f"for {rms:.2f} rad/s of motion, {100 * (~inliers).mean():.0f} % outliers): the IMU is not the one "
