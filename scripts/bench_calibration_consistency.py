@@ -8,9 +8,9 @@ truth) divided by the predicted ``σ = √C_ii`` must have unit spread, and the 
 ``eᵀ C⁻¹ e`` of the 28-vector must average 28.
 
 For each seed of ``paper2021`` the simulator writes the calibration recordings
-(:mod:`gaitsam.sim.calibration_chain`, as ``scripts/bench_calibration.py`` does; a 10 s trial
-by default, whose truth only sets the standing posture's mean and the soft tissue's instants, so
-the subjects differ from that benchmark's 60 s ones unless ``--duration 60``), and the real ``gaitsam calibrate`` commands run on them for the ``paper``
+(:mod:`gaitsam.sim.calibration_chain`, the same subjects and recordings as
+``scripts/bench_calibration.py``'s for the same seed and trial duration; with a 10 s trial the
+recorder fails on seed 1, NaN marker poses), and the real ``gaitsam calibrate`` commands run on them for the ``paper``
 and ``best`` procedures.  No trial is estimated.  Per procedure and seed:
 
 - **parameters**: ``e``, ``σ`` and ``z = e / σ`` per quantity, the NEES (over the directions
@@ -51,8 +51,8 @@ from bench_calibration import SKIP_S, Chain, _jsonable_report, header, run_tasks
 RESULTS = Path(__file__).resolve().parent / "results"
 PRESET = "paper2021"
 PROCEDURES = ("paper", "best")
-FRAME_STEP_S = 0.1
-"""The coordinates are compared every this (the error is constant, the posture samples the gait cycle: 90 frames of a 10 s trial)."""
+FRAME_STEP_S = 0.5
+"""The coordinates are compared every this (the error is constant, the posture samples the gait cycle: 118 frames of a 60 s trial)."""
 
 
 def kind_of(name: str) -> str:
@@ -291,8 +291,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--duration",
         type=float,
-        default=10.0,
-        help="trial duration (s): the recordings reuse its truth (mean posture, cameras); 60 for bench_calibration's subjects",
+        default=60.0,
+        help="trial duration (s): the recordings reuse its truth (mean posture, cameras), as bench_calibration's",
     )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument(
