@@ -70,6 +70,28 @@ def test_alignment_sees_through_a_gyroscope_bias_and_degree_noise():
     np.testing.assert_allclose(al.gyro_bias_, bias, atol=0.01)
 
 
+def _flipped(w_R_v: np.ndarray, fraction: float, seed: int) -> np.ndarray:
+    """Marker orientations with ``fraction`` of the frames left flipped (turned 40° about a
+    horizontal axis, as the other IPPE solution is)."""
+    rng = np.random.default_rng(seed)
+    out = np.array(w_R_v)
+    frames = rng.choice(len(out), round(fraction * len(out)), replace=False)
+    out[frames] = out[frames] @ Rotation.from_euler("x", 40, degrees=True).as_matrix()
+    return out
+
+
+def test_a_wave_with_a_few_flipped_marker_poses_is_accepted_and_many_are_refused():
+    """Each flipped frame spoils the two 0.25 s rate pairs it ends: 7 % of flipped frames make
+    about 14 % of outlier pairs, which the robust fit sees through (refused at 10 % before);
+    15 % of them (30 % of the pairs) are refused."""
+    rec = unit_dynamic_recording(seed=5, marker_rotation_noise_deg=1.0, duration_s=12.0)
+    few = ImuMarkerAlignment().estimate(rec.t_imu, rec.gyro, rec.t_camera, _flipped(rec.w_R_v, 0.07, 1))
+    assert 0.10 < few.report_["outlier_pairs"] / few.report_["pairs"] < 0.2
+    assert rotation_error_deg(few.v_R_imu_, rec.v_R_imu) < 0.5
+    with pytest.raises(CalibrationError, match="outliers"):
+        ImuMarkerAlignment().estimate(rec.t_imu, rec.gyro, rec.t_camera, _flipped(rec.w_R_v, 0.15, 1))
+
+
 # ---------------------------------------------------------------------------- functional hip centre
 def _cap(rng, centre, radius, half_angle_deg, n=600, noise=0.0):
     a = np.deg2rad(rng.uniform(-half_angle_deg, half_angle_deg, (n, 2)))

@@ -115,20 +115,31 @@ class ImuMarkerAlignment:
         # Soft-L1 at 0.3 rad/s: a marker pose left flipped makes one outlier rate.
         # A few dozen evaluations converge on a good recording; a wrong one need not converge
         # to be refused.
-        sol = least_squares(
-            residual,
-            x0,
-            x_scale=np.array([0.01, 0.01, 0.01, 0.001, 0.01, 0.01, 0.01]),
-            loss="soft_l1",
-            f_scale=0.3,
-            max_nfev=60,
-        )
+        def fit(fun, x):
+            return least_squares(
+                fun,
+                x,
+                x_scale=np.array([0.01, 0.01, 0.01, 0.001, 0.01, 0.01, 0.01]),
+                loss="soft_l1",
+                f_scale=0.3,
+                max_nfev=60,
+            )
+
+        def outliers(x):
+            norms = np.linalg.norm(residual(x).reshape(-1, 3), axis=1)
+            return norms, norms < max(5.0 * np.median(norms), 0.05)
+
+        sol = fit(residual, x0)
+        norms, inliers = outliers(sol.x)
+        if not inliers.all():
+            # Soft-L1 still lets a flipped pose (a 40° jump) pull: 7 % of flipped frames moved the
+            # rotation by 1°.  Fit again on the inlier pairs alone.
+            keep = inliers[:, None]
+            sol = fit(lambda x: (residual(x).reshape(-1, 3) * keep).ravel(), sol.x)
+            norms, inliers = outliers(sol.x)
         self.v_R_imu_ = Rotation.from_rotvec(sol.x[:3]).as_matrix().T
         self.time_offset_ = float(sol.x[3])
         self.gyro_bias_ = sol.x[4:7].copy()
-        res = residual(sol.x).reshape(-1, 3)
-        norms = np.linalg.norm(res, axis=1)
-        inliers = norms < max(5.0 * np.median(norms), 0.05)
         self.residual_rms_ = float(np.sqrt(np.mean(norms[inliers] ** 2)))
         self.report_ = {
             "time_offset_s": self.time_offset_,
@@ -137,7 +148,7 @@ class ImuMarkerAlignment:
             "angular_velocity_rms_rad_s": rms,
             "gyro_bias_rad_s": self.gyro_bias_.tolist(),
             "interval_s": self.interval_s,
-            "pairs": int(res.shape[0]),
+            "pairs": int(norms.size),
             "outlier_pairs": int((~inliers).sum()),
         }
         if self.residual_rms_ > MAX_RELATIVE_RESIDUAL * rms or (~inliers).mean() > MAX_OUTLIER_FRACTION:
