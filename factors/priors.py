@@ -36,10 +36,14 @@ from gaitsam.conventions import (
 )
 
 from . import keys
-from .adapter import Bundle, Residual
+from .adapter import Bundle, Residual, ResidualBatch, jacobian_factor
 from .family import Family
 
 KNEE_INDICES = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"]])
+
+
+SMOOTHER_C1_RELATIVE_VARIANCES = C1_RELATIVE_VARIANCES * np.array([2.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+"""The smoothers' c1 variances per leg joint: the paper's R_θ, hip flexion doubled (:class:`MeanAngleConfig`)."""
 
 
 # ============================================================================ configs
@@ -57,12 +61,22 @@ class MeanAngleConfig:
         per capture on seeds 11–18: 10.6°, 15° and 20° gave 3.09°, 3.10° and 3.26°
         mean RMSD (worst seed 4.12°, 5.03°, 5.29°); on 11–13 alone 8° and 30° gave
         2.84° and 2.96° against 2.74° for 10.6°.
+        ``relative_variances`` is the paper's R_θ (:data:`C1_RELATIVE_VARIANCES`, which
+        the EKFs keep) with the hip-flexion variance doubled (σ 15° instead of 10.6°).
+        Near knee extension the units' poses hardly separate hip flexion from knee and
+        ankle flexion, and the pull of a subject's hip flexion towards θ_M's 13° biases
+        all three in stance (``scripts/bench_real_motion_ablation.py``: on a real trial
+        with a 28° mean hip flexion, hip −8 to −11°, knee 10–16° too extended).  Doubled
+        (``scripts/bench_real_motion_sweep.py``): simulated paper2021 60 s, seeds 1–5,
+        2.916° → 2.506° (×4: 2.463°); real-motion trials with calibration errors, seeds
+        1–3, 3.94° → 3.79° (×4: 3.86°, the CGM trial 0.58° worse, 0.24° at ×2); held
+        out, simulated 60 s, seeds 21–25: 2.740° → 2.243°, every seed better.
     """
 
     enabled: bool = True
     sigma_deg: float = 10.6
     rate_hz: float = 60.0
-    relative_variances: list = field(default_factory=lambda: list(C1_RELATIVE_VARIANCES))
+    relative_variances: list = field(default_factory=lambda: list(SMOOTHER_C1_RELATIVE_VARIANCES))
 
     def __post_init__(self) -> None:
         check_bool("mean_angle.enabled", self.enabled)
@@ -249,6 +263,50 @@ class KneeLimitResidual(Residual):
     def evaluate(self, values, jacobians=False):
         e, H = knee_limit_error(values.atVector(self.keys[0]), self.limit, jacobians)
         return e, None if H is None else [H]
+
+    @classmethod
+    def batch(cls, residuals):
+        return KneeLimitBatch(residuals)
+
+
+class KneeLimitBatch(ResidualBatch):
+    """Every knee hinge of a window at once: one gather of the knees, the hinge vectorised.
+
+    An inactive hinge (both knees flexed) has a zero error and a zero Jacobian: its
+    linearisation adds nothing to the normal equations, so no factor is built for it
+    (most nodes of a gait trial; one Python factor less per node and iteration).
+    Every residual of a batch has the same isotropic noise (the family's).
+    """
+
+    def __init__(self, residuals) -> None:
+        super().__init__(residuals)
+        self._keys = np.array([r.keys[0] for r in self.residuals], dtype=np.int64)
+        self._limit = np.array([r.limit for r in self.residuals])
+        self._inv_sigma = np.array([1.0 / r.noise.sigmas()[0] for r in self.residuals])
+
+    def _over(self, values: gtsam.Values) -> np.ndarray:
+        """``q_knee − limit`` (n, 2)."""
+        knees = np.array([values.atVector(int(key))[KNEE_INDICES] for key in self._keys]).reshape(-1, 2)
+        return knees - self._limit[:, None]
+
+    def error(self, values: gtsam.Values) -> float:
+        if not self.residuals:
+            return 0.0
+        e = np.maximum(self._over(values), 0.0) * self._inv_sigma[:, None]
+        return 0.5 * float(np.sum(e**2))
+
+    def jacobian_factors(self, values: gtsam.Values) -> list[list[gtsam.JacobianFactor]]:
+        out: list[list[gtsam.JacobianFactor]] = [[] for _ in self.residuals]
+        if not self.residuals:
+            return out
+        over = self._over(values)
+        active = over > 0
+        for i in np.flatnonzero(active.any(axis=1)):
+            w = self._inv_sigma[i]
+            H = np.zeros((2, N_DOF))
+            H[np.arange(2), KNEE_INDICES] = w * active[i]
+            out[i] = [jacobian_factor([int(self._keys[i])], [H], -w * np.where(active[i], over[i], 0.0))]
+        return out
 
 
 # ============================================================================ families
