@@ -16,7 +16,7 @@ from gaitsam.conventions import LEG_INDICES, N_DOF, ROTATION_INDICES, THETA_M
 from gaitsam.estimators.ekf_ca import V_NAMES, EkfCaConfig
 from gaitsam.estimators.ekf_kinematics import KinematicPredictor
 from gaitsam.model import LowerLimbModel
-from gaitsam.session import Session
+from gaitsam.session import Session, SessionInput
 
 
 def reference_start(
@@ -108,7 +108,7 @@ def _reference_at(ref: CubicSpline, t: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return ref(t), ref(t, 1), ref(t, 2)
 
 
-def truth_free(trials: list) -> list[tuple[Session, np.ndarray, np.ndarray]]:
+def truth_free(trials: list) -> list[tuple[SessionInput, np.ndarray, np.ndarray]]:
     """The training trials with sessions rebuilt from their measurements only (no truth reaches a filter)."""
     if not trials:
         raise ValueError("tune() needs at least one (session, t_ref, q_ref) trial")
@@ -117,13 +117,5 @@ def truth_free(trials: list) -> list[tuple[Session, np.ndarray, np.ndarray]]:
         t, q = np.asarray(t, dtype=float), np.asarray(q, dtype=float)
         if q.shape != (t.size, N_DOF):
             raise ValueError(f"trial {i}: q_ref must be (len(t_ref), 18), got {q.shape}")
-        session = Session(
-            imu=s.imu,
-            markers=s.markers,
-            subject=s.subject,
-            metadata=s.metadata,
-            cameras=s.cameras,
-            imu_to_camera_offset=s.imu_to_camera_offset,
-        )
-        out.append((session, t, q))
+        out.append((s.input(), t, q))
     return out
