@@ -103,6 +103,10 @@ METHODS = {
     "fixed-lag": ("fixed-lag", None, {}),
     "fg-fs-online": ("fixed-lag", "fg-fs", {}),
     "batch+stance": ("batch", None, STANCE_ON),
+    # Where Levenberg–Marquardt starts ([batch] start): a forward filter's trajectory.
+    "batch-start-ekf-ca": ("batch", None, {"batch.start": "ekf-ca"}),
+    "batch-start-ekf-fs": ("batch", None, {"batch.start": "ekf-fs"}),
+    "batch-start-inverse-geometry": ("batch", None, {"batch.start": "inverse-geometry"}),
     "fixed-lag+stance": ("fixed-lag", None, STANCE_ON),
     "fixed-lag+all": ("fixed-lag", None, ALL_FAMILIES),
     "isam2+all": ("isam2", None, ALL_FAMILIES),

@@ -33,6 +33,8 @@ from gaitsam.factors.marker import MarkerConfig
 from gaitsam.factors.priors import KneeLimitConfig, MeanAngleConfig, MotionConfig
 from gaitsam.factors.stance import StanceConfig
 
+BATCH_STARTS = ("inverse-geometry", "ekf-ca", "ekf-fs")
+
 
 @dataclass
 class BatchConfig:
@@ -58,6 +60,16 @@ class BatchConfig:
         answer on every machine (:mod:`gaitsam.estimators.windows`).
     compute_covariance
         Marginal covariance of q per node (``Trajectory.q_cov``).
+    start
+        Where Levenberg–Marquardt starts (:mod:`gaitsam.estimators.initial`):
+        ``"inverse-geometry"``, each node's observed unit poses solved for q and
+        smoothed; or a forward pass of a filter over the trial, ``"ekf-ca"`` (EKF-CA
+        with the project's tuned noise, ``configs/ekf-ca-tuned.toml``) or ``"ekf-fs"``
+        (the paper's EKF-FS), with inverse geometry for any window the filter does not
+        cover plausibly.  Per-node inverse geometry cannot tell a flexed knee from
+        one held near extension by a calibration error, and holds an occluded leg at
+        θ_M; a filter carries the motion through both, and the optimum it leads to is
+        closer to the truth.
     """
 
     max_iterations: int = 30
@@ -69,9 +81,12 @@ class BatchConfig:
     workers: int = 0
     min_parallel_window_s: float = 20.0
     compute_covariance: bool = True
+    start: str = "inverse-geometry"
 
     def __post_init__(self) -> None:
         check_count("batch.max_iterations", self.max_iterations)
+        if self.start not in BATCH_STARTS:
+            raise ConfigError(f"batch.start must be one of {', '.join(BATCH_STARTS)}, got {self.start!r}")
         check_positive_fields(
             self, ("lambda_initial", "lambda_max", "relative_tolerance", "window_s", "min_parallel_window_s"), "batch."
         )

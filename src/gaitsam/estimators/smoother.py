@@ -33,7 +33,7 @@ import numpy as np
 from gaitsam.conventions import N_DOF
 from gaitsam.estimators.base import Estimator
 from gaitsam.estimators.config import SmootherConfig
-from gaitsam.estimators.initial import imu_consistent_velocities
+from gaitsam.estimators.initial import filter_start, imu_consistent_velocities
 from gaitsam.estimators.lm import levenberg_marquardt
 from gaitsam.estimators.marginals import q_marginal_covariances
 from gaitsam.estimators.problem import Problem, offline_problem
@@ -238,6 +238,10 @@ def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> 
     }
     if covariance_note is not None:
         diagnostics["covariance_note"] = covariance_note
+    # The window started from inverse geometry although a filter start was asked for (FilterStart).
+    for f0, f1, why in getattr(problem.initial, "fallback_windows", []):
+        if (f0, f1) == (k0, k1):
+            diagnostics["start_fallback"] = f"nodes [{k0}, {k1}): {why}; started from inverse geometry"
     return WindowSolution(
         keep0=keep0,
         keep1=keep1,
@@ -296,6 +300,9 @@ class BatchSmoother(Estimator):
         cfg = self.config
         t_start, c_start = time.perf_counter(), time.process_time()
         problem, data = offline_problem(session, cfg)
+        start_info: dict = {"start": cfg.batch.start}
+        if cfg.batch.start != "inverse-geometry":
+            problem.initial, start_info = filter_start(session, cfg.batch.start, problem.initial)
         self.problem_, self.nodes_ = problem, data.nodes
         nodes = data.nodes
         n = len(nodes)
@@ -342,5 +349,9 @@ class BatchSmoother(Estimator):
             "final_error": float(sum(w["final_error"] for w in self.windows_)),
             "flips_resolved": int(flips),
             "nodes": n,
+            **start_info,
         }
+        fallback = [sol.diagnostics["start_fallback"] for sol in solutions if "start_fallback" in sol.diagnostics]
+        if fallback:
+            diagnostics["start_fallback"] = fallback
         return Trajectory(t=nodes.t.copy(), q=q, v=v, q_cov=q_cov, method=self.name or "batch", diagnostics=diagnostics)

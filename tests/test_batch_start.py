@@ -1,0 +1,80 @@
+"""Where the batch smoother starts (``[batch] start``): inverse geometry or a filter's trajectory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gaitsam.estimators.base import ConfigError, load_config
+from gaitsam.estimators.config import SmootherConfig
+from gaitsam.estimators.initial import FilterStart
+from gaitsam.estimators.problem import offline_problem
+from gaitsam.estimators.smoother import BatchSmoother
+
+sim = pytest.importorskip("gaitsam.sim.simulate", reason="the simulator is needed for behavioural tests")
+
+
+@pytest.fixture(scope="module")
+def ideal_session():
+    return sim.simulate_session("ideal", duration=3.0, seed=4)
+
+
+def _rmsd_deg(traj, session) -> float:
+    from gaitsam.gait.metrics import joint_errors
+
+    offset = session.imu_to_camera_offset or 0.0
+    return joint_errors(traj.t - offset, traj.q, session.truth.t, session.truth.q, skip_s=0.5)["mean_angle_rmsd_deg"]
+
+
+def test_config_refuses_an_unknown_start():
+    with pytest.raises(ConfigError, match=r"batch\.start.*inverse-geometry"):
+        load_config(SmootherConfig, None, {"batch.start": "kalman"})
+
+
+@pytest.fixture(scope="module")
+def both_starts(ideal_session):
+    data = ideal_session.input()
+    out = {}
+    for start in ("inverse-geometry", "ekf-ca"):
+        cfg = load_config(SmootherConfig, None, {"batch.start": start, "batch.workers": 1})
+        out[start] = BatchSmoother(cfg).estimate(data)
+    return out
+
+
+def test_a_filter_start_converges_as_well_as_inverse_geometry_on_noiseless_data(ideal_session, both_starts):
+    """Noise-free data: both starts end near the truth, at nearly the same cost.
+
+    Not at the same optimum: near knee extension the problem has more than one, and on
+    this session the EKF-CA start settles one swing (1.0–1.2 s) in another, 11° of knee
+    away, at a cost 0.2 % higher (0.71° against 0.62°).
+    """
+    ig, ekf = both_starts["inverse-geometry"], both_starts["ekf-ca"]
+    assert ekf.diagnostics["start"] == "ekf-ca" and ekf.diagnostics["start_cpu_s"] > 0
+    assert ig.diagnostics["start"] == "inverse-geometry" and "start_cpu_s" not in ig.diagnostics
+    assert "start_fallback" not in ekf.diagnostics
+    np.testing.assert_array_equal(ig.t, ekf.t)
+    assert abs(ekf.diagnostics["final_error"] / ig.diagnostics["final_error"] - 1.0) < 0.005
+    assert _rmsd_deg(ig, ideal_session) < 0.8 and _rmsd_deg(ekf, ideal_session) < 0.8
+
+
+def test_a_filter_that_lost_track_hands_its_window_to_inverse_geometry(ideal_session):
+    data = ideal_session.input()
+    problem, od = offline_problem(data, load_config(SmootherConfig, None, {}))
+    t = od.nodes.t
+    q_ig, v_ig = problem.initial.trajectory(t, 0, len(t))
+    lost = q_ig.copy()
+    lost[:, 3] += 1.0  # the pelvis a metre forward of where the cameras see it
+    start = FilterStart(t, lost, v_ig, problem.initial)
+    q, v = start.trajectory(t, 0, len(t))
+    np.testing.assert_allclose(q, q_ig)
+    ((k0, k1, why),) = start.fallback_windows
+    assert (k0, k1) == (0, len(t)) and "from the observed ones" in why
+    # A trajectory that ends before the window does not start it either.
+    short = FilterStart(t[: len(t) // 3], q_ig[: len(t) // 3], v_ig[: len(t) // 3], problem.initial)
+    short.trajectory(t, 0, len(t))
+    assert "does not cover" in short.fallback_windows[0][2]
+    # A plausible one is used as it is.
+    good = FilterStart(t, q_ig + 0.01, v_ig, problem.initial)
+    q, _ = good.trajectory(t, 0, len(t))
+    np.testing.assert_allclose(q, q_ig + 0.01)
+    assert not good.fallback_windows
