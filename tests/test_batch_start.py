@@ -67,6 +67,7 @@ def test_a_filter_that_lost_track_hands_its_window_to_inverse_geometry(ideal_ses
     start = FilterStart(t, lost, v_ig, problem.initial)
     q, v = start.trajectory(t, 0, len(t))
     np.testing.assert_allclose(q, q_ig)
+    np.testing.assert_allclose(v, v_ig)
     ((k0, k1, why),) = start.fallback_windows
     assert (k0, k1) == (0, len(t)) and "from the observed ones" in why
     # A trajectory that ends before the window does not start it either.
