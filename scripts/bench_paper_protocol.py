@@ -11,9 +11,15 @@ is: :func:`gaitsam.study.protocol.truth_times_on_camera_clock`):
   seeds; |ΔGDI| = |method − truth| of the per-subject means;
 - heel strikes: median |error| of the right heel strikes against the simulator's own
   (``truth.sensors["right_heel_strikes"]``), and against the same detector on the truth;
-- CPU and wall time of each estimate (``time.process_time``), and the machine's load.
+- CPU and wall time of each estimate (``time.process_time`` plus the forked workers': :func:`cpu_seconds`),
+  and the machine's load.
 
-Writes ``scripts/results/bench_paper_protocol.json`` (partial after every seed).
+By default seed ``k`` walks a distinct Fukuchi 2018 subject (``--subjects distinct``:
+:data:`gaitsam.study.protocol.DISTINCT_SUBJECT_MOTIONS`), so that the leave-one-subject-out
+basis has the between-subject variance the paper's had; ``--subjects preset`` walks the
+preset's one motion for every seed (the old, degenerate protocol).
+
+Writes ``scripts/results/bench_paper_protocol_distinct.json`` (partial after every seed).
 
 Usage::
 
@@ -26,7 +32,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pickle
 import platform
+import resource
 import time
 from pathlib import Path
 
@@ -53,6 +61,13 @@ PAPER = {
 """Mallat et al. 2021, Tables I–II (10 subjects, real data against stereophotogrammetry)."""
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process and of its reaped children: the batch smoother solves its
+    windows in forked workers, whose time ``time.process_time`` alone does not see."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
 def heel_strike_errors_ms(detected: np.ndarray, reference: np.ndarray) -> dict:
     e = np.array(
         [
@@ -65,16 +80,24 @@ def heel_strike_errors_ms(detected: np.ndarray, reference: np.ndarray) -> dict:
             "median_abs_ms": float(1000 * np.median(np.abs(e))) if e.size else None}  # fmt: skip
 
 
-def run_seed(sim_config, seed: int, duration: float, variants: dict) -> tuple[dict, P.SubjectGait]:
+def run_seed(sim_config, seed: int, duration: float, variants: dict, distinct: bool) -> tuple[dict, P.SubjectGait]:
+    subject = None
+    if distinct:
+        subject, _ = P.distinct_subject_of_seed(seed)
+        sim_config = P.distinct_subject_config(sim_config, seed)
     session = simulate_session(sim_config, duration=duration, seed=seed)
+    if subject is not None:
+        # Seeds that share a motion are one subject in the leave-one-subject-out folds.
+        session.metadata["participant"] = subject
     t_truth = P.truth_times_on_camera_clock(session)
-    out: dict = {"seed": seed, "duration_s": duration, "methods": {}}
+    out: dict = {"seed": seed, "subject": P.subject_of(session), "motion": session.metadata["motion_source"]}
+    out.update({"duration_s": duration, "methods": {}})
     trajectories = {}
     for label, (method, config) in variants.items():
         est = make_estimator(method, config=config)
-        wall, cpu = time.perf_counter(), time.process_time()
+        wall, cpu = time.perf_counter(), cpu_seconds()
         traj = est.estimate(session)
-        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        wall, cpu = time.perf_counter() - wall, cpu_seconds() - cpu
         trajectories[label] = Trajectory(t=traj.t, q=traj.q, method=method)
         err = joint_errors(traj.t, traj.q, t_truth, session.truth.q, skip_s=1.0)
         out["methods"][label] = {
@@ -112,15 +135,41 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--methods", nargs="+", default=["ekf-ca", "ekf-ca-tuned", "ekf-fs", "batch"])
-    ap.add_argument("--out", type=Path, default=RESULTS / "bench_paper_protocol.json")
+    ap.add_argument(
+        "--subjects",
+        choices=["distinct", "preset"],
+        default="distinct",
+        help="distinct: seed k walks distinct Fukuchi subject (k-1) mod 6 (gaitsam.study.protocol."
+        "DISTINCT_SUBJECT_MOTIONS); preset: every seed walks the preset's one motion",
+    )
+    ap.add_argument("--out", type=Path, default=RESULTS / "bench_paper_protocol_distinct.json")
+    ap.add_argument("--gaits", type=Path, help="pickle the gait analyses here (to re-summarise with --from-gaits)")
+    ap.add_argument("--from-gaits", type=Path, help="skip the estimates: re-summarise --out from a --gaits pickle")
     args = ap.parse_args()
     variants = {m: (m, None) for m in args.methods if m != "ekf-ca-tuned"}
     if "ekf-ca-tuned" in args.methods and TUNED.is_file():
         variants["ekf-ca-tuned"] = ("ekf-ca", TUNED)
+    if args.from_gaits:
+        with open(args.from_gaits, "rb") as f:
+            doc, gaits, labels = pickle.load(f)
+    else:
+        doc, gaits = estimate_all(args, variants)
+        labels = list(variants)
+        if args.gaits:
+            with open(args.gaits, "wb") as f:
+                pickle.dump((doc, gaits, labels), f)
+    summarise(doc, gaits, labels)
+    atomic_write_text(args.out, json.dumps(doc, indent=1, default=float) + "\n")
+    print(json.dumps(doc["summary"], indent=1, default=float))
+
+
+def estimate_all(args, variants: dict) -> tuple[dict, list[P.SubjectGait]]:
+    """Every method on every seed; the document is written (partial) after every seed."""
     sim_config = load_sim_config(args.preset)
     doc = {
         "what": "Mallat et al. 2021's protocol on simulated sessions (joint RMSD, Table II strides, LOSO GDI, heel strikes)",
         "preset": args.preset,
+        "subjects": args.subjects,
         "seeds": args.seeds,
         "duration_s": args.duration,
         "provenance": provenance(args.preset),
@@ -129,15 +178,20 @@ def main() -> None:
         "trials": [],
     }
     gaits = []
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for seed in args.seeds:
-        trial, gait = run_seed(sim_config, seed, args.duration, variants)
+        trial, gait = run_seed(sim_config, seed, args.duration, variants, args.subjects == "distinct")
         doc["trials"].append(trial)
         gaits.append(gait)
         doc["load_average"] = os.getloadavg()
         doc["total_wall_seconds"] = time.perf_counter() - start
+        doc["total_cpu_seconds"] = time.process_time() - cpu_start
         atomic_write_text(args.out, json.dumps(doc, indent=1, default=float) + "\n")
-    labels = list(variants)
+    return doc, gaits
+
+
+def summarise(doc: dict, gaits: list[P.SubjectGait], labels: list[str]) -> None:
+    """Per-method summary over subjects (Table I–II figures, LOSO and shipped-basis GDI) into ``doc``."""
     loso = P.leave_one_subject_out_gdi(gaits, labels)
     ref = loso.subject_means(P.REFERENCE)
     summary = {}
@@ -180,10 +234,6 @@ def main() -> None:
     summary["reference_gdi_mean"] = float(np.mean(loso.strides(P.REFERENCE)))
     summary["gdi_basis"] = loso.basis
     doc["summary"] = summary
-    doc["total_wall_seconds"] = time.perf_counter() - start
-    doc["load_average"] = os.getloadavg()
-    atomic_write_text(args.out, json.dumps(doc, indent=1, default=float) + "\n")
-    print(json.dumps(summary, indent=1, default=float))
 
 
 if __name__ == "__main__":

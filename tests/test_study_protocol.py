@@ -60,7 +60,11 @@ def test_leave_one_subject_out_gdi_of_the_reference_and_of_methods(controls):
         for s in subjects
     ]
     gdi = leave_one_subject_out_gdi(sessions, ["same", "knee+10"])
-    assert "leave one subject out" in gdi.basis and not gdi.notes
+    assert "leave one subject out" in gdi.basis
+    assert gdi.notes == [
+        "GDI bases: 41 other subject(s), 82 reference strides each (the paper: 9 subjects, about 260 strides)"
+    ]
+    assert gdi.folds[subjects[0]]["n_subjects"] == 41 and gdi.folds[subjects[0]]["n_strides"] == 82
     strides = [k for s in subjects for k in controls[s]]
     expected = loso_reference(strides, [k.session for k in strides])
     np.testing.assert_allclose(gdi.strides(REFERENCE), expected, atol=1e-9)
@@ -77,7 +81,8 @@ def test_one_subject_falls_back_on_the_shipped_basis_and_says_so(controls):
     one = [SubjectGait(s, s, _analysis(controls[s]), None, {"m": _analysis(controls[s])})]
     gdi = leave_one_subject_out_gdi(one, ["m"])
     assert gdi.basis == "the shipped basis of healthy controls"
-    assert "no leave-one-subject-out basis" in gdi.notes[0]
+    assert "fewer than the 4 a leave-one-subject-out basis needs" in gdi.notes[0]
+    assert gdi.folds[s]["n_subjects"] is None and gdi.folds[s]["n_strides"] == 84
     np.testing.assert_allclose(gdi.strides("m"), gdi.strides(REFERENCE))
 
 

@@ -14,6 +14,14 @@
   With fewer than two subjects (or too few strides in the others) the shipped basis of
   healthy controls is used instead, and the table says so.
 
+- **Distinct simulated subjects**: a simulated sweep whose seeds all walk the preset's one
+  source motion has almost no between-subject variance, so a basis from "the other subjects"
+  is far narrower than the paper's and every GDI collapses.  :func:`distinct_subject_config`
+  drives each seed with a different real subject's treadmill motion
+  (:data:`DISTINCT_SUBJECT_MOTIONS`, Fukuchi et al. 2018, CC BY 4.0), and
+  :func:`distinct_subject_of_seed` names that subject, so that seeds sharing a motion are one
+  subject in the leave-one-subject-out folds.
+
 The reference is the session's truth (simulated sessions), put on the camera clock as
 the estimates are (:func:`truth_times_on_camera_clock`); the gait chain is
 :func:`gaitsam.gait.analysis.analyse_coordinates` for the reference and every method
@@ -22,8 +30,8 @@ alike, so the events, strides and stride kinematics are found the same way for a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, Final
 
 import numpy as np
 
@@ -34,6 +42,31 @@ from gaitsam.gait.raw_markers import raw_marker_gait
 
 RAW = "raw markers"
 REFERENCE = "reference"
+
+DISTINCT_SUBJECT_MOTIONS: Final = (
+    ("WBDS01", "fukuchi_treadmill/WBDS01walkT05ang.txt"),
+    ("WBDS05", "fukuchi_treadmill/WBDS05walkT05ang.txt"),
+    ("WBDS20", "fukuchi_treadmill/WBDS20walkT05ang.txt"),
+    ("WBDS28", "fukuchi_treadmill/WBDS28walkT04ang.txt"),
+    ("WBDS12", "fukuchi_treadmill/WBDS12walkT03ang.txt"),
+    ("WBDS03", "fukuchi_treadmill/WBDS03walkT02ang.txt"),
+)
+"""(subject, cycle table) of the six distinct Fukuchi 2018 treadmill subjects shipped in
+``data/motion``, nearest to comfortable speed first (T05 = 100 %, T04 = 85 %, T03 = 70 %,
+T02 = 55 % of the subject's comfortable overground speed): seed ``k`` walks entry
+``(k - 1) mod 6``, so seeds 1–5 are five distinct subjects."""
+
+
+def distinct_subject_of_seed(seed: int) -> tuple[str, str]:
+    """(subject, motion file) that drives simulated seed ``seed`` (:data:`DISTINCT_SUBJECT_MOTIONS`)."""
+    return DISTINCT_SUBJECT_MOTIONS[(int(seed) - 1) % len(DISTINCT_SUBJECT_MOTIONS)]
+
+
+def distinct_subject_config(sim_config: Any, seed: int) -> Any:
+    """``sim_config`` (a :class:`gaitsam.sim.config.SimConfig`) with its motion source replaced by
+    seed ``seed``'s distinct subject; every other setting (sensors, noise, stride time) is kept."""
+    _, motion = distinct_subject_of_seed(seed)
+    return replace(sim_config, motion=replace(sim_config.motion, source=motion))
 
 
 @dataclass
@@ -132,47 +165,116 @@ def per_subject_stride_errors(sessions: list[SubjectGait], label: str) -> dict[s
     return out
 
 
+MIN_LOSO_OTHER_SUBJECTS: Final = 3
+"""Fewest *other* subjects a leave-one-subject-out basis is built from; below it the shipped
+basis of healthy controls scores the strides (and the table says so).  Two subjects' strides
+span a line of subject means, so the held-out subject's distance is measured along
+directions the controls barely vary in."""
+PAPER_LOSO_OTHER_SUBJECTS: Final = 9
+"""The paper's fold (10 subjects, about 260 strides of 9 others).  Below it the protocol still
+runs but warns: on the shipped real controls (``scripts/bench_loso_basis_size.py``) a held-out
+healthy subject scores 100 ± 11 against 9 others, as the controls do by construction
+(± 10), but 105 ± 18 against 4 others: the GDI of one held-out subject is then a coarse
+number, and a method's difference to the reference is scaled by the basis's own ln-distance
+spread (``ln_distance_sd`` in :attr:`LosoGdi.folds`)."""
+
+
 @dataclass
 class LosoGdi:
-    """GDI of every stride, per (label, subject); ``basis`` says which basis scored them."""
+    """GDI of every stride, per (label, subject); ``basis`` says which basis scored them.
+
+    Attributes
+    ----------
+    scores : label → subject → (n,) GDI of each stride
+    basis : str
+        Which basis scored them (for the table's note).
+    notes : list of str
+        Fallbacks and warnings, for the table's notes.
+    sides : label → subject → (n,) ``"r"`` / ``"l"`` of each stride of ``scores``
+    folds : subject → what the basis that scored the subject rests on: ``n_subjects``,
+        ``n_strides``, ``variance_explained``, ``ln_distance_sd`` and ``source``
+    bases : subject → the :class:`~gaitsam.gait.gdi.GdiBasis` itself (feature diagnostics)
+    """
 
     scores: dict[str, dict[str, np.ndarray]]
     basis: str
     notes: list[str]
+    sides: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    folds: dict[str, dict[str, Any]] = field(default_factory=dict)
+    bases: dict[str, GdiBasis] = field(default_factory=dict, repr=False)
 
-    def subject_means(self, label: str) -> dict[str, float]:
-        return {s: float(np.mean(v)) for s, v in self.scores.get(label, {}).items() if v.size}
+    def subject_means(self, label: str, side: str | None = None) -> dict[str, float]:
+        """subject → mean GDI of ``label``'s strides (of one side when ``side`` is ``"r"``/``"l"``)."""
+        out = {}
+        for subj, v in self.scores.get(label, {}).items():
+            if side is not None:
+                v = v[self.sides[label][subj] == side]
+            if v.size:
+                out[subj] = float(np.mean(v))
+        return out
 
     def strides(self, label: str) -> np.ndarray:
         values = list(self.scores.get(label, {}).values())
         return np.concatenate(values) if values else np.zeros(0)
 
 
+def _span(values: list[int]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo}" if lo == hi else f"{lo}–{hi}"
+
+
+def _fold(basis: GdiBasis, n_subjects: int | None) -> dict[str, Any]:
+    return {
+        "n_subjects": n_subjects,
+        "n_strides": basis.n_controls,
+        "variance_explained": basis.variance_explained,
+        "ln_distance_sd": basis.ln_distance_sd,
+        "source": basis.source,
+    }
+
+
 def leave_one_subject_out_gdi(sessions: list[SubjectGait], labels: list[str]) -> LosoGdi:
     """Each subject's strides (reference and every method) scored against the reference
-    strides of the other subjects (the paper's protocol)."""
+    strides of the other subjects (the paper's protocol).
+
+    With fewer than :data:`MIN_LOSO_OTHER_SUBJECTS` other subjects the shipped basis of
+    healthy controls is used; with fewer than :data:`PAPER_LOSO_OTHER_SUBJECTS` a note
+    warns that the basis is narrower than the paper's.  Either way the notes say how many
+    subjects and strides each basis rests on.
+    """
     subjects = list(dict.fromkeys(s.subject for s in sessions))
     reference = {subj: [k for s in sessions if s.subject == subj for k in s.reference.kinematics] for subj in subjects}
     notes: list[str] = []
     scores: dict[str, dict[str, np.ndarray]] = {lab: {} for lab in [REFERENCE, *labels]}
+    sides: dict[str, dict[str, np.ndarray]] = {lab: {} for lab in scores}
+    folds: dict[str, dict[str, Any]] = {}
+    bases: dict[str, GdiBasis] = {}
     fallback: GdiBasis | None = None
-    if len(subjects) < 2:
+    if len(subjects) - 1 < MIN_LOSO_OTHER_SUBJECTS:
         notes.append(
-            f"GDI: {len(subjects)} subject(s), so no leave-one-subject-out basis: strides are scored against the "
-            "shipped basis of healthy controls"
+            f"GDI: {len(subjects)} subject(s), fewer than the {MIN_LOSO_OTHER_SUBJECTS + 1} a leave-one-subject-out "
+            "basis needs: strides are scored against the shipped basis of healthy controls"
         )
         fallback = GdiBasis.load()
     n_fallback = 0
     for subj in subjects:
-        basis = fallback
+        basis, n_basis_subjects = fallback, None
         if basis is None:
             others = [k for other in subjects if other != subj for k in reference[other]]
+            n_basis_subjects = sum(1 for other in subjects if other != subj and reference[other])
             try:
+                if n_basis_subjects < MIN_LOSO_OTHER_SUBJECTS:
+                    raise GdiError(
+                        f"only {n_basis_subjects} other subject(s) have reference strides "
+                        f"(at least {MIN_LOSO_OTHER_SUBJECTS} needed)"
+                    )
                 basis = build_gdi_basis(others, source=f"reference strides of the subjects other than {subj}")
             except (GdiError, ValueError) as e:
                 notes.append(f"GDI of {subj}: {e}; scored against the shipped basis instead")
-                basis = GdiBasis.load()
+                basis, n_basis_subjects = GdiBasis.load(), None
                 n_fallback += 1
+        folds[subj] = _fold(basis, n_basis_subjects)
+        bases[subj] = basis
         mine = [s for s in sessions if s.subject == subj]
         groups = {REFERENCE: [k for s in mine for k in s.reference.kinematics]}
         for lab in labels:
@@ -180,10 +282,25 @@ def leave_one_subject_out_gdi(sessions: list[SubjectGait], labels: list[str]) ->
         for lab, strides in groups.items():
             if strides:
                 scores[lab][subj] = np.asarray(basis.score(strides), dtype=float)
+                sides[lab][subj] = np.array([k.side for k in strides])
+    loso = [f for f in folds.values() if f["n_subjects"] is not None]
     if fallback is not None or n_fallback == len(subjects):
         name = "the shipped basis of healthy controls"
     elif n_fallback:
         name = f"leave one subject out (the shipped basis for {n_fallback} of {len(subjects)} subjects, see below)"
     else:
         name = "leave one subject out (a basis from the reference strides of the other subjects)"
-    return LosoGdi(scores, name, notes)
+    if loso:
+        n_subj = [f["n_subjects"] for f in loso]
+        n_str = [f["n_strides"] for f in loso]
+        notes.append(
+            f"GDI bases: {_span(n_subj)} other subject(s), {_span(n_str)} reference strides each "
+            "(the paper: 9 subjects, about 260 strides)"
+        )
+        if min(n_subj) < PAPER_LOSO_OTHER_SUBJECTS:
+            notes.append(
+                f"GDI caution: a basis from fewer than {PAPER_LOSO_OTHER_SUBJECTS} other subjects is narrower than the "
+                "paper's: a held-out healthy subject's GDI is then a coarse number (100 ± 18 rather than ± 10 on real "
+                "controls with 4 others), and differences to the reference scale with the basis's ln-distance SD"
+            )
+    return LosoGdi(scores, name, notes, sides, folds, bases)
