@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaitsam.gait.analysis import GaitAnalysis
+from gaitsam.gait.analysis import GaitAnalysis, analyse_coordinates
 from gaitsam.gait.gdi import leave_one_subject_out_gdi as loso_reference
 from gaitsam.gait.statistics import paired_comparison
 from gaitsam.gait.stride_table import StrideKinematics, read_stride_table
@@ -23,6 +23,8 @@ from gaitsam.study.protocol import (
     RAW,
     REFERENCE,
     SubjectGait,
+    distinct_subject_config,
+    distinct_subject_of_seed,
     leave_one_subject_out_gdi,
     per_subject_stride_errors,
 )
@@ -69,6 +71,8 @@ def test_leave_one_subject_out_gdi_of_the_reference_and_of_methods(controls):
     expected = loso_reference(strides, [k.session for k in strides])
     np.testing.assert_allclose(gdi.strides(REFERENCE), expected, atol=1e-9)
     np.testing.assert_allclose(gdi.strides("same"), expected, atol=1e-9)
+    # Held out of 41 distinct healthy controls, a healthy control scores as the controls do: 100 ± 10.
+    assert abs(expected.mean() - 100.0) < 1.0 and 9.0 < expected.std() < 12.0
     offset = gdi.subject_means("knee+10")
     ref = gdi.subject_means(REFERENCE)
     drop = np.array([ref[s] - offset[s] for s in subjects])
@@ -118,3 +122,58 @@ def test_p_values_and_stars_follow_the_sample_size(n, shown, star):
     cell = _p_cell(comp, n)
     assert (cell != "—") is shown
     assert cell.endswith("*") is star
+
+
+def test_distinct_subjects_one_per_seed_and_only_the_motion_changes():
+    from gaitsam.sim.config import load_preset
+    from gaitsam.sim.motion import find_motion_file
+
+    subjects = [distinct_subject_of_seed(k)[0] for k in range(1, 6)]
+    assert len(set(subjects)) == 5
+    assert distinct_subject_of_seed(7) == distinct_subject_of_seed(1)  # seeds sharing a motion: one subject
+    base = load_preset("paper2021")
+    config = distinct_subject_config(base, 2)
+    assert config.motion.source == distinct_subject_of_seed(2)[1] != base.motion.source
+    assert find_motion_file(config.motion.source).is_file()
+    assert replace(config, motion=base.motion) == base
+
+
+@pytest.fixture(scope="module")
+def distinct_truths() -> list[SubjectGait]:
+    """20 s of the true treadmill walking of five distinct Fukuchi subjects (no sensors)."""
+    from gaitsam.model import LowerLimbModel
+    from gaitsam.sim.motion import TreadmillGait, VariabilityConfig, load_template
+    from gaitsam.sim.simulate import place_on_treadmill
+
+    model = LowerLimbModel()
+    out = []
+    for k in range(1, 6):
+        subject, motion = distinct_subject_of_seed(k)
+        setup = place_on_treadmill(load_template(motion), model)
+        gait = TreadmillGait(
+            setup.template, VariabilityConfig(), np.random.default_rng(k), pelvis_height=setup.pelvis_height
+        )
+        t = np.arange(0.0, 20.0, 0.01)
+        truth = analyse_coordinates(t, gait.evaluate(t)[0], model=model, belt_speed=setup.belt_speed, session=subject)
+        knee = [replace(s, variables={**s.variables, "knee_flexion": s.variables["knee_flexion"] + 5.0}) for s in truth.kinematics]  # fmt: skip
+        methods = {"same": truth, "knee+5": replace(truth, kinematics=knee)}
+        out.append(SubjectGait(f"seed{k}", subject, truth, None, methods))
+    return out
+
+
+def test_loso_gdi_of_distinct_subjects(distinct_truths):
+    gdi = leave_one_subject_out_gdi(distinct_truths, ["same", "knee+5"])
+    strides = [k for s in distinct_truths for k in s.reference.kinematics]
+    n = {s.subject: len(s.reference.kinematics) for s in distinct_truths}
+    # Each subject against a basis of the four others' strides, as gait.gdi computes it independently.
+    expected = loso_reference(strides, [k.session for k in strides])  # the stride's session is its subject here
+    np.testing.assert_allclose(gdi.strides(REFERENCE), expected, atol=1e-9)
+    for s in distinct_truths:
+        fold = gdi.folds[s.subject]
+        assert fold["n_subjects"] == 4 and fold["n_strides"] == len(strides) - n[s.subject]
+    # A method whose strides are the reference's: ΔGDI = 0 for every subject and side.
+    for side in ("r", "l", None):
+        assert gdi.subject_means("same", side) == gdi.subject_means(REFERENCE, side)
+    assert set(gdi.subject_means("knee+5")) == set(n) and gdi.subject_means("knee+5") != gdi.subject_means(REFERENCE)
+    assert any(note.startswith("GDI caution: a basis from fewer than 9") for note in gdi.notes)
+    assert "GDI bases: 4 other subject(s)" in gdi.notes[0]

@@ -169,12 +169,13 @@ MIN_LOSO_OTHER_SUBJECTS: Final = 3
 """Fewest *other* subjects a leave-one-subject-out basis is built from; below it the shipped
 basis of healthy controls scores the strides (and the table says so).  Two subjects' strides
 span a line of subject means, so the held-out subject's distance is measured along
-directions the controls barely vary in."""
+directions the controls barely vary in: on the shipped real controls a held-out healthy
+subject scores 118 ± 46 against 2 others, 105 ± 21 against 3 (``scripts/bench_loso_basis_size.py``)."""
 PAPER_LOSO_OTHER_SUBJECTS: Final = 9
 """The paper's fold (10 subjects, about 260 strides of 9 others).  Below it the protocol still
 runs but warns: on the shipped real controls (``scripts/bench_loso_basis_size.py``) a held-out
-healthy subject scores 100 ± 11 against 9 others, as the controls do by construction
-(± 10), but 105 ± 18 against 4 others: the GDI of one held-out subject is then a coarse
+healthy subject scores 101 ± 12 against 9 others, near the controls' own 100 ± 10 (by
+construction), but 103 ± 17 against 4 others: the GDI of one held-out subject is then a coarse
 number, and a method's difference to the reference is scaled by the basis's own ln-distance
 spread (``ln_distance_sd`` in :attr:`LosoGdi.folds`)."""
 
@@ -300,7 +301,8 @@ def leave_one_subject_out_gdi(sessions: list[SubjectGait], labels: list[str]) ->
         if min(n_subj) < PAPER_LOSO_OTHER_SUBJECTS:
             notes.append(
                 f"GDI caution: a basis from fewer than {PAPER_LOSO_OTHER_SUBJECTS} other subjects is narrower than the "
-                "paper's: a held-out healthy subject's GDI is then a coarse number (100 ± 18 rather than ± 10 on real "
-                "controls with 4 others), and differences to the reference scale with the basis's ln-distance SD"
+                "paper's: a held-out healthy subject's GDI is then a coarse number (on real healthy controls 103 ± 17 "
+                "against 4 others, 101 ± 12 against 9, 100 ± 10 by construction), and a method's difference to the "
+                "reference scales as 10 / (the basis's ln-distance SD) per unit of ln distance"
             )
     return LosoGdi(scores, name, notes, sides, folds, bases)
