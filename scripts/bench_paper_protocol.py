@@ -42,8 +42,10 @@ import numpy as np
 
 from bench_common import load_sim_config, provenance
 from gaitsam.estimators.registry import make_estimator
-from gaitsam.gait.gdi import GdiBasis
+from gaitsam.gait.gdi import GdiBasis, gait_matrix
 from gaitsam.gait.metrics import joint_errors
+from gaitsam.gait.normalise import GDI_POINTS
+from gaitsam.gait.variables import GAIT_VARIABLES
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session
 from gaitsam.study import protocol as P
@@ -217,9 +219,8 @@ def summarise(doc: dict, gaits: list[P.SubjectGait], labels: list[str]) -> None:
         hs = [x for x in hs if x is not None]
         s["heel_strike_median_abs_ms_vs_simulator"] = float(np.median(hs)) if hs else None
         summary[label] = s
-    # The simulated subjects share one source motion (Fukuchi WBDS01): a basis from their truths
-    # is far narrower than the paper's 9 real subjects, so the shipped basis of 42 real
-    # controls is scored too.
+    # Beside the leave-one-subject-out basis (a few simulated subjects, narrower than the
+    # paper's 9 real ones), the shipped basis of 42 real controls scores the same strides.
     shipped = GdiBasis.load()
     ref_shipped = {g.subject: float(np.mean(shipped.score(g.reference.kinematics))) for g in gaits}
     for label in labels:
@@ -233,7 +234,58 @@ def summarise(doc: dict, gaits: list[P.SubjectGait], labels: list[str]) -> None:
     summary["reference_gdi_mean_shipped_basis"] = float(np.mean(list(ref_shipped.values())))
     summary["reference_gdi_mean"] = float(np.mean(loso.strides(P.REFERENCE)))
     summary["gdi_basis"] = loso.basis
+    summary["gdi_notes"] = loso.notes
+    summary["gdi_folds"] = loso.folds
+    summary["gdi_per_subject"] = {lab: gdi_per_subject(loso, gaits, lab) for lab in labels}
     doc["summary"] = summary
+
+
+def gdi_per_subject(loso: P.LosoGdi, gaits: list[P.SubjectGait], label: str) -> dict:
+    """Per subject and side: the method's and the reference's mean GDI (leave one subject out),
+    and where the difference comes from.
+
+    - ``variable_rms_deg``: RMS over the cycle of (method − reference) mean gait vector, per GDI variable;
+    - ``features``: each gait feature's share of the change of ``d²`` (the squared distance of the
+      mean stride's feature coefficients to the controls' mean), largest first (top 4).
+    """
+    out: dict = {}
+    for subject, basis in loso.bases.items():
+        mine = [g for g in gaits if g.subject == subject]
+        entry: dict = {}
+        for side in ("r", "l"):
+            ref = [k for g in mine for k in g.reference.kinematics if k.side == side]
+            est = [k for g in mine if label in g.methods for k in g.methods[label].kinematics if k.side == side]
+            if not ref or not est:
+                continue
+            g_ref, g_est = gait_matrix(ref).mean(axis=0), gait_matrix(est).mean(axis=0)
+            c_ref = basis.features @ g_ref - basis.control_mean
+            c_est = basis.features @ g_est - basis.control_mean
+            change = c_est**2 - c_ref**2
+            order = np.argsort(-np.abs(change))[:4]
+            total = float(np.sum(np.abs(change))) or 1.0
+            diff = (g_est - g_ref).reshape(len(GAIT_VARIABLES), GDI_POINTS)
+            gdi_ref = float(np.mean(basis.score(ref)))
+            gdi_est = float(np.mean(basis.score(est)))
+            entry[side] = {
+                "n_strides": len(est),
+                "n_reference_strides": len(ref),
+                "gdi": gdi_est,
+                "gdi_reference": gdi_ref,
+                "delta_gdi": gdi_est - gdi_ref,
+                "variable_rms_deg": {
+                    v: float(np.sqrt(np.mean(d**2))) for v, d in zip(GAIT_VARIABLES, diff, strict=True)
+                },
+                "features": [
+                    {
+                        "feature": int(j) + 1,
+                        "share_of_change": float(abs(change[j]) / total),
+                        "d2_change": float(change[j]),
+                    }
+                    for j in order
+                ],
+            }
+        out[subject] = entry
+    return out
 
 
 if __name__ == "__main__":

@@ -110,3 +110,24 @@ def test_compare_killed_with_sigkill_resumes_without_losing_or_repeating_a_pair(
         # Each pair completed exactly once; a pair cut by the kill shows one extra "start".
         assert events.count("done") == 1, (pair.key, events)
         assert events[-1] == "done"
+
+
+def test_distinct_subjects_sweep_walks_one_real_subject_per_seed(tmp_path):
+    from gaitsam.session import Session
+    from gaitsam.study import StudyError
+    from gaitsam.study.protocol import distinct_subject_of_seed, subject_of
+    from gaitsam.study.runner import simulate_sweep_session
+
+    path = tmp_path / "distinct.toml"
+    path.write_text(SWEEP.replace("duration = 3.0", "duration = 1.0\ndistinct_subjects = true"), encoding="utf-8")
+    sweep = load_study(path).sweep
+    names = [name for *_, name in sweep.session_names()]
+    assert names == [f"paper2021_{distinct_subject_of_seed(s)[0]}_s{s}" for s in (11, 12)]
+    _, subject, seed, name = sweep.session_names()[1]
+    folder = simulate_sweep_session(sweep, "paper2021", subject, seed, str(tmp_path / name))
+    session = Session.load(folder)
+    expected, motion = distinct_subject_of_seed(12)
+    assert subject_of(session) == expected and session.metadata["motion_source"].endswith(motion.split("/")[-1])
+    path.write_text(SWEEP.replace("duration = 3.0", 'distinct_subjects = "yes"'), encoding="utf-8")
+    with pytest.raises(StudyError, match="distinct_subjects = 'yes': give true or false"):
+        load_study(path)

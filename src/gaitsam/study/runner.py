@@ -128,8 +128,16 @@ def simulate_sweep_session(sweep: SweepSpec, preset: str, subject: str | MotionT
         from gaitsam.subject import Subject
 
         kwargs["subject"] = Subject.load(subject)
-    session = sim.simulate_session(preset, **kwargs)
+    config: Any = preset
+    if sweep.distinct_subjects:
+        from gaitsam.study.protocol import distinct_subject_config, distinct_subject_of_seed
+
+        config = distinct_subject_config(sim.load_preset(preset), seed)
+    session = sim.simulate_session(config, **kwargs)
     session.metadata["name"] = path.name
+    if sweep.distinct_subjects:
+        # Seeds that walk the same real subject are one subject of the protocol.
+        session.metadata["participant"] = distinct_subject_of_seed(seed)[0]
     session.save(path)
     return folder
 

@@ -18,6 +18,9 @@ A study file::
     motions = ["trials/walk01.c3d", { markers = "trials/walk02.trc", static = "trials/static02.trc" }]
                                      # optional: real marker trials drive the units instead of the
                                      # model (gaitsam.sim.from_markers); each lasts its trial's length
+    distinct_subjects = true         # optional: seed k walks distinct real subject (k - 1) mod 6
+                                     # (gaitsam.study.protocol.DISTINCT_SUBJECT_MOTIONS), so the
+                                     # leave-one-subject-out GDI has subjects that differ
 
     [[methods]]
     name = "ekf-ca"                  # estimator registry name
@@ -85,6 +88,7 @@ class SweepSpec:
     subjects: tuple[str, ...] = ("default",)
     duration: float = 10.0
     motions: tuple[MotionTrial, ...] = ()
+    distinct_subjects: bool = False
 
     def session_names(self) -> list[tuple[str, str | MotionTrial, int, str]]:
         """(preset, subject or motion, seed, session name) of every simulated session, in sweep order."""
@@ -96,6 +100,10 @@ class SweepSpec:
             for subject in () if self.motions else self.subjects:
                 for seed in self.seeds:
                     subject_tag = "" if subject == "default" else f"_{safe_name(Path(subject).stem)}"
+                    if self.distinct_subjects:
+                        from gaitsam.study.protocol import distinct_subject_of_seed
+
+                        subject_tag += f"_{distinct_subject_of_seed(seed)[0]}"
                     out.append((preset, subject, seed, safe_name(f"{preset}{subject_tag}_s{seed}")))
         return out
 
@@ -256,12 +264,15 @@ def load_study(path: str | Path, *, output: str | Path | None = None) -> StudySp
     )
 
 
+_SWEEP_KEYS = ("presets", "seeds", "subjects", "duration", "motions", "distinct_subjects")
+
+
 def _parse_sweep(path: Path, base: Path, sweep: Any) -> SweepSpec:
     if not isinstance(sweep, dict):
         raise _fail(path, "[sweep] must be a table")
     for key in sweep:
-        if key not in ("presets", "seeds", "subjects", "duration", "motions"):
-            raise _fail(path, f"[sweep] {key}: unknown field; known: presets, seeds, subjects, duration, motions")
+        if key not in _SWEEP_KEYS:
+            raise _fail(path, f"[sweep] {key}: unknown field; known: {', '.join(_SWEEP_KEYS)}")
     presets = sweep.get("presets")
     if not isinstance(presets, list) or not presets or any(not isinstance(p, str) for p in presets):
         raise _fail(path, "[sweep] presets must be a non-empty list of simulator preset names")
@@ -297,7 +308,12 @@ def _parse_sweep(path: Path, base: Path, sweep: Any) -> SweepSpec:
     motions = _parse_motions(path, base, sweep.get("motions", []))
     if motions and any(s != "default" for s in resolved):
         raise _fail(path, "[sweep] motions: a marker trial gives its own subject; use subjects = ['default']")
-    return SweepSpec(tuple(presets), tuple(seeds), tuple(resolved), float(duration), motions)
+    distinct = sweep.get("distinct_subjects", False)
+    if not isinstance(distinct, bool):
+        raise _fail(path, f"[sweep] distinct_subjects = {distinct!r}: give true or false")
+    if distinct and motions:
+        raise _fail(path, "[sweep] distinct_subjects: marker trials give their own motion; drop one of the two")
+    return SweepSpec(tuple(presets), tuple(seeds), tuple(resolved), float(duration), motions, distinct)
 
 
 def _parse_motions(path: Path, base: Path, motions: Any) -> tuple[MotionTrial, ...]:
