@@ -269,3 +269,29 @@ def test_a_capture_keeps_the_models_markers_in_frame_order_and_the_cache_answers
         assert [MARKER_ROLES[r] for r in ms.role] == ["left", "central", "central"]
         np.testing.assert_array_equal(ms.position[:, 0], shift + np.array([0.0, 6.0, 3.0]))
     assert len(run._index_cache) == 1
+
+
+def test_online_filters_load_every_kernel_at_construction(monkeypatch):
+    """The online filter warms the kernels at construction, for exactly the argument types the
+    filters call them with: a run adds no other compiled signature."""
+    from gaitsam.estimators import ekf_estimator, ekf_kernels
+    from gaitsam.estimators.ekf_ca import EkfCa
+    from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig
+    from test_ekf_filters import make_session
+
+    calls = []
+    monkeypatch.setattr(ekf_estimator, "warm_kernels", lambda: calls.append(ekf_kernels.warm_kernels()))
+    declared = {
+        name: [tuple(ekf_kernels._ARG_TYPES[a] for a in sig.split())]
+        for name, sig in ekf_kernels._CALL_SIGNATURES.items()
+    }
+    session = make_session(1.5)
+    for k, est in enumerate((EkfCa(), EkfFs(EkfFsConfig(omega_window_s=1.0)))):
+        online = est.online(session)
+        assert len(calls) == k + 1
+        warmed = {n: list(getattr(ekf_kernels, n).signatures) for n in declared}
+        assert all(set(declared[n]) <= set(warmed[n]) for n in declared)
+        assert sum(online.push(m) is not None for m in session.measurement_stream()) > 0
+        online.finish()
+        # (Other tests may have compiled other types in this process; the filter adds none.)
+        assert {n: list(getattr(ekf_kernels, n).signatures) for n in declared} == warmed

@@ -18,6 +18,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from gaitsam.estimators.base import Estimate, Estimator, OnlineEstimator
+from gaitsam.estimators.ekf_kernels import warm_kernels
 from gaitsam.estimators.ekf_process import ProcessModel
 from gaitsam.estimators.ekf_rows import (
     RowVariances,
@@ -113,9 +114,12 @@ class OnlineEkf(OnlineEstimator):
     the estimator's warm-up (EKF-FS looks at the first seconds of the heel gyroscopes
     for ω_0, as offline), after which the held measurements are filtered at once.
     A diverged filter stops (``run.stopped``) and takes no further step.
+    The compiled kernels are loaded at construction
+    (:func:`gaitsam.estimators.ekf_kernels.warm_kernels`), so the first push does not pay it.
     """
 
     def __init__(self, estimator: EkfEstimator, session) -> None:
+        warm_kernels()
         self.est = estimator
         self.subject = session.subject
         self.name = estimator.name or type(estimator).__name__.lower()

@@ -437,3 +437,41 @@ def series_time_basis_into(cos, sin, n, minus_n2, omega, tau, out):  # pragma: n
         out[3, c] = tau * d[1, c]
         out[4, c] = d[1, c] + omega_tau * d[2, c]
         out[5, c] = two_omega * d[2, c] + omega2_tau * d[3, c]
+
+
+# ============================================================================ warm-up
+_ARG_TYPES = {
+    "f": numba.types.float64,
+    "i": numba.types.int64,
+    "b": numba.types.boolean,
+    **{f"F{n}": numba.types.Array(numba.types.float64, n, "C") for n in (1, 2, 3)},
+    "I1": numba.types.Array(numba.types.int64, 1, "C"),
+    "I1r": numba.types.Array(numba.types.int64, 1, "C", readonly=True),
+    "B1": numba.types.Array(numba.types.boolean, 1, "C"),
+}
+_CALL_SIGNATURES = {
+    "unit_kinematics": "F3 F3 I1 F2 F3",
+    "imu_kinematics": "F3 F2 F2 F2 F4 F1 I1 F2 F3",
+    "compressed_marker_rows": "I1r I1r F2 F2 B1 F2 F2 F3 F2 F2 F3 F3 f f f f b F2 F1 I1 F1",
+    "assemble_step_rows": (
+        "F2 F1 I1 I1 F2 F2 F2 F2 F3 F1 f f F1 b I1 F1 F1 b I1 f f b I1 F2 F1 F1 I1 I1 F1 F1"
+    ),
+    "constant_acceleration_covariance": "F2 f F1 i",
+    "mirror_upper_triangle": "F2",
+    "series_time_basis_into": "F2 F2 F1 F1 f f F2",
+}
+"""The argument types the filters call each kernel with (``F2``: C-contiguous float64 matrix,
+``I1r``: read-only int64 vector, ``f``/``i``/``b``: float64/int64/bool scalars);
+``tests/test_ekf_fast_paths.py`` checks that a filter run adds no other."""
+_ARG_TYPES["F4"] = numba.types.Array(numba.types.float64, 4, "C")
+
+
+def warm_kernels() -> None:
+    """Load (or compile) every kernel for the filters' argument types now, not on the first step.
+
+    Numba compiles, or loads from its disk cache, on a kernel's first call: about 0.3 s in a
+    process, which an online filter would otherwise pay on its first measurement.
+    """
+    for name, signature in _CALL_SIGNATURES.items():
+        kernel = globals()[name]
+        kernel.compile(tuple(_ARG_TYPES[a] for a in signature.split()))
