@@ -15,12 +15,12 @@ from gaitsam.estimators.base import ConfigError, load_config
 from gaitsam.estimators.ekf_ca import EkfCa, EkfCaConfig
 from gaitsam.estimators.ekf_fs import EkfFs, EkfFsConfig
 from gaitsam.estimators.ekf_kinematics import KinematicPredictor
+from gaitsam.estimators.ekf_markers import MarkerMeasurement
 from gaitsam.estimators.ekf_process import kalman_update
 from gaitsam.estimators.ekf_rows import (
     KIND_C1,
     KIND_C2,
     KIND_Q,
-    MarkerMeasurement,
     RowVariances,
     build_rows,
 )

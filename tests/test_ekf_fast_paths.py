@@ -18,6 +18,7 @@ from gaitsam.estimators.ekf_ca import ConstantAcceleration, EkfCaConfig
 from gaitsam.estimators.ekf_fs import series_time_basis
 from gaitsam.estimators.ekf_kernels import compressed_marker_rows, unit_kinematics
 from gaitsam.estimators.ekf_kinematics import KinematicPredictor, _skew_rows
+from gaitsam.estimators.ekf_markers import MarkerMeasurement, MarkerSet
 from gaitsam.estimators.ekf_process import kalman_update
 from gaitsam.estimators.ekf_rows import (
     KIND_ACC,
@@ -27,16 +28,14 @@ from gaitsam.estimators.ekf_rows import (
     KIND_KNEE,
     KIND_P,
     KIND_Q,
-    MarkerMeasurement,
-    MarkerSet,
     RowVariances,
     _quat_left_rows,
     _quat_right_vector_part,
     bracelet_table,
     build_rows,
     compress_marker_rows,
-    step_rows,
 )
+from gaitsam.estimators.ekf_step_rows import step_rows
 from gaitsam.model import LowerLimbModel
 from gaitsam.series import fourier_basis_derivatives
 from gaitsam.subject import Subject

@@ -262,7 +262,7 @@ def test_fourier_state_jacobian_matches_finite_differences():
     t = 0.8
     imu = [(u, np.array([0.2, 9.7, -0.1]), np.array([0.3, 0.1, -0.2])) for u in subject.units]
     markers = make_session(0.05).markers
-    from gaitsam.estimators.ekf_rows import MarkerMeasurement
+    from gaitsam.estimators.ekf_markers import MarkerMeasurement
 
     mks = [
         MarkerMeasurement(str(markers.unit[i]), str(markers.role[i]), markers.position[i], markers.quaternion[i])

@@ -10,8 +10,11 @@ state maps to (q, q̇, q̈) and in the process model.  The filter is spread over
   settings both filters share, and the constants;
 - :mod:`gaitsam.estimators.ekf_kinematics`: the units' poses and IMU signals from
   forward kinematics, with their analytic derivatives (Eq. 1);
+- :mod:`gaitsam.estimators.ekf_markers`: a step's marker observations as arrays;
 - :mod:`gaitsam.estimators.ekf_rows`: the measurement rows of Eq. 3 with their
-  Jacobians, and their exact compression for the update;
+  Jacobians, and their exact compression for the update (the definitions);
+- :mod:`gaitsam.estimators.ekf_step_rows`: the filter's hot path, the same compressed
+  rows built at once by the compiled kernels;
 - :mod:`gaitsam.estimators.ekf_kernels`: the step's small-array arithmetic (marker rows
   and their compression, IMU kinematics, EKF-CA's predict, EKF-FS's time basis),
   compiled with numba;

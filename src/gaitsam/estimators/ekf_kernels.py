@@ -453,9 +453,7 @@ _CALL_SIGNATURES = {
     "unit_kinematics": "F3 F3 I1 F2 F3",
     "imu_kinematics": "F3 F2 F2 F2 F4 F1 I1 F2 F3",
     "compressed_marker_rows": "I1r I1r F2 F2 B1 F2 F2 F3 F2 F2 F3 F3 f f f f b F2 F1 I1 F1",
-    "assemble_step_rows": (
-        "F2 F1 I1 I1 F2 F2 F2 F2 F3 F1 f f F1 b I1 F1 F1 b I1 f f b I1 F2 F1 F1 I1 I1 F1 F1"
-    ),
+    "assemble_step_rows": "F2 F1 I1 I1 F2 F2 F2 F2 F3 F1 f f F1 b I1 F1 F1 b I1 f f b I1 F2 F1 F1 I1 I1 F1 F1",
     "constant_acceleration_covariance": "F2 f F1 i",
     "mirror_upper_triangle": "F2",
     "series_time_basis_into": "F2 F2 F1 F1 f f F2",

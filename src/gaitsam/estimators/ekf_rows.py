@@ -5,7 +5,13 @@ Mallat et al., IEEE TNSRE 29:1300–1311, 2021, Sec. II.A, II.C.
 - the predictions come from :class:`gaitsam.estimators.ekf_kinematics.KinematicPredictor`;
 - :func:`build_rows`: the rows of Eq. 3 for the measurements available at one
   step — p and q of each seen central marker, a and Ω of each IMU sample, c1 and
-  c2 — with their variances, innovations and Jacobians w.r.t. (q, q̇, q̈, b_a).
+  c2 — with their variances, innovations and Jacobians w.r.t. (q, q̇, q̈, b_a);
+- :func:`compress_marker_rows`: each unit's marker rows replaced by the 6 rows that give
+  the same update.
+
+The marker observations come as :class:`gaitsam.estimators.ekf_markers.MarkerSet`; the
+filter's compiled hot path that builds the compressed rows at once is
+:func:`gaitsam.estimators.ekf_step_rows.step_rows`, checked against these definitions.
 """
 
 from __future__ import annotations
@@ -22,86 +28,17 @@ from gaitsam.conventions import (
     THETA_M,
 )
 from gaitsam.estimators.ekf_common import N_BIAS
-from gaitsam.estimators.ekf_kernels import assemble_step_rows, compressed_marker_rows
 from gaitsam.estimators.ekf_kinematics import KinematicPredictor, UnitArrays, _skew_rows
+from gaitsam.estimators.ekf_markers import MarkerMeasurement, MarkerSet
 
 # Row kinds, for diagnostics.
 KIND_P, KIND_Q, KIND_ACC, KIND_GYRO, KIND_C1, KIND_C2, KIND_KNEE = range(7)
 KIND_NAMES = ("p", "q", "acc", "gyro", "c1", "c2", "knee_limit")
 KNEE_INDICES = (COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"])
-_KNEE_INDEX_ARRAY = np.array(KNEE_INDICES, dtype=np.int64)
-_STEP_KINDS = np.array([KIND_ACC, KIND_GYRO, KIND_C1, KIND_KNEE], dtype=np.int64)
-_NO_VECTORS, _NO_IMU_JACOBIAN = np.zeros((0, 3)), np.zeros((0, 6, 3 * N_DOF))
 
 # ============================================================================ measurement rows
 N_JOINT_STATE = 3 * N_DOF + N_BIAS
 """Columns of a row's Jacobian w.r.t. (q, q̇, q̈, b_a)."""
-
-
-@dataclass
-class MarkerMeasurement:
-    """One observed (or held) marker pose in R0, from one camera."""
-
-    unit: str
-    role: str
-    position: np.ndarray
-    quaternion: np.ndarray  # (w, x, y, z)
-    held: bool = False
-    alt_position: np.ndarray | None = None  # the other solution of the planar pose (IPPE)
-    alt_quaternion: np.ndarray | None = None
-
-
-@dataclass
-class MarkerSet:
-    """The marker observations of one step as arrays, one row per marker (and camera).
-
-    ``unit`` indexes :attr:`KinematicPredictor.units`, ``role`` indexes
-    :data:`gaitsam.conventions.MARKER_ROLES` (0: central); ``alt_*`` hold the other
-    solution of the planar pose problem (IPPE), NaN when there is none.
-    """
-
-    unit: np.ndarray
-    role: np.ndarray
-    position: np.ndarray
-    quaternion: np.ndarray
-    held: np.ndarray
-    alt_position: np.ndarray
-    alt_quaternion: np.ndarray
-
-    def __len__(self) -> int:
-        return self.unit.size
-
-    @classmethod
-    def empty(cls) -> MarkerSet:
-        return cls(np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool),
-                   np.zeros((0, 3)), np.zeros((0, 4)))  # fmt: skip
-
-    @classmethod
-    def concatenate(cls, sets: list[MarkerSet]) -> MarkerSet:
-        sets = [m for m in sets if len(m)]
-        if not sets:
-            return cls.empty()
-        if len(sets) == 1:
-            return sets[0]
-        return cls(*(np.concatenate([getattr(m, f) for m in sets]) for f in cls.__dataclass_fields__))
-
-    def select(self, keep: np.ndarray) -> MarkerSet:
-        return MarkerSet(*(getattr(self, f)[keep] for f in self.__dataclass_fields__))
-
-    @classmethod
-    def from_measurements(cls, markers: list[MarkerMeasurement], units: tuple[str, ...]) -> MarkerSet:
-        if not markers:
-            return cls.empty()
-        nan3, nan4 = np.full(3, np.nan), np.full(4, np.nan)
-        return cls(
-            np.array([units.index(m.unit) for m in markers]),
-            np.array([MARKER_ROLES.index(m.role) for m in markers]),
-            np.array([m.position for m in markers], dtype=float),
-            np.array([m.quaternion for m in markers], dtype=float),
-            np.array([m.held for m in markers]),
-            np.array([nan3 if m.alt_position is None else m.alt_position for m in markers], dtype=float),
-            np.array([nan4 if m.alt_quaternion is None else m.alt_quaternion for m in markers], dtype=float),
-        )
 
 
 @dataclass
@@ -509,101 +446,6 @@ def build_rows(
         H,
         J_local,
     )
-
-
-@dataclass
-class StepRows:
-    """What one filter step updates with: the compressed rows and the prior innovations' sums by kind."""
-
-    rows: Rows
-    kind_sum_squares: np.ndarray  # (len(KIND_NAMES),): Σ ν² of the original rows, per kind
-    kind_counts: np.ndarray
-
-
-def step_rows(
-    predictor: KinematicPredictor,
-    q: np.ndarray,
-    v: np.ndarray,
-    a: np.ndarray,
-    bias: np.ndarray,
-    *,
-    markers: MarkerSet,
-    imu_unit: np.ndarray,
-    imu_acc: np.ndarray,
-    imu_gyro: np.ndarray,
-    with_c1: bool,
-    variances: RowVariances,
-    ref_table: np.ndarray,
-    squared: bool,
-    knee_limit: tuple[float, float] | None,
-) -> StepRows:
-    """The rows of :func:`build_rows`, with each unit's marker rows already compressed
-    (:func:`compress_marker_rows`): the same update, built without the ~100 marker rows.
-
-    The filter's hot path, compiled (:mod:`gaitsam.estimators.ekf_kernels`): the marker rows
-    built and compressed per unit in one call, then the rows' Jacobian written once, in place
-    (compressed marker rows, then IMU rows, then c1 and knee-limit rows), with the numbers of
-    :func:`build_rows` followed by :func:`compress_marker_rows` up to the order of sums.
-    """
-    kin = predictor.evaluate_units(q, v, a, imu=bool(imu_unit.size), jacobians=True)
-    H_m, z, units, offset, marker_sums = _compressed_markers(markers, kin, ref_table, variances, squared)
-    n_imu = imu_unit.size
-    # Diagnostics: Σ ν² and counts per row kind of the original (uncompressed) rows.
-    sums = np.zeros(len(KIND_NAMES))
-    counts = np.zeros(len(KIND_NAMES))
-    n_central = int(np.count_nonzero(markers.role == 0))
-    sums[[KIND_P, KIND_Q, KIND_C2]] = marker_sums
-    counts[KIND_P], counts[KIND_Q], counts[KIND_C2] = 3 * n_central, 4 * n_central, 7 * (len(markers) - n_central)
-    m_max = z.size + 6 * n_imu + LEG_INDICES.size + len(KNEE_INDICES)
-    H = np.empty((m_max, N_JOINT_STATE))
-    innovation, variance = np.empty(m_max), np.empty(m_max)
-    kind, unit = np.empty(m_max, dtype=np.int64), np.empty(m_max, dtype=np.int64)
-    limit, limit_variance = knee_limit if knee_limit is not None else (0.0, 1.0)
-    no_imu = kin.acc is None  # no IMU sample this step: the kinematics have no IMU part
-    m = assemble_step_rows(
-        H_m, z, units, imu_unit, imu_acc, imu_gyro, _NO_VECTORS if no_imu else kin.acc,
-        _NO_VECTORS if no_imu else kin.gyro, _NO_IMU_JACOBIAN if no_imu else kin.imu_jacobian, bias,
-        variances.acc, variances.gyro, q, with_c1, LEG_INDICES, THETA_M, variances.theta_legs, squared,
-        _KNEE_INDEX_ARRAY, limit, limit_variance, knee_limit is not None,
-        _STEP_KINDS, H, innovation, variance, kind, unit, sums, counts,
-    )  # fmt: skip
-    rows = Rows(
-        innovation[:m], variance[:m], kind[:m], unit[:m], np.full(m, -1), np.zeros(m, bool), np.zeros((m, 6)),
-        H[:m], kin.J_local, n_measurements=7 * len(markers) + m - z.size, nis_offset=offset,
-    )  # fmt: skip
-    return StepRows(rows, sums, counts)
-
-
-def _compressed_markers(
-    ms: MarkerSet, kin: UnitArrays, ref_table: np.ndarray, variances: RowVariances, squared: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
-    """:func:`marker_blocks` then :func:`_compress` of a step's markers, and Σν² of their p, q and c2 rows.
-
-    Compiled (:func:`gaitsam.estimators.ekf_kernels.compressed_marker_rows`: one call instead of
-    some eighty numpy calls on arrays of a few elements); a unit whose rows do not fix its pose
-    takes the numpy path, whose thin QR handles it.
-    """
-    n_units = kin.R.shape[0]
-    if not len(ms):
-        return np.zeros((0, N_DOF)), np.zeros(0), np.zeros(0, int), 0.0, np.zeros(3)
-    H = np.empty((6 * n_units, N_DOF))
-    z = np.empty(6 * n_units)
-    units = np.empty(n_units, dtype=np.int64)
-    sums = np.empty(3)
-    k, offset, ok = compressed_marker_rows(
-        ms.unit, ms.role, ms.position, ms.quaternion, ms.held, ms.alt_position, ms.alt_quaternion,
-        kin.R, kin.p, kin.quat, kin.J_local, ref_table,
-        variances.p, variances.q, variances.c2, variances.occluded, squared, H, z, units, sums,
-    )  # fmt: skip
-    if ok:
-        return H[: 6 * k], z[: 6 * k], units[:k], offset, sums
-    mk = marker_blocks(ms, kin, ref_table, variances, squared, True)
-    sq = mk.innovation**2
-    central = mk.central
-    sums = np.array([_sum(sq[central, :3], None), _sum(sq[central, 3:], None), _sum(sq[~central], None)])
-    H, z, units, offset = _compress(mk.A.reshape(-1, 6), mk.innovation.ravel(), mk.variance.ravel(),
-                                    np.repeat(ms.unit, 7), kin.J_local)  # fmt: skip
-    return H, z, units, offset, sums
 
 
 # Quaternion product matrices as signed gathers of (w, x, y, z): one indexing and one

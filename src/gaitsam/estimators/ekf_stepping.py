@@ -27,17 +27,17 @@ from gaitsam.conventions import (
     MARKER_ROLES,
     quat_xyzw_to_wxyz,
 )
+from gaitsam.estimators.ekf_markers import MarkerSet
 from gaitsam.estimators.ekf_process import kalman_update, kalman_update_literal
 from gaitsam.estimators.ekf_rows import (
     KIND_NAMES,
     KinematicPredictor,
-    MarkerSet,
     Rows,
     bracelet_table,
     build_rows,
     compress_marker_rows,
-    step_rows,
 )
+from gaitsam.estimators.ekf_step_rows import step_rows
 from gaitsam.model import LowerLimbModel
 from gaitsam.trajectory import Trajectory
 
