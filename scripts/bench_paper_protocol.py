@@ -53,6 +53,12 @@ from gaitsam.trajectory import Trajectory
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TUNED = RESULTS / "ekf_ca_tuned.toml"
+VARIANTS = {
+    "ekf-ca-tuned": ("ekf-ca", TUNED, None),
+    # The batch without the c1 mean-angle prior: how much of its GDI error is c1's pull towards θ_M.
+    "batch-no-c1": ("batch", None, {"mean_angle.enabled": False}),
+}
+"""Labels that name a method with a config or overrides (``--methods``)."""
 
 PAPER = {
     "ekf-ca": {"mean_angle_rmsd_deg": 3.5, "stride_nrmsd_percent_r": 2.3, "gdi": 98.44},
@@ -95,8 +101,8 @@ def run_seed(sim_config, seed: int, duration: float, variants: dict, distinct: b
     out: dict = {"seed": seed, "subject": P.subject_of(session), "motion": session.metadata["motion_source"]}
     out.update({"duration_s": duration, "methods": {}})
     trajectories = {}
-    for label, (method, config) in variants.items():
-        est = make_estimator(method, config=config)
+    for label, (method, config, overrides) in variants.items():
+        est = make_estimator(method, config=config, overrides=overrides)
         wall, cpu = time.perf_counter(), cpu_seconds()
         traj = est.estimate(session)
         wall, cpu = time.perf_counter() - wall, cpu_seconds() - cpu
@@ -104,7 +110,7 @@ def run_seed(sim_config, seed: int, duration: float, variants: dict, distinct: b
         err = joint_errors(traj.t, traj.q, t_truth, session.truth.q, skip_s=1.0)
         out["methods"][label] = {
             "method": method,
-            "config": str(config) if config else "defaults",
+            "config": str(config) if config else (f"overrides {overrides}" if overrides else "defaults"),
             "mean_angle_rmsd_deg": err["mean_angle_rmsd_deg"],
             "mean_translation_rmsd_cm": err["mean_translation_rmsd_cm"],
             "knee_rmsd_deg": float(np.mean([err[k]["rmsd"] for k in ("knee_angle_r", "knee_angle_l")])),
@@ -148,12 +154,12 @@ def main() -> None:
     ap.add_argument("--gaits", type=Path, help="pickle the gait analyses here (to re-summarise with --from-gaits)")
     ap.add_argument("--from-gaits", type=Path, help="skip the estimates: re-summarise --out from a --gaits pickle")
     args = ap.parse_args()
-    variants = {m: (m, None) for m in args.methods if m != "ekf-ca-tuned"}
-    if "ekf-ca-tuned" in args.methods and TUNED.is_file():
-        variants["ekf-ca-tuned"] = ("ekf-ca", TUNED)
+    variants = {m: (m, None, None) for m in args.methods if m not in VARIANTS}
+    variants.update({m: VARIANTS[m] for m in args.methods if m in VARIANTS})
     if args.from_gaits:
         with open(args.from_gaits, "rb") as f:
             doc, gaits, labels = pickle.load(f)
+        doc["summary_provenance"] = provenance(doc["preset"])  # the estimates' is doc["provenance"]
     else:
         doc, gaits = estimate_all(args, variants)
         labels = list(variants)
@@ -236,20 +242,22 @@ def summarise(doc: dict, gaits: list[P.SubjectGait], labels: list[str]) -> None:
     summary["gdi_basis"] = loso.basis
     summary["gdi_notes"] = loso.notes
     summary["gdi_folds"] = loso.folds
-    summary["gdi_per_subject"] = {lab: gdi_per_subject(loso, gaits, lab) for lab in labels}
+    summary["gdi_per_subject"] = {lab: gdi_per_subject(loso.bases, gaits, lab) for lab in labels}
+    shipped_bases = dict.fromkeys(loso.bases, shipped)
+    summary["gdi_per_subject_shipped_basis"] = {lab: gdi_per_subject(shipped_bases, gaits, lab) for lab in labels}
     doc["summary"] = summary
 
 
-def gdi_per_subject(loso: P.LosoGdi, gaits: list[P.SubjectGait], label: str) -> dict:
-    """Per subject and side: the method's and the reference's mean GDI (leave one subject out),
-    and where the difference comes from.
+def gdi_per_subject(bases: dict[str, GdiBasis], gaits: list[P.SubjectGait], label: str) -> dict:
+    """Per subject and side: the method's and the reference's mean GDI against the subject's
+    basis (``bases``: subject → basis), and where the difference comes from.
 
     - ``variable_rms_deg``: RMS over the cycle of (method − reference) mean gait vector, per GDI variable;
     - ``features``: each gait feature's share of the change of ``d²`` (the squared distance of the
       mean stride's feature coefficients to the controls' mean), largest first (top 4).
     """
     out: dict = {}
-    for subject, basis in loso.bases.items():
+    for subject, basis in bases.items():
         mine = [g for g in gaits if g.subject == subject]
         entry: dict = {}
         for side in ("r", "l"):
