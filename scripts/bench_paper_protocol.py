@@ -36,6 +36,7 @@ import pickle
 import platform
 import resource
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,7 @@ from gaitsam.gait.normalise import GDI_POINTS
 from gaitsam.gait.variables import GAIT_VARIABLES
 from gaitsam.io.atomic import atomic_write_text
 from gaitsam.sim import simulate_session
+from gaitsam.sim.anthropometry import CalibrationErrorConfig
 from gaitsam.study import protocol as P
 from gaitsam.trajectory import Trajectory
 
@@ -150,6 +152,11 @@ def main() -> None:
         help="distinct: seed k walks distinct Fukuchi subject (k-1) mod 6 (gaitsam.study.protocol."
         "DISTINCT_SUBJECT_MOTIONS); preset: every seed walks the preset's one motion",
     )
+    ap.add_argument(
+        "--exact-calibration",
+        action="store_true",
+        help="zero the preset's calibration errors (subject = truth): how much of the error is the calibration's",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_paper_protocol_distinct.json")
     ap.add_argument("--gaits", type=Path, help="pickle the gait analyses here (to re-summarise with --from-gaits)")
     ap.add_argument("--from-gaits", type=Path, help="skip the estimates: re-summarise --out from a --gaits pickle")
@@ -174,10 +181,13 @@ def main() -> None:
 def estimate_all(args, variants: dict) -> tuple[dict, list[P.SubjectGait]]:
     """Every method on every seed; the document is written (partial) after every seed."""
     sim_config = load_sim_config(args.preset)
+    if args.exact_calibration:
+        sim_config = replace(sim_config, calibration=CalibrationErrorConfig())
     doc = {
         "what": "Mallat et al. 2021's protocol on simulated sessions (joint RMSD, Table II strides, LOSO GDI, heel strikes)",
         "preset": args.preset,
         "subjects": args.subjects,
+        "calibration_errors": not args.exact_calibration,
         "seeds": args.seeds,
         "duration_s": args.duration,
         "provenance": provenance(args.preset),
