@@ -11,8 +11,10 @@
 - **GDI, leave one subject out**: the strides of each subject, estimated by each method
   and those of the reference, are scored against a GDI basis built from the reference
   strides of all the *other* subjects (about 260 strides of 9 subjects in the paper).
-  With fewer than two subjects (or too few strides in the others) the shipped basis of
-  healthy controls is used instead, and the table says so.
+  With fewer than :data:`MIN_LOSO_OTHER_SUBJECTS` other subjects (or too few strides in
+  them) the shipped basis of healthy controls is used instead, below
+  :data:`PAPER_LOSO_OTHER_SUBJECTS` the table warns, and its note always says how many
+  subjects and strides each basis rests on.
 
 - **Distinct simulated subjects**: a simulated sweep whose seeds all walk the preset's one
   source motion has almost no between-subject variance, so a basis from "the other subjects"
