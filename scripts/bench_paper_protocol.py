@@ -19,7 +19,8 @@ By default seed ``k`` walks a distinct Fukuchi 2018 subject (``--subjects distin
 basis has the between-subject variance the paper's had; ``--subjects preset`` walks the
 preset's one motion for every seed (the old, degenerate protocol).
 
-Writes ``scripts/results/bench_paper_protocol_distinct.json`` (partial after every seed).
+Writes ``scripts/results/bench_paper_protocol_distinct.json`` (``_preset.json`` with ``--subjects preset``;
+partial after every seed).
 
 Usage::
 
@@ -157,10 +158,12 @@ def main() -> None:
         action="store_true",
         help="zero the preset's calibration errors (subject = truth): how much of the error is the calibration's",
     )
-    ap.add_argument("--out", type=Path, default=RESULTS / "bench_paper_protocol_distinct.json")
+    ap.add_argument("--out", type=Path, help="default: results/bench_paper_protocol_{distinct,preset}.json")
     ap.add_argument("--gaits", type=Path, help="pickle the gait analyses here (to re-summarise with --from-gaits)")
     ap.add_argument("--from-gaits", type=Path, help="skip the estimates: re-summarise --out from a --gaits pickle")
     args = ap.parse_args()
+    if args.out is None:
+        args.out = RESULTS / f"bench_paper_protocol_{args.subjects}.json"
     variants = {m: (m, None, None) for m in args.methods if m not in VARIANTS}
     variants.update({m: VARIANTS[m] for m in args.methods if m in VARIANTS})
     if args.from_gaits:
