@@ -16,6 +16,7 @@ unit u's side marker v_T_m     ``m<…+j>``   Pose3 (bracelet transform)  6
 camera c's pose w_T_camera     ``e<cN+j>``  Pose3                       6
 gait phase and frequency       ``p<k>``     Vector [φ, ω]               2
 Fourier coefficients           ``c<j>``     Vector (18·(1+2 N_H))       162 for N_H=4
+subject's mean leg posture μ   ``u<j>``     Vector (c1's centre)        12
 =============================  ===========  ==========================  ==============
 
 ``u`` is the unit's index in :data:`gaitsam.conventions.UNIT_NAMES` and ``N`` is
@@ -100,6 +101,11 @@ def C(j: int) -> int:
     return gtsam.symbol("c", j)
 
 
+def U(j: int = 0) -> int:
+    """Key of the subject's mean leg posture μ (12-vector, joints 7–18), the centre of c1."""
+    return gtsam.symbol("u", j)
+
+
 def unit_of(key: int) -> str:
     """The unit of a per-unit key (``X``, ``W``, ``B``)."""
     return UNIT_NAMES[gtsam.Symbol(key).index() // UNIT_STRIDE]
@@ -125,6 +131,7 @@ VALUE_TYPES: dict[str, str] = {
     "w": "Vector",
     "p": "Vector",
     "c": "Vector",
+    "u": "Vector",
     "x": "Pose3",
     "m": "Pose3",
     "e": "Pose3",

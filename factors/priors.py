@@ -6,7 +6,9 @@ linearised at zero, so that at any linearisation point x₀ GTSAM itself shifts 
 right-hand side to ``b − A·x₀`` (3.5–6 µs against 23–49 µs for a CustomFactor).
 
 - :class:`MeanAngleFamily`: the paper's c1 (Sec. II.C): joints 7–18 of q_k towards
-  θ_M, with the relative variances R_θ = [1 1 1 10 1 10] of EKF-FS per leg.
+  θ_M, with the relative variances R_θ = [1 1 1 10 1 10] of EKF-FS per leg; or, with
+  ``subject_mean``, towards the subject's own mean posture μ, one 12-vector variable
+  estimated with the trajectory under a prior N(θ_M, σ_μ²) (a hierarchical prior).
 - :class:`MotionFamily`: white noise on acceleration between (q, q̇)_k and
   (q, q̇)_k+1, the smoother's form of the constant-velocity/acceleration state model
   (EKF-CA, Eq. 3–5).  With spectral density ``S`` per DoF and ``Δt`` the residual
@@ -25,7 +27,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from gaitsam.config import check_bool, check_positive, check_positive_fields
+from gaitsam.config import ConfigError, check_bool, check_positive, check_positive_fields
 from gaitsam.conventions import (
     C1_RELATIVE_VARIANCES,
     C1_VARIANCES_18,
@@ -71,19 +73,55 @@ class MeanAngleConfig:
         2.916° → 2.506° (×4: 2.463°); real-motion trials with calibration errors, seeds
         1–3, 3.94° → 3.79° (×4: 3.86°, the CGM trial 0.58° worse, 0.24° at ×2); held
         out, simulated 60 s, seeds 21–25: 2.740° → 2.243°, every seed better.
+    theta_m_deg
+        The centre of c1 (12 values, deg, OpenSim signs, the right leg's six joints then
+        the left's in :data:`~gaitsam.conventions.LEG_JOINT_NAMES` order); empty: the
+        paper's θ_M.  A subject's mean posture from an earlier solve goes here.
+    subject_mean, subject_sigma_deg
+        With ``subject_mean``, c1 pulls q_k[7:18] towards μ, the subject's mean leg
+        posture: one 12-vector variable per problem (per batch window; online, one for
+        the whole stream, kept out of the fixed-lag marginalisation because every new
+        node's c1 touches it), with the prior N(θ_M, σ_μ²), σ_μ = ``subject_sigma_deg``
+        (one angle for every joint, or 6 per leg joint, both legs alike).  c1 then
+        measures a node's deviation from the subject's own mean, not from the
+        population's.
     """
 
     enabled: bool = True
     sigma_deg: float = 10.6
     rate_hz: float = 60.0
     relative_variances: list = field(default_factory=lambda: list(SMOOTHER_C1_RELATIVE_VARIANCES))
+    theta_m_deg: list = field(default_factory=list)
+    subject_mean: bool = False
+    subject_sigma_deg: float | list = 10.0
 
     def __post_init__(self) -> None:
         check_bool("mean_angle.enabled", self.enabled)
+        check_bool("mean_angle.subject_mean", self.subject_mean)
         check_positive_fields(self, ("sigma_deg", "rate_hz"), "mean_angle.")
+        sigma_mu = check_positive("mean_angle.subject_sigma_deg", self.subject_sigma_deg)
+        if sigma_mu.size not in (1, 6):
+            raise ConfigError(
+                f"mean_angle.subject_sigma_deg must be one angle or 6 (one per leg joint, deg), "
+                f"got {self.subject_sigma_deg!r}"
+            )
+        self.subject_sigma_deg = float(sigma_mu) if sigma_mu.ndim == 0 else [float(x) for x in sigma_mu]
         self.relative_variances = [
             float(x) for x in check_positive("mean_angle.relative_variances", self.relative_variances, length=6)
         ]
+        theta = np.asarray(self.theta_m_deg, dtype=float).reshape(-1) if len(self.theta_m_deg) else np.zeros(0)
+        if theta.size not in (0, 12) or not np.all(np.isfinite(theta)):
+            raise ConfigError(
+                f"mean_angle.theta_m_deg must be empty (the paper's θ_M) or 12 finite angles in degrees "
+                f"(right leg then left leg), got {self.theta_m_deg!r}"
+            )
+        self.theta_m_deg = [float(x) for x in theta]
+
+    def theta_m(self) -> np.ndarray:
+        """The centre of c1 as an 18-vector (rad; pelvis entries unused): θ_M or ``theta_m_deg``."""
+        if not self.theta_m_deg:
+            return THETA_M.copy()
+        return np.concatenate([np.zeros(6), np.deg2rad(self.theta_m_deg)])
 
 
 @dataclass
@@ -194,11 +232,26 @@ def mean_angle_sigmas(
 
 def mean_angle_prior(k: int, sigmas: np.ndarray, theta_m: np.ndarray = THETA_M) -> gtsam.LinearContainerFactor:
     """Paper c1: leg joints of q_k towards θ_M; ``sigmas`` (18,) with ``inf`` for no pull."""
+    rows, A, inv_sigma = _pulled_rows(sigmas)
+    return linear_factor([(keys.Q(k), A)], np.asarray(theta_m)[rows], inv_sigma)
+
+
+def _pulled_rows(sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The coordinates c1 pulls (finite σ), the matrix that selects them from q, and their 1/σ."""
     sigmas = np.asarray(sigmas, dtype=float)
     rows = np.flatnonzero(np.isfinite(sigmas))
     A = np.zeros((rows.size, N_DOF))
     A[np.arange(rows.size), rows] = 1.0
-    return linear_factor([(keys.Q(k), A)], np.asarray(theta_m)[rows], 1.0 / sigmas[rows])
+    return rows, A, 1.0 / sigmas[rows]
+
+
+def subject_mean_angle_prior(k: int, sigmas: np.ndarray, mean_key: int) -> gtsam.LinearContainerFactor:
+    """c1 towards the subject's mean posture: ``q_k[rows] − μ`` with μ the vector at ``mean_key``.
+
+    ``sigmas`` (18,), ``inf`` for no pull; μ holds one entry per finite σ, in order.
+    """
+    rows, A, inv_sigma = _pulled_rows(sigmas)
+    return linear_factor([(keys.Q(k), A), (mean_key, -np.eye(rows.size))], np.zeros(rows.size), inv_sigma)
 
 
 def motion_prior_sqrt_information(dt: float, spectral_density: np.ndarray) -> np.ndarray:
@@ -311,7 +364,14 @@ class KneeLimitBatch(ResidualBatch):
 
 # ============================================================================ families
 class MeanAngleFamily(Family):
-    """Paper c1 on every node (σ scaled with the node rate, :func:`mean_angle_sigmas`)."""
+    """Paper c1 on every node (σ scaled with the node rate, :func:`mean_angle_sigmas`).
+
+    Towards θ_M (or ``theta_m_deg``), or with ``subject_mean`` towards the subject's
+    mean posture μ (key :func:`~gaitsam.factors.keys.U`): μ starts at θ_M where a
+    problem (a batch window, an online stream) starts, with its prior N(θ_M, σ_μ²) as
+    the problem's anchor.  Every factor is linear, so the hierarchy costs no
+    relinearisation; μ is 12 dimensions more in the cliques that hold it.
+    """
 
     name = "mean_angle"
 
@@ -319,9 +379,25 @@ class MeanAngleFamily(Family):
         self.config = config
         c1 = mean_angle_sigmas(np.deg2rad(config.sigma_deg), config.relative_variances, node_rate_hz, config.rate_hz)
         self.sigmas = np.where(np.isfinite(C1_VARIANCES_18), c1, np.inf)
+        self.theta_m = config.theta_m()
+        self.rows = np.flatnonzero(np.isfinite(self.sigmas))
+        self.mean_key = keys.U(0) if config.subject_mean else None
+
+    def variables(self, k: int, values, first: bool = False) -> dict:
+        if self.mean_key is None or not first:
+            return {}
+        return {self.mean_key: self.theta_m[self.rows].copy()}
 
     def node(self, k: int, values) -> Bundle:
-        return Bundle(factors=[mean_angle_prior(k, self.sigmas)])
+        if self.mean_key is None:
+            return Bundle(factors=[mean_angle_prior(k, self.sigmas, self.theta_m)])
+        return Bundle(factors=[subject_mean_angle_prior(k, self.sigmas, self.mean_key)])
+
+    def anchor(self, k0: int, values) -> Bundle:
+        if self.mean_key is None:
+            return Bundle()
+        sigma = np.resize(np.deg2rad(np.asarray(self.config.subject_sigma_deg, dtype=float)), self.rows.size)
+        return Bundle(factors=[vector_prior(self.mean_key, self.theta_m[self.rows], sigma)])
 
 
 class KneeLimitFamily(Family):

@@ -1,7 +1,8 @@
 """One batch-smoother setting on real and simulated motion at once: the check a default change needs.
 
 Each candidate is a set of :func:`gaitsam.estimators.registry.make_estimator` overrides
-(``--candidate LABEL KEY=VALUE ...``, repeatable; the shipped batch is always the first row).
+(``--candidate LABEL KEY=VALUE ...``, repeatable; the shipped batch is always the first row);
+``two_pass=true`` among them solves twice, c1 re-centred on the first solve's mean leg posture.
 Every candidate runs on the same sessions:
 
 - real motion: every walking marker trial (:func:`bench_real_motion.walking_trials`) with the
@@ -32,6 +33,10 @@ import numpy as np
 
 from bench_real_motion import RESULTS, _nocal, same_model_errors, walking_trials, write_results
 
+TWO_PASS = "two_pass"
+"""A candidate key, not an override: solve, re-centre c1 on the first solve's mean leg posture
+(``mean_angle.theta_m_deg``), solve again."""
+
 
 def parse_candidates(items: list[list[str]] | None) -> dict[str, dict]:
     """``[[label, key=value, ...], ...]`` → ``{label: {key: value}}``, values as TOML would read them."""
@@ -57,11 +62,17 @@ def run_candidates(session, candidates: dict[str, dict], skip: float) -> dict[st
     clock = session.imu_to_camera_offset or 0.0
     out = {}
     for label, overrides in candidates.items():
+        overrides = dict(overrides)
+        two_pass = bool(overrides.pop(TWO_PASS, False))
         with threadpool_limits(1):
-            estimator = make_estimator("batch", overrides={"batch.workers": 1, **overrides})
             wall, cpu = time.perf_counter(), time.process_time()
             try:
-                traj = estimator.estimate(session)
+                traj = make_estimator("batch", overrides={"batch.workers": 1, **overrides}).estimate(session)
+                if two_pass:
+                    # c1 re-centred on the first pass's mean leg posture, and solved again.
+                    mean = np.rad2deg(traj.q[:, 6:].mean(axis=0))
+                    second = {"batch.workers": 1, **overrides, "mean_angle.theta_m_deg": [float(x) for x in mean]}
+                    traj = make_estimator("batch", overrides=second).estimate(session)
             except Exception as e:  # a candidate that fails on a session is a result
                 out[label] = {"error": f"{type(e).__name__}: {e}"}
                 continue

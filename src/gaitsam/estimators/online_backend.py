@@ -49,6 +49,7 @@ def make_backend(config: SmootherConfig, *, relinearize_here: bool, no_markers: 
         ("v", N_DOF, frozen),
         ("p", 2, frozen),
         ("c", fourier_dim, frozen),
+        ("u", N_DOF - 6, frozen),  # the subject's mean leg posture (c1 with mean_angle.subject_mean)
         ("x", 6, builtin),
         ("w", 3, builtin),
         ("b", 6, builtin),

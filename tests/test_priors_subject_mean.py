@@ -1,0 +1,115 @@
+"""c1 towards the subject's own mean posture (``mean_angle.subject_mean``): known answers.
+
+On a linear problem where each node's q is measured directly, z_k = q_k + N(0, σ_z²),
+the hierarchical c1 (q_k − μ ~ N(0, σ_c²), μ ~ N(θ_M, σ_μ²)) has a closed-form
+posterior: integrating q_k out, z_k − μ ~ N(0, σ_z² + σ_c²), so per joint
+
+    precision(μ) = 1/σ_μ² + n/(σ_z² + σ_c²),
+    E[μ] = (θ_M/σ_μ² + Σ z_k/(σ_z² + σ_c²)) / precision(μ),
+    E[q_k] = (z_k/σ_z² + E[μ]/σ_c²) / (1/σ_z² + 1/σ_c²).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gaitsam.factors import keys
+from gaitsam.factors.priors import MeanAngleConfig, MeanAngleFamily, vector_prior
+
+from gaitsam.config import ConfigError
+from gaitsam.conventions import N_DOF, THETA_M
+
+N_NODES = 40
+SIGMA_Z = np.deg2rad(3.0)
+LEG = slice(6, N_DOF)
+
+
+def _solve(family: MeanAngleFamily, z: np.ndarray) -> tuple[gtsam.Values, gtsam.Marginals]:
+    """Every node's measurement ``z_k`` (prior on q_k) with the family's variables, node factors and anchor."""
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for k, zk in enumerate(z):
+        values.insert(keys.Q(k), np.zeros(N_DOF))
+        for key, value in family.variables(k, values, first=k == 0).items():
+            values.insert(key, value)
+        graph.add(vector_prior(keys.Q(k), zk, SIGMA_Z))
+        for f in family.node(k, values).factors:
+            graph.add(f)
+    for f in family.anchor(0, values).factors:
+        graph.add(f)
+    # Every factor is linear: one Gauss-Newton step is the exact solution.
+    solution = values.retract(graph.linearize(values).optimize())
+    return solution, gtsam.Marginals(graph, solution)
+
+
+def _posture_far_from_theta_m(rng) -> np.ndarray:
+    """Measured postures around a mean 15° away from θ_M on every leg joint, with a gait-like swing."""
+    phase = np.linspace(0.0, 2.0 * np.pi, N_NODES, endpoint=False)
+    offset = np.deg2rad(15.0) * np.tile([1.0, -1.0, 1.0, -1.0, 1.0, -1.0], 2)
+    q = THETA_M + np.concatenate([np.zeros(6), offset])
+    swing = np.deg2rad(20.0) * np.sin(phase)[:, None] * np.ones(N_DOF)
+    return q + swing + SIGMA_Z * rng.standard_normal((N_NODES, N_DOF))
+
+
+def test_subject_mean_posterior_is_the_analytic_one_and_removes_the_bias_of_theta_m():
+    rng = np.random.default_rng(4)
+    z = _posture_far_from_theta_m(rng)
+    config = MeanAngleConfig(sigma_deg=5.0, relative_variances=[1.0] * 6, subject_mean=True, subject_sigma_deg=8.0)
+    family = MeanAngleFamily(config, node_rate_hz=60.0)
+    sigma_c, sigma_mu = np.deg2rad(5.0), np.deg2rad(8.0)
+
+    solution, marginals = _solve(family, z)
+
+    precision = 1.0 / sigma_mu**2 + N_NODES / (SIGMA_Z**2 + sigma_c**2)
+    mu = (THETA_M[LEG] / sigma_mu**2 + z[:, LEG].sum(axis=0) / (SIGMA_Z**2 + sigma_c**2)) / precision
+    np.testing.assert_allclose(solution.atVector(keys.U(0)), mu, atol=1e-9)
+    np.testing.assert_allclose(np.diag(marginals.marginalCovariance(keys.U(0))), 1.0 / precision, rtol=1e-6)
+    q = np.stack([solution.atVector(keys.Q(k)) for k in range(N_NODES)])
+    expected = (z[:, LEG] / SIGMA_Z**2 + mu / sigma_c**2) / (1.0 / SIGMA_Z**2 + 1.0 / sigma_c**2)
+    np.testing.assert_allclose(q[:, LEG], expected, atol=1e-9)
+    np.testing.assert_allclose(q[:, :6], z[:, :6], atol=1e-9)  # c1 leaves the pelvis alone
+
+    # The paper's c1 pulls every node towards θ_M: the mean posture is biased by
+    # σ_z²/(σ_z² + σ_c²) of its 15° offset (4.0°); the subject's own mean leaves under 0.1°.
+    plain = MeanAngleFamily(MeanAngleConfig(sigma_deg=5.0, relative_variances=[1.0] * 6), node_rate_hz=60.0)
+    old, _ = _solve(plain, z)
+    q_old = np.stack([old.atVector(keys.Q(k)) for k in range(N_NODES)])
+    bias_old = (q_old - z)[:, LEG].mean(axis=0)
+    shrink = SIGMA_Z**2 / (SIGMA_Z**2 + sigma_c**2)
+    np.testing.assert_allclose(bias_old, -shrink * (z[:, LEG].mean(axis=0) - THETA_M[LEG]), atol=1e-9)
+    assert np.all(np.rad2deg(np.abs(bias_old)) > 3.5)
+    assert np.all(np.rad2deg(np.abs((q - z)[:, LEG].mean(axis=0))) < 0.1)
+
+
+def test_per_joint_subject_sigma_and_theta_m_deg_centre_the_prior():
+    rng = np.random.default_rng(5)
+    z = _posture_far_from_theta_m(rng)
+    # μ's prior per leg joint: tight on all but hip flexion (both legs alike).
+    sigma_mu_deg = np.array([10.0, 0.01, 0.01, 0.01, 0.01, 0.01])
+    config = MeanAngleConfig(
+        sigma_deg=5.0, relative_variances=[1.0] * 6, subject_mean=True, subject_sigma_deg=list(sigma_mu_deg)
+    )
+    centre_deg = np.rad2deg(THETA_M[LEG]) + 2.0
+    config_centred = MeanAngleConfig(**{**config.__dict__, "theta_m_deg": list(centre_deg)})
+    for cfg, centre in ((config, THETA_M[LEG]), (config_centred, np.deg2rad(centre_deg))):
+        solution, _ = _solve(MeanAngleFamily(cfg, node_rate_hz=60.0), z)
+        mu = solution.atVector(keys.U(0))
+        sigma_mu = np.deg2rad(np.tile(sigma_mu_deg, 2))
+        sigma_c = np.deg2rad(5.0)
+        precision = 1.0 / sigma_mu**2 + N_NODES / (SIGMA_Z**2 + sigma_c**2)
+        expected = (centre / sigma_mu**2 + z[:, LEG].sum(axis=0) / (SIGMA_Z**2 + sigma_c**2)) / precision
+        np.testing.assert_allclose(mu, expected, atol=1e-9)
+        np.testing.assert_allclose(
+            mu[[1, 2, 3, 4, 5, 7, 8, 9, 10, 11]], centre[[1, 2, 3, 4, 5, 7, 8, 9, 10, 11]], atol=1e-4
+        )
+
+
+def test_mean_angle_config_refuses_a_wrong_centre_or_subject_sigma():
+    with pytest.raises(ConfigError, match="theta_m_deg must be empty"):
+        MeanAngleConfig(theta_m_deg=[10.0] * 6)
+    with pytest.raises(ConfigError, match="subject_sigma_deg must be one angle or 6"):
+        MeanAngleConfig(subject_sigma_deg=[5.0, 5.0])
+    with pytest.raises(ConfigError, match="subject_sigma_deg"):
+        MeanAngleConfig(subject_sigma_deg=0.0)
+    with pytest.raises(ConfigError, match="subject_mean"):
+        MeanAngleConfig(subject_mean="yes")
