@@ -21,7 +21,7 @@ bracelet                M(u, role, j)               calibration prior, random wa
 camera                  E(c, j)                     calibration prior, random walk      PriorFactorPose3, Between
 imu                     X, W(u, k), B(u, j)         preintegration, bias walk and prior ImuFactor, Between, Prior
 link                    q, q̇, X, W                  kinematic link (soft tissue)        Residual (batch-vectorised)
-mean_angle (c1)         q_k                         leg joints toward θ_M               LinearContainerFactor
+mean_angle (c1)         q_k (μ: U(0))               leg joints toward θ_M (or μ)        LinearContainerFactor
 knee_limit              q_k                         knee-extension hinge                Residual
 motion                  q, q̇ (k, k+1)               white noise on acceleration         LinearContainerFactor
 fourier                 P(k), C(j)                  series, phase, coefficient walk     Residual, linear

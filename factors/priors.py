@@ -44,6 +44,11 @@ from .family import Family
 KNEE_INDICES = np.array([COORDINATE_INDEX["knee_angle_r"], COORDINATE_INDEX["knee_angle_l"]])
 
 
+STANCE_CHAIN = np.array([1.0, 0.0, 0.0, -2.0, 1.0, 0.0]) / np.sqrt(6.0)
+"""Per leg joint (hip flexion, adduction, rotation, knee, ankle, subtalar; OpenSim signs, knee_angle
+negative in flexion): the unit direction of leg postures that move neither the pelvis nor the heel
+to first order near knee extension (:class:`MeanAngleConfig` ``subject_chain_sigma_deg``)."""
+
 SMOOTHER_C1_RELATIVE_VARIANCES = C1_RELATIVE_VARIANCES * np.array([2.0, 1.0, 1.0, 1.0, 1.0, 1.0])
 """The smoothers' c1 variances per leg joint: the paper's R_θ, hip flexion doubled (:class:`MeanAngleConfig`)."""
 
@@ -82,7 +87,14 @@ class MeanAngleConfig:
         posture: one 12-vector variable per problem (per batch window; online, one for
         the whole stream, kept out of the fixed-lag marginalisation because every new
         node's c1 touches it), with the prior N(θ_M, σ_μ²), σ_μ = ``subject_sigma_deg``
-        (one angle for every joint, or 6 per leg joint, both legs alike).  c1 then
+        (one angle for every joint, or 6 per leg joint, both legs alike).
+    subject_chain_sigma_deg
+        With ``subject_mean``, a tighter prior on μ along :data:`STANCE_CHAIN` per leg
+        (0: none): hip flexion, knee flexion and ankle dorsiflexion in the ratio 1 : 2 : 1,
+        the direction in which pelvis and heel poses hardly change near knee extension
+        (the heel stays put when the thigh turns by a, the shank by −a), so that a leg
+        length or hip-centre calibration error of 1 cm moves the mean along it by 3–5°
+        at the hip: there the units cannot tell the subject's own mean from θ_M's.  c1 then
         measures a node's deviation from the subject's own mean, not from the
         population's.
     """
@@ -94,6 +106,7 @@ class MeanAngleConfig:
     theta_m_deg: list = field(default_factory=list)
     subject_mean: bool = False
     subject_sigma_deg: float | list = 10.0
+    subject_chain_sigma_deg: float = 0.0
 
     def __post_init__(self) -> None:
         check_bool("mean_angle.enabled", self.enabled)
@@ -106,6 +119,7 @@ class MeanAngleConfig:
                 f"got {self.subject_sigma_deg!r}"
             )
         self.subject_sigma_deg = float(sigma_mu) if sigma_mu.ndim == 0 else [float(x) for x in sigma_mu]
+        check_positive_fields(self, ("subject_chain_sigma_deg",), "mean_angle.", allow_zero=True)
         self.relative_variances = [
             float(x) for x in check_positive("mean_angle.relative_variances", self.relative_variances, length=6)
         ]
@@ -397,7 +411,13 @@ class MeanAngleFamily(Family):
         if self.mean_key is None:
             return Bundle()
         sigma = np.resize(np.deg2rad(np.asarray(self.config.subject_sigma_deg, dtype=float)), self.rows.size)
-        return Bundle(factors=[vector_prior(self.mean_key, self.theta_m[self.rows], sigma)])
+        factors = [vector_prior(self.mean_key, self.theta_m[self.rows], sigma)]
+        if self.config.subject_chain_sigma_deg > 0 and self.rows.size == 12:
+            # One row per leg: STANCE_CHAIN · (μ_leg − θ_M,leg) ~ N(0, σ_chain²).
+            A = np.kron(np.eye(2), STANCE_CHAIN[None, :])
+            inv_sigma = np.full(2, 1.0 / np.deg2rad(self.config.subject_chain_sigma_deg))
+            factors.append(linear_factor([(self.mean_key, A)], A @ self.theta_m[self.rows], inv_sigma))
+        return Bundle(factors=factors)
 
 
 class KneeLimitFamily(Family):

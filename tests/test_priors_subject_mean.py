@@ -113,3 +113,30 @@ def test_mean_angle_config_refuses_a_wrong_centre_or_subject_sigma():
         MeanAngleConfig(subject_sigma_deg=0.0)
     with pytest.raises(ConfigError, match="subject_mean"):
         MeanAngleConfig(subject_mean="yes")
+
+
+def test_batch_and_fixed_lag_estimate_the_subject_mean_hip_flexion_of_a_simulated_walk():
+    """A simulated walk whose mean hip flexion is not θ_M's: μ moves towards it, alike offline and online.
+
+    Online, μ is re-stamped by every node's c1 and so never leaves the fixed-lag window:
+    after 3 s through a 1 s lag it holds what the whole stream said about the mean posture.
+    """
+    from gaitsam.conventions import COORDINATE_INDEX
+    from gaitsam.estimators.registry import make_estimator
+    from gaitsam.sim import simulate_session
+
+    session = simulate_session("ideal", duration=3.0, seed=1)
+    overrides = {"mean_angle.subject_mean": True, "mean_angle.subject_sigma_deg": [10.0, 0.5, 0.5, 0.5, 0.5, 0.5]}
+    batch = make_estimator("batch", overrides={**overrides, "batch.workers": 1})
+    batch.estimate(session.input())
+    fixed_lag = make_estimator("fixed-lag", overrides=overrides)
+    fixed_lag.estimate(session.input())
+    mu_batch = np.deg2rad(batch.windows_[0]["subject_mean_deg"])
+    mu_online = fixed_lag.stream_._estimate_of(keys.U(0))
+    for side, row in (("r", 0), ("l", 6)):
+        truth = np.mean(session.truth.q[:, COORDINATE_INDEX[f"hip_flexion_{side}"]])
+        theta_m = THETA_M[6 + row]
+        assert abs(truth - theta_m) > np.deg2rad(3.0)  # the test means something
+        for mu in (mu_batch, mu_online):
+            assert abs(mu[row] - truth) < 0.5 * abs(theta_m - truth)
+        assert abs(mu_batch[row] - mu_online[row]) < np.deg2rad(1.5)

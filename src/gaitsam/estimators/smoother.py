@@ -238,6 +238,8 @@ def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> 
     }
     if covariance_note is not None:
         diagnostics["covariance_note"] = covariance_note
+    if values.exists(keys.U(0)):  # c1 towards the subject's mean posture: its estimate in this window
+        diagnostics["subject_mean_deg"] = np.rad2deg(values.atVector(keys.U(0))).tolist()
     return WindowSolution(
         keep0=keep0,
         keep1=keep1,
