@@ -65,7 +65,16 @@ PIG_COMPONENTS = {
 }
 """The stored Plug-in-Gait angle (and its column) for each clinical variable."""
 METHODS = ("batch", "batch-no-c1", "fixed-lag", "fixed-lag-no-c1", "ekf-fs", "ekf-ca", "ekf-ca-retuned")
-NOCAL_METHODS = ("batch", "batch-no-c1", "fixed-lag", "fixed-lag-no-c1", "ekf-fs")
+SUBJECT_MEAN_METHODS = ("batch-subject-mean", "fixed-lag-subject-mean")
+"""Opt-in rows (``--methods``): the smoothers with c1 towards the subject's own mean posture."""
+NOCAL_METHODS = ("batch", "batch-no-c1", "fixed-lag", "fixed-lag-no-c1", "ekf-fs", *SUBJECT_MEAN_METHODS)
+SUBJECT_MEAN = {
+    "mean_angle.subject_mean": True,
+    "mean_angle.subject_sigma_deg": 10.0,
+    "mean_angle.subject_chain_sigma_deg": 0.5,
+}
+"""The ``*-subject-mean`` rows' overrides: μ free (σ_μ 10°) but along the stance chain (0.5°),
+the best of the hierarchical candidates on seed 1 (``bench_real_motion_sweep_subject_mean_seed1.json``)."""
 """Without calibration errors the EKF-CA adds nothing to the picture: it is left out there."""
 FIT_ROWS = ("per-frame fit", "per-frame fit, true subject")
 KNEE_LIMIT_SIGMA = np.deg2rad(1.0)
@@ -186,6 +195,8 @@ def run_estimator(method: str, session) -> tuple[np.ndarray, np.ndarray, dict, o
         name, config = "ekf-ca", EKF_CA_RETUNED
     elif method.endswith("-no-c1"):
         name, overrides = method.removesuffix("-no-c1"), {"mean_angle.enabled": False}
+    elif method.endswith("-subject-mean"):
+        name, overrides = method.removesuffix("-subject-mean"), SUBJECT_MEAN
     with threadpool_limits(1):
         estimator = make_estimator(name, config=config, overrides=overrides)
         wall, cpu = time.perf_counter(), time.process_time()
@@ -283,7 +294,7 @@ def _mean(values: list[float]) -> float | None:
 
 def summarise(runs: list[dict], controls: list[dict]) -> dict:
     """Means over seeds per trial and method, over all trials, and the targets."""
-    labels = [*METHODS, *FIT_ROWS]
+    labels = [*METHODS, *SUBJECT_MEAN_METHODS, *FIT_ROWS]
     summary: dict = {"per_trial": {}, "all_trials": {}, "control": {}}
     for variant in ("paper2021", "nocal"):
         table: dict = {}
@@ -339,12 +350,18 @@ def summarise(runs: list[dict], controls: list[dict]) -> dict:
             )
             for label in labels
         }
+    summary["targets"] = target_checks(summary["per_trial"], "batch", "fixed-lag")
+    summary["targets_subject_mean"] = target_checks(summary["per_trial"], *SUBJECT_MEAN_METHODS)
+    return summary
+
+
+def target_checks(per_trial: dict, batch: str, fixed_lag: str) -> dict:
+    """The issue's targets per variant and trial for one batch row and its fixed-lag row."""
     targets = {}
-    for variant in ("paper2021", "nocal"):
-        per_trial = summary["per_trial"][variant]
+    for variant, table in per_trial.items():
         checks = {}
-        for trial, t in per_trial.items():
-            b, fs, fl = t["batch"]["same_model_deg"], t["ekf-fs"]["same_model_deg"], t["fixed-lag"]["same_model_deg"]
+        for trial, t in table.items():
+            b, fs, fl = t[batch]["same_model_deg"], t["ekf-fs"]["same_model_deg"], t[fixed_lag]["same_model_deg"]
             fit = t["per-frame fit"]["same_model_deg"]
             if None in (b, fs, fl, fit):
                 continue
@@ -358,8 +375,7 @@ def summarise(runs: list[dict], controls: list[dict]) -> dict:
                 "fixed_lag_within_0.2_deg": abs(fl - b) <= 0.2,
             }
         targets[variant] = checks
-    summary["targets"] = targets
-    return summary
+    return targets
 
 
 def main() -> None:
@@ -368,7 +384,7 @@ def main() -> None:
     parser.add_argument("--preset", default="paper2021")
     parser.add_argument("--skip", type=float, default=0.5, help="seconds dropped at the start before comparing")
     parser.add_argument("--trials", nargs="*", help="only these trial file names")
-    parser.add_argument("--methods", nargs="*", default=list(METHODS))
+    parser.add_argument("--methods", nargs="*", default=list(METHODS), choices=[*METHODS, *SUBJECT_MEAN_METHODS])
     parser.add_argument("--control-duration", type=float, default=3.0, help="0 to skip the simulated control")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_real_motion.json")
@@ -485,6 +501,8 @@ ROW_LABELS = {
     "batch-no-c1": "batch, no c1 mean-angle prior",
     "fixed-lag": "fixed-lag smoother (online, 1 s lag)",
     "fixed-lag-no-c1": "fixed-lag, no c1",
+    "batch-subject-mean": "batch, c1 towards the subject's own mean posture",
+    "fixed-lag-subject-mean": "fixed-lag, c1 towards the subject's own mean posture",
     "ekf-fs": "EKF-FS (paper tuning)",
     "ekf-ca": "EKF-CA (paper's V_opt)",
     "ekf-ca-retuned": "EKF-CA (re-tuned, Eq. 9)",
@@ -516,7 +534,7 @@ def markdown(docs: list[dict]) -> str:
         lines.append(f"{title}, seeds {', '.join(map(str, seeds))}, same-model mean joint-angle RMSD:\n")
         lines.append("| method | " + " | ".join(SHORT.get(t, t) for t in trials) + " | mean | PiG angles |")
         lines.append("|---" * (len(trials) + 3) + "|")
-        for label in [*METHODS, *FIT_ROWS]:
+        for label in [*METHODS, *SUBJECT_MEAN_METHODS, *FIT_ROWS]:
             if overall[label]["same_model_deg"] is None:
                 continue
             cells = [
@@ -539,7 +557,9 @@ def report(summary: dict) -> str:
     for variant in ("paper2021", "nocal"):
         lines.append(f"== {variant}: mean joint-angle RMSD (deg) against the same-model reference, mean over seeds")
         table = summary["per_trial"][variant]
-        labels = [*METHODS, *FIT_ROWS]
+        labels = [
+            label for label in (*METHODS, *SUBJECT_MEAN_METHODS, *FIT_ROWS) if label in summary["all_trials"][variant]
+        ]
         lines.append("trial".ljust(34) + "".join(label[:14].rjust(15) for label in labels))
         for trial, row in table.items():
             lines.append(
