@@ -140,3 +140,38 @@ def test_batch_and_fixed_lag_estimate_the_subject_mean_hip_flexion_of_a_simulate
         for mu in (mu_batch, mu_online):
             assert abs(mu[row] - truth) < 0.5 * abs(theta_m - truth)
         assert abs(mu_batch[row] - mu_online[row]) < np.deg2rad(1.5)
+
+
+def test_stance_chain_prior_holds_mu_along_the_chain_only():
+    """``subject_chain_sigma_deg``: prior information diag(1/σ_μ²) + w wᵀ/σ_w² per leg, w = STANCE_CHAIN."""
+    from gaitsam.factors.priors import STANCE_CHAIN
+
+    rng = np.random.default_rng(6)
+    z = _posture_far_from_theta_m(rng)
+    config = MeanAngleConfig(
+        sigma_deg=5.0,
+        relative_variances=[1.0] * 6,
+        subject_mean=True,
+        subject_sigma_deg=10.0,
+        subject_chain_sigma_deg=0.5,
+    )
+    solution, _ = _solve(MeanAngleFamily(config, node_rate_hz=60.0), z)
+    mu = solution.atVector(keys.U(0))
+    sigma_c, sigma_mu, sigma_w = np.deg2rad(5.0), np.deg2rad(10.0), np.deg2rad(0.5)
+    data = N_NODES / (SIGMA_Z**2 + sigma_c**2) * np.eye(6)
+    prior = np.eye(6) / sigma_mu**2 + np.outer(STANCE_CHAIN, STANCE_CHAIN) / sigma_w**2
+    z_mean = z[:, LEG].mean(axis=0)
+    for leg in (slice(0, 6), slice(6, 12)):
+        theta = THETA_M[LEG][leg]
+        expected = np.linalg.solve(prior + data, prior @ theta + data @ z_mean[leg])
+        np.testing.assert_allclose(mu[leg], expected, atol=1e-9)
+        # μ − θ_M = (Λ₀ + D)⁻¹ D (z̄ − θ_M): along the chain shrunk by d/(d + a + b) (here 0.23),
+        # across it by d/(d + a) (0.99), with d = n/(σ_z² + σ_c²), a = 1/σ_μ², b = 1/σ_w².
+        d, a, b = data[0, 0], 1.0 / sigma_mu**2, 1.0 / sigma_w**2
+        offset, data_offset = mu[leg] - theta, z_mean[leg] - theta
+        along, data_along = STANCE_CHAIN @ offset, STANCE_CHAIN @ data_offset
+        np.testing.assert_allclose(along, d / (d + a + b) * data_along, atol=1e-9)
+        np.testing.assert_allclose(
+            offset - along * STANCE_CHAIN, d / (d + a) * (data_offset - data_along * STANCE_CHAIN), atol=1e-9
+        )
+        assert abs(along) < 0.3 * abs(data_along)
