@@ -94,7 +94,16 @@ class MeanAngleConfig:
         the direction in which pelvis and heel poses hardly change near knee extension
         (the heel stays put when the thigh turns by a, the shank by −a), so that a leg
         length or hip-centre calibration error of 1 cm moves the mean along it by 3–5°
-        at the hip: there the units cannot tell the subject's own mean from θ_M's.  c1 then
+        at the hip: there the units cannot tell the subject's own mean from θ_M's.
+
+        Off by default (``scripts/bench_real_motion.py``, seeds 1–5,
+        ``bench_real_motion_subject_mean.json``): on the real trials without calibration
+        errors it takes the batch from 3.02° to 2.50° (every trial better, MA 3.58° →
+        2.62°), but with the ``paper2021`` calibration errors it is 3.62° against 3.64°,
+        and on simulated ``paper2021`` motion it is worse (20 s, seed 1: 3.30° against
+        2.79°; without calibration errors 0.73° against 1.13°).  A constant calibration
+        error is a constant posture offset to the units: where the calibration is not
+        trusted, the pull towards θ_M is what bounds it.  c1 then
         measures a node's deviation from the subject's own mean, not from the
         population's.
     """
@@ -106,7 +115,7 @@ class MeanAngleConfig:
     theta_m_deg: list = field(default_factory=list)
     subject_mean: bool = False
     subject_sigma_deg: float | list = 10.0
-    subject_chain_sigma_deg: float = 0.0
+    subject_chain_sigma_deg: float = 0.5
 
     def __post_init__(self) -> None:
         check_bool("mean_angle.enabled", self.enabled)

@@ -54,7 +54,13 @@ def _posture_far_from_theta_m(rng) -> np.ndarray:
 def test_subject_mean_posterior_is_the_analytic_one_and_removes_the_bias_of_theta_m():
     rng = np.random.default_rng(4)
     z = _posture_far_from_theta_m(rng)
-    config = MeanAngleConfig(sigma_deg=5.0, relative_variances=[1.0] * 6, subject_mean=True, subject_sigma_deg=8.0)
+    config = MeanAngleConfig(
+        sigma_deg=5.0,
+        relative_variances=[1.0] * 6,
+        subject_mean=True,
+        subject_sigma_deg=8.0,
+        subject_chain_sigma_deg=0.0,
+    )
     family = MeanAngleFamily(config, node_rate_hz=60.0)
     sigma_c, sigma_mu = np.deg2rad(5.0), np.deg2rad(8.0)
 
@@ -87,7 +93,11 @@ def test_per_joint_subject_sigma_and_theta_m_deg_centre_the_prior():
     # μ's prior per leg joint: tight on all but hip flexion (both legs alike).
     sigma_mu_deg = np.array([10.0, 0.01, 0.01, 0.01, 0.01, 0.01])
     config = MeanAngleConfig(
-        sigma_deg=5.0, relative_variances=[1.0] * 6, subject_mean=True, subject_sigma_deg=list(sigma_mu_deg)
+        sigma_deg=5.0,
+        relative_variances=[1.0] * 6,
+        subject_mean=True,
+        subject_sigma_deg=list(sigma_mu_deg),
+        subject_chain_sigma_deg=0.0,
     )
     centre_deg = np.rad2deg(THETA_M[LEG]) + 2.0
     config_centred = MeanAngleConfig(**{**config.__dict__, "theta_m_deg": list(centre_deg)})
