@@ -42,6 +42,17 @@ def _solve(family: MeanAngleFamily, z: np.ndarray) -> tuple[gtsam.Values, gtsam.
     return solution, gtsam.Marginals(graph, solution)
 
 
+def _hierarchical(subject_sigma_deg, chain_sigma_deg: float = 0.0) -> MeanAngleConfig:
+    """c1 with σ 5° on every leg joint (R_θ = 1) towards μ."""
+    return MeanAngleConfig(
+        sigma_deg=5.0,
+        relative_variances=[1.0] * 6,
+        subject_mean=True,
+        subject_sigma_deg=subject_sigma_deg,
+        subject_chain_sigma_deg=chain_sigma_deg,
+    )
+
+
 def _posture_far_from_theta_m(rng) -> np.ndarray:
     """Measured postures around a mean 15° away from θ_M on every leg joint, with a gait-like swing."""
     phase = np.linspace(0.0, 2.0 * np.pi, N_NODES, endpoint=False)
@@ -54,13 +65,7 @@ def _posture_far_from_theta_m(rng) -> np.ndarray:
 def test_subject_mean_posterior_is_the_analytic_one_and_removes_the_bias_of_theta_m():
     rng = np.random.default_rng(4)
     z = _posture_far_from_theta_m(rng)
-    config = MeanAngleConfig(
-        sigma_deg=5.0,
-        relative_variances=[1.0] * 6,
-        subject_mean=True,
-        subject_sigma_deg=8.0,
-        subject_chain_sigma_deg=0.0,
-    )
+    config = _hierarchical(8.0)
     family = MeanAngleFamily(config, node_rate_hz=60.0)
     sigma_c, sigma_mu = np.deg2rad(5.0), np.deg2rad(8.0)
 
@@ -92,13 +97,7 @@ def test_per_joint_subject_sigma_and_theta_m_deg_centre_the_prior():
     z = _posture_far_from_theta_m(rng)
     # μ's prior per leg joint: tight on all but hip flexion (both legs alike).
     sigma_mu_deg = np.array([10.0, 0.01, 0.01, 0.01, 0.01, 0.01])
-    config = MeanAngleConfig(
-        sigma_deg=5.0,
-        relative_variances=[1.0] * 6,
-        subject_mean=True,
-        subject_sigma_deg=list(sigma_mu_deg),
-        subject_chain_sigma_deg=0.0,
-    )
+    config = _hierarchical(list(sigma_mu_deg))
     centre_deg = np.rad2deg(THETA_M[LEG]) + 2.0
     config_centred = MeanAngleConfig(**{**config.__dict__, "theta_m_deg": list(centre_deg)})
     for cfg, centre in ((config, THETA_M[LEG]), (config_centred, np.deg2rad(centre_deg))):
@@ -158,13 +157,7 @@ def test_stance_chain_prior_holds_mu_along_the_chain_only():
 
     rng = np.random.default_rng(6)
     z = _posture_far_from_theta_m(rng)
-    config = MeanAngleConfig(
-        sigma_deg=5.0,
-        relative_variances=[1.0] * 6,
-        subject_mean=True,
-        subject_sigma_deg=10.0,
-        subject_chain_sigma_deg=0.5,
-    )
+    config = _hierarchical(10.0, 0.5)
     solution, _ = _solve(MeanAngleFamily(config, node_rate_hz=60.0), z)
     mu = solution.atVector(keys.U(0))
     sigma_c, sigma_mu, sigma_w = np.deg2rad(5.0), np.deg2rad(10.0), np.deg2rad(0.5)
