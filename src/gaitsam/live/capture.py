@@ -58,6 +58,10 @@ class CameraWorkerSpec:
         The session's origin on the LSL clock.
     max_frame_age_s : float
     resolve_timeout_s : float
+    clock_sync : bool
+    opencv_threads : int or None
+        OpenCV's threads in the worker process (``cv2.setNumThreads``); None leaves OpenCV's
+        default (worker threads, ``detection.processes = false``, share the live process's).
     """
 
     config: CameraConfig
@@ -68,6 +72,7 @@ class CameraWorkerSpec:
     max_frame_age_s: float = 0.5
     resolve_timeout_s: float = 30.0
     clock_sync: bool = True
+    opencv_threads: int | None = 1
 
 
 @dataclass
@@ -321,6 +326,13 @@ def _run_worker(spec: CameraWorkerSpec, queue, stop) -> None:
         queue.put(("skipped", name, number, t_capture - spec.lsl_t0))
 
     # One BLAS thread: the marker arrays are small, and the estimator needs the other core.
+    # One OpenCV thread too: a worker decodes and detects one camera, and OpenCV's pool
+    # spreading each frame over the cores cost ~5 % more CPU than one thread
+    # (``scripts/bench_live.py profile``), taken from the estimator's core.
+    if spec.opencv_threads is not None:
+        import cv2
+
+        cv2.setNumThreads(spec.opencv_threads)
     with threadpool_limits(limits=1):
         for frame in source.frames(_ParentWatch(stop), announce, skipped):
             if tuple(source.image_size) != tuple(spec.camera.image_size):

@@ -184,21 +184,24 @@ def format_imu_row(t: float, acc: np.ndarray, gyro: np.ndarray) -> str:
 
 
 def format_marker_rows(obs: MarkerObservations) -> list[str]:
-    """The ``markers.csv`` rows of some observations (empty optional fields for NaN)."""
+    """The ``markers.csv`` rows of some observations (empty optional fields for NaN).
 
-    def number(v: float) -> str:
-        return "" if v != v else repr(float(v))
-
-    corners = obs.corners.reshape(-1, 8)
+    Each column becomes Python numbers in one ``tolist`` call: converting value by value
+    (a numpy scalar, then ``float``) was most of the live loop's recording cost.
+    """
+    n = len(obs)
+    t, frame, marker_id = obs.t.tolist(), obs.frame.tolist(), obs.marker_id.tolist()
+    camera, unit, role = (np.asarray(a).astype(str).tolist() for a in (obs.camera, obs.unit, obs.role))
+    pose = np.column_stack([obs.position, obs.quaternion]).astype(float).tolist()
+    optional = np.column_stack(
+        [obs.reproj_error, obs.alt_position, obs.alt_quaternion, obs.alt_reproj_error, obs.corners.reshape(n, 8)]
+    )
+    optional = optional.astype(float).tolist()
     rows = []
-    for i in range(len(obs)):
-        fields = [repr(float(obs.t[i])), str(int(obs.frame[i])), str(obs.camera[i]), str(obs.unit[i])]
-        fields += [str(obs.role[i]), str(int(obs.marker_id[i]))]
-        fields += [repr(float(v)) for v in (*obs.position[i], *obs.quaternion[i])]
-        fields.append(number(obs.reproj_error[i]))
-        fields += [number(v) for v in (*obs.alt_position[i], *obs.alt_quaternion[i])]
-        fields.append(number(obs.alt_reproj_error[i]))
-        fields += [number(v) for v in corners[i]]
+    for i in range(n):
+        fields = [repr(float(t[i])), str(int(frame[i])), camera[i], unit[i], role[i], str(int(marker_id[i]))]
+        fields += [repr(v) for v in pose[i]]
+        fields += ["" if v != v else repr(v) for v in optional[i]]
         rows.append(",".join(fields))
     return rows
 

@@ -305,6 +305,7 @@ class _CameraWorkers:
                 max_frame_age_s=lab.timing.max_frame_age_s,
                 resolve_timeout_s=lab.resolve_timeout_s,
                 clock_sync=lab.clock_sync,
+                opencv_threads=1 if lab.detection.processes else None,
             )
             for name, camera in cameras.items()
         ]
@@ -489,6 +490,8 @@ class LiveChain:
         self._catching_up = False
         self._capture: tuple[int, str] | None = None  # (capture index, decision) of the newest capture
         self._last_estimated_t = -np.inf
+        self.frame_push_cpu_s = 0.0  # CPU of the estimator's frame pushes and IMU pushes (this thread)
+        self.imu_push_cpu_s = 0.0
 
     def imu(self, sample: ImuSample) -> str:
         status = self.sequencer.add_imu(sample)
@@ -531,7 +534,9 @@ class LiveChain:
     def _process(self, item, now: float | None, released: float) -> Released | None:
         if not isinstance(item, CameraFrame):
             start = time.perf_counter()
+            cpu = time.thread_time()  # the loop's thread alone: not the IMU inlets' nor the forwarder's
             estimate = self._push(item)
+            self.imu_push_cpu_s += time.thread_time() - cpu
             if estimate is None:
                 return None
             return Released(
@@ -549,8 +554,10 @@ class LiveChain:
             return None
         self._last_estimated_t = item.t
         start = time.perf_counter()
+        cpu = time.thread_time()
         estimate = self._push(item)
         push_s = time.perf_counter() - start
+        self.frame_push_cpu_s += time.thread_time() - cpu
         return Released(item, estimate, self.estimator.pop_smoothed(), push_s, start - released)
 
     def _decide(self, capture: int, t: float, now: float | None) -> str:
@@ -629,6 +636,7 @@ class _Loop:
         self.last_estimate = None
         self.wall0 = time.perf_counter()
         self.cpu0 = time.process_time()
+        self.thread_cpu0 = time.thread_time()
         self.load_start = os.getloadavg()
         self.first_t: float | None = None
         self.last_t: float | None = None
@@ -769,6 +777,12 @@ class _Loop:
             "session_time_s": span,
             "wall_time_s": wall,
             "cpu_time_s": time.process_time() - self.cpu0,
+            "cpu_s_by_part": {
+                "estimator_frames": self.chain.frame_push_cpu_s,
+                "estimator_imu_samples": self.chain.imu_push_cpu_s,
+                "loop_thread": time.thread_time() - self.thread_cpu0,
+                "whole_process": time.process_time() - self.cpu0,
+            },
             "load_average_start": list(self.load_start),
             "load_average_now": list(os.getloadavg()),
             "estimates": {"filtered": self.n_filtered, "smoothed": self.n_smoothed},

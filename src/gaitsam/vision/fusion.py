@@ -65,15 +65,23 @@ class MarkerStreamFusion:
     ) -> MarkerStreamFusion:
         """Add one frame of one camera; ``time_offset`` (s) is added to ``t`` (camera synchronisation)."""
         w_T_camera = camera.require_extrinsics()
+        known = []
         for d in detections:
-            if d.marker_id not in self.bracelets.markers:
+            if d.marker_id in self.bracelets.markers:
+                known.append(d)
+            else:
                 self.unknown_ids_[d.marker_id] += 1
-                continue
+        if not known:
+            return self
+        # Both IPPE poses of every marker in R0, their quaternions in one call: per marker,
+        # a conversion costs as much as the whole frame's batch (the live camera workers).
+        c_T = np.stack([pose for d in known for pose in (d.c_T_marker, d.c_T_marker_alt)])
+        w_T = w_T_camera @ c_T
+        quats = matrix_to_quat(w_T[:, :3, :3])
+        for i, d in enumerate(known):
             unit, role = self.bracelets.markers[d.marker_id]
-            w_T_marker = w_T_camera @ d.c_T_marker
-            w_T_alt = w_T_camera @ d.c_T_marker_alt
-            q = matrix_to_quat(w_T_marker[:3, :3])
-            q_alt = matrix_to_quat(w_T_alt[:3, :3])
+            w_T_marker, w_T_alt = w_T[2 * i], w_T[2 * i + 1]
+            q, q_alt = quats[2 * i], quats[2 * i + 1]
             row = {
                 "t": float(t) + time_offset,
                 "frame": int(frame),
