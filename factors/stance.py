@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from gaitsam.config import check_bool, check_positive_fields
+from gaitsam.config import ConfigError, check_bool, check_positive_fields
 from gaitsam.conventions import GRAVITY_MAGNITUDE
 
 from . import keys
@@ -70,6 +70,10 @@ class StanceConfig:
     pelvis_unit, pelvis_velocity_sigma_mps
         On a treadmill (belt speed set): the unit whose velocity in R0 is held near zero
         on every node, and how far from it (per axis, per node).
+    heel_velocity_sigma_mps
+        On a treadmill, the heel units (``units``) held over the belt as the pelvis is: their
+        velocity in R0 is zero on average, with this spread along X, Y and Z (per node; the
+        simulated ``paper2021`` heels: ~1.4, 0.74 and 0.31 m/s).  None: off.
     """
 
     enabled: bool = True
@@ -81,6 +85,7 @@ class StanceConfig:
     window_s: float = 0.06
     pelvis_unit: str = "sacrum"
     pelvis_velocity_sigma_mps: float = 0.15
+    heel_velocity_sigma_mps: list | None = None
 
     def __post_init__(self) -> None:
         check_bool("stance.enabled", self.enabled)
@@ -98,6 +103,14 @@ class StanceConfig:
         )
         self.units = [str(u) for u in self.units]
         self.pelvis_unit = str(self.pelvis_unit)
+        if self.heel_velocity_sigma_mps is not None:
+            sigmas = np.asarray(self.heel_velocity_sigma_mps, dtype=float)
+            if sigmas.shape != (3,) or not np.all(np.isfinite(sigmas) & (sigmas > 0)):
+                raise ConfigError(
+                    f"stance.heel_velocity_sigma_mps = {self.heel_velocity_sigma_mps!r}: give three positive "
+                    "numbers (m/s along R0's X, Y and Z), e.g. [1.4, 0.75, 0.3], or leave it out"
+                )
+            self.heel_velocity_sigma_mps = sigmas.tolist()
 
 
 def in_stance(acc: np.ndarray, gyro: np.ndarray, config: StanceConfig) -> bool:
@@ -155,6 +168,9 @@ class StanceFamily(Family):
         self.noise = gtsam.noiseModel.Isotropic.Sigma(3, config.velocity_sigma_mps)
         self.pelvis = config.pelvis_unit if on_treadmill and config.pelvis_unit in pelvis_units else None
         self.pelvis_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.pelvis_velocity_sigma_mps)
+        self.over_belt = [u for u in self.units if on_treadmill and config.heel_velocity_sigma_mps is not None]
+        if self.over_belt:
+            self.heel_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(config.heel_velocity_sigma_mps))
         self.stance_nodes = 0
         self.pelvis_nodes = 0
 
@@ -169,4 +185,7 @@ class StanceFamily(Family):
         if self.pelvis is not None:
             out.factors.append(gtsam.PriorFactorVector(keys.W(self.pelvis, k), np.zeros(3), self.pelvis_noise))
             self.pelvis_nodes += 1
+        for u in self.over_belt:
+            # In stance or in swing, a foot on a treadmill stays over the belt on average.
+            out.factors.append(gtsam.PriorFactorVector(keys.W(u, k), np.zeros(3), self.heel_noise))
         return out

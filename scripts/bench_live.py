@@ -106,8 +106,12 @@ def machine() -> dict:
 
     import cv2
 
+    import gaitsam
+
+    source = Path(gaitsam.__file__).resolve().parent
     return {
         "commit": git("rev-parse", "HEAD"),
+        "gaitsam_source": str(source),  # another checkout's, when PYTHONPATH points there (a before/after pair)
         "dirty": bool(git("status", "--short", "src")),
         "cpus": os.cpu_count(),
         "platform": platform.platform(),
@@ -155,20 +159,27 @@ def rmsd_deg(a: np.ndarray, b: np.ndarray) -> dict:
 
 
 # ============================================================================ profile
-def profile(session: Path, frames: int) -> dict:
-    """CPU per camera frame of decoding, detection and the fixed-lag smoother, each alone."""
+def profile(session: Path, frames: int, opencv_threads: int | None = 1) -> dict:
+    """CPU per camera frame of decoding, detection, fusion, recording and the fixed-lag smoother, each alone.
+
+    ``opencv_threads`` as the live camera workers set it (None: OpenCV's default pool).
+    """
+    import cv2
     from threadpoolctl import threadpool_limits
 
     from gaitsam.live.capture import _VideoFile
+    from gaitsam.live.recorder import format_imu_row, format_marker_rows
     from gaitsam.session import Session
     from gaitsam.vision.camera import Camera
     from gaitsam.vision.detect import BraceletMap
     from gaitsam.vision.fusion import MarkerStreamFusion
 
+    if opencv_threads is not None:
+        cv2.setNumThreads(opencv_threads)
     s = Session.load(session)
     videos = session / "videos"
     bracelets = BraceletMap.from_subject(s.subject)
-    out: dict = {"frames_per_camera": frames, "cameras": {}}
+    out: dict = {"frames_per_camera": frames, "opencv_threads": cv2.getNumThreads(), "cameras": {}}
     with threadpool_limits(limits=1):
         for name in s.cameras:
             camera = Camera.load(videos / f"{name}.yml", name=name)
@@ -183,19 +194,33 @@ def profile(session: Path, frames: int) -> dict:
             decode = (time.process_time() - c0) / len(images)
             video.close()
             detector = bracelets.detector(camera, roi_tracking=True)
-            c0 = time.process_time()
+            detect = fuse = record = 0.0
             rows = 0
             for k, image in enumerate(images):
+                c0 = time.process_time()
                 detector.detect(image)
+                c1 = time.process_time()
                 fusion = MarkerStreamFusion(bracelets).add(camera, k, 0.0, detector.detections_)
+                observations = fusion.to_observations()
+                c2 = time.process_time()
+                format_marker_rows(observations)
+                c3 = time.process_time()
+                detect, fuse, record = detect + c1 - c0, fuse + c2 - c1, record + c3 - c2
                 rows += len(fusion.rows_)
-            detect = (time.process_time() - c0) / len(images)
+            n = len(images)
             out["cameras"][name] = {
                 "decode_cpu_ms": 1e3 * decode,
-                "detect_cpu_ms": 1e3 * detect,
-                "markers_per_frame": rows / len(images),
+                "detect_cpu_ms": 1e3 * detect / n,
+                "fusion_cpu_ms": 1e3 * fuse / n,
+                "record_rows_cpu_ms": 1e3 * record / n,
+                "markers_per_frame": rows / n,
                 "luma_decoding": video._pending is None,
             }
+        sample = next(iter(s.imu.values()))
+        c0 = time.process_time()
+        for i in range(min(3000, sample.t.size)):
+            format_imu_row(sample.t[i], sample.acc[i], sample.gyro[i])
+        out["record_imu_row_cpu_ms"] = 1e3 * (time.process_time() - c0) / min(3000, sample.t.size)
     # The fixed-lag smoother, one push per measurement of the first 30 s, as the live loop does: as
     # published (with the standard deviations), without them, and with the two cameras' frames merged
     # into one node (they are 4 ms apart: a looser nodes.merge_tolerance_s).
@@ -230,12 +255,19 @@ def profile(session: Path, frames: int) -> dict:
     out["fixed_lag_cpu_ms_per_frame"] = out["fixed_lag"]["as_published"]["cpu_ms_per_frame"]
     out["fixed_lag_cpu_ms_per_imu_sample"] = out["fixed_lag"]["as_published"]["cpu_ms_per_imu_sample"]
     cams = out["cameras"].values()
-    vision = sum(60.0 * (c["decode_cpu_ms"] + c["detect_cpu_ms"]) for c in cams) / 1e3
+    vision = sum(60.0 * (c["decode_cpu_ms"] + c["detect_cpu_ms"] + c["fusion_cpu_ms"]) for c in cams) / 1e3
     smoother = 120.0 * out["fixed_lag_cpu_ms_per_frame"] / 1e3 + 300.0 * out["fixed_lag_cpu_ms_per_imu_sample"] / 1e3
+    recording = (sum(60.0 * c["record_rows_cpu_ms"] for c in cams) + 300.0 * out["record_imu_row_cpu_ms"]) / 1e3
+    std = 120.0 * (
+        out["fixed_lag"]["as_published"]["cpu_ms_per_frame"] - out["fixed_lag"]["without_std"]["cpu_ms_per_frame"]
+    )
     out["cores_needed"] = {
         "vision_two_60hz_cameras": vision,
         "fixed_lag_120_frames_and_300_imu_samples_per_s": smoother,
+        "of_which_filtered_std": std / 1e3,
+        "recording_rows": recording,
         "total_without_transport_and_recording": vision + smoother,
+        "total_without_transport": vision + smoother + recording,
         "available": os.cpu_count(),
     }
     return out
@@ -424,6 +456,8 @@ def run(
         "exit_codes": {"live": code_live, "replay": code_replay, "recorder": code_rec},
         "work_folder": str(tmp) if keep or record_calls else None,
     }
+    result["accounting"] = accounting(summary, replay_log)
+    result["targets"] = targets(result)
     if record_calls:
         result["replayed_calls"] = replayed_calls(tmp / "calls.pickle")
     if not keep and not record_calls:
@@ -431,6 +465,82 @@ def run(
 
         shutil.rmtree(tmp, ignore_errors=True)
     return result
+
+
+def accounting(summary: dict, replay_log: dict) -> dict:
+    """Where every published measurement went, stream by stream; ``unaccounted`` must be 0 everywhere.
+
+    A camera frame the replay published is announced by its worker (or published after
+    the live run stopped), then detected or skipped (the worker behind), received by the
+    sequencer, released in time order or late (recorded, not estimated); a released frame
+    with markers is pushed to the estimator or left out (decimated, dropped: counted).
+    """
+    streams = summary["sequencer"]["streams"]
+    out: dict = {"cameras": {}, "imu": {}}
+    unaccounted = 0
+    for camera, worker in summary["workers"].items():
+        c = streams[camera]
+        entry = {
+            "published_by_replay": replay_log["published"].get(camera),
+            "announced": c["announced"],
+            "detected": worker.get("detected"),
+            "skipped_by_worker_behind": c["skipped"],
+            "received": c["received"],
+            "released": c["released"],
+            "late_recorded_not_estimated": c["late"],
+            "empty_no_marker": c["empty"],
+            "unaccounted_announced": c["announced"] - c["received"] - c["skipped"],
+            "unaccounted_received": c["received"] - c["released"] - c["late"],
+        }
+        unaccounted += abs(entry["unaccounted_announced"]) + abs(entry["unaccounted_received"])
+        out["cameras"][camera] = entry
+    for name, c in streams.items():
+        if not name.startswith("imu_"):
+            continue
+        unit = name[len("imu_") :]
+        entry = {
+            "published_by_replay": replay_log["published"].get(unit),
+            "received": c["received"],
+            "released": c["released"],
+            "rejected": c["rejected"],
+            "late": c["late"],
+            "recorded": summary["rows_written"].get(f"{name}.csv"),
+            "unaccounted_received": c["received"] - c["released"] - c["rejected"] - c["late"],
+        }
+        unaccounted += abs(entry["unaccounted_received"])
+        out["imu"][unit] = entry
+    released_with_markers = sum(c["released"] - c["empty"] for n, c in streams.items() if not n.startswith("imu_"))
+    pushed = summary["estimator_push"]["n"]
+    left_out = summary["frames_not_estimated"]
+    out["frames_released_with_markers"] = released_with_markers
+    out["frames_pushed_to_the_estimator"] = pushed
+    out["frames_left_out_by_reason"] = summary["frames_not_estimated_by_reason"]
+    out["unaccounted_frames_released"] = released_with_markers - pushed - left_out
+    out["unaccounted_total"] = unaccounted + abs(out["unaccounted_frames_released"])
+    return out
+
+
+def targets(result: dict) -> dict:
+    """The issue's targets for the live chain, judged on one run."""
+    latency = result["latency_capture_to_publish_ms"]
+    agreement = result["live_vs_offline_fixed_lag_filtered"] or {}
+    summary = result["live_summary"]
+    pushed = result["accounting"]["frames_pushed_to_the_estimator"]
+    released = result["accounting"]["frames_released_with_markers"]
+    return {
+        "latency_p95_ms": latency.get("p95_ms"),
+        "latency_p95_le_30_ms": latency.get("p95_ms", np.inf) <= 30.0,
+        "latency_p99_ms": latency.get("p99_ms"),
+        "latency_p99_le_60_ms": latency.get("p99_ms", np.inf) <= 60.0,
+        "frames_estimated_fraction": pushed / released if released else None,
+        "catch_up_restarts": summary["estimator_catch_up_restarts"],
+        "estimator_restarts": summary["estimator_restarts"],
+        "kept_real_time": summary["estimator_catch_up_restarts"] == 0 and summary["frames_not_estimated"] == 0,
+        "nothing_silently_dropped": result["accounting"]["unaccounted_total"] == 0,
+        "live_vs_offline_mean_angle_deg": agreement.get("mean_angle_deg"),
+        "live_vs_offline_le_0_2_deg": agreement.get("mean_angle_deg", np.inf) <= 0.2,
+        "load_average_before_after": [result["load_average_before"], result["load_average_after"]],
+    }
 
 
 def replayed_calls(path: Path) -> dict:
@@ -466,6 +576,12 @@ def main() -> None:
     p = sub.add_parser("profile", help="CPU per frame of each part, alone")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--frames", type=int, default=600)
+    p.add_argument(
+        "--opencv-threads",
+        default="1",
+        help="OpenCV threads for decoding and detection, as the live camera workers set them (1), or 'default'",
+    )
+    p.add_argument("--label", default=None, help="key of this profile in the JSON (default profile_seed<seed>)")
     p = sub.add_parser("run", help="replay -> live -> recorder over loopback LSL")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--duration", type=float, default=300.0)
@@ -490,10 +606,11 @@ def main() -> None:
     session = find_session(args.work, args.seed)
     if args.stage == "profile":
         start_load = list(os.getloadavg())
-        result = {"machine": machine(), "session": str(session), **profile(session, args.frames)}
+        threads = None if args.opencv_threads == "default" else int(args.opencv_threads)
+        result = {"machine": machine(), "session": str(session), **profile(session, args.frames, threads)}
         result["load_average_after"] = list(os.getloadavg())
         result["load_average_before"] = start_load
-        write_result(args.results, f"profile_seed{args.seed}", result)
+        write_result(args.results, args.label or f"profile_seed{args.seed}", result)
     else:
         overrides = {"online.filtered_std": True, "nodes.merge_tolerance_s": 0.009} if args.merge_cameras else None
         result = {
@@ -515,6 +632,7 @@ def main() -> None:
                 for k, v in result.items()
                 if k
                 in (
+                    "targets",
                     "latency_capture_to_publish_ms",
                     "cores_needed",
                     "live_vs_offline_fixed_lag_filtered",

@@ -137,7 +137,9 @@ def variant_session(session, variant: str, t0: float, t1: float, scratch: Path):
     return out
 
 
-def run(session, method: str, variant: str, stance: bool, t0: float, t1: float, scratch: Path) -> dict:
+def run(
+    session, method: str, variant: str, stance: bool, t0: float, t1: float, scratch: Path, overrides: dict | None = None
+) -> dict:
     from threadpoolctl import threadpool_limits
 
     from gaitsam import pipeline
@@ -145,7 +147,7 @@ def run(session, method: str, variant: str, stance: bool, t0: float, t1: float, 
 
     data = variant_session(session, variant, t0, t1, scratch)
     info: dict = {"method": method, "variant": variant, "stance": stance}
-    estimator = make_estimator(method, overrides={"stance.enabled": stance, "batch.workers": 1})
+    estimator = make_estimator(method, overrides={**(overrides or {}), "stance.enabled": stance, "batch.workers": 1})
     with threadpool_limits(1):
         start, cpu = time.perf_counter(), time.process_time()
         try:
@@ -251,6 +253,14 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="paper2021")
     parser.add_argument("--outage", type=float, default=OUTAGE_S, help="outage length (s), mid-trial")
     parser.add_argument("--quick", action="store_true", help="only the runs the stance decision rests on")
+    parser.add_argument("--methods", nargs="+", default=["batch", "fixed-lag"], help="only these methods' runs")
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="estimator config override for every run, e.g. stance.heel_velocity_sigma_mps=[1.4,0.75,0.31]",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_outage.json")
     parser.add_argument(
         "--merge", type=Path, nargs="+", help="only merge these result files (runs of the same settings on other seeds)"
@@ -261,7 +271,15 @@ def main(argv=None) -> int:
 
     from gaitsam.sim import simulate_session
 
-    runs = QUICK_RUNS if args.quick else ALL_RUNS
+    runs = [r for r in (QUICK_RUNS if args.quick else ALL_RUNS) if r[0] in args.methods]
+    overrides = {}
+    for item in args.override:
+        key, _, value = item.partition("=")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            parser.error(f"--override {item!r}: the value after = is not JSON")
+    args.overrides = overrides
     results: list[dict] = []
     start, cpu = time.perf_counter(), time.process_time()
     t_mid = 0.5 * args.duration
@@ -272,7 +290,7 @@ def main(argv=None) -> int:
             for method, variant, stance in runs:
                 if variant == "folder" and seed != args.seeds[0]:
                     continue  # a loading check: the same data as "imu", on the first seed
-                info = run(session, method, variant, stance, t0, t1, Path(scratch))
+                info = run(session, method, variant, stance, t0, t1, Path(scratch), overrides)
                 info["seed"] = seed
                 results.append(info)
                 shown = info.get("error") or (
@@ -291,8 +309,8 @@ def main(argv=None) -> int:
 def merge(args) -> int:
     """One report from several runs of this script (same preset, duration and outage)."""
     reports = [json.loads(path.read_text()) for path in args.merge]
-    for key in ("preset", "duration_s", "outage"):
-        if any(r[key] != reports[0][key] for r in reports):
+    for key in ("preset", "duration_s", "outage", "overrides"):
+        if any(r.get(key, {}) != reports[0].get(key, {}) for r in reports):
             raise SystemExit(f"--merge: the files differ in {key}; merge runs of the same settings only")
     if any(r.get("partial") for r in reports):
         print("note: a merged file is partial; only its finished seeds are merged")
@@ -320,6 +338,7 @@ def write(args, results: list[dict], t0: float, t1: float, start: float, cpu: fl
         "preset": args.preset,
         "duration_s": args.duration,
         "seeds": args.seeds,
+        "overrides": getattr(args, "overrides", {}),
         "outage": {"t0": t0, "t1": t1, "cameras": "both"},
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_average_end": os.getloadavg()},
         "wall_s": time.perf_counter() - start,

@@ -65,3 +65,26 @@ def test_stance_config_is_validated():
         StanceConfig(velocity_sigma_mps=0.0)
     with pytest.raises(ConfigError, match=r"stance\.enabled"):
         StanceConfig(enabled="yes")
+
+
+def test_heels_held_over_the_belt_on_every_node_with_their_own_spread_per_axis():
+    """``heel_velocity_sigma_mps``: a zero-mean velocity on each heel, stance or swing, on a treadmill only."""
+    times = np.arange(10) / 60.0
+    acc, gyro = still_foot()
+    swinging = lambda u, t0, t1: (acc, gyro + np.array([0.0, 0.0, 3.0]))  # noqa: E731
+    config = StanceConfig(enabled=True, heel_velocity_sigma_mps=[1.4, 0.75, 0.3])
+    family = StanceFamily(config, ["sacrum", "heel_r", "heel_l"], times, swinging, belt_speed=1.2)
+    factors = family.node(3, None).factors
+    assert sorted(tuple(f.keys()) for f in factors) == sorted([(keys.W("heel_r", 3),), (keys.W("heel_l", 3),)])
+    for f in factors:
+        (key,) = f.keys()
+        for axis, sigma in enumerate((1.4, 0.75, 0.3)):
+            values = gtsam.Values()
+            values.insert(key, sigma * np.eye(3)[axis])  # one σ along one axis: error ½
+            assert f.error(values) == pytest.approx(0.5, rel=1e-9)
+    # Overground (no belt) nothing holds the heels.
+    overground = StanceFamily(config, ["heel_r", "heel_l"], times, swinging, belt_speed=None)
+    assert overground.node(3, None).factors == []
+    for bad in ([1.0, 0.5], [1.0, 0.0, 0.3], [1.0, float("nan"), 0.3]):
+        with pytest.raises(ConfigError, match=r"stance\.heel_velocity_sigma_mps"):
+            StanceConfig(heel_velocity_sigma_mps=bad)
