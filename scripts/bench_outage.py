@@ -66,6 +66,7 @@ QUICK_RUNS = tuple(r for r in ALL_RUNS if r[1] != "folder" and not (r[0] == "fix
 
 
 def errors(traj, session, t0: float | None = None, t1: float | None = None) -> dict:
+    from gaitsam.conventions import COORDINATE_NAMES
     from gaitsam.gait.metrics import joint_errors
 
     t_ref, q_ref = session.truth.times_on_camera_clock(), session.truth.q
@@ -84,7 +85,27 @@ def errors(traj, session, t0: float | None = None, t1: float | None = None) -> d
         "mean_translation_rmsd_cm": e["mean_translation_rmsd_cm"],
         "mean_translation_rmsd_about_mean_cm": about_mean,
         "per_dof_rmsd": {name: value["rmsd"] for name, value in e.items() if isinstance(value, dict)},
+        "per_dof_mean_error": {
+            name: float(np.mean(np.interp(t_ref[inside], traj.t, traj.q[:, j]) - q_ref[inside, j]))
+            * (100.0 if j in (3, 4, 5) else 180.0 / np.pi)
+            for j, name in enumerate(COORDINATE_NAMES)
+        },
+        "unit_position_error_cm": unit_position_errors(traj, session, t_ref[inside], q_ref[inside]),
     }
+
+
+def unit_position_errors(traj, session, t_ref: np.ndarray, q_ref: np.ndarray) -> dict:
+    """Each unit's position error in R0 (X forward, Y up, Z right; cm), through the model's kinematics:
+    RMS and mean per axis.  Over an outage it says which unit drifts and where (the heels apart, say)."""
+    from gaitsam.model import LowerLimbModel
+
+    model = LowerLimbModel(session.subject)
+    q = np.column_stack([np.interp(t_ref, traj.t, traj.q[:, j]) for j in range(traj.q.shape[1])])
+    out = {}
+    for unit in session.subject.units:
+        e = 100.0 * (model.unit_poses_batch(q, unit)[:, :3, 3] - model.unit_poses_batch(q_ref, unit)[:, :3, 3])
+        out[unit] = {"rms_xyz": np.sqrt(np.mean(e**2, axis=0)).tolist(), "mean_xyz": e.mean(axis=0).tolist()}
+    return out
 
 
 def covariance(traj, session, t0: float, t1: float) -> dict | None:
