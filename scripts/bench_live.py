@@ -539,6 +539,9 @@ def targets(result: dict) -> dict:
         "nothing_silently_dropped": result["accounting"]["unaccounted_total"] == 0,
         "live_vs_offline_mean_angle_deg": agreement.get("mean_angle_deg"),
         "live_vs_offline_le_0_2_deg": agreement.get("mean_angle_deg", np.inf) <= 0.2,
+        # The looser reading: how much further from the truth the live estimate is than the offline one.
+        "vs_truth_live_minus_offline_filtered_deg": result["vs_truth"]["live_filtered"]["mean_angle_deg"]
+        - result["vs_truth"]["offline_fixed_lag_filtered"]["mean_angle_deg"],
         "load_average_before_after": [result["load_average_before"], result["load_average_after"]],
     }
 
