@@ -10,7 +10,9 @@ On simulated ``paper2021`` trials (30 s, both cameras out over [12.5, 17.5) s, a
   ``full`` run estimated them over [1, 12.5) s, before the outage (what a c1 learnt while the
   cameras see would have).  gaitsam has no such option yet: this run sets the module constant
   θ_M to those means for its duration (``THETA_M`` is c1's default centre; the initial posture
-  reads it too, 12 s before the outage), and puts it back.
+  reads it too, 12 s before the outage), and puts it back;
+- ``outage_c1_subject_frontal``: the same for hip adduction, hip rotation and the subtalar angle
+  only (the sagittal angles keep θ_M's centre).
 
 For every run and interval: the mean angle RMSD, each DoF's RMSD and mean error, and each unit's
 position error in R0 through the model's kinematics (``bench_outage.errors``).
@@ -36,9 +38,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_outage
 from bench_common import provenance
+from gaitsam.conventions import COORDINATE_INDEX
 
 RESULTS = Path(__file__).resolve().parent / "results" / "bench_outage_composition.json"
-VARIANTS = ("full", "outage", "outage_c1_off", "outage_c1_subject")
+VARIANTS = ("full", "outage", "outage_c1_off", "outage_c1_subject", "outage_c1_subject_frontal")
+FRONTAL = [
+    COORDINATE_INDEX[f"{joint}_{side}"]
+    for side in "rl"
+    for joint in ("hip_adduction", "hip_rotation", "subtalar_angle")
+]
 
 
 def run(session, variant: str, t0: float, t1: float, scratch: Path, subject_theta: np.ndarray | None) -> tuple:
@@ -56,6 +64,8 @@ def run(session, variant: str, t0: float, t1: float, scratch: Path, subject_thet
     try:
         if variant == "outage_c1_subject":
             conventions.THETA_M[6:] = subject_theta  # in place: the array c1 and the initial posture read
+        elif variant == "outage_c1_subject_frontal":
+            conventions.THETA_M[FRONTAL] = subject_theta[np.asarray(FRONTAL) - 6]
         estimator = make_estimator("fixed-lag", overrides=overrides)
         with threadpool_limits(1):
             cpu = time.process_time()
@@ -82,7 +92,7 @@ def main(argv=None) -> int:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
-    if "outage_c1_subject" in args.variants and "full" not in args.variants:
+    if any(v.startswith("outage_c1_subject") for v in args.variants) and "full" not in args.variants:
         parser.error("outage_c1_subject needs the full run (its mean angles before the outage)")
 
     import tempfile
