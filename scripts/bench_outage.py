@@ -66,6 +66,7 @@ QUICK_RUNS = tuple(r for r in ALL_RUNS if r[1] != "folder" and not (r[0] == "fix
 
 
 def errors(traj, session, t0: float | None = None, t1: float | None = None) -> dict:
+    from gaitsam.conventions import COORDINATE_NAMES
     from gaitsam.gait.metrics import joint_errors
 
     t_ref, q_ref = session.truth.times_on_camera_clock(), session.truth.q
@@ -84,7 +85,27 @@ def errors(traj, session, t0: float | None = None, t1: float | None = None) -> d
         "mean_translation_rmsd_cm": e["mean_translation_rmsd_cm"],
         "mean_translation_rmsd_about_mean_cm": about_mean,
         "per_dof_rmsd": {name: value["rmsd"] for name, value in e.items() if isinstance(value, dict)},
+        "per_dof_mean_error": {
+            name: float(np.mean(np.interp(t_ref[inside], traj.t, traj.q[:, j]) - q_ref[inside, j]))
+            * (100.0 if j in (3, 4, 5) else 180.0 / np.pi)
+            for j, name in enumerate(COORDINATE_NAMES)
+        },
+        "unit_position_error_cm": unit_position_errors(traj, session, t_ref[inside], q_ref[inside]),
     }
+
+
+def unit_position_errors(traj, session, t_ref: np.ndarray, q_ref: np.ndarray) -> dict:
+    """Each unit's position error in R0 (X forward, Y up, Z right; cm), through the model's kinematics:
+    RMS and mean per axis.  Over an outage it says which unit drifts and where (the heels apart, say)."""
+    from gaitsam.model import LowerLimbModel
+
+    model = LowerLimbModel(session.subject)
+    q = np.column_stack([np.interp(t_ref, traj.t, traj.q[:, j]) for j in range(traj.q.shape[1])])
+    out = {}
+    for unit in session.subject.units:
+        e = 100.0 * (model.unit_poses_batch(q, unit)[:, :3, 3] - model.unit_poses_batch(q_ref, unit)[:, :3, 3])
+        out[unit] = {"rms_xyz": np.sqrt(np.mean(e**2, axis=0)).tolist(), "mean_xyz": e.mean(axis=0).tolist()}
+    return out
 
 
 def covariance(traj, session, t0: float, t1: float) -> dict | None:
@@ -137,7 +158,9 @@ def variant_session(session, variant: str, t0: float, t1: float, scratch: Path):
     return out
 
 
-def run(session, method: str, variant: str, stance: bool, t0: float, t1: float, scratch: Path) -> dict:
+def run(
+    session, method: str, variant: str, stance: bool, t0: float, t1: float, scratch: Path, overrides: dict | None = None
+) -> dict:
     from threadpoolctl import threadpool_limits
 
     from gaitsam import pipeline
@@ -145,7 +168,7 @@ def run(session, method: str, variant: str, stance: bool, t0: float, t1: float, 
 
     data = variant_session(session, variant, t0, t1, scratch)
     info: dict = {"method": method, "variant": variant, "stance": stance}
-    estimator = make_estimator(method, overrides={"stance.enabled": stance, "batch.workers": 1})
+    estimator = make_estimator(method, overrides={**(overrides or {}), "stance.enabled": stance, "batch.workers": 1})
     with threadpool_limits(1):
         start, cpu = time.perf_counter(), time.process_time()
         try:
@@ -251,6 +274,14 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="paper2021")
     parser.add_argument("--outage", type=float, default=OUTAGE_S, help="outage length (s), mid-trial")
     parser.add_argument("--quick", action="store_true", help="only the runs the stance decision rests on")
+    parser.add_argument("--methods", nargs="+", default=["batch", "fixed-lag"], help="only these methods' runs")
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="estimator config override for every run, e.g. stance.heel_velocity_sigma_mps=[1.4,0.75,0.31]",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_outage.json")
     parser.add_argument(
         "--merge", type=Path, nargs="+", help="only merge these result files (runs of the same settings on other seeds)"
@@ -261,7 +292,15 @@ def main(argv=None) -> int:
 
     from gaitsam.sim import simulate_session
 
-    runs = QUICK_RUNS if args.quick else ALL_RUNS
+    runs = [r for r in (QUICK_RUNS if args.quick else ALL_RUNS) if r[0] in args.methods]
+    overrides = {}
+    for item in args.override:
+        key, _, value = item.partition("=")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            parser.error(f"--override {item!r}: the value after = is not JSON")
+    args.overrides = overrides
     results: list[dict] = []
     start, cpu = time.perf_counter(), time.process_time()
     t_mid = 0.5 * args.duration
@@ -272,7 +311,7 @@ def main(argv=None) -> int:
             for method, variant, stance in runs:
                 if variant == "folder" and seed != args.seeds[0]:
                     continue  # a loading check: the same data as "imu", on the first seed
-                info = run(session, method, variant, stance, t0, t1, Path(scratch))
+                info = run(session, method, variant, stance, t0, t1, Path(scratch), overrides)
                 info["seed"] = seed
                 results.append(info)
                 shown = info.get("error") or (
@@ -291,8 +330,8 @@ def main(argv=None) -> int:
 def merge(args) -> int:
     """One report from several runs of this script (same preset, duration and outage)."""
     reports = [json.loads(path.read_text()) for path in args.merge]
-    for key in ("preset", "duration_s", "outage"):
-        if any(r[key] != reports[0][key] for r in reports):
+    for key in ("preset", "duration_s", "outage", "overrides"):
+        if any(r.get(key, {}) != reports[0].get(key, {}) for r in reports):
             raise SystemExit(f"--merge: the files differ in {key}; merge runs of the same settings only")
     if any(r.get("partial") for r in reports):
         print("note: a merged file is partial; only its finished seeds are merged")
@@ -320,6 +359,7 @@ def write(args, results: list[dict], t0: float, t1: float, start: float, cpu: fl
         "preset": args.preset,
         "duration_s": args.duration,
         "seeds": args.seeds,
+        "overrides": getattr(args, "overrides", {}),
         "outage": {"t0": t0, "t1": t1, "cameras": "both"},
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_average_end": os.getloadavg()},
         "wall_s": time.perf_counter() - start,
