@@ -17,7 +17,7 @@ from gaitsam.calibration.chain import (
     flat_foot_angles,
     static_unit_poses,
 )
-from gaitsam.calibration.functional_hjc import FunctionalHipCentre, fit_sphere
+from gaitsam.calibration.functional_hjc import FunctionalHipCentre, fit_sphere, sphere_fit_covariance
 from gaitsam.calibration.imu_intrinsics import AccelerometerModel, GyroscopeModel, ImuIntrinsics
 from gaitsam.calibration.landmarks import Pointing, WandRows, average_pointings, pointings_from_wand
 from gaitsam.calibration.uncertainty import calibration_parameters, parameter_names
@@ -117,6 +117,49 @@ def test_functional_hip_centre_with_noise_and_a_flip():
     assert np.linalg.norm((fit.hip_centre_ - centre)[[0, 2]]) < 0.002
     assert abs(fit.hip_centre_[1] - centre[1]) < 0.01
     assert fit.report_["frames_left_out"] >= 12
+
+
+def _swing(n=600, duration_s=20.0):
+    """A star-like hip movement in time order: flexion ±25° and abduction ±15° at unrelated periods."""
+    t = np.linspace(0.0, duration_s, n)
+    a, b = np.deg2rad(25.0) * np.sin(2 * np.pi * t / 5.0), np.deg2rad(15.0) * np.sin(2 * np.pi * t / 3.3)
+    return np.column_stack([np.sin(a), -np.cos(a) * np.cos(b), np.cos(a) * np.sin(b)])
+
+
+@pytest.mark.parametrize("smooth", [False, True], ids=["white", "smooth"])
+def test_sphere_fit_covariance_matches_the_spread_of_fits(smooth):
+    """The fit's covariance against the empirical spread of 200 fits on noisy swings: white noise,
+    and smooth noise (an exponential kernel of 15 frames, as soft tissue), 4 mm per axis."""
+    rng = np.random.default_rng(5)
+    centre, d = np.array([0.05, -0.1, 0.08]), _swing()
+    fits, covs, white = [], [], []
+    for _ in range(200):
+        noise = rng.normal(0.0, 1.0, (d.shape[0] + 60, 3))
+        if smooth:
+            kernel = np.exp(-np.arange(60) / 15.0)
+            noise = np.column_stack([np.convolve(noise[:, j], kernel, "valid")[: d.shape[0]] for j in range(3)])
+        x = centre + 0.9 * d + 0.004 * noise[: d.shape[0]] / noise.std()
+        c, r, _ = fit_sphere(x)
+        fits.append(c)
+        covs.append(sphere_fit_covariance(x, c, r)[:3, :3])
+        white.append(sphere_fit_covariance(x, c, r, lags=0)[:3, :3])
+    empirical, predicted = np.sqrt(np.diag(np.cov(np.array(fits).T))), np.sqrt(np.diag(np.mean(covs, axis=0)))
+    # Along the leg (y) the centre is 5-8x less certain than across it; the fit says so.
+    assert predicted[1] > 4.0 * max(predicted[0], predicted[2])
+    tolerance = 0.12 if not smooth else 0.3  # 200 fits: ±5 % on a std; the smooth case has ~20 samples' worth
+    np.testing.assert_allclose(predicted, empirical, rtol=tolerance)
+    if smooth:  # σ² (JᵀJ)⁻¹, as if the residuals were white, is several times too small
+        assert np.all(np.sqrt(np.diag(np.mean(white, axis=0))) < 0.5 * empirical)
+
+
+def test_functional_hip_centre_reports_its_covariance():
+    rng = np.random.default_rng(6)
+    centre = np.array([0.07, -0.1, -0.12])
+    fit = FunctionalHipCentre().estimate(centre + 0.9 * _swing() + rng.normal(0.0, 0.003, (600, 3)))
+    std = np.asarray(fit.report_["centre_std_mm"])
+    assert fit.covariance_.shape == (3, 3) and np.all(np.linalg.eigvalsh(fit.covariance_) > 0)
+    assert std[1] > 4.0 * max(std[0], std[2])
+    assert np.all(np.abs(1000 * (fit.hip_centre_ - centre)) < 4.0 * std)
 
 
 def test_functional_hip_centre_refuses_a_small_swing_and_a_bent_knee():

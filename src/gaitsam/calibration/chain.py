@@ -254,6 +254,7 @@ def calibrate_subject(
     report["combined"] = combined
     report["static_joint_angles_deg"] = [np.rad2deg(c.q_static_).tolist() for c in cals]
     if uncertainty_samples > 0:
+        fits = report.get("functional_hjc") or {}
         report["uncertainty"] = calibration_uncertainty(
             subject,
             inputs,
@@ -261,6 +262,7 @@ def calibrate_subject(
             hjc_method=hjc_method,
             feet_flat=feet_flat,
             hip_centres_unit=hip_centres_unit,
+            hip_centre_covariance={s: np.asarray(f["centre_covariance_m2"]) for s, f in fits.items()} or None,
             samples=uncertainty_samples,
             seed=seed,
         )
@@ -278,7 +280,8 @@ marks fall 8 mm apart)."""
 HJC_STD_M = {"bell": 0.010, "harrington": 0.007, "functional": 0.006}
 """Per axis: the regressions' miss of the true centre (Harrington against CT: 12.3 ± 5.9 mm,
 Mantovani et al. 2016; Bell's larger), and the functional fit's with the sacrum's soft tissue and
-marker noise (``scripts/bench_calibration.py``)."""
+marker noise (``scripts/bench_calibration.py``), used only when the fit's own covariance is not
+known (hip centres given directly)."""
 STATIC_POSE_STD = (np.deg2rad(0.3), 0.001)
 """Rotation (rad) and position (m) of a unit's mean static pose: the soft tissue's state when standing."""
 
@@ -324,6 +327,7 @@ def calibration_uncertainty(
     hjc_method: str,
     feet_flat: bool,
     hip_centres_unit: dict[str, np.ndarray] | None,
+    hip_centre_covariance: dict[str, np.ndarray] | None = None,
     samples: int = 50,
     seed: int = 0,
 ) -> dict:
@@ -332,7 +336,9 @@ def calibration_uncertainty(
     Each sample perturbs the inputs by what is known of their errors and calibrates again:
     every landmark by the palpation prior (:data:`PALPATION_BIAS_STD_M`, the same in every
     posture) and by its pointings' standard error (from their spread when pointed more than
-    once, else :data:`POINTING_STD_M`), the hip centres by :data:`HJC_STD_M`, the units' static
+    once, else :data:`POINTING_STD_M`), the hip centres by :data:`HJC_STD_M` (functional ones by
+    their sphere fit's own covariance, ``hip_centre_covariance`` in the sacrum unit's frame, when
+    given: :func:`gaitsam.calibration.functional_hjc.sphere_fit_covariance`), the units' static
     poses by :data:`STATIC_POSE_STD`.  Without ``feet_flat`` (the paper's foot frame, the tibia's)
     each sample also places the heel units on feet at ``±a`` static (ankle, subtalar) angles, ``a``
     those of a foot standing flat (:func:`flat_foot_angles`): the paper assumes them zero, a bias
@@ -366,13 +372,18 @@ def calibration_uncertainty(
             for lm, _, poses in inputs
         ]
         assumption = [flat_foot_angles(c) for c in nominal]
+    hjc_draw = {}  # per side, L with L Lᵀ the functional centre's covariance
+    for side in hip_centres_unit or {}:
+        cov = (hip_centre_covariance or {}).get(side)
+        cov = np.eye(3) * HJC_STD_M["functional"] ** 2 if cov is None else np.asarray(cov, dtype=float)
+        hjc_draw[side] = np.linalg.cholesky(0.5 * (cov + cov.T) + 1e-12 * np.eye(3))
     results = []
     for _ in range(samples):
         sign = {s: rng.normal() for s in ("r", "l")}
         bias = {n: rng.normal(0.0, PALPATION_BIAS_STD_M, 3) for n in names}
         hjc = None
         if hip_centres_unit is not None:
-            hjc = {s: np.asarray(c) + rng.normal(0.0, HJC_STD_M["functional"], 3) for s, c in hip_centres_unit.items()}
+            hjc = {s: np.asarray(c) + hjc_draw[s] @ rng.normal(size=3) for s, c in hip_centres_unit.items()}
         cals = []
         try:
             for landmarks, spread, unit_poses in inputs:

@@ -24,6 +24,8 @@ Ehrig, Taylor, Duda & Heller, "A survey of formal methods for determining the ce
 rotation of ball joints", J. Biomech. 39:2798–2809, 2006.
 Gamage & Lasenby, "New least squares solutions for estimating the average centre of
 rotation and the axis of rotation", J. Biomech. 35:87–93, 2002.
+Newey & West, "A simple, positive semi-definite, heteroskedasticity and autocorrelation
+consistent covariance matrix", Econometrica 55:703–708, 1987.
 """
 
 from __future__ import annotations
@@ -55,6 +57,58 @@ def fit_sphere(x: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
     return fit.x[:3], float(fit.x[3]), residual(fit.x)
 
 
+def _autocorrelation(r: np.ndarray) -> np.ndarray:
+    r = np.asarray(r, dtype=float) - np.mean(r)
+    var = float(r @ r)
+    if var <= 0.0:
+        return np.r_[1.0, np.zeros(r.size - 1)]
+    spectrum = np.fft.rfft(r, 2 * r.size)
+    return np.fft.irfft(spectrum * np.conj(spectrum))[: r.size] / var
+
+
+def correlation_lags(r: np.ndarray, *, threshold: float = 0.05) -> int:
+    """The first lag at which the autocorrelation of ``r`` (in time order) falls below
+    ``threshold``: how many successive frames share one error (at least 1, at most a quarter of them)."""
+    n = np.asarray(r).size
+    if n < 8:
+        return 1
+    below = np.flatnonzero(_autocorrelation(r)[1 : n // 4] < threshold)
+    return int(below[0] + 1) if below.size else max(1, n // 4)
+
+
+def sphere_fit_covariance(x: np.ndarray, centre: np.ndarray, radius: float, *, lags: int | None = None) -> np.ndarray:
+    """Covariance (4, 4) of the sphere fit's ``(centre, radius)`` at the solution, from points
+    ``x`` (N, 3) in time order.
+
+    ``r_k = |x_k − c| − ρ`` has the Jacobian ``J_k = [−u_kᵀ, −1]`` (``u_k`` the unit vector from
+    the centre).  With ``A = JᵀJ`` and the scores ``s_k = J_kᵀ r_k``, the covariance is
+    ``A⁻¹ B A⁻¹`` with ``B = Σ_|l|≤L w_l Σ_k s_k s_{k+l}ᵀ`` (Bartlett weights
+    ``w_l = 1 − |l|/(L+1)``); ``L`` the residuals' correlation length (:func:`correlation_lags`)
+    unless given.  The fit's own 4 parameters absorb part of the residuals, so ``B`` is scaled by
+    ``n/(n − 4)`` with ``n = N/τ`` the independent samples (``τ = 1 + 2 Σ w_l ρ_l``, the residuals'
+    integrated autocorrelation); with white residuals (``L = 0``) this is ``σ̂² A⁻¹ N/(N − 4)``.
+    """
+    x = np.asarray(x, dtype=float)
+    d = x - centre
+    u = d / np.linalg.norm(d, axis=1, keepdims=True)
+    r = np.linalg.norm(d, axis=1) - radius
+    J = np.column_stack([-u, -np.ones(len(x))])
+    A_inv = np.linalg.inv(J.T @ J)
+    if lags is None:
+        lags = correlation_lags(r)
+    rho = _autocorrelation(r)
+    s = J * r[:, None]
+    B = s.T @ s
+    tau = 1.0
+    for lag in range(1, min(lags, len(x) - 1) + 1):
+        w = 1.0 - lag / (lags + 1.0)
+        G = s[:-lag].T @ s[lag:]
+        B += w * (G + G.T)
+        tau += 2.0 * w * rho[lag]
+    n = len(x) / max(tau, 1.0)
+    return (n / (n - 4.0) if n > 8.0 else 2.0) * A_inv @ B @ A_inv
+
+
 @dataclass
 class FunctionalHipCentre:
     """Estimate one hip joint centre in the sacrum unit's frame.
@@ -68,6 +122,8 @@ class FunctionalHipCentre:
     ----------
     hip_centre_ : (3,) array
         Hip joint centre in the sacrum unit's frame (m).
+    covariance_ : (3, 3) array
+        The centre's covariance from the fit itself (m², :func:`sphere_fit_covariance`).
     radius_ : float
         Distance from the hip centre to the heel unit (m).
     residual_rms_ : float
@@ -113,11 +169,16 @@ class FunctionalHipCentre:
         self.hip_centre_ = centre
         self.radius_ = radius
         self.residual_rms_ = residual
+        lags = correlation_lags(r[keep])
+        self.covariance_ = sphere_fit_covariance(x[keep], centre, radius, lags=lags)[:3, :3]
         self.report_ = {
             "frames": int(keep.sum()),
             "frames_left_out": int((~keep).sum()),
             "residual_rms_mm": 1000 * residual,
             "swing_deg": swing,
             "hip_to_heel_unit_m": radius,
+            "residual_correlation_frames": lags,
+            "centre_std_mm": (1000 * np.sqrt(np.diag(self.covariance_))).tolist(),
+            "centre_covariance_m2": self.covariance_.tolist(),
         }
         return self
