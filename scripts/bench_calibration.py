@@ -45,6 +45,7 @@ import concurrent.futures as cf
 import copy
 import dataclasses
 import datetime as dt
+import functools
 import json
 import multiprocessing as mp
 import os
@@ -53,6 +54,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -181,6 +183,26 @@ def uncertainty_check(path: Path, subject, truth) -> dict | None:
             z.append(abs(err[f"{seg}_length_{side}_mm"]) / unc[f"{seg}_length_{side}_std_mm"])
     z = np.asarray(z)
     return {"components": int(z.size), "within_1.96_sigma": float(np.mean(z <= 1.96)), "median_z": float(np.median(z))}
+
+
+def calibration_nees(subject, truth) -> dict | None:
+    """The calibration error's NEES ``eᵀ C⁻¹ e`` over the 28 quantities against the recorded covariance
+    (expected 67 for a consistent 50-sample Monte Carlo: ``scripts/bench_calibration_consistency.py``)."""
+    from gaitsam.calibration.uncertainty import calibration_covariance, calibration_parameters
+
+    C, _ = calibration_covariance(subject)
+    if C is None:
+        return None
+    value, dof = nees(calibration_parameters(subject, truth), C)
+    return {"nees": value, "dof": dof}
+
+
+def nees(e: np.ndarray, C: np.ndarray, floor: float = 1e-12) -> tuple[float, int]:
+    """``eᵀ C⁺ e`` over the principal directions of ``C`` above ``floor`` (relative), and their number."""
+    lam, V = np.linalg.eigh(C)
+    keep = lam > floor * lam.max()
+    y = V[:, keep].T @ e
+    return float(np.sum(y**2 / lam[keep])), int(keep.sum())
 
 
 # ============================================================================ the chain
@@ -426,45 +448,79 @@ def _cli(main, argv: list[str]) -> None:
 
 
 # ============================================================================ estimation
-def with_calibration(subject, t, q, std, t_ref, q_ref) -> tuple[dict | None, dict]:
+RESPONSE_SAMPLES = 4
+"""Re-estimates per method and seed that measure the estimator's own response to calibration errors
+(:func:`gaitsam.calibration.uncertainty.estimator_response_scale`); 0 leaves it out."""
+
+
+def with_calibration(subject, t, q, std, t_ref, q_ref, reestimate=None, samples: int = 0) -> dict:
     """Coverage once the calibration's uncertainty is added (:mod:`gaitsam.calibration.uncertainty`,
-    the pipeline's stage): σ² = σ_est² + σ_cal² per DoF and sample; and the stage's report."""
-    from gaitsam.calibration.uncertainty import calibration_coordinate_covariance
+    the pipeline's stage): σ² = σ_est² + σ_cal² per DoF and sample, σ_cal from inverse geometry's
+    response (``coverage_calibrated``) and, with ``reestimate`` and ``samples``, scaled to the
+    estimator's own response (``coverage_calibrated_estimator``), from the same Σ_cal; and the
+    stage's report."""
+    from gaitsam.calibration.uncertainty import calibration_coordinate_covariance, estimator_response_scale
 
     if std is None:
-        return None, {"applied": False, "reason": "the estimator gives no covariance"}
+        return {"calibration_stage": {"applied": False, "reason": "the estimator gives no covariance"}}
     cov, report = calibration_coordinate_covariance(subject, t, q)
+    out: dict = {"calibration_stage": report}
     if cov is None:
-        return None, report
-    total = np.sqrt(np.square(std) + np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
-    return coverage(t, q, total, t_ref, q_ref), report
+        return out
+    var = np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None)
+    out["coverage_calibrated"] = coverage(t, q, np.sqrt(np.square(std) + var), t_ref, q_ref)
+    if reestimate is not None and samples > 0:
+        from gaitsam.calibration.uncertainty import calibration_covariance
+
+        scale, response = estimator_response_scale(
+            subject, t, q, calibration_covariance(subject)[0], reestimate, samples=samples
+        )
+        report["estimator_response"] = response
+        out["coverage_calibrated_estimator"] = coverage(t, q, np.sqrt(np.square(std) + var * scale**2), t_ref, q_ref)
+    return out
 
 
-def run_method(method: str, session, t_ref, q_ref) -> dict:
+def _with_subject(session, subject):
+    out = copy.copy(session)
+    out.subject = subject
+    return out
+
+
+def _filtered(method: str, session) -> tuple[np.ndarray, np.ndarray, np.ndarray, object]:
+    """The online estimator's estimates as they were emitted (t, q, σ; one per time) and its final trajectory."""
+    from gaitsam.estimators.registry import make_estimator
+
+    online = make_estimator(method, overrides={"online": {"filtered_std": True}}).online(session)
+    t, q, std = [], [], []
+    for item in session.measurement_stream():
+        est = online.push(item)
+        if est is not None and est.q_std is not None:
+            t.append(est.t)
+            q.append(est.q)
+            std.append(est.q_std)
+    traj = online.finish()
+    t, q, std = np.asarray(t), np.asarray(q), np.asarray(std)
+    order = np.unique(t, return_index=True)[1]
+    return t[order], q[order], std[order], traj
+
+
+def run_method(method: str, session, t_ref, q_ref, *, response_samples: int = RESPONSE_SAMPLES) -> dict:
     from threadpoolctl import threadpool_limits
 
     from gaitsam.estimators.registry import make_estimator
 
     with threadpool_limits(1):
         if method == "fixed-lag":
-            online = make_estimator(method, overrides={"online": {"filtered_std": True}}).online(session)
             wall, cpu = time.perf_counter(), time.process_time()
-            t, q, std = [], [], []
-            for item in session.measurement_stream():
-                est = online.push(item)
-                if est is not None and est.q_std is not None:
-                    t.append(est.t)
-                    q.append(est.q)
-                    std.append(est.q_std)
-            traj = online.finish()
+            t, q, std, traj = _filtered(method, session)
             wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-            t, q, std = np.asarray(t), np.asarray(q), np.asarray(std)
-            order = np.unique(t, return_index=True)[1]
-            filtered = {"accuracy": accuracy(t[order], q[order], t_ref, q_ref)}
-            filtered["coverage"] = coverage(t[order], q[order], std[order], t_ref, q_ref)
-            filtered["coverage_calibrated"], filtered["calibration_stage"] = with_calibration(
-                session.subject, t[order], q[order], std[order], t_ref, q_ref
-            )
+            filtered = {"accuracy": accuracy(t, q, t_ref, q_ref), "coverage": coverage(t, q, std, t_ref, q_ref)}
+            filtered.update(
+                with_calibration(
+                    session.subject, t, q, std, t_ref, q_ref,
+                    lambda s: _filtered(method, _with_subject(session, s))[:2], response_samples,
+                )
+            )  # fmt: skip
             return {
                 "wall_s": wall,
                 "cpu_s": cpu,
@@ -475,14 +531,20 @@ def run_method(method: str, session, t_ref, q_ref) -> dict:
         wall, cpu = time.perf_counter(), time.process_time()
         traj = est.estimate(session)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-        calibrated, stage = with_calibration(session.subject, traj.t, traj.q, traj.q_std(), t_ref, q_ref)
+
+        def reestimate(subject):
+            other = est.estimate(_with_subject(session, subject))
+            return other.t, other.q
+
+        bands = with_calibration(
+            session.subject, traj.t, traj.q, traj.q_std(), t_ref, q_ref, reestimate, response_samples
+        )
     return {
         "wall_s": wall,
         "cpu_s": cpu,
         "accuracy": accuracy(traj.t, traj.q, t_ref, q_ref),
         "coverage": coverage(traj.t, traj.q, traj.q_std(), t_ref, q_ref),
-        "coverage_calibrated": calibrated,
-        "calibration_stage": stage,
+        **bands,
     }
 
 
@@ -502,7 +564,7 @@ def run_seed(task: dict) -> dict:
 
         def estimate(label: str, session, methods, **meta) -> None:
             for m in methods:
-                r = run_method(m, session, chain.t_ref, chain.q_ref)
+                r = run_method(m, session, chain.t_ref, chain.q_ref, response_samples=task.get("response_samples", 0))
                 runs.append({"variant": label, "method": m, **meta, **r})
                 a = r["accuracy"]
                 print(
@@ -531,7 +593,10 @@ def run_seed(task: dict) -> dict:
                     print(f"[seed {seed}] {procedure}: refused: {e}", flush=True)
                     continue
                 subject = Subject.load(path)
-                reports[procedure] = {"uncertainty_check": uncertainty_check(path, subject, chain.truth_subject)}
+                reports[procedure] = {
+                    "uncertainty_check": uncertainty_check(path, subject, chain.truth_subject),
+                    "nees": calibration_nees(subject, chain.truth_subject),
+                }
             else:
                 subject, reports[procedure] = chain.subject(procedure)
             session = chain.trial(subject)
@@ -571,14 +636,44 @@ def run_seed(task: dict) -> dict:
     return out
 
 
-def _guarded(task: dict) -> dict:
-    """:func:`run_seed`, a failure recorded (with its reason) instead of stopping the others."""
+def guarded(run: Callable[[dict], dict], task: dict) -> dict:
+    """``run(task)`` for one seed, a failure recorded (with its reason) instead of stopping the others."""
     import traceback
 
     try:
-        return run_seed(task)
+        return run(task)
     except Exception as e:  # a refused recording is a result too: the seed's calibration failed
         return {"seed": task["seed"], "error": repr(e), "traceback": traceback.format_exc()}
+
+
+def run_and_write(tasks: list[dict], args, run_seed, write) -> list[dict]:
+    """Every seed's ``run_seed`` (guarded), ``write`` after each (``"complete": false``) and once at the end."""
+    seeds = run_tasks(
+        tasks,
+        args.workers,
+        functools.partial(guarded, run_seed),
+        lambda done: write(args.out, args, done, complete=False),
+    )
+    write(args.out, args, seeds, complete=True)
+    return seeds
+
+
+def calibrated_subjects(chain, procedures, out: dict, **kwargs):
+    """``(procedure, subject file)`` of ``gaitsam calibrate subject`` for each procedure; a refusal is
+    recorded in ``out["refused"]`` (with its reason) and the next procedure goes on."""
+    for procedure in procedures:
+        try:
+            yield procedure, chain.cli_subject(procedure, **kwargs)
+        except RuntimeError as e:
+            out.setdefault("refused", {})[procedure] = str(e)
+            print(f"[seed {chain.seed}] {procedure}: refused: {e}", flush=True)
+
+
+def close_seed(out: dict, work: Path, cpu: float, wall: float) -> None:
+    """A seed's scratch folder removed and its cost and final load recorded (``cpu``, ``wall``: at its start)."""
+    shutil.rmtree(work, ignore_errors=True)
+    out["cpu_s"], out["wall_s"] = time.process_time() - cpu, time.perf_counter() - wall
+    out["load_average_1min_end"] = os.getloadavg()[0]
 
 
 def _jsonable_report(x):
@@ -650,7 +745,11 @@ def summarise(seeds: list[dict]) -> dict:
         for method in ("batch", "fixed-lag"):
             entry = best.get(method, {})
             entry = entry.get("filtered", entry)
-            for key, label in (("coverage_groups", "estimator_alone"), ("coverage_groups_calibrated", "calibrated")):
+            for key, label in (
+                ("coverage_groups", "estimator_alone"),
+                ("coverage_groups_calibrated", "calibrated"),
+                ("coverage_groups_calibrated_estimator", "calibrated_estimator_response"),
+            ):
                 groups = entry.get(key)
                 if groups:
                     targets[f"{method}_coverage_in_90_98_every_group_{label}"] = all(
@@ -666,6 +765,7 @@ def _coverage_summary(rs: list[dict]) -> dict:
     out: dict = {
         "coverage_groups": _mean_groups([r["coverage"] for r in rs]),
         "coverage_groups_calibrated": _mean_groups([r.get("coverage_calibrated") for r in rs]),
+        "coverage_groups_calibrated_estimator": _mean_groups([r.get("coverage_calibrated_estimator") for r in rs]),
     }
     stages = [r.get("calibration_stage") or {} for r in rs]
     applied = [s for s in stages if s.get("applied")]
@@ -680,6 +780,14 @@ def _coverage_summary(rs: list[dict]) -> dict:
             "median_std_units": applied[0]["median_std_units"],
             "source": sorted({s["source"] for s in applied}),
         }
+        scales = [s["estimator_response"]["scale"] for s in applied if "estimator_response" in s]
+        if scales:
+            out["calibration_stage"]["estimator_response_scale"] = {
+                n: float(np.sqrt(np.mean([sc[n] ** 2 for sc in scales]))) for n in scales[0]
+            }
+            out["calibration_stage"]["estimator_response_cpu_s"] = float(
+                np.mean([s["estimator_response"]["cpu_s"] for s in applied if "estimator_response" in s])
+            )
     else:
         out["calibration_stage"] = {"seeds_applied": 0, "reasons": sorted({str(s.get("reason")) for s in stages})}
     return out
@@ -730,6 +838,7 @@ def write(path: Path, args, seeds: list[dict], complete: bool) -> None:
         "skip_s": SKIP_S,
         "light": args.light,
         "coverage_only": args.coverage,
+        "response_samples": args.response_samples if args.coverage else 0,
         "procedures": PROCEDURES,
         "steps": list(STEPS),
         "calibration_protocol": dataclasses.asdict(load_sim_config(PRESET).calibration_protocol),
@@ -751,12 +860,36 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="with --light: the bands only (paper: batch; best: batch, EKF-FS, fixed-lag; no statistical run)",
     )
+    ap.add_argument(
+        "--response-samples",
+        type=int,
+        default=RESPONSE_SAMPLES,
+        help="with --coverage: re-estimates per method measuring the estimator's own response (0: inverse geometry's only)",
+    )
+    ap.add_argument(
+        "--merge",
+        type=Path,
+        nargs="+",
+        help="write --out from these result files' seeds (runs of one seed each), summarised together; no run",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_calibration.json")
     args = ap.parse_args(argv)
     args.light = args.light or args.coverage
-    tasks = [{"seed": s, "duration": args.duration, "light": args.light, "coverage": args.coverage} for s in args.seeds]
-    seeds = run_tasks(tasks, args.workers, _guarded, lambda done: write(args.out, args, done, complete=False))
-    write(args.out, args, seeds, complete=True)
+    if args.merge:
+        docs = [json.loads(f.read_text(encoding="utf-8")) for f in args.merge]
+        seeds = [s for d in docs for s in d["per_seed"]]
+        args.seeds = [s["seed"] for s in seeds]
+        args.duration = docs[0]["duration_s"]
+        args.response_samples = docs[0].get("response_samples", 0)
+        write(args.out, args, seeds, complete=all(d["complete"] for d in docs))
+        print(json.dumps(summarise(seeds).get("targets", {}), indent=1))
+        return 0
+    tasks = [
+        {"seed": s, "duration": args.duration, "light": args.light, "coverage": args.coverage,
+         "response_samples": args.response_samples if args.coverage else 0}
+        for s in args.seeds
+    ]  # fmt: skip
+    seeds = run_and_write(tasks, args, run_seed, write)
     print(json.dumps(summarise(seeds).get("targets", {}), indent=1))
     return 0
 

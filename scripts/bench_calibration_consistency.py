@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import tempfile
 import time
@@ -46,7 +45,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_calibration import SKIP_S, Chain, _jsonable_report, header, run_tasks
+from bench_calibration import (
+    SKIP_S,
+    Chain,
+    _jsonable_report,
+    calibrated_subjects,
+    close_seed,
+    header,
+    nees,
+    run_and_write,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 PRESET = "paper2021"
@@ -88,14 +96,6 @@ def nees_quantile(value: float, dof: int, samples: int) -> float:
     if samples <= dof:
         return float("nan")
     return float(f.cdf(value * (samples - dof + 1) / (dof * samples), dof, samples - dof + 1))
-
-
-def nees(e: np.ndarray, C: np.ndarray, floor: float = 1e-12) -> tuple[float, int]:
-    """``eᵀ C⁺ e`` over the principal directions of ``C`` above ``floor`` (relative), and their number."""
-    lam, V = np.linalg.eigh(C)
-    keep = lam > floor * lam.max()
-    y = V[:, keep].T @ e
-    return float(np.sum(y**2 / lam[keep])), int(keep.sum())
 
 
 def coordinate_check(chain: Chain, subject, e: np.ndarray, C: np.ndarray) -> dict:
@@ -160,12 +160,7 @@ def run_seed(task: dict) -> dict:
             out["refused"] = {"units": str(e)}
             return out
         names = parameter_names()
-        for procedure in PROCEDURES:
-            try:
-                path = chain.cli_subject(procedure, uncertainty_samples=task.get("samples"))
-            except RuntimeError as e:
-                out.setdefault("refused", {})[procedure] = str(e)
-                continue
+        for procedure, path in calibrated_subjects(chain, PROCEDURES, out, uncertainty_samples=task.get("samples")):
             subject = Subject.load(path)
             C, source = calibration_covariance(subject)
             e = calibration_parameters(subject, chain.truth_subject)
@@ -187,19 +182,8 @@ def run_seed(task: dict) -> dict:
             out["procedures"][procedure] = entry
             print(f"[seed {seed}] {procedure}: NEES {value:.1f} over {rank}", flush=True)
     finally:
-        shutil.rmtree(work, ignore_errors=True)
-        out["cpu_s"], out["wall_s"] = time.process_time() - cpu, time.perf_counter() - wall
-        out["load_average_1min_end"] = os.getloadavg()[0]
+        close_seed(out, work, cpu, wall)
     return out
-
-
-def _guarded(task: dict) -> dict:
-    import traceback
-
-    try:
-        return run_seed(task)
-    except Exception as e:  # one seed's failure is recorded, the others go on
-        return {"seed": task["seed"], "error": repr(e), "traceback": traceback.format_exc()}
 
 
 # ============================================================================ summary
@@ -305,8 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         {"seed": s, "duration": args.duration, "coordinates": not args.no_coordinates, "samples": args.samples}
         for s in args.seeds
     ]
-    seeds = run_tasks(tasks, args.workers, _guarded, lambda done: write(args.out, args, done, complete=False))
-    write(args.out, args, seeds, complete=True)
+    seeds = run_and_write(tasks, args, run_seed, write)
     summary = summarise(seeds)
     print(
         json.dumps(

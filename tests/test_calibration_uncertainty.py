@@ -213,3 +213,40 @@ def test_the_pipeline_adds_it_for_a_method_and_leaves_q_unchanged():
     off = estimate(session, make_estimator("ekf-fs"), calibration_bands=False)
     assert not off.diagnostics["calibration_uncertainty"]["applied"]
     np.testing.assert_array_equal(off.q_cov, plain.q_cov)
+
+
+def test_the_estimators_own_response_scales_the_bands():
+    """An 'estimator' that is the model's full inverse geometry on fixed unit poses responds as the
+    stage's re-solve does (scale 1); one that moves half as far (a prior holding it back) gets 0.5,
+    and the stage's σ_cal is scaled by it."""
+    from gaitsam.calibration.uncertainty import calibration_coordinate_covariance, estimator_response_scale
+
+    rng = np.random.default_rng(4)
+    scale = np.r_[np.tile([np.deg2rad(1.0)] * 3 + [0.004] * 3, 3), [0.004] * 10]
+    A = rng.normal(size=(len(NAMES), len(NAMES))) * scale[:, None]
+    C = A @ A.T / len(NAMES)
+    subject = _with_samples(Subject(), [perturbed_subject(Subject(), A[:, i]) for i in range(len(NAMES))])
+    t = np.array([0.0, 0.5, 1.0])
+    q = np.array([_posture(k) for k in (-20.0, -35.0, -50.0)])
+    Z = [LowerLimbModel(subject).unit_poses(qi) for qi in q]
+
+    def geometry(moved, share=1.0):
+        m = LowerLimbModel(moved)
+        return t, np.array([qi + share * (m.inverse_geometry(z, q0=qi) - qi) for z, qi in zip(Z, q)])
+
+    s, report = estimator_response_scale(subject, t, q, C, geometry, samples=3, step_s=0.5)
+    assert report["samples"] == 3 and report["frames_compared"] == 3
+    moving = np.array([CI[n] for n in ("pelvis_tilt", "hip_flexion_r", "knee_angle_r", "ankle_angle_l")])
+    np.testing.assert_allclose(s[moving], 1.0, rtol=0.03)
+    half, _ = estimator_response_scale(subject, t, q, C, lambda m: geometry(m, 0.5), samples=3, step_s=0.5)
+    np.testing.assert_allclose(half[moving], 0.5 * s[moving], rtol=1e-6)
+    full, _ = calibration_coordinate_covariance(subject, t, q, step_s=0.5)
+    scaled, rep = calibration_coordinate_covariance(
+        subject, t, q, step_s=0.5, reestimate=lambda m: geometry(m, 0.5), response_samples=3
+    )
+    assert rep["response"].startswith("the estimator's")
+    np.testing.assert_allclose(
+        np.diagonal(scaled, axis1=1, axis2=2)[:, moving],
+        (np.diagonal(full, axis1=1, axis2=2) * half**2)[:, moving],
+        rtol=1e-9,
+    )

@@ -28,6 +28,18 @@ frames are taken every ``step_s`` (the response follows the posture, which chang
 stride, not a sample) and ``Σ_cal`` is interpolated linearly between them (a convex
 combination of covariances stays one).
 
+Inverse geometry follows the unit poses exactly; an estimator does not (its motion model, its
+joint priors such as the mean-angle prior, its IMU factors resist part of a constant offset),
+so ``Σ_cal`` from inverse geometry can be wider than the error the calibration actually puts
+into an estimate (``scripts/bench_calibration_response.py`` measures both).  Given a way to
+estimate the trial again (``reestimate``, a function of a subject), the stage measures the
+estimator's own response (:func:`estimator_response_scale`): it estimates the trial with a
+few calibration errors ``θ_s ~ N(0, C)`` and compares, per DoF, the estimates' moves with the
+inverse geometry's response to the *same* ``θ_s`` at the same frames.  The ratio ``s_j`` of
+their RMS scales the response, ``Σ_cal ← S Σ_cal S`` with ``S = diag(s)``: the posture-dependent
+shape stays inverse geometry's, the size becomes the estimator's.  Paired on the same errors,
+the ratio needs only a few samples.
+
 Where the subject carries no uncertainty (a subject file written without it, or with
 ``--uncertainty-samples 0``; the statistical perturbation of a simulator preset) the
 stage says so in its report and the bands stay the estimator's own.
@@ -234,6 +246,68 @@ def coordinate_covariance(subject: Subject, q: np.ndarray, C: np.ndarray, *, mod
     return out
 
 
+RESPONSE_SAMPLES = 4
+"""Calibration errors the estimator's response is measured with (each one re-estimate of the trial)."""
+RESPONSE_STEP_S = 0.25
+"""The frames the estimator's and inverse geometry's responses are compared at."""
+
+
+def estimator_response_scale(
+    subject: Subject,
+    t: np.ndarray,
+    q: np.ndarray,
+    C: np.ndarray,
+    reestimate,
+    *,
+    samples: int = RESPONSE_SAMPLES,
+    step_s: float = RESPONSE_STEP_S,
+    seed: int = 0,
+    model=None,
+) -> tuple[np.ndarray, dict]:
+    """Per DoF, the RMS of the estimator's response to sampled calibration errors over inverse
+    geometry's response to the same errors (18,), and the report.
+
+    ``reestimate(subject)`` estimates the same trial with another subject and returns its
+    ``(t, q)``; it is called ``samples`` times, with ``subject`` moved by ``θ_s ~ N(0, C)``.
+    The estimate's move ``q_s − q`` is compared, at one frame per ``step_s``, with the
+    inverse-geometry re-solve of the estimate's unit poses under the same ``θ_s`` (the
+    propagation of :func:`coordinate_covariance`).
+    """
+    from gaitsam.model import LowerLimbModel
+
+    cpu, wall = time.process_time(), time.perf_counter()
+    t, q = np.asarray(t, dtype=float), np.asarray(q, dtype=float)
+    base = model if model is not None else LowerLimbModel(subject)
+    fids = [base.frame_id(u) for u in subject.units]
+    idx = sample_frames(t, step_s)
+    Z_inv = []
+    for qi in q[idx]:
+        pin.framesForwardKinematics(base.model, base.data, base.to_pin(qi))
+        Z_inv.append([base.data.oMf[f].inverse() for f in fids])
+    L = np.linalg.cholesky(0.5 * (C + C.T) + EIGENVALUE_FLOOR * np.eye(C.shape[0]))
+    rng = np.random.default_rng([seed, 16, 2])
+    estimator_sq, geometry_sq = np.zeros(N_DOF), np.zeros(N_DOF)
+    for _ in range(samples):
+        moved = perturbed_subject(subject, L @ rng.standard_normal(C.shape[0]))
+        t_s, q_s = reestimate(moved)
+        t_s, q_s = np.asarray(t_s, dtype=float), np.asarray(q_s, dtype=float)
+        inside = (t[idx] >= t_s[0]) & (t[idx] <= t_s[-1])
+        on = np.column_stack([np.interp(t[idx], t_s, q_s[:, j]) for j in range(N_DOF)]) - q[idx]
+        m = LowerLimbModel(moved)
+        ik = np.array([resolve(m, z, fids, qi) for z, qi in zip(Z_inv, q[idx])]) - q[idx]
+        estimator_sq += np.sum(on[inside] ** 2, axis=0)
+        geometry_sq += np.sum(ik[inside] ** 2, axis=0)
+    scale = np.sqrt(estimator_sq / np.where(geometry_sq > 0, geometry_sq, np.inf))
+    report = {
+        "samples": int(samples),
+        "frames_compared": int(idx.size),
+        "scale": {n: float(scale[j]) for j, n in enumerate(COORDINATE_NAMES)},
+        "cpu_s": time.process_time() - cpu,
+        "wall_s": time.perf_counter() - wall,
+    }
+    return scale, report
+
+
 def sample_frames(t: np.ndarray, step_s: float) -> np.ndarray:
     """Indices of the frames the propagation is computed at: one per ``step_s``, first and last included."""
     t = np.asarray(t, dtype=float)
@@ -255,16 +329,29 @@ def interpolate_covariance(t: np.ndarray, t_samples: np.ndarray, cov_samples: np
 
 
 def calibration_coordinate_covariance(
-    subject: Subject, t: np.ndarray, q: np.ndarray, *, step_s: float = STEP_S
+    subject: Subject,
+    t: np.ndarray,
+    q: np.ndarray,
+    *,
+    step_s: float = STEP_S,
+    reestimate=None,
+    response_samples: int = RESPONSE_SAMPLES,
 ) -> tuple[np.ndarray | None, dict]:
     """``Σ_cal`` (N, 18, 18) along an estimate (``t`` (N,), ``q`` (N, 18)) and the report;
-    ``None`` (and why, in the report) when the subject records no calibration uncertainty."""
+    ``None`` (and why, in the report) when the subject records no calibration uncertainty.
+
+    With ``reestimate`` (:func:`estimator_response_scale`) the response is scaled to the
+    estimator's own, measured with ``response_samples`` re-estimates."""
     cpu, wall = time.process_time(), time.perf_counter()
     C, source = calibration_covariance(subject)
     if C is None:
         return None, {"applied": False, "reason": source, "bands": "the estimator's covariance alone"}
     idx = sample_frames(t, step_s)
     cov_k = coordinate_covariance(subject, np.asarray(q)[idx], C)
+    response = None
+    if reestimate is not None:
+        scale, response = estimator_response_scale(subject, t, q, C, reestimate, samples=response_samples)
+        cov_k = scale[None, :, None] * cov_k * scale[None, None, :]
     cov = interpolate_covariance(t, np.asarray(t)[idx], cov_k)
     std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
     report = {
@@ -278,15 +365,24 @@ def calibration_coordinate_covariance(
             for j, n in enumerate(COORDINATE_NAMES)
         },
         "median_std_units": "deg for rotations, cm for translations",
+        "response": "the estimator's (inverse geometry's scaled)" if response else "inverse geometry's",
         "cpu_s": time.process_time() - cpu,
         "wall_s": time.perf_counter() - wall,
     }
+    if response:
+        report["estimator_response"] = response
     return cov, report
 
 
-def add_calibration_uncertainty(trajectory, subject: Subject, *, step_s: float = STEP_S, enabled: bool = True):
+def add_calibration_uncertainty(
+    trajectory, subject: Subject, *, step_s: float = STEP_S, enabled: bool = True, reestimate=None
+):
     """The calibration stage of the pipeline: ``trajectory`` with ``Σ_cal`` added to its
     ``q_cov`` (in place; ``q`` unchanged), and the stage's report.
+
+    ``reestimate(subject) -> (t, q)`` (the same estimator on the same trial) scales the
+    response to the estimator's own (:func:`estimator_response_scale`; costs
+    :data:`RESPONSE_SAMPLES` estimates); without it the response is inverse geometry's.
 
     A trajectory without a covariance keeps none (there is no band to widen), and ``enabled``
     False (``gaitsam run --no-calibration-bands``) leaves it as it is: the report says so.
@@ -297,7 +393,9 @@ def add_calibration_uncertainty(trajectory, subject: Subject, *, step_s: float =
         return trajectory, {"applied": False, "reason": "the estimator gives no covariance"}
     if len(trajectory) == 0:
         return trajectory, {"applied": False, "reason": "empty trajectory"}
-    cov, report = calibration_coordinate_covariance(subject, trajectory.t, trajectory.q, step_s=step_s)
+    cov, report = calibration_coordinate_covariance(
+        subject, trajectory.t, trajectory.q, step_s=step_s, reestimate=reestimate
+    )
     if cov is not None:
         trajectory.q_cov = trajectory.q_cov + cov
     return trajectory, report
@@ -309,6 +407,7 @@ __all__ = [
     "calibration_covariance",
     "calibration_parameters",
     "coordinate_covariance",
+    "estimator_response_scale",
     "interpolate_covariance",
     "parameter_names",
     "perturbed_subject",
