@@ -213,6 +213,17 @@ def test_the_pipeline_adds_it_for_a_method_and_leaves_q_unchanged():
     off = estimate(session, make_estimator("ekf-fs"), calibration_bands=False)
     assert not off.diagnostics["calibration_uncertainty"]["applied"]
     np.testing.assert_array_equal(off.q_cov, plain.q_cov)
+    # Sized by the estimator's own response: EKF-FS follows the sacrum unit's pose, so a 4 mm offset
+    # of it moves the pelvis by about as much as it moves inverse geometry's (scale near 1).
+    own = estimate(session, make_estimator("ekf-fs"), calibration_response="estimator")
+    report = own.diagnostics["calibration_uncertainty"]["estimator_response"]
+    np.testing.assert_array_equal(own.q, plain.q)
+    scale = np.array([report["scale"][n] for n in ("pelvis_tx", "pelvis_ty", "pelvis_tz")])
+    added = own.q_cov[:, j, j] - plain.q_cov[:, j, j]
+    np.testing.assert_allclose(
+        added, (calibrated.q_cov[:, j, j] - plain.q_cov[:, j, j]) * scale**2, rtol=1e-6, atol=1e-12
+    )
+    assert report["samples"] == 4 and np.all((scale > 0.7) & (scale < 1.3))
 
 
 def test_the_estimators_own_response_scales_the_bands():

@@ -93,7 +93,14 @@ def skipped_stages(config: Any) -> dict:
 
 
 # =========================================================================== estimation
-def estimate(session, estimator, *, in_place: bool = False, calibration_bands: bool = True) -> Any:
+def estimate(
+    session,
+    estimator,
+    *,
+    in_place: bool = False,
+    calibration_bands: bool = True,
+    calibration_response: str = "geometry",
+) -> Any:
     """Preprocess ``session`` for ``estimator`` and estimate it offline; returns the `Trajectory`.
 
     ``session`` is a :class:`gaitsam.session.Session` (its truth is not passed on)
@@ -101,9 +108,17 @@ def estimate(session, estimator, *, in_place: bool = False, calibration_bands: b
     caller that owns ``session``), the stages change its arrays where they are for
     the estimate and put them back afterwards, bit for bit, rather than hold a
     second copy beside them (the camera refinement: 41 MB for a 10-minute trial).
+    ``calibration_response`` ``"estimator"`` sizes the calibration's bands by the
+    estimator's own response to calibration errors (a few more estimates of the trial:
+    :func:`gaitsam.calibration.uncertainty.estimator_response_scale`), ``"geometry"`` by
+    inverse geometry's (no extra estimate; wider where the estimator resists an offset).
     """
+    import dataclasses
+
     from gaitsam.calibration.uncertainty import add_calibration_uncertainty
 
+    if calibration_response not in ("geometry", "estimator"):
+        raise ValueError(f"calibration_response {calibration_response!r}: expected 'geometry' or 'estimator'")
     data = session.input() if hasattr(session, "input") else session
     config = getattr(estimator, "config", None)
     reports = skipped_stages(config)
@@ -113,10 +128,21 @@ def estimate(session, estimator, *, in_place: bool = False, calibration_bands: b
             data, reports[stage.name] = stage.apply(data, undo if in_place else None)
         preprocessing = {"wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c}
         trajectory = estimator.estimate(data)
+
+        def reestimate(subject):
+            other = estimator.estimate(dataclasses.replace(data, subject=subject))
+            return other.t, other.q
+
+        # Inside the stages' undo: the re-estimates see the same preprocessed data.
+        trajectory, calibration = add_calibration_uncertainty(
+            trajectory,
+            data.subject,
+            enabled=calibration_bands,
+            reestimate=reestimate if calibration_response == "estimator" else None,
+        )
     trajectory.diagnostics.update(reports)
     if reports:
         trajectory.diagnostics["preprocessing"] = preprocessing
-    trajectory, calibration = add_calibration_uncertainty(trajectory, data.subject, enabled=calibration_bands)
     trajectory.diagnostics["calibration_uncertainty"] = calibration
     return trajectory
 
