@@ -280,8 +280,10 @@ marks fall 8 mm apart)."""
 HJC_STD_M = {"bell": 0.010, "harrington": 0.007, "functional": 0.006}
 """Per axis: the regressions' miss of the true centre (Harrington against CT: 12.3 ± 5.9 mm,
 Mantovani et al. 2016; Bell's larger), and the functional fit's with the sacrum's soft tissue and
-marker noise (``scripts/bench_calibration.py``), used only when the fit's own covariance is not
-known (hip centres given directly)."""
+marker noise (``scripts/bench_calibration.py``).  For the functional centre it is the systematic
+part, which the fit's residuals cannot show (the sacrum's soft tissue moves with the leg, smoothly:
+on seed 1 the right centre erred by 8 mm laterally against the fit's own 0.8 mm), and the fit's
+covariance is added to it (5-8x larger along the leg than across it: 4-9 mm on seed 1)."""
 STATIC_POSE_STD = (np.deg2rad(0.3), 0.001)
 """Rotation (rad) and position (m) of a unit's mean static pose: the soft tissue's state when standing."""
 
@@ -337,8 +339,8 @@ def calibration_uncertainty(
     every landmark by the palpation prior (:data:`PALPATION_BIAS_STD_M`, the same in every
     posture) and by its pointings' standard error (from their spread when pointed more than
     once, else :data:`POINTING_STD_M`), the hip centres by :data:`HJC_STD_M` (functional ones by
-    their sphere fit's own covariance, ``hip_centre_covariance`` in the sacrum unit's frame, when
-    given: :func:`gaitsam.calibration.functional_hjc.sphere_fit_covariance`), the units' static
+    it plus their sphere fit's own covariance, ``hip_centre_covariance`` in the sacrum unit's frame,
+    when given: :func:`gaitsam.calibration.functional_hjc.sphere_fit_covariance`), the units' static
     poses by :data:`STATIC_POSE_STD`.  Without ``feet_flat`` (the paper's foot frame, the tibia's)
     each sample also places the heel units on feet at ``±a`` static (ankle, subtalar) angles, ``a``
     those of a foot standing flat (:func:`flat_foot_angles`): the paper assumes them zero, a bias
@@ -374,9 +376,12 @@ def calibration_uncertainty(
         assumption = [flat_foot_angles(c) for c in nominal]
     hjc_draw = {}  # per side, L with L Lᵀ the functional centre's covariance
     for side in hip_centres_unit or {}:
-        cov = (hip_centre_covariance or {}).get(side)
-        cov = np.eye(3) * HJC_STD_M["functional"] ** 2 if cov is None else np.asarray(cov, dtype=float)
-        hjc_draw[side] = np.linalg.cholesky(0.5 * (cov + cov.T) + 1e-12 * np.eye(3))
+        # The systematic part (HJC_STD_M) plus the fit's own, which is much larger along the leg.
+        cov = np.eye(3) * HJC_STD_M["functional"] ** 2
+        fit = (hip_centre_covariance or {}).get(side)
+        if fit is not None:
+            cov = cov + 0.5 * (np.asarray(fit, dtype=float) + np.asarray(fit, dtype=float).T)
+        hjc_draw[side] = np.linalg.cholesky(cov + 1e-12 * np.eye(3))
     results = []
     for _ in range(samples):
         sign = {s: rng.normal() for s in ("r", "l")}
