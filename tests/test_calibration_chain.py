@@ -443,3 +443,32 @@ def test_heel_and_toe_landmarks_fix_the_foot_heading():
     del lm["second_metatarsal_head_l"]
     with pytest.raises(CalibrationError, match="point all four"):
         AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses)
+
+
+def test_the_functional_centres_draw_adds_the_fits_covariance_to_the_systematic_part(standing):
+    """Functional hip centres given in the sacrum unit's frame move only by what the Monte Carlo
+    draws for them: the systematic HJC_STD_M per axis plus the fit's own covariance (here 20 mm
+    along the right leg, nothing on the left)."""
+    from gaitsam.calibration.chain import HJC_STD_M
+
+    rec, _ = standing
+    S = rec.subject.units["sacrum"].segment_T_unit
+    centres = {s: S[:3, :3].T @ (rec.subject.hip_centre(s) - S[:3, 3]) for s in ("r", "l")}
+    cal = AnatomicalCalibration(hjc_method="functional", feet_flat=True).calibrate(
+        rec.landmarks, rec.unit_poses, hip_centres_unit=centres
+    )
+    unc = calibration_uncertainty(
+        cal.subject_,
+        [(rec.landmarks, {}, rec.unit_poses)],
+        None,
+        hjc_method="functional",
+        feet_flat=True,
+        hip_centres_unit=centres,
+        hip_centre_covariance={"r": np.diag([0.0, 0.020**2, 0.0]), "l": np.zeros((3, 3))},
+        samples=120,
+        seed=4,
+    )
+    floor = 1000 * HJC_STD_M["functional"]
+    # 120 samples: a spread is known to 1/sqrt(240) = 6.5 %.
+    np.testing.assert_allclose(unc["hip_centre_r_std_mm"], [floor, np.hypot(floor, 20.0), floor], rtol=0.2)
+    np.testing.assert_allclose(unc["hip_centre_l_std_mm"], [floor] * 3, rtol=0.2)
