@@ -870,7 +870,8 @@ def main(argv: list[str] | None = None) -> int:
         "--merge",
         type=Path,
         nargs="+",
-        help="write --out from these result files' seeds (runs of one seed each), summarised together; no run",
+        help="write --out from these result files' seeds (runs of one seed each), summarised together, complete if "
+        "every seed of --seeds is among them; no run",
     )
     ap.add_argument("--out", type=Path, default=RESULTS / "bench_calibration.json")
     args = ap.parse_args(argv)
@@ -878,10 +879,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.merge:
         docs = [json.loads(f.read_text(encoding="utf-8")) for f in args.merge]
         seeds = [s for d in docs for s in d["per_seed"]]
-        args.seeds = [s["seed"] for s in seeds]
+        # --seeds are the seeds asked for: complete only if each of them ran to its end.
+        done = {s["seed"] for d in docs if d["complete"] for s in d["per_seed"]}
         args.duration = docs[0]["duration_s"]
         args.response_samples = docs[0].get("response_samples", 0)
-        write(args.out, args, seeds, complete=all(d["complete"] for d in docs))
+        write(args.out, args, seeds, complete=set(args.seeds) <= done)
         print(json.dumps(summarise(seeds).get("targets", {}), indent=1))
         return 0
     tasks = [
