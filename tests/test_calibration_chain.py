@@ -17,7 +17,7 @@ from gaitsam.calibration.chain import (
     flat_foot_angles,
     static_unit_poses,
 )
-from gaitsam.calibration.functional_hjc import FunctionalHipCentre, fit_sphere
+from gaitsam.calibration.functional_hjc import FunctionalHipCentre, fit_sphere, sphere_fit_covariance
 from gaitsam.calibration.imu_intrinsics import AccelerometerModel, GyroscopeModel, ImuIntrinsics
 from gaitsam.calibration.landmarks import Pointing, WandRows, average_pointings, pointings_from_wand
 from gaitsam.calibration.uncertainty import calibration_parameters, parameter_names
@@ -117,6 +117,49 @@ def test_functional_hip_centre_with_noise_and_a_flip():
     assert np.linalg.norm((fit.hip_centre_ - centre)[[0, 2]]) < 0.002
     assert abs(fit.hip_centre_[1] - centre[1]) < 0.01
     assert fit.report_["frames_left_out"] >= 12
+
+
+def _swing(n=600, duration_s=20.0):
+    """A star-like hip movement in time order: flexion ±25° and abduction ±15° at unrelated periods."""
+    t = np.linspace(0.0, duration_s, n)
+    a, b = np.deg2rad(25.0) * np.sin(2 * np.pi * t / 5.0), np.deg2rad(15.0) * np.sin(2 * np.pi * t / 3.3)
+    return np.column_stack([np.sin(a), -np.cos(a) * np.cos(b), np.cos(a) * np.sin(b)])
+
+
+@pytest.mark.parametrize("smooth", [False, True], ids=["white", "smooth"])
+def test_sphere_fit_covariance_matches_the_spread_of_fits(smooth):
+    """The fit's covariance against the empirical spread of 200 fits on noisy swings: white noise,
+    and smooth noise (an exponential kernel of 15 frames, as soft tissue), 4 mm per axis."""
+    rng = np.random.default_rng(5)
+    centre, d = np.array([0.05, -0.1, 0.08]), _swing()
+    fits, covs, white = [], [], []
+    for _ in range(200):
+        noise = rng.normal(0.0, 1.0, (d.shape[0] + 60, 3))
+        if smooth:
+            kernel = np.exp(-np.arange(60) / 15.0)
+            noise = np.column_stack([np.convolve(noise[:, j], kernel, "valid")[: d.shape[0]] for j in range(3)])
+        x = centre + 0.9 * d + 0.004 * noise[: d.shape[0]] / noise.std()
+        c, r, _ = fit_sphere(x)
+        fits.append(c)
+        covs.append(sphere_fit_covariance(x, c, r)[:3, :3])
+        white.append(sphere_fit_covariance(x, c, r, lags=0)[:3, :3])
+    empirical, predicted = np.sqrt(np.diag(np.cov(np.array(fits).T))), np.sqrt(np.diag(np.mean(covs, axis=0)))
+    # Along the leg (y) the centre is 5-8x less certain than across it; the fit says so.
+    assert predicted[1] > 4.0 * max(predicted[0], predicted[2])
+    tolerance = 0.12 if not smooth else 0.3  # 200 fits: ±5 % on a std; the smooth case has ~20 samples' worth
+    np.testing.assert_allclose(predicted, empirical, rtol=tolerance)
+    if smooth:  # σ² (JᵀJ)⁻¹, as if the residuals were white, is several times too small
+        assert np.all(np.sqrt(np.diag(np.mean(white, axis=0))) < 0.5 * empirical)
+
+
+def test_functional_hip_centre_reports_its_covariance():
+    rng = np.random.default_rng(6)
+    centre = np.array([0.07, -0.1, -0.12])
+    fit = FunctionalHipCentre().estimate(centre + 0.9 * _swing() + rng.normal(0.0, 0.003, (600, 3)))
+    std = np.asarray(fit.report_["centre_std_mm"])
+    assert fit.covariance_.shape == (3, 3) and np.all(np.linalg.eigvalsh(fit.covariance_) > 0)
+    assert std[1] > 4.0 * max(std[0], std[2])
+    assert np.all(np.abs(1000 * (fit.hip_centre_ - centre)) < 4.0 * std)
 
 
 def test_functional_hip_centre_refuses_a_small_swing_and_a_bent_knee():
@@ -400,3 +443,32 @@ def test_heel_and_toe_landmarks_fix_the_foot_heading():
     del lm["second_metatarsal_head_l"]
     with pytest.raises(CalibrationError, match="point all four"):
         AnatomicalCalibration(feet_flat=True).calibrate(lm, rec.unit_poses)
+
+
+def test_the_functional_centres_draw_adds_the_fits_covariance_to_the_systematic_part(standing):
+    """Functional hip centres given in the sacrum unit's frame move only by what the Monte Carlo
+    draws for them: the systematic HJC_STD_M per axis plus the fit's own covariance (here 20 mm
+    along the right leg, nothing on the left)."""
+    from gaitsam.calibration.chain import HJC_STD_M
+
+    rec, _ = standing
+    S = rec.subject.units["sacrum"].segment_T_unit
+    centres = {s: S[:3, :3].T @ (rec.subject.hip_centre(s) - S[:3, 3]) for s in ("r", "l")}
+    cal = AnatomicalCalibration(hjc_method="functional", feet_flat=True).calibrate(
+        rec.landmarks, rec.unit_poses, hip_centres_unit=centres
+    )
+    unc = calibration_uncertainty(
+        cal.subject_,
+        [(rec.landmarks, {}, rec.unit_poses)],
+        None,
+        hjc_method="functional",
+        feet_flat=True,
+        hip_centres_unit=centres,
+        hip_centre_covariance={"r": np.diag([0.0, 0.020**2, 0.0]), "l": np.zeros((3, 3))},
+        samples=120,
+        seed=4,
+    )
+    floor = 1000 * HJC_STD_M["functional"]
+    # 120 samples: a spread is known to 1/sqrt(240) = 6.5 %.
+    np.testing.assert_allclose(unc["hip_centre_r_std_mm"], [floor, np.hypot(floor, 20.0), floor], rtol=0.2)
+    np.testing.assert_allclose(unc["hip_centre_l_std_mm"], [floor] * 3, rtol=0.2)
