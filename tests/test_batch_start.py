@@ -74,8 +74,30 @@ def test_a_filter_that_lost_track_hands_its_window_to_inverse_geometry(ideal_ses
     short = FilterStart(t[: len(t) // 3], q_ig[: len(t) // 3], v_ig[: len(t) // 3], problem.initial)
     short.trajectory(t, 0, len(t))
     assert "does not cover" in short.fallback_windows[0][2]
-    # A plausible one is used as it is.
-    good = FilterStart(t, q_ig + 0.01, v_ig, problem.initial)
+    # A plausible one is used as it is once past its first 2 s (its transient), where inverse
+    # geometry starts the nodes, blended into the filter over 0.25 s.
+    good = FilterStart(t, q_ig + 0.01, v_ig, problem.initial, warm_up_s=2.0)
     q, _ = good.trajectory(t, 0, len(t))
-    np.testing.assert_allclose(q, q_ig + 0.01)
+    settled = t >= t[0] + 2.0
+    np.testing.assert_allclose(q[settled], q_ig[settled] + 0.01)
+    np.testing.assert_allclose(q[t < t[0] + 1.75], q_ig[t < t[0] + 1.75])
+    blend = ~settled & (t >= t[0] + 1.75)
+    offset = q[blend] - q_ig[blend]
+    assert np.all((offset >= -1e-12) & (offset <= 0.01 + 1e-12)) and np.any((offset > 1e-4) & (offset < 0.0099))
     assert not good.fallback_windows
+
+
+def test_a_filter_start_without_camera_frames_leaves_inverse_geometry(ideal_session):
+    """The filters need a camera frame to start: an IMU-only session starts as before, and says so."""
+    import copy
+
+    from gaitsam.session import MarkerObservations
+
+    session = copy.copy(ideal_session)
+    session.markers = MarkerObservations.empty()
+    session.cameras = {}
+    cfg = load_config(SmootherConfig, None, {"batch.start": "ekf-ca", "camera.refine": False, "batch.workers": 1})
+    traj = BatchSmoother(cfg).estimate(session)
+    assert traj.diagnostics["start"] == "inverse-geometry"
+    assert "gave no trajectory" in traj.diagnostics["start_note"]
+    assert np.all(np.isfinite(traj.q))

@@ -139,7 +139,9 @@ def test_occlusion_raises_the_uncertainty_of_that_leg(ideal_session):
     gap = (traj.t > 1.0) & (traj.t < 1.8)
     truth = truth_at(session, traj.t[gap])
     err = np.rad2deg(np.abs(traj.q[gap] - truth))[:, LEFT_LEG_INDICES]
-    q_init, _ = smoother.problem_.initial.trajectory(traj.t, 0, len(traj))
+    # The marker-only guess: per-node inverse geometry (behind a filter start, its fallback).
+    initial = smoother.problem_.initial
+    q_init, _ = getattr(initial, "fallback", initial).trajectory(traj.t, 0, len(traj))
     err_init = np.rad2deg(np.abs(q_init[gap] - truth))[:, LEFT_LEG_INDICES]
     assert err.max() < 10.0
     assert err.mean() < 0.25 * err_init.mean()

@@ -81,7 +81,7 @@ class BatchConfig:
     workers: int = 0
     min_parallel_window_s: float = 20.0
     compute_covariance: bool = True
-    start: str = "inverse-geometry"
+    start: str = "ekf-ca"
 
     def __post_init__(self) -> None:
         check_count("batch.max_iterations", self.max_iterations)

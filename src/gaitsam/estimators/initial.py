@@ -289,9 +289,11 @@ class FilterStart:
     left knee 14° too flexed at every terminal swing (2.79° mean RMSD); from the
     tuned EKF-CA's trajectory it reached 2.46°.
 
-    A window that the filter does not cover, or where its unit poses are implausibly
-    far from the observed ones (median beyond ``max_rotation_deg`` or
-    ``max_position_m``, a filter that lost track), starts from ``fallback``.
+    Nodes inside the filter's first ``warm_up_s`` (its transient) start from
+    ``fallback``, blended into the filter's values over 0.25 s.  A window that the
+    filter does not cover, or where its unit poses are implausibly far from the
+    observed ones (median beyond ``max_rotation_deg`` or ``max_position_m``, a filter
+    that lost track), starts from ``fallback`` throughout.
 
     Parameters
     ----------
@@ -309,8 +311,10 @@ class FilterStart:
         fallback: InitialTrajectory,
         max_rotation_deg: float = 20.0,
         max_position_m: float = 0.10,
+        warm_up_s: float = 2.0,
     ) -> None:
         self.t, self.q, self.v = (np.asarray(a, dtype=float) for a in (t, q, v))
+        self.warm_up_s = float(warm_up_s)
         self.fallback = fallback
         self.max_rotation = float(np.deg2rad(max_rotation_deg))
         self.max_position = float(max_position_m)
@@ -325,6 +329,14 @@ class FilterStart:
             return self.fallback.trajectory(times, k0, k1)
         Q = np.stack([np.interp(times, self.t, self.q[:, i]) for i in range(N_DOF)], axis=1)
         V = np.stack([np.interp(times, self.t, self.v[:, i]) for i in range(N_DOF)], axis=1)
+        settled = self.t[0] + self.warm_up_s
+        if times[0] < settled:
+            # A filter starts from rest and one frame's poses and converges over its first second or
+            # so: there inverse geometry starts the nodes, blended into the filter over 0.25 s.  (From the
+            # transient, a 1.3 s window of a 3 s ideal session settled 32° of knee away from the answer.)
+            Q_ig, V_ig = self.fallback.trajectory(times, k0, k1)
+            w = np.clip((times - (settled - 0.25)) / 0.25, 0.0, 1.0)[:, None]
+            Q, V = (1.0 - w) * Q_ig + w * Q, (1.0 - w) * V_ig + w * V
         return Q, V
 
     def _implausible(self, times: np.ndarray, k0: int, k1: int) -> str | None:
@@ -351,14 +363,16 @@ class FilterStart:
         r, p = float(np.median(rotation)), float(np.median(position))
         if r > self.max_rotation or p > self.max_position:
             return (
-                f"the filter's unit poses are {np.rad2deg(r):.1f}° and {100 * p:.1f} cm from the observed ones "
-                "(median)"
+                f"the filter's unit poses are {np.rad2deg(r):.1f}° and {100 * p:.1f} cm from the observed ones (median)"
             )
         return None
 
 
-def filter_start(session, start: str, fallback: InitialTrajectory) -> tuple[FilterStart, dict]:
-    """Run the ``start`` filter (``"ekf-ca"`` or ``"ekf-fs"``) over ``session``: the start and its diagnostics."""
+def filter_start(session, start: str, fallback: InitialTrajectory) -> tuple[FilterStart | InitialTrajectory, dict]:
+    """Run the ``start`` filter (``"ekf-ca"`` or ``"ekf-fs"``) over ``session``: the start and its diagnostics.
+
+    A filter that gives no trajectory (no camera frame to start from) leaves ``fallback``.
+    """
     from gaitsam.estimators.registry import make_estimator
 
     t, c = time.perf_counter(), time.process_time()
@@ -367,7 +381,12 @@ def filter_start(session, start: str, fallback: InitialTrajectory) -> tuple[Filt
             estimator = make_estimator("ekf-ca", path)
     else:
         estimator = make_estimator(start)
-    traj = estimator.estimate(session)
+    try:
+        traj = estimator.estimate(session)
+    except ValueError as e:
+        # No estimate at all (a session without camera frames: the filters need one to start).
+        info = {"start": "inverse-geometry", "start_note": f"the {start} start gave no trajectory ({e})"}
+        return fallback, info
     v = traj.v if traj.v is not None else np.gradient(traj.q, traj.t, axis=0)
     info = {"start": start, "start_s": time.perf_counter() - t, "start_cpu_s": time.process_time() - c}
     if traj.diagnostics.get("diverged"):
