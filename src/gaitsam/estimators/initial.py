@@ -334,9 +334,11 @@ class FilterStart:
             # A filter starts from rest and one frame's poses and converges over its first second or
             # so: there inverse geometry starts the nodes, blended into the filter over 0.25 s.  (From the
             # transient, a 1.3 s window of a 3 s ideal session settled 32° of knee away from the answer.)
-            Q_ig, V_ig = self.fallback.trajectory(times, k0, k1)
-            w = np.clip((times - (settled - 0.25)) / 0.25, 0.0, 1.0)[:, None]
-            Q, V = (1.0 - w) * Q_ig + w * Q, (1.0 - w) * V_ig + w * V
+            m = int(np.searchsorted(times, settled))
+            Q_ig, V_ig = self.fallback.trajectory(times[: max(m, 2)], k0, k0 + max(m, 2))
+            m = min(m, len(Q_ig))
+            w = np.clip((times[:m] - (settled - 0.25)) / 0.25, 0.0, 1.0)[:, None]
+            Q[:m], V[:m] = (1.0 - w) * Q_ig[:m] + w * Q[:m], (1.0 - w) * V_ig[:m] + w * V[:m]
         return Q, V
 
     def _implausible(self, times: np.ndarray, k0: int, k1: int) -> str | None:
@@ -347,7 +349,8 @@ class FilterStart:
         if not (np.isfinite(self.q[inside]).all() and np.isfinite(self.v[inside]).all()):
             return "the filter's trajectory is not finite there"
         model, rotation, position = self.fallback.model, [], []
-        for i, k in enumerate(range(k0, k1)):
+        # Every 5th node: a median needs no more, and each costs a forward kinematics.
+        for i, k in list(enumerate(range(k0, k1)))[::5]:
             observed = self.fallback._unit_observations(k)
             if not observed:
                 continue
