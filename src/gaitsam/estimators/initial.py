@@ -19,7 +19,7 @@ import gtsam
 import numpy as np
 import pinocchio as pin
 
-from gaitsam.conventions import COORDINATE_INDEX, GRAVITY, N_DOF, THETA_M
+from gaitsam.conventions import COORDINATE_INDEX, GRAVITY, N_DOF, ROTATION_INDICES, THETA_M, TRANSLATION_INDICES
 from gaitsam.factors import keys
 
 _LOCAL = pin.ReferenceFrame.LOCAL
@@ -291,9 +291,11 @@ class FilterStart:
 
     Nodes inside the filter's first ``warm_up_s`` (its transient) start from
     ``fallback``, blended into the filter's values over 0.25 s.  A window that the
-    filter does not cover, or where its unit poses are implausibly far from the
-    observed ones (median beyond ``max_rotation_deg`` or ``max_position_m``, a filter
-    that lost track), starts from ``fallback`` throughout.
+    filter does not cover, where its unit poses are implausibly far from the observed
+    ones (median beyond ``max_rotation_deg`` or ``max_position_m``), or where it moves
+    implausibly fast (pelvis beyond ``max_speed_mps``, a joint beyond
+    ``max_angular_speed_deg`` per second: a filter that lost track where no camera
+    saw), starts from ``fallback`` throughout.
 
     Parameters
     ----------
@@ -312,9 +314,13 @@ class FilterStart:
         max_rotation_deg: float = 20.0,
         max_position_m: float = 0.10,
         warm_up_s: float = 2.0,
+        max_speed_mps: float = 10.0,
+        max_angular_speed_deg: float = 2000.0,
     ) -> None:
         self.t, self.q, self.v = (np.asarray(a, dtype=float) for a in (t, q, v))
         self.warm_up_s = float(warm_up_s)
+        self.max_speed_mps = float(max_speed_mps)
+        self.max_angular_speed = float(np.deg2rad(max_angular_speed_deg))
         self.fallback = fallback
         self.max_rotation = float(np.deg2rad(max_rotation_deg))
         self.max_position = float(max_position_m)
@@ -348,6 +354,16 @@ class FilterStart:
             return "the filter's trajectory does not cover the window"
         if not (np.isfinite(self.q[inside]).all() and np.isfinite(self.v[inside]).all()):
             return "the filter's trajectory is not finite there"
+        # Through a camera outage a filter can lose track where no observation shows it (EKF-CA: the
+        # pelvis 10⁷ m away after 0.6 s without frames on a 3 s ideal session): bound its velocities.
+        v = self.v[inside]
+        v_pelvis = float(np.max(np.abs(v[:, TRANSLATION_INDICES]), initial=0.0))
+        v_joints = float(np.max(np.abs(v[:, ROTATION_INDICES]), initial=0.0))
+        if v_pelvis > self.max_speed_mps or v_joints > self.max_angular_speed:
+            return (
+                f"the filter lost track there (pelvis speed up to {v_pelvis:.3g} m/s, joint rates up to "
+                f"{np.rad2deg(v_joints):.3g}°/s)"
+            )
         model, rotation, position = self.fallback.model, [], []
         # Every 5th node: a median needs no more, and each costs a forward kinematics.
         for i, k in list(enumerate(range(k0, k1)))[::5]:
