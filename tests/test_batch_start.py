@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gaitsam.estimators import initial
 from gaitsam.estimators.base import ConfigError, load_config
 from gaitsam.estimators.config import SmootherConfig
 from gaitsam.estimators.initial import FilterStart
@@ -33,12 +34,22 @@ def test_config_refuses_an_unknown_start():
 
 @pytest.fixture(scope="module")
 def both_starts(ideal_session):
+    # The 3 s session is shorter than a filter start needs (MIN_FILTER_SPAN_S): lifted here, to test the
+    # mechanism itself on a session that is quick to solve.
     data = ideal_session.input()
     out = {}
-    for start in ("inverse-geometry", "ekf-ca"):
-        cfg = load_config(SmootherConfig, None, {"batch.start": start, "batch.workers": 1})
-        out[start] = BatchSmoother(cfg).estimate(data)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(initial, "MIN_FILTER_SPAN_S", 0.0)
+        for start in ("inverse-geometry", "ekf-ca"):
+            cfg = load_config(SmootherConfig, None, {"batch.start": start, "batch.workers": 1})
+            out[start] = BatchSmoother(cfg).estimate(data)
     return out
+
+
+def test_a_short_trial_starts_from_inverse_geometry(ideal_session):
+    traj = BatchSmoother(load_config(SmootherConfig, None, {"batch.workers": 1})).estimate(ideal_session.input())
+    assert traj.diagnostics["start"] == "inverse-geometry"
+    assert "shorter than a ekf-ca start needs" in traj.diagnostics["start_note"]
 
 
 def test_a_filter_start_converges_as_well_as_inverse_geometry_on_noiseless_data(ideal_session, both_starts):

@@ -387,10 +387,15 @@ class FilterStart:
         return None
 
 
+MIN_FILTER_SPAN_S = 6.0
+"""A filter start needs at least this much trial: its first 2 s are its transient (:class:`FilterStart`)."""
+
+
 def filter_start(session, start: str, fallback: InitialTrajectory) -> tuple[FilterStart | InitialTrajectory, dict]:
     """Run the ``start`` filter (``"ekf-ca"`` or ``"ekf-fs"``) over ``session``: the start and its diagnostics.
 
-    A filter that gives no trajectory (no camera frame to start from) leaves ``fallback``.
+    A filter that gives no trajectory (no camera frame to start from), or one shorter
+    than :data:`MIN_FILTER_SPAN_S`, leaves ``fallback``.
     """
     from gaitsam.estimators.registry import make_estimator
 
@@ -405,6 +410,15 @@ def filter_start(session, start: str, fallback: InitialTrajectory) -> tuple[Filt
     except ValueError as e:
         # No estimate at all (a session without camera frames: the filters need one to start).
         info = {"start": "inverse-geometry", "start_note": f"the {start} start gave no trajectory ({e})"}
+        return fallback, info
+    span = float(traj.t[-1] - traj.t[0]) if traj.t.size else 0.0
+    if span < MIN_FILTER_SPAN_S:
+        # Mostly the filter's transient: on a 3 s ideal session the batch from it ended 0.11° behind the
+        # same problem solved online from inverse geometry.
+        info = {
+            "start": "inverse-geometry",
+            "start_note": f"the trial ({span:.1f} s) is shorter than a {start} start needs ({MIN_FILTER_SPAN_S:g} s)",
+        }
         return fallback, info
     v = traj.v if traj.v is not None else np.gradient(traj.q, traj.t, axis=0)
     info = {"start": start, "start_s": time.perf_counter() - t, "start_cpu_s": time.process_time() - c}
