@@ -147,7 +147,6 @@ def value(values: gtsam.Values, key: int):
 
 def subset(values: gtsam.Values, wanted) -> gtsam.Values:
     """A new ``Values`` with the variables ``wanted`` (keys) copied from ``values``."""
-    out = gtsam.Values()
-    for key in dict.fromkeys(wanted):
-        out.insert(key, value(values, key))
-    return out
+    # One C++ call: inserting key by key goes through pybind11's overload resolution of
+    # ``Values.insert`` (23 µs for a pose, 120 µs for a bias).
+    return values.extract(list(dict.fromkeys(wanted)))

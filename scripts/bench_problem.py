@@ -209,6 +209,57 @@ def _mid_interval(session) -> tuple[float, float]:
     return (mid - 1.0, mid + 1.0)
 
 
+def _isam2_of(stream):
+    be = stream._backend
+    return be.getISAM2() if hasattr(be, "getISAM2") else be
+
+
+def bayes_tree_census(isam) -> dict:
+    """What the solver's Bayes tree holds, clique by clique (from ``ISAM2.saveGraph``).
+
+    Each clique keeps its conditional (frontal rows × all its columns) and, to restart
+    elimination there, the dense marginal factor on its separator: (separator + 1)²
+    doubles, the term that grows fastest when a large variable (the Fourier coefficients)
+    sits in every clique's separator.  Dimensions are read from the linearisation point.
+    """
+    import re
+
+    import gtsam
+
+    lin = isam.getLinearizationPoint()
+    dims = lin.dims()  # key → tangent dimension
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "tree.dot")
+        isam.saveGraph(path)
+        labels = re.findall(r'label="([^"]*)"', Path(path).read_text())
+
+    def parse(text: str) -> list[int]:
+        out = []
+        for token in text.replace(",", " ").split():
+            m = re.fullmatch(r"([a-z])(\d+)", token.strip())
+            if m:
+                out.append(gtsam.symbol(m.group(1), int(m.group(2))))
+        return out
+
+    frontal, separator, with_c = [], [], 0
+    for label in labels:
+        f, _, sep = label.partition(":")
+        fk, sk = parse(f), parse(sep)
+        frontal.append(sum(dims.get(k, 0) for k in fk))
+        separator.append(sum(dims.get(k, 0) for k in sk))
+        with_c += any(chr(gtsam.Symbol(k).chr()) == "c" for k in sk)
+    f, sep = np.asarray(frontal, dtype=float), np.asarray(separator, dtype=float)
+    return {
+        "cliques": len(labels),
+        "cliques_with_fourier_coefficients_in_separator": with_c,
+        "separator_dim_mean": float(sep.mean()) if sep.size else 0.0,
+        "separator_dim_max": float(sep.max()) if sep.size else 0.0,
+        "conditionals_mb": float(8e-6 * np.sum(f * (f + sep + 1))),
+        "separator_factors_mb": float(8e-6 * np.sum((sep + 1) ** 2)),
+        "tree_nnz_mb": 8e-6 * isam.treeNnz(),
+    }
+
+
 def run_latency(folder: str, label: str) -> dict:
     """Stream the session in ``folder`` through ``label``'s online form, frame by frame, as live."""
     from threadpoolctl import threadpool_limits
@@ -217,7 +268,7 @@ def run_latency(folder: str, label: str) -> dict:
 
     session = Session.load(folder)
     data = session.input()
-    frame_t, cpu_ms, rss = [], [], []
+    frame_t, cpu_ms, rss, tree_nnz = [], [], [], []
     # A capture's estimate comes from the push that completes it (the online smoothers hold
     # a capture's first frame until its other camera's arrives): its cost is the CPU of
     # every push since the previous estimate.
@@ -241,11 +292,16 @@ def run_latency(folder: str, label: str) -> dict:
                 frame_t.append(item.t)
                 if item.t >= next_rss:
                     rss.append((float(item.t), _rss_mb()))
+                    tree_nnz.append((float(item.t), 8e-6 * _isam2_of(stream).treeNnz()))
                     next_rss = item.t + 10.0
                     load.append(os.getloadavg()[0])
         traj = stream.finish()
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     load.append(os.getloadavg()[0])
+    # Where the memory is at the end (outside the timed stream): the Bayes tree's share.
+    census = bayes_tree_census(_isam2_of(stream))
+    census["rss_mb"] = _rss_mb()
+    census["nodes"] = len(traj)
     frame_t, cpu_ms = np.asarray(frame_t), np.asarray(cpu_ms)
     # The estimator's own per-update wall times (one per frame that reached the solver).
     push_ms = 1e3 * np.asarray(stream.timings_["push"])
@@ -286,6 +342,8 @@ def run_latency(folder: str, label: str) -> dict:
         "stream_cpu_s": cpu,
         "real_time_factor": float(frame_t[-1] - frame_t[0]) / wall,
         "rss_mb_every_10s": rss,
+        "tree_nnz_mb_every_10s": tree_nnz,
+        "bayes_tree_at_end": census,
         "peak_rss_mb": _rss_mb("VmHWM"),
         "load_average_1min": load,
         "stance_nodes": _stance_nodes(stream.problem),
@@ -683,6 +741,11 @@ def part_latency(results: Results, args, cache: Path, kept: dict) -> None:
             ),
             "peak_rss_mb": r["peak_rss_mb"],
         }
+        if not r["label"].startswith("fixed-lag") and r.get("rss_mb_every_10s") and r.get("bayes_tree_at_end"):
+            tree = r["bayes_tree_at_end"]
+            s["rss_growth_kb_per_node"] = 1e3 * (tree["rss_mb"] - r["rss_mb_every_10s"][0][1]) / tree["nodes"]
+            s["separator_factors_kb_per_node"] = 1e3 * tree["separator_factors_mb"] / tree["nodes"]
+            s["conditionals_kb_per_node"] = 1e3 * tree["conditionals_mb"] / tree["nodes"]
         s["families"] = r["overrides"]
         if r["label"].startswith("fixed-lag"):
             # Judged per capture where the run has it: a held frame's push costs nothing,

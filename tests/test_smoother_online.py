@@ -217,6 +217,26 @@ def test_fixed_lag_window_stays_bounded(ideal_session):
     assert len(stream.finish().t) == len(stream._nodes)
 
 
+def test_isam2_keeps_the_rows_of_recent_nodes_only_and_estimates_as_if_it_kept_them_all(ideal_session, monkeypatch):
+    """Full history, bounded stream memory: a node past its last relinearisation check keeps
+    no marker rows, NavStates or tracked residuals (they are never read again), and the
+    trajectory is the one of a stream that keeps everything, to the bit."""
+    stream = Isam2Smoother(config()).online(ideal_session)
+    for item in ideal_session.measurement_stream():
+        stream.push(item)
+    n = len(stream._nodes)
+    settled = [j for j in range(n) if not stream.data.observations[j]]
+    assert len(settled) > 0.8 * n
+    assert all(not stream._nodes[j].poses and j not in stream._python._tracked for j in settled)
+    # The newest nodes keep theirs: their residuals may still be linearised again.
+    assert stream.data.observations[n - 1] and (n - 1) in stream._python._tracked
+    traj = stream.finish()
+    monkeypatch.setattr(type(stream), "_settle", lambda self: None)
+    kept_all = Isam2Smoother(config()).estimate(ideal_session)
+    np.testing.assert_array_equal(traj.q, kept_all.q)
+    np.testing.assert_array_equal(traj.diagnostics["q_filtered"], kept_all.diagnostics["q_filtered"])
+
+
 def test_a_unit_occluded_for_1_5_s_does_not_diverge():
     session = simulate_session("ideal", duration=4.0, seed=2)
     occluded = (session.markers.unit == "heel_r") & (session.markers.t > 1.5) & (session.markers.t < 3.0)

@@ -90,6 +90,7 @@ class OnlineSmootherStream(OnlineEstimator):
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._frames_since_check = 0
         self._horizon_checked = 0  # nodes before this one had their last check
+        self._settled = 0  # nodes before this one keep only their time and estimate
         self._released = 0
         self._ready: list[Estimate] = []
         self._final: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -301,6 +302,7 @@ class OnlineSmootherStream(OnlineEstimator):
         updated = time.perf_counter()
         estimate = self._read(k, new_node)
         read = time.perf_counter()
+        self._settle()
         self._check_relinearization(k)
         done = time.perf_counter()
         self._release_smoothed(self._nodes[k].t)
@@ -363,16 +365,24 @@ class OnlineSmootherStream(OnlineEstimator):
     def _context(self, k: int | None = None) -> gtsam.Values:
         """The current estimate of what node k's (default: the newest node's) factors touch.
 
-        Read key by key (about 20 µs each): the whole window's estimate costs
+        Only these keys (:meth:`_estimates`): the whole window's estimate costs
         milliseconds, and grows with iSAM2's history.
         """
-        out = gtsam.Values()
         if not self._nodes:
-            return out
+            return gtsam.Values()
         k = len(self._nodes) - 1 if k is None else k
-        for key in self._node_keys(k):
-            out.insert(key, self._estimate_of(key))
-        return out
+        return self._estimates(self._node_keys(k))
+
+    def _estimates(self, wanted) -> gtsam.Values:
+        """The current estimate of the variables ``wanted``, in three C++ calls.
+
+        The same values as one ``calculateEstimate<T>(key)`` per key (iSAM2 retracts its
+        linearisation point by its delta either way), without pybind11's overload
+        resolution of ``Values.insert``, which costs 23 µs for a pose and 120 µs for a
+        bias (the last overloads tried): about 1 ms per node read key by key.
+        """
+        be = self._backend
+        return be.getLinearizationPoint().extract(list(dict.fromkeys(wanted))).retract(be.getDelta())
 
     def _estimate_of(self, key: int):
         """The current estimate of one variable, read by its type's accessor."""
@@ -449,11 +459,23 @@ class OnlineSmootherStream(OnlineEstimator):
         if last_check:
             self._horizon_checked = last_check[0] + 1
 
+    def _settle(self) -> None:
+        """Drop what the stream keeps of nodes that had their last check in an earlier update.
+
+        Such a node's residuals are never linearised again and no frame joins it (frames
+        merge into the newest node only), so its marker rows, NavStates and tracked
+        residuals (about 90 kB a node with their arrays) are of no further use.  Without
+        this the full-history iSAM2 kept them for every node of the trial; the fixed-lag
+        smoother dropped them only as the node left its window.
+        """
+        last = min(self._horizon_checked, len(self._nodes) - 2)
+        for j in range(self._settled, last):
+            self._python.forget(j)
+            self._forget(j)
+        self._settled = max(self._settled, last)
+
     def _point_of(self, residuals) -> gtsam.Values:
-        out = gtsam.Values()
-        for key in {key for r in residuals for key in r.keys}:
-            out.insert(key, self._estimate_of(key))
-        return out
+        return self._estimates(key for r in residuals for key in r.keys)
 
     # ------------------------------------------------------------------ fixed lag
     def _record_leaving(self, k: int, stamp: float) -> None:
@@ -469,8 +491,9 @@ class OnlineSmootherStream(OnlineEstimator):
                 self._release(j, *self._final[j])
 
     def _forget(self, j: int) -> None:
-        """Node j left the window: drop its marker rows and NavStates (about 40 kB a node), so
-        that a long live session's memory stays flat; its time and estimate stay."""
+        """Node j is settled or left the window: drop its marker rows and NavStates (about
+        40 kB a node), so that a long live session's memory stays flat; its time and
+        estimate stay."""
         self.data.forget(j)
         node = self._nodes[j]
         node.poses, node.velocities, node.biases = {}, {}, {}
@@ -531,8 +554,4 @@ class OnlineSmootherStream(OnlineEstimator):
 
 
 def _insert_or_update(values: gtsam.Values, new: gtsam.Values) -> None:
-    for key in new.keys():
-        if values.exists(key):
-            values.update(key, keys.value(new, key))
-        else:
-            values.insert(key, keys.value(new, key))
+    values.insert_or_assign(new)  # one C++ call: no per-key overload resolution

@@ -79,12 +79,16 @@ class StreamData:
     def gyro_at(self, unit: str, t: float) -> np.ndarray:
         """The unit's gyroscope at ``t`` (camera clock), interpolated between the samples
         received (the newest one past them); NaN for a unit without samples."""
+        return self._gyro_at(unit, np.array([t], dtype=float))[0]
+
+    def _gyro_at(self, unit: str, t: np.ndarray) -> np.ndarray:
+        """:meth:`gyro_at` at each of the times ``t`` (n,): (n, 3), one pass over the samples."""
         recent = self._recent.get(unit)
         if not recent:
-            return np.full(3, np.nan)
+            return np.full((t.size, 3), np.nan)
         times = np.array([r[0] for r in recent])
         gyro = np.array([r[2] for r in recent])
-        return np.array([np.interp(t, times, gyro[:, axis]) for axis in range(3)])
+        return np.column_stack([np.interp(t, times, gyro[:, axis]) for axis in range(3)])
 
     def samples(self, unit: str, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
         """The unit's samples received in ``[t0, t1)`` (camera clock)."""
@@ -114,7 +118,13 @@ class StreamData:
         obs = frame.observations
         if len(obs) == 0:
             return None
-        gyro = np.stack([self.gyro_at(str(u), float(t)) for u, t in zip(obs.unit, obs.t)])
+        # Per unit, not per row: the unit's recent samples are gathered once per frame.
+        units = np.asarray(obs.unit).astype(str)
+        t = np.asarray(obs.t, dtype=float)
+        gyro = np.empty((len(obs), 3))
+        for unit in dict.fromkeys(units):
+            rows = units == unit
+            gyro[rows] = self._gyro_at(unit, t[rows])
         rows = MarkerRows(obs, self.geometry, self.noise, self.cameras, gyro)
         usable = np.flatnonzero(rows.usable)
         return (rows, usable) if usable.size else None
