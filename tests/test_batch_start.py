@@ -112,3 +112,52 @@ def test_a_filter_start_without_camera_frames_leaves_inverse_geometry(ideal_sess
     assert traj.diagnostics["start"] == "inverse-geometry"
     assert "gave no trajectory" in traj.diagnostics["start_note"]
     assert np.all(np.isfinite(traj.q))
+
+
+def test_a_doubtful_filter_start_is_solved_from_both_starts_and_the_lower_cost_kept(ideal_session, both_starts):
+    """A filter start with one knee 20° off: its unit poses are off at the 90th percentile, not the median.
+
+    Such a window is solved from the filter's trajectory and from inverse geometry, and
+    the lower final cost is kept (on the hard preset, seed 4, one window of three
+    stalled from the EKF-CA start at 1.6 times the cost).
+    """
+    from gaitsam.conventions import COORDINATE_INDEX
+    from gaitsam.estimators import smoother
+
+    data = ideal_session.input()
+    cfg = load_config(SmootherConfig, None, {"batch.start": "ekf-ca", "batch.workers": 1})
+    problem, od = offline_problem(data, cfg)
+    t = od.nodes.t
+    q_ig, v_ig = problem.initial.trajectory(t, 0, len(t))
+    off = q_ig.copy()
+    off[:, COORDINATE_INDEX["knee_angle_r"]] += np.deg2rad(20.0)
+
+    start = FilterStart(t, off, v_ig, problem.initial, warm_up_s=0.0, name="ekf-ca")
+    names = [name for name, _, _ in start.starts(t, 0, len(t))]
+    assert names == ["ekf-ca", "inverse-geometry"] and not start.fallback_windows
+    ((_, _, why),) = start.doubtful_windows
+    assert "90th percentile" in why
+    good = FilterStart(t, q_ig, v_ig, problem.initial, warm_up_s=0.0, name="ekf-ca")
+    assert [name for name, _, _ in good.starts(t, 0, len(t))] == ["ekf-ca"]
+
+    def doubtful_filter_start(session, name, fallback, doubtful_rotation_deg):
+        return FilterStart(
+            t, off, v_ig, fallback, warm_up_s=0.0, doubtful_rotation_deg=doubtful_rotation_deg, name=name
+        ), {"start": name}
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(smoother, "filter_start", doubtful_filter_start)
+        estimator = BatchSmoother(cfg)
+        traj = estimator.estimate(data)
+    (window,) = estimator.windows_
+    assert set(window["start_tried"]) == {"ekf-ca", "inverse-geometry"}
+    assert window["final_error"] == min(window["start_tried"].values())
+    assert window["start_tried"][window["start_chosen"]] == window["final_error"]
+    (chosen,) = traj.diagnostics["start_chosen"]
+    assert f"kept {window['start_chosen']}" in chosen
+    # From inverse geometry the same window reaches the cost of the plain inverse-geometry start.
+    ig_cost = both_starts["inverse-geometry"].diagnostics["final_error"]
+    assert window["start_tried"]["inverse-geometry"] == pytest.approx(ig_cost, rel=1e-9)
+    assert _rmsd_deg(traj, ideal_session) < 0.8
+    # A filter start that is not in doubt is solved once.
+    assert "start_chosen" not in both_starts["ekf-ca"].diagnostics

@@ -118,6 +118,10 @@ class InitialTrajectory:
             Q[:first] = Q[first]
         return smooth_trajectory(np.asarray(times, dtype=float), Q)
 
+    def starts(self, times: np.ndarray, k0: int, k1: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """The window's starts to solve from, ``[(name, q, q̇)]``: here inverse geometry only."""
+        return [("inverse-geometry", *self.trajectory(times, k0, k1))]
+
     def _unit_observations(self, k: int) -> dict[str, list[tuple[np.ndarray, np.ndarray | None]]]:
         """Per unit, the (main, alternative or None) IMU poses of its observations at node k."""
         out: dict[str, list] = {}
@@ -297,6 +301,14 @@ class FilterStart:
     ``max_angular_speed_deg`` per second: a filter that lost track where no camera
     saw), starts from ``fallback`` throughout.
 
+    A window where the filter is merely doubtful (the 90th percentile of its unit
+    poses' rotation from the observed ones beyond ``doubtful_rotation_deg``) is solved
+    from both starts, and the lower final cost is kept (:meth:`starts`).  On the
+    ``hard`` preset (seed 4, 60 s) the EKF-CA's knees were 15–45° off throughout
+    (its unit poses 16–20° off at the 90th percentile, against 3° on ``paper2021``);
+    Levenberg–Marquardt recovered in two windows of three and stalled in the third
+    (cost 45 374 against 28 651 from inverse geometry; 4.85° mean RMSD against 3.65°).
+
     Parameters
     ----------
     t, q, v : arrays
@@ -316,6 +328,8 @@ class FilterStart:
         warm_up_s: float = 2.0,
         max_speed_mps: float = 10.0,
         max_angular_speed_deg: float = 2000.0,
+        doubtful_rotation_deg: float = 9.0,
+        name: str = "filter",
     ) -> None:
         self.t, self.q, self.v = (np.asarray(a, dtype=float) for a in (t, q, v))
         self.warm_up_s = float(warm_up_s)
@@ -324,15 +338,35 @@ class FilterStart:
         self.fallback = fallback
         self.max_rotation = float(np.deg2rad(max_rotation_deg))
         self.max_position = float(max_position_m)
+        self.doubtful_rotation = float(np.deg2rad(doubtful_rotation_deg))
+        self.name = name
         self.fallback_windows: list[tuple[int, int, str]] = []
+        self.doubtful_windows: list[tuple[int, int, str]] = []
 
     def trajectory(self, times: np.ndarray, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
         """q and q̇ (n, 18) for nodes ``[k0, k1)`` at ``times``: the filter's, else the fallback's."""
         times = np.asarray(times, dtype=float)
-        why = self._implausible(times, k0, k1)
+        why, _ = self._assess(times, k0, k1)
         if why is not None:
             self.fallback_windows.append((k0, k1, why))
             return self.fallback.trajectory(times, k0, k1)
+        return self._filter_trajectory(times, k0)
+
+    def starts(self, times: np.ndarray, k0: int, k1: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """The window's starts to solve from, ``[(name, q, q̇)]``: the filter's, the fallback's, or both."""
+        times = np.asarray(times, dtype=float)
+        why, doubt = self._assess(times, k0, k1)
+        if why is not None:
+            self.fallback_windows.append((k0, k1, why))
+            return self.fallback.starts(times, k0, k1)
+        filtered = (self.name, *self._filter_trajectory(times, k0))
+        if doubt is None:
+            return [filtered]
+        self.doubtful_windows.append((k0, k1, doubt))
+        return [filtered, *self.fallback.starts(times, k0, k1)]
+
+    def _filter_trajectory(self, times: np.ndarray, k0: int) -> tuple[np.ndarray, np.ndarray]:
+        """The filter's q and q̇ at ``times``, its transient replaced by the fallback's."""
         Q = np.stack([np.interp(times, self.t, self.q[:, i]) for i in range(N_DOF)], axis=1)
         V = np.stack([np.interp(times, self.t, self.v[:, i]) for i in range(N_DOF)], axis=1)
         settled = self.t[0] + self.warm_up_s
@@ -347,13 +381,13 @@ class FilterStart:
             Q[:m], V[:m] = (1.0 - w) * Q_ig[:m] + w * Q[:m], (1.0 - w) * V_ig[:m] + w * V[:m]
         return Q, V
 
-    def _implausible(self, times: np.ndarray, k0: int, k1: int) -> str | None:
-        """Why the filter cannot start this window, or None."""
+    def _assess(self, times: np.ndarray, k0: int, k1: int) -> tuple[str | None, str | None]:
+        """Why the filter cannot start this window (or None), and why it is doubtful there (or None)."""
         inside = (self.t >= times[0] - 0.05) & (self.t <= times[-1] + 0.05)
         if self.t.size < 2 or times[0] < self.t[0] - 0.5 or times[-1] > self.t[-1] + 0.5:
-            return "the filter's trajectory does not cover the window"
+            return "the filter's trajectory does not cover the window", None
         if not (np.isfinite(self.q[inside]).all() and np.isfinite(self.v[inside]).all()):
-            return "the filter's trajectory is not finite there"
+            return "the filter's trajectory is not finite there", None
         # Through a camera outage a filter can lose track where no observation shows it (EKF-CA: the
         # pelvis 10⁷ m away after 0.6 s without frames on a 3 s ideal session): bound its velocities.
         v = self.v[inside]
@@ -363,7 +397,7 @@ class FilterStart:
             return (
                 f"the filter lost track there (pelvis speed up to {v_pelvis:.3g} m/s, joint rates up to "
                 f"{np.rad2deg(v_joints):.3g}°/s)"
-            )
+            ), None
         model, rotation, position = self.fallback.model, [], []
         # Every 5th node: a median needs no more, and each costs a forward kinematics.
         for i, k in list(enumerate(range(k0, k1)))[::5]:
@@ -378,24 +412,31 @@ class FilterStart:
                 rotation.append(np.arccos(np.clip(0.5 * (np.trace(dR) - 1.0), -1.0, 1.0)))
                 position.append(np.linalg.norm(Z[:3, 3] - P[:3, 3]))
         if not rotation:
-            return None
+            return None, None
         r, p = float(np.median(rotation)), float(np.median(position))
         if r > self.max_rotation or p > self.max_position:
             return (
                 f"the filter's unit poses are {np.rad2deg(r):.1f}° and {100 * p:.1f} cm from the observed ones (median)"
-            )
-        return None
+            ), None
+        r90 = float(np.percentile(rotation, 90))
+        if r90 > self.doubtful_rotation:
+            # Noisy observations or a filter off the answer: the cost, not this statistic, decides.
+            return None, f"the filter's unit poses are {np.rad2deg(r90):.1f}° from the observed ones (90th percentile)"
+        return None, None
 
 
 MIN_FILTER_SPAN_S = 6.0
 """A filter start needs at least this much trial: its first 2 s are its transient (:class:`FilterStart`)."""
 
 
-def filter_start(session, start: str, fallback: InitialTrajectory) -> tuple[FilterStart | InitialTrajectory, dict]:
+def filter_start(
+    session, start: str, fallback: InitialTrajectory, doubtful_rotation_deg: float = 9.0
+) -> tuple[FilterStart | InitialTrajectory, dict]:
     """Run the ``start`` filter (``"ekf-ca"`` or ``"ekf-fs"``) over ``session``: the start and its diagnostics.
 
     A filter that gives no trajectory (no camera frame to start from), or one shorter
-    than :data:`MIN_FILTER_SPAN_S`, leaves ``fallback``.
+    than :data:`MIN_FILTER_SPAN_S`, leaves ``fallback``.  ``doubtful_rotation_deg``
+    is :class:`FilterStart`'s threshold for solving a window from both starts.
     """
     from gaitsam.estimators.registry import make_estimator
 
@@ -425,4 +466,4 @@ def filter_start(session, start: str, fallback: InitialTrajectory) -> tuple[Filt
     if traj.diagnostics.get("diverged"):
         # A filter that diverged stopped stepping; its trajectory ends there.
         info["start_note"] = f"the {start} start diverged at t = {traj.t[-1]:.2f} s"
-    return FilterStart(traj.t, traj.q, v, fallback), info
+    return FilterStart(traj.t, traj.q, v, fallback, doubtful_rotation_deg=doubtful_rotation_deg, name=start), info

@@ -161,21 +161,29 @@ def trajectory_of(values: gtsam.Values, k0: int, k1: int) -> tuple[np.ndarray, n
     return q, v
 
 
-def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> WindowSolution:
-    """Build, solve and (optionally) marginalise the window ``[k0, k1)``; keep ``[keep0, keep1)``.
+@dataclass
+class _Solved:
+    """One start's solve of a window."""
 
-    The window initialises itself (inverse geometry from its first seen node), so
-    windows are independent and may be solved in any order or at once.
-    """
+    start: str
+    values: gtsam.Values
+    linear: gtsam.GaussianFactorGraph
+    report: object
+    window: Window
+    iterations: int
+    series_iterations: int
+    build_s: float
+    build_cpu_s: float
+
+
+def _solve_from(problem: Problem, k0: int, k1: int, start: str, Q0: np.ndarray, V0: np.ndarray) -> _Solved:
+    """The window ``[k0, k1)`` built at ``(Q0, V0)`` and solved: the flip passes and, with Fourier, the series."""
     cfg = problem.config
-    flips_before = problem.marker.flips_resolved
-    t_window, c_window = time.perf_counter(), time.process_time()
-    times = np.asarray([problem.times[k] for k in range(k0, k1)])
-    Q0, V0 = problem.initial.trajectory(times, k0, k1)
     if problem.fourier is not None:
         problem.fourier.fit_guess(k0, Q0, V0)
-    window = build_window(problem, k0, k1, Q0, V0)
-    t_built, c_built = time.perf_counter(), time.process_time()
+    t, c = time.perf_counter(), time.process_time()
+    window = first = build_window(problem, k0, k1, Q0, V0)
+    build_s, build_cpu_s = time.perf_counter() - t, time.process_time() - c
     passes = cfg.marker.flip_passes if cfg.marker.resolve_flips else 1
     if problem.fourier is not None:
         passes = max(passes, cfg.fourier.rounds)
@@ -199,6 +207,27 @@ def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> 
             values = gtsam.Values(trajectory_values)
             values.insert(series.values)
         iterations += report.iterations
+    return _Solved(start, values, linear, report, first, iterations, series_iterations, build_s, build_cpu_s)
+
+
+def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> WindowSolution:
+    """Build, solve and (optionally) marginalise the window ``[k0, k1)``; keep ``[keep0, keep1)``.
+
+    The window initialises itself (inverse geometry from its first seen node, or the
+    filter's trajectory), so windows are independent and may be solved in any order or
+    at once.  Where the start offers two (a doubtful filter start,
+    :meth:`gaitsam.estimators.initial.FilterStart.starts`), both are solved and the
+    lower final cost is kept.
+    """
+    cfg = problem.config
+    flips_before = problem.marker.flips_resolved
+    t_window, c_window = time.perf_counter(), time.process_time()
+    times = np.asarray([problem.times[k] for k in range(k0, k1)])
+    tried = [_solve_from(problem, k0, k1, *start) for start in problem.initial.starts(times, k0, k1)]
+    best = min(tried, key=lambda solved: solved.report.final_error)
+    values, linear, report, window = best.values, best.linear, best.report, best.window
+    iterations, series_iterations = best.iterations, best.series_iterations
+    build_s, build_cpu_s = sum(x.build_s for x in tried), sum(x.build_cpu_s for x in tried)
     t_solved, c_solved = time.perf_counter(), time.process_time()
     q, v = trajectory_of(values, keep0, keep1)
     q_cov = None
@@ -221,14 +250,14 @@ def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> 
         "initial_error": report.initial_error,
         "final_error": report.final_error,
         "converged": report.converged,
-        "build_s": t_built - t_window,
-        "solve_s": t_solved - t_built,
+        "build_s": build_s,
+        "solve_s": t_solved - t_window - build_s,
         "linearize_s": report.linearize_s,
         "sparse_solve_s": report.solve_s,
         "covariance_s": t_end - t_solved,
         # CPU seconds of the process that solved the window (the machine is shared: wall time is noisy).
-        "build_cpu_s": c_built - c_window,
-        "solve_cpu_s": c_solved - c_built,
+        "build_cpu_s": build_cpu_s,
+        "solve_cpu_s": c_solved - c_window - build_cpu_s,
         "linearize_cpu_s": report.linearize_cpu_s,
         "sparse_solve_cpu_s": report.solve_cpu_s,
         "covariance_cpu_s": c_end - c_solved,
@@ -244,6 +273,12 @@ def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> 
     for f0, f1, why in getattr(problem.initial, "fallback_windows", []):
         if (f0, f1) == (k0, k1):
             diagnostics["start_fallback"] = f"nodes [{k0}, {k1}): {why}; started from inverse geometry"
+    if len(tried) > 1:
+        for f0, f1, why in getattr(problem.initial, "doubtful_windows", []):
+            if (f0, f1) == (k0, k1):
+                diagnostics["start_doubt"] = why
+        diagnostics["start_tried"] = {x.start: float(x.report.final_error) for x in tried}
+        diagnostics["start_chosen"] = best.start
     return WindowSolution(
         keep0=keep0,
         keep1=keep1,
@@ -304,7 +339,10 @@ class BatchSmoother(Estimator):
         problem, data = offline_problem(session, cfg)
         start_info: dict = {"start": cfg.batch.start}
         if cfg.batch.start != "inverse-geometry":
-            problem.initial, start_info = filter_start(session, cfg.batch.start, problem.initial)
+            # Three marker sigmas at the 90th percentile: on paper2021 a good filter start sits at
+            # one (2.8-3.1 deg), on the hard preset every window at 15-23 deg.
+            doubtful = 3.0 * cfg.marker.rotation_sigma_deg
+            problem.initial, start_info = filter_start(session, cfg.batch.start, problem.initial, doubtful)
         self.problem_, self.nodes_ = problem, data.nodes
         nodes = data.nodes
         n = len(nodes)
@@ -356,4 +394,14 @@ class BatchSmoother(Estimator):
         fallback = [sol.diagnostics["start_fallback"] for sol in solutions if "start_fallback" in sol.diagnostics]
         if fallback:
             diagnostics["start_fallback"] = fallback
+        both = [sol.diagnostics for sol in solutions if "start_chosen" in sol.diagnostics]
+        if both:
+            # Windows solved from both starts (a doubtful filter start): which one each kept.
+            diagnostics["start_chosen"] = [
+                f"nodes [{w['k0']}, {w['k1']}): {w['start_doubt']}; kept {w['start_chosen']} "
+                + "(final cost "
+                + ", ".join(f"{name} {cost:.0f}" for name, cost in w["start_tried"].items())
+                + ")"
+                for w in both
+            ]
         return Trajectory(t=nodes.t.copy(), q=q, v=v, q_cov=q_cov, method=self.name or "batch", diagnostics=diagnostics)
