@@ -178,6 +178,9 @@ def run_offline(folder: str, label: str, occlusion: tuple[float, float] | None) 
         "t": traj.t,
         "q": traj.q,
     }
+    for key in ("start", "start_note", "start_fallback", "start_chosen"):  # where the batch started
+        if key in traj.diagnostics:
+            out[key] = traj.diagnostics[key]
     filtered = traj.diagnostics.get("q_filtered")
     if filtered is not None:
         out["accuracy_filtered"] = accuracy(traj.t, filtered, session)
