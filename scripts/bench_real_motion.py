@@ -218,6 +218,9 @@ def evaluate(session, methods: tuple[str, ...], skip: float, fits: bool = True) 
             rows.append({"method": method, "error": f"{type(e).__name__}: {e}"})
             continue
         row.update(timing)
+        for key in ("start", "start_note", "start_fallback", "start_chosen"):  # where a batch started
+            if key in traj.diagnostics:
+                row[key] = traj.diagnostics[key]
         row["same_model"] = same_model_errors(t, q, session, clock, skip)
         row["pig"] = pig_errors(t, q, session, clock, skip)
         if method == "fixed-lag" and "q_filtered" in traj.diagnostics:
