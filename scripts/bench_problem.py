@@ -114,10 +114,12 @@ METHODS = {
 }
 
 
-def _estimator(label: str):
+def _estimator(label: str, extra: dict | None = None):
+    """``label``'s estimator; ``extra`` (``--override``) on top of its own overrides."""
     from gaitsam.estimators.registry import make_estimator
 
     method, config, overrides = METHODS[label]
+    overrides = {**overrides, **(extra or {})}
     return make_estimator(method, _fg_fs_config() if config == "fg-fs" else config, overrides)
 
 
@@ -147,7 +149,7 @@ def accuracy(t, q, session, interval: tuple[float, float] | None = None) -> dict
     }
 
 
-def run_offline(folder: str, label: str, occlusion: tuple[float, float] | None) -> dict:
+def run_offline(folder: str, label: str, occlusion: tuple[float, float] | None, extra: dict | None = None) -> dict:
     """Estimate the session in ``folder`` with ``label`` through the pipeline (preprocessing included)."""
     from threadpoolctl import threadpool_limits
 
@@ -160,7 +162,7 @@ def run_offline(folder: str, label: str, occlusion: tuple[float, float] | None) 
         session = occlude(session, OCCLUDED_UNIT, *occlusion)
     load = [os.getloadavg()[0]]
     with threadpool_limits(1):
-        estimator = _estimator(label)
+        estimator = _estimator(label, extra)
         wall, cpu, children = time.perf_counter(), time.process_time(), _children_cpu()
         traj = pipeline.estimate(session, estimator)
         wall = time.perf_counter() - wall
@@ -475,6 +477,7 @@ def part_accuracy(results: Results, args, cache: Path, kept: dict) -> None:
             "duration_s": args.duration,
             "methods": {k: list(METHODS[k][:2]) + [METHODS[k][2]] for k in labels},
             "fg_ca_config_equals_batch_config": make_config("fg-ca") == make_config("batch"),
+            "override": args.override,
         },
     )
     if previous and previous["settings"]["duration_s"] == args.duration:
@@ -489,7 +492,7 @@ def part_accuracy(results: Results, args, cache: Path, kept: dict) -> None:
     for seed in args.seeds:
         folder = session_folder(cache, "paper2021", None, seed, args.duration)
         for label in labels:
-            r = {"seed": seed, "label": label, **_in_process(run_offline, folder, label, None)}
+            r = {"seed": seed, "label": label, **_in_process(run_offline, folder, label, None, args.override)}
             _say(f"seed {seed} {label}", r)
             kept[("paper2021", None, seed, label)] = r
             entry["runs"].append(_strip(r))
@@ -922,10 +925,18 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="config overrides of the throughput part's batch smoother, e.g. batch.relative_tolerance=3e-3",
     )
+    parser.add_argument(
+        "--override",
+        type=_override,
+        nargs="*",
+        default=[],
+        help="config overrides of every accuracy-part method, e.g. mean_angle.subject_mean=true",
+    )
     parser.add_argument("--cache", type=Path, default=None, help="simulated sessions kept here (default: a temp dir)")
     parser.add_argument("--out", type=Path, default=RESULTS / "bench_problem.json")
     args = parser.parse_args(argv)
     args.throughput_overrides = dict(args.throughput_overrides)
+    args.override = dict(args.override)
 
     results = Results(args.out, args)
     kept: dict = {}  # runs of this invocation, by (preset, motion, seed, label[, variant]), shared by the parts
