@@ -46,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_problem import _jsonable
+
 RESULTS = Path(__file__).resolve().parent / "results"
 FRONTAL = {
     "mean_angle.subject_mean": True,
@@ -74,14 +76,6 @@ def _write(path: Path, doc: dict) -> None:
     from gaitsam.io.atomic import atomic_write_text
 
     atomic_write_text(path, json.dumps(doc, indent=1, default=_jsonable) + "\n")
-
-
-def _jsonable(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(type(x).__name__)
 
 
 def _header(args, what: str) -> dict:
