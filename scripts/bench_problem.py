@@ -469,12 +469,17 @@ class Results:
 
     def part(self, name: str) -> dict:
         """Part ``name`` of this document, or else of the default JSON (when ``--out`` differs), or {}."""
+        return self.part_and_source(name)[0]
+
+    def part_and_source(self, name: str) -> tuple[dict, str | None]:
+        """:meth:`part` and the file it came from (None when there is none)."""
         if name in self.doc["parts"]:
-            return self.doc["parts"][name]
+            return self.doc["parts"][name], str(self.path.name)
         default = RESULTS / "bench_problem.json"
         if default.resolve() != self.path.resolve() and default.is_file():
-            return json.loads(default.read_text()).get("parts", {}).get(name, {})
-        return {}
+            part = json.loads(default.read_text()).get("parts", {}).get(name, {})
+            return part, (default.name if part else None)
+        return {}, None
 
     def write(self) -> None:
         from gaitsam.io.atomic import atomic_write_text
@@ -666,14 +671,21 @@ def part_online(results: Results, args, cache: Path, kept: dict) -> None:
             )
         entry["comparisons"] = comparisons
         results.write()
+    accuracy_part, source = results.part_and_source("accuracy")
     paper = [
         {"preset": "paper2021", "motion": None, **c}
-        for c in results.part("accuracy").get("online_vs_batch", [])
+        for c in accuracy_part.get("online_vs_batch", [])
         if c["online"] == "fixed-lag"
     ]
     comparisons = paper + comparisons
     entry["summary"] = {
         "paper2021_seeds_from_accuracy_part": [c["seed"] for c in paper],
+        # Another file's accuracy part may be older than this run: say which, and from what commit.
+        "paper2021_accuracy_part_from": {
+            "file": source,
+            "created": accuracy_part.get("created"),
+            "commit": accuracy_part.get("provenance", {}).get("commit"),
+        },
         "final_within_0.1_deg_everywhere": all(c["final"]["within_target"] for c in comparisons),
         "filtered_within_0.3_deg_everywhere": all(c["filtered"]["within_target"] for c in comparisons),
         "final_worst_minus_batch_deg": max(
