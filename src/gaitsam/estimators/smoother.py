@@ -174,11 +174,13 @@ class _Solved:
     series_iterations: int
     build_s: float
     build_cpu_s: float
+    flips_resolved: int
 
 
 def _solve_from(problem: Problem, k0: int, k1: int, start: str, Q0: np.ndarray, V0: np.ndarray) -> _Solved:
     """The window ``[k0, k1)`` built at ``(Q0, V0)`` and solved: the flip passes and, with Fourier, the series."""
     cfg = problem.config
+    flips_before = problem.marker.flips_resolved
     if problem.fourier is not None:
         problem.fourier.fit_guess(k0, Q0, V0)
     t, c = time.perf_counter(), time.process_time()
@@ -207,7 +209,8 @@ def _solve_from(problem: Problem, k0: int, k1: int, start: str, Q0: np.ndarray, 
             values = gtsam.Values(trajectory_values)
             values.insert(series.values)
         iterations += report.iterations
-    return _Solved(start, values, linear, report, first, iterations, series_iterations, build_s, build_cpu_s)
+    flips = problem.marker.flips_resolved - flips_before
+    return _Solved(start, values, linear, report, first, iterations, series_iterations, build_s, build_cpu_s, flips)
 
 
 def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> WindowSolution:
@@ -225,6 +228,7 @@ def solve_window(problem: Problem, k0: int, k1: int, keep0: int, keep1: int) -> 
     times = np.asarray([problem.times[k] for k in range(k0, k1)])
     tried = [_solve_from(problem, k0, k1, *start) for start in problem.initial.starts(times, k0, k1)]
     best = min(tried, key=lambda solved: solved.report.final_error)
+    problem.marker.flips_resolved = flips_before + best.flips_resolved  # the kept solve's flips only
     values, linear, report, window = best.values, best.linear, best.report, best.window
     iterations, series_iterations = best.iterations, best.series_iterations
     build_s, build_cpu_s = sum(x.build_s for x in tried), sum(x.build_cpu_s for x in tried)
