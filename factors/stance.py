@@ -122,6 +122,17 @@ def in_stance(acc: np.ndarray, gyro: np.ndarray, config: StanceConfig) -> bool:
     return bool(still and level)
 
 
+def holds_pelvis_over_belt(config: StanceConfig, belt_speed, pelvis_units: Sequence[str]) -> bool:
+    """Whether the family holds ``config.pelvis_unit``'s velocity over the belt at every node.
+
+    True on a treadmill (a positive ``belt_speed``) with the family on and its pelvis unit
+    among ``pelvis_units``.  Without cameras this factor is what makes the system well
+    posed: overground, nothing but the start's priors holds the pelvis's velocity.
+    """
+    on_treadmill = belt_speed is not None and belt_speed > 0
+    return bool(config.enabled and on_treadmill and config.pelvis_unit in pelvis_units)
+
+
 class StanceFamily(Family):
     """The belt's velocity on every heel unit detected in stance.
 
@@ -166,7 +177,7 @@ class StanceFamily(Family):
         self.samples = samples
         self.velocity = np.array([-(belt_speed or 0.0), 0.0, 0.0])
         self.noise = gtsam.noiseModel.Isotropic.Sigma(3, config.velocity_sigma_mps)
-        self.pelvis = config.pelvis_unit if on_treadmill and config.pelvis_unit in pelvis_units else None
+        self.pelvis = config.pelvis_unit if holds_pelvis_over_belt(config, belt_speed, pelvis_units) else None
         self.pelvis_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.pelvis_velocity_sigma_mps)
         self.over_belt = [u for u in self.units if on_treadmill and config.heel_velocity_sigma_mps is not None]
         if self.over_belt:

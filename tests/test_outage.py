@@ -58,6 +58,18 @@ def test_the_fixed_lag_smoother_runs_a_recorded_session_without_marker_rows(idea
     assert traj.t[0] == pytest.approx(session.imu["sacrum"].t[0] + (session.imu_to_camera_offset or 0.0), abs=0.02)
 
 
+def test_overground_without_cameras_the_fixed_lag_smoother_still_solves():
+    # Overground nothing but the start's priors holds the pelvis: Cholesky fails on that
+    # system ("indeterminant linear system"), so the stream must solve it by QR.  On a
+    # treadmill the stance family holds the pelvis and Cholesky is safe (the test above).
+    # Cholesky fails on the first update, so half a second tells the two apart.
+    session = simulate_session("ideal", duration=0.5, seed=2)
+    session.markers = MarkerObservations.empty()
+    session.belt_speed = None
+    traj = make_estimator("fixed-lag").estimate(session.input())
+    assert len(traj) > 20 and np.all(np.isfinite(traj.q))
+
+
 def test_on_a_treadmill_the_pelvis_is_held_over_the_belt_and_overground_it_is_not():
     times = np.arange(5) / 60.0
     swinging = (np.full((6, 3), 3.0), np.full((6, 3), 3.0))  # no heel in stance

@@ -28,6 +28,7 @@ from gaitsam.estimators.problem import Problem, session_units
 from gaitsam.estimators.relinearization import PythonFactors
 from gaitsam.estimators.streaming import StreamData
 from gaitsam.factors import adapter, keys
+from gaitsam.factors.stance import holds_pelvis_over_belt
 from gaitsam.trajectory import Trajectory
 
 IMU_WAIT_MARGIN_S = 0.02
@@ -78,8 +79,12 @@ class OnlineSmootherStream(OnlineEstimator):
         # with cameras has empty streams: it waits for the first frame.
         recorded = any(len(getattr(stream, "t", ())) for stream in (session.imu or {}).values())
         self._no_markers = len(session.markers) == 0 and (not session.cameras or recorded)
+        held = holds_pelvis_over_belt(config.stance, session.belt_speed, self.units)
         self._backend = make_backend(
-            config, relinearize_here=self._relinearize_here, no_markers=self._no_markers, fixed_lag=fixed_lag
+            config,
+            relinearize_here=self._relinearize_here,
+            unanchored=self._no_markers and not held,
+            fixed_lag=fixed_lag,
         )
         self._merge_tolerance = config.nodes.merge_tolerance_s
         self._n_cameras = max(1, len(self.data.cameras))

@@ -24,7 +24,7 @@ NEVER = 1e12
 """A relinearisation threshold iSAM2 never reaches."""
 
 
-def make_backend(config: SmootherConfig, *, relinearize_here: bool, no_markers: bool, fixed_lag: bool):
+def make_backend(config: SmootherConfig, *, relinearize_here: bool, unanchored: bool, fixed_lag: bool):
     """An ``ISAM2`` or an ``IncrementalFixedLagSmoother`` set up from ``config.online``.
 
     Parameters
@@ -32,9 +32,12 @@ def make_backend(config: SmootherConfig, *, relinearize_here: bool, no_markers: 
     relinearize_here : bool
         The Python residuals are linearised by the stream (``online.python_factors =
         "relinearize"``); False: they are ``CustomFactor``\\ s that iSAM2 relinearises.
-    no_markers : bool
-        No camera will send a marker: QR instead of Cholesky (nothing but priors holds
-        heading and position, and Cholesky fails on that ill-conditioned system).
+    unanchored : bool
+        No camera will send a marker and no treadmill stance factor holds the pelvis's
+        velocity: QR instead of Cholesky (nothing but the start's priors holds the pelvis,
+        and Cholesky fails on that ill-conditioned system).  With the stance factor
+        Cholesky solves the marker-free system to the same estimate (1e-9°) at a quarter
+        of QR's cost, which is what keeps a live session without cameras near real time.
     fixed_lag : bool
         The bounded window of :func:`smoother_lag` seconds.
     """
@@ -60,7 +63,7 @@ def make_backend(config: SmootherConfig, *, relinearize_here: bool, no_markers: 
     params.setRelinearizeThreshold(thresholds)
     params.relinearizeSkip = c.relinearize_skip
     params.enableRelinearization = c.relinearize_builtin or not relinearize_here
-    if no_markers:
+    if unanchored:
         params.setFactorization("QR")
     gauss_newton = gtsam.ISAM2GaussNewtonParams()
     gauss_newton.setWildfireThreshold(c.wildfire_threshold)
