@@ -42,7 +42,11 @@ from pathlib import Path
 import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
-OFFLINE_METHODS = ("batch", "batch-fast", "ekf-fs", "ekf-ca")
+OFFLINE_METHODS = ("batch", "batch-fast", "fg-fs", "ekf-fs", "ekf-ca", "ekf-ca-tuned")
+DEFAULT_METHODS = ("batch", "batch-fast", "ekf-fs", "ekf-ca", "ekf-ca-tuned")
+VARIANTS = {"ekf-ca-tuned": ("ekf-ca", "ekf-ca-tuned.toml")}
+"""Labels that name a registered method with one of the shipped configs (``--methods``): EKF-CA
+with the project's tuning is the paper's filter the other methods are compared with."""
 ONLINE_METHODS = ("isam2", "fixed-lag")
 OCCLUDED_UNIT = "heel_r"
 SKIP_S = 1.0
@@ -94,12 +98,26 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def _make(label: str):
+    """The estimator a method label names: a registered method, or one of :data:`VARIANTS`."""
+    from importlib import resources
+
+    from gaitsam.estimators.registry import make_estimator
+
+    if label not in VARIANTS:
+        return make_estimator(label)
+    method, config = VARIANTS[label]
+    with resources.as_file(resources.files("gaitsam") / "configs" / config) as path:
+        estimator = make_estimator(method, config=path)
+    estimator.name = label
+    return estimator
+
+
 def run_offline(folder: str, method: str, variant: str, seed: int) -> dict:
     """One (session, method, variant) in this (child) process."""
     from threadpoolctl import threadpool_limits
 
     from gaitsam import pipeline
-    from gaitsam.estimators.registry import make_estimator
     from gaitsam.session import Session
 
     session = Session.load(folder)
@@ -114,7 +132,7 @@ def run_offline(folder: str, method: str, variant: str, seed: int) -> dict:
         session, n = flip(session, 0.10, seed)
         info["flipped_observations"] = n
     with threadpool_limits(1):
-        estimator = make_estimator(method)
+        estimator = _make(method)
         start, cpu_start, children_start = time.perf_counter(), time.process_time(), _children_cpu()
         traj = pipeline.estimate(session, estimator)
         wall = time.perf_counter() - start
@@ -224,7 +242,7 @@ def _summary(results: list[dict]) -> dict:
             continue
         b, fs = out[smoother], out["ekf-fs"]
         better = {
-            name: min(out[m]["per_dof_rmsd"][name] for m in ("ekf-fs", "ekf-ca") if m in out)
+            name: min(out[m]["per_dof_rmsd"][name] for m in ("ekf-fs", "ekf-ca", "ekf-ca-tuned") if m in out)
             for name in b["per_dof_rmsd"]
         }
         targets[smoother] = {
@@ -316,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     parser.add_argument("--duration", type=float, default=60.0)
-    parser.add_argument("--methods", nargs="+", default=list(OFFLINE_METHODS))
+    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=OFFLINE_METHODS)
     parser.add_argument("--robustness-seeds", type=int, nargs="*", default=None, help="default: all seeds")
     parser.add_argument("--robustness-methods", nargs="*", default=["batch"])
     parser.add_argument("--online-seeds", type=int, nargs="*", default=None, help="default: all seeds")
