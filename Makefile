@@ -21,8 +21,9 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# The slow tests include real-time live chains (LSL, replay): one process, so they are not starved of CPU.
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -m ''
+	$(BIN)/python -m pytest -m '' -n 0
 
 lint: $(STAMP)
 	$(BIN)/ruff check src factors tests scripts
