@@ -76,6 +76,26 @@ def test_the_replays_lab_config_reads_back_as_the_session(simulated, tmp_path):
     assert header.belt_speed == publisher.session.belt_speed
 
 
+def test_the_replay_replaces_only_a_lab_config_it_wrote(simulated, tmp_path, capsys):
+    publisher = ReplayPublisher(simulated)
+    ours = publisher.write_lab_config(tmp_path / "lab.toml", session_out=tmp_path / "live")
+    again = publisher.write_lab_config(ours, session_out=tmp_path / "live2")  # its own: replaced
+    assert load_lab_config(again).session_folder == (tmp_path / "live2").resolve()
+    mine = tmp_path / "mylab.toml"
+    mine.write_text("# the lab's own config\n[session]\n")
+    with pytest.raises(ReplayError, match="not written by `gaitsam replay`"):
+        publisher.write_lab_config(mine, session_out=tmp_path / "live")
+    # The command refuses before it writes anything, the loopback lsl_api.cfg included.
+    code = main(["replay", str(simulated), "--lab-config", str(mine), "--loopback", "--wait", "0"])
+    err = capsys.readouterr().err
+    assert code == 2 and "mylab.toml" in err and "choose another --lab-config" in err, err
+    assert mine.read_text() == "# the lab's own config\n[session]\n"
+    assert not (tmp_path / "mylab.lsl_api.cfg").exists()
+    # A missing session leaves nothing behind either.
+    assert main(["replay", str(tmp_path / "nope"), "--lab-config", str(tmp_path / "l.toml"), "--loopback"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["lab.toml", "mylab.toml"])
+
+
 def test_a_session_without_videos_cannot_be_replayed_with_cameras(tmp_path):
     from pathlib import Path
 

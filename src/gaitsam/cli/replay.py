@@ -49,16 +49,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from gaitsam.live import lsl
-    from gaitsam.live.replay import ReplayError, ReplayPublisher
+    from gaitsam.live.replay import ReplayError, ReplayPublisher, check_lab_config_path
     from gaitsam.session import SessionError
 
-    api_config = None
-    if args.loopback:
-        if args.lab_config is None:
-            raise CliError("--loopback needs --lab-config: the live chain must read the same lsl_api.cfg")
-        api_config = args.lab_config.with_name(args.lab_config.stem + ".lsl_api.cfg")
-        lsl.write_loopback_config(api_config, f"gaitsam-replay-{secrets.token_hex(4)}")
-        lsl.configure(api_config)
+    if args.loopback and args.lab_config is None:
+        raise CliError("--loopback needs --lab-config: the live chain must read the same lsl_api.cfg")
+    # The session and the output paths are checked before anything is written (pylsl is not loaded yet).
     try:
         publisher = ReplayPublisher(
             args.session,
@@ -68,8 +64,18 @@ def main(args: argparse.Namespace) -> int:
             start_s=args.start,
             duration_s=args.duration,
         )
+        if args.lab_config is not None:
+            check_lab_config_path(args.lab_config)
     except (ReplayError, SessionError) as e:
         raise CliError(str(e)) from None
+    api_config = None
+    if args.loopback:
+        api_config = args.lab_config.with_name(args.lab_config.stem + ".lsl_api.cfg")
+        try:
+            lsl.write_loopback_config(api_config, f"gaitsam-replay-{secrets.token_hex(4)}")
+        except lsl.LslError as e:
+            raise CliError(str(e)) from None
+        lsl.configure(api_config)
     if args.lab_config is not None:
         live_out = args.live_out or args.lab_config.with_name(f"{args.session.resolve().name}-live")
         publisher.write_lab_config(args.lab_config, session_out=live_out, api_config=api_config, method=args.method)

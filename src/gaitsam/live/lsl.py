@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from gaitsam.conventions import COORDINATE_NAMES, coordinates_from_degrees, coordinates_to_degrees, is_angular
+from gaitsam.io.atomic import atomic_write_text
 from gaitsam.live.config import IMU_CHANNEL_LABELS, ImuStreamConfig
 
 ESTIMATE_STREAM_TYPE = "Kinematics"
@@ -70,7 +71,9 @@ def write_loopback_config(path: str | Path, session_id: str) -> Path:
 
     Discovery is multicast on the machine scope plus unicast to 127.0.0.1, IPv4 only,
     and streams are visible only to programs using the same ``session_id`` (two
-    replays on one computer do not see each other).  liblsl logs errors only.
+    replays on one computer do not see each other).  liblsl logs errors only.  An
+    existing file is replaced only if it is such a config with a ``gaitsam-`` session id
+    (gaitsam's own); anything else is an :class:`LslError`.
     """
     text = (
         "[ports]\nIPv6 = disable\n\n"
@@ -79,8 +82,21 @@ def write_loopback_config(path: str | Path, session_id: str) -> Path:
         "[log]\nlevel = -2\n"
     )
     path = Path(path)
-    path.write_text(text, encoding="utf-8")
-    return path
+    if path.exists() and not _is_loopback_config(path):
+        raise LslError(
+            f"{path}: exists and is not a loopback lsl_api.cfg that gaitsam wrote; gaitsam replaces only its own "
+            "files: move it, or name the lab config differently"
+        )
+    return atomic_write_text(path, text)
+
+
+def _is_loopback_config(path: Path) -> bool:
+    """Whether ``path`` is a file :func:`write_loopback_config` wrote (its session ids start with gaitsam-)."""
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return False
+    return "KnownPeers = {127.0.0.1}" in text and "SessionID = gaitsam-" in text
 
 
 def pylsl():

@@ -44,6 +44,30 @@ class ReplayError(ValueError):
     """A session that cannot be replayed (no videos, a video without its timestamps...)."""
 
 
+LAB_CONFIG_HEADER = "# written by `gaitsam replay`: the lab config with which `gaitsam live` reads the replay\n"
+"""First line of every lab config the replay writes: how it knows a file it may replace."""
+
+
+def check_lab_config_path(path: str | Path) -> Path:
+    """``path`` as a lab config output: absent, or a lab config an earlier replay wrote.
+
+    Anything else (a lab's own config, any other file) is refused: gaitsam replaces only
+    what it wrote.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise ReplayError(f"{path}: is a folder; give --lab-config the path of a .toml file")
+    if path.exists():
+        with open(path, encoding="utf-8", errors="replace") as f:
+            first = f.readline()
+        if first != LAB_CONFIG_HEADER:
+            raise ReplayError(
+                f"{path}: exists and was not written by `gaitsam replay`; gaitsam replaces only its own files: "
+                "choose another --lab-config path"
+            )
+    return path
+
+
 @dataclass
 class ReplayCamera:
     """One camera's video, its frame times and its calibration file."""
@@ -170,7 +194,8 @@ class ReplayPublisher:
             }
             for name, cam in self.cameras.items()
         }
-        return atomic_write_text(path, tomli_w.dumps(doc))
+        check_lab_config_path(path)
+        return atomic_write_text(path, LAB_CONFIG_HEADER + tomli_w.dumps(doc))
 
     # ------------------------------------------------------------------ publishing
     def _events(self):
