@@ -336,12 +336,14 @@ def test_gait_out_replaces_only_its_own_folder(repo_root, tmp_path, capsys):
     write_coordinates(mot, session.truth.t, session.truth.q)
     thesis = foreign_folder(tmp_path / "thesis")
     for extra in ([], ["--overwrite"]):
-        refused(["gait", str(mot), "--out", str(thesis), *extra], capsys, str(thesis))
+        err = refused(["gait", str(mot), "--out", str(thesis), *extra], capsys, str(thesis))
+        assert "pass --overwrite" not in err  # someone else's folder: --overwrite would not help
     assert_untouched(thesis)
     out = tmp_path / "gait"
     assert main(["gait", str(mot), "--out", str(out)]) == 0
     capsys.readouterr()
-    refused(["gait", str(mot), "--out", str(out)], capsys, str(out))
+    # gaitsam's own folder: the refusal says how to replace it.
+    refused(["gait", str(mot), "--out", str(out)], capsys, str(out), "pass --overwrite")
     assert main(["gait", str(mot), "--out", str(out), "--overwrite"]) == 0
 
 

@@ -144,3 +144,20 @@ def test_report_embeds_an_offline_3d_animation_that_draws(results_folder, tmp_pa
     bx0, by0, bx1, by1 = _pelvis_box(scene, (x1 - x0, y1 - y0))
     crop = rgb[y0:y1, x0:x1]
     assert differs_from_background(crop, (bx0, by0, bx1, by1)) > 0.5
+
+
+def test_a_reversed_time_range_and_a_mistyped_report_input_are_the_users_mistake(results_folder, tmp_path, capsys):
+    capsys.readouterr()
+    page = tmp_path / "view.html"
+    assert cli(["view", str(results_folder), "--start", "8", "--end", "2", "--out", str(page)]) == 2
+    err = capsys.readouterr().err
+    assert "--end (2 s) must be later than --start (8 s)" in err and "unexpected" not in err, err
+    assert not page.exists()
+    # An earlier report at the default path must not hide a mistyped input folder.
+    report = tmp_path / "report.html"
+    report.write_text("an earlier report\n")
+    typo = tmp_path / "ekf-fz"
+    assert cli(["report", str(results_folder), str(typo), "--out", str(report)]) == 2
+    err = capsys.readouterr().err
+    assert "ekf-fz: not a results folder" in err, err
+    assert report.read_text() == "an earlier report\n"

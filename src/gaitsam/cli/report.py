@@ -59,14 +59,16 @@ def main(args: argparse.Namespace) -> int:
     # Never inside a results folder: an extra file would break its checksum manifest.
     first = args.inputs[0].resolve()
     default = first.parent / (f"{first.name}-report.html" if len(args.inputs) == 1 else "report.html")
-    out = check_report_destination(args.out or default, overwrite=args.overwrite)
     results = {}
+    # The inputs first (reading them writes nothing): a mistyped folder is the error to report, not
+    # the report an earlier run left at the default path.
     for folder in args.inputs:
         if not folder.is_dir():
             raise CliError(f"{folder}: not a results folder (give folders written by `gaitsam run`, or a study TOML)")
         res = RunResults.load(folder)
         label = folder.name if folder.name not in results else f"{folder.parent.name}/{folder.name}"
         results[label] = res
+    out = check_report_destination(args.out or default, overwrite=args.overwrite)
     session_folder = args.session
     if session_folder is None:
         recorded = next(iter(results.values())).provenance.get("inputs", {}).get("session_folder")

@@ -69,6 +69,8 @@ def main(args: argparse.Namespace) -> int:
         raise CliError(f"{args.results}: not a results folder (give a folder written by `gaitsam run`)")
     if args.rate <= 0 or args.sigma <= 0:
         raise CliError("--rate and --sigma must be positive")
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise CliError(f"--end ({args.end:g} s) must be later than --start ({args.start:g} s)")
     folder = args.results.resolve()
     # Never inside the results folder: an extra file would break its checksum manifest.
     out = args.out or folder.parent / f"{folder.name}-view.html"

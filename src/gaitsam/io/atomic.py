@@ -236,10 +236,13 @@ def check_replaceable(
         raise OutputError(f"{path}: exists and is not a folder; choose another output folder")
     if not path.exists() or not any(path.iterdir()):
         return path
-    reason = f"{path}: exists and is not empty" if (replaceable is None or not overwrite) else replaceable(path)
-    if reason is not None:
-        raise OutputError(f"{reason}; gaitsam replaces only its own output folders: choose another output folder")
-    return path
+    reason = f"{path}: exists and is not empty" if replaceable is None else replaceable(path)
+    if reason is None:
+        if overwrite:
+            return path
+        # gaitsam's own output: say how to replace it, not that it is someone else's.
+        raise OutputError(f"{path}: exists (an earlier output of gaitsam); pass --overwrite to replace it")
+    raise OutputError(f"{reason}; gaitsam replaces only its own output folders: choose another output folder")
 
 
 def _partial_pattern(name: str) -> re.Pattern:
