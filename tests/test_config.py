@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -242,3 +243,20 @@ def test_study_overrides_are_typed_when_the_study_is_read(tmp_path, two_camera_s
     study.write_text(body + "overrides = { mean_angle.sigma_deg = 12 }\n")
     spec = load_study(study)
     assert spec.methods[0].overrides == {"mean_angle": {"sigma_deg": 12.0}}
+
+
+def test_a_value_check_names_the_override_that_broke_it_not_the_file(tmp_path):
+    from gaitsam.estimators.config import SmootherConfig
+
+    path = tmp_path / "mine.toml"
+    path.write_text("[marker]\nrotation_sigma_deg = 3.0\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(SmootherConfig, path, {"marker.kernel": "hubber"})
+    assert str(e.value).startswith("overrides: marker.kernel must be one of"), e.value
+    assert str(e.value).endswith(f"(over {path})")
+    with pytest.raises(ConfigError, match=r"^--set: marker\.rotation_sigma_deg must be positive"):
+        load_config(SmootherConfig, path, {"marker.rotation_sigma_deg": CommandLineText("-3")})
+    # The file's own mistake stays the file's, whatever the overrides.
+    path.write_text("[marker]\nrotation_sigma_deg = -3.0\n")
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: marker\.rotation_sigma_deg must be positive"):
+        load_config(SmootherConfig, path, {"marker.kernel": "huber"})

@@ -451,13 +451,22 @@ def load_config(cls: type[C], path: str | Path | None = None, overrides: Mapping
         source = str(path)
         base = path.resolve().parent
         values = read_toml(path)
-    if overrides:
-        override_source = "--set" if all(isinstance(v, CommandLineText) for v in overrides.values()) else "overrides"
-        nested = nest(overrides, source=override_source)
-        # Typed first with their own source named in errors, then merged over the file.
-        typed = _typed_tree(cls, nested, source=override_source)
-        values = merge(values, typed)
-    return build_config(cls, values, source=source, base=base)
+    if not overrides:
+        return build_config(cls, values, source=source, base=base)
+    override_source = "--set" if all(isinstance(v, CommandLineText) for v in overrides.values()) else "overrides"
+    nested = nest(overrides, source=override_source)
+    # Typed first with their own source named in errors, then merged over the file.
+    typed = _typed_tree(cls, nested, source=override_source)
+    try:
+        return build_config(cls, merge(values, typed), source=source, base=base)
+    except ConfigError as e:
+        # A value check failed: blame the file only if the file alone fails it too.
+        try:
+            build_config(cls, values, source=source, base=base)
+        except ConfigError:
+            raise e from None
+        message = str(e).removeprefix(f"{source}: ")
+        raise ConfigError(f"{override_source}: {message} (over {source})") from None
 
 
 def _typed_tree(cls: type, values: Mapping[str, Any], *, source: str, prefix: str = "") -> dict[str, Any]:
