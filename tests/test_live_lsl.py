@@ -105,11 +105,11 @@ def _stop(process: subprocess.Popen) -> None:
     process.wait(timeout=10)
 
 
-def _replay(rendered: Path, tmp: Path, env: dict) -> tuple[subprocess.Popen, Path, dict]:
+def _replay(rendered: Path, tmp: Path, env: dict, *extra: str) -> tuple[subprocess.Popen, Path, dict]:
     lab = tmp / "lab.toml"
     replay = _start(
         [*GAITSAM, "replay", str(rendered), "--lab-config", str(lab), "--loopback", "--live-out", str(tmp / "live"),
-         "--log", str(tmp / "replay.json"), "--wait", "90"],
+         "--log", str(tmp / "replay.json"), "--wait", "90", *extra],
         tmp / "replay.log",
         env,
     )  # fmt: skip
@@ -192,6 +192,21 @@ def test_replay_to_live_to_recorder_over_loopback_lsl(rendered, tmp_path):
     rmsd = np.rad2deg(np.sqrt(np.mean((trajectory.q[keep] - truth) ** 2, axis=0)))[ROTATION_INDICES]
     print("live fixed-lag vs truth, mean joint-angle RMSD (deg):", rmsd.mean())
     assert keep.sum() > 100 and rmsd.mean() < 6.0
+
+
+def test_live_ends_by_itself_when_a_replay_stops_before_its_videos_end(rendered, tmp_path):
+    # The videos go on past --duration: the cameras' sources end when their trigger streams are gone.
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    replay, lab, _ = _replay(rendered, tmp_path, env, "--duration", "1.5")
+    live = _start([*GAITSAM, "live", str(lab), "--no-view"], tmp_path / "live.log", env)
+    try:
+        assert replay.wait(timeout=120) == 0, (tmp_path / "replay.log").read_text()
+        assert live.wait(timeout=60) == 0, (tmp_path / "live.log").read_text()[-3000:]
+    finally:
+        for p in (replay, live):
+            _stop(p)
+    assert "stopped: every source ended" in (tmp_path / "live.log").read_text()
+    assert Session.load(tmp_path / "live").metadata["live_state"] == "complete"
 
 
 def test_a_killed_live_run_leaves_a_session_that_info_accepts_and_the_batch_reprocesses(rendered, tmp_path):

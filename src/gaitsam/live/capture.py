@@ -42,6 +42,9 @@ import numpy as np
 
 from gaitsam.live.config import CameraConfig, DetectionConfig
 
+TRIGGER_SILENCE_S = 1.0
+"""A frame-trigger stream silent this long (s) is checked for its outlet; gone, the source has ended."""
+
 
 @dataclass
 class CameraWorkerSpec:
@@ -198,11 +201,17 @@ class FrameSource:
         triggers = FrameTriggerInlet(
             self.config.frame_stream, timeout=self.resolve_timeout_s, clock_sync=self.clock_sync
         )
+        silent_since = local_clock()
         try:
             while not stop.is_set():
                 trigger = triggers.pull(timeout=0.2)
                 if trigger is None:
+                    # A replay stopped early (--duration) leaves the video unfinished: the source
+                    # has ended when its trigger stream is gone, not when the video is.
+                    if local_clock() - silent_since > TRIGGER_SILENCE_S and triggers.gone():
+                        return
                     continue
+                silent_since = local_clock()
                 queued = [trigger]
                 while (more := triggers.pull(timeout=0.0)) is not None:
                     queued.append(more)

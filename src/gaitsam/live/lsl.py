@@ -244,9 +244,20 @@ class FrameTriggerInlet:
 
     def __init__(self, name: str, *, timeout: float = 30.0, clock_sync: bool = True) -> None:
         lsl = pylsl()
+        self.name = name
         self.info = resolve(name, timeout=timeout)
         self.inlet = lsl.StreamInlet(self.info, max_buflen=60, processing_flags=_flags(clock_sync), recover=True)
         self.inlet.open_stream(timeout)
+
+    def gone(self, timeout: float = 0.5) -> bool:
+        """Whether the trigger stream's outlet has disappeared (its publisher, e.g. a replay, ended).
+
+        The inlet recovers from a lost outlet, so silence alone cannot say it; a stream that no
+        longer resolves by its name (and source) can.
+        """
+        lsl = pylsl()
+        predicate = f"name='{self.name}' and source_id='{self.info.source_id()}'"
+        return not lsl.resolve_bypred(predicate, 1, timeout)
 
     def pull(self, timeout: float) -> tuple[int, float] | None:
         """``(frame number, capture time on the LSL clock)``, or None after ``timeout``."""
