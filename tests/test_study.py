@@ -161,14 +161,18 @@ def test_study_file_errors_name_the_field(tmp_path):
     path.write_text('sessions = ["nowhere"]\n[[methods]]\nname = "batch"\n')
     with pytest.raises(StudyError, match=r"sessions\[0\] = 'nowhere'.*not a session folder"):
         load_study(path)
-    path.write_text('[sweep]\npresets = ["treadmill"]\n[[methods]]\nname = "kalman"\n')
+    path.write_text('[sweep]\npresets = ["paper2021"]\n[[methods]]\nname = "kalman"\n')
     with pytest.raises(StudyError, match=r"name = 'kalman' is not an estimator"):
         load_study(path)
-    path.write_text('[sweep]\npresets = ["treadmill"]\nseeds = ["one"]\n[[methods]]\nname = "batch"\n')
+    path.write_text('[sweep]\npresets = ["paper2021"]\nseeds = ["one"]\n[[methods]]\nname = "batch"\n')
     with pytest.raises(StudyError, match=r"seeds = \['one'\]: give a list of integers"):
         load_study(path)
     path.write_text('[sweep]\npresets = ["paper2021"]\nsubjects = ["nobody.toml"]\n[[methods]]\nname = "batch"\n')
     with pytest.raises(StudyError, match=r"subjects\[0\] = 'nobody.toml'.*not found"):
+        load_study(path)
+    # A misspelt preset is the file's mistake, found before any output folder exists.
+    path.write_text('[sweep]\npresets = ["paper2O21"]\n[[methods]]\nname = "batch"\n')
+    with pytest.raises(StudyError, match=r"presets: 'paper2O21' is neither a simulator preset \(ideal, paper2021"):
         load_study(path)
 
 

@@ -2,16 +2,16 @@
 
 A study file::
 
+    sessions = ["../data/sample/walk", "trials/s02"]   # session folders, relative to this file
+
     [study]
     name = "ekf-vs-smoother"
     output = "ekf-vs-smoother.out"   # relative to this file; `gaitsam compare --out` overrides
     skip_s = 0.5                     # seconds dropped before comparing with the truth
     metrics = ["joints", "strides", "gdi"]
 
-    sessions = ["../data/sample/walk", "trials/s02"]   # session folders, relative to this file
-
     [sweep]                          # and/or a simulator sweep: subjects × seeds × presets
-    presets = ["treadmill-normal"]
+    presets = ["paper2021"]          # preset names (ideal, paper2021, hard) or simulator TOML files
     seeds = [1, 2, 3]
     subjects = ["default"]           # optional: subject TOML files (relative) or "default"
     duration = 10.0                  # s per simulated session
@@ -26,7 +26,7 @@ A study file::
     name = "ekf-ca"                  # estimator registry name
     label = "EKF-CA"                 # column name in the tables (default: name); unique
     config = "configs/ekf-ca.toml"   # optional, relative to this file
-    overrides = { joseph = true }    # optional
+    overrides = { update_form = "standard" }   # optional: config fields (as `--set`)
 
     [[methods]]
     name = "batch"
@@ -276,6 +276,16 @@ def _parse_sweep(path: Path, base: Path, sweep: Any) -> SweepSpec:
     presets = sweep.get("presets")
     if not isinstance(presets, list) or not presets or any(not isinstance(p, str) for p in presets):
         raise _fail(path, "[sweep] presets must be a non-empty list of simulator preset names")
+    from gaitsam.sim.config import PRESETS
+
+    for p in presets:
+        # Checked here, not when the first session is simulated (after the output folder exists).
+        if p not in PRESETS and not Path(p).is_file():
+            raise _fail(
+                path,
+                f"[sweep] presets: {p!r} is neither a simulator preset ({', '.join(PRESETS)}) nor a simulator TOML "
+                "file (a path from the folder gaitsam compare runs in)",
+            )
     seeds = sweep.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or any(not isinstance(s, int) for s in seeds):
         raise _fail(path, f"[sweep] seeds = {seeds!r}: give a list of integers, e.g. seeds = [1, 2, 3]")
