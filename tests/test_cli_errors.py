@@ -144,3 +144,20 @@ def test_a_multi_problem_session_is_one_line_per_problem(tmp_path, capsys):
     assert len(lines) == 3  # one per IMU file
     assert all("milli-g" in line and "imu_" in line for line in lines)
     shutil.rmtree(folder)
+
+
+def test_gaitsams_own_warnings_are_one_line_naming_the_command(capsys):
+    import warnings
+    from pathlib import Path
+
+    import gaitsam
+    from gaitsam.cli import _one_line_warnings
+
+    calls = []
+    show = _one_line_warnings("run", lambda *a: calls.append(a))
+    ours = str(Path(gaitsam.__file__).parent / "pipeline.py")
+    show(UserWarning("camera extrinsics not refined: too few pairs"), UserWarning, ours, 368)
+    assert capsys.readouterr().err == "gaitsam run: warning: camera extrinsics not refined: too few pairs\n"
+    # Another library's warning keeps Python's own format (the default handler).
+    show(DeprecationWarning("old"), DeprecationWarning, warnings.__file__, 1)
+    assert len(calls) == 1 and capsys.readouterr().err == ""

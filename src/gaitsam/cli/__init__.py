@@ -14,6 +14,7 @@ import importlib
 import os
 import sys
 import traceback
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -86,6 +87,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    shown = warnings.showwarning
+    if not debug:
+        warnings.showwarning = _one_line_warnings(args.command, shown)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
@@ -97,6 +101,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         for line in error_lines(e, args):
             print(f"gaitsam {args.command}: error: {line}", file=sys.stderr)
         return 2
+    finally:
+        warnings.showwarning = shown
+
+
+_PACKAGE = Path(__file__).resolve().parents[1]
+_FACTORS = _PACKAGE.parents[1] / "factors"
+
+
+def _one_line_warnings(command: str, default):
+    """``warnings.showwarning`` that prints gaitsam's own warnings as one line naming the command.
+
+    A warning of gaitsam's is a message for the user (what was left out, and why), not a
+    program location; those of other libraries keep Python's format.  ``--debug`` keeps it.
+    """
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        here = Path(filename).resolve()
+        if not (here.is_relative_to(_PACKAGE) or here.is_relative_to(_FACTORS)):
+            return default(message, category, filename, lineno, file, line)
+        print(f"gaitsam {command}: warning: {message}", file=file or sys.stderr)
+
+    return show
 
 
 def _is_ours(error: BaseException) -> bool:
