@@ -110,6 +110,10 @@ def test_a_device_or_a_folder_as_an_input_file_is_refused_at_once(tmp_path, caps
     assert "markers.csv: a device, not a regular file" in line
     (line,) = failing(["gdi", str(tmp_path), "--out", str(tmp_path / "g.csv")], capsys)
     assert f"{tmp_path}: a folder, not a regular file" in line
+    # A results folder given to `gait`: the trajectory inside it is named.
+    (folder / "trajectory.npz").write_bytes(b"")
+    (line,) = failing(["gait", str(folder), "--out", str(tmp_path / "g")], capsys)
+    assert "is a folder, not a trajectory .npz" in line and f"gaitsam gait {folder / 'trajectory.npz'}" in line
 
 
 def test_a_nan_in_a_motion_file_names_the_column_and_time(tmp_path, capsys):

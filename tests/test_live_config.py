@@ -99,6 +99,9 @@ stream = "x"
 acc_units = "mg"
 channels = [0, 1]
 
+[imu.heel_r]
+stream = 5
+
 [cameras.cam0]
 calibration = "cam0.yml"
 source = true
@@ -124,6 +127,9 @@ imu_wait_s = -1
     ):
         assert expected in text, f"{expected!r} not reported in:\n{text}"
     assert all(p.startswith(str(folder / "bad.toml")) for p in problems)
+    # A stream of the wrong type is one problem, not also "missing".
+    heel = [p for p in problems if "[imu.heel_r] stream" in p]
+    assert len(heel) == 1 and "give a string" in heel[0], heel
 
 
 def test_a_camera_without_its_pose_in_r0_is_refused(lab_files):

@@ -88,6 +88,13 @@ def run_gait(args: argparse.Namespace) -> int:
     path = Path(args.input)
     if not path.exists():
         raise CliError(f"{path}: no such file")
+    if path.is_dir():
+        hint = (
+            f"; give its trajectory: gaitsam gait {path / 'trajectory.npz'}"
+            if (path / "trajectory.npz").is_file()
+            else ""
+        )
+        raise CliError(f"{path}: is a folder, not a trajectory .npz, an OpenSim .mot, a .c3d or a .trc{hint}")
     basis = GdiBasis.load(args.basis) if args.basis else None
     normative = load_schwartz2008(speed=args.speed_class)
     options = {"min_stride_time_s": args.min_stride_time, "max_stride_time_s": args.max_stride_time}

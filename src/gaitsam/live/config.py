@@ -384,7 +384,7 @@ class _Reader:
                 continue
             self.unknown(entry, ("stream", "source_id", "acc_units", "gyro_units", "channels"), where)
             stream = self.text(entry, "stream", "", where)
-            if not stream:
+            if not stream and isinstance(entry.get("stream", ""), str):  # a wrong type: text() said so
                 self.problem(f"{where} stream", "missing; give the unit's LSL stream name")
             acc_units = self.text(entry, "acc_units", ACC_UNITS, where)
             if acc_units not in ACC_UNIT_SCALE:
