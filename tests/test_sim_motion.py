@@ -246,3 +246,18 @@ def test_true_subject_hip_centres_follow_the_configured_regression():
         np.testing.assert_allclose(session.truth.subject.hip_centre_l, expected * [1, 1, -1])
         assert session.metadata["hjc_method"] == method
         assert 0.2 < float(s["anthropometry__pelvis_width"]) < 0.3
+
+
+def test_a_cycle_tables_unmapped_columns_are_logged_once_however_often_it_is_read(caplog):
+    import logging
+
+    from gaitsam.sim import motion
+
+    name = "WBDS03walkT02ang.txt"
+    motion._WARNED.clear()
+    with caplog.at_level(logging.WARNING, logger=motion.logger.name):
+        first = motion.load_template(name)
+        second = motion.load_template(name)
+    notes = [r.getMessage() for r in caplog.records if "columns not mapped" in r.getMessage()]
+    assert len(notes) == 1 and name in notes[0]
+    np.testing.assert_array_equal(first.coefficients, second.coefficients)

@@ -373,11 +373,21 @@ def template_from_cycle_table(
         template = template.with_coordinates(translations, translations_needed)
     template.filled = filled
     if unmapped:
-        logger.warning("%s: columns not mapped to the 18-DoF model: %s", path, ", ".join(unmapped))
+        _warn_once(f"{path}: columns not mapped to the 18-DoF model: {', '.join(unmapped)}")
     missing_angles = [n for n in filled if n not in ("pelvis_tx", "pelvis_ty", "pelvis_tz")]
     if missing_angles:
-        logger.warning("%s: coordinates absent from the table, held at zero: %s", path, ", ".join(missing_angles))
+        _warn_once(f"{path}: coordinates absent from the table, held at zero: {', '.join(missing_angles)}")
     return template
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    """Log ``message`` the first time in this process: a table is read again for every session made from it."""
+    if message not in _WARNED:
+        _WARNED.add(message)
+        logger.warning("%s", message)
 
 
 def right_heel_strike_phase(template: GaitCycleTemplate, model) -> float:
