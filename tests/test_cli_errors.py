@@ -165,3 +165,17 @@ def test_gaitsams_own_warnings_are_one_line_naming_the_command(capsys):
     # Another library's warning keeps Python's own format (the default handler).
     show(DeprecationWarning("old"), DeprecationWarning, warnings.__file__, 1)
     assert len(calls) == 1 and capsys.readouterr().err == ""
+
+
+def test_gdi_given_the_strides_of_gait_points_at_the_kinematics_beside_them(tmp_path, capsys):
+    from gaitsam.io.opensim import write_coordinates
+    from gaitsam.sim.simulate import simulate_session
+
+    session = simulate_session("ideal", duration=6.0, seed=2)
+    mot = tmp_path / "walk.mot"
+    write_coordinates(mot, session.truth.t, session.truth.q)
+    assert main(["gait", str(mot), "--out", str(tmp_path / "g")]) == 0
+    capsys.readouterr()
+    (line,) = failing(["gdi", str(tmp_path / "g" / "strides.csv"), "--out", str(tmp_path / "gdi.csv")], capsys)
+    assert "strides.csv of `gaitsam gait`" in line and f"gaitsam gdi {tmp_path / 'g' / 'kinematics.csv'}" in line
+    assert main(["gdi", str(tmp_path / "g" / "kinematics.csv"), "--out", str(tmp_path / "gdi.csv")]) == 0

@@ -197,6 +197,12 @@ def _run_strides_kinematics(path: Path) -> list:
     from gaitsam.results import ResultsError, RunResults
 
     folder = path.resolve().parent
+    if (folder / "kinematics.csv").is_file() and not (folder / "trajectory.npz").is_file():
+        # The strides.csv of `gaitsam gait`: its joint angles are in kinematics.csv beside it.
+        raise CliError(
+            f"{path}: this is the spatio-temporal strides.csv of `gaitsam gait` (times and lengths, no joint "
+            f"angles); its joint angles are beside it: gaitsam gdi {folder / 'kinematics.csv'}"
+        )
     try:
         res = RunResults.load(folder)
     except (ResultsError, FileNotFoundError) as e:
