@@ -66,6 +66,9 @@ def configure(api_config: str | Path | None) -> None:
     os.environ["LSLAPICFG"] = path
 
 
+_LOOPBACK_PEERS = "KnownPeers = {127.0.0.1}"
+
+
 def write_loopback_config(path: str | Path, session_id: str) -> Path:
     """An ``lsl_api.cfg`` that keeps every stream on this computer.
 
@@ -78,7 +81,7 @@ def write_loopback_config(path: str | Path, session_id: str) -> Path:
     text = (
         "[ports]\nIPv6 = disable\n\n"
         "[multicast]\nResolveScope = machine\n\n"
-        f"[lab]\nKnownPeers = {{127.0.0.1}}\nSessionID = {session_id}\n\n"
+        f"[lab]\n{_LOOPBACK_PEERS}\nSessionID = {session_id}\n\n"
         "[log]\nlevel = -2\n"
     )
     path = Path(path)
@@ -96,7 +99,7 @@ def _is_loopback_config(path: Path) -> bool:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError:
         return False
-    return "KnownPeers = {127.0.0.1}" in text and "SessionID = gaitsam-" in text
+    return _LOOPBACK_PEERS in text and "SessionID = gaitsam-" in text
 
 
 def pylsl():
@@ -255,9 +258,11 @@ class FrameTriggerInlet:
         The inlet recovers from a lost outlet, so silence alone cannot say it; a stream that no
         longer resolves by its name (and source) can.
         """
-        lsl = pylsl()
-        predicate = f"name='{self.name}' and source_id='{self.info.source_id()}'"
-        return not lsl.resolve_bypred(predicate, 1, timeout)
+        try:
+            resolve(self.name, source_id=self.info.source_id(), timeout=timeout)
+        except LslError:
+            return True
+        return False
 
     def pull(self, timeout: float) -> tuple[int, float] | None:
         """``(frame number, capture time on the LSL clock)``, or None after ``timeout``."""
